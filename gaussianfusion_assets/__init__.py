@@ -1,0 +1,1 @@
+"""GaussianFusion's Dagster definitions: thin assets, resources and automation over the core."""

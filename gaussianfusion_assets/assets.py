@@ -1,0 +1,171 @@
+"""The flight's asset graph, partitioned by flight.
+
+``flight_inputs`` (observed: hash of the manifest's inputs and the input files' bytes) and one
+``<stage>_params`` source per stage (observed: hash of that stage's parameters) feed
+``sensor_clouds`` → ``fused_cloud`` → ``integration_metrics``. Because each stage depends only on
+its own parameter source, changing one stage's parameter makes that stage and what is downstream
+of it stale, and nothing upstream. Each asset is a thin call into ``gaussianfusion_core``.
+"""
+
+
+import hashlib
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import dagster as dg
+
+from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, params_json
+from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.compare import batch_table
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.flight import (
+    MANIFEST_NAME,
+    STAGE_PARAMS,
+    FlightManifest,
+    inputs_fingerprint,
+    load_manifest,
+    stage_fingerprint,
+)
+from gaussianfusion_core.integrate import fuse, read_sensor_clouds
+
+FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
+INPUTS_SOURCE = "flight_inputs"
+CODE_VERSIONS = {"sensor_clouds": "1", "fused_cloud": "1", "integration_metrics": "1"}
+
+
+def params_source_name(stage: str) -> str:
+    return f"{stage}_params"
+
+
+def observed_versions(flights_root: str | Path, flight_id: str) -> dict[str, str]:
+    """Data version of every source asset for one flight: inputs and each stage's parameters.
+
+    A manifest that cannot be read gets versions derived from its bytes, so that the assets run
+    again and fail with the manifest's error rather than silently keeping old products.
+    """
+    try:
+        manifest = load_manifest(Path(flights_root) / flight_id)
+    except InputError:
+        path = Path(flights_root) / flight_id / MANIFEST_NAME
+        broken = "invalid-" + hashlib.sha256(path.read_bytes() if path.is_file() else b"missing").hexdigest()
+        return {name: broken for name in [INPUTS_SOURCE, *map(params_source_name, STAGE_PARAMS)]}
+    versions = {INPUTS_SOURCE: inputs_fingerprint(manifest)}
+    versions.update({params_source_name(stage): stage_fingerprint(manifest, stage) for stage in STAGE_PARAMS})
+    return versions
+
+
+def _observe(source: str):
+    def observe(context: dg.OpExecutionContext, flights: FlightsResource) -> dg.DataVersionsByPartition:
+        flight_ids = context.instance.get_dynamic_partitions(FLIGHTS.name)
+        return dg.DataVersionsByPartition(
+            {flight: observed_versions(flights.flights_root, flight)[source] for flight in flight_ids})
+
+    return observe
+
+
+flight_inputs = dg.observable_source_asset(
+    name=INPUTS_SOURCE, partitions_def=FLIGHTS, group_name="flight_sources",
+    description="A flight's input files and the manifest tables naming them (data version: SHA-256).",
+)(_observe(INPUTS_SOURCE))
+
+STAGE_PARAM_SOURCES = [
+    dg.observable_source_asset(
+        name=params_source_name(stage), partitions_def=FLIGHTS, group_name="flight_sources",
+        description=f"The [{stage}] table of the flight manifest, defaults filled in.",
+    )(_observe(params_source_name(stage)))
+    for stage in STAGE_PARAMS
+]
+
+
+def _report(
+    context: dg.AssetExecutionContext,
+    mlflow: MlflowTracker,
+    manifest: FlightManifest,
+    stage: str,
+    started: float,
+    metrics: dict[str, float],
+    artifacts: dict[str, bytes] | None = None,
+    extra_metadata: dict | None = None,
+) -> None:
+    """Dagster metadata and one MLflow run for a finished stage."""
+    seconds = time.perf_counter() - started
+    metrics = {**metrics, "seconds": seconds}
+    context.add_output_metadata({**metrics, **(extra_metadata or {})})
+    params = {f"{stage}.{key}": value for key, value in asdict(manifest.params(stage)).items()}
+    params["inputs_fingerprint"] = inputs_fingerprint(manifest)[:16]
+    mlflow.log_run(
+        manifest.flight_id, stage, params, metrics,
+        tags={"code_version": CODE_VERSIONS[stage], "dagster_run_id": context.run.run_id},
+        artifacts={f"{stage}_params.json": params_json(manifest.params(stage)), **(artifacts or {})},
+    )
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["sensor_clouds"], group_name="integration",
+    deps=[flight_inputs, params_source_name("sensor_clouds")],
+    description="Each modality that comes as a cloud, read with every attribute (LAZ 1.4 per modality).",
+)
+def sensor_clouds(
+    context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker
+) -> dict[str, PointCloud]:
+    started = time.perf_counter()
+    manifest = flights.manifest(context.partition_key)
+    clouds = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
+    _report(context, mlflow, manifest, "sensor_clouds", started,
+            {f"{modality}_points": len(cloud) for modality, cloud in clouds.items()})
+    return clouds
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["fused_cloud"], group_name="integration",
+    deps=[flight_inputs, params_source_name("fused_cloud")],
+    description="The reference cloud with the flight's raster bands sampled onto it, "
+                "plus per-point confidence and source modality.",
+)
+def fused_cloud(
+    context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+    sensor_clouds: dict[str, PointCloud],
+) -> PointCloud:
+    started = time.perf_counter()
+    manifest = flights.manifest(context.partition_key)
+    fused = fuse(manifest, sensor_clouds, manifest.params("fused_cloud"))
+    confidence = fused.attrs["confidence"]
+    _report(context, mlflow, manifest, "fused_cloud", started, {
+        "points": len(fused),
+        "mean_confidence": float(confidence.mean()),
+        "unassigned_percent": float(100 * (confidence == 0).mean()),
+    }, extra_metadata={"attributes": ", ".join(sorted(fused.attrs))})
+    return fused
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["integration_metrics"], group_name="integration",
+    deps=[params_source_name("integration_metrics")],
+    description="Cloud 1 vs cloud 2 table (RMSE, Chamfer, Hausdorff, points, percentiles, F-score) "
+                "between every sensor cloud and the fused cloud.",
+)
+def integration_metrics(
+    context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+    sensor_clouds: dict[str, PointCloud], fused_cloud: PointCloud,
+):
+    started = time.perf_counter()
+    manifest = flights.manifest(context.partition_key)
+    clouds = {**sensor_clouds, "fused": fused_cloud}
+    names = list(sensor_clouds)
+    pairs = [("fused", name) for name in names] + [(a, b) for a in names for b in names if a != b]
+    table = batch_table(clouds, pairs, manifest.params("integration_metrics").fscore_threshold)
+    metrics = {}
+    for row in table.itertuples():
+        key = f"{row[1]}_vs_{row[2]}"
+        metrics.update({f"rmse_{key}": row.RMSE, f"chamfer_{key}": row.Chamfer,
+                        f"hausdorff_{key}": row.Hausdorff})
+    _report(context, mlflow, manifest, "integration_metrics", started, metrics,
+            artifacts={"integration_metrics.csv": table.to_csv(index=False).encode()},
+            extra_metadata={"table": dg.MetadataValue.md(table.to_markdown(index=False, floatfmt=".4g"))})
+    return table
+
+
+SOURCE_ASSETS = [flight_inputs, *STAGE_PARAM_SOURCES]
+FLIGHT_ASSETS = [sensor_clouds, fused_cloud, integration_metrics]
+ALL_ASSETS = [*SOURCE_ASSETS, *FLIGHT_ASSETS]

@@ -1,0 +1,140 @@
+"""Materialize what is missing or stale, flight by flight, through Dagster.
+
+The same three steps serve the command line, the sensor and the schedule: register the flight
+folders as partitions, record an observation of every source asset (the data versions from
+``observed_versions``), then ask Dagster's stale-status resolver which assets are missing or
+stale and run those and everything downstream of them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import dagster as dg
+from dagster._core.definitions.assets.graph.asset_graph import AssetGraph
+from dagster._core.asset_graph_view.asset_graph_view import AssetGraphView, TemporalContext
+from dagster._core.definitions.data_version import (
+    DATA_VERSION_TAG,
+    CachingStaleStatusResolver,
+    StaleStatus,
+)
+from dagster._time import get_current_datetime
+
+from gaussianfusion_assets.assets import ALL_ASSETS, FLIGHT_ASSETS, FLIGHTS, observed_versions
+from gaussianfusion_assets.io_manager import ProductsIOManager
+from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
+from gaussianfusion_assets.settings import Settings
+from gaussianfusion_core.errors import GaussianFusionError
+from gaussianfusion_core.flight import discover_flights
+
+#: Dagster's console logger at WARNING: the command line prints its own summary.
+QUIET_RUN = {"loggers": {"console": {"config": {"log_level": "WARNING"}}}}
+FLIGHT_ASSET_KEYS = [key for asset in FLIGHT_ASSETS for key in asset.keys]
+
+
+@dataclass(frozen=True)
+class AssetOutcome:
+    """What happened to one asset of one flight: ``materialized``, ``up to date`` or ``failed``."""
+
+    flight_id: str
+    asset: str
+    status: str
+    seconds: float
+    error: str | None = None
+
+
+def resources_for(settings: Settings) -> dict[str, object]:
+    return {
+        "flights": FlightsResource(flights_root=str(settings.flights_root)),
+        "mlflow": MlflowTracker(tracking_uri=settings.mlflow_tracking_uri,
+                                artifact_root=str(settings.mlflow_artifacts)),
+        "io_manager": ProductsIOManager(products_root=str(settings.products_root)),
+    }
+
+
+def register_flights(instance: dg.DagsterInstance, flights_root: str | Path) -> list[str]:
+    """Add every flight folder as a partition; returns the ids that were new."""
+    known = set(instance.get_dynamic_partitions(FLIGHTS.name))
+    new = [flight for flight in discover_flights(flights_root) if flight not in known]
+    if new:
+        instance.add_dynamic_partitions(FLIGHTS.name, new)
+    return new
+
+
+def record_observations(instance: dg.DagsterInstance, flights_root: str | Path, flight_id: str) -> None:
+    """Record the current data version of each source asset of a flight (when it changed)."""
+    resolver = stale_status_resolver(instance)
+    for source, version in observed_versions(flights_root, flight_id).items():
+        key = dg.AssetKey(source)
+        if resolver.get_current_data_version(key, flight_id).value == version:
+            continue
+        instance.report_runless_asset_event(
+            dg.AssetObservation(asset_key=key, partition=flight_id, tags={DATA_VERSION_TAG: version}))
+
+
+def stale_status_resolver(instance: dg.DagsterInstance) -> CachingStaleStatusResolver:
+    graph = AssetGraph.from_assets(ALL_ASSETS)
+    view = AssetGraphView(
+        temporal_context=TemporalContext(effective_dt=get_current_datetime(), last_event_id=None),
+        instance=instance, asset_graph=graph)
+    return CachingStaleStatusResolver(instance, graph, view)
+
+
+def assets_to_run(instance: dg.DagsterInstance, flight_id: str) -> list[dg.AssetKey]:
+    """Missing or stale assets of a flight and everything downstream of them, in graph order."""
+    resolver = stale_status_resolver(instance)
+    selected: list[dg.AssetKey] = []
+    for key in FLIGHT_ASSET_KEYS:  # FLIGHT_ASSETS is in topological order
+        upstream_selected = any(parent in selected for parent in resolver.asset_graph.get(key).parent_keys)
+        status = resolver.get_status(key, flight_id)
+        if upstream_selected or status in (StaleStatus.MISSING, StaleStatus.STALE):
+            selected.append(key)
+    return selected
+
+
+def materialize_flight(
+    instance: dg.DagsterInstance, settings: Settings, flight_id: str
+) -> list[AssetOutcome]:
+    """Observe a flight's sources and materialize what is missing or stale."""
+    record_observations(instance, settings.flights_root, flight_id)
+    selection = assets_to_run(instance, flight_id)
+    outcomes = {key: AssetOutcome(flight_id, key.to_user_string(), "up to date", 0.0)
+                for key in FLIGHT_ASSET_KEYS if key not in selection}
+    if selection:
+        started = time.perf_counter()
+        try:
+            result = dg.materialize(ALL_ASSETS, instance=instance, resources=resources_for(settings),
+                                    partition_key=flight_id, selection=selection,
+                                    tags={"gaussianfusion/flight": flight_id}, run_config=QUIET_RUN)
+        except dg.DagsterExecutionStepExecutionError as error:
+            cause = error.user_exception
+            message = str(cause) if isinstance(cause, GaussianFusionError) else f"{type(cause).__name__}: {cause}"
+            elapsed = time.perf_counter() - started
+            return [outcomes.get(key) or AssetOutcome(flight_id, key.to_user_string(), "failed", elapsed, message)
+                    for key in FLIGHT_ASSET_KEYS]
+        step_seconds = {event.step_key: event.event_specific_data.duration_ms / 1000
+                        for event in result.all_events if event.is_step_success}
+        for event in result.get_asset_materialization_events():
+            key = event.materialization.asset_key
+            outcomes[key] = AssetOutcome(flight_id, key.to_user_string(), "materialized",
+                                         step_seconds.get(event.step_key, 0.0))
+    return [outcomes[key] for key in FLIGHT_ASSET_KEYS]
+
+
+def materialize_flights(
+    instance: dg.DagsterInstance, settings: Settings, flight_ids: Sequence[str] | None = None
+) -> list[AssetOutcome]:
+    """Register the flights under the flights root and materialize each requested one."""
+    register_flights(instance, settings.flights_root)
+    available = discover_flights(settings.flights_root)
+    wanted: Iterable[str] = available if flight_ids is None else flight_ids
+    outcomes: list[AssetOutcome] = []
+    for flight_id in wanted:
+        if flight_id not in available:
+            raise GaussianFusionError(f"{Path(settings.flights_root) / flight_id}: no such flight "
+                                      f"(a folder with a flight.toml); known: {', '.join(available) or 'none'}")
+        outcomes += materialize_flight(instance, settings, flight_id)
+    return outcomes

@@ -1,0 +1,84 @@
+"""Products on disk: ``<products root>/<flight>/<asset>/``, written whole or not at all.
+
+A cloud is ``<asset>.laz`` (LAZ 1.4, attributes as extra bytes), a set of clouds is one
+``<name>.laz`` each, a table is ``<asset>.parquet``. Each product folder is first written under a
+temporary name and swapped in by rename, so a failed write leaves the previous product intact.
+Nothing is pickled.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import dagster as dg
+import pandas as pd
+
+from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.io import read_las, write_las
+
+
+def product_folder(products_root: str | Path, flight_id: str, asset: str) -> Path:
+    return Path(products_root) / flight_id / asset
+
+
+def write_product(folder: Path, asset: str, value: object) -> list[Path]:
+    """Write an asset's value into ``folder`` atomically; returns the files written."""
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        if isinstance(value, PointCloud):
+            write_las(value, staging / f"{asset}.laz", las14=True)
+        elif isinstance(value, dict) and all(isinstance(v, PointCloud) for v in value.values()):
+            for name, cloud in value.items():
+                write_las(cloud, staging / f"{name}.laz", las14=True)
+        elif isinstance(value, pd.DataFrame):
+            value.to_parquet(staging / f"{asset}.parquet", index=False)
+        else:
+            raise TypeError(f"asset {asset!r} returned {type(value).__name__}, which has no product format")
+        retired = folder.with_name(f".{folder.name}.retired")
+        shutil.rmtree(retired, ignore_errors=True)
+        if folder.exists():
+            os.replace(folder, retired)
+        os.replace(staging, folder)
+        shutil.rmtree(retired, ignore_errors=True)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return sorted(folder.iterdir())
+
+
+def read_product(folder: Path, asset: str) -> object:
+    """Read back what ``write_product`` wrote."""
+    if (folder / f"{asset}.parquet").is_file():
+        return pd.read_parquet(folder / f"{asset}.parquet")
+    if (folder / f"{asset}.laz").is_file():
+        return read_las(folder / f"{asset}.laz")
+    clouds = {path.stem: read_las(path) for path in sorted(folder.glob("*.laz"))}
+    if not clouds:
+        raise FileNotFoundError(f"{folder}: no product found; materialize {asset!r} first")
+    return clouds
+
+
+class ProductsIOManager(dg.ConfigurableIOManager):
+    """Maps each (asset, flight partition) to its product folder."""
+
+    products_root: str
+
+    def _folder(self, context) -> tuple[Path, str]:
+        asset = context.asset_key.path[-1]
+        return product_folder(self.products_root, context.partition_key, asset), asset
+
+    def handle_output(self, context: dg.OutputContext, obj: object) -> None:
+        folder, asset = self._folder(context)
+        files = write_product(folder, asset, obj)
+        context.add_output_metadata({
+            "path": dg.MetadataValue.path(str(folder)),
+            "files": ", ".join(path.name for path in files),
+            "bytes": sum(path.stat().st_size for path in files),
+        })
+
+    def load_input(self, context: dg.InputContext) -> object:
+        folder, asset = self._folder(context)
+        return read_product(folder, asset)

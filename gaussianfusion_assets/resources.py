@@ -1,0 +1,71 @@
+"""Dagster resources: the flights on disk, and the MLflow tracker every asset reports to."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+from typing import Mapping
+
+import dagster as dg
+
+from gaussianfusion_core.flight import FlightManifest, load_manifest
+
+
+class FlightsResource(dg.ConfigurableResource):
+    """The folder holding one sub-folder per flight."""
+
+    flights_root: str
+
+    def manifest(self, flight_id: str) -> FlightManifest:
+        return load_manifest(Path(self.flights_root) / flight_id)
+
+
+class MlflowTracker(dg.ConfigurableResource):
+    """Logs one MLflow run per asset materialization, in one experiment per flight."""
+
+    tracking_uri: str
+    artifact_root: str
+
+    def log_run(
+        self,
+        flight_id: str,
+        asset: str,
+        params: Mapping[str, object],
+        metrics: Mapping[str, float],
+        tags: Mapping[str, str],
+        artifacts: Mapping[str, bytes] | None = None,
+    ) -> str:
+        """Create a finished run with its parameters, metrics, tags and small artifacts; returns its id."""
+        from mlflow.entities import Metric, Param, RunTag
+        from mlflow.tracking import MlflowClient
+
+        if self.tracking_uri.startswith("sqlite:///"):
+            Path(self.tracking_uri.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+        client = MlflowClient(tracking_uri=self.tracking_uri)
+        experiment_name = f"gaussianfusion/{flight_id}"
+        experiment = client.get_experiment_by_name(experiment_name)
+        experiment_id = experiment.experiment_id if experiment else client.create_experiment(
+            experiment_name, artifact_location=(Path(self.artifact_root) / flight_id).as_uri())
+        run = client.create_run(experiment_id, run_name=asset,
+                                tags={"flight": flight_id, "asset": asset, **tags})
+        run_id = run.info.run_id
+        client.log_batch(
+            run_id,
+            metrics=[Metric(key, float(value), 0, 0) for key, value in metrics.items()],
+            params=[Param(key, str(value)[:6000]) for key, value in params.items()],
+            tags=[RunTag("mlflow.source.name", "gaussianfusion")],
+        )
+        with tempfile.TemporaryDirectory() as folder:
+            for name, content in (artifacts or {}).items():
+                (Path(folder) / name).write_bytes(content)
+                client.log_artifact(run_id, str(Path(folder) / name))
+        client.set_terminated(run_id)
+        return run_id
+
+
+def params_json(params: object) -> bytes:
+    """Stage parameters as a small JSON artifact."""
+    from dataclasses import asdict
+
+    return json.dumps(asdict(params), indent=2, default=str).encode()

@@ -1,0 +1,41 @@
+"""Where things live: flights, products, the Dagster instance and the MLflow store.
+
+Each path comes from an environment variable, with a project-local default under the current
+directory (the Makefile runs from the repository root):
+
+| variable | default | what |
+|---|---|---|
+| ``GAUSSIANFUSION_FLIGHTS`` | ``fixtures/flights`` | one folder per flight, each with a ``flight.toml`` |
+| ``GAUSSIANFUSION_PRODUCTS`` | ``products`` | products, ``<flight>/<asset>/…`` |
+| ``DAGSTER_HOME`` | ``.dagster`` | Dagster's SQLite instance storage |
+| ``MLFLOW_TRACKING_URI`` | ``sqlite:///.mlflow/mlflow.db`` | MLflow backend store |
+| ``GAUSSIANFUSION_MLFLOW_ARTIFACTS`` | ``.mlflow/artifacts`` | MLflow artifact root |
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class Settings:
+    flights_root: Path
+    products_root: Path
+    dagster_home: Path
+    mlflow_tracking_uri: str
+    mlflow_artifacts: Path
+
+
+def settings_from_environment() -> Settings:
+    """Read the paths from the environment, falling back to project-local defaults."""
+    base = Path.cwd()
+    mlflow_dir = base / ".mlflow"
+    return Settings(
+        flights_root=Path(os.environ.get("GAUSSIANFUSION_FLIGHTS", base / "fixtures" / "flights")).resolve(),
+        products_root=Path(os.environ.get("GAUSSIANFUSION_PRODUCTS", base / "products")).resolve(),
+        dagster_home=Path(os.environ.get("DAGSTER_HOME", base / ".dagster")).resolve(),
+        mlflow_tracking_uri=os.environ.get("MLFLOW_TRACKING_URI", f"sqlite:///{mlflow_dir / 'mlflow.db'}"),
+        mlflow_artifacts=Path(os.environ.get("GAUSSIANFUSION_MLFLOW_ARTIFACTS", mlflow_dir / "artifacts")).resolve(),
+    )

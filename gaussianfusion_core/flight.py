@@ -1,0 +1,245 @@
+"""The flight manifest (``flight.toml``): what a flight brought back, by modality, and the
+parameters of each processing stage. Fingerprints of its inputs and of each stage's parameters
+are what decide, downstream, whether a product is still up to date.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.transfer import SAMPLING_METHODS
+
+MANIFEST_NAME = "flight.toml"
+MODALITIES = ("lidar", "rgb", "thermal")
+
+
+@dataclass(frozen=True)
+class RasterInput:
+    """A georeferenced raster and the attribute name of each band ("" skips a band)."""
+
+    path: Path
+    bands: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class ModalityInput:
+    """One modality's source: a cloud file, rasters, or a folder of images."""
+
+    modality: str
+    cloud: Path | None = None
+    rasters: tuple[RasterInput, ...] = ()
+    images: Path | None = None
+
+    def files(self) -> list[Path]:
+        """Every file this input reads, in a fixed order."""
+        found = [self.cloud] if self.cloud else []
+        found += [raster.path for raster in self.rasters]
+        if self.images is not None:
+            found += sorted(p for p in self.images.rglob("*") if p.is_file()) if self.images.is_dir() \
+                else [self.images]
+        return found
+
+
+@dataclass(frozen=True)
+class SensorCloudsParams:
+    """``lidar_classes``: ASPRS classes kept from the LiDAR (empty keeps every point)."""
+
+    lidar_classes: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class FusedCloudParams:
+    """``sampling``: how raster bands are sampled onto points, ``bilinear`` or ``nearest``."""
+
+    sampling: str = "bilinear"
+
+
+@dataclass(frozen=True)
+class IntegrationMetricsParams:
+    """``fscore_threshold``: distance (CRS units) under which a point counts as matched."""
+
+    fscore_threshold: float = 0.05
+
+
+STAGE_PARAMS: dict[str, type] = {
+    "sensor_clouds": SensorCloudsParams,
+    "fused_cloud": FusedCloudParams,
+    "integration_metrics": IntegrationMetricsParams,
+}
+TOP_LEVEL_KEYS = ("flight", "inputs", *STAGE_PARAMS)
+FLIGHT_KEYS = ("name", "crs")
+INPUT_KEYS = ("cloud", "raster", "bands", "rasters", "images")
+
+
+@dataclass(frozen=True)
+class FlightManifest:
+    """A parsed ``flight.toml``: the flight's id (its folder name), inputs and stage parameters."""
+
+    flight_id: str
+    path: Path
+    name: str
+    crs: str | None
+    inputs: dict[str, ModalityInput]
+    stages: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def folder(self) -> Path:
+        return self.path.parent
+
+    def params(self, stage: str):
+        return self.stages[stage]
+
+
+def load_manifest(folder_or_file: str | Path) -> FlightManifest:
+    """Parse and validate a flight manifest; paths in it are relative to its folder."""
+    path = Path(folder_or_file)
+    if path.is_dir():
+        path = path / MANIFEST_NAME
+    if not path.is_file():
+        raise InputError(path, "flight manifest not found")
+    try:
+        document = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise InputError(path, f"not valid TOML ({error})") from None
+    _check_keys(path, document, TOP_LEVEL_KEYS, "top-level key")
+    flight = _table(path, document, "flight")
+    _check_keys(path, flight, FLIGHT_KEYS, "key in [flight]")
+    inputs_table = _table(path, document, "inputs")
+    if not inputs_table:
+        raise InputError(path, "manifest has no [inputs.<modality>] table")
+    _check_keys(path, inputs_table, MODALITIES, "modality in [inputs]")
+    inputs = {modality: _modality_input(path, modality, spec) for modality, spec in inputs_table.items()}
+    stages = {stage: _stage_params(path, stage, cls, _table(path, document, stage))
+              for stage, cls in STAGE_PARAMS.items()}
+    return FlightManifest(path.parent.name, path, flight.get("name", path.parent.name),
+                          flight.get("crs"), inputs, stages)
+
+
+def discover_flights(flights_root: str | Path) -> list[str]:
+    """Ids (folder names) of the flights under a root, each a folder holding a ``flight.toml``."""
+    root = Path(flights_root)
+    if not root.is_dir():
+        return []
+    return sorted(p.parent.name for p in root.glob(f"*/{MANIFEST_NAME}"))
+
+
+def inputs_fingerprint(manifest: FlightManifest) -> str:
+    """SHA-256 over the manifest's [flight] and [inputs] tables and every input file's bytes.
+
+    Stage parameters are left out: each stage has its own fingerprint, so changing one stage's
+    parameter does not make the inputs look changed. A missing file hashes as "missing".
+    """
+    digest = hashlib.sha256()
+    digest.update(_canonical({"crs": manifest.crs, "inputs": {
+        modality: _jsonable(asdict(spec)) for modality, spec in sorted(manifest.inputs.items())}}))
+    for spec in (manifest.inputs[m] for m in sorted(manifest.inputs)):
+        for file in spec.files():
+            digest.update(str(file.relative_to(manifest.folder) if file.is_relative_to(manifest.folder)
+                              else file).encode())
+            digest.update(file_sha256(file).encode() if file.is_file() else b"missing")
+    return digest.hexdigest()
+
+
+def stage_fingerprint(manifest: FlightManifest, stage: str) -> str:
+    """SHA-256 of one stage's parameters with defaults filled in."""
+    return hashlib.sha256(_canonical(asdict(manifest.params(stage)))).hexdigest()
+
+
+def file_sha256(path: Path, chunk_bytes: int = 1 << 22) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        while chunk := handle.read(chunk_bytes):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _canonical(value: Any) -> bytes:
+    return json.dumps(_jsonable(value), sort_keys=True, separators=(",", ":")).encode()
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def _check_keys(path: Path, table: dict, allowed: tuple[str, ...], what: str) -> None:
+    for key in table:
+        if key not in allowed:
+            guess = difflib.get_close_matches(key, allowed, n=1)
+            hint = f" (did you mean {guess[0]!r}?)" if guess else f" (expected one of {', '.join(allowed)})"
+            raise InputError(path, f"unknown {what} {key!r}{hint}")
+
+
+def _table(path: Path, document: dict, key: str) -> dict:
+    value = document.get(key, {})
+    if not isinstance(value, dict):
+        raise InputError(path, f"{key!r} must be a table")
+    return value
+
+
+def _modality_input(path: Path, modality: str, spec: Any) -> ModalityInput:
+    if not isinstance(spec, dict):
+        raise InputError(path, f"[inputs.{modality}] must be a table")
+    _check_keys(path, spec, INPUT_KEYS, f"key in [inputs.{modality}]")
+    folder = path.parent
+    rasters = [{"path": spec["raster"], "bands": spec.get("bands")}] if "raster" in spec else []
+    if "bands" in spec and "raster" not in spec:
+        raise InputError(path, f"[inputs.{modality}] has 'bands' without 'raster'")
+    rasters += list(spec.get("rasters", []))
+    kinds = [kind for kind, present in (("cloud", "cloud" in spec), ("raster", bool(rasters)),
+                                        ("images", "images" in spec)) if present]
+    if len(kinds) != 1:
+        raise InputError(path, f"[inputs.{modality}] needs exactly one of cloud, raster(s) or images, "
+                               f"got {kinds or 'none'}")
+    raster_inputs = []
+    for raster in rasters:
+        if not isinstance(raster, dict) or set(raster) - {"path", "bands"} or "path" not in raster:
+            raise InputError(path, f"each raster of [inputs.{modality}] needs 'path' and optional 'bands'")
+        bands = raster.get("bands") or ["red", "green", "blue"]
+        if not all(isinstance(band, str) for band in bands):
+            raise InputError(path, f"band names of {raster['path']!r} must be strings")
+        raster_inputs.append(RasterInput(folder / raster["path"], tuple(bands)))
+    return ModalityInput(
+        modality,
+        cloud=folder / spec["cloud"] if "cloud" in spec else None,
+        rasters=tuple(raster_inputs),
+        images=folder / spec["images"] if "images" in spec else None,
+    )
+
+
+def _stage_params(path: Path, stage: str, cls: type, table: dict):
+    names = tuple(f.name for f in fields(cls))
+    _check_keys(path, table, names, f"parameter in [{stage}]")
+    values = {}
+    for f in fields(cls):
+        if f.name not in table:
+            continue
+        value = table[f.name]
+        default = f.default
+        if isinstance(default, tuple):
+            if not isinstance(value, list):
+                raise InputError(path, f"[{stage}] {f.name} must be a list")
+            value = tuple(value)
+        elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        elif not isinstance(value, type(default)):
+            raise InputError(path, f"[{stage}] {f.name} must be {type(default).__name__}, got {value!r}")
+        values[f.name] = value
+    params = cls(**values)
+    if stage == "fused_cloud" and params.sampling not in SAMPLING_METHODS:
+        raise InputError(path, f"[fused_cloud] sampling must be one of {SAMPLING_METHODS}")
+    if stage == "integration_metrics" and not params.fscore_threshold > 0:
+        raise InputError(path, "[integration_metrics] fscore_threshold must be positive")
+    return params

@@ -1,0 +1,242 @@
+"""LAS / LAZ 1.2–1.4, point formats 0–10, read and written with laspy (lazrs for LAZ).
+
+Reading keeps everything a writer needs to give the file back: version, point format, scales and
+offsets (so integer coordinates come back identical), every standard dimension under laspy's name
+and type, extra bytes with their types, scales and descriptions, and the VLRs verbatim (CRS
+included). Colours and NIR become float 0–1; the file's colour depth (8 bits stored in 16-bit
+fields, as PDAL and many scanners write them, or full 16 bits) is remembered for the way back.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import laspy
+import numpy as np
+
+from gaussianfusion_core.cloud import PointCloud, same_crs
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.io.atomic import atomic_path
+
+COLOUR_DIMENSIONS = ("red", "green", "blue", "nir")
+COORDINATE_DIMENSIONS = ("X", "Y", "Z")
+CRS_VLR_RECORD_IDS = {2111, 2112, 34735, 34736, 34737}
+#: Point formats of LAS 1.4 that replace the legacy formats 0–5 when a product is written.
+LAS14_POINT_FORMAT = {0: 6, 1: 6, 2: 7, 3: 7, 4: 9, 5: 10, 6: 6, 7: 7, 8: 8, 9: 9, 10: 10}
+#: LAS 1.4 scan angle unit (degrees per count) replacing the legacy whole-degree scan angle rank.
+SCAN_ANGLE_DEGREES_PER_COUNT = 0.006
+DEFAULT_SCALE = 0.001
+
+
+def read_las(path: str | Path) -> PointCloud:
+    """Read a LAS or LAZ file into a cloud (origin = the floor of the file's minimum corner)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "file not found")
+    try:
+        las = laspy.read(path, laz_backend=laspy.LazBackend.LazrsParallel)
+    except (laspy.errors.LaspyException, ValueError, OSError, EOFError) as error:
+        raise InputError(path, f"not a readable LAS/LAZ file ({error})") from None
+    header = las.header
+    declared = header.point_count
+    if len(las.points) != declared:
+        raise InputError(path, f"truncated: header declares {declared} points, file holds {len(las.points)}")
+    absolute = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])
+    if len(absolute) and not np.isfinite(absolute).all():
+        raise InputError(path, "coordinates contain NaN or infinity")
+    origin = np.floor(absolute.min(axis=0)) if len(absolute) else np.zeros(3)
+
+    extra_names = list(header.point_format.extra_dimension_names)
+    colour_depth = _colour_depth(las, header.point_format.dimension_names)
+    attrs: dict[str, np.ndarray] = {}
+    for name in header.point_format.dimension_names:
+        if name in COORDINATE_DIMENSIONS:
+            continue
+        values = np.asarray(las[name])
+        if name in COLOUR_DIMENSIONS and name not in extra_names:
+            values = (values / float(2**colour_depth - 1)).astype(np.float32)
+        attrs[name] = values
+
+    crs = _parse_crs(header, path)
+    meta = {
+        "las": {
+            "version": str(header.version),
+            "point_format": header.point_format.id,
+            "scales": header.scales.tolist(),
+            "offsets": header.offsets.tolist(),
+            "colour_depth": colour_depth,
+            "extra_dims": [_extra_dim_params(header, name) for name in extra_names],
+            "vlrs": [_vlr_record(vlr) for vlr in header.vlrs],
+            "crs_at_read": crs,
+            "wkt_bit": bool(header.global_encoding.wkt),
+            "system_identifier": header.system_identifier,
+            "file_source_id": header.file_source_id,
+        }
+    }
+    return PointCloud(absolute - origin, origin, crs, attrs, meta)
+
+
+def write_las(
+    cloud: PointCloud,
+    path: str | Path,
+    *,
+    las14: bool = False,
+    scale: float = DEFAULT_SCALE,
+) -> Path:
+    """Write a cloud as LAS or LAZ (by extension), atomically.
+
+    A cloud read from LAS keeps its version, point format, scales and offsets, so a read → write
+    round trip gives back identical integer coordinates. ``las14`` writes LAS 1.4 with the
+    matching point format 6–10 (the products' format). Attributes that are not dimensions of the
+    point format become extra bytes. Clouds from elsewhere get a ``scale`` of 1 mm by default.
+    """
+    path = Path(path)
+    layout: dict[str, Any] = dict(cloud.meta.get("las", {}))
+    point_format = _target_point_format(cloud, layout, las14)
+    version = "1.4" if las14 or not layout else layout["version"]
+    header = laspy.LasHeader(version=version, point_format=point_format)
+    scales = np.asarray(layout.get("scales", [scale] * 3), dtype=np.float64)
+    offsets = np.asarray(layout.get("offsets", np.floor(cloud.origin)), dtype=np.float64)
+    header.scales, header.offsets = scales, offsets
+    header.system_identifier = layout.get("system_identifier", "GaussianFusion")
+    header.file_source_id = layout.get("file_source_id", 0)
+    header.generating_software = "GaussianFusion"
+
+    standard = set(header.point_format.dimension_names)
+    attrs = _legacy_attrs_upgraded(dict(cloud.attrs), standard)
+    extra_params, extra_values = _extra_dimensions(attrs, standard, layout)
+    if extra_params:
+        header.add_extra_dims(extra_params)
+    _add_crs(header, cloud, layout, point_format)
+
+    points = laspy.ScaleAwarePointRecord.zeros(len(cloud), header=header)
+    las = laspy.LasData(header=header, points=points)
+    integer_xyz = np.round((cloud.xyz + (cloud.origin - offsets)) / scales)
+    if len(cloud) and np.abs(integer_xyz).max() > np.iinfo(np.int32).max:
+        raise InputError(path, f"coordinates do not fit LAS integers at scale {scales.tolist()}")
+    las.X, las.Y, las.Z = (integer_xyz[:, axis].astype(np.int32) for axis in range(3))
+    colour_max = float(2 ** layout.get("colour_depth", 16) - 1)
+    for name, values in attrs.items():
+        if name not in standard:
+            continue
+        if name in COLOUR_DIMENSIONS:
+            values = np.round(np.nan_to_num(np.clip(values, 0, 1)) * colour_max)
+        las[name] = np.asarray(values).astype(las[name].dtype)
+    for name, values in extra_values.items():
+        las[name] = values
+    with atomic_path(path) as temporary:
+        las.write(temporary, do_compress=path.suffix.lower() == ".laz",
+                  laz_backend=laspy.LazBackend.LazrsParallel)
+    return path
+
+
+def _colour_depth(las: laspy.LasData, dimension_names) -> int:
+    """8 when every colour value fits a byte (8-bit colour stored in 16-bit fields), else 16."""
+    maxima = [int(np.asarray(las[name]).max(initial=0)) for name in COLOUR_DIMENSIONS
+              if name in dimension_names]
+    if maxima and 0 < max(maxima) <= 255:
+        return 8
+    return 16
+
+
+def _parse_crs(header: laspy.LasHeader, path: Path) -> str | None:
+    try:
+        crs = header.parse_crs()
+    except Exception as error:  # laspy/pyproj raise a variety of types on malformed CRS VLRs
+        raise InputError(path, f"unreadable CRS in the VLRs ({error})") from None
+    return None if crs is None else crs.to_wkt()
+
+
+def _vlr_record(vlr) -> dict[str, Any]:
+    data = vlr.record_data_bytes() if hasattr(vlr, "record_data_bytes") else bytes(vlr.record_data)
+    return {"user_id": vlr.user_id, "record_id": vlr.record_id,
+            "description": vlr.description, "data": data}
+
+
+def _extra_dim_params(header: laspy.LasHeader, name: str) -> dict[str, Any]:
+    info = header.point_format.dimension_by_name(name)
+    return {
+        "name": name,
+        "type": info.dtype.base.str if info.num_elements == 1 else f"{info.num_elements}{info.dtype.base.str}",
+        "description": info.description,
+        "scales": None if info.scales is None else np.atleast_1d(info.scales).tolist(),
+        "offsets": None if info.offsets is None else np.atleast_1d(info.offsets).tolist(),
+    }
+
+
+def _target_point_format(cloud: PointCloud, layout: dict, las14: bool) -> int:
+    if layout:
+        source = int(layout["point_format"])
+        return LAS14_POINT_FORMAT[source] if las14 else source
+    has_rgb = all(name in cloud.attrs for name in ("red", "green", "blue"))
+    if has_rgb and "nir" in cloud.attrs:
+        return 8
+    return 7 if has_rgb else 6
+
+
+def _legacy_attrs_upgraded(attrs: dict[str, np.ndarray], standard: set[str]) -> dict[str, np.ndarray]:
+    """Rename legacy dimensions that a LAS 1.4 point format spells differently."""
+    if "scan_angle_rank" in attrs and "scan_angle_rank" not in standard and "scan_angle" in standard:
+        degrees = attrs.pop("scan_angle_rank").astype(np.float64)
+        attrs["scan_angle"] = np.round(degrees / SCAN_ANGLE_DEGREES_PER_COUNT).astype(np.int16)
+    return attrs
+
+
+def _extra_dimensions(
+    attrs: dict[str, np.ndarray], standard: set[str], layout: dict
+) -> tuple[list[laspy.ExtraBytesParams], dict[str, np.ndarray]]:
+    """Extra-bytes definitions and values for every attribute the point format lacks."""
+    known = {params["name"]: params for params in layout.get("extra_dims", [])}
+    params_list, values_by_name = [], {}
+    for name, values in attrs.items():
+        if name in standard:
+            continue
+        if name in known:
+            params = known[name]
+            params_list.append(laspy.ExtraBytesParams(
+                name=name, type=params["type"], description=params["description"],
+                scales=None if params["scales"] is None else np.asarray(params["scales"]),
+                offsets=None if params["offsets"] is None else np.asarray(params["offsets"]),
+            ))
+            values_by_name[name] = values
+            continue
+        values = np.asarray(values)
+        if values.dtype == bool:
+            values = values.astype(np.uint8)
+        if values.dtype.kind not in "iuf":
+            raise InputError(None, f"attribute {name!r} of type {values.dtype} cannot be stored in LAS")
+        columns = [values] if values.ndim == 1 else [values[:, i] for i in range(values.shape[1])]
+        suffixes = [""] if values.ndim == 1 else [f"_{i}" for i in range(values.shape[1])]
+        for column, suffix in zip(columns, suffixes):
+            column_name = f"{name}{suffix}"[:32]
+            params_list.append(laspy.ExtraBytesParams(name=column_name, type=column.dtype.str))
+            values_by_name[column_name] = column
+    return params_list, values_by_name
+
+
+def _add_crs(header: laspy.LasHeader, cloud: PointCloud, layout: dict, point_format: int) -> None:
+    """Copy the file's VLRs verbatim while its CRS still holds, else write the cloud's CRS anew.
+
+    Point formats 6–10 require the CRS as WKT, so GeoTIFF-key VLRs are dropped for them.
+    """
+    crs_unchanged = bool(layout) and layout.get("crs_at_read") is not None \
+        and cloud.crs is not None and same_crs(cloud.crs, layout["crs_at_read"])
+    keep_crs_vlrs = crs_unchanged and (point_format < 6 or _has_wkt(layout))
+    for record in layout.get("vlrs", []):
+        is_crs = record["record_id"] in CRS_VLR_RECORD_IDS and record["user_id"] == "LASF_Projection"
+        if is_crs and not (keep_crs_vlrs and (point_format < 6 or record["record_id"] == 2112)):
+            continue
+        header.vlrs.append(laspy.VLR(record["user_id"], record["record_id"],
+                                     record["description"], record["data"]))
+    if keep_crs_vlrs:
+        header.global_encoding.wkt = layout["wkt_bit"] or point_format >= 6
+    elif cloud.crs is not None:
+        import pyproj
+
+        header.add_crs(pyproj.CRS.from_user_input(cloud.crs))
+
+
+def _has_wkt(layout: dict) -> bool:
+    return any(record["record_id"] == 2112 and record["user_id"] == "LASF_Projection"
+               for record in layout.get("vlrs", []))

@@ -1,0 +1,68 @@
+"""Georeferenced rasters: GeoTIFF, or any image GDAL reads with a world file (``.wld``/``.jgw``)."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gaussianfusion_core.errors import InputError
+
+
+@dataclass(frozen=True, eq=False)
+class Raster:
+    """Bands ``data`` (B, H, W) in the file's type, ``transform`` the affine (a, b, c, d, e, f).
+
+    A pixel (col, row) corner maps to x = a·col + b·row + c, y = d·col + e·row + f (GDAL's
+    convention); ``nodata`` is the file's no-data value or None; ``crs`` is WKT or None.
+    """
+
+    data: np.ndarray
+    transform: tuple[float, float, float, float, float, float]
+    crs: str | None
+    nodata: float | None
+    path: Path
+
+    @property
+    def band_count(self) -> int:
+        return self.data.shape[0]
+
+    @property
+    def full_scale(self) -> float:
+        """The value that means 1.0: the integer type's maximum, or 1 for float rasters."""
+        if self.data.dtype.kind in "ui":
+            return float(np.iinfo(self.data.dtype).max)
+        return 1.0
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax) of the raster's footprint in its CRS."""
+        height, width = self.data.shape[1:]
+        a, b, c, d, e, f = self.transform
+        cols, rows = np.array([0, width, 0, width]), np.array([0, 0, height, height])
+        xs, ys = a * cols + b * rows + c, d * cols + e * rows + f
+        return xs.min(), ys.min(), xs.max(), ys.max()
+
+
+def read_raster(path: str | Path) -> Raster:
+    """Read every band of a georeferenced raster with rasterio."""
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "file not found")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            with rasterio.open(path) as dataset:
+                data = dataset.read()
+                transform = tuple(dataset.transform)[:6]
+                crs = None if dataset.crs is None else dataset.crs.to_wkt()
+                nodata = dataset.nodata
+    except RasterioIOError as error:
+        raise InputError(path, f"not a readable raster ({error})") from None
+    if transform == (1.0, 0.0, 0.0, 0.0, 1.0, 0.0):
+        raise InputError(path, "raster has no georeferencing (no GeoTIFF tags and no world file)")
+    return Raster(data, transform, crs, nodata, path)
