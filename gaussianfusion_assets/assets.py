@@ -10,6 +10,7 @@ of it stale, and nothing upstream. Each asset is a thin call into ``gaussianfusi
 
 import hashlib
 import time
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 
@@ -28,6 +29,8 @@ from gaussianfusion_core.flight import (
     stage_fingerprint,
 )
 from gaussianfusion_core.integrate import fuse, read_sensor_clouds
+
+warnings.filterwarnings("ignore", message="Function `observable_source_asset` is currently in beta")
 
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"

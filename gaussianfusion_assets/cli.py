@@ -156,9 +156,10 @@ def _materialize(args) -> int:
                       f"{outcome.seconds:.2f}" if outcome.status == "materialized" else "—")
     console.print(table)
     console.print(f"total {elapsed:.1f} s")
-    console.print(f"products:        {settings.products_root}")
-    console.print(f"Dagster instance: {settings.dagster_home}")
-    console.print(f"MLflow store:    {settings.mlflow_tracking_uri} (artifacts {settings.mlflow_artifacts})")
+    console.print(f"products:         {settings.products_root}", soft_wrap=True)
+    console.print(f"Dagster instance: {settings.dagster_home}", soft_wrap=True)
+    console.print(f"MLflow store:     {settings.mlflow_tracking_uri}", soft_wrap=True)
+    console.print(f"MLflow artifacts: {settings.mlflow_artifacts}", soft_wrap=True)
     failures = [outcome for outcome in outcomes if outcome.status == "failed"]
     for message in dict.fromkeys(outcome.error for outcome in failures):
         print(f"gaussianfusion materialize: error: {message}", file=sys.stderr)

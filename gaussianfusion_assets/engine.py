@@ -109,9 +109,11 @@ def materialize_flight(
             result = dg.materialize(ALL_ASSETS, instance=instance, resources=resources_for(settings),
                                     partition_key=flight_id, selection=selection,
                                     tags={"gaussianfusion/flight": flight_id}, run_config=QUIET_RUN)
-        except dg.DagsterExecutionStepExecutionError as error:
-            cause = error.user_exception
-            message = str(cause) if isinstance(cause, GaussianFusionError) else f"{type(cause).__name__}: {cause}"
+        except (GaussianFusionError, dg.DagsterExecutionStepExecutionError) as error:
+            cause = getattr(error, "user_exception", error)
+            if not isinstance(cause, GaussianFusionError):
+                raise
+            message = str(cause)
             elapsed = time.perf_counter() - started
             return [outcomes.get(key) or AssetOutcome(flight_id, key.to_user_string(), "failed", elapsed, message)
                     for key in FLIGHT_ASSET_KEYS]

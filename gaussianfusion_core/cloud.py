@@ -18,9 +18,9 @@ from gaussianfusion_core.errors import InputError
 #: Canonical attribute names and their units inside GaussianFusion. Other attributes keep the name
 #: their file gave them (LAS dimensions keep laspy's names and integer types).
 ATTRIBUTE_UNITS: dict[str, str] = {
-    "red": "reflectance-like colour, float 0–1",
-    "green": "reflectance-like colour, float 0–1",
-    "blue": "reflectance-like colour, float 0–1",
+    "red": "colour, float 0–1",
+    "green": "colour, float 0–1",
+    "blue": "colour, float 0–1",
     "nir": "near-infrared, float 0–1",
     "temperature": "°C",
     "tau": "normalised temperature, float 0–1 over the flight",
@@ -30,6 +30,7 @@ ATTRIBUTE_UNITS: dict[str, str] = {
     "intensity": "sensor return strength, raw counts",
     "classification": "ASPRS class code",
     "confidence": "per-point confidence of transferred attributes, 0 (none) – 1",
+    "source_modality": "bit mask of contributing modalities: 1 lidar, 2 rgb, 4 thermal",
 }
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.io.raster import raster_sidecars
 from gaussianfusion_core.transfer import SAMPLING_METHODS
 
 MANIFEST_NAME = "flight.toml"
@@ -40,7 +41,8 @@ class ModalityInput:
     def files(self) -> list[Path]:
         """Every file this input reads, in a fixed order."""
         found = [self.cloud] if self.cloud else []
-        found += [raster.path for raster in self.rasters]
+        for raster in self.rasters:
+            found += [raster.path, *raster_sidecars(raster.path)]
         if self.images is not None:
             found += sorted(p for p in self.images.rglob("*") if p.is_file()) if self.images.is_dir() \
                 else [self.images]
@@ -136,13 +138,20 @@ def inputs_fingerprint(manifest: FlightManifest) -> str:
     Stage parameters are left out: each stage has its own fingerprint, so changing one stage's
     parameter does not make the inputs look changed. A missing file hashes as "missing".
     """
+    folder = manifest.folder
+
+    def relative(path: Path) -> str:
+        return str(path.relative_to(folder)) if path.is_relative_to(folder) else str(path)
+
     digest = hashlib.sha256()
-    digest.update(_canonical({"crs": manifest.crs, "inputs": {
-        modality: _jsonable(asdict(spec)) for modality, spec in sorted(manifest.inputs.items())}}))
+    described = {modality: {"cloud": spec.cloud and relative(spec.cloud),
+                            "images": spec.images and relative(spec.images),
+                            "rasters": [[relative(r.path), list(r.bands)] for r in spec.rasters]}
+                 for modality, spec in sorted(manifest.inputs.items())}
+    digest.update(_canonical({"crs": manifest.crs, "inputs": described}))
     for spec in (manifest.inputs[m] for m in sorted(manifest.inputs)):
         for file in spec.files():
-            digest.update(str(file.relative_to(manifest.folder) if file.is_relative_to(manifest.folder)
-                              else file).encode())
+            digest.update(relative(file).encode())
             digest.update(file_sha256(file).encode() if file.is_file() else b"missing")
     return digest.hexdigest()
 

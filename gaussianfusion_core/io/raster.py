@@ -45,6 +45,15 @@ class Raster:
         return xs.min(), ys.min(), xs.max(), ys.max()
 
 
+def raster_sidecars(path: Path) -> list[Path]:
+    """Files beside a raster that GDAL reads with it: world file, .prj, .aux.xml."""
+    suffix = path.suffix.lower()
+    world_suffixes = {".wld", f".{suffix[1:2]}{suffix[-1:]}w", f"{suffix}w"} if suffix else {".wld"}
+    candidates = [path.with_suffix(s) for s in sorted(world_suffixes)]
+    candidates += [path.with_suffix(".prj"), path.with_name(path.name + ".aux.xml")]
+    return [candidate for candidate in candidates if candidate.is_file() and candidate != path]
+
+
 def read_raster(path: str | Path) -> Raster:
     """Read every band of a georeferenced raster with rasterio."""
     import rasterio

@@ -1,0 +1,50 @@
+import numpy as np
+import pytest
+
+from gaussianfusion_core.cloud import PointCloud, concat
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.io import read_cloud
+from tests.conftest import IGN_LAZ
+
+
+@pytest.fixture(scope="module")
+def tile() -> PointCloud:
+    return read_cloud(IGN_LAZ)
+
+
+def test_coordinates_are_float64_relative_to_origin(tile):
+    assert tile.xyz.dtype == np.float64 and tile.origin.dtype == np.float64
+    assert np.all(np.abs(tile.xyz) < 100)  # a 50 m tile: small offsets, not Lambert-93 millions
+    assert tile.bounds()[0][1] > 6_000_000
+
+
+def test_transform_relative_to_origin_matches_absolute_transform(tile):
+    yaw = np.deg2rad(37.0)
+    matrix = np.eye(4)
+    matrix[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    matrix[:3, 3] = [12.5, -3.25, 0.75]
+    moved = tile.transform(matrix)
+    expected = tile.absolute_xyz @ matrix[:3, :3].T + matrix[:3, 3]
+    np.testing.assert_allclose(moved.absolute_xyz, expected, rtol=0, atol=1e-6)
+
+
+def test_select_subsample_and_concat_keep_attributes(tile):
+    first, second = tile.select(np.arange(10)), tile.select(np.arange(10, 25))
+    joined = concat([first, second])
+    assert len(joined) == 25
+    np.testing.assert_array_equal(joined.attrs["classification"], tile.attrs["classification"][:25])
+    sample = tile.subsample(1000, seed=7)
+    assert len(sample) == 1000
+    np.testing.assert_array_equal(sample.xyz, tile.subsample(1000, seed=7).xyz)
+
+
+def test_to_crs_round_trip_stays_within_a_millimetre(tile):
+    geographic = tile.to_crs("EPSG:4326")
+    assert geographic.bounds()[0][0] < 10  # longitude in degrees
+    back = geographic.to_crs("EPSG:2154")
+    np.testing.assert_allclose(back.absolute_xyz, tile.absolute_xyz, atol=1e-3)
+
+
+def test_attribute_of_wrong_length_is_rejected(tile):
+    with pytest.raises(InputError, match="attribute 'label'"):
+        PointCloud(tile.xyz, tile.origin, attrs={"label": np.zeros(3)})

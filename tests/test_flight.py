@@ -1,0 +1,62 @@
+"""The flight manifest: parsing, validation with clear messages, and fingerprints."""
+
+import shutil
+
+import pytest
+
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.flight import (
+    discover_flights,
+    inputs_fingerprint,
+    load_manifest,
+    stage_fingerprint,
+)
+from tests.conftest import FLIGHTS, IGN_FLIGHT
+
+
+def test_sample_flights_are_discovered_and_parsed():
+    assert discover_flights(FLIGHTS) == ["autzen", "ign-77055-627760"]
+    manifest = load_manifest(IGN_FLIGHT)
+    assert manifest.flight_id == "ign-77055-627760"
+    assert manifest.inputs["lidar"].cloud.is_file()
+    assert [r.bands for r in manifest.inputs["rgb"].rasters] == [("red", "green", "blue"), ("nir", "", "")]
+    assert manifest.params("fused_cloud").sampling == "bilinear"
+
+
+def _manifest_with(tmp_path, text: str):
+    folder = tmp_path / "flight"
+    shutil.copytree(IGN_FLIGHT, folder)
+    (folder / "flight.toml").write_text(text)
+    return folder
+
+
+def test_unknown_modality_is_rejected_naming_the_manifest(tmp_path):
+    folder = _manifest_with(tmp_path, '[inputs.radar]\ncloud = "x.laz"\n')
+    with pytest.raises(InputError, match=r"flight.toml: unknown modality in \[inputs\] 'radar'"):
+        load_manifest(folder)
+
+
+def test_misspelt_key_is_rejected_with_a_suggestion(tmp_path):
+    folder = _manifest_with(tmp_path, '[inputs.lidar]\ncloud = "a.laz"\n[fused_cloud]\nsampling_method = "nearest"\n')
+    with pytest.raises(InputError, match="did you mean 'sampling'"):
+        load_manifest(folder)
+    folder = _manifest_with(tmp_path / "b", '[inputs.lidar]\ncloud = "a.laz"\n[fused_clod]\n')
+    with pytest.raises(InputError, match="did you mean 'fused_cloud'"):
+        load_manifest(folder)
+
+
+def test_stage_fingerprint_changes_only_for_the_stage_whose_parameter_changed(tmp_path):
+    original = load_manifest(IGN_FLIGHT)
+    text = (IGN_FLIGHT / "flight.toml").read_text().replace('sampling = "bilinear"', 'sampling = "nearest"')
+    changed = load_manifest(_manifest_with(tmp_path, text))
+    assert stage_fingerprint(changed, "fused_cloud") != stage_fingerprint(original, "fused_cloud")
+    assert stage_fingerprint(changed, "sensor_clouds") == stage_fingerprint(original, "sensor_clouds")
+    assert inputs_fingerprint(changed) == inputs_fingerprint(original)
+
+
+def test_inputs_fingerprint_follows_the_input_files_bytes(tmp_path):
+    folder = _manifest_with(tmp_path, (IGN_FLIGHT / "flight.toml").read_text())
+    before = inputs_fingerprint(load_manifest(folder))
+    raster = folder / "test_data_irc.tif"
+    raster.write_bytes(raster.read_bytes() + b"\0")
+    assert inputs_fingerprint(load_manifest(folder)) != before

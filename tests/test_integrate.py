@@ -1,0 +1,67 @@
+"""The fused cloud on real flights: LiDAR geometry and dimensions kept, orthophoto bands added."""
+
+import numpy as np
+import pytest
+
+from gaussianfusion_core.compare import compare_clouds
+from gaussianfusion_core.flight import load_manifest
+from gaussianfusion_core.integrate import fuse, read_sensor_clouds
+from gaussianfusion_core.io import read_raster
+from gaussianfusion_core.transfer import sample_raster
+from tests.conftest import AUTZEN_FLIGHT, IGN_FLIGHT, IGN_IRC, IGN_RGB
+
+
+def _fused(folder):
+    manifest = load_manifest(folder)
+    clouds = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
+    return clouds, fuse(manifest, clouds, manifest.params("fused_cloud"))
+
+
+def test_fused_cloud_takes_rgb_from_the_orthophoto_and_nir_from_the_irc_band():
+    clouds, fused = _fused(IGN_FLIGHT)
+    lidar = clouds["lidar"]
+    assert np.all(lidar.attrs["red"] == 0)  # the tile's own colour fields are empty
+    expected_rgb = sample_raster(lidar, read_raster(IGN_RGB), ["red", "green", "blue"])
+    expected_nir = sample_raster(lidar, read_raster(IGN_IRC), ["nir", "", ""])
+    np.testing.assert_allclose(fused.attrs["red"], expected_rgb.values["red"], atol=1e-7)
+    np.testing.assert_allclose(fused.attrs["nir"], expected_nir.values["nir"], atol=1e-7)
+    assert fused.attrs["red"].std() > 0.05
+    assert (fused.attrs["source_modality"] == 0b011).all()  # lidar + rgb everywhere on this tile
+
+
+def test_fused_cloud_keeps_every_lidar_point_and_dimension():
+    clouds, fused = _fused(IGN_FLIGHT)
+    lidar = clouds["lidar"]
+    np.testing.assert_array_equal(fused.absolute_xyz, lidar.absolute_xyz)
+    for name, values in lidar.attrs.items():
+        if name not in ("red", "green", "blue", "nir"):
+            np.testing.assert_array_equal(fused.attrs[name], values, err_msg=name)
+    assert compare_clouds(fused, lidar).hausdorff == 0
+
+
+def test_points_off_the_orthophoto_keep_their_own_colour_with_confidence_zero():
+    clouds, fused = _fused(AUTZEN_FLIGHT)
+    off = fused.attrs["confidence"] == 0
+    assert 0 < off.sum() < len(fused)
+    np.testing.assert_array_equal(fused.attrs["red"][off], clouds["lidar"].attrs["red"][off])
+    assert (fused.attrs["source_modality"][off] == 0b001).all()
+
+
+def test_single_modality_without_raster_passes_through(tmp_path):
+    folder = tmp_path / "lidar-only"
+    folder.mkdir()
+    (folder / "flight.toml").write_text(f'[inputs.lidar]\ncloud = "{IGN_FLIGHT / "test_data_77055_627760_LA93_IGN69.laz"}"\n')
+    clouds, fused = _fused(folder)
+    np.testing.assert_array_equal(fused.xyz, clouds["lidar"].xyz)
+    assert (fused.attrs["confidence"] == 1).all()
+
+
+@pytest.mark.parametrize("classes, expected", [([2], {2}), ([2, 6], {2, 6})])
+def test_lidar_classes_parameter_keeps_only_those_classes(tmp_path, classes, expected):
+    folder = tmp_path / "ground"
+    folder.mkdir()
+    (folder / "flight.toml").write_text(
+        f'[inputs.lidar]\ncloud = "{IGN_FLIGHT / "test_data_77055_627760_LA93_IGN69.laz"}"\n'
+        f"[sensor_clouds]\nlidar_classes = {classes}\n")
+    clouds, _ = _fused(folder)
+    assert set(np.unique(clouds["lidar"].attrs["classification"]).tolist()) == expected

@@ -1,0 +1,90 @@
+"""LAS/LAZ round trips over every LAS/LAZ file of ../shared/data, and clear errors on bad files."""
+
+import laspy
+import numpy as np
+import pytest
+
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.io import read_cloud, write_cloud
+from tests.conftest import AUTZEN_LAS, IGN_LAZ, shared_clouds
+
+
+def _assert_same_points(original: laspy.LasData, written: laspy.LasData, dimensions):
+    for name in dimensions:
+        np.testing.assert_array_equal(np.asarray(original[name]), np.asarray(written[name]), err_msg=name)
+
+
+@pytest.mark.parametrize("path", shared_clouds(), ids=lambda p: p.name)
+def test_las_round_trip_preserves_coordinates_dimensions_and_crs(path, tmp_path):
+    out = tmp_path / f"round_trip{path.suffix}"
+    write_cloud(read_cloud(path), out)
+    original, written = laspy.read(path), laspy.read(out)
+    assert str(written.header.version) == str(original.header.version)
+    assert written.header.point_format.id == original.header.point_format.id
+    np.testing.assert_array_equal(written.header.scales, original.header.scales)
+    np.testing.assert_array_equal(written.header.offsets, original.header.offsets)
+    _assert_same_points(original, written, original.point_format.dimension_names)  # X, Y, Z included
+    assert written.header.parse_crs() == original.header.parse_crs()
+
+
+def test_extra_bytes_survive_round_trip_with_types_and_scales(tmp_path):
+    las = laspy.read(IGN_LAZ)
+    rng = np.random.default_rng(3)
+    las.add_extra_dims([
+        laspy.ExtraBytesParams("height_above_ground", "float64", "metres"),
+        laspy.ExtraBytesParams("label", "uint8"),
+        laspy.ExtraBytesParams("temperature", "int16", "°C", scales=np.array([0.01]), offsets=np.array([0.0])),
+    ])
+    las.height_above_ground = las.z - las.z.min()
+    las.label = las.classification
+    las.temperature = np.round(rng.uniform(-5, 40, len(las.points)), 2)
+    source = tmp_path / "with_extra_bytes.laz"
+    las.write(source)
+    out = tmp_path / "round_trip.laz"
+    cloud = read_cloud(source)
+    assert cloud.attrs["height_above_ground"].dtype == np.float64
+    write_cloud(cloud, out)
+    original, written = laspy.read(source), laspy.read(out)
+    assert list(written.point_format.extra_dimension_names) == list(original.point_format.extra_dimension_names)
+    _assert_same_points(original, written, original.point_format.dimension_names)
+    info = written.header.point_format.dimension_by_name("temperature")
+    assert info.dtype == np.int16 and np.allclose(info.scales, 0.01)
+
+
+def test_legacy_las12_becomes_las14_product_without_losing_points_or_crs(tmp_path):
+    out = tmp_path / "autzen14.laz"
+    write_cloud(read_cloud(AUTZEN_LAS), out, las14=True)
+    original, written = laspy.read(AUTZEN_LAS), laspy.read(out)
+    assert str(written.header.version) == "1.4" and written.header.point_format.id == 7
+    _assert_same_points(original, written, ["X", "Y", "Z", "intensity", "classification", "red", "green",
+                                            "blue", "gps_time", "return_number", "point_source_id"])
+    np.testing.assert_allclose(written.scan_angle * 0.006, original.scan_angle_rank, atol=0.003)
+    assert written.header.parse_crs().equals(original.header.parse_crs())
+
+
+def test_colours_are_float_zero_to_one_with_the_files_depth_remembered():
+    autzen = read_cloud(AUTZEN_LAS)  # 8-bit colours in 16-bit fields
+    raw = laspy.read(AUTZEN_LAS)
+    assert autzen.meta["las"]["colour_depth"] == 8
+    np.testing.assert_allclose(autzen.attrs["red"], raw.red / 255, atol=1e-6)
+
+
+def test_truncated_las_is_reported_with_its_path(tmp_path):
+    data = AUTZEN_LAS.read_bytes()
+    broken = tmp_path / "truncated.las"
+    broken.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match="truncated.las") as error:
+        read_cloud(broken)
+    assert "truncated" in str(error.value) or "not a readable" in str(error.value)
+
+
+def test_laz_that_is_not_laz_is_reported(tmp_path):
+    fake = tmp_path / "not_really.laz"
+    fake.write_text("x,y,z\n1,2,3\n")
+    with pytest.raises(InputError, match="not_really.laz: not a readable LAS/LAZ file"):
+        read_cloud(fake)
+
+
+def test_missing_cloud_file_is_reported(tmp_path):
+    with pytest.raises(InputError, match="absent.laz: file not found"):
+        read_cloud(tmp_path / "absent.laz")
