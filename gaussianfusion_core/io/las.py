@@ -42,10 +42,11 @@ def read_las(path: str | Path) -> PointCloud:
     declared = header.point_count
     if len(las.points) != declared:
         raise InputError(path, f"truncated: header declares {declared} points, file holds {len(las.points)}")
-    absolute = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])
-    if len(absolute) and not np.isfinite(absolute).all():
-        raise InputError(path, "coordinates contain NaN or infinity")
-    origin = np.floor(absolute.min(axis=0)) if len(absolute) else np.zeros(3)
+    origin = np.floor(header.mins) if declared else np.zeros(3)
+    xyz = np.empty((declared, 3), dtype=np.float64)
+    for axis, name in enumerate(COORDINATE_DIMENSIONS):  # integers × scale, straight into the origin's frame
+        np.multiply(las.points.array[name], header.scales[axis], out=xyz[:, axis])
+        xyz[:, axis] += header.offsets[axis] - origin[axis]
 
     extra_names = list(header.point_format.extra_dimension_names)
     colour_depth = _colour_depth(las, header.point_format.dimension_names)
@@ -74,7 +75,7 @@ def read_las(path: str | Path) -> PointCloud:
             "file_source_id": header.file_source_id,
         }
     }
-    return PointCloud(absolute - origin, origin, crs, attrs, meta)
+    return PointCloud(xyz, origin, crs, attrs, meta)
 
 
 def write_las(
@@ -112,17 +113,18 @@ def write_las(
 
     points = laspy.ScaleAwarePointRecord.zeros(len(cloud), header=header)
     las = laspy.LasData(header=header, points=points)
-    integer_xyz = np.round((cloud.xyz + (cloud.origin - offsets)) / scales)
-    if len(cloud) and np.abs(integer_xyz).max() > np.iinfo(np.int32).max:
-        raise InputError(path, f"coordinates do not fit LAS integers at scale {scales.tolist()}")
-    las.X, las.Y, las.Z = (integer_xyz[:, axis].astype(np.int32) for axis in range(3))
+    for axis, name in enumerate(COORDINATE_DIMENSIONS):
+        integers = np.rint((cloud.xyz[:, axis] + (cloud.origin[axis] - offsets[axis])) / scales[axis])
+        if len(cloud) and np.abs(integers).max() > np.iinfo(np.int32).max:
+            raise InputError(path, f"coordinates do not fit LAS integers at scale {scales.tolist()}")
+        las.points.array[name] = integers
     colour_max = float(2 ** layout.get("colour_depth", 16) - 1)
     for name, values in attrs.items():
         if name not in standard:
             continue
         if name in COLOUR_DIMENSIONS:
             values = np.round(np.nan_to_num(np.clip(values, 0, 1)) * colour_max)
-        las[name] = np.asarray(values).astype(las[name].dtype)
+        las[name] = values
     for name, values in extra_values.items():
         las[name] = values
     with atomic_path(path) as temporary:
