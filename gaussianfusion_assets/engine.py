@@ -30,8 +30,9 @@ from gaussianfusion_assets.settings import Settings
 from gaussianfusion_core.errors import GaussianFusionError
 from gaussianfusion_core.flight import discover_flights
 
-#: Dagster's console logger at WARNING: the command line prints its own summary.
-QUIET_RUN = {"loggers": {"console": {"config": {"log_level": "WARNING"}}}}
+#: Dagster's console logger silenced: the command line prints its own summary and error line;
+#: every event, failures included, is still in the instance's event log.
+QUIET_RUN = {"loggers": {"console": {"config": {"log_level": "CRITICAL"}}}}
 FLIGHT_ASSET_KEYS = [key for asset in FLIGHT_ASSETS for key in asset.keys]
 
 

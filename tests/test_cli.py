@@ -62,12 +62,58 @@ def test_bad_input_exits_2_with_one_line_on_stderr(args, message, capsys, tmp_pa
     assert not (tmp_path / "never.laz").exists()
 
 
-def test_materialize_prints_the_summary_and_reports_up_to_date_on_the_second_run(
-        tmp_path, flights_root, monkeypatch, capsys):
+def _truncated_las(folder):
+    path = folder / "cut.las"
+    path.write_bytes(AUTZEN_LAS.read_bytes()[:1_000_000])
+    return path, "cut.las: truncated"
+
+
+def _laz_not_laz(folder):
+    path = folder / "text.laz"
+    path.write_text("1,2,3\n")
+    return path, "text.laz: not a readable LAS/LAZ file"
+
+
+def _ply_without_xyz(folder):
+    path = folder / "uv.ply"
+    path.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float u\nend_header\n1\n")
+    return path, "uv.ply: PLY vertices have no x/y/z properties"
+
+
+@pytest.mark.parametrize("make_bad_file", [_truncated_las, _laz_not_laz, _ply_without_xyz],
+                         ids=lambda f: f.__name__.strip("_"))
+@pytest.mark.parametrize("command", ["info", "compare", "colorize"])
+def test_bad_cloud_file_fails_every_command_with_one_line(tmp_path, capsys, make_bad_file, command):
+    bad, message = make_bad_file(tmp_path)
+    out = tmp_path / "out.laz"
+    args = {"info": ["info", str(bad)], "compare": ["compare", str(bad), str(IGN_LAZ)],
+            "colorize": ["colorize", str(bad), str(IGN_RGB), "-o", str(out)]}[command]
+    assert main(args) == 2
+    error = capsys.readouterr().err
+    assert message in error and error.count("\n") == 1
+    assert not out.exists()
+
+
+def _point_materialize_at(tmp_path, monkeypatch):
     monkeypatch.setenv("GAUSSIANFUSION_PRODUCTS", str(tmp_path / "products"))
     monkeypatch.setenv("DAGSTER_HOME", str(tmp_path / "dagster"))
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
     monkeypatch.setenv("GAUSSIANFUSION_MLFLOW_ARTIFACTS", str(tmp_path / "artifacts"))
+
+
+def test_materialize_with_a_broken_manifest_exits_2_with_one_line(tmp_path, flights_root, monkeypatch, capsys):
+    _point_materialize_at(tmp_path, monkeypatch)
+    manifest = flights_root / "autzen" / "flight.toml"
+    manifest.write_text(manifest.read_text().replace("[inputs.rgb]", "[inputs.rbg]"))
+    assert main(["materialize", "--flights-root", str(flights_root), "--flight", "autzen"]) == 2
+    error = capsys.readouterr().err
+    assert "flight.toml: unknown modality in [inputs] 'rbg' (did you mean 'rgb'?)" in error
+    assert error.count("\n") == 1
+
+
+def test_materialize_prints_the_summary_and_reports_up_to_date_on_the_second_run(
+        tmp_path, flights_root, monkeypatch, capsys):
+    _point_materialize_at(tmp_path, monkeypatch)
     args = ["materialize", "--flights-root", str(flights_root), "--flight", "autzen"]
     assert main(args) == 0
     first = capsys.readouterr().out

@@ -73,9 +73,42 @@ def test_truncated_las_is_reported_with_its_path(tmp_path):
     data = AUTZEN_LAS.read_bytes()
     broken = tmp_path / "truncated.las"
     broken.write_bytes(data[: len(data) // 2])
-    with pytest.raises(InputError, match="truncated.las") as error:
+    with pytest.raises(InputError, match="truncated.las: truncated: the header declares 110000 points"):
         read_cloud(broken)
-    assert "truncated" in str(error.value) or "not a readable" in str(error.value)
+
+
+def test_truncated_laz_is_reported_with_its_path(tmp_path):
+    broken = tmp_path / "truncated.laz"
+    broken.write_bytes(IGN_LAZ.read_bytes()[:100_000])
+    with pytest.raises(InputError, match="truncated.laz: truncated or corrupt compressed points"):
+        read_cloud(broken)
+
+
+BIT_FIELDS = {"return_number", "number_of_returns", "classification", "scanner_channel", "synthetic",
+              "key_point", "withheld", "overlap", "scan_direction_flag", "edge_of_flight_line"}
+LAS_VERSION_OF_FORMAT = {0: "1.2", 1: "1.2", 2: "1.2", 3: "1.2", 4: "1.3", 5: "1.3",
+                         6: "1.4", 7: "1.4", 8: "1.4", 9: "1.4", 10: "1.4"}
+
+
+@pytest.mark.parametrize("point_format", range(11))
+def test_every_point_format_round_trips_as_las_and_laz(tmp_path, point_format):
+    real = laspy.read(IGN_LAZ)
+    converted = laspy.convert(real, point_format_id=point_format,
+                              file_version=LAS_VERSION_OF_FORMAT[point_format])
+    rng = np.random.default_rng(point_format)
+    for name in converted.point_format.dimension_names:  # fields the IGN tile leaves at zero get values
+        values = np.asarray(converted[name])
+        if name not in BIT_FIELDS | {"X", "Y", "Z"} and values.dtype.kind == "u" and not values.any():
+            converted[name] = rng.integers(0, np.iinfo(values.dtype).max, len(values), dtype=values.dtype)
+    for suffix in (".las", ".laz"):
+        source, out = tmp_path / f"format{point_format}{suffix}", tmp_path / f"out{point_format}{suffix}"
+        converted.write(source)
+        write_cloud(read_cloud(source), out)
+        original, written = laspy.read(source), laspy.read(out)
+        assert written.header.point_format.id == point_format
+        assert str(written.header.version) == LAS_VERSION_OF_FORMAT[point_format]
+        _assert_same_points(original, written, original.point_format.dimension_names)
+        assert written.header.parse_crs() == original.header.parse_crs()
 
 
 def test_laz_that_is_not_laz_is_reported(tmp_path):

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import laspy
+import lazrs
 import numpy as np
 
 from gaussianfusion_core.cloud import PointCloud, same_crs
@@ -35,13 +36,23 @@ def read_las(path: str | Path) -> PointCloud:
     if not path.is_file():
         raise InputError(path, "file not found")
     try:
-        las = laspy.read(path, laz_backend=laspy.LazBackend.LazrsParallel)
+        with laspy.open(path) as reader:
+            header = reader.header
     except (laspy.errors.LaspyException, ValueError, OSError, EOFError) as error:
         raise InputError(path, f"not a readable LAS/LAZ file ({error})") from None
-    header = las.header
     declared = header.point_count
+    expected_bytes = header.offset_to_point_data + declared * header.point_format.size
+    if not header.are_points_compressed and path.stat().st_size < expected_bytes:
+        raise InputError(path, f"truncated: the header declares {declared} points ({expected_bytes} bytes), "
+                               f"the file has {path.stat().st_size} bytes")
+    try:
+        las = laspy.read(path, laz_backend=laspy.LazBackend.LazrsParallel)
+    except (laspy.errors.LaspyException, lazrs.LazrsError, ValueError, OSError, EOFError) as error:
+        problem = "truncated or corrupt compressed points" if header.are_points_compressed else "unreadable points"
+        raise InputError(path, f"{problem} ({error})") from None
+    header = las.header
     if len(las.points) != declared:
-        raise InputError(path, f"truncated: header declares {declared} points, file holds {len(las.points)}")
+        raise InputError(path, f"truncated: the header declares {declared} points, the file holds {len(las.points)}")
     origin = np.floor(header.mins) if declared else np.zeros(3)
     xyz = np.empty((declared, 3), dtype=np.float64)
     for axis, name in enumerate(COORDINATE_DIMENSIONS):  # integers × scale, straight into the origin's frame
