@@ -20,6 +20,7 @@ from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, para
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.compare import batch_table
 from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.figures import plan_view_png
 from gaussianfusion_core.flight import (
     MANIFEST_NAME,
     STAGE_PARAMS,
@@ -138,7 +139,8 @@ def fused_cloud(
         "points": len(fused),
         "mean_confidence": float(confidence.mean()),
         "unassigned_percent": float(100 * (confidence == 0).mean()),
-    }, extra_metadata={"attributes": ", ".join(sorted(fused.attrs))})
+    }, artifacts={"fused_cloud_plan_view.png": plan_view_png(fused, f"{manifest.name}: fused cloud")},
+        extra_metadata={"attributes": ", ".join(sorted(fused.attrs))})
     return fused
 
 

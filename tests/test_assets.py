@@ -114,6 +114,8 @@ def test_products_are_laz14_and_parquet_with_metadata_and_mlflow_runs(instance, 
     assert fused_run.data.tags["flight"] == IGN
     assert fused_run.data.metrics["points"] == 60653
     assert fused_run.data.params["fused_cloud.sampling"] == "bilinear"
+    artifacts = {item.path for item in client.list_artifacts(fused_run.info.run_id)}
+    assert {"fused_cloud_params.json", "fused_cloud_plan_view.png"} <= artifacts
 
 
 def _break_missing_lidar(settings):

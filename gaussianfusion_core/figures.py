@@ -1,0 +1,56 @@
+"""Figures people would rather look at than read: plan views of a cloud, coloured by its
+attributes, as PNG bytes (matplotlib, off-screen)."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+
+from gaussianfusion_core.cloud import PointCloud
+
+MAX_PLOTTED_POINTS = 200_000
+
+
+def plan_view_png(cloud: PointCloud, title: str, seed: int = 0) -> bytes:
+    """Two panels seen from above: the cloud's RGB (NaN shown grey) and its ``confidence``.
+
+    At most ``MAX_PLOTTED_POINTS`` points, a seeded sample, drawn lowest first so roofs cover ground.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = cloud.subsample(MAX_PLOTTED_POINTS, seed)
+    order = np.argsort(shown.xyz[:, 2])
+    x, y = shown.xyz[order, 0], shown.xyz[order, 1]
+    has_rgb = all(name in shown.attrs for name in ("red", "green", "blue"))
+    panels = [("colour", None)] if has_rgb else []
+    if "confidence" in shown.attrs:
+        panels.append(("confidence", shown.attrs["confidence"][order]))
+    if not panels:
+        panels.append(("height", shown.xyz[order, 2] + shown.origin[2]))
+
+    dpi, inches = 110, 6
+    marker = float(np.clip((inches * dpi) ** 2 / max(len(shown), 1) / (dpi / 72) ** 2, 0.3, 20))
+    figure, axes = plt.subplots(1, len(panels), figsize=(inches * len(panels), inches), squeeze=False)
+    for axis, (name, values) in zip(axes[0], panels):
+        if name == "colour":
+            rgb = np.column_stack([shown.attrs[c][order] for c in ("red", "green", "blue")]).astype(float)
+            rgb[np.isnan(rgb).any(axis=1)] = 0.5
+            axis.scatter(x, y, c=np.clip(rgb, 0, 1), s=marker, linewidths=0)
+        else:
+            image = axis.scatter(x, y, c=values, s=marker, linewidths=0, cmap="viridis",
+                                 vmin=0 if name == "confidence" else None, vmax=1 if name == "confidence" else None)
+            figure.colorbar(image, ax=axis, shrink=0.8, label=name)
+        axis.set_title(name)
+        axis.set_aspect("equal")
+        axis.set_xlabel(f"x − {shown.origin[0]:.0f}")
+        axis.set_ylabel(f"y − {shown.origin[1]:.0f}")
+    figure.suptitle(title)
+    figure.tight_layout()
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=dpi)
+    plt.close(figure)
+    return buffer.getvalue()
