@@ -125,3 +125,132 @@ def batch_table(
             "threshold": row.threshold,
         })
     return pd.DataFrame(rows)
+
+
+# --- Change distances --------------------------------------------------------------------------
+
+M3C2_FIELDS = ("distance", "uncertainty", "significant", "std_dev1", "std_dev2", "count1", "count2")
+CORE_BLOCK = 20_000
+
+
+@dataclass(frozen=True)
+class M3C2Params:
+    """M3C2 scales in CRS units (Lague et al. 2013, as CloudCompare's plugin implements it).
+
+    ``normal_radius`` (D/2): reference points within it give each core point's normal (PCA,
+    oriented to +Z). ``cylinder_radius`` (d/2) and ``cylinder_halflength`` (maximum depth): the
+    projection cylinder along that normal. ``registration_error`` is added to the level of
+    detection. None picks a scale from the reference's point spacing s: D/2 = 3 s (≈ 30 points on
+    a surface), d/2 = 2 s, half-length = 5 × D/2.
+    """
+
+    normal_radius: float | None = None
+    cylinder_radius: float | None = None
+    cylinder_halflength: float | None = None
+    registration_error: float = 0.0
+
+    def resolved(self, spacing: float) -> "M3C2Params":
+        normal = self.normal_radius or 3.0 * spacing
+        return M3C2Params(normal, self.cylinder_radius or 2.0 * spacing,
+                          self.cylinder_halflength or 5.0 * normal, self.registration_error)
+
+
+def signed_distances(cloud: PointCloud, reference: PointCloud, normals: np.ndarray) -> np.ndarray:
+    """Signed cloud-to-cloud distance (N,) of each point of ``cloud`` to its nearest reference
+    point, projected on that reference point's normal ((M, 3), unit): positive along the normal."""
+    cloud = in_common_crs(reference, cloud)
+    xyz = cloud.xyz_relative_to(reference.origin)
+    _, index = cKDTree(reference.xyz).query(xyz, k=1, workers=-1)
+    return np.einsum("ij,ij->i", xyz - reference.xyz[index], normals[index])
+
+
+def m3c2(
+    reference: PointCloud, compared: PointCloud, core: PointCloud, params: M3C2Params
+) -> PointCloud:
+    """M3C2 distances of ``compared`` against ``reference`` at the ``core`` points.
+
+    Returns the core points with attributes ``distance`` (mean of compared minus mean of
+    reference along the normal; NaN where a cylinder is empty), ``uncertainty`` (level of
+    detection at 95 %: 1.96·(√(σ₁²/n₁ + σ₂²/n₂) + registration error)), ``significant``
+    (|distance| > uncertainty), ``std_dev1/2`` (population standard deviations along the normal),
+    ``count1/2`` and ``normal_x/y/z``. Pairs come from KD-tree ball queries in blocks of cores.
+    """
+    for cloud, what in ((reference, "reference"), (compared, "compared"), (core, "core")):
+        if not len(cloud):
+            raise InputError(None, f"the {what} cloud is empty")
+    compared = in_common_crs(reference, compared)
+    core = in_common_crs(reference, core)
+    core_xyz = core.xyz_relative_to(reference.origin)
+    compared_xyz = compared.xyz_relative_to(reference.origin)
+    reference_tree, compared_tree = cKDTree(reference.xyz), cKDTree(compared_xyz)
+    normals = np.full((len(core), 3), np.nan)
+    stats = {name: np.full(len(core), np.nan) for name in ("mean1", "mean2", "std_dev1", "std_dev2")}
+    counts = {name: np.zeros(len(core), dtype=np.int32) for name in ("count1", "count2")}
+    reach = float(np.hypot(params.cylinder_radius, params.cylinder_halflength))
+    for start in range(0, len(core), CORE_BLOCK):  # blocks of core points
+        block = slice(start, start + CORE_BLOCK)
+        centres = core_xyz[block]
+        block_tree = cKDTree(centres)
+        normals[block] = _core_normals(block_tree, reference_tree, centres, reference.xyz, params.normal_radius)
+        for suffix, tree, xyz in (("1", reference_tree, reference.xyz), ("2", compared_tree, compared_xyz)):
+            mean, std, count = _cylinder_statistics(block_tree, tree, centres, xyz, normals[block], reach,
+                                                    params.cylinder_radius, params.cylinder_halflength)
+            stats[f"mean{suffix}"][block], stats[f"std_dev{suffix}"][block] = mean, std
+            counts[f"count{suffix}"][block] = count
+    distance = stats["mean2"] - stats["mean1"]
+    both = (counts["count1"] >= 2) & (counts["count2"] >= 2)
+    uncertainty = np.full(len(core), np.nan)
+    uncertainty[both] = 1.96 * (np.sqrt(stats["std_dev1"][both] ** 2 / counts["count1"][both]
+                                        + stats["std_dev2"][both] ** 2 / counts["count2"][both])
+                                + params.registration_error)
+    significant = np.zeros(len(core), dtype=np.uint8)
+    significant[both] = np.abs(distance[both]) > uncertainty[both]
+    return core.with_attrs(
+        distance=distance, uncertainty=uncertainty, significant=significant,
+        std_dev1=stats["std_dev1"], std_dev2=stats["std_dev2"], **counts,
+        normal_x=normals[:, 0], normal_y=normals[:, 1], normal_z=normals[:, 2],
+    )
+
+
+def _pairs(block_tree: cKDTree, tree: cKDTree, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    pairs = block_tree.sparse_distance_matrix(tree, radius, output_type="ndarray")
+    return pairs["i"].astype(np.intp), pairs["j"].astype(np.intp)
+
+
+def _core_normals(block_tree, reference_tree, centres, reference_xyz, radius) -> np.ndarray:
+    """PCA normals (M, 3) at core points from reference points within ``radius``; +Z oriented."""
+    core_index, point_index = _pairs(block_tree, reference_tree, radius)
+    offsets = reference_xyz[point_index] - centres[core_index]
+    count = np.bincount(core_index, minlength=len(centres)).astype(float)
+    safe = np.maximum(count, 1)
+    mean = np.column_stack([np.bincount(core_index, offsets[:, a], len(centres)) for a in range(3)]) / safe[:, None]
+    second = np.empty((len(centres), 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            second[:, a, b] = second[:, b, a] = np.bincount(core_index, offsets[:, a] * offsets[:, b],
+                                                            len(centres)) / safe
+    covariance = second - mean[:, :, None] * mean[:, None, :]
+    _, vectors = np.linalg.eigh(covariance)
+    normals = vectors[:, :, 0]
+    normals[normals[:, 2] < 0] *= -1
+    normals[count < 3] = np.nan
+    return normals
+
+
+def _cylinder_statistics(block_tree, tree, centres, xyz, normals, reach, radius, halflength):
+    """Mean, population standard deviation and count of the points' positions along each core's
+    normal, over the points inside its cylinder."""
+    core_index, point_index = _pairs(block_tree, tree, reach)
+    offsets = xyz[point_index] - centres[core_index]
+    along = np.einsum("ij,ij->i", offsets, normals[core_index])
+    radial_squared = np.einsum("ij,ij->i", offsets, offsets) - along**2
+    inside = (radial_squared <= radius**2) & (np.abs(along) <= halflength) & np.isfinite(along)
+    core_index, along = core_index[inside], along[inside]
+    count = np.bincount(core_index, minlength=len(centres))
+    safe = np.maximum(count, 1)
+    mean = np.bincount(core_index, along, len(centres)) / safe
+    variance = np.bincount(core_index, along**2, len(centres)) / safe - mean**2
+    mean[count == 0] = np.nan
+    std = np.sqrt(np.maximum(variance, 0))
+    std[count == 0] = np.nan
+    return mean, std, count
