@@ -9,12 +9,14 @@ of it stale, and nothing upstream. Each asset is a thin call into ``gaussianfusi
 
 
 import hashlib
+import json
 import time
 import warnings
 from dataclasses import asdict
 from pathlib import Path
 
 import dagster as dg
+import numpy as np
 
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, params_json
 from gaussianfusion_core.cloud import PointCloud
@@ -29,13 +31,20 @@ from gaussianfusion_core.flight import (
     load_manifest,
     stage_fingerprint,
 )
-from gaussianfusion_core.integrate import fuse, read_sensor_clouds
+from gaussianfusion_core.integrate import (
+    align_sensor_clouds,
+    change_against_previous_epoch,
+    fuse,
+    read_sensor_clouds,
+    reference_modality,
+)
 
 warnings.filterwarnings("ignore", message="Function `observable_source_asset` is currently in beta")
 
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
-CODE_VERSIONS = {"sensor_clouds": "1", "fused_cloud": "1", "integration_metrics": "1"}
+CODE_VERSIONS = {"sensor_clouds": "1", "aligned_clouds": "1", "change_distances": "1", "fused_cloud": "2",
+                 "integration_metrics": "2"}
 
 
 def params_source_name(stage: str) -> str:
@@ -122,6 +131,69 @@ def sensor_clouds(
 
 
 @dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["aligned_clouds"], group_name="integration",
+    deps=[params_source_name("aligned_clouds")],
+    description="Every modality registered onto the reference (LiDAR, else RGB), each with its "
+                "distance to the reference as the scalar field 'residual'. A failed registration fails "
+                "the asset: no aligned product.",
+)
+def aligned_clouds(
+    context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+    sensor_clouds: dict[str, PointCloud],
+) -> dict[str, PointCloud]:
+    started = time.perf_counter()
+    manifest = flights.manifest(context.partition_key)
+    aligned, results = align_sensor_clouds(sensor_clouds, manifest.params("aligned_clouds"))
+    metrics: dict[str, float] = {"reference_points": len(aligned[reference_modality(sensor_clouds)])}
+    diagnostics = {}
+    for modality, result in results.items():
+        metrics.update({f"{modality}_fitness": result.fitness, f"{modality}_inlier_rmse": result.inlier_rmse,
+                        f"{modality}_rotation_degrees": result.rotation_degrees,
+                        f"{modality}_conditioning": result.conditioning,
+                        **{f"{modality}_residual_{k}": v for k, v in result.residual_percentiles.items()}})
+        diagnostics[modality] = result.as_dict()
+        if result.verdict == "degenerate":
+            context.log.warning(f"{modality}: {result.reason}")
+    _report(context, mlflow, manifest, "aligned_clouds", started, metrics,
+            artifacts={"registration.json": json.dumps(diagnostics, indent=2).encode()},
+            extra_metadata={"reference": reference_modality(sensor_clouds),
+                            **{f"{m}_verdict": f"{r.verdict}: {r.reason}" for m, r in results.items()},
+                            **{f"{m}_transform": dg.MetadataValue.json(r.transform.tolist())
+                               for m, r in results.items()}})
+    return aligned
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["change_distances"], group_name="change",
+    deps=[flight_inputs, params_source_name("change_distances")],
+    description="M3C2 distances of the LiDAR against its previous epoch at core points (distance, "
+                "uncertainty, significant, std_dev1/2, count1/2); an empty cloud when the flight has "
+                "no previous epoch.",
+)
+def change_distances(
+    context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+    aligned_clouds: dict[str, PointCloud],
+) -> PointCloud:
+    started = time.perf_counter()
+    manifest = flights.manifest(context.partition_key)
+    change = change_against_previous_epoch(manifest, aligned_clouds, manifest.params("change_distances"))
+    if change is None:
+        reference = aligned_clouds[reference_modality(aligned_clouds)]
+        _report(context, mlflow, manifest, "change_distances", started, {"core_points": 0},
+                extra_metadata={"note": "no previous epoch in the manifest"})
+        return reference.select(np.zeros(0, dtype=np.intp))
+    distance = change.attrs["distance"]
+    _report(context, mlflow, manifest, "change_distances", started, {
+        "core_points": len(change),
+        "significant_points": int(change.attrs["significant"].sum()),
+        "median_distance": float(np.nanmedian(distance)),
+        "mean_uncertainty": float(np.nanmean(change.attrs["uncertainty"])),
+        "undefined_points": int(np.isnan(distance).sum()),
+    })
+    return change
+
+
+@dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["fused_cloud"], group_name="integration",
     deps=[flight_inputs, params_source_name("fused_cloud")],
     description="The reference cloud with the flight's raster bands sampled onto it, "
@@ -129,11 +201,11 @@ def sensor_clouds(
 )
 def fused_cloud(
     context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
-    sensor_clouds: dict[str, PointCloud],
+    aligned_clouds: dict[str, PointCloud],
 ) -> PointCloud:
     started = time.perf_counter()
     manifest = flights.manifest(context.partition_key)
-    fused = fuse(manifest, sensor_clouds, manifest.params("fused_cloud"))
+    fused = fuse(manifest, aligned_clouds, manifest.params("fused_cloud"))
     confidence = fused.attrs["confidence"]
     _report(context, mlflow, manifest, "fused_cloud", started, {
         "points": len(fused),
@@ -147,22 +219,26 @@ def fused_cloud(
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["integration_metrics"], group_name="integration",
     deps=[params_source_name("integration_metrics")],
-    description="Cloud 1 vs cloud 2 table (RMSE, Chamfer, Hausdorff, points, percentiles, F-score) "
-                "between every sensor cloud and the fused cloud.",
+    description="Cloud 1 vs cloud 2 table (RMSE, Chamfer, Hausdorff, points, percentiles, F-score): the "
+                "fused cloud vs every cloud, and each modality vs the reference before and after registration.",
 )
 def integration_metrics(
     context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
-    sensor_clouds: dict[str, PointCloud], fused_cloud: PointCloud,
+    sensor_clouds: dict[str, PointCloud], aligned_clouds: dict[str, PointCloud], fused_cloud: PointCloud,
 ):
     started = time.perf_counter()
     manifest = flights.manifest(context.partition_key)
-    clouds = {**sensor_clouds, "fused": fused_cloud}
-    names = list(sensor_clouds)
-    pairs = [("fused", name) for name in names] + [(a, b) for a in names for b in names if a != b]
+    reference = reference_modality(sensor_clouds)
+    others = [m for m in sensor_clouds if m != reference]
+    clouds = {"fused": fused_cloud, **aligned_clouds,
+              **{f"{m} before registration": sensor_clouds[m] for m in others}}
+    pairs = [("fused", name) for name in aligned_clouds]
+    for modality in others:
+        pairs += [(f"{modality} before registration", reference), (modality, reference)]
     table = batch_table(clouds, pairs, manifest.params("integration_metrics").fscore_threshold)
     metrics = {}
     for row in table.itertuples():
-        key = f"{row[1]}_vs_{row[2]}"
+        key = f"{row[1]}_vs_{row[2]}".replace(" ", "_")
         metrics.update({f"rmse_{key}": row.RMSE, f"chamfer_{key}": row.Chamfer,
                         f"hausdorff_{key}": row.Hausdorff})
     _report(context, mlflow, manifest, "integration_metrics", started, metrics,
@@ -172,5 +248,5 @@ def integration_metrics(
 
 
 SOURCE_ASSETS = [flight_inputs, *STAGE_PARAM_SOURCES]
-FLIGHT_ASSETS = [sensor_clouds, fused_cloud, integration_metrics]
+FLIGHT_ASSETS = [sensor_clouds, aligned_clouds, change_distances, fused_cloud, integration_metrics]
 ALL_ASSETS = [*SOURCE_ASSETS, *FLIGHT_ASSETS]

@@ -155,6 +155,13 @@ class M3C2Params:
                           self.cylinder_halflength or 5.0 * normal, self.registration_error)
 
 
+def default_core_points(reference: PointCloud, params: M3C2Params) -> PointCloud:
+    """Core points when none are given: the reference voxel-subsampled at the cylinder radius."""
+    from gaussianfusion_core.prep import voxel_downsample
+
+    return voxel_downsample(reference.without_attrs(*reference.attrs), params.cylinder_radius)
+
+
 def signed_distances(cloud: PointCloud, reference: PointCloud, normals: np.ndarray) -> np.ndarray:
     """Signed cloud-to-cloud distance (N,) of each point of ``cloud`` to its nearest reference
     point, projected on that reference point's normal ((M, 3), unit): positive along the normal."""

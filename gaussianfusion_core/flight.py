@@ -9,7 +9,7 @@ import difflib
 import hashlib
 import json
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -37,10 +37,12 @@ class ModalityInput:
     cloud: Path | None = None
     rasters: tuple[RasterInput, ...] = ()
     images: Path | None = None
+    previous_epoch: Path | None = None
 
     def files(self) -> list[Path]:
         """Every file this input reads, in a fixed order."""
         found = [self.cloud] if self.cloud else []
+        found += [self.previous_epoch] if self.previous_epoch else []
         for raster in self.rasters:
             found += [raster.path, *raster_sidecars(raster.path)]
         if self.images is not None:
@@ -54,6 +56,32 @@ class SensorCloudsParams:
     """``lidar_classes``: ASPRS classes kept from the LiDAR (empty keeps every point)."""
 
     lidar_classes: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class AlignedCloudsParams:
+    """Registration of each modality onto the reference (LiDAR, else RGB).
+
+    ``fine_method``: auto | point_to_point | point_to_plane | gicp | colored; ``kernel``: none |
+    huber | tukey; ``seed`` for RANSAC. ``pinned``: modality → 4 × 4 transform used as is (and
+    reported, not recomputed). ``anchors``: modality → {source = 2 × 3, target = 2 × 3} points.
+    """
+
+    fine_method: str = "auto"
+    kernel: str = "none"
+    seed: int = 0
+    pinned: dict = field(default_factory=dict)
+    anchors: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ChangeDistancesParams:
+    """M3C2 of the LiDAR against its ``previous_epoch`` (lengths in CRS units; 0 = from spacing)."""
+
+    normal_radius: float = 0.0
+    cylinder_radius: float = 0.0
+    cylinder_halflength: float = 0.0
+    registration_error: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -72,12 +100,14 @@ class IntegrationMetricsParams:
 
 STAGE_PARAMS: dict[str, type] = {
     "sensor_clouds": SensorCloudsParams,
+    "aligned_clouds": AlignedCloudsParams,
+    "change_distances": ChangeDistancesParams,
     "fused_cloud": FusedCloudParams,
     "integration_metrics": IntegrationMetricsParams,
 }
 TOP_LEVEL_KEYS = ("flight", "inputs", *STAGE_PARAMS)
 FLIGHT_KEYS = ("name", "crs")
-INPUT_KEYS = ("cloud", "raster", "bands", "rasters", "images")
+INPUT_KEYS = ("cloud", "raster", "bands", "rasters", "images", "previous_epoch")
 
 
 @dataclass(frozen=True)
@@ -145,6 +175,7 @@ def inputs_fingerprint(manifest: FlightManifest) -> str:
 
     digest = hashlib.sha256()
     described = {modality: {"cloud": spec.cloud and relative(spec.cloud),
+                            "previous_epoch": spec.previous_epoch and relative(spec.previous_epoch),
                             "images": spec.images and relative(spec.images),
                             "rasters": [[relative(r.path), list(r.bands)] for r in spec.rasters]}
                  for modality, spec in sorted(manifest.inputs.items())}
@@ -209,6 +240,8 @@ def _modality_input(path: Path, modality: str, spec: Any) -> ModalityInput:
     rasters += list(spec.get("rasters", []))
     kinds = [kind for kind, present in (("cloud", "cloud" in spec), ("raster", bool(rasters)),
                                         ("images", "images" in spec)) if present]
+    if "previous_epoch" in spec and "cloud" not in spec:
+        raise InputError(path, f"[inputs.{modality}] has 'previous_epoch' without 'cloud'")
     if len(kinds) != 1:
         raise InputError(path, f"[inputs.{modality}] needs exactly one of cloud, raster(s) or images, "
                                f"got {kinds or 'none'}")
@@ -225,6 +258,7 @@ def _modality_input(path: Path, modality: str, spec: Any) -> ModalityInput:
         cloud=folder / spec["cloud"] if "cloud" in spec else None,
         rasters=tuple(raster_inputs),
         images=folder / spec["images"] if "images" in spec else None,
+        previous_epoch=folder / spec["previous_epoch"] if "previous_epoch" in spec else None,
     )
 
 
@@ -236,7 +270,7 @@ def _stage_params(path: Path, stage: str, cls: type, table: dict):
         if f.name not in table:
             continue
         value = table[f.name]
-        default = f.default
+        default = f.default if f.default_factory is MISSING else f.default_factory()
         if isinstance(default, tuple):
             if not isinstance(value, list):
                 raise InputError(path, f"[{stage}] {f.name} must be a list")
@@ -249,6 +283,33 @@ def _stage_params(path: Path, stage: str, cls: type, table: dict):
     params = cls(**values)
     if stage == "fused_cloud" and params.sampling not in SAMPLING_METHODS:
         raise InputError(path, f"[fused_cloud] sampling must be one of {SAMPLING_METHODS}")
+    if stage == "aligned_clouds":
+        _check_registration_tables(path, params)
     if stage == "integration_metrics" and not params.fscore_threshold > 0:
         raise InputError(path, "[integration_metrics] fscore_threshold must be positive")
     return params
+
+
+def _check_registration_tables(path: Path, params: AlignedCloudsParams) -> None:
+    import numpy as np
+
+    for modality, matrix in params.pinned.items():
+        _check_keys(path, {modality: None}, MODALITIES, "modality in [aligned_clouds.pinned]")
+        try:
+            ok = np.asarray(matrix, dtype=float).shape == (4, 4)
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise InputError(path, f"[aligned_clouds.pinned] {modality} must be a 4 × 4 matrix of numbers")
+    for modality, pair in params.anchors.items():
+        _check_keys(path, {modality: None}, MODALITIES, "modality in [aligned_clouds.anchors]")
+        if not isinstance(pair, dict) or set(pair) != {"source", "target"}:
+            raise InputError(path, f"[aligned_clouds.anchors.{modality}] needs 'source' and 'target'")
+        for side in ("source", "target"):
+            try:
+                ok = np.asarray(pair[side], dtype=float).shape == (2, 3)
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise InputError(path, f"[aligned_clouds.anchors.{modality}] {side} must be 2 × 3 numbers "
+                                       "(two points, x y z)")

@@ -13,15 +13,19 @@ from typing import Sequence
 
 import numpy as np
 
-from gaussianfusion_core.cloud import PointCloud
-from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.cloud import PointCloud, in_common_crs
+from gaussianfusion_core.compare import M3C2Params, default_core_points, m3c2, nearest_distances
+from gaussianfusion_core.errors import GaussianFusionError, InputError
 from gaussianfusion_core.flight import (
+    AlignedCloudsParams,
+    ChangeDistancesParams,
     FlightManifest,
     FusedCloudParams,
     SensorCloudsParams,
 )
+from gaussianfusion_core.register import RegistrationParams, RegistrationResult, estimate_spacing, register
 from gaussianfusion_core.io import Raster, read_cloud, read_raster
-from gaussianfusion_core.transfer import RasterSample, sample_raster
+from gaussianfusion_core.transfer import RasterSample, sample_raster, transfer_nearest
 
 #: Bit of each modality in the per-point ``source_modality`` mask.
 MODALITY_BITS = {"lidar": 1, "rgb": 2, "thermal": 4}
@@ -55,30 +59,95 @@ def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> 
     return clouds
 
 
+class RegistrationFailed(GaussianFusionError):
+    """A registration whose verdict is ``failed``: no aligned product is made."""
+
+
+def align_sensor_clouds(
+    clouds: dict[str, PointCloud], params: AlignedCloudsParams
+) -> tuple[dict[str, PointCloud], dict[str, RegistrationResult]]:
+    """Register every modality onto the reference; each aligned cloud gains ``residual``, its
+    distance to the reference (CRS units). Raises ``RegistrationFailed`` on a failed verdict."""
+    reference = reference_modality(clouds)
+    target = clouds[reference]
+    aligned, results = {reference: target}, {}
+    settings = RegistrationParams(fine_method=params.fine_method, kernel=params.kernel, seed=params.seed)
+    for modality, cloud in clouds.items():
+        if modality == reference:
+            continue
+        anchors = params.anchors.get(modality)
+        result = register(cloud, target, settings,
+                          anchors=None if anchors is None else (anchors["source"], anchors["target"]),
+                          pinned=params.pinned.get(modality))
+        if result.verdict == "failed":
+            raise RegistrationFailed(f"registering {modality} onto {reference} failed: {result.reason}")
+        moved = in_common_crs(target, cloud).transform(result.transform)
+        aligned[modality] = moved.with_attrs(residual=nearest_distances(moved, target).astype(np.float32))
+        results[modality] = result
+    return aligned, results
+
+
+def change_against_previous_epoch(
+    manifest: FlightManifest, clouds: dict[str, PointCloud], params: ChangeDistancesParams
+) -> PointCloud | None:
+    """M3C2 of the LiDAR against its previous epoch, at a voxel subsample of the previous epoch
+    (voxel = the cylinder radius) as core points; None when the flight has no previous epoch."""
+    spec = manifest.inputs.get("lidar")
+    if spec is None or spec.previous_epoch is None:
+        return None
+    previous = read_cloud(spec.previous_epoch)
+    current = clouds["lidar"]
+    scales = M3C2Params(params.normal_radius or None, params.cylinder_radius or None,
+                        params.cylinder_halflength or None, params.registration_error)
+    resolved = scales.resolved(estimate_spacing(previous))
+    return m3c2(previous, current, default_core_points(previous, resolved), resolved)
+
+
 def reference_modality(clouds: dict[str, PointCloud]) -> str:
     """The modality whose geometry the fused cloud keeps."""
     return next(modality for modality in REFERENCE_ORDER if modality in clouds)
 
 
-def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedCloudParams) -> PointCloud:
-    """The fused cloud: the reference cloud with every raster band of the flight sampled onto it.
+#: Attributes each non-reference modality's cloud lends to the fused cloud.
+TRANSFERRED_ATTRIBUTES = {"lidar": ("intensity",), "rgb": ("red", "green", "blue"),
+                          "thermal": ("temperature", "tau")}
 
-    Where a raster has no valid pixel for a point, the point keeps its own value of that
-    attribute if it had one, else NaN; its ``confidence`` (the minimum over rasters) says so.
+
+def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedCloudParams) -> PointCloud:
+    """The fused cloud: the reference cloud (aligned clouds expected) with the other clouds'
+    attributes moved onto it by nearest neighbour within 3 × their point spacing, then every
+    raster band of the flight sampled onto it.
+
+    Where a source says nothing for a point, the point keeps its own value of that attribute if it
+    had one, else NaN; its ``confidence`` (the minimum over sources) says so.
     """
     reference = reference_modality(clouds)
-    if len(clouds) > 1:
-        raise InputError(manifest.path, f"the flight has clouds for {sorted(clouds)}; fusing several "
-                                        "clouds needs cloud-to-cloud transfer, not available yet")
     fused = clouds[reference]
     modality_mask = np.full(len(fused), MODALITY_BITS[reference], dtype=np.uint8)
     confidence = np.ones(len(fused), dtype=np.float32)
+    for modality, cloud in clouds.items():
+        names = [name for name in TRANSFERRED_ATTRIBUTES[modality] if name in cloud.attrs]
+        if modality == reference or not names:
+            continue
+        moved = transfer_nearest(cloud, fused, names, 3 * estimate_spacing(cloud))
+        fused = _merged(fused, moved.values, moved.confidence > 0)
+        confidence = np.minimum(confidence, moved.confidence)
+        modality_mask[moved.confidence > 0] |= MODALITY_BITS[modality]
     for modality, spec in manifest.inputs.items():
         for raster_input in spec.rasters:
             fused, sample = colorize(fused, read_raster(raster_input.path), raster_input.bands, params.sampling)
             confidence = np.minimum(confidence, sample.confidence)
             modality_mask[sample.confidence > 0] |= MODALITY_BITS[modality]
     return fused.with_attrs(confidence=confidence, source_modality=modality_mask)
+
+
+def _merged(cloud: PointCloud, values: dict[str, np.ndarray], known: np.ndarray) -> PointCloud:
+    """New attribute values where ``known``; elsewhere the cloud's own value, or NaN."""
+    updates = {}
+    for name, new in values.items():
+        own = cloud.attrs.get(name)
+        updates[name] = new if own is None else np.where(known, new, own).astype(np.float32)
+    return cloud.with_attrs(**updates)
 
 
 def colorize(
@@ -90,9 +159,4 @@ def colorize(
     one, else NaN.
     """
     sample = sample_raster(cloud, raster, band_names, method)
-    known = sample.confidence > 0
-    updates = {}
-    for name, values in sample.values.items():
-        own = cloud.attrs.get(name)
-        updates[name] = values if own is None else np.where(known, values, own).astype(np.float32)
-    return cloud.with_attrs(**updates), sample
+    return _merged(cloud, sample.values, sample.confidence > 0), sample

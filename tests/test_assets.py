@@ -17,7 +17,7 @@ from gaussianfusion_assets.resources import FlightsResource
 from gaussianfusion_assets.settings import Settings
 
 IGN = "ign-77055-627760"
-ALL = ["sensor_clouds", "fused_cloud", "integration_metrics"]
+ALL = ["sensor_clouds", "aligned_clouds", "change_distances", "fused_cloud", "integration_metrics"]
 
 
 @pytest.fixture(scope="session")
@@ -68,10 +68,10 @@ def test_changing_a_stage_parameter_recomputes_that_stage_and_downstream_only(in
     statuses(instance, settings)
     edit_manifest(settings, IGN, 'sampling = "bilinear"', 'sampling = "nearest"')
     assert statuses(instance, settings) == {
-        "sensor_clouds": "up to date", "fused_cloud": "materialized", "integration_metrics": "materialized"}
+        "sensor_clouds": "up to date", "aligned_clouds": "up to date", "change_distances": "up to date",
+        "fused_cloud": "materialized", "integration_metrics": "materialized"}
     edit_manifest(settings, IGN, "fscore_threshold = 0.05", "fscore_threshold = 0.1")
-    assert statuses(instance, settings) == {
-        "sensor_clouds": "up to date", "fused_cloud": "up to date", "integration_metrics": "materialized"}
+    assert statuses(instance, settings) == {**dict.fromkeys(ALL, "up to date"), "integration_metrics": "materialized"}
     table = pd.read_parquet(settings.products_root / IGN / "integration_metrics" / "integration_metrics.parquet")
     assert (table["threshold"] == 0.1).all()
 
@@ -200,8 +200,8 @@ def test_sensor_registers_new_flight_folders_and_requests_their_runs(instance, s
             return new_flights_sensor(context)
 
     result = evaluate()
-    assert sorted(request.partition_key for request in result) == ["autzen", IGN]
-    assert sorted(instance.get_dynamic_partitions("flights")) == ["autzen", IGN]
+    assert sorted(request.partition_key for request in result) == ["autzen", "autzen-bmx", IGN]
+    assert sorted(instance.get_dynamic_partitions("flights")) == ["autzen", "autzen-bmx", IGN]
     again = evaluate()
     assert isinstance(again, dg.SkipReason)
     shutil.copytree(settings.flights_root / "autzen", settings.flights_root / "autzen-copy")
@@ -223,8 +223,7 @@ def persistent_instance():
 def test_nightly_schedule_requests_only_the_stale_assets(persistent_instance, settings):
     instance = persistent_instance
     resources = {"flights": FlightsResource(flights_root=str(settings.flights_root))}
-    for flight in ("autzen", IGN):
-        statuses(instance, settings, flight)
+    materialize_flights(instance, settings)  # every flight under the root
     tonight = datetime(2026, 12, 15, 2, tzinfo=timezone.utc)
 
     def evaluate():

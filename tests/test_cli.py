@@ -117,9 +117,9 @@ def test_materialize_prints_the_summary_and_reports_up_to_date_on_the_second_run
     args = ["materialize", "--flights-root", str(flights_root), "--flight", "autzen"]
     assert main(args) == 0
     first = capsys.readouterr().out
-    assert first.count("materialized") == 3 and "Dagster instance" in first and "MLflow store" in first
+    assert first.count("materialized") == 5 and "Dagster instance" in first and "MLflow store" in first
     assert main(args) == 0
-    assert capsys.readouterr().out.count("up to date") == 3
+    assert capsys.readouterr().out.count("up to date") == 5
     assert main(["materialize", "--flights-root", str(flights_root), "--flight", "nope"]) == 2
     assert "nope: no such flight" in capsys.readouterr().err
 
