@@ -17,6 +17,8 @@ import numpy as np
 from gaussianfusion_core.errors import GaussianFusionError
 
 EXIT_BAD_INPUT = 2
+EXIT_DEGENERATE = 3
+EXIT_FAILED = 4
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -27,6 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     except GaussianFusionError as error:
         print(f"gaussianfusion {args.command}: error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except BrokenPipeError:  # output piped into head or less and closed early
+        return 0
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -54,6 +58,35 @@ def _parser() -> argparse.ArgumentParser:
                           help="attribute name of each band, comma-separated; empty skips a band")
     colorize.add_argument("--sampling", choices=("bilinear", "nearest"), default="bilinear")
     colorize.set_defaults(run=_colorize)
+
+    register = commands.add_parser(
+        "register", help="align SOURCE onto TARGET without an initial guess (coarse + fine)",
+        description="Exit codes: 0 converged, 3 degenerate, 4 failed (nothing written), 2 bad input.")
+    register.add_argument("source", type=Path)
+    register.add_argument("target", type=Path)
+    register.add_argument("-o", "--output", type=Path, help="aligned SOURCE (.laz/.las/.ply) with its residual field")
+    register.add_argument("--json", action="store_true", help="print one JSON object")
+    register.add_argument("--fine-method", default="auto",
+                          choices=("auto", "point_to_point", "point_to_plane", "gicp", "colored"))
+    register.add_argument("--kernel", default="none", choices=("none", "huber", "tukey"))
+    register.add_argument("--seed", type=int, default=0)
+    register.add_argument("--source-anchors", metavar="X1,Y1,Z1,X2,Y2,Z2",
+                          help="two source points for the reference-pair coarse alignment")
+    register.add_argument("--target-anchors", metavar="X1,Y1,Z1,X2,Y2,Z2", help="the two matching target points")
+    register.set_defaults(run=_register)
+
+    m3c2 = commands.add_parser("m3c2", help="M3C2 change distances of COMPARED against REFERENCE")
+    m3c2.add_argument("reference", type=Path)
+    m3c2.add_argument("compared", type=Path)
+    m3c2.add_argument("--core", type=Path,
+                      help="core points: a cloud, or a text file of comma-separated X,Y,Z rows under a header")
+    m3c2.add_argument("-o", "--output", type=Path, help="core points with the M3C2 fields (.laz/.las/.ply)")
+    m3c2.add_argument("--normal-radius", type=float, help="D/2 (default 3 × the reference spacing)")
+    m3c2.add_argument("--cylinder-radius", type=float, help="d/2 (default 2 × the reference spacing)")
+    m3c2.add_argument("--cylinder-halflength", type=float, help="maximum depth (default 5 × the normal radius)")
+    m3c2.add_argument("--registration-error", type=float, default=0.0, help="added to the level of detection")
+    m3c2.add_argument("--json", action="store_true", help="print one JSON object per core point")
+    m3c2.set_defaults(run=_m3c2)
 
     materialize = commands.add_parser("materialize", help="materialize missing or stale flight products")
     materialize.add_argument("--flight", action="append", dest="flights", metavar="ID",
@@ -128,6 +161,106 @@ def _colorize(args) -> int:
     unknown = int((sample.confidence == 0).sum())
     print(f"{args.output}: {len(cloud)} points, bands {', '.join(b for b in bands if b)}; "
           f"{unknown} points outside the raster or on no-data (confidence 0)")
+    return 0
+
+
+def _anchor_points(text: str | None, option: str):
+    if text is None:
+        return None
+    try:
+        values = [float(v) for v in text.replace(";", ",").split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 6:
+        raise GaussianFusionError(f"{option}: expected 2 × 3 numbers X1,Y1,Z1,X2,Y2,Z2, got {text!r}")
+    return np.asarray(values).reshape(2, 3)
+
+
+def _register(args) -> int:
+    from gaussianfusion_core.cloud import in_common_crs
+    from gaussianfusion_core.compare import nearest_distances
+    from gaussianfusion_core.io import read_cloud, write_cloud
+    from gaussianfusion_core.register import RegistrationParams, register
+
+    source_anchors = _anchor_points(args.source_anchors, "--source-anchors")
+    target_anchors = _anchor_points(args.target_anchors, "--target-anchors")
+    if (source_anchors is None) != (target_anchors is None):
+        raise GaussianFusionError("--source-anchors and --target-anchors go together")
+    source, target = read_cloud(args.source), read_cloud(args.target)
+    params = RegistrationParams(fine_method=args.fine_method, kernel=args.kernel, seed=args.seed)
+    anchors = None if source_anchors is None else (source_anchors, target_anchors)
+    result = register(source, target, params, anchors=anchors)
+    if args.output is not None and result.verdict != "failed":
+        moved = in_common_crs(target, source).transform(result.transform)
+        write_cloud(moved.with_attrs(residual=nearest_distances(moved, target).astype(np.float32)), args.output)
+    report = {"transform": result.transform.tolist(), "verdict": result.verdict, "reason": result.reason,
+              "fitness": result.fitness, "inlier_rmse": _finite_or_none(result.inlier_rmse),
+              **result.residual_percentiles, "rotation_degrees": result.rotation_degrees,
+              "unconstrained": list(result.unconstrained), "conditioning": result.conditioning,
+              "coarse": result.coarse, "fine": result.fine, "seconds": result.seconds}
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(f"{result.verdict}: {result.reason}")
+        print("transform (row-major, SOURCE in TARGET's CRS → TARGET):")
+        for row in result.transform:
+            print("  " + "  ".join(f"{value:.9f}" for value in row))
+    return {"converged": 0, "degenerate": EXIT_DEGENERATE, "failed": EXIT_FAILED}[result.verdict]
+
+
+def _finite_or_none(value: float):
+    return float(value) if np.isfinite(value) else None
+
+
+def _read_core_points(path: Path, crs: str | None):
+    from gaussianfusion_core.cloud import PointCloud
+    from gaussianfusion_core.errors import InputError
+    from gaussianfusion_core.io import CLOUD_SUFFIXES, read_cloud
+
+    if path.suffix.lower() in CLOUD_SUFFIXES:
+        return read_cloud(path)
+    if not path.is_file():
+        raise InputError(path, "file not found")
+    try:
+        rows = np.loadtxt(path, delimiter=",", skiprows=1, usecols=(0, 1, 2), ndmin=2)
+    except ValueError as error:
+        raise InputError(path, f"core points must be comma-separated X,Y,Z rows under a header ({error})") from None
+    if not len(rows) or not np.isfinite(rows).all():
+        raise InputError(path, "no finite X,Y,Z core points")
+    return PointCloud.from_absolute(rows, crs=crs)
+
+
+def _m3c2(args) -> int:
+    from gaussianfusion_core.compare import M3C2_FIELDS, M3C2Params, default_core_points, m3c2
+    from gaussianfusion_core.io import read_cloud, write_cloud
+    from gaussianfusion_core.prep import check_cloud
+    from gaussianfusion_core.register import estimate_spacing
+
+    reference, compared = read_cloud(args.reference), read_cloud(args.compared)
+    check_cloud(reference, 3, "reference cloud", args.reference)
+    check_cloud(compared, 1, "compared cloud", args.compared)
+    for name in ("normal_radius", "cylinder_radius", "cylinder_halflength"):
+        value = getattr(args, name)
+        if value is not None and not value > 0:
+            raise GaussianFusionError(f"--{name.replace('_', '-')} must be positive, got {value}")
+    params = M3C2Params(args.normal_radius, args.cylinder_radius, args.cylinder_halflength,
+                        args.registration_error).resolved(estimate_spacing(reference))
+    core = default_core_points(reference, params) if args.core is None else _read_core_points(args.core, reference.crs)
+    result = m3c2(reference, compared, core, params)
+    if args.output is not None:
+        write_cloud(result, args.output)
+    if args.json:
+        absolute = result.absolute_xyz
+        for i in range(len(result)):  # one JSON line per core point: output formatting, not computation
+            row = {"x": absolute[i, 0], "y": absolute[i, 1], "z": absolute[i, 2]}
+            row.update({name: result.attrs[name][i].item() for name in M3C2_FIELDS})
+            print(json.dumps({k: _finite_or_none(v) if isinstance(v, float) else v for k, v in row.items()}))
+    else:
+        distance = result.attrs["distance"]
+        print(f"{len(result)} core points, {int(result.attrs['significant'].sum())} significant; "
+              f"median distance {np.nanmedian(distance):.4g}, {int(np.isnan(distance).sum())} undefined; "
+              f"normal radius {params.normal_radius:.4g}, cylinder radius {params.cylinder_radius:.4g}, "
+              f"half-length {params.cylinder_halflength:.4g}")
     return 0
 
 

@@ -32,6 +32,9 @@ KERNELS = ("none", "huber", "tukey")
 MOTION_NAMES = ("rotation about x", "rotation about y", "rotation about z",
                 "translation along x", "translation along y", "translation along z")
 RESIDUAL_PERCENTILES = (50, 90, 95, 99)
+#: small-gicp threads. One thread: its multi-threaded reductions sum in a varying order, so two
+#: runs on the same input could differ in the last bits; one thread keeps products reproducible.
+FINE_THREADS = 1
 
 
 @dataclass(frozen=True)
@@ -295,14 +298,14 @@ def refine(
 
         registration_type = {"point_to_point": "ICP", "point_to_plane": "PLANE_ICP", "gicp": "GICP"}[method]
         target_points, target_index = small_gicp.preprocess_points(
-            target.xyz, downsampling_resolution=voxel / 4, num_neighbors=params.covariance_k, num_threads=2)
+            target.xyz, downsampling_resolution=voxel / 4, num_neighbors=params.covariance_k, num_threads=FINE_THREADS)
         source_points, _ = small_gicp.preprocess_points(
-            source_xyz, downsampling_resolution=voxel / 4, num_neighbors=params.covariance_k, num_threads=2)
+            source_xyz, downsampling_resolution=voxel / 4, num_neighbors=params.covariance_k, num_threads=FINE_THREADS)
         result = small_gicp.align(target_points, source_points, target_index, current,
                                   registration_type=registration_type,
                                   max_correspondence_distance=params.correspondence_factor * voxel,
-                                  num_threads=2, max_iterations=100, rotation_epsilon=1e-6,
-                                  translation_epsilon=1e-5 * spacing)
+                                  num_threads=FINE_THREADS, max_iterations=50, rotation_epsilon=2e-5,
+                                  translation_epsilon=1e-4 * spacing)
         current = np.asarray(result.T_target_source)
     return current
 

@@ -17,6 +17,10 @@ IGN_RGB = IGN_FLIGHT / "test_data_rgb.tif"
 IGN_IRC = IGN_FLIGHT / "test_data_irc.tif"
 AUTZEN_LAS = AUTZEN_FLIGHT / "autzen_trim.las"
 AUTZEN_JPG = AUTZEN_FLIGHT / "autzen.jpg"
+BMX_FLIGHT = FLIGHTS / "autzen-bmx"
+BMX_2010 = BMX_FLIGHT / "autzen-bmx-2010.las"
+BMX_2023 = BMX_FLIGHT / "autzen-bmx-2023.las"
+IGN_TILES = sorted([IGN_LAZ, *(FIXTURES / "ign-lidarhd").glob("test_data_*_LA93_IGN69.laz")])
 
 
 def shared_data() -> Path:

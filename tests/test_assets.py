@@ -15,6 +15,8 @@ from gaussianfusion_assets.automation import flight_job, new_flights_sensor, nig
 from gaussianfusion_assets.engine import materialize_flights, resources_for
 from gaussianfusion_assets.resources import FlightsResource
 from gaussianfusion_assets.settings import Settings
+from gaussianfusion_core.io import read_cloud
+from tests.conftest import FIXTURES
 
 IGN = "ign-77055-627760"
 ALL = ["sensor_clouds", "aligned_clouds", "change_distances", "fused_cloud", "integration_metrics"]
@@ -237,3 +239,79 @@ def test_nightly_schedule_requests_only_the_stale_assets(persistent_instance, se
     requests = evaluate()
     assert [request.partition_key for request in requests] == [IGN]
     assert [key.to_user_string() for key in requests[0].asset_selection] == ["fused_cloud", "integration_metrics"]
+
+
+def _two_cloud_flight(settings, rgb_source, motion=None, extra=""):
+    """A flight whose RGB cloud is derived from real data: half of the IGN tile, coloured from the
+    orthophoto and moved by a known rigid motion (no public scene has both a LiDAR and a
+    photogrammetric cloud of the same place)."""
+    from gaussianfusion_core.integrate import colorize
+    from gaussianfusion_core.io import read_cloud, read_raster, write_las
+    from tests.test_register import random_halves
+
+    folder = settings.flights_root / "ign-two-clouds"
+    folder.mkdir()
+    tile_path = settings.flights_root / IGN / "test_data_77055_627760_LA93_IGN69.laz"
+    lidar, half = random_halves(read_cloud(tile_path), np.random.default_rng(4))
+    coloured, _ = colorize(half, read_raster(settings.flights_root / IGN / "test_data_rgb.tif"),
+                           ["red", "green", "blue"])
+    rgb = coloured if rgb_source is None else read_cloud(rgb_source)
+    write_las(lidar, folder / "lidar.laz")
+    write_las(rgb if motion is None else rgb.transform(motion), folder / "rgb_cloud.laz")
+    (folder / "flight.toml").write_text(
+        '[inputs.lidar]\ncloud = "lidar.laz"\n[inputs.rgb]\ncloud = "rgb_cloud.laz"\n' + extra)
+    return "ign-two-clouds", half
+
+
+def test_aligned_clouds_register_the_rgb_cloud_and_metrics_show_before_and_after(instance, settings):
+    from tests.test_register import random_motion
+
+    motion = random_motion(read_cloud(settings.flights_root / IGN / "test_data_77055_627760_LA93_IGN69.laz"),
+                           np.random.default_rng(12))
+    flight, truth = _two_cloud_flight(settings, None, motion)
+    assert statuses(instance, settings, flight) == dict.fromkeys(ALL, "materialized")
+    product = settings.products_root / flight
+    aligned = laspy.read(product / "aligned_clouds" / "rgb.laz")
+    assert "residual" in aligned.point_format.extra_dimension_names
+    error = np.linalg.norm(np.column_stack([aligned.x, aligned.y, aligned.z]) - truth.absolute_xyz, axis=1)
+    assert error.max() < 0.05  # products are quantised to the file's 1 cm scale
+    record = instance.get_latest_materialization_event(dg.AssetKey("aligned_clouds"))
+    assert record.asset_materialization.metadata["rgb_verdict"].value.startswith("converged")
+    table = pd.read_parquet(product / "integration_metrics" / "integration_metrics.parquet").set_index(["cloud 1", "cloud 2"])
+    before = table.loc[("rgb before registration", "lidar"), "RMSE"]
+    after = table.loc[("rgb", "lidar"), "RMSE"]
+    assert before > 10 * after
+    fused = laspy.read(product / "fused_cloud" / "fused_cloud.laz")
+    assert fused.red.max() > 0 and np.mean(np.asarray(fused.confidence) > 0) > 0.95
+
+
+def test_failed_registration_fails_the_asset_and_leaves_no_aligned_product(instance, settings):
+    other_tile = settings.flights_root.parent / "elsewhere.laz"
+    shutil.copy(FIXTURES / "ign-lidarhd" / "test_data_77050_627755_LA93_IGN69.laz", other_tile)  # the diagonal tile
+    flight, _ = _two_cloud_flight(settings, other_tile)
+    result = outcomes(instance, settings, flight)
+    assert result["aligned_clouds"].status == "failed"
+    assert "registering rgb onto lidar failed" in result["aligned_clouds"].error
+    assert not (settings.products_root / flight / "aligned_clouds").exists()
+
+
+def test_pinned_registration_is_used_and_reported(instance, settings):
+    motion = np.eye(4)
+    motion[:3, 3] = [3.0, -2.0, 0.5]
+    inverse = np.linalg.inv(motion)
+    rows = ", ".join("[" + ", ".join(repr(float(v)) for v in row) + "]" for row in inverse)
+    flight, truth = _two_cloud_flight(settings, None, motion, f"[aligned_clouds.pinned]\nrgb = [{rows}]\n")
+    statuses(instance, settings, flight)
+    aligned = laspy.read(settings.products_root / flight / "aligned_clouds" / "rgb.laz")
+    error = np.linalg.norm(np.column_stack([aligned.x, aligned.y, aligned.z]) - truth.absolute_xyz, axis=1)
+    assert error.max() < 0.01
+    record = instance.get_latest_materialization_event(dg.AssetKey("aligned_clouds"))
+    assert record.asset_materialization.metadata["rgb_transform"].value == inverse.tolist()
+
+
+def test_change_distances_of_the_bmx_epochs_are_a_product(instance, settings):
+    assert statuses(instance, settings, "autzen-bmx")["change_distances"] == "materialized"
+    change = laspy.read(settings.products_root / "autzen-bmx" / "change_distances" / "change_distances.laz")
+    names = set(change.point_format.extra_dimension_names)
+    assert {"distance", "uncertainty", "significant", "std_dev1", "std_dev2", "count1", "count2"} <= names
+    assert np.asarray(change.significant).sum() > len(change.points) / 2

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from gaussianfusion_assets.cli import main
-from tests.conftest import AUTZEN_JPG, AUTZEN_LAS, IGN_LAZ, IGN_RGB, shared_data
+from tests.conftest import AUTZEN_JPG, AUTZEN_LAS, BMX_2010, BMX_2023, FIXTURES, IGN_LAZ, IGN_RGB, shared_data
+
+FIXTURES_TILE_ELSEWHERE = FIXTURES / "ign-lidarhd" / "test_data_77050_627755_LA93_IGN69.laz"
 
 
 def test_info_prints_points_attributes_crs_bounds_and_origin(capsys):
@@ -124,8 +126,74 @@ def test_materialize_prints_the_summary_and_reports_up_to_date_on_the_second_run
     assert "nope: no such flight" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("command", ["info", "compare", "colorize", "materialize"])
+@pytest.mark.parametrize("command", ["info", "compare", "colorize", "register", "m3c2", "materialize"])
 def test_every_command_has_help(command):
     result = subprocess.run([sys.executable, "-m", "gaussianfusion_assets.cli", command, "--help"],
                             capture_output=True, text=True)
     assert result.returncode == 0 and "usage: gaussianfusion" in result.stdout
+
+
+def test_register_json_reports_transform_verdict_and_residuals_and_writes_the_aligned_cloud(tmp_path, capsys):
+    from gaussianfusion_core.io import read_cloud, write_las
+    from tests.test_register import random_halves, random_motion
+
+    target, half = random_halves(read_cloud(IGN_LAZ), np.random.default_rng(1))
+    write_las(target, tmp_path / "target.laz")
+    write_las(half.transform(random_motion(half, np.random.default_rng(2))), tmp_path / "source.laz")
+    out = tmp_path / "aligned.laz"
+    code = main(["register", str(tmp_path / "source.laz"), str(tmp_path / "target.laz"), "-o", str(out), "--json"])
+    report = json.loads(capsys.readouterr().out)
+    assert code == 0 and report["verdict"] == "converged"
+    assert np.asarray(report["transform"]).shape == (4, 4)
+    assert {"reason", "fitness", "inlier_rmse", "p50", "p90", "p95", "p99"} <= set(report)
+    aligned = laspy.read(out)
+    assert "residual" in aligned.point_format.extra_dimension_names
+    error = np.linalg.norm(np.column_stack([aligned.x, aligned.y, aligned.z]) - half.absolute_xyz, axis=1)
+    assert error.max() < 0.05
+
+
+def test_register_exits_3_for_degenerate_and_4_for_failed_writing_nothing(tmp_path, capsys):
+    from gaussianfusion_core.io import read_cloud, write_las
+
+    tile = read_cloud(IGN_LAZ)
+    ground = tile.select(tile.attrs["classification"] == 2)
+    shift = np.eye(4)
+    shift[:3, 3] = [4.0, 3.0, 0.0]
+    write_las(ground, tmp_path / "ground.laz")
+    write_las(ground.transform(shift), tmp_path / "ground_shifted.laz")
+    assert main(["register", str(tmp_path / "ground_shifted.laz"), str(tmp_path / "ground.laz")]) == 3
+    assert "degenerate: under-constrained along" in capsys.readouterr().out
+    out = tmp_path / "never.laz"
+    other = FIXTURES_TILE_ELSEWHERE
+    assert main(["register", str(other), str(IGN_LAZ), "-o", str(out)]) == 4
+    assert "failed" in capsys.readouterr().out and not out.exists()
+
+
+@pytest.mark.parametrize("anchors", ["1,2,3", "1,2,3,4,5,x"])
+def test_register_refuses_anchor_pairs_that_are_not_two_by_three_numbers(anchors, capsys):
+    assert main(["register", str(IGN_LAZ), str(IGN_LAZ), "--source-anchors", anchors,
+                 "--target-anchors", "1,2,3,4,5,6"]) == 2
+    assert "expected 2 × 3 numbers" in capsys.readouterr().err
+
+
+def test_m3c2_writes_core_points_with_fields_and_json_per_core_point(tmp_path, capsys):
+    out = tmp_path / "m3c2.laz"
+    assert main(["m3c2", str(BMX_2010), str(BMX_2023), "-o", str(out)]) == 0
+    assert "significant" in capsys.readouterr().out
+    written = laspy.read(out)
+    assert {"distance", "uncertainty", "significant", "std_dev1", "std_dev2", "count1", "count2"} <= set(
+        written.point_format.extra_dimension_names)
+    cores = tmp_path / "cores.txt"
+    cores.write_text("X,Y,Z,name\n194490,259240,430,a\n194480,259230,428,b\n")
+    assert main(["m3c2", str(BMX_2010), str(BMX_2023), "--core", str(cores), "--json",
+                 "--normal-radius", "3", "--cylinder-radius", "2", "--cylinder-halflength", "10"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert len(rows) == 2 and rows[0]["x"] == 194490 and rows[0]["count1"] > 0
+    assert set(rows[0]) >= {"distance", "uncertainty", "significant", "std_dev1", "std_dev2", "count1", "count2"}
+
+
+def test_m3c2_refuses_a_core_file_without_xyz_rows(tmp_path, capsys):
+    cores = tmp_path / "cores.txt"
+    cores.write_text("X,Y,Z\nnot,numbers,here\n")
+    assert main(["m3c2", str(BMX_2010), str(BMX_2023), "--core", str(cores)]) == 2
+    assert "cores.txt: core points must be comma-separated X,Y,Z rows" in capsys.readouterr().err

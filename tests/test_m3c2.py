@@ -1,0 +1,88 @@
+"""M3C2 change distances on the real Autzen BMX epochs, against a direct per-core computation."""
+
+import numpy as np
+import pytest
+
+from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.compare import M3C2Params, default_core_points, m3c2, signed_distances
+from gaussianfusion_core.io import read_cloud
+from gaussianfusion_core.prep import local_shape
+from gaussianfusion_core.register import estimate_spacing
+from tests.conftest import BMX_2010, BMX_2023
+
+PARAMS = M3C2Params(normal_radius=3.0, cylinder_radius=2.0, cylinder_halflength=10.0)
+
+
+@pytest.fixture(scope="module")
+def epochs():
+    return read_cloud(BMX_2010), read_cloud(BMX_2023)
+
+
+def _direct(reference: PointCloud, compared: PointCloud, core: np.ndarray, p: M3C2Params) -> dict:
+    """The published definition at one core point, written plainly."""
+    ref, cmp_ = reference.absolute_xyz, compared.absolute_xyz
+    near = ref[np.linalg.norm(ref - core, axis=1) <= p.normal_radius]
+    normal = np.linalg.eigh(np.cov((near - near.mean(axis=0)).T, bias=True))[1][:, 0]
+    normal = normal if normal[2] >= 0 else -normal
+    out = {}
+    for suffix, points in (("1", ref), ("2", cmp_)):
+        offsets = points - core
+        along = offsets @ normal
+        radial = np.linalg.norm(offsets - np.outer(along, normal), axis=1)
+        inside = along[(radial <= p.cylinder_radius) & (np.abs(along) <= p.cylinder_halflength)]
+        out[f"mean{suffix}"], out[f"std{suffix}"], out[f"count{suffix}"] = inside.mean(), inside.std(), len(inside)
+    out["distance"] = out["mean2"] - out["mean1"]
+    out["uncertainty"] = 1.96 * np.sqrt(out["std1"] ** 2 / out["count1"] + out["std2"] ** 2 / out["count2"])
+    return out
+
+
+def test_m3c2_matches_the_direct_definition_at_core_points(epochs):
+    reference, compared = epochs
+    core = reference.select(np.arange(0, len(reference), 40))
+    result = m3c2(reference, compared, core, PARAMS)
+    for i, point in enumerate(core.absolute_xyz):
+        expected = _direct(reference, compared, point, PARAMS)
+        if expected["count1"] < 2 or expected["count2"] < 2:
+            continue
+        assert result.attrs["distance"][i] == pytest.approx(expected["distance"], abs=1e-9)
+        assert result.attrs["uncertainty"][i] == pytest.approx(expected["uncertainty"], abs=1e-9)
+        assert result.attrs["count1"][i] == expected["count1"] and result.attrs["count2"][i] == expected["count2"]
+        assert result.attrs["std_dev2"][i] == pytest.approx(expected["std2"], abs=1e-9)
+        assert result.attrs["significant"][i] == (abs(expected["distance"]) > expected["uncertainty"])
+
+
+def test_a_cloud_against_itself_has_zero_distance_and_nothing_significant(epochs):
+    reference, _ = epochs
+    result = m3c2(reference, reference, reference, PARAMS)
+    defined = ~np.isnan(result.attrs["distance"])
+    assert defined.mean() > 0.9
+    np.testing.assert_allclose(result.attrs["distance"][defined], 0, atol=1e-9)
+    assert result.attrs["significant"].sum() == 0
+
+
+def test_a_known_vertical_shift_is_measured_along_the_normals(epochs):
+    reference, _ = epochs
+    lifted = PointCloud(reference.xyz + [0, 0, 0.5], reference.origin, reference.crs)
+    result = m3c2(reference, lifted, reference, PARAMS)
+    normal_z = result.attrs["normal_z"]
+    expected = 0.5 * normal_z  # a vertical lift seen along each surface normal
+    defined = ~np.isnan(result.attrs["distance"])
+    error = np.abs(result.attrs["distance"][defined] - expected[defined])
+    assert defined.mean() > 0.9 and np.median(error) < 0.02  # cylinders see slightly different points
+
+
+def test_the_2023_survey_shows_significant_change_against_2010(epochs):
+    reference, compared = epochs
+    params = M3C2Params().resolved(estimate_spacing(reference))
+    result = m3c2(reference, compared, default_core_points(reference, params), params)
+    assert result.attrs["significant"].sum() > len(result) / 2
+    assert set(result.attrs) >= {"distance", "uncertainty", "significant", "std_dev1", "std_dev2",
+                                 "count1", "count2"}
+
+
+def test_signed_distances_follow_the_reference_normals(epochs):
+    reference, _ = epochs
+    normals = local_shape(reference, 10).normals
+    lifted = PointCloud(reference.xyz + [0, 0, 0.3], reference.origin, reference.crs)
+    distances = signed_distances(lifted, reference, normals)
+    np.testing.assert_allclose(distances, 0.3 * normals[:, 2], atol=1e-9)
