@@ -48,6 +48,7 @@ mlflow: install
 
 benchmark: install
 	$(BIN)/python benchmarks/run.py
+	$(BIN)/python benchmarks/registration.py
 
 clean:
 	rm -rf products .dagster .mlflow

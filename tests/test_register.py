@@ -141,3 +141,17 @@ def test_bad_clouds_are_refused_with_one_clear_error(tile, make, message):
 def test_anchor_pairs_that_are_not_two_by_three_numbers_are_refused(anchors):
     with pytest.raises(InputError, match="anchors must be 2 × 3"):
         anchor_transform(anchors, [[0, 0, 0], [1, 1, 1]])
+
+
+def test_coloured_icp_is_chosen_when_both_clouds_carry_rgb(tile):
+    from gaussianfusion_core.integrate import colorize
+    from gaussianfusion_core.io import read_raster
+    from tests.conftest import IGN_RGB
+
+    coloured, _ = colorize(tile, read_raster(IGN_RGB), ["red", "green", "blue"])
+    rng = np.random.default_rng(13)
+    target, half = random_halves(coloured, rng)
+    moved = half.transform(random_motion(half, rng))
+    result = register(moved, target, RegistrationParams(seed=2))
+    assert result.fine == "colored" and result.verdict == "converged"
+    assert max_point_error(moved, result.transform, half) < 0.15
