@@ -196,8 +196,8 @@ def change_distances(
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["fused_cloud"], group_name="integration",
     deps=[flight_inputs, params_source_name("fused_cloud")],
-    description="The reference cloud with the flight's raster bands sampled onto it, "
-                "plus per-point confidence and source modality.",
+    description="The reference cloud with the other aligned clouds' attributes and the flight's raster "
+                "bands moved onto it, plus per-point confidence and source modality.",
 )
 def fused_cloud(
     context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,

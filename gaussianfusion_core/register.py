@@ -94,10 +94,11 @@ class RegistrationResult:
         return out
 
 
-def estimate_spacing(cloud: PointCloud, sample: int = 20_000, seed: int = 0) -> float:
-    """Median nearest-neighbour distance (CRS units) over a seeded sample."""
+def estimate_spacing(cloud: PointCloud, sample: int = 20_000, seed: int = 0, tree: cKDTree | None = None) -> float:
+    """Median nearest-neighbour distance (CRS units) over a seeded sample; ``tree`` may be a
+    KD-tree already built on ``cloud.xyz``."""
     check_cloud(cloud, 2)
-    tree = cKDTree(cloud.xyz)
+    tree = tree or cKDTree(cloud.xyz)
     probe = cloud.subsample(sample, seed).xyz
     distances, _ = tree.query(probe, k=2, workers=-1)
     return float(np.median(distances[:, 1]))
@@ -150,8 +151,8 @@ def register(
     started = time.perf_counter()
     source = in_common_crs(target, source)
     source_xyz = source.xyz_relative_to(target.origin)
-    spacing = params.spacing or estimate_spacing(target, seed=params.seed)
     target_tree = cKDTree(target.xyz)
+    spacing = params.spacing or estimate_spacing(target, seed=params.seed, tree=target_tree)
 
     coarse_started = time.perf_counter()
     if pinned is not None:
