@@ -49,6 +49,7 @@ mlflow: install
 benchmark: install
 	$(BIN)/python benchmarks/run.py
 	$(BIN)/python benchmarks/registration.py
+	$(BIN)/python benchmarks/transfer.py
 
 clean:
 	rm -rf products .dagster .mlflow

@@ -88,6 +88,25 @@ def _parser() -> argparse.ArgumentParser:
     m3c2.add_argument("--json", action="store_true", help="print one JSON object per core point")
     m3c2.set_defaults(run=_m3c2)
 
+    thermal = commands.add_parser("thermal", help="decode radiometric thermal frames to °C TIFFs")
+    thermal.add_argument("frames", type=Path, nargs="+", metavar="FRAME")
+    thermal.add_argument("-o", "--output-dir", type=Path, help="write <frame>_celsius.tif here")
+    thermal.add_argument("--json", action="store_true",
+                         help="print per frame: camera, width, height, min, max, mean °C")
+    thermal.set_defaults(run=_thermal)
+
+    transfer = commands.add_parser("transfer", help="move attributes from SOURCE points onto TARGET points")
+    transfer.add_argument("source", type=Path)
+    transfer.add_argument("target", type=Path)
+    transfer.add_argument("--attrs", required=True, help="comma-separated attribute names, e.g. red,green,blue")
+    transfer.add_argument("--method", choices=("nearest", "gaussian", "bilateral"), default="gaussian")
+    transfer.add_argument("-k", type=int, default=8, help="neighbours (default 8)")
+    transfer.add_argument("--sigma-factor", type=float, default=0.7, help="σ = f × median kNN distance (0.4–1.0)")
+    transfer.add_argument("--guide", help="bilateral guide: z or an attribute both clouds carry")
+    transfer.add_argument("--max-distance", type=float, help="unassigned beyond this distance (CRS units)")
+    transfer.add_argument("-o", "--output", type=Path, required=True, help="TARGET with the attributes (.laz/.las/.ply)")
+    transfer.set_defaults(run=_transfer)
+
     materialize = commands.add_parser("materialize", help="materialize missing or stale flight products")
     materialize.add_argument("--flight", action="append", dest="flights", metavar="ID",
                              help="a flight id (repeatable); default every flight")
@@ -261,6 +280,41 @@ def _m3c2(args) -> int:
               f"median distance {np.nanmedian(distance):.4g}, {int(np.isnan(distance).sum())} undefined; "
               f"normal radius {params.normal_radius:.4g}, cylinder radius {params.cylinder_radius:.4g}, "
               f"half-length {params.cylinder_halflength:.4g}")
+    return 0
+
+
+def _thermal(args) -> int:
+    from gaussianfusion_core.io.raster import write_single_band_tiff
+    from gaussianfusion_core.thermal import read_thermal_frames
+
+    frames = read_thermal_frames(args.frames)
+    for frame in frames:
+        if args.output_dir is not None:
+            tags = {key: value for key, value in frame.metadata.items()} | {"unit": "degC", "camera": frame.camera}
+            write_single_band_tiff(frame.celsius, args.output_dir / f"{frame.path.stem}_celsius.tif", tags)
+        row = {"frame": str(frame.path), "camera": frame.camera, "width": frame.celsius.shape[1],
+               "height": frame.celsius.shape[0], "min": float(np.nanmin(frame.celsius)),
+               "max": float(np.nanmax(frame.celsius)), "mean": float(np.nanmean(frame.celsius))}
+        print(json.dumps(row) if args.json else
+              f"{frame.path.name}: {row['camera']} {row['width']}×{row['height']}, "
+              f"{row['min']:.2f}–{row['max']:.2f} °C (mean {row['mean']:.2f})")
+    return 0
+
+
+def _transfer(args) -> int:
+    from gaussianfusion_core.integrate import merged
+    from gaussianfusion_core.io import read_cloud, write_cloud
+    from gaussianfusion_core.transfer import InterpolationParams, interpolate
+
+    source, target = read_cloud(args.source), read_cloud(args.target)
+    names = [name.strip() for name in args.attrs.split(",") if name.strip()]
+    params = InterpolationParams(k=args.k, sigma_factor=args.sigma_factor, guide=args.guide,
+                                 max_distance=args.max_distance)
+    moved = interpolate(source, target, names, args.method, params)
+    result = merged(target, moved.values, moved.confidence > 0)
+    write_cloud(result.with_attrs(confidence=moved.confidence), args.output)
+    print(f"{args.output}: {len(target)} points, {', '.join(names)} by {args.method}; "
+          f"{int((moved.confidence == 0).sum())} unassigned, {int((moved.confidence == 0.5).sum())} by nearest fallback")
     return 0
 
 

@@ -130,7 +130,7 @@ def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedC
         if modality == reference or not names:
             continue
         moved = transfer_nearest(cloud, fused, names, 3 * estimate_spacing(cloud))
-        fused = _merged(fused, moved.values, moved.confidence > 0)
+        fused = merged(fused, moved.values, moved.confidence > 0)
         confidence = np.minimum(confidence, moved.confidence)
         modality_mask[moved.confidence > 0] |= MODALITY_BITS[modality]
     for modality, spec in manifest.inputs.items():
@@ -141,7 +141,7 @@ def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedC
     return fused.with_attrs(confidence=confidence, source_modality=modality_mask)
 
 
-def _merged(cloud: PointCloud, values: dict[str, np.ndarray], known: np.ndarray) -> PointCloud:
+def merged(cloud: PointCloud, values: dict[str, np.ndarray], known: np.ndarray) -> PointCloud:
     """New attribute values where ``known``; elsewhere the cloud's own value, or NaN."""
     updates = {}
     for name, new in values.items():
@@ -159,4 +159,4 @@ def colorize(
     one, else NaN.
     """
     sample = sample_raster(cloud, raster, band_names, method)
-    return _merged(cloud, sample.values, sample.confidence > 0), sample
+    return merged(cloud, sample.values, sample.confidence > 0), sample

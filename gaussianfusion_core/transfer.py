@@ -144,3 +144,131 @@ def _bilinear_taps(u: np.ndarray, v: np.ndarray, width: int, height: int):
         (row1, col0, (1 - fu) * fv),
         (row1, col1, fu * fv),
     ]
+
+
+# --- Point-to-point interpolation -----------------------------------------------------------
+
+INTERPOLATION_METHODS = ("nearest", "gaussian", "bilateral")
+TARGET_BLOCK = 250_000
+FALLBACK_CONFIDENCE = 0.5
+
+
+@dataclass(frozen=True)
+class InterpolationParams:
+    """Gaussian-weighted kNN interpolation settings.
+
+    ``k`` neighbours; σ per target point = ``sigma_factor`` (0.4–1.0) × the median of its k
+    neighbour distances; neighbours beyond ``truncation`` × σ contribute nothing. When the kept
+    weights sum below ``min_weight`` the point falls back to its nearest neighbour (``fallback =
+    "nearest"``, confidence 0.5) or stays unassigned (``"unassigned"``: NaN, confidence 0).
+    ``max_distance`` (CRS units, None = no limit): points whose nearest source is farther are
+    unassigned. Bilateral weights multiply by a range kernel exp(−‖a_j − a_ref‖² / σ_a²): with a
+    ``guide`` (``"z"`` or an attribute both clouds carry, e.g. LiDAR intensity) a_j is the
+    neighbour's guide value and a_ref the target point's own (a joint bilateral filter); without
+    one, a is the transferred attributes and a_ref the nearest source's values. σ_a =
+    ``attribute_sigma`` or, when None, 1.4826 × the median |a_j − a_ref| over the neighbourhoods.
+    """
+
+    k: int = 8
+    sigma_factor: float = 0.7
+    truncation: float = 3.0
+    min_weight: float = 1e-3
+    fallback: str = "nearest"
+    max_distance: float | None = None
+    attribute_sigma: float | None = None
+    guide: str | None = None
+
+    def __post_init__(self):
+        if self.k < 1:
+            raise InputError(None, f"k must be at least 1, got {self.k}")
+        if not 0 < self.sigma_factor:
+            raise InputError(None, f"sigma_factor must be positive, got {self.sigma_factor}")
+        if self.fallback not in ("nearest", "unassigned"):
+            raise InputError(None, f"fallback must be 'nearest' or 'unassigned', got {self.fallback!r}")
+
+
+def interpolate(
+    source: PointCloud, target: PointCloud, names: Sequence[str], method: str = "gaussian",
+    params: InterpolationParams = InterpolationParams(),
+) -> PointTransfer:
+    """Move the named attributes of ``source`` onto ``target`` points.
+
+    ``nearest``: the nearest source point's values. ``gaussian``: adaptive Gaussian-weighted kNN.
+    ``bilateral``: Gaussian × attribute similarity, so values do not bleed across edges. Targets
+    are processed in blocks (memory linear in points); KD-tree queries use every core.
+    """
+    from scipy.spatial import cKDTree
+
+    from gaussianfusion_core.cloud import in_common_crs
+
+    if method not in INTERPOLATION_METHODS:
+        raise InputError(None, f"unknown transfer method {method!r} (use {', '.join(INTERPOLATION_METHODS)})")
+    missing = [name for name in names if name not in source.attrs]
+    if missing:
+        raise InputError(None, f"the source cloud has no attribute {', '.join(missing)}")
+    source = in_common_crs(target, source)
+    valid = np.all([np.isfinite(np.asarray(source.attrs[name], dtype=np.float64)) for name in names], axis=0)
+    source = source.select(valid)
+    if len(source) == 0:
+        raise InputError(None, "the source cloud has no point with finite values to transfer")
+    values = np.column_stack([np.asarray(source.attrs[name], dtype=np.float64) for name in names])
+    source_xyz = source.xyz_relative_to(target.origin)
+    guide = params.guide if method == "bilateral" else None
+    if guide is not None:
+        guide_source, guide_target = _guide_values(source_xyz, source, guide), _guide_values(target.xyz, target, guide)
+    tree = cKDTree(source_xyz)
+    k = 1 if method == "nearest" else min(params.k, len(source))
+    out = np.full((len(target), len(names)), np.nan)
+    confidence = np.zeros(len(target), dtype=np.float32)
+    attribute_sigma = params.attribute_sigma
+    for start in range(0, len(target), TARGET_BLOCK):  # blocks of target points
+        block = slice(start, start + TARGET_BLOCK)
+        distances, index = tree.query(target.xyz[block], k=k, workers=-1)
+        distances, index = distances.reshape(len(distances), k), index.reshape(len(index), k)
+        near = values[index]  # (n, k, c)
+        result = near[:, 0].copy()
+        weight_total = np.ones(len(result))
+        if method != "nearest":
+            sigma = params.sigma_factor * np.median(distances, axis=1, keepdims=True)
+            sigma = np.where(sigma > 0, sigma, np.finfo(float).tiny)
+            weights = np.exp(-(distances / sigma) ** 2) * (distances <= params.truncation * sigma)
+            if method == "bilateral":
+                if guide is None:
+                    neighbour_range, reference_range = near, near[:, :1]
+                else:
+                    neighbour_range = guide_source[index][:, :, None]
+                    reference_range = guide_target[block][:, None, None]
+                difference = np.sum((neighbour_range - reference_range) ** 2, axis=2)
+                if attribute_sigma is None:
+                    attribute_sigma = _robust_attribute_sigma(difference)
+                weights = weights * np.exp(-difference / attribute_sigma**2)
+            weight_total = weights.sum(axis=1)
+            weighted = np.einsum("nk,nkc->nc", weights, near) / np.maximum(weight_total, 1e-300)[:, None]
+            enough = weight_total >= params.min_weight
+            result = np.where(enough[:, None], weighted, result if params.fallback == "nearest" else np.nan)
+        block_confidence = np.ones(len(result), dtype=np.float32)
+        if method != "nearest":
+            block_confidence[weight_total < params.min_weight] = (
+                FALLBACK_CONFIDENCE if params.fallback == "nearest" else 0.0)
+        if params.max_distance is not None:
+            too_far = distances[:, 0] > params.max_distance
+            result[too_far] = np.nan
+            block_confidence[too_far] = 0
+        out[block], confidence[block] = result, block_confidence
+    dtype = {name: np.result_type(source.attrs[name].dtype, np.float32) for name in names}
+    return PointTransfer({name: out[:, i].astype(dtype[name]) for i, name in enumerate(names)}, confidence)
+
+
+def _guide_values(xyz: np.ndarray, cloud: PointCloud, guide: str) -> np.ndarray:
+    if guide == "z":
+        return xyz[:, 2]
+    if guide not in cloud.attrs:
+        raise InputError(None, f"bilateral guide {guide!r} is not an attribute of both clouds")
+    return np.asarray(cloud.attrs[guide], dtype=np.float64)
+
+
+def _robust_attribute_sigma(squared_difference: np.ndarray) -> float:
+    """1.4826 × the median |a_j − a_ref| over a block's neighbours other than the nearest."""
+    spread = np.sqrt(squared_difference[:, 1:])
+    sigma = 1.4826 * float(np.median(spread)) if spread.size else 0.0
+    return sigma if sigma > 0 else 1.0

@@ -126,7 +126,8 @@ def test_materialize_prints_the_summary_and_reports_up_to_date_on_the_second_run
     assert "nope: no such flight" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("command", ["info", "compare", "colorize", "register", "m3c2", "materialize"])
+@pytest.mark.parametrize("command", ["info", "compare", "colorize", "register", "m3c2", "thermal", "transfer",
+                                     "materialize"])
 def test_every_command_has_help(command):
     result = subprocess.run([sys.executable, "-m", "gaussianfusion_assets.cli", command, "--help"],
                             capture_output=True, text=True)
@@ -197,3 +198,29 @@ def test_m3c2_refuses_a_core_file_without_xyz_rows(tmp_path, capsys):
     cores.write_text("X,Y,Z\nnot,numbers,here\n")
     assert main(["m3c2", str(BMX_2010), str(BMX_2023), "--core", str(cores)]) == 2
     assert "cores.txt: core points must be comma-separated X,Y,Z rows" in capsys.readouterr().err
+
+
+def test_thermal_writes_celsius_tiffs_and_prints_json_per_frame(tmp_path, capsys):
+    frames = sorted((shared_data() / "thermal-m2ea-seq").glob("*_T.JPG"))[:2]
+    assert main(["thermal", *map(str, frames), "-o", str(tmp_path), "--json"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [row["width"] for row in rows] == [640, 640] and rows[0]["camera"].startswith("DJI")
+    assert rows[0]["min"] < rows[0]["mean"] < rows[0]["max"]
+    assert sorted(p.name for p in tmp_path.glob("*_celsius.tif")) == sorted(f"{f.stem}_celsius.tif" for f in frames)
+
+
+def test_thermal_refuses_a_photo_that_is_not_radiometric(capsys):
+    photo = shared_data() / "opensfm" / "lund" / "images" / "01.jpg"
+    assert main(["thermal", str(photo)]) == 2
+    assert "01.jpg: JPEG without radiometric data" in capsys.readouterr().err
+
+
+def test_transfer_moves_attributes_onto_the_target_points(tmp_path, capsys):
+    coloured = tmp_path / "coloured.laz"
+    assert main(["colorize", str(IGN_LAZ), str(IGN_RGB), "-o", str(coloured)]) == 0
+    out = tmp_path / "recoloured.laz"
+    assert main(["transfer", str(coloured), str(IGN_LAZ), "--attrs", "red,green,blue",
+                 "--method", "gaussian", "-k", "8", "-o", str(out)]) == 0
+    written, original = laspy.read(out), laspy.read(coloured)
+    assert np.abs(written.red.astype(int) - original.red.astype(int)).mean() < 2000
+    assert "confidence" in written.point_format.extra_dimension_names

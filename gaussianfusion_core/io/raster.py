@@ -75,3 +75,35 @@ def read_raster(path: str | Path) -> Raster:
     if transform == (1.0, 0.0, 0.0, 0.0, 1.0, 0.0):
         raise InputError(path, "raster has no georeferencing (no GeoTIFF tags and no world file)")
     return Raster(data, transform, crs, nodata, path)
+
+
+def read_raster_pixels(path: str | Path) -> tuple[np.ndarray, float | None]:
+    """The first band (H, W) and no-data value of any raster GDAL reads, georeferenced or not."""
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+
+    path = Path(path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            with rasterio.open(path) as dataset:
+                return dataset.read(1), dataset.nodata
+    except RasterioIOError as error:
+        raise InputError(path, f"not a readable raster ({error})") from None
+
+
+def write_single_band_tiff(values: np.ndarray, path: str | Path, tags: dict | None = None) -> Path:
+    """Write a (H, W) array as a one-band GeoTIFF (no georeferencing), atomically, with text tags."""
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning
+
+    from gaussianfusion_core.io.atomic import atomic_path
+
+    path = Path(path)
+    with atomic_path(path) as temporary, warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotGeoreferencedWarning)
+        with rasterio.open(temporary, "w", driver="GTiff", width=values.shape[1], height=values.shape[0],
+                           count=1, dtype=values.dtype, compress="deflate") as dataset:
+            dataset.write(values, 1)
+            dataset.update_tags(**{key: str(value) for key, value in (tags or {}).items()})
+    return path
