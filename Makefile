@@ -50,6 +50,7 @@ benchmark: install
 	$(BIN)/python benchmarks/run.py
 	$(BIN)/python benchmarks/registration.py
 	$(BIN)/python benchmarks/transfer.py
+	$(BIN)/python benchmarks/sfm.py
 
 clean:
 	rm -rf products .dagster .mlflow

@@ -107,6 +107,13 @@ def _parser() -> argparse.ArgumentParser:
     transfer.add_argument("-o", "--output", type=Path, required=True, help="TARGET with the attributes (.laz/.las/.ply)")
     transfer.set_defaults(run=_transfer)
 
+    sfm = commands.add_parser("sfm", help="images (RGB or thermal) → georeferenced sparse cloud and poses")
+    sfm.add_argument("images_dir", type=Path)
+    sfm.add_argument("-o", "--output-dir", type=Path, required=True,
+                     help="gets sparse/ (COLMAP text model), cloud.laz and report.json")
+    sfm.add_argument("--seed", type=int, default=0)
+    sfm.set_defaults(run=_sfm)
+
     materialize = commands.add_parser("materialize", help="materialize missing or stale flight products")
     materialize.add_argument("--flight", action="append", dest="flights", metavar="ID",
                              help="a flight id (repeatable); default every flight")
@@ -315,6 +322,36 @@ def _transfer(args) -> int:
     write_cloud(result.with_attrs(confidence=moved.confidence), args.output)
     print(f"{args.output}: {len(target)} points, {', '.join(names)} by {args.method}; "
           f"{int((moved.confidence == 0).sum())} unassigned, {int((moved.confidence == 0.5).sum())} by nearest fallback")
+    return 0
+
+
+def _sfm(args) -> int:
+    import tempfile
+
+    from gaussianfusion_core.io import write_las
+    from gaussianfusion_core.sfm import reconstruct
+
+    args.output_dir.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{args.output_dir.name}.", dir=args.output_dir.parent))
+    try:
+        result = reconstruct(args.images_dir, staging / "work", args.seed)
+        shutil.move(str(staging / "work" / "sparse"), staging / "sparse")
+        shutil.rmtree(staging / "work")
+        write_las(result.cloud, staging / "cloud.laz")
+        report = {"images": result.images, "registered": result.registered,
+                  "mean_reprojection_error_px": result.mean_reprojection_error,
+                  "georeferenced": result.georeferenced, "scale_ratio_to_gps_baseline": result.scale_ratio,
+                  "gps_residual_m": result.gps_residual_m, "points": len(result.cloud),
+                  "temperature_spread_median_c": result.temperature_spread_median,
+                  "seconds": result.seconds, "message": result.message}
+        (staging / "report.json").write_text(json.dumps(report, indent=2, default=_finite_or_none))
+        if args.output_dir.exists():
+            shutil.rmtree(args.output_dir)
+        staging.rename(args.output_dir)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    print(f"{args.output_dir}: {result.registered}/{result.images} images registered, {len(result.cloud)} points, "
+          f"mean reprojection error {result.mean_reprojection_error:.2f} px; {result.message}")
     return 0
 
 

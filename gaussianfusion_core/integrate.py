@@ -9,6 +9,7 @@ of its transferred attributes rests on valid data (``confidence``, 0–1).
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -37,8 +38,8 @@ def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> 
     clouds: dict[str, PointCloud] = {}
     for modality, spec in manifest.inputs.items():
         if spec.images is not None:
-            raise InputError(spec.images, "clouds from image folders need structure from motion, "
-                                          "which this version does not provide yet")
+            clouds[modality] = reconstruct_images(spec.images).cloud
+            continue
         if spec.cloud is None:
             continue
         cloud = read_cloud(spec.cloud)
@@ -101,6 +102,18 @@ def change_against_previous_epoch(
                         params.cylinder_halflength or None, params.registration_error)
     resolved = scales.resolved(estimate_spacing(previous))
     return m3c2(previous, current, default_core_points(previous, resolved), resolved)
+
+
+def reconstruct_images(images: Path, seed: int = 0):
+    """Structure from motion of an image folder, worked in a temporary folder; the SfmResult."""
+    import tempfile
+
+    from gaussianfusion_core.sfm import reconstruct
+
+    if not images.is_dir():
+        raise InputError(images, "image folder not found")
+    with tempfile.TemporaryDirectory(prefix="gaussianfusion-sfm-") as work:
+        return reconstruct(images, Path(work), seed)
 
 
 def reference_modality(clouds: dict[str, PointCloud]) -> str:

@@ -202,8 +202,8 @@ def test_sensor_registers_new_flight_folders_and_requests_their_runs(instance, s
             return new_flights_sensor(context)
 
     result = evaluate()
-    assert sorted(request.partition_key for request in result) == ["autzen", "autzen-bmx", IGN]
-    assert sorted(instance.get_dynamic_partitions("flights")) == ["autzen", "autzen-bmx", IGN]
+    assert sorted(request.partition_key for request in result) == ["autzen", "autzen-bmx", IGN, "thermal-m2ea"]
+    assert sorted(instance.get_dynamic_partitions("flights")) == ["autzen", "autzen-bmx", IGN, "thermal-m2ea"]
     again = evaluate()
     assert isinstance(again, dg.SkipReason)
     shutil.copytree(settings.flights_root / "autzen", settings.flights_root / "autzen-copy")
@@ -315,3 +315,11 @@ def test_change_distances_of_the_bmx_epochs_are_a_product(instance, settings):
     names = set(change.point_format.extra_dimension_names)
     assert {"distance", "uncertainty", "significant", "std_dev1", "std_dev2", "count1", "count2"} <= names
     assert np.asarray(change.significant).sum() > len(change.points) / 2
+
+
+def test_thermal_flight_reconstructs_a_georeferenced_cloud_with_temperature(instance, settings):
+    assert statuses(instance, settings, "thermal-m2ea") == dict.fromkeys(ALL, "materialized")
+    fused = laspy.read(settings.products_root / "thermal-m2ea" / "fused_cloud" / "fused_cloud.laz")
+    assert {"temperature", "tau", "confidence"} <= set(fused.point_format.extra_dimension_names)
+    assert "UTM zone 49N" in fused.header.parse_crs().name
+    assert 5 < np.asarray(fused.temperature).min() < np.asarray(fused.temperature).max() < 45

@@ -127,7 +127,7 @@ def test_materialize_prints_the_summary_and_reports_up_to_date_on_the_second_run
 
 
 @pytest.mark.parametrize("command", ["info", "compare", "colorize", "register", "m3c2", "thermal", "transfer",
-                                     "materialize"])
+                                     "sfm", "materialize"])
 def test_every_command_has_help(command):
     result = subprocess.run([sys.executable, "-m", "gaussianfusion_assets.cli", command, "--help"],
                             capture_output=True, text=True)
@@ -224,3 +224,19 @@ def test_transfer_moves_attributes_onto_the_target_points(tmp_path, capsys):
     written, original = laspy.read(out), laspy.read(coloured)
     assert np.abs(written.red.astype(int) - original.red.astype(int)).mean() < 2000
     assert "confidence" in written.point_format.extra_dimension_names
+
+
+def test_sfm_writes_the_colmap_model_the_cloud_and_a_report(tmp_path, capsys):
+    frames = sorted((shared_data() / "thermal-m2ea-seq").glob("*_T.JPG"))[:6]
+    images = tmp_path / "frames"
+    images.mkdir()
+    for frame in frames:
+        (images / frame.name).write_bytes(frame.read_bytes())
+    out = tmp_path / "sfm"
+    assert main(["sfm", str(images), "-o", str(out)]) == 0
+    assert {"cameras.txt", "images.txt", "points3D.txt"} <= {p.name for p in (out / "sparse").iterdir()}
+    report = json.loads((out / "report.json").read_text())
+    assert report["registered"] >= 5 and report["georeferenced"]
+    cloud = laspy.read(out / "cloud.laz")
+    assert "temperature" in cloud.point_format.extra_dimension_names
+    assert "registered" in capsys.readouterr().out

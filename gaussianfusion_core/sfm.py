@@ -1,0 +1,274 @@
+"""Structure from motion: a folder of images (RGB photos or radiometric thermal frames) → a sparse
+cloud and camera poses with pycolmap, georeferenced by a similarity transform onto the frames'
+GPS positions (in the UTM zone of the flight), so the cloud is metric and in a CRS.
+
+Thermal frames are a camera of their own: they are decoded to °C, stretched to 8 bits over the
+flight's 1–99 % temperatures for feature extraction, and every reconstructed point takes the
+median temperature of the pixels it was observed at (bilinear), with the spread across views.
+Matching suits the set: sequential along a strip, exhaustive for small sets.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.thermal import ThermalFrame, normalised_temperature, read_thermal_frames
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
+EXHAUSTIVE_UP_TO = 15
+#: One thread per COLMAP stage: with more, matching and mapping order vary and so would the cloud.
+SFM_THREADS = 1
+
+
+@dataclass(frozen=True)
+class SfmResult:
+    """The reconstructed ``cloud`` (absolute, in ``cloud.crs`` when georeferenced) and its report."""
+
+    cloud: PointCloud
+    images: int
+    registered: int
+    mean_reprojection_error: float
+    georeferenced: bool
+    scale_ratio: float
+    gps_residual_m: float
+    temperature_spread_median: float
+    seconds: dict[str, float] = field(default_factory=dict)
+    message: str = ""
+
+
+def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0) -> SfmResult:
+    """Reconstruct ``images_dir`` into ``work_dir`` (COLMAP database, ``sparse/`` text model)."""
+    import pycolmap
+
+    images_dir, work_dir = Path(images_dir), Path(work_dir)
+    paths = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES) \
+        if images_dir.is_dir() else []
+    if len(paths) < 2:
+        raise InputError(images_dir, "need a folder with at least two images")
+    timings: dict[str, float] = {}
+    started = time.perf_counter()
+    shutil.rmtree(work_dir, ignore_errors=True)
+    prepared = work_dir / "images"
+    prepared.mkdir(parents=True)
+    frames = _thermal_frames(paths)
+    names = _prepare_images(paths, frames, prepared)
+    timings["decode"] = time.perf_counter() - started
+
+    pycolmap.logging.minloglevel = 2  # COLMAP's progress lines off, its errors kept
+    pycolmap.set_random_seed(seed)
+    database = work_dir / "database.db"
+    step = time.perf_counter()
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = SFM_THREADS
+    pycolmap.extract_features(database, prepared, camera_mode=pycolmap.CameraMode.SINGLE,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    timings["features"] = time.perf_counter() - step
+    step = time.perf_counter()
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = SFM_THREADS
+    if len(paths) <= EXHAUSTIVE_UP_TO:
+        pycolmap.match_exhaustive(database, matching_options=matching, device=pycolmap.Device.cpu)
+    else:
+        pycolmap.match_sequential(database, matching_options=matching, device=pycolmap.Device.cpu)
+    timings["matching"] = time.perf_counter() - step
+    step = time.perf_counter()
+    mapping = pycolmap.IncrementalPipelineOptions()
+    mapping.num_threads = SFM_THREADS
+    mapping.random_seed = seed
+    reconstructions = pycolmap.incremental_mapping(database, prepared, work_dir / "colmap", mapping)
+    timings["mapping"] = time.perf_counter() - step
+    if not reconstructions:
+        raise InputError(images_dir, "structure from motion registered no image pair (too little overlap?)")
+    reconstruction = max(reconstructions.values(), key=lambda r: r.num_reg_images())
+    text_model = work_dir / "sparse"
+    text_model.mkdir()
+    reconstruction.write_text(str(text_model))
+
+    step = time.perf_counter()
+    model = _read_text_model(text_model)
+    by_name = dict(zip(names, paths))
+    positions = _gps_positions([by_name[name] for name in model["names"]], frames)
+    cloud, georeferenced, scale_ratio, gps_residual, message = _georeference(model, positions)
+    spread = float("nan")
+    if frames:
+        frame_of = {name: frame for name, frame in zip(names, frames)}
+        temperature, spread_per_point, views = _point_temperatures(model, [frame_of[n] for n in model["names"]])
+        all_celsius = np.concatenate([frame.celsius.ravel() for frame in frames])
+        tau = normalised_temperature(np.concatenate([all_celsius, temperature]))[len(all_celsius):]
+        cloud = cloud.with_attrs(temperature=temperature.astype(np.float32), tau=tau,
+                                 temperature_spread=spread_per_point.astype(np.float32), views=views)
+        spread = float(np.nanmedian(spread_per_point[views >= 2]))
+    timings["georeference_and_attributes"] = time.perf_counter() - step
+    timings["total"] = time.perf_counter() - started
+    return SfmResult(cloud, len(paths), int(reconstruction.num_reg_images()),
+                     float(reconstruction.compute_mean_reprojection_error()), georeferenced, scale_ratio,
+                     gps_residual, spread, timings, message)
+
+
+def _thermal_frames(paths: list[Path]) -> list[ThermalFrame]:
+    """Decoded frames when the folder holds radiometric thermal frames, else [] (photos)."""
+    try:
+        return read_thermal_frames(paths)
+    except InputError as error:
+        if "without radiometric data" in error.problem or "not a radiometric" in error.problem:
+            return []
+        raise
+
+
+def _prepare_images(paths: list[Path], frames: list[ThermalFrame], folder: Path) -> list[str]:
+    """Images pycolmap reads: thermal frames stretched to 8 bits, photos copied; returns names."""
+    from PIL import Image
+
+    names = []
+    if frames:
+        celsius = np.concatenate([frame.celsius.ravel() for frame in frames])
+        low, high = np.percentile(celsius, [1, 99])
+        for frame in frames:
+            stretched = np.clip((frame.celsius - low) / (high - low), 0, 1) * 255
+            name = f"{frame.path.stem}.png"
+            Image.fromarray(stretched.astype(np.uint8)).save(folder / name)
+            names.append(name)
+        return names
+    for path in paths:
+        shutil.copy(path, folder / path.name)
+        names.append(path.name)
+    return names
+
+
+def _read_text_model(folder: Path) -> dict:
+    """Poses, observations and points of a COLMAP text model, parsed a line per image."""
+    lines = [line for line in (folder / "images.txt").read_text().splitlines() if not line.startswith("#")]
+    names, rotations, centres, observations = [], [], [], []
+    for image_index, (pose_line, points_line) in enumerate(zip(lines[0::2], lines[1::2])):
+        fields = pose_line.split()
+        quaternion, translation = np.array(fields[1:5], float), np.array(fields[5:8], float)
+        rotation = _quaternion_matrix(quaternion)
+        names.append(fields[9])
+        rotations.append(rotation)
+        centres.append(-rotation.T @ translation)
+        points = np.array(points_line.split(), dtype=float).reshape(-1, 3)
+        seen = points[points[:, 2] >= 0]
+        observations.append(np.column_stack([np.full(len(seen), image_index), seen]))
+    table = np.loadtxt(folder / "points3D.txt", comments="#", usecols=range(8), ndmin=2)
+    return {"names": names, "rotations": np.array(rotations), "centres": np.array(centres),
+            "observations": np.concatenate(observations) if observations else np.zeros((0, 4)),
+            "point_ids": table[:, 0].astype(np.int64), "xyz": table[:, 1:4], "rgb": table[:, 4:7] / 255,
+            "error": table[:, 7]}
+
+
+def _quaternion_matrix(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _gps_positions(paths: list[Path], frames: list[ThermalFrame]) -> np.ndarray | None:
+    """(M, 3) latitude, longitude, altitude per registered image, or None when any lacks GPS."""
+    by_path = {frame.path: frame.gps for frame in frames}
+    positions = []
+    for path in paths:
+        gps = by_path.get(path) if frames else _exif_gps(path)
+        if gps is None:
+            return None
+        positions.append(gps)
+    return np.array(positions, dtype=float)
+
+
+def _exif_gps(path: Path) -> tuple[float, float, float] | None:
+    from PIL import Image
+
+    try:
+        gps = Image.open(path).getexif().get_ifd(0x8825)
+    except OSError:
+        return None
+    if not gps or 2 not in gps or 4 not in gps:
+        return None
+
+    def degrees(value, ref):
+        d, m, s = (float(v) for v in value)
+        sign = -1 if ref in ("S", "W") else 1
+        return sign * (d + m / 60 + s / 3600)
+
+    altitude = float(gps.get(6, 0.0))
+    return degrees(gps[2], gps.get(1, "N")), degrees(gps[4], gps.get(3, "E")), altitude
+
+
+def _georeference(model: dict, positions: np.ndarray | None):
+    """The cloud in UTM metres via a similarity from camera centres onto GPS positions."""
+    xyz = model["xyz"]
+    attrs = {"red": model["rgb"][:, 0].astype(np.float32), "green": model["rgb"][:, 1].astype(np.float32),
+             "blue": model["rgb"][:, 2].astype(np.float32),
+             "reprojection_error": model["error"].astype(np.float32)}
+    if positions is None or len(positions) < 3:
+        message = "frames without GPS: the reconstruction is unreferenced (arbitrary scale, no CRS)"
+        return PointCloud.from_absolute(xyz, None, attrs), False, float("nan"), float("nan"), message
+    from pyproj import CRS, Transformer
+
+    latitude, longitude = positions[:, 0].mean(), positions[:, 1].mean()
+    zone = int((longitude + 180) // 6) + 1
+    crs = CRS.from_epsg((32600 if latitude >= 0 else 32700) + zone)
+    transformer = Transformer.from_crs("EPSG:4326", crs, always_xy=True)
+    easting, northing = transformer.transform(positions[:, 1], positions[:, 0])
+    gps_xyz = np.column_stack([easting, northing, positions[:, 2]])
+    origin = np.floor(gps_xyz.min(axis=0))
+    scale, rotation, translation = similarity_transform(model["centres"], gps_xyz - origin)
+    georeferenced_xyz = scale * xyz @ rotation.T + translation
+    fitted_centres = scale * model["centres"] @ rotation.T + translation
+    residual = float(np.sqrt(np.mean(np.sum((fitted_centres - (gps_xyz - origin)) ** 2, axis=1))))
+    gps_baseline = np.linalg.norm(np.diff(gps_xyz, axis=0), axis=1).sum()
+    fitted_baseline = np.linalg.norm(np.diff(fitted_centres, axis=0), axis=1).sum()
+    cloud = PointCloud(georeferenced_xyz, origin, crs.to_wkt(), attrs)
+    return cloud, True, float(fitted_baseline / gps_baseline), residual, f"georeferenced to {crs.name}"
+
+
+def similarity_transform(source: np.ndarray, target: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity (Umeyama): scale s, rotation R (3, 3), translation t (3,) with
+    target ≈ s R source + t, for (M, 3) corresponding points."""
+    source_mean, target_mean = source.mean(axis=0), target.mean(axis=0)
+    source_centred, target_centred = source - source_mean, target - target_mean
+    u, singular, vt = np.linalg.svd(target_centred.T @ source_centred / len(source))
+    sign = np.eye(3)
+    sign[2, 2] = np.sign(np.linalg.det(u @ vt)) or 1.0
+    rotation = u @ sign @ vt
+    variance = np.mean(np.sum(source_centred**2, axis=1))
+    scale = float(np.trace(np.diag(singular) @ sign) / variance)
+    return scale, rotation, target_mean - scale * rotation @ source_mean
+
+
+def _point_temperatures(model: dict, frames: list[ThermalFrame]):
+    """Median °C over the views of each point (bilinear at the observed pixel), the spread
+    (max − min) across views, and the number of views, each (P,)."""
+    observations = model["observations"]  # (O, 4): image index, x, y, point id
+    celsius = np.full(len(observations), np.nan)
+    for image_index, frame in enumerate(frames):  # a loop over images, vectorised over their pixels
+        rows = observations[:, 0] == image_index
+        celsius[rows] = _bilinear(frame.celsius, observations[rows, 1] - 0.5, observations[rows, 2] - 0.5)
+    position = np.searchsorted(model["point_ids"], observations[:, 3].astype(np.int64))
+    order = np.lexsort((celsius, position))
+    position, celsius = position[order], celsius[order]
+    count = np.bincount(position, minlength=len(model["point_ids"]))
+    starts = np.concatenate([[0], np.cumsum(count)[:-1]])
+    seen = count > 0
+    lower = celsius[np.minimum(starts + (count - 1) // 2, len(celsius) - 1)]
+    upper = celsius[np.minimum(starts + count // 2, len(celsius) - 1)]
+    median = np.where(seen, (lower + upper) / 2, np.nan)
+    spread = np.where(seen, celsius[np.minimum(starts + count - 1, len(celsius) - 1)] - celsius[starts], np.nan)
+    return median, spread, count.astype(np.uint16)
+
+
+def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    height, width = image.shape
+    x, y = np.clip(x, 0, width - 1), np.clip(y, 0, height - 1)
+    x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
+    x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+    fx, fy = x - x0, y - y0
+    return ((1 - fx) * (1 - fy) * image[y0, x0] + fx * (1 - fy) * image[y0, x1]
+            + (1 - fx) * fy * image[y1, x0] + fx * fy * image[y1, x1])
