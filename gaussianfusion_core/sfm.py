@@ -20,6 +20,7 @@ import numpy as np
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.thermal import ThermalFrame, normalised_temperature, read_thermal_frames
+from gaussianfusion_core.transfer import PosedImage, bilinear_pixels
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
 EXHAUSTIVE_UP_TO = 15
@@ -41,6 +42,7 @@ class SfmResult:
     temperature_spread_median: float
     seconds: dict[str, float] = field(default_factory=dict)
     message: str = ""
+    posed_frames: list[PosedImage] = field(default_factory=list)
 
 
 def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0) -> SfmResult:
@@ -95,8 +97,9 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0) -> 
     model = _read_text_model(text_model)
     by_name = dict(zip(names, paths))
     positions = _gps_positions([by_name[name] for name in model["names"]], frames)
-    cloud, georeferenced, scale_ratio, gps_residual, message = _georeference(model, positions)
+    cloud, georeferenced, scale_ratio, gps_residual, message, similarity = _georeference(model, positions)
     spread = float("nan")
+    posed: list[PosedImage] = []
     if frames:
         frame_of = {name: frame for name, frame in zip(names, frames)}
         temperature, spread_per_point, views = _point_temperatures(model, [frame_of[n] for n in model["names"]])
@@ -105,11 +108,13 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0) -> 
         cloud = cloud.with_attrs(temperature=temperature.astype(np.float32), tau=tau,
                                  temperature_spread=spread_per_point.astype(np.float32), views=views)
         spread = float(np.nanmedian(spread_per_point[views >= 2]))
+        posed = _posed_frames(model, [frame_of[n] for n in model["names"]], similarity, cloud.origin,
+                              _camera_parameters(text_model))
     timings["georeference_and_attributes"] = time.perf_counter() - step
     timings["total"] = time.perf_counter() - started
     return SfmResult(cloud, len(paths), int(reconstruction.num_reg_images()),
                      float(reconstruction.compute_mean_reprojection_error()), georeferenced, scale_ratio,
-                     gps_residual, spread, timings, message)
+                     gps_residual, spread, timings, message, posed)
 
 
 def _thermal_frames(paths: list[Path]) -> list[ThermalFrame]:
@@ -209,7 +214,9 @@ def _georeference(model: dict, positions: np.ndarray | None):
              "reprojection_error": model["error"].astype(np.float32)}
     if positions is None or len(positions) < 3:
         message = "frames without GPS: the reconstruction is unreferenced (arbitrary scale, no CRS)"
-        return PointCloud.from_absolute(xyz, None, attrs), False, float("nan"), float("nan"), message
+        cloud = PointCloud.from_absolute(xyz, None, attrs)
+        identity = (1.0, np.eye(3), -cloud.origin)
+        return cloud, False, float("nan"), float("nan"), message, identity
     from pyproj import CRS, Transformer
 
     latitude, longitude = positions[:, 0].mean(), positions[:, 1].mean()
@@ -226,7 +233,30 @@ def _georeference(model: dict, positions: np.ndarray | None):
     gps_baseline = np.linalg.norm(np.diff(gps_xyz, axis=0), axis=1).sum()
     fitted_baseline = np.linalg.norm(np.diff(fitted_centres, axis=0), axis=1).sum()
     cloud = PointCloud(georeferenced_xyz, origin, crs.to_wkt(), attrs)
-    return cloud, True, float(fitted_baseline / gps_baseline), residual, f"georeferenced to {crs.name}"
+    return (cloud, True, float(fitted_baseline / gps_baseline), residual, f"georeferenced to {crs.name}",
+            (scale, rotation, translation))
+
+
+def _camera_parameters(folder: Path) -> tuple[float, float, float, float]:
+    """(focal, cx, cy, k1) of the single SIMPLE_RADIAL (or SIMPLE_PINHOLE) camera."""
+    line = next(l for l in (folder / "cameras.txt").read_text().splitlines() if not l.startswith("#"))
+    fields = line.split()
+    params = [float(v) for v in fields[4:]]
+    return params[0], params[1], params[2], params[3] if len(params) > 3 else 0.0
+
+
+def _posed_frames(model: dict, frames: list[ThermalFrame], similarity, origin: np.ndarray, camera) -> list[PosedImage]:
+    """The frames as posed images in absolute CRS coordinates: with X_rel = s·R_g·X + t_g the
+    georeferencing, a camera (R_c, t_c) becomes R = R_c R_gᵀ, t = s·t_c − R (origin + t_g), depth in metres."""
+    scale, rotation_g, translation_g = similarity
+    focal, cx, cy, k1 = camera
+    posed = []
+    for rotation_c, centre, frame in zip(model["rotations"], model["centres"], frames):
+        translation_c = -rotation_c @ centre
+        rotation = rotation_c @ rotation_g.T
+        translation = scale * translation_c - rotation @ (origin + translation_g)
+        posed.append(PosedImage(frame.celsius, rotation, translation, focal, (cx, cy), k1))
+    return posed
 
 
 def similarity_transform(source: np.ndarray, target: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -250,7 +280,7 @@ def _point_temperatures(model: dict, frames: list[ThermalFrame]):
     celsius = np.full(len(observations), np.nan)
     for image_index, frame in enumerate(frames):  # a loop over images, vectorised over their pixels
         rows = observations[:, 0] == image_index
-        celsius[rows] = _bilinear(frame.celsius, observations[rows, 1] - 0.5, observations[rows, 2] - 0.5)
+        celsius[rows] = bilinear_pixels(frame.celsius, observations[rows, 1] - 0.5, observations[rows, 2] - 0.5)
     position = np.searchsorted(model["point_ids"], observations[:, 3].astype(np.int64))
     order = np.lexsort((celsius, position))
     position, celsius = position[order], celsius[order]
@@ -262,13 +292,3 @@ def _point_temperatures(model: dict, frames: list[ThermalFrame]):
     median = np.where(seen, (lower + upper) / 2, np.nan)
     spread = np.where(seen, celsius[np.minimum(starts + count - 1, len(celsius) - 1)] - celsius[starts], np.nan)
     return median, spread, count.astype(np.uint16)
-
-
-def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    height, width = image.shape
-    x, y = np.clip(x, 0, width - 1), np.clip(y, 0, height - 1)
-    x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
-    x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
-    fx, fy = x - x0, y - y0
-    return ((1 - fx) * (1 - fy) * image[y0, x0] + fx * (1 - fy) * image[y0, x1]
-            + (1 - fx) * fy * image[y1, x0] + fx * fy * image[y1, x1])

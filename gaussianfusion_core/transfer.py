@@ -272,3 +272,117 @@ def _robust_attribute_sigma(squared_difference: np.ndarray) -> float:
     spread = np.sqrt(squared_difference[:, 1:])
     sigma = 1.4826 * float(np.median(spread)) if spread.size else 0.0
     return sigma if sigma > 0 else 1.0
+
+
+# --- Projection of images onto points, with visibility --------------------------------------
+
+@dataclass(frozen=True)
+class PosedImage:
+    """A pinhole frame (COLMAP SIMPLE_RADIAL): ``values`` (H, W) or (H, W, C); ``rotation``
+    (3, 3) and ``translation`` (3,) map absolute CRS coordinates into the camera frame
+    (x_cam = R x + t, +Z forward); ``focal`` px, ``principal`` (cx, cy) px, radial ``k1``."""
+
+    values: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    focal: float
+    principal: tuple[float, float]
+    k1: float = 0.0
+
+
+def zbuffer_visible(rows: np.ndarray, columns: np.ndarray, depth: np.ndarray,
+                    tolerance: np.ndarray | float, reach: int = 1) -> np.ndarray:
+    """Mask of points whose depth is within ``tolerance`` of the nearest depth around their cell.
+
+    ``rows``/``columns`` (N,) integer z-buffer cells (−1: not projected), ``depth`` (N,) distance
+    from the camera. The buffer keeps the nearest depth per cell, then the minimum over the
+    (2·reach + 1)² cells around each, so a point just across a cell border from its occluder
+    is hidden too (sparse points have no surface between them). Memory: one value per cell.
+    """
+    from scipy.ndimage import minimum_filter
+
+    visible = np.zeros(len(depth), dtype=bool)
+    valid = (rows >= 0) & (columns >= 0)
+    if not valid.any():
+        return visible
+    shape = (int(rows[valid].max()) + 1, int(columns[valid].max()) + 1)
+    nearest = np.full(shape, np.inf)
+    np.minimum.at(nearest, (rows[valid], columns[valid]), depth[valid])
+    around = minimum_filter(nearest, size=2 * reach + 1, mode="constant", cval=np.inf)
+    tolerance = np.broadcast_to(np.asarray(tolerance, dtype=np.float64), depth.shape)
+    visible[valid] = depth[valid] <= around[rows[valid], columns[valid]] + tolerance[valid]
+    return visible
+
+
+def project_posed_images(
+    cloud: PointCloud, images: Sequence[PosedImage], names: Sequence[str],
+    normals: np.ndarray | None = None, cell_px: int = 2, depth_tolerance: float = 0.02,
+) -> PointTransfer:
+    """Each point takes the values of the frame that sees it best: visible in the frame's z-buffer
+    (cells of ``cell_px`` pixels; a point farther than the nearest one around its cell by more
+    than ``depth_tolerance`` × depth is hidden) and, among those frames, the one with the smallest
+    incidence angle (|n·v| largest; with no ``normals``, the most central view). Values are
+    sampled bilinearly; ``confidence`` is the chosen view's cos(incidence), 0 when no frame sees
+    the point. A loop over frames, vectorised over points."""
+    best_score = np.zeros(len(cloud))
+    channels = len(names)
+    chosen = np.full((len(cloud), channels), np.nan)
+    absolute_shift = cloud.origin
+    for image in images:
+        shift = image.rotation @ absolute_shift + image.translation
+        camera = cloud.xyz @ image.rotation.T + shift
+        depth = camera[:, 2]
+        height, width = image.values.shape[:2]
+        in_front = depth > 1e-6
+        x, y = camera[:, 0] / np.where(in_front, depth, 1), camera[:, 1] / np.where(in_front, depth, 1)
+        radial = 1 + image.k1 * (x * x + y * y)
+        u = image.focal * x * radial + image.principal[0]
+        v = image.focal * y * radial + image.principal[1]
+        inside = in_front & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        cell_rows = np.where(inside, v // cell_px, -1).astype(np.int64)
+        cell_columns = np.where(inside, u // cell_px, -1).astype(np.int64)
+        visible = zbuffer_visible(cell_rows, cell_columns, np.where(inside, depth, np.inf), depth_tolerance * depth)
+        view = -(camera / np.linalg.norm(camera, axis=1, keepdims=True))  # point → camera, camera frame
+        if normals is not None:
+            score = np.abs(np.einsum("ij,ij->i", normals @ image.rotation.T, view))
+        else:
+            score = -view[:, 2]  # cos of the angle to the optical axis
+        better = visible & (score > best_score)
+        if not better.any():
+            continue
+        values = image.values.reshape(height, width, -1).astype(np.float64)
+        sampled = np.column_stack([bilinear_pixels(values[:, :, c], u[better] - 0.5, v[better] - 0.5)
+                                   for c in range(values.shape[2])])
+        chosen[better] = sampled[:, :channels]
+        best_score[better] = score[better]
+    return PointTransfer({name: chosen[:, i].astype(np.float32) for i, name in enumerate(names)},
+                         best_score.astype(np.float32))
+
+
+def project_orthophoto(
+    cloud: PointCloud, raster: Raster, band_names: Sequence[str], cell_px: int = 1, depth_tolerance: float = 0.5,
+) -> RasterSample:
+    """Raster sampling with visibility: an orthophoto sees each cell from above, so a point more
+    than ``depth_tolerance`` (CRS units) below the highest point around its cell (``cell_px`` px)
+    is hidden (under a canopy or an overhang): NaN and confidence 0 instead of the occluder's
+    colour. Visible points are sampled as ``sample_raster`` does."""
+    columns, rows = _pixel_coordinates(cloud, raster)
+    height, width = raster.data.shape[1:]
+    inside = (columns >= 0) & (columns < width) & (rows >= 0) & (rows < height)
+    cell_rows = np.where(inside, rows // cell_px, -1).astype(np.int64)
+    cell_columns = np.where(inside, columns // cell_px, -1).astype(np.int64)
+    visible = zbuffer_visible(cell_rows, cell_columns, -cloud.xyz[:, 2], depth_tolerance)  # from above: −z
+    sample = sample_raster(cloud, raster, band_names)
+    values = {name: np.where(visible, values, np.float32(np.nan)) for name, values in sample.values.items()}
+    return RasterSample(values, np.where(visible, sample.confidence, 0).astype(np.float32))
+
+
+def bilinear_pixels(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``image`` (H, W) at pixel-centre coordinates x, y (N,), edges clamped."""
+    height, width = image.shape
+    x, y = np.clip(x, 0, width - 1), np.clip(y, 0, height - 1)
+    x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
+    x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+    fx, fy = x - x0, y - y0
+    return ((1 - fx) * (1 - fy) * image[y0, x0] + fx * (1 - fy) * image[y0, x1]
+            + (1 - fx) * fy * image[y1, x0] + fx * fy * image[y1, x1])
