@@ -26,11 +26,13 @@ from gaussianfusion_core.flight import (
 )
 from gaussianfusion_core.register import RegistrationParams, RegistrationResult, estimate_spacing, register
 from gaussianfusion_core.io import Raster, read_cloud, read_raster
-from gaussianfusion_core.transfer import RasterSample, sample_raster, transfer_nearest
+from gaussianfusion_core.prep import local_shape
+from gaussianfusion_core.transfer import InterpolationParams, RasterSample, interpolate, sample_raster
 
 #: Bit of each modality in the per-point ``source_modality`` mask.
 MODALITY_BITS = {"lidar": 1, "rgb": 2, "thermal": 4}
 REFERENCE_ORDER = ("lidar", "rgb", "thermal")
+NORMAL_K = 20
 
 
 def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> dict[str, PointCloud]:
@@ -127,9 +129,10 @@ TRANSFERRED_ATTRIBUTES = {"lidar": ("intensity",), "rgb": ("red", "green", "blue
 
 
 def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedCloudParams) -> PointCloud:
-    """The fused cloud: the reference cloud (aligned clouds expected) with the other clouds'
-    attributes moved onto it by nearest neighbour within 3 × their point spacing, then every
-    raster band of the flight sampled onto it.
+    """The fused cloud ``[x, y, z, r, g, b, τ, nx, ny, nz, I]`` and more: the reference cloud
+    (aligned clouds expected) with the other clouds' attributes moved onto it by adaptive
+    Gaussian kNN interpolation (unassigned beyond 3 × their point spacing), every raster band of
+    the flight sampled onto it, and PCA normals (k = 20, +Z) when it has none.
 
     Where a source says nothing for a point, the point keeps its own value of that attribute if it
     had one, else NaN; its ``confidence`` (the minimum over sources) says so.
@@ -142,7 +145,8 @@ def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedC
         names = [name for name in TRANSFERRED_ATTRIBUTES[modality] if name in cloud.attrs]
         if modality == reference or not names:
             continue
-        moved = transfer_nearest(cloud, fused, names, 3 * estimate_spacing(cloud))
+        moved = interpolate(cloud, fused, names, "gaussian",
+                            InterpolationParams(max_distance=3 * estimate_spacing(cloud)))
         fused = merged(fused, moved.values, moved.confidence > 0)
         confidence = np.minimum(confidence, moved.confidence)
         modality_mask[moved.confidence > 0] |= MODALITY_BITS[modality]
@@ -151,6 +155,9 @@ def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedC
             fused, sample = colorize(fused, read_raster(raster_input.path), raster_input.bands, params.sampling)
             confidence = np.minimum(confidence, sample.confidence)
             modality_mask[sample.confidence > 0] |= MODALITY_BITS[modality]
+    if not all(f"normal_{axis}" in fused.attrs for axis in "xyz") and len(fused) >= NORMAL_K:
+        normals = local_shape(fused, NORMAL_K).normals.astype(np.float32)
+        fused = fused.with_attrs(normal_x=normals[:, 0], normal_y=normals[:, 1], normal_z=normals[:, 2])
     return fused.with_attrs(confidence=confidence, source_modality=modality_mask)
 
 

@@ -22,29 +22,10 @@ SAMPLING_METHODS = ("bilinear", "nearest")
 @dataclass(frozen=True)
 class PointTransfer:
     """Attributes moved onto target points: ``values`` name → (N,) (NaN where unassigned),
-    ``confidence`` (N,) float32 1 where a source point lay within the distance, else 0."""
+    ``confidence`` (N,) float32 in 0–1 (0: unassigned; see each method for its meaning)."""
 
     values: dict[str, np.ndarray]
     confidence: np.ndarray
-
-
-def transfer_nearest(
-    source: PointCloud, target: PointCloud, names: Sequence[str], max_distance: float
-) -> PointTransfer:
-    """Each target point takes the named attributes of its nearest source point (multi-threaded
-    KD-tree) when that point is within ``max_distance`` (CRS units); otherwise NaN, confidence 0."""
-    from scipy.spatial import cKDTree
-
-    from gaussianfusion_core.cloud import in_common_crs
-
-    source = in_common_crs(target, source)
-    distances, index = cKDTree(source.xyz_relative_to(target.origin)).query(target.xyz, k=1, workers=-1)
-    assigned = distances <= max_distance
-    values = {}
-    for name in names:
-        taken = source.attrs[name][index].astype(np.float32)
-        values[name] = np.where(assigned, taken, np.float32(np.nan))
-    return PointTransfer(values, assigned.astype(np.float32))
 
 
 @dataclass(frozen=True)

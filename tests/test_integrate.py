@@ -65,3 +65,12 @@ def test_lidar_classes_parameter_keeps_only_those_classes(tmp_path, classes, exp
         f"[sensor_clouds]\nlidar_classes = {classes}\n")
     clouds, _ = _fused(folder)
     assert set(np.unique(clouds["lidar"].attrs["classification"]).tolist()) == expected
+
+
+def test_fused_cloud_carries_the_attribute_vector_with_unit_normals_pointing_up():
+    _, fused = _fused(IGN_FLIGHT)
+    assert {"red", "green", "blue", "nir", "intensity", "normal_x", "normal_y", "normal_z",
+            "confidence", "source_modality"} <= set(fused.attrs)
+    normals = np.column_stack([fused.attrs[f"normal_{axis}"] for axis in "xyz"])
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-5)
+    assert (normals[:, 2] >= 0).all()
