@@ -344,7 +344,8 @@ def _sfm(args) -> int:
                   "gps_residual_m": result.gps_residual_m, "points": len(result.cloud),
                   "temperature_spread_median_c": result.temperature_spread_median,
                   "seconds": result.seconds, "message": result.message}
-        (staging / "report.json").write_text(json.dumps(report, indent=2, default=_finite_or_none))
+        report = {key: _finite_or_none(value) if isinstance(value, float) else value for key, value in report.items()}
+        (staging / "report.json").write_text(json.dumps(report, indent=2))
         if args.output_dir.exists():
             shutil.rmtree(args.output_dir)
         staging.rename(args.output_dir)

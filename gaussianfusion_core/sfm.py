@@ -19,7 +19,7 @@ import numpy as np
 
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
-from gaussianfusion_core.thermal import ThermalFrame, normalised_temperature, read_thermal_frames
+from gaussianfusion_core.thermal import ThermalFrame, is_radiometric, normalised_temperature, read_thermal_frames
 from gaussianfusion_core.transfer import PosedImage, bilinear_pixels
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
@@ -63,7 +63,7 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0) -> 
     names = _prepare_images(paths, frames, prepared)
     timings["decode"] = time.perf_counter() - started
 
-    pycolmap.logging.minloglevel = 2  # COLMAP's progress lines off, its errors kept
+    pycolmap.logging.minloglevel = 3  # COLMAP's own lines off: failures surface as InputError below
     pycolmap.set_random_seed(seed)
     database = work_dir / "database.db"
     step = time.perf_counter()
@@ -119,12 +119,7 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0) -> 
 
 def _thermal_frames(paths: list[Path]) -> list[ThermalFrame]:
     """Decoded frames when the folder holds radiometric thermal frames, else [] (photos)."""
-    try:
-        return read_thermal_frames(paths)
-    except InputError as error:
-        if "without radiometric data" in error.problem or "not a radiometric" in error.problem:
-            return []
-        raise
+    return read_thermal_frames(paths) if is_radiometric(paths[0]) else []
 
 
 def _prepare_images(paths: list[Path], frames: list[ThermalFrame], folder: Path) -> list[str]:

@@ -77,6 +77,20 @@ def read_thermal(path: str | Path, scale: float | None = None, offset: float = 0
     return ThermalFrame(path, celsius, camera, metadata)
 
 
+def is_radiometric(path: str | Path) -> bool:
+    """True for a temperature TIFF or a JPEG carrying DJI APP3 thermal segments."""
+    path = Path(path)
+    if path.suffix.lower() in (".tif", ".tiff"):
+        return True
+    data = path.read_bytes() if path.is_file() else b""
+    if not data.startswith(b"\xff\xd8"):
+        return False
+    try:
+        return any(marker == 0xE3 for marker, _ in _jpeg_segments(data, path))
+    except InputError:
+        return False
+
+
 def read_thermal_frames(paths, scale: float | None = None, offset: float = 0.0) -> list[ThermalFrame]:
     """Read several frames; a mix of thermal cameras is refused (one camera per flight)."""
     frames = [read_thermal(path, scale, offset) for path in paths]
