@@ -234,7 +234,7 @@ def _georeference(model: dict, positions: np.ndarray | None):
 
 def _camera_parameters(folder: Path) -> tuple[float, float, float, float]:
     """(focal, cx, cy, k1) of the single SIMPLE_RADIAL (or SIMPLE_PINHOLE) camera."""
-    line = next(l for l in (folder / "cameras.txt").read_text().splitlines() if not l.startswith("#"))
+    line = next(row for row in (folder / "cameras.txt").read_text().splitlines() if not row.startswith("#"))
     fields = line.split()
     params = [float(v) for v in fields[4:]]
     return params[0], params[1], params[2], params[3] if len(params) > 3 else 0.0
