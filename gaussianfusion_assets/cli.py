@@ -104,6 +104,8 @@ def _parser() -> argparse.ArgumentParser:
     transfer.add_argument("--sigma-factor", type=float, default=0.7, help="σ = f × median kNN distance (0.4–1.0)")
     transfer.add_argument("--guide", help="bilateral guide: z or an attribute both clouds carry")
     transfer.add_argument("--max-distance", type=float, help="unassigned beyond this distance (CRS units)")
+    transfer.add_argument("--metric", choices=("euclidean", "mahalanobis"), default="euclidean",
+                          help="neighbour distances; mahalanobis follows anisotropic neighbourhoods")
     transfer.add_argument("-o", "--output", type=Path, required=True, help="TARGET with the attributes (.laz/.las/.ply)")
     transfer.set_defaults(run=_transfer)
 
@@ -316,7 +318,7 @@ def _transfer(args) -> int:
     source, target = read_cloud(args.source), read_cloud(args.target)
     names = [name.strip() for name in args.attrs.split(",") if name.strip()]
     params = InterpolationParams(k=args.k, sigma_factor=args.sigma_factor, guide=args.guide,
-                                 max_distance=args.max_distance)
+                                 max_distance=args.max_distance, metric=args.metric)
     moved = interpolate(source, target, names, args.method, params)
     result = merged(target, moved.values, moved.confidence > 0)
     write_cloud(result.with_attrs(confidence=moved.confidence), args.output)

@@ -148,6 +148,9 @@ class InterpolationParams:
     neighbour's guide value and a_ref the target point's own (a joint bilateral filter); without
     one, a is the transferred attributes and a_ref the nearest source's values. σ_a =
     ``attribute_sigma`` or, when None, 1.4826 × the median |a_j − a_ref| over the neighbourhoods.
+    ``metric = "mahalanobis"`` measures neighbour distances with the inverse covariance of the k
+    neighbours (Σ + ``regularisation`` × trace(Σ)/3 · I, scaled to unit mean eigenvalue), so an
+    anisotropic neighbourhood — a wire, a kerb, a façade — weighs along its extent.
     """
 
     k: int = 8
@@ -158,8 +161,12 @@ class InterpolationParams:
     max_distance: float | None = None
     attribute_sigma: float | None = None
     guide: str | None = None
+    metric: str = "euclidean"
+    regularisation: float = 0.1
 
     def __post_init__(self):
+        if self.metric not in ("euclidean", "mahalanobis"):
+            raise InputError(None, f"metric must be 'euclidean' or 'mahalanobis', got {self.metric!r}")
         if self.k < 1:
             raise InputError(None, f"k must be at least 1, got {self.k}")
         if not 0 < self.sigma_factor:
@@ -210,6 +217,8 @@ def interpolate(
         result = near[:, 0].copy()
         weight_total = np.ones(len(result))
         if method != "nearest":
+            if params.metric == "mahalanobis":
+                distances = _mahalanobis_distances(target.xyz[block], source_xyz[index], params.regularisation)
             sigma = params.sigma_factor * np.median(distances, axis=1, keepdims=True)
             sigma = np.where(sigma > 0, sigma, np.finfo(float).tiny)
             weights = np.exp(-(distances / sigma) ** 2) * (distances <= params.truncation * sigma)
@@ -238,6 +247,19 @@ def interpolate(
         out[block], confidence[block] = result, block_confidence
     dtype = {name: np.result_type(source.attrs[name].dtype, np.float32) for name in names}
     return PointTransfer({name: out[:, i].astype(dtype[name]) for i, name in enumerate(names)}, confidence)
+
+
+def _mahalanobis_distances(points: np.ndarray, neighbours: np.ndarray, regularisation: float) -> np.ndarray:
+    """Distances (n, k) from each point (n, 3) to its neighbours (n, k, 3) in the metric of the
+    neighbours' covariance, normalised to unit mean eigenvalue so lengths stay in CRS units."""
+    centred = neighbours - neighbours.mean(axis=1, keepdims=True)
+    covariance = np.einsum("nki,nkj->nij", centred, centred) / neighbours.shape[1]
+    scale = np.trace(covariance, axis1=1, axis2=2)[:, None, None] / 3
+    scale = np.where(scale > 0, scale, 1.0)
+    covariance = covariance / scale + regularisation * np.eye(3)
+    offsets = neighbours - points[:, None, :]
+    solved = np.linalg.solve(covariance[:, None], offsets[..., None])[..., 0]
+    return np.sqrt(np.maximum(np.einsum("nki,nki->nk", offsets, solved), 0))
 
 
 def _guide_values(xyz: np.ndarray, cloud: PointCloud, guide: str) -> np.ndarray:

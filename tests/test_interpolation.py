@@ -67,3 +67,20 @@ def test_unknown_method_or_attribute_is_refused(held_out):
         interpolate(source, target, ["red"], "kriging")
     with pytest.raises(InputError, match="no attribute temperature"):
         interpolate(source, target, ["temperature"], "gaussian")
+
+
+def test_mahalanobis_metric_stretches_distances_across_an_anisotropic_neighbourhood():
+    from gaussianfusion_core.transfer import _mahalanobis_distances
+
+    along = np.column_stack([np.linspace(-1, 1, 9), np.zeros(9), np.zeros(9)])  # a wire along x
+    neighbours = (along + np.random.default_rng(0).normal(0, 0.01, along.shape))[None]
+    probe_along, probe_across = np.array([[0.5, 0, 0]]), np.array([[0, 0.5, 0]])
+    assert _mahalanobis_distances(probe_across, neighbours, 0.1).mean() > \
+        2 * _mahalanobis_distances(probe_along, neighbours, 0.1).mean()
+
+
+def test_mahalanobis_gaussian_beats_nearest_on_held_out_orthophoto_values(held_out):
+    source, target = held_out
+    nearest, _ = _mae(source, target, BANDS, "nearest")
+    mahalanobis, _ = _mae(source, target, BANDS, "gaussian", metric="mahalanobis")
+    assert mahalanobis.mean() < nearest.mean()
