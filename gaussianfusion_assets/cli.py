@@ -206,7 +206,6 @@ def _anchor_points(text: str | None, option: str):
 
 def _register(args) -> int:
     from gaussianfusion_core.cloud import in_common_crs
-    from gaussianfusion_core.compare import nearest_distances
     from gaussianfusion_core.io import read_cloud, write_cloud
     from gaussianfusion_core.register import RegistrationParams, register
 
@@ -220,7 +219,7 @@ def _register(args) -> int:
     result = register(source, target, params, anchors=anchors)
     if args.output is not None and result.verdict != "failed":
         moved = in_common_crs(target, source).transform(result.transform)
-        write_cloud(moved.with_attrs(residual=nearest_distances(moved, target).astype(np.float32)), args.output)
+        write_cloud(moved.with_attrs(residual=result.residuals.astype(np.float32)), args.output)
     report = {"transform": result.transform.tolist(), "verdict": result.verdict, "reason": result.reason,
               "fitness": result.fitness, "inlier_rmse": _finite_or_none(result.inlier_rmse),
               **result.residual_percentiles, "rotation_degrees": result.rotation_degrees,

@@ -291,25 +291,25 @@ def _stage_params(path: Path, stage: str, cls: type, table: dict):
 
 
 def _check_registration_tables(path: Path, params: AlignedCloudsParams) -> None:
-    import numpy as np
-
     for modality, matrix in params.pinned.items():
         _check_keys(path, {modality: None}, MODALITIES, "modality in [aligned_clouds.pinned]")
-        try:
-            ok = np.asarray(matrix, dtype=float).shape == (4, 4)
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
+        if not _has_shape(matrix, (4, 4)):
             raise InputError(path, f"[aligned_clouds.pinned] {modality} must be a 4 × 4 matrix of numbers")
     for modality, pair in params.anchors.items():
         _check_keys(path, {modality: None}, MODALITIES, "modality in [aligned_clouds.anchors]")
         if not isinstance(pair, dict) or set(pair) != {"source", "target"}:
             raise InputError(path, f"[aligned_clouds.anchors.{modality}] needs 'source' and 'target'")
         for side in ("source", "target"):
-            try:
-                ok = np.asarray(pair[side], dtype=float).shape == (2, 3)
-            except (TypeError, ValueError):
-                ok = False
-            if not ok:
+            if not _has_shape(pair[side], (2, 3)):
                 raise InputError(path, f"[aligned_clouds.anchors.{modality}] {side} must be 2 × 3 numbers "
                                        "(two points, x y z)")
+
+
+def _has_shape(value: Any, shape: tuple[int, ...]) -> bool:
+    """True when ``value`` is an array of numbers of that shape."""
+    import numpy as np
+
+    try:
+        return np.asarray(value, dtype=float).shape == shape
+    except (TypeError, ValueError):
+        return False

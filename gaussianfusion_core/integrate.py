@@ -15,7 +15,7 @@ from typing import Sequence
 import numpy as np
 
 from gaussianfusion_core.cloud import PointCloud, in_common_crs
-from gaussianfusion_core.compare import M3C2Params, default_core_points, m3c2, nearest_distances
+from gaussianfusion_core.compare import M3C2Params, default_core_points, m3c2
 from gaussianfusion_core.errors import GaussianFusionError, InputError
 from gaussianfusion_core.flight import (
     AlignedCloudsParams,
@@ -85,7 +85,7 @@ def align_sensor_clouds(
         if result.verdict == "failed":
             raise RegistrationFailed(f"registering {modality} onto {reference} failed: {result.reason}")
         moved = in_common_crs(target, cloud).transform(result.transform)
-        aligned[modality] = moved.with_attrs(residual=nearest_distances(moved, target).astype(np.float32))
+        aligned[modality] = moved.with_attrs(residual=result.residuals.astype(np.float32))
         results[modality] = result
     return aligned, results
 

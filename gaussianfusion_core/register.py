@@ -83,10 +83,12 @@ class RegistrationResult:
     coarse: str
     fine: str
     seconds: dict[str, float] = field(default_factory=dict)
+    residuals: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) per source point, CRS units
 
     def as_dict(self) -> dict:
-        """JSON-ready: arrays as nested lists, the transform row-major."""
+        """JSON-ready: arrays as nested lists, the transform row-major; per-point residuals left out."""
         out = asdict(self)
+        del out["residuals"]
         for key, value in out.items():
             if isinstance(value, np.ndarray):
                 out[key] = value.tolist()
@@ -377,7 +379,7 @@ def diagnose(
         reason = f"overlap {fitness:.0%}, inlier RMSE {inlier_rmse:.3g}, conditioning {conditioning:.2g}"
     return RegistrationResult(absolute, verdict, reason, fitness, inlier_rmse, percentiles, counts, edges,
                               rotation_degrees, absolute[:3, 3],
-                              tuple(unconstrained), float(conditioning), coarse, fine, timings)
+                              tuple(unconstrained), float(conditioning), coarse, fine, timings, distances)
 
 
 def _point_to_plane_conditioning(points: np.ndarray, normals: np.ndarray, ratio: float):

@@ -328,11 +328,9 @@ def project_posed_images(
     sampled bilinearly; ``confidence`` is the chosen view's cos(incidence), 0 when no frame sees
     the point. A loop over frames, vectorised over points."""
     best_score = np.zeros(len(cloud))
-    channels = len(names)
-    chosen = np.full((len(cloud), channels), np.nan)
-    absolute_shift = cloud.origin
+    chosen = np.full((len(cloud), len(names)), np.nan)
     for image in images:
-        shift = image.rotation @ absolute_shift + image.translation
+        shift = image.rotation @ cloud.origin + image.translation
         camera = cloud.xyz @ image.rotation.T + shift
         depth = camera[:, 2]
         height, width = image.values.shape[:2]
@@ -356,7 +354,7 @@ def project_posed_images(
         values = image.values.reshape(height, width, -1).astype(np.float64)
         sampled = np.column_stack([bilinear_pixels(values[:, :, c], u[better] - 0.5, v[better] - 0.5)
                                    for c in range(values.shape[2])])
-        chosen[better] = sampled[:, :channels]
+        chosen[better] = sampled[:, :len(names)]
         best_score[better] = score[better]
     return PointTransfer({name: chosen[:, i].astype(np.float32) for i, name in enumerate(names)},
                          best_score.astype(np.float32))
