@@ -32,19 +32,23 @@ from gaussianfusion_core.flight import (
     stage_fingerprint,
 )
 from gaussianfusion_core.integrate import (
+    COMBINATION_LABELS,
+    COMBINATIONS,
     align_sensor_clouds,
     change_against_previous_epoch,
     fuse,
+    integration_batches,
     read_sensor_clouds,
     reference_modality,
+    unsupported_reason,
 )
 
 warnings.filterwarnings("ignore", message="Function `observable_source_asset` is currently in beta")
 
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
-CODE_VERSIONS = {"sensor_clouds": "1", "aligned_clouds": "1", "change_distances": "1", "fused_cloud": "2",
-                 "integration_metrics": "2"}
+CODE_VERSIONS = {"sensor_clouds": "2", "aligned_clouds": "1", "change_distances": "1", "fused_cloud": "3",
+                 **{f"fused_{combination}": "1" for combination in COMBINATIONS}, "integration_metrics": "3"}
 
 
 def params_source_name(stage: str) -> str:
@@ -101,15 +105,16 @@ def _report(
     artifacts: dict[str, bytes] | None = None,
     extra_metadata: dict | None = None,
 ) -> None:
-    """Dagster metadata and one MLflow run for a finished stage."""
+    """Dagster metadata and one MLflow run (named after the asset) for a finished stage."""
+    asset = context.asset_key.path[-1]
     seconds = time.perf_counter() - started
     metrics = {**metrics, "seconds": seconds}
     context.add_output_metadata({**metrics, **(extra_metadata or {})})
     params = {f"{stage}.{key}": value for key, value in asdict(manifest.params(stage)).items()}
     params["inputs_fingerprint"] = inputs_fingerprint(manifest)[:16]
     mlflow.log_run(
-        manifest.flight_id, stage, params, metrics,
-        tags={"code_version": CODE_VERSIONS[stage], "dagster_run_id": context.run.run_id},
+        manifest.flight_id, asset, params, metrics,
+        tags={"code_version": CODE_VERSIONS[asset], "dagster_run_id": context.run.run_id},
         artifacts={f"{stage}_params.json": params_json(manifest.params(stage)), **(artifacts or {})},
     )
 
@@ -193,11 +198,22 @@ def change_distances(
     return change
 
 
+def _fused_report(context, mlflow, manifest, started, fused: PointCloud, title: str) -> None:
+    confidence = fused.attrs["confidence"]
+    _report(context, mlflow, manifest, "fused_cloud", started, {
+        "points": len(fused),
+        "mean_confidence": float(confidence.mean()),
+        "unassigned_percent": float(100 * (confidence == 0).mean()),
+    }, artifacts={f"{context.asset_key.path[-1]}_plan_view.png": plan_view_png(fused, f"{manifest.name}: {title}")},
+        extra_metadata={"attributes": ", ".join(sorted(fused.attrs))})
+
+
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["fused_cloud"], group_name="integration",
     deps=[flight_inputs, params_source_name("fused_cloud")],
-    description="The reference cloud with the other aligned clouds' attributes and the flight's raster "
-                "bands moved onto it, plus per-point confidence and source modality.",
+    description="Every modality of the flight fused: the reference cloud with the other aligned clouds' "
+                "attributes and the flight's raster bands moved onto it, plus per-point confidence and "
+                "source modality. The input of the later stages.",
 )
 def fused_cloud(
     context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
@@ -206,36 +222,66 @@ def fused_cloud(
     started = time.perf_counter()
     manifest = flights.manifest(context.partition_key)
     fused = fuse(manifest, aligned_clouds, manifest.params("fused_cloud"))
-    confidence = fused.attrs["confidence"]
-    _report(context, mlflow, manifest, "fused_cloud", started, {
-        "points": len(fused),
-        "mean_confidence": float(confidence.mean()),
-        "unassigned_percent": float(100 * (confidence == 0).mean()),
-    }, artifacts={"fused_cloud_plan_view.png": plan_view_png(fused, f"{manifest.name}: fused cloud")},
-        extra_metadata={"attributes": ", ".join(sorted(fused.attrs))})
+    _fused_report(context, mlflow, manifest, started, fused, "fused cloud")
     return fused
+
+
+def fused_combination_asset(combination: str) -> dg.AssetsDefinition:
+    """The fusion of one modality combination (e.g. ``fused_rgb_lidar``, RGB–L) as an asset: an
+    empty cloud, said so in its metadata, when the flight lacks one of the modalities."""
+    modalities, label = COMBINATIONS[combination], COMBINATION_LABELS[combination]
+
+    @dg.asset(
+        name=f"fused_{combination}", partitions_def=FLIGHTS, code_version=CODE_VERSIONS[f"fused_{combination}"],
+        group_name="integration", deps=[flight_inputs, params_source_name("fused_cloud")],
+        description=f"The {label} integration: {' + '.join(modalities)} fused onto the reference among them "
+                    "(same attributes as fused_cloud); an empty cloud when the flight lacks one of them.",
+    )
+    def fused_combination(
+        context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+        aligned_clouds: dict[str, PointCloud],
+    ) -> PointCloud:
+        started = time.perf_counter()
+        manifest = flights.manifest(context.partition_key)
+        reason = unsupported_reason(manifest, modalities)
+        if reason is not None:
+            _report(context, mlflow, manifest, "fused_cloud", started, {"points": 0},
+                    extra_metadata={"note": f"{label} not made: {reason}"})
+            reference = aligned_clouds[reference_modality(aligned_clouds)]
+            return reference.select(np.zeros(0, dtype=np.intp))
+        fused = fuse(manifest, aligned_clouds, manifest.params("fused_cloud"), modalities)
+        _fused_report(context, mlflow, manifest, started, fused, f"{label} integration")
+        return fused
+
+    return fused_combination
+
+
+FUSED_COMBINATIONS = [fused_combination_asset(combination) for combination in COMBINATIONS]
 
 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["integration_metrics"], group_name="integration",
     deps=[params_source_name("integration_metrics")],
-    description="Cloud 1 vs cloud 2 table (RMSE, Chamfer, Hausdorff, points, percentiles, F-score): the "
-                "fused cloud vs every cloud, and each modality vs the reference before and after registration.",
+    description="The method's tables (cloud 1, cloud 2, RMSE, Chamfer, Hausdorff, points, percentiles, "
+                "F-score, batch): registration (each modality before/after vs the reference), pairwise "
+                "(sensor clouds vs each other and vs each integration) and compound (RGB-T-L vs each pair).",
 )
 def integration_metrics(
     context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
     sensor_clouds: dict[str, PointCloud], aligned_clouds: dict[str, PointCloud], fused_cloud: PointCloud,
+    fused_rgb_thermal: PointCloud, fused_rgb_lidar: PointCloud, fused_thermal_lidar: PointCloud,
+    fused_rgb_thermal_lidar: PointCloud,
 ):
     started = time.perf_counter()
     manifest = flights.manifest(context.partition_key)
-    reference = reference_modality(sensor_clouds)
-    others = [m for m in sensor_clouds if m != reference]
-    clouds = {"fused": fused_cloud, **aligned_clouds,
-              **{f"{m} before registration": sensor_clouds[m] for m in others}}
-    pairs = [("fused", name) for name in aligned_clouds]
-    for modality in others:
-        pairs += [(f"{modality} before registration", reference), (modality, reference)]
-    table = batch_table(clouds, pairs, manifest.params("integration_metrics").fscore_threshold)
+    made = {"rgb_thermal": fused_rgb_thermal, "rgb_lidar": fused_rgb_lidar, "thermal_lidar": fused_thermal_lidar,
+            "rgb_thermal_lidar": fused_rgb_thermal_lidar}
+    integrations = {COMBINATION_LABELS[name]: cloud for name, cloud in made.items() if len(cloud)} \
+        or {"fused": fused_cloud}
+    clouds, rows = integration_batches(sensor_clouds, aligned_clouds, integrations)
+    table = batch_table(clouds, [(first, second) for _, first, second in rows],
+                        manifest.params("integration_metrics").fscore_threshold)
+    table["batch"] = [batch for batch, _, _ in rows]
     metrics = {}
     for row in table.itertuples():
         key = f"{row[1]}_vs_{row[2]}".replace(" ", "_")
@@ -248,5 +294,6 @@ def integration_metrics(
 
 
 SOURCE_ASSETS = [flight_inputs, *STAGE_PARAM_SOURCES]
-FLIGHT_ASSETS = [sensor_clouds, aligned_clouds, change_distances, fused_cloud, integration_metrics]
+FLIGHT_ASSETS = [sensor_clouds, aligned_clouds, change_distances, fused_cloud, *FUSED_COMBINATIONS,
+                 integration_metrics]
 ALL_ASSETS = [*SOURCE_ASSETS, *FLIGHT_ASSETS]

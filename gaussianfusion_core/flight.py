@@ -15,6 +15,7 @@ from typing import Any
 
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.raster import raster_sidecars
+from gaussianfusion_core.thermal import TauScale
 from gaussianfusion_core.transfer import SAMPLING_METHODS
 
 MANIFEST_NAME = "flight.toml"
@@ -23,10 +24,14 @@ MODALITIES = ("lidar", "rgb", "thermal")
 
 @dataclass(frozen=True)
 class RasterInput:
-    """A georeferenced raster and the attribute name of each band ("" skips a band)."""
+    """A georeferenced raster and the attribute name of each band ("" skips a band); pixel values
+    become ``value × scale + offset`` (a thermal orthomosaic in centi-kelvin: scale 0.01, offset
+    −273.15)."""
 
     path: Path
     bands: tuple[str, ...]
+    scale: float = 1.0
+    offset: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -53,9 +58,17 @@ class ModalityInput:
 
 @dataclass(frozen=True)
 class SensorCloudsParams:
-    """``lidar_classes``: ASPRS classes kept from the LiDAR (empty keeps every point)."""
+    """``lidar_classes``: ASPRS classes kept from the LiDAR (empty keeps every point).
+    ``tau``: how °C becomes τ over the flight, ``percentile`` (robust, the ``tau_percentiles``
+    map to 0–1) or ``minmax`` (as in the method)."""
 
     lidar_classes: tuple[int, ...] = ()
+    tau: str = "percentile"
+    tau_percentiles: tuple[float, float] = (1.0, 99.0)
+
+    @property
+    def tau_scale(self) -> TauScale:
+        return TauScale(self.tau, *self.tau_percentiles)
 
 
 @dataclass(frozen=True)
@@ -107,7 +120,8 @@ STAGE_PARAMS: dict[str, type] = {
 }
 TOP_LEVEL_KEYS = ("flight", "inputs", *STAGE_PARAMS)
 FLIGHT_KEYS = ("name", "crs")
-INPUT_KEYS = ("cloud", "raster", "bands", "rasters", "images", "previous_epoch")
+INPUT_KEYS = ("cloud", "raster", "bands", "scale", "offset", "rasters", "images", "previous_epoch")
+RASTER_KEYS = ("path", "bands", "scale", "offset")
 
 
 @dataclass(frozen=True)
@@ -177,7 +191,7 @@ def inputs_fingerprint(manifest: FlightManifest) -> str:
     described = {modality: {"cloud": spec.cloud and relative(spec.cloud),
                             "previous_epoch": spec.previous_epoch and relative(spec.previous_epoch),
                             "images": spec.images and relative(spec.images),
-                            "rasters": [[relative(r.path), list(r.bands)] for r in spec.rasters]}
+                            "rasters": [[relative(r.path), list(r.bands), r.scale, r.offset] for r in spec.rasters]}
                  for modality, spec in sorted(manifest.inputs.items())}
     digest.update(_canonical({"crs": manifest.crs, "inputs": described}))
     for spec in (manifest.inputs[m] for m in sorted(manifest.inputs)):
@@ -234,9 +248,11 @@ def _modality_input(path: Path, modality: str, spec: Any) -> ModalityInput:
         raise InputError(path, f"[inputs.{modality}] must be a table")
     _check_keys(path, spec, INPUT_KEYS, f"key in [inputs.{modality}]")
     folder = path.parent
-    rasters = [{"path": spec["raster"], "bands": spec.get("bands")}] if "raster" in spec else []
-    if "bands" in spec and "raster" not in spec:
-        raise InputError(path, f"[inputs.{modality}] has 'bands' without 'raster'")
+    rasters = [{"path": spec["raster"], **{key: spec[key] for key in RASTER_KEYS[1:] if key in spec}}] \
+        if "raster" in spec else []
+    for key in RASTER_KEYS[1:]:
+        if key in spec and "raster" not in spec:
+            raise InputError(path, f"[inputs.{modality}] has {key!r} without 'raster'")
     rasters += list(spec.get("rasters", []))
     kinds = [kind for kind, present in (("cloud", "cloud" in spec), ("raster", bool(rasters)),
                                         ("images", "images" in spec)) if present]
@@ -247,12 +263,17 @@ def _modality_input(path: Path, modality: str, spec: Any) -> ModalityInput:
                                f"got {kinds or 'none'}")
     raster_inputs = []
     for raster in rasters:
-        if not isinstance(raster, dict) or set(raster) - {"path", "bands"} or "path" not in raster:
-            raise InputError(path, f"each raster of [inputs.{modality}] needs 'path' and optional 'bands'")
+        if not isinstance(raster, dict) or set(raster) - set(RASTER_KEYS) or "path" not in raster:
+            raise InputError(path, f"each raster of [inputs.{modality}] needs 'path' and optional "
+                                   "'bands', 'scale', 'offset'")
         bands = raster.get("bands") or ["red", "green", "blue"]
         if not all(isinstance(band, str) for band in bands):
             raise InputError(path, f"band names of {raster['path']!r} must be strings")
-        raster_inputs.append(RasterInput(folder / raster["path"], tuple(bands)))
+        scale, offset = raster.get("scale", 1.0), raster.get("offset", 0.0)
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (scale, offset)) \
+                or scale == 0:
+            raise InputError(path, f"scale and offset of {raster['path']!r} must be numbers (scale ≠ 0)")
+        raster_inputs.append(RasterInput(folder / raster["path"], tuple(bands), float(scale), float(offset)))
     return ModalityInput(
         modality,
         cloud=folder / spec["cloud"] if "cloud" in spec else None,
@@ -285,6 +306,14 @@ def _stage_params(path: Path, stage: str, cls: type, table: dict):
         raise InputError(path, f"[fused_cloud] sampling must be one of {SAMPLING_METHODS}")
     if stage == "aligned_clouds":
         _check_registration_tables(path, params)
+    if stage == "sensor_clouds":
+        if len(params.tau_percentiles) != 2 or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in params.tau_percentiles):
+            raise InputError(path, "[sensor_clouds] tau_percentiles must be two numbers, low and high")
+        try:
+            params.tau_scale
+        except InputError as error:
+            raise InputError(path, f"[sensor_clouds] {error.problem}") from None
     if stage == "integration_metrics" and not params.fscore_threshold > 0:
         raise InputError(path, "[integration_metrics] fscore_threshold must be positive")
     return params

@@ -1,14 +1,19 @@
 """Early integration: one attributed cloud per flight from what each sensor brought back.
 
 The reference geometry is the LiDAR when the flight has it, else the RGB cloud, else the thermal
-cloud. Raster products (orthophotos, including multispectral bands such as near-infrared) are
-sampled onto the reference points; a flight with a single cloud and no raster passes through.
-Every point records which modalities contributed (``source_modality``, a bit mask) and how much
-of its transferred attributes rests on valid data (``confidence``, 0–1).
+cloud. Raster products (orthophotos, including multispectral bands such as near-infrared, and
+thermal orthomosaics) are sampled onto the reference points; a flight with a single cloud and no
+raster passes through. Every point records which modalities contributed (``source_modality``, a
+bit mask) and how much of its transferred attributes rests on valid data (``confidence``, 0–1).
+
+Besides the fusion of everything a flight has, each combination of the method — RGB–T, RGB–L,
+T–L and RGB–T–L — is a fusion of its own, made from just those modalities (``COMBINATIONS``).
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
+from itertools import combinations
 from pathlib import Path
 from typing import Sequence
 
@@ -22,11 +27,13 @@ from gaussianfusion_core.flight import (
     ChangeDistancesParams,
     FlightManifest,
     FusedCloudParams,
+    RasterInput,
     SensorCloudsParams,
 )
 from gaussianfusion_core.register import RegistrationParams, RegistrationResult, estimate_spacing, register
 from gaussianfusion_core.io import Raster, read_cloud, read_raster
 from gaussianfusion_core.prep import local_shape
+from gaussianfusion_core.thermal import TauScale, normalised_temperature
 from gaussianfusion_core.transfer import InterpolationParams, RasterSample, interpolate, sample_raster
 
 #: Bit of each modality in the per-point ``source_modality`` mask.
@@ -36,11 +43,13 @@ NORMAL_K = 20
 
 
 def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> dict[str, PointCloud]:
-    """Read each modality that comes as a cloud; the manifest's CRS fills in a missing one."""
+    """Read each modality that comes as a cloud, or reconstruct it from its images; the
+    manifest's CRS fills in a missing one. A thermal cloud's ``tau`` is its ``temperature``
+    scaled over the flight by ``params.tau_scale``."""
     clouds: dict[str, PointCloud] = {}
     for modality, spec in manifest.inputs.items():
         if spec.images is not None:
-            clouds[modality] = reconstruct_images(spec.images).cloud
+            clouds[modality] = reconstruct_images(spec.images, tau_scale=params.tau_scale).cloud
             continue
         if spec.cloud is None:
             continue
@@ -56,6 +65,8 @@ def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> 
             if "classification" not in cloud.attrs:
                 raise InputError(spec.cloud, "lidar_classes is set but the cloud has no classification")
             cloud = cloud.select(np.isin(cloud.attrs["classification"], params.lidar_classes))
+        if modality == "thermal" and "temperature" in cloud.attrs:
+            cloud = cloud.with_attrs(tau=normalised_temperature(cloud.attrs["temperature"], params.tau_scale))
         clouds[modality] = cloud
     if not clouds:
         raise InputError(manifest.path, "the flight has no cloud input (lidar, rgb or thermal cloud)")
@@ -106,7 +117,7 @@ def change_against_previous_epoch(
     return m3c2(previous, current, default_core_points(previous, resolved), resolved)
 
 
-def reconstruct_images(images: Path, seed: int = 0):
+def reconstruct_images(images: Path, seed: int = 0, tau_scale: TauScale = TauScale()):
     """Structure from motion of an image folder, worked in a temporary folder; the SfmResult."""
     import tempfile
 
@@ -115,7 +126,7 @@ def reconstruct_images(images: Path, seed: int = 0):
     if not images.is_dir():
         raise InputError(images, "image folder not found")
     with tempfile.TemporaryDirectory(prefix="gaussianfusion-sfm-") as work:
-        return reconstruct(images, Path(work), seed)
+        return reconstruct(images, Path(work), seed, tau_scale)
 
 
 def reference_modality(clouds: dict[str, PointCloud]) -> str:
@@ -128,15 +139,44 @@ TRANSFERRED_ATTRIBUTES = {"lidar": ("intensity",), "rgb": ("red", "green", "blue
                           "thermal": ("temperature", "tau")}
 
 
-def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedCloudParams) -> PointCloud:
-    """The fused cloud ``[x, y, z, r, g, b, τ, nx, ny, nz, I]`` and more: the reference cloud
-    (aligned clouds expected) with the other clouds' attributes moved onto it by adaptive
-    Gaussian kNN interpolation (unassigned beyond 3 × their point spacing), every raster band of
-    the flight sampled onto it, and PCA normals (k = 20, +Z) when it has none.
+#: The method's modality combinations, each a fused product of its own: RGB–T, RGB–L, T–L, RGB–T–L.
+COMBINATIONS = {
+    "rgb_thermal": ("rgb", "thermal"),
+    "rgb_lidar": ("rgb", "lidar"),
+    "thermal_lidar": ("thermal", "lidar"),
+    "rgb_thermal_lidar": ("rgb", "thermal", "lidar"),
+}
+COMBINATION_LABELS = {"rgb_thermal": "RGB-T", "rgb_lidar": "RGB-L", "thermal_lidar": "T-L",
+                      "rgb_thermal_lidar": "RGB-T-L"}
+
+
+def unsupported_reason(manifest: FlightManifest, modalities: Sequence[str]) -> str | None:
+    """Why the flight cannot make the fusion of ``modalities``, or None when it can: every
+    modality must be an input, and one of them must bring geometry (a cloud or images)."""
+    missing = [modality for modality in modalities if modality not in manifest.inputs]
+    if missing:
+        return f"the flight has no {' and no '.join(missing)} input"
+    if all(manifest.inputs[m].cloud is None and manifest.inputs[m].images is None for m in modalities):
+        return f"none of {', '.join(modalities)} brings a cloud or images (rasters alone have no geometry)"
+    return None
+
+
+def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedCloudParams,
+         modalities: Sequence[str] | None = None) -> PointCloud:
+    """The fused cloud ``[x, y, z, r, g, b, τ, nx, ny, nz, I]`` and more, from ``modalities``
+    (default: every modality of the flight): the reference cloud among them (aligned clouds
+    expected) with the other clouds' attributes moved onto it by adaptive Gaussian kNN
+    interpolation (unassigned beyond 3 × their point spacing), every raster band of those
+    modalities sampled onto it, and PCA normals (k = 20, +Z) when it has none. A thermal raster's
+    ``temperature`` also gives ``tau``, scaled over the raster's valid pixels.
 
     Where a source says nothing for a point, the point keeps its own value of that attribute if it
     had one, else NaN; its ``confidence`` (the minimum over sources) says so.
     """
+    modalities = tuple(manifest.inputs) if modalities is None else tuple(modalities)
+    clouds = {modality: cloud for modality, cloud in clouds.items() if modality in modalities}
+    if not clouds:
+        raise InputError(manifest.path, f"no cloud among {', '.join(modalities)} to fuse onto")
     reference = reference_modality(clouds)
     fused = clouds[reference]
     modality_mask = np.full(len(fused), MODALITY_BITS[reference], dtype=np.uint8)
@@ -150,15 +190,59 @@ def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedC
         fused = merged(fused, moved.values, moved.confidence > 0)
         confidence = np.minimum(confidence, moved.confidence)
         modality_mask[moved.confidence > 0] |= MODALITY_BITS[modality]
-    for modality, spec in manifest.inputs.items():
-        for raster_input in spec.rasters:
-            fused, sample = colorize(fused, read_raster(raster_input.path), raster_input.bands, params.sampling)
+    tau_scale = manifest.params("sensor_clouds").tau_scale
+    for modality in modalities:
+        for raster_input in manifest.inputs[modality].rasters:
+            raster = scaled_raster(read_raster(raster_input.path), raster_input)
+            fused, sample = colorize(fused, raster, raster_input.bands, params.sampling)
+            if modality == "thermal" and "temperature" in sample.values:
+                band = raster.data[raster_input.bands.index("temperature")]
+                tau = normalised_temperature(sample.values["temperature"], tau_scale, over=band[raster.valid])
+                fused = merged(fused, {"tau": tau}, sample.confidence > 0)
             confidence = np.minimum(confidence, sample.confidence)
             modality_mask[sample.confidence > 0] |= MODALITY_BITS[modality]
     if not all(f"normal_{axis}" in fused.attrs for axis in "xyz") and len(fused) >= NORMAL_K:
         normals = local_shape(fused, NORMAL_K).normals.astype(np.float32)
         fused = fused.with_attrs(normal_x=normals[:, 0], normal_y=normals[:, 1], normal_z=normals[:, 2])
     return fused.with_attrs(confidence=confidence, source_modality=modality_mask)
+
+
+def scaled_raster(raster: Raster, raster_input: RasterInput) -> Raster:
+    """The raster with pixel values ``value × scale + offset`` as the manifest says (no-data too).
+    An integer temperature raster without a scale is refused: its counts are not °C."""
+    scale, offset = raster_input.scale, raster_input.offset
+    if scale == 1 and offset == 0:
+        if "temperature" in raster_input.bands and raster.data.dtype.kind in "ui":
+            raise InputError(raster.path, "integer temperature raster needs 'scale' (and 'offset') in the "
+                                          "manifest: °C = value × scale + offset")
+        return raster
+    nodata = None if raster.nodata is None else raster.nodata * scale + offset
+    return replace(raster, data=raster.data.astype(np.float64) * scale + offset, nodata=nodata)
+
+
+def integration_batches(
+    sensor_clouds: dict[str, PointCloud], aligned_clouds: dict[str, PointCloud],
+    integrations: dict[str, PointCloud],
+) -> tuple[dict[str, PointCloud], list[tuple[str, str, str]]]:
+    """The method's comparison tables as named clouds and ``(batch, cloud 1, cloud 2)`` rows.
+
+    ``registration``: each modality before and after registration against the reference;
+    ``pairwise``: each aligned sensor cloud against each other and against each integration
+    (``integrations``: label → fused cloud, e.g. ``RGB-L``); ``compound``: the triple integration
+    ``RGB-T-L`` against each pair integration.
+    """
+    reference = reference_modality(sensor_clouds)
+    others = [modality for modality in sensor_clouds if modality != reference]
+    clouds = {**aligned_clouds, **{f"{m} before registration": sensor_clouds[m] for m in others},
+              **integrations}
+    rows = [row for modality in others for row in (
+        ("registration", f"{modality} before registration", reference), ("registration", modality, reference))]
+    rows += [("pairwise", first, second) for first, second in combinations(aligned_clouds, 2)]
+    rows += [("pairwise", modality, label) for modality in aligned_clouds for label in integrations]
+    triple = COMBINATION_LABELS["rgb_thermal_lidar"]
+    if triple in integrations:
+        rows += [("compound", triple, label) for label in integrations if label != triple]
+    return clouds, rows
 
 
 def merged(cloud: PointCloud, values: dict[str, np.ndarray], known: np.ndarray) -> PointCloud:

@@ -19,7 +19,13 @@ import numpy as np
 
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
-from gaussianfusion_core.thermal import ThermalFrame, is_radiometric, normalised_temperature, read_thermal_frames
+from gaussianfusion_core.thermal import (
+    TauScale,
+    ThermalFrame,
+    is_radiometric,
+    normalised_temperature,
+    read_thermal_frames,
+)
 from gaussianfusion_core.transfer import PosedImage, bilinear_pixels
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
@@ -45,8 +51,12 @@ class SfmResult:
     posed_frames: list[PosedImage] = field(default_factory=list)
 
 
-def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0) -> SfmResult:
-    """Reconstruct ``images_dir`` into ``work_dir`` (COLMAP database, ``sparse/`` text model)."""
+def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
+                tau_scale: TauScale = TauScale()) -> SfmResult:
+    """Reconstruct ``images_dir`` into ``work_dir`` (COLMAP database, ``sparse/`` text model).
+
+    Thermal points get °C from the frames that see them, and τ scaled over every pixel of the
+    flight's frames by ``tau_scale``."""
     import pycolmap
 
     images_dir, work_dir = Path(images_dir), Path(work_dir)
@@ -104,7 +114,7 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0) -> 
         frame_of = {name: frame for name, frame in zip(names, frames)}
         temperature, spread_per_point, views = _point_temperatures(model, [frame_of[n] for n in model["names"]])
         all_celsius = np.concatenate([frame.celsius.ravel() for frame in frames])
-        tau = normalised_temperature(np.concatenate([all_celsius, temperature]))[len(all_celsius):]
+        tau = normalised_temperature(temperature, tau_scale, over=all_celsius)
         cloud = cloud.with_attrs(temperature=temperature.astype(np.float32), tau=tau,
                                  temperature_spread=spread_per_point.astype(np.float32), views=views)
         spread = float(np.nanmedian(spread_per_point[views >= 2]))

@@ -59,9 +59,7 @@ def sample_raster(
     height, width = raster.data.shape[1:]
     inside = (columns >= 0) & (columns <= width) & (rows >= 0) & (rows <= height)
 
-    valid_pixel = np.ones((height, width), dtype=bool)
-    if raster.nodata is not None:
-        valid_pixel = ~np.all(raster.data == raster.nodata, axis=0)
+    valid_pixel = raster.valid
 
     if method == "nearest":
         col = np.clip(np.floor(columns), 0, width - 1).astype(np.intp)

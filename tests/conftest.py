@@ -41,3 +41,50 @@ def flights_root(tmp_path: Path) -> Path:
     root = tmp_path / "flights"
     shutil.copytree(FLIGHTS, root)
     return root
+
+
+def draped_thermal_raster(path: Path, dtype: str = "float32") -> Path:
+    """A GeoTIFF over the IGN tile carrying real °C — one M2EA thermal frame (its central
+    512 × 512 pixels) stretched over the tile's 50 m × 50 m.
+
+    Derived data for exercising the thermal paths: no public scene has thermal and LiDAR of the same
+    place, so these are real temperature readings, but not of this place. ``uint16`` writes
+    centi-kelvin (°C = value × 0.01 − 273.15), as thermal orthomosaics often do.
+    """
+    import numpy as np
+    import rasterio
+
+    from gaussianfusion_core.thermal import read_thermal
+
+    frame = read_thermal(FLIGHTS / "thermal-m2ea" / "frames" / "DJI_20250117111343_0139_T.JPG")
+    celsius = frame.celsius[:, 64:576]
+    with rasterio.open(IGN_RGB) as rgb:
+        left, top = rgb.bounds.left, rgb.bounds.top
+        size = rgb.bounds.right - rgb.bounds.left
+        crs = rgb.crs
+    values = np.round((celsius + 273.15) * 100).astype(np.uint16) if dtype == "uint16" else celsius
+    transform = rasterio.transform.from_origin(left, top, size / 512, size / 512)
+    with rasterio.open(path, "w", driver="GTiff", width=512, height=512, count=1, dtype=values.dtype,
+                       crs=crs, transform=transform) as dataset:
+        dataset.write(values, 1)
+    return path
+
+
+def derived_thermal_cloud(path: Path, motion=None, seed: int = 4):
+    """A thermal cloud derived from real data: a random half of the IGN tile's points carrying the
+    draped real °C of ``draped_thermal_raster``, moved by ``motion`` (4 × 4) when given. Returns
+    the unmoved cloud (the truth)."""
+    import numpy as np
+
+    from gaussianfusion_core.cloud import PointCloud
+    from gaussianfusion_core.io import read_cloud, read_raster, write_las
+    from gaussianfusion_core.transfer import sample_raster
+
+    cloud = read_cloud(IGN_LAZ)
+    order = np.random.default_rng(seed).permutation(len(cloud))
+    half = cloud.select(np.sort(order[: len(cloud) // 2]))
+    raster = read_raster(draped_thermal_raster(path.with_name("draped_celsius.tif")))
+    temperature = sample_raster(half, raster, ["temperature"]).values["temperature"]
+    half = PointCloud(half.xyz, half.origin, half.crs, {"temperature": temperature})
+    write_las(half if motion is None else half.transform(motion), path)
+    return half

@@ -19,7 +19,8 @@ from gaussianfusion_core.io import read_cloud
 from tests.conftest import FIXTURES
 
 IGN = "ign-77055-627760"
-ALL = ["sensor_clouds", "aligned_clouds", "change_distances", "fused_cloud", "integration_metrics"]
+FUSED = ["fused_cloud", "fused_rgb_thermal", "fused_rgb_lidar", "fused_thermal_lidar", "fused_rgb_thermal_lidar"]
+ALL = ["sensor_clouds", "aligned_clouds", "change_distances", *FUSED, "integration_metrics"]
 
 
 @pytest.fixture(scope="session")
@@ -71,7 +72,7 @@ def test_changing_a_stage_parameter_recomputes_that_stage_and_downstream_only(in
     edit_manifest(settings, IGN, 'sampling = "bilinear"', 'sampling = "nearest"')
     assert statuses(instance, settings) == {
         "sensor_clouds": "up to date", "aligned_clouds": "up to date", "change_distances": "up to date",
-        "fused_cloud": "materialized", "integration_metrics": "materialized"}
+        **dict.fromkeys(FUSED, "materialized"), "integration_metrics": "materialized"}
     edit_manifest(settings, IGN, "fscore_threshold = 0.05", "fscore_threshold = 0.1")
     assert statuses(instance, settings) == {**dict.fromkeys(ALL, "up to date"), "integration_metrics": "materialized"}
     table = pd.read_parquet(settings.products_root / IGN / "integration_metrics" / "integration_metrics.parquet")
@@ -98,8 +99,9 @@ def test_products_are_laz14_and_parquet_with_metadata_and_mlflow_runs(instance, 
     assert sorted(p.name for p in (product / "sensor_clouds").iterdir()) == ["lidar.laz"]
     table = pd.read_parquet(product / "integration_metrics" / "integration_metrics.parquet")
     assert list(table.columns[:6]) == ["cloud 1", "cloud 2", "RMSE", "Chamfer", "Hausdorff", "points"]
-    fused_vs_lidar = table[(table["cloud 1"] == "fused") & (table["cloud 2"] == "lidar")].iloc[0]
-    assert fused_vs_lidar["RMSE"] == 0 and fused_vs_lidar["points"] == 60653  # nothing moved or lost
+    lidar_vs_rgb_l = table[(table["cloud 1"] == "lidar") & (table["cloud 2"] == "RGB-L")].iloc[0]
+    assert lidar_vs_rgb_l["RMSE"] == 0 and lidar_vs_rgb_l["points"] == 60653  # nothing moved or lost
+    assert lidar_vs_rgb_l["batch"] == "pairwise"
 
     record = instance.get_latest_materialization_event(dg.AssetKey("fused_cloud"))
     metadata = record.asset_materialization.metadata
@@ -238,7 +240,7 @@ def test_nightly_schedule_requests_only_the_stale_assets(persistent_instance, se
     edit_manifest(settings, IGN, 'sampling = "bilinear"', 'sampling = "nearest"')
     requests = evaluate()
     assert [request.partition_key for request in requests] == [IGN]
-    assert [key.to_user_string() for key in requests[0].asset_selection] == ["fused_cloud", "integration_metrics"]
+    assert [key.to_user_string() for key in requests[0].asset_selection] == [*FUSED, "integration_metrics"]
 
 
 def _two_cloud_flight(settings, rgb_source, motion=None, extra=""):
@@ -323,3 +325,89 @@ def test_thermal_flight_reconstructs_a_georeferenced_cloud_with_temperature(inst
     assert {"temperature", "tau", "confidence"} <= set(fused.point_format.extra_dimension_names)
     assert "UTM zone 49N" in fused.header.parse_crs().name
     assert 5 < np.asarray(fused.temperature).min() < np.asarray(fused.temperature).max() < 45
+
+
+def _three_modality_flight(settings, extra=""):
+    """LiDAR and RGB orthophoto: the real IGN tile. Thermal: a cloud derived from real data (half of
+    the tile's points, moved by a known rigid motion, carrying real °C of an M2EA frame draped over
+    the tile; see ``derived_thermal_cloud``) — no public scene has all three sensors. The manifest
+    pins the inverse motion (registration itself is tested on its own above)."""
+    from tests.conftest import derived_thermal_cloud
+
+    folder = settings.flights_root / "ign-three-modalities"
+    folder.mkdir()
+    ign = settings.flights_root / IGN
+    for name in ("test_data_77055_627760_LA93_IGN69.laz", "test_data_rgb.tif"):
+        shutil.copy(ign / name, folder / name)
+    motion = np.eye(4)
+    motion[:3, 3] = [4.0, -3.0, 1.5]
+    derived_thermal_cloud(folder / "thermal_cloud.laz", motion)
+    rows = ", ".join("[" + ", ".join(repr(float(v)) for v in row) + "]" for row in np.linalg.inv(motion))
+    (folder / "flight.toml").write_text(
+        '[inputs.lidar]\ncloud = "test_data_77055_627760_LA93_IGN69.laz"\n'
+        '[inputs.rgb]\nraster = "test_data_rgb.tif"\n'
+        '[inputs.thermal]\ncloud = "thermal_cloud.laz"\n' + extra
+        + f"[aligned_clouds.pinned]\nthermal = [{rows}]\n")
+    return "ign-three-modalities"
+
+
+def _product(settings, flight, asset):
+    return read_cloud(settings.products_root / flight / asset / f"{asset}.laz")
+
+
+def test_every_modality_combination_is_a_product_with_its_own_attributes(instance, settings):
+    flight = _three_modality_flight(settings)
+    assert statuses(instance, settings, flight) == dict.fromkeys(ALL, "materialized")
+    rgb_t, rgb_l = _product(settings, flight, "fused_rgb_thermal"), _product(settings, flight, "fused_rgb_lidar")
+    t_l, rgb_t_l = _product(settings, flight, "fused_thermal_lidar"), _product(settings, flight, "fused_rgb_thermal_lidar")
+    lidar_points = len(read_cloud(settings.flights_root / flight / "test_data_77055_627760_LA93_IGN69.laz"))
+    assert len(rgb_t) == lidar_points // 2  # the thermal cloud's geometry: no LiDAR in RGB-T
+    assert len(rgb_l) == len(t_l) == len(rgb_t_l) == lidar_points
+    assert "temperature" not in rgb_l.attrs and rgb_l.attrs["red"].std() > 0.05
+    assert {"temperature", "tau"} <= set(t_l.attrs) and np.all(t_l.attrs["red"] == 0)  # the tile's own empty colour
+    for cloud in (rgb_t, rgb_t_l):
+        assert {"red", "green", "blue", "temperature", "tau", "normal_x", "normal_y", "normal_z",
+                "confidence", "source_modality"} <= set(cloud.attrs)
+        assert cloud.attrs["red"].std() > 0.05 and np.nanstd(cloud.attrs["temperature"]) > 1
+    assert np.mean(rgb_t_l.attrs["source_modality"] == 0b111) > 0.95
+    assert set(np.unique(rgb_l.attrs["source_modality"])) == {0b011}
+    # the same temperatures wherever the thermal cloud is: RGB-T-L and T-L agree point for point
+    np.testing.assert_array_equal(rgb_t_l.attrs["temperature"], t_l.attrs["temperature"])
+    assert np.nanmin(rgb_t_l.attrs["tau"]) >= 0 and np.nanmax(rgb_t_l.attrs["tau"]) <= 1
+
+
+def test_integration_metrics_has_the_methods_pairwise_and_compound_batches(instance, settings):
+    flight = _three_modality_flight(settings)
+    statuses(instance, settings, flight)
+    table = pd.read_parquet(settings.products_root / flight / "integration_metrics" / "integration_metrics.parquet")
+    assert list(table.columns[:6]) == ["cloud 1", "cloud 2", "RMSE", "Chamfer", "Hausdorff", "points"]
+    rows = {batch: set(zip(group["cloud 1"], group["cloud 2"])) for batch, group in table.groupby("batch")}
+    integrations = {"RGB-T", "RGB-L", "T-L", "RGB-T-L"}
+    assert rows["pairwise"] == {("lidar", "thermal")} | {(m, i) for m in ("lidar", "thermal") for i in integrations}
+    assert rows["compound"] == {("RGB-T-L", pair) for pair in ("RGB-T", "RGB-L", "T-L")}
+    assert rows["registration"] == {("thermal before registration", "lidar"), ("thermal", "lidar")}
+    indexed = table.set_index(["cloud 1", "cloud 2"])
+    assert indexed.loc[("RGB-T-L", "RGB-L"), "Chamfer"] == 0  # same LiDAR geometry
+    assert indexed.loc[("thermal", "RGB-T"), "Hausdorff"] == 0  # RGB-T keeps the thermal geometry
+    # the thermal half sits on the LiDAR points once aligned (1 cm quantisation of the product)
+    assert indexed.loc[("thermal", "lidar"), "RMSE"] < 0.01 < indexed.loc[("thermal before registration", "lidar"), "RMSE"]
+
+
+def test_combination_the_flight_cannot_make_is_an_empty_product_that_says_why(instance, settings):
+    statuses(instance, settings)
+    assert len(_product(settings, IGN, "fused_thermal_lidar")) == 0
+    record = instance.get_latest_materialization_event(dg.AssetKey("fused_thermal_lidar"))
+    assert record.asset_materialization.metadata["note"].value == "T-L not made: the flight has no thermal input"
+    assert len(_product(settings, IGN, "fused_rgb_lidar")) == 60653
+
+
+def test_tau_parameter_switches_between_robust_percentiles_and_min_max(instance, settings):
+    flight = _three_modality_flight(settings, '[sensor_clouds]\ntau = "minmax"\n')
+    statuses(instance, settings, flight)
+    thermal = read_cloud(settings.products_root / flight / "sensor_clouds" / "thermal.laz")
+    temperature, tau = thermal.attrs["temperature"], thermal.attrs["tau"]
+    assert tau[np.argmin(temperature)] == 0 and tau[np.argmax(temperature)] == 1
+    edit_manifest(settings, flight, 'tau = "minmax"', 'tau = "percentile"\ntau_percentiles = [5, 95]')
+    assert statuses(instance, settings, flight)["sensor_clouds"] == "materialized"
+    tau = read_cloud(settings.products_root / flight / "sensor_clouds" / "thermal.laz").attrs["tau"]
+    assert np.mean(tau == 0) == pytest.approx(0.05, abs=0.01) and np.mean(tau == 1) == pytest.approx(0.05, abs=0.01)

@@ -8,6 +8,7 @@ import laspy
 import numpy as np
 import pytest
 
+from gaussianfusion_assets.assets import FLIGHT_ASSETS
 from gaussianfusion_assets.cli import main
 from tests.conftest import AUTZEN_JPG, AUTZEN_LAS, BMX_2010, BMX_2023, FIXTURES, IGN_LAZ, IGN_RGB, shared_data
 
@@ -119,9 +120,10 @@ def test_materialize_prints_the_summary_and_reports_up_to_date_on_the_second_run
     args = ["materialize", "--flights-root", str(flights_root), "--flight", "autzen"]
     assert main(args) == 0
     first = capsys.readouterr().out
-    assert first.count("materialized") == 5 and "Dagster instance" in first and "MLflow store" in first
+    assets = len(FLIGHT_ASSETS)
+    assert first.count("materialized") == assets and "Dagster instance" in first and "MLflow store" in first
     assert main(args) == 0
-    assert capsys.readouterr().out.count("up to date") == 5
+    assert capsys.readouterr().out.count("up to date") == assets
     assert main(["materialize", "--flights-root", str(flights_root), "--flight", "nope"]) == 2
     assert "nope: no such flight" in capsys.readouterr().err
 
@@ -207,6 +209,15 @@ def test_thermal_writes_celsius_tiffs_and_prints_json_per_frame(tmp_path, capsys
     assert [row["width"] for row in rows] == [640, 640] and rows[0]["camera"].startswith("DJI")
     assert rows[0]["min"] < rows[0]["mean"] < rows[0]["max"]
     assert sorted(p.name for p in tmp_path.glob("*_celsius.tif")) == sorted(f"{f.stem}_celsius.tif" for f in frames)
+
+
+def test_thermal_reads_a_flir_frame_with_its_planck_calibration(tmp_path, capsys):
+    frame = FIXTURES / "thermal-flir" / "duo-pro-r.fff"
+    assert main(["thermal", str(frame), "-o", str(tmp_path), "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    assert row["camera"] == "FLIR Duo Pro R" and (row["width"], row["height"]) == (640, 512)
+    assert 0 < row["min"] < row["mean"] < row["max"] < 25
+    assert (tmp_path / "duo-pro-r_celsius.tif").is_file()
 
 
 def test_thermal_refuses_a_photo_that_is_not_radiometric(capsys):

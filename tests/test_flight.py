@@ -60,3 +60,22 @@ def test_inputs_fingerprint_follows_the_input_files_bytes(tmp_path):
     raster = folder / "test_data_irc.tif"
     raster.write_bytes(raster.read_bytes() + b"\0")
     assert inputs_fingerprint(load_manifest(folder)) != before
+
+
+@pytest.mark.parametrize("text, message", [
+    ('[inputs.thermal]\nscale = 0.01\n', r"\[inputs.thermal\] has 'scale' without 'raster'"),
+    ('[inputs.thermal]\nraster = "t.tif"\nscale = "0.01"\n', "scale and offset of 't.tif' must be numbers"),
+    ('[inputs.lidar]\ncloud = "a.laz"\n[sensor_clouds]\ntau = "zscore"\n', "unknown τ normalisation 'zscore'"),
+    ('[inputs.lidar]\ncloud = "a.laz"\n[sensor_clouds]\ntau_percentiles = [99, 1]\n', "0 ≤ low < high ≤ 100"),
+    ('[inputs.lidar]\ncloud = "a.laz"\n[sensor_clouds]\ntau_percentiles = [1]\n', "must be two numbers"),
+])
+def test_bad_thermal_scale_or_tau_parameters_are_rejected(tmp_path, text, message):
+    with pytest.raises(InputError, match=message):
+        load_manifest(_manifest_with(tmp_path, text))
+
+
+def test_raster_scale_is_part_of_the_inputs_fingerprint(tmp_path):
+    base = '[inputs.lidar]\ncloud = "test_data_77055_627760_LA93_IGN69.laz"\n[inputs.thermal]\nraster = "test_data_rgb.tif"\n'
+    first = inputs_fingerprint(load_manifest(_manifest_with(tmp_path / "a", base + "scale = 0.01\n")))
+    second = inputs_fingerprint(load_manifest(_manifest_with(tmp_path / "b", base + "scale = 0.02\n")))
+    assert first != second

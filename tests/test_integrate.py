@@ -8,7 +8,8 @@ from gaussianfusion_core.flight import load_manifest
 from gaussianfusion_core.integrate import fuse, read_sensor_clouds
 from gaussianfusion_core.io import read_raster
 from gaussianfusion_core.transfer import sample_raster
-from tests.conftest import AUTZEN_FLIGHT, IGN_FLIGHT, IGN_IRC, IGN_RGB
+from gaussianfusion_core.errors import InputError
+from tests.conftest import AUTZEN_FLIGHT, IGN_FLIGHT, IGN_IRC, IGN_LAZ, IGN_RGB
 
 
 def _fused(folder):
@@ -74,3 +75,47 @@ def test_fused_cloud_carries_the_attribute_vector_with_unit_normals_pointing_up(
     normals = np.column_stack([fused.attrs[f"normal_{axis}"] for axis in "xyz"])
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-5)
     assert (normals[:, 2] >= 0).all()
+
+
+def _thermal_raster_flight(tmp_path, scale_lines):
+    from tests.conftest import draped_thermal_raster
+
+    folder = tmp_path / "lidar-thermal-ortho"
+    folder.mkdir()
+    draped_thermal_raster(folder / "thermal_centikelvin.tif", "uint16")
+    (folder / "flight.toml").write_text(
+        f'[inputs.lidar]\ncloud = "{IGN_LAZ}"\n'
+        f'[inputs.thermal]\nraster = "thermal_centikelvin.tif"\nbands = ["temperature"]\n{scale_lines}')
+    return folder
+
+
+def test_thermal_orthomosaic_in_centikelvin_gives_celsius_and_tau_by_the_manifest_scale(tmp_path):
+    """Derived data: real °C draped over the IGN tile (``draped_thermal_raster``)."""
+    from tests.conftest import draped_thermal_raster
+
+    folder = _thermal_raster_flight(tmp_path, "scale = 0.01\noffset = -273.15\n")
+    clouds, fused = _fused(folder)
+    celsius = read_raster(draped_thermal_raster(tmp_path / "celsius.tif"))
+    expected = sample_raster(clouds["lidar"], celsius, ["temperature"]).values["temperature"]
+    np.testing.assert_allclose(fused.attrs["temperature"], expected, atol=0.006)
+    assert 0 <= fused.attrs["tau"].min() and fused.attrs["tau"].max() <= 1 and fused.attrs["tau"].std() > 0.1
+    assert (fused.attrs["source_modality"] == 0b101).all()
+
+
+def test_integer_thermal_raster_without_a_scale_is_refused(tmp_path):
+    folder = _thermal_raster_flight(tmp_path, "")
+    with pytest.raises(InputError, match="thermal_centikelvin.tif: integer temperature raster needs 'scale'"):
+        _fused(folder)
+
+
+def test_combination_uses_only_its_modalities(tmp_path):
+    from gaussianfusion_core.integrate import unsupported_reason
+
+    folder = _thermal_raster_flight(tmp_path, "scale = 0.01\noffset = -273.15\n")
+    manifest = load_manifest(folder)
+    clouds = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
+    lidar_alone = fuse(manifest, clouds, manifest.params("fused_cloud"), ("lidar",))
+    assert "temperature" not in lidar_alone.attrs and (lidar_alone.attrs["source_modality"] == 1).all()
+    assert unsupported_reason(manifest, ("rgb", "thermal")) == "the flight has no rgb input"
+    assert unsupported_reason(manifest, ("thermal",)).startswith("none of thermal brings a cloud")
+    assert unsupported_reason(manifest, ("thermal", "lidar")) is None

@@ -1,4 +1,4 @@
-"""Radiometric thermal frames (real DJI Mavic 2 Enterprise Advanced R-JPEGs) to °C, and τ."""
+"""Radiometric thermal frames to °C (real DJI Mavic 2 Enterprise Advanced R-JPEGs, real FLIR frames), and τ."""
 
 import csv
 
@@ -7,8 +7,15 @@ import pytest
 
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.raster import read_raster_pixels, write_single_band_tiff
-from gaussianfusion_core.thermal import normalised_temperature, read_thermal, read_thermal_frames
-from tests.conftest import shared_data
+from gaussianfusion_core.thermal import (
+    FlirRadiometry,
+    TauScale,
+    is_radiometric,
+    normalised_temperature,
+    read_thermal,
+    read_thermal_frames,
+)
+from tests.conftest import FIXTURES, shared_data
 
 
 @pytest.fixture(scope="module")
@@ -83,5 +90,92 @@ def test_tau_is_zero_to_one_by_robust_percentiles_or_min_max(frames):
     robust = normalised_temperature(celsius)
     assert robust.min() == 0 and robust.max() == 1
     assert np.mean(robust == 0) == pytest.approx(0.01, abs=0.005)  # the coldest 1 % clip to 0
-    minmax = normalised_temperature(celsius, "minmax")
+    minmax = normalised_temperature(celsius, TauScale("minmax"))
     assert minmax[np.argmin(celsius)] == 0 and minmax[np.argmax(celsius)] == 1
+
+
+# --- FLIR: real frames from flirpy's test data (fixtures/thermal-flir/PROVENANCE.md) ---------------
+
+FLIR = FIXTURES / "thermal-flir"
+
+
+def exiftool_reference() -> dict[str, str]:
+    lines = (FLIR / "duo-pro-r.exiftool.txt").read_text().splitlines()
+    return {key.strip(): value.strip() for key, value in (line.split(":", 1) for line in lines)}
+
+
+def flir_jpeg(fff: bytes, path, drop: int | None = None):
+    """Wrap FFF data in a JPEG's APP1 ``FLIR`` segments, as FLIR cameras write radiometric JPEGs."""
+    import io
+    import struct
+
+    from PIL import Image
+
+    preview = io.BytesIO()
+    Image.new("L", (64, 48), 128).save(preview, "JPEG")
+    jpeg = preview.getvalue()
+    chunks = [fff[start:start + 65000] for start in range(0, len(fff), 65000)]
+    segments = b"".join(b"\xff\xe1" + struct.pack(">H", len(chunk) + 10) + b"FLIR\x00\x01"
+                        + bytes([number, len(chunks) - 1]) + chunk
+                        for number, chunk in enumerate(chunks) if number != drop)
+    path.write_bytes(jpeg[:2] + segments + jpeg[2:])
+    return path
+
+
+def test_flir_fff_frame_gives_exiftools_calibration_gps_and_a_plausible_scene():
+    frame = read_thermal(FLIR / "duo-pro-r.fff")
+    reference = exiftool_reference()
+    assert frame.camera == "FLIR " + reference["Camera Model"]
+    assert frame.metadata["planck_r1"] == float(reference["Planck R1"])
+    assert frame.metadata["planck_b"] == float(reference["Planck B"])
+    assert frame.metadata["planck_o"] == float(reference["Planck O"])
+    assert frame.metadata["planck_r2"] == float(reference["Planck R2"])
+    assert frame.metadata["emissivity"] == pytest.approx(float(reference["Emissivity"]), abs=1e-4)
+    assert frame.metadata["object_distance"] == pytest.approx(50.0)
+    latitude, longitude, altitude = frame.gps
+    assert latitude == pytest.approx(53 + 26 / 60 + 56.06 / 3600, abs=1e-5)
+    assert longitude == pytest.approx(-(2 + 48 / 60 + 54.09 / 3600), abs=1e-5)
+    assert altitude == pytest.approx(float(reference["GPS Altitude"].split()[0]), abs=0.01)
+    assert frame.celsius.shape == (512, 640)
+    assert 0 < frame.celsius.min() < frame.celsius.max() < 25  # a November morning in England
+
+
+def test_flir_conversion_inverts_plancks_law_and_corrects_for_emissivity():
+    from dataclasses import replace
+
+    frame = read_thermal(FLIR / "duo-pro-r.fff")
+    constants = {k: frame.metadata[k] for k in ("planck_r1", "planck_r2", "planck_b", "planck_f", "planck_o")}
+    blackbody = FlirRadiometry(**constants)  # emissivity 1, no air, no window: Planck alone
+    kelvin = np.array([[263.15, 283.15], [303.15, 353.15]])
+    np.testing.assert_allclose(blackbody.celsius(blackbody.counts(kelvin)), kelvin - 273.15, atol=1e-4)
+    # A grey body warmer than its surroundings reads warmer once its emissivity is accounted for.
+    grey = replace(blackbody, emissivity=0.9, reflected_temperature=273.15)
+    counts = blackbody.counts(np.array([[293.15]]))
+    assert grey.celsius(counts)[0, 0] > blackbody.celsius(counts)[0, 0]
+
+
+def test_flir_radiometric_jpeg_reads_the_same_temperatures_as_its_fff(tmp_path):
+    fff = (FLIR / "duo-pro-r.fff").read_bytes()
+    jpeg = flir_jpeg(fff, tmp_path / "FLIR0001.jpg")
+    assert is_radiometric(jpeg)
+    np.testing.assert_array_equal(read_thermal(jpeg).celsius, read_thermal(FLIR / "duo-pro-r.fff").celsius)
+    with pytest.raises(InputError, match="FLIR0002.jpg: corrupt FLIR JPEG: 10 of 11 FLIR segments"):
+        read_thermal(flir_jpeg(fff, tmp_path / "FLIR0002.jpg", drop=3))
+
+
+def test_flir_fff_with_a_little_endian_index_reads_too():
+    frame = read_thermal(FLIR / "t420.fff")
+    assert frame.camera.startswith("FLIR T420") and frame.celsius.shape == (240, 320)
+    assert 15 < np.median(frame.celsius) < 35  # an indoor scene
+
+
+def test_flir_jpeg_without_a_thermal_image_is_refused():
+    with pytest.raises(InputError, match="exiftool-flir-i7-trimmed.jpg: FLIR raw thermal image is 8 × 8 × 3"):
+        read_thermal(FLIR / "exiftool-flir-i7-trimmed.jpg")
+
+
+def test_truncated_flir_frame_is_reported_with_its_name(tmp_path):
+    broken = tmp_path / "cut.fff"
+    broken.write_bytes((FLIR / "duo-pro-r.fff").read_bytes()[:400_000])
+    with pytest.raises(InputError, match="cut.fff: corrupt FLIR data"):
+        read_thermal(broken)

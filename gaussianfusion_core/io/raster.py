@@ -36,6 +36,13 @@ class Raster:
             return float(np.iinfo(self.data.dtype).max)
         return 1.0
 
+    @property
+    def valid(self) -> np.ndarray:
+        """(H, W) bool: False where every band holds the no-data value (GDAL's dataset mask)."""
+        if self.nodata is None:
+            return np.ones(self.data.shape[1:], dtype=bool)
+        return ~np.all(self.data == self.nodata, axis=0)
+
     def bounds(self) -> tuple[float, float, float, float]:
         """(xmin, ymin, xmax, ymax) of the raster's footprint in its CRS."""
         height, width = self.data.shape[1:]
