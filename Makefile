@@ -51,6 +51,7 @@ benchmark: install
 	$(BIN)/python benchmarks/registration.py
 	$(BIN)/python benchmarks/transfer.py
 	$(BIN)/python benchmarks/sfm.py
+	$(BIN)/python benchmarks/accuracy.py
 
 clean:
 	rm -rf products .dagster .mlflow

@@ -1,4 +1,4 @@
-"""Held-out transfer accuracy on real attributes: hide 20 % of the points' values (seeded),
+"""Held-out transfer accuracy on real attributes: hide 20 % of the points' values (``--seed``),
 predict them from the other 80 %, report MAE — over all hidden points and over those whose
 neighbourhood spans an attribute edge.
 
@@ -7,7 +7,7 @@ neighbourhood spans an attribute edge.
 - Thermal cloud: the 33 real M2EA frames reconstructed by ``sfm`` (°C per point). Edge: the 8
   nearest known points span more than ``THERMAL_EDGE`` °C.
 
-Usage: ``python benchmarks/accuracy.py [--skip-thermal]``.
+Usage: ``python benchmarks/accuracy.py [--skip-thermal] [--seed N]``.
 """
 
 from __future__ import annotations
@@ -23,22 +23,23 @@ from scipy.spatial import cKDTree
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-COLOUR_EDGE, THERMAL_EDGE, HIDDEN_SHARE, SEED = 0.25, 3.0, 0.2, 0
+COLOUR_EDGE, THERMAL_EDGE, HIDDEN_SHARE = 0.25, 6.0, 0.2
 BANDS = ("red", "green", "blue", "nir")
 #: (label, method, InterpolationParams keyword arguments)
 SETTINGS = [
     ("nearest", "nearest", {}),
     ("gaussian f=0.4", "gaussian", {"sigma_factor": 0.4}),
-    ("gaussian f=0.7 (default)", "gaussian", {}),
+    ("gaussian f=0.5 (default)", "gaussian", {}),
+    ("gaussian f=0.7", "gaussian", {"sigma_factor": 0.7}),
     ("gaussian f=1.0", "gaussian", {"sigma_factor": 1.0}),
-    ("gaussian f=0.7 k=16", "gaussian", {"k": 16}),
+    ("gaussian k=16", "gaussian", {"k": 16}),
     ("gaussian mahalanobis", "gaussian", {"metric": "mahalanobis"}),
     ("bilateral", "bilateral", {}),
     ("bilateral guide z", "bilateral", {"guide": "z"}),
 ]
 
 
-def held_out(cloud, names, seed=SEED):
+def held_out(cloud, seed):
     hidden = np.random.default_rng(seed).random(len(cloud)) < HIDDEN_SHARE
     return cloud.select(~hidden), cloud.select(hidden)
 
@@ -65,7 +66,7 @@ def rows_for(source, target, names, edge, settings, extra=()):
     return rows
 
 
-def orthophoto_table():
+def orthophoto_table(args):
     from benchmarks.run import table
     from gaussianfusion_core.integrate import colorize
     from gaussianfusion_core.io import read_cloud, read_raster
@@ -74,7 +75,7 @@ def orthophoto_table():
     tile = read_cloud(IGN_LAZ)
     tile, _ = colorize(tile, read_raster(IGN_RGB), ["red", "green", "blue"])
     tile, _ = colorize(tile, read_raster(IGN_IRC), ["nir", "", ""])
-    source, target = held_out(tile, BANDS)
+    source, target = held_out(tile, args.seed)
     edge = edge_mask(source, target, BANDS, COLOUR_EDGE)
     rows = rows_for(source, target, BANDS, edge, SETTINGS, [("bilateral guide intensity", "bilateral",
                                                             {"guide": "intensity"})])
@@ -83,7 +84,7 @@ def orthophoto_table():
           ["method", "MAE", "vs nearest", "MAE at edges", "vs nearest at edges"], rows)
 
 
-def thermal_table():
+def thermal_table(args):
     from benchmarks.run import table
     from gaussianfusion_core.sfm import reconstruct
     from tests.conftest import shared_data
@@ -91,7 +92,7 @@ def thermal_table():
     with tempfile.TemporaryDirectory() as work:
         cloud = reconstruct(shared_data() / "thermal-m2ea-seq", Path(work)).cloud
     cloud = cloud.select(np.isfinite(cloud.attrs["temperature"]))
-    source, target = held_out(cloud, ["temperature"])
+    source, target = held_out(cloud, args.seed)
     edge = edge_mask(source, target, ["temperature"], THERMAL_EDGE)
     rows = rows_for(source, target, ["temperature"], edge, SETTINGS)
     table(f"held-out °C on the 33-frame thermal SfM cloud ({len(target):,} hidden points, "
@@ -102,10 +103,12 @@ def thermal_table():
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-thermal", action="store_true", help="leave out the SfM of the 33 frames")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="which points are hidden (0 reports; 1 is the validation split that chose f)")
     args = parser.parse_args()
-    orthophoto_table()
+    orthophoto_table(args)
     if not args.skip_thermal:
-        thermal_table()
+        thermal_table(args)
 
 
 if __name__ == "__main__":

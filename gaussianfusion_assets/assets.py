@@ -47,8 +47,8 @@ warnings.filterwarnings("ignore", message="Function `observable_source_asset` is
 
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
-CODE_VERSIONS = {"sensor_clouds": "2", "aligned_clouds": "1", "change_distances": "1", "fused_cloud": "3",
-                 **{f"fused_{combination}": "1" for combination in COMBINATIONS}, "integration_metrics": "3"}
+CODE_VERSIONS = {"sensor_clouds": "2", "aligned_clouds": "1", "change_distances": "1", "fused_cloud": "4",
+                 **{f"fused_{combination}": "2" for combination in COMBINATIONS}, "integration_metrics": "3"}
 
 
 def params_source_name(stage: str) -> str:

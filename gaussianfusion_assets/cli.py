@@ -101,7 +101,8 @@ def _parser() -> argparse.ArgumentParser:
     transfer.add_argument("--attrs", required=True, help="comma-separated attribute names, e.g. red,green,blue")
     transfer.add_argument("--method", choices=("nearest", "gaussian", "bilateral"), default="gaussian")
     transfer.add_argument("-k", type=int, default=8, help="neighbours (default 8)")
-    transfer.add_argument("--sigma-factor", type=float, default=0.7, help="σ = f × median kNN distance (0.4–1.0)")
+    transfer.add_argument("--sigma-factor", type=float,
+                          help="σ = f × median kNN distance (0.4–1.0; default 0.5)")
     transfer.add_argument("--guide", help="bilateral guide: z or an attribute both clouds carry")
     transfer.add_argument("--max-distance", type=float, help="unassigned beyond this distance (CRS units)")
     transfer.add_argument("--metric", choices=("euclidean", "mahalanobis"), default="euclidean",
@@ -316,8 +317,9 @@ def _transfer(args) -> int:
 
     source, target = read_cloud(args.source), read_cloud(args.target)
     names = [name.strip() for name in args.attrs.split(",") if name.strip()]
-    params = InterpolationParams(k=args.k, sigma_factor=args.sigma_factor, guide=args.guide,
-                                 max_distance=args.max_distance, metric=args.metric)
+    chosen = {"sigma_factor": args.sigma_factor} if args.sigma_factor is not None else {}
+    params = InterpolationParams(k=args.k, guide=args.guide, max_distance=args.max_distance, metric=args.metric,
+                                 **chosen)
     moved = interpolate(source, target, names, args.method, params)
     result = merged(target, moved.values, moved.confidence > 0)
     write_cloud(result.with_attrs(confidence=moved.confidence), args.output)

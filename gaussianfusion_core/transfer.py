@@ -136,8 +136,9 @@ FALLBACK_CONFIDENCE = 0.5
 class InterpolationParams:
     """Gaussian-weighted kNN interpolation settings.
 
-    ``k`` neighbours; σ per target point = ``sigma_factor`` (0.4–1.0) × the median of its k
-    neighbour distances; neighbours beyond ``truncation`` × σ contribute nothing. When the kept
+    ``k`` neighbours; σ per target point = ``sigma_factor`` (0.4–1.0; default 0.5, the best of
+    0.4–0.7 on a validation split of both held-out benchmarks, ``benchmarks/accuracy.py``) × the
+    median of its k neighbour distances; neighbours beyond ``truncation`` × σ contribute nothing. When the kept
     weights sum below ``min_weight`` the point falls back to its nearest neighbour (``fallback =
     "nearest"``, confidence 0.5) or stays unassigned (``"unassigned"``: NaN, confidence 0).
     ``max_distance`` (CRS units, None = no limit): points whose nearest source is farther are
@@ -152,7 +153,7 @@ class InterpolationParams:
     """
 
     k: int = 8
-    sigma_factor: float = 0.7
+    sigma_factor: float = 0.5
     truncation: float = 3.0
     min_weight: float = 1e-3
     fallback: str = "nearest"
