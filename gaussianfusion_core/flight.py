@@ -36,13 +36,16 @@ class RasterInput:
 
 @dataclass(frozen=True)
 class ModalityInput:
-    """One modality's source: a cloud file, rasters, or a folder of images."""
+    """One modality's source: a cloud file, rasters, or a folder of images. ``scale``/``offset``
+    turn integer temperature TIFF frames of an image folder into °C (value × scale + offset)."""
 
     modality: str
     cloud: Path | None = None
     rasters: tuple[RasterInput, ...] = ()
     images: Path | None = None
     previous_epoch: Path | None = None
+    scale: float | None = None
+    offset: float = 0.0
 
     def files(self) -> list[Path]:
         """Every file this input reads, in a fixed order."""
@@ -191,6 +194,7 @@ def inputs_fingerprint(manifest: FlightManifest) -> str:
     described = {modality: {"cloud": spec.cloud and relative(spec.cloud),
                             "previous_epoch": spec.previous_epoch and relative(spec.previous_epoch),
                             "images": spec.images and relative(spec.images),
+                            "frame_scale": [spec.scale, spec.offset],
                             "rasters": [[relative(r.path), list(r.bands), r.scale, r.offset] for r in spec.rasters]}
                  for modality, spec in sorted(manifest.inputs.items())}
     digest.update(_canonical({"crs": manifest.crs, "inputs": described}))
@@ -251,8 +255,9 @@ def _modality_input(path: Path, modality: str, spec: Any) -> ModalityInput:
     rasters = [{"path": spec["raster"], **{key: spec[key] for key in RASTER_KEYS[1:] if key in spec}}] \
         if "raster" in spec else []
     for key in RASTER_KEYS[1:]:
-        if key in spec and "raster" not in spec:
-            raise InputError(path, f"[inputs.{modality}] has {key!r} without 'raster'")
+        if key in spec and "raster" not in spec and not (key != "bands" and "images" in spec):
+            owners = "'raster'" if key == "bands" else "'raster' or 'images'"
+            raise InputError(path, f"[inputs.{modality}] has {key!r} without {owners}")
     rasters += list(spec.get("rasters", []))
     kinds = [kind for kind, present in (("cloud", "cloud" in spec), ("raster", bool(rasters)),
                                         ("images", "images" in spec)) if present]
@@ -269,18 +274,28 @@ def _modality_input(path: Path, modality: str, spec: Any) -> ModalityInput:
         bands = raster.get("bands") or ["red", "green", "blue"]
         if not all(isinstance(band, str) for band in bands):
             raise InputError(path, f"band names of {raster['path']!r} must be strings")
-        scale, offset = raster.get("scale", 1.0), raster.get("offset", 0.0)
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (scale, offset)) \
-                or scale == 0:
-            raise InputError(path, f"scale and offset of {raster['path']!r} must be numbers (scale ≠ 0)")
-        raster_inputs.append(RasterInput(folder / raster["path"], tuple(bands), float(scale), float(offset)))
+        scale, offset = _scale_offset(path, repr(raster["path"]), raster)
+        raster_inputs.append(RasterInput(folder / raster["path"], tuple(bands), scale, offset))
+    frame_scale, frame_offset = None, 0.0
+    if "images" in spec and ("scale" in spec or "offset" in spec):
+        frame_scale, frame_offset = _scale_offset(path, f"the images of [inputs.{modality}]", spec)
     return ModalityInput(
         modality,
         cloud=folder / spec["cloud"] if "cloud" in spec else None,
         rasters=tuple(raster_inputs),
         images=folder / spec["images"] if "images" in spec else None,
         previous_epoch=folder / spec["previous_epoch"] if "previous_epoch" in spec else None,
+        scale=frame_scale,
+        offset=frame_offset,
     )
+
+
+def _scale_offset(path: Path, owner: str, table: dict) -> tuple[float, float]:
+    """``scale`` (default 1) and ``offset`` (default 0) of a table, checked to be numbers."""
+    scale, offset = table.get("scale", 1.0), table.get("offset", 0.0)
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (scale, offset)) or scale == 0:
+        raise InputError(path, f"scale and offset of {owner} must be numbers (scale ≠ 0)")
+    return float(scale), float(offset)
 
 
 def _stage_params(path: Path, stage: str, cls: type, table: dict):

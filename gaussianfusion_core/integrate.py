@@ -27,6 +27,7 @@ from gaussianfusion_core.flight import (
     ChangeDistancesParams,
     FlightManifest,
     FusedCloudParams,
+    ModalityInput,
     RasterInput,
     SensorCloudsParams,
 )
@@ -49,7 +50,7 @@ def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> 
     clouds: dict[str, PointCloud] = {}
     for modality, spec in manifest.inputs.items():
         if spec.images is not None:
-            clouds[modality] = reconstruct_images(spec.images, tau_scale=params.tau_scale).cloud
+            clouds[modality] = reconstruct_images(spec, tau_scale=params.tau_scale).cloud
             continue
         if spec.cloud is None:
             continue
@@ -117,16 +118,16 @@ def change_against_previous_epoch(
     return m3c2(previous, current, default_core_points(previous, resolved), resolved)
 
 
-def reconstruct_images(images: Path, seed: int = 0, tau_scale: TauScale = TauScale()):
-    """Structure from motion of an image folder, worked in a temporary folder; the SfmResult."""
+def reconstruct_images(spec: ModalityInput, seed: int = 0, tau_scale: TauScale = TauScale()):
+    """Structure from motion of an input's image folder, worked in a temporary folder; the SfmResult."""
     import tempfile
 
     from gaussianfusion_core.sfm import reconstruct
 
-    if not images.is_dir():
-        raise InputError(images, "image folder not found")
+    if not spec.images.is_dir():
+        raise InputError(spec.images, "image folder not found")
     with tempfile.TemporaryDirectory(prefix="gaussianfusion-sfm-") as work:
-        return reconstruct(images, Path(work), seed, tau_scale)
+        return reconstruct(spec.images, Path(work), seed, tau_scale, spec.scale, spec.offset)
 
 
 def reference_modality(clouds: dict[str, PointCloud]) -> str:

@@ -52,11 +52,13 @@ class SfmResult:
 
 
 def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
-                tau_scale: TauScale = TauScale()) -> SfmResult:
+                tau_scale: TauScale = TauScale(), tiff_scale: float | None = None,
+                tiff_offset: float = 0.0) -> SfmResult:
     """Reconstruct ``images_dir`` into ``work_dir`` (COLMAP database, ``sparse/`` text model).
 
     Thermal points get °C from the frames that see them, and τ scaled over every pixel of the
-    flight's frames by ``tau_scale``."""
+    flight's frames by ``tau_scale``. Integer temperature TIFF frames need ``tiff_scale``:
+    °C = value × tiff_scale + tiff_offset."""
     import pycolmap
 
     images_dir, work_dir = Path(images_dir), Path(work_dir)
@@ -69,7 +71,7 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
     shutil.rmtree(work_dir, ignore_errors=True)
     prepared = work_dir / "images"
     prepared.mkdir(parents=True)
-    frames = _thermal_frames(paths)
+    frames = _thermal_frames(paths, tiff_scale, tiff_offset)
     names = _prepare_images(paths, frames, prepared)
     timings["decode"] = time.perf_counter() - started
 
@@ -127,9 +129,9 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
                      gps_residual, spread, timings, message, posed)
 
 
-def _thermal_frames(paths: list[Path]) -> list[ThermalFrame]:
+def _thermal_frames(paths: list[Path], scale: float | None, offset: float) -> list[ThermalFrame]:
     """Decoded frames when the folder holds radiometric thermal frames, else [] (photos)."""
-    return read_thermal_frames(paths) if is_radiometric(paths[0]) else []
+    return read_thermal_frames(paths, scale, offset) if is_radiometric(paths[0]) else []
 
 
 def _prepare_images(paths: list[Path], frames: list[ThermalFrame], folder: Path) -> list[str]:

@@ -63,7 +63,9 @@ def test_inputs_fingerprint_follows_the_input_files_bytes(tmp_path):
 
 
 @pytest.mark.parametrize("text, message", [
-    ('[inputs.thermal]\nscale = 0.01\n', r"\[inputs.thermal\] has 'scale' without 'raster'"),
+    ('[inputs.thermal]\nscale = 0.01\n', r"\[inputs.thermal\] has 'scale' without 'raster' or 'images'"),
+    ('[inputs.thermal]\nimages = "frames"\nbands = ["temperature"]\n', "has 'bands' without 'raster'"),
+    ('[inputs.thermal]\nimages = "frames"\nscale = true\n', "scale and offset of the images of"),
     ('[inputs.thermal]\nraster = "t.tif"\nscale = "0.01"\n', "scale and offset of 't.tif' must be numbers"),
     ('[inputs.lidar]\ncloud = "a.laz"\n[sensor_clouds]\ntau = "zscore"\n', "unknown τ normalisation 'zscore'"),
     ('[inputs.lidar]\ncloud = "a.laz"\n[sensor_clouds]\ntau_percentiles = [99, 1]\n', "0 ≤ low < high ≤ 100"),

@@ -119,3 +119,29 @@ def test_combination_uses_only_its_modalities(tmp_path):
     assert unsupported_reason(manifest, ("rgb", "thermal")) == "the flight has no rgb input"
     assert unsupported_reason(manifest, ("thermal",)).startswith("none of thermal brings a cloud")
     assert unsupported_reason(manifest, ("thermal", "lidar")) is None
+
+
+def _tiff_frames_flight(tmp_path, scale_lines):
+    """Six real M2EA frames rewritten as uint16 centi-kelvin TIFFs (as some thermal exports are)."""
+    from gaussianfusion_core.io.raster import write_single_band_tiff
+    from gaussianfusion_core.thermal import read_thermal
+    from tests.conftest import FLIGHTS
+
+    folder = tmp_path / "tiff-frames"
+    (folder / "frames").mkdir(parents=True)
+    for path in sorted((FLIGHTS / "thermal-m2ea" / "frames").glob("*.JPG"))[:6]:
+        centikelvin = np.round((read_thermal(path).celsius + 273.15) * 100).astype(np.uint16)
+        write_single_band_tiff(centikelvin, folder / "frames" / f"{path.stem}.tif")
+    (folder / "flight.toml").write_text(f'[inputs.thermal]\nimages = "frames"\n{scale_lines}')
+    return folder
+
+
+def test_integer_tiff_frames_take_the_manifest_scale_into_celsius(tmp_path):
+    folder = _tiff_frames_flight(tmp_path, "scale = 0.01\noffset = -273.15\n")
+    manifest = load_manifest(folder)
+    thermal = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))["thermal"]
+    assert len(thermal) > 100
+    assert 5 < np.nanmin(thermal.attrs["temperature"]) < np.nanmax(thermal.attrs["temperature"]) < 45
+    with pytest.raises(InputError, match="needs a scale"):
+        manifest = load_manifest(_tiff_frames_flight(tmp_path / "unscaled", ""))
+        read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
