@@ -2,9 +2,10 @@
 
 ``flight_inputs`` (observed: hash of the manifest's inputs and the input files' bytes) and one
 ``<stage>_params`` source per stage (observed: hash of that stage's parameters) feed
-``sensor_clouds`` → ``fused_cloud`` → ``integration_metrics``. Because each stage depends only on
-its own parameter source, changing one stage's parameter makes that stage and what is downstream
-of it stale, and nothing upstream. Each asset is a thin call into ``gaussianfusion_core``.
+``sensor_clouds`` → ``aligned_clouds`` → ``fused_cloud`` and one ``fused_<combination>`` per
+modality combination → ``integration_metrics``, with ``change_distances`` beside them. Because each
+stage depends only on its own parameter source, changing one stage's parameter makes that stage
+and what is downstream of it stale, and nothing upstream. Each asset is a thin call into ``gaussianfusion_core``.
 """
 
 
@@ -168,6 +169,15 @@ def aligned_clouds(
     return aligned
 
 
+def _empty_product(context, mlflow, manifest, stage: str, started: float, aligned_clouds: dict[str, PointCloud],
+                   metrics: dict[str, float], note: str) -> PointCloud:
+    """An empty cloud (the reference's CRS and layout) for a product the flight cannot make, with
+    the reason as the ``note`` of its metadata."""
+    _report(context, mlflow, manifest, stage, started, metrics, extra_metadata={"note": note})
+    reference = aligned_clouds[reference_modality(aligned_clouds)]
+    return reference.select(np.zeros(0, dtype=np.intp))
+
+
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["change_distances"], group_name="change",
     deps=[flight_inputs, params_source_name("change_distances")],
@@ -183,10 +193,8 @@ def change_distances(
     manifest = flights.manifest(context.partition_key)
     change = change_against_previous_epoch(manifest, aligned_clouds, manifest.params("change_distances"))
     if change is None:
-        reference = aligned_clouds[reference_modality(aligned_clouds)]
-        _report(context, mlflow, manifest, "change_distances", started, {"core_points": 0},
-                extra_metadata={"note": "no previous epoch in the manifest"})
-        return reference.select(np.zeros(0, dtype=np.intp))
+        return _empty_product(context, mlflow, manifest, "change_distances", started, aligned_clouds,
+                              {"core_points": 0}, "no previous epoch in the manifest")
     distance = change.attrs["distance"]
     _report(context, mlflow, manifest, "change_distances", started, {
         "core_points": len(change),
@@ -245,10 +253,8 @@ def fused_combination_asset(combination: str) -> dg.AssetsDefinition:
         manifest = flights.manifest(context.partition_key)
         reason = unsupported_reason(manifest, modalities)
         if reason is not None:
-            _report(context, mlflow, manifest, "fused_cloud", started, {"points": 0},
-                    extra_metadata={"note": f"{label} not made: {reason}"})
-            reference = aligned_clouds[reference_modality(aligned_clouds)]
-            return reference.select(np.zeros(0, dtype=np.intp))
+            return _empty_product(context, mlflow, manifest, "fused_cloud", started, aligned_clouds,
+                                  {"points": 0}, f"{label} not made: {reason}")
         fused = fuse(manifest, aligned_clouds, manifest.params("fused_cloud"), modalities)
         _fused_report(context, mlflow, manifest, started, fused, f"{label} integration")
         return fused

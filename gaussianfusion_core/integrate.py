@@ -192,7 +192,7 @@ def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedC
         confidence = np.minimum(confidence, moved.confidence)
         modality_mask[moved.confidence > 0] |= MODALITY_BITS[modality]
     tau_scale = manifest.params("sensor_clouds").tau_scale
-    for modality in modalities:
+    for modality in (m for m in modalities if m in manifest.inputs):
         for raster_input in manifest.inputs[modality].rasters:
             raster = scaled_raster(read_raster(raster_input.path), raster_input)
             fused, sample = colorize(fused, raster, raster_input.bands, params.sampling)
