@@ -18,9 +18,14 @@ from pathlib import Path
 
 import dagster as dg
 import numpy as np
+import pandas as pd
 
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, params_json
+from gaussianfusion_assets.measure import measured
 from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.cluster import CLUSTERERS, clustering_row
+from gaussianfusion_core.features import ENCODERS, embed
+from gaussianfusion_core.project import project, projection_figure
 from gaussianfusion_core.compare import batch_table
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.figures import plan_view_png
@@ -49,7 +54,10 @@ warnings.filterwarnings("ignore", message="Function `observable_source_asset` is
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
 CODE_VERSIONS = {"sensor_clouds": "2", "aligned_clouds": "1", "change_distances": "1", "fused_cloud": "4",
-                 **{f"fused_{combination}": "2" for combination in COMBINATIONS}, "integration_metrics": "3"}
+                 **{f"fused_{combination}": "2" for combination in COMBINATIONS}, "integration_metrics": "3",
+                 **{f"embeddings_{encoder}": "1" for encoder in ENCODERS},
+                 **{f"clusters_{encoder}_{method}": "1" for encoder in ENCODERS for method in CLUSTERERS},
+                 "clustering_metrics": "1", **{f"projections_{encoder}": "1" for encoder in ENCODERS}}
 
 
 def params_source_name(stage: str) -> str:
@@ -105,6 +113,7 @@ def _report(
     metrics: dict[str, float],
     artifacts: dict[str, bytes] | None = None,
     extra_metadata: dict | None = None,
+    extra_params: dict | None = None,
 ) -> None:
     """Dagster metadata and one MLflow run (named after the asset) for a finished stage."""
     asset = context.asset_key.path[-1]
@@ -113,6 +122,7 @@ def _report(
     context.add_output_metadata({**metrics, **(extra_metadata or {})})
     params = {f"{stage}.{key}": value for key, value in asdict(manifest.params(stage)).items()}
     params["inputs_fingerprint"] = inputs_fingerprint(manifest)[:16]
+    params.update(extra_params or {})
     mlflow.log_run(
         manifest.flight_id, asset, params, metrics,
         tags={"code_version": CODE_VERSIONS[asset], "dagster_run_id": context.run.run_id},
@@ -299,7 +309,129 @@ def integration_metrics(
     return table
 
 
+def embeddings_asset(encoder: str) -> dg.AssetsDefinition:
+    """``embeddings_<encoder>``: the fused cloud's per-point embedding, one row per point."""
+
+    @dg.asset(
+        name=f"embeddings_{encoder}", partitions_def=FLIGHTS, code_version=CODE_VERSIONS[f"embeddings_{encoder}"],
+        group_name="clustering", deps=[params_source_name("embeddings")],
+        description=f"The {encoder} embedding of every point of fused_cloud (standardised per modality group; "
+                    "one column per feature) → Parquet.",
+    )
+    def embeddings(
+        context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker, fused_cloud: PointCloud,
+    ):
+        started = time.perf_counter()
+        manifest = flights.manifest(context.partition_key)
+        embedding = embed(fused_cloud, encoder, manifest.params("embeddings"))
+        _report(context, mlflow, manifest, "embeddings", started,
+                {"points": len(fused_cloud), "dimensions": embedding.values.shape[1]},
+                extra_metadata={"columns": ", ".join(f"{g}/{n}" for g, n in zip(embedding.groups, embedding.names))},
+                extra_params={"encoder": encoder})
+        return pd.DataFrame(embedding.values, columns=list(embedding.names))
+
+    return embeddings
+
+
+def clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
+    """``clusters_<encoder>_<clusterer>``: labels of every point (the first seed's) written into the
+    fused cloud's ``cluster`` field, the metrics row, a plan view by cluster."""
+    name = f"clusters_{encoder}_{method}"
+
+    @dg.asset(
+        name=name, partitions_def=FLIGHTS, code_version=CODE_VERSIONS[name], group_name="clustering",
+        deps=[params_source_name("clusters")],
+        ins={"embedding": dg.AssetIn(f"embeddings_{encoder}")},
+        description=f"{method} on the {encoder} embedding, once per seed: labelled.laz (the fused cloud with "
+                    "'cluster', −1 noise), metrics.parquet (one row of clustering_metrics), plan_view.png.",
+    )
+    def clusters(
+        context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+        fused_cloud: PointCloud, embedding: pd.DataFrame,
+    ) -> dict:
+        started = time.perf_counter()
+        manifest = flights.manifest(context.partition_key)
+        params = manifest.params("clusters")
+        classes = fused_cloud.attrs.get("classification")
+        runs = [params.for_run(method, seed) for seed in params.seeds]
+        with measured() as cost:
+            clustering, row = clustering_row(embedding.to_numpy(np.float32), fused_cloud.xyz, classes, runs,
+                                             tuple(params.ignore_classes))
+        row = {"encoder": encoder, "clusterer": method, **row, "seconds": cost["seconds"],
+               "peak RAM MB": cost["peak_ram_mb"], "points/s": len(fused_cloud) / max(cost["seconds"], 1e-9)}
+        labelled = fused_cloud.with_attrs(cluster=clustering.labels)
+        panels = ["cluster", "classification"] if classes is not None else ["cluster"]
+        figure = plan_view_png(labelled, f"{manifest.name}: {encoder} + {method}", attributes=panels)
+        metrics = {key.replace(" ", "_").replace("%", "percent").replace("/", "_per_"): float(value)
+                   for key, value in row.items() if isinstance(value, (int, float, np.floating, np.integer))}
+        chosen = {f"chosen.{key}": value for key, value in clustering.chosen.items() if np.isscalar(value)}
+        _report(context, mlflow, manifest, "clusters", started, metrics,
+                artifacts={f"{name}_plan_view.png": figure},
+                extra_params={"encoder": encoder, "clusterer": method, **chosen})
+        return {"labelled": labelled, "metrics": pd.DataFrame([row]), "plan_view": figure}
+
+    return clusters
+
+
+EMBEDDINGS = [embeddings_asset(encoder) for encoder in ENCODERS]
+CLUSTERS = [clusters_asset(encoder, method) for encoder in ENCODERS for method in CLUSTERERS]
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["clustering_metrics"], group_name="clustering",
+    ins={asset.key.path[-1]: dg.AssetIn(asset.key) for asset in CLUSTERS},
+    description="One row per encoder × clusterer: points, clusters, noise %, silhouette, Davies–Bouldin, "
+                "Calinski–Harabasz, ARI, NMI, mIoU (Hungarian; OA and the majority mapping too), seconds, peak RAM "
+                "MB, points/s, and the ARI between seeds.",
+)
+def clustering_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                       **clusters: dict) -> pd.DataFrame:
+    started = time.perf_counter()
+    manifest = flights.manifest(context.partition_key)
+    table = pd.concat([clusters[asset.key.path[-1]]["metrics"] for asset in CLUSTERS], ignore_index=True)
+    _report(context, mlflow, manifest, "clusters", started, {"rows": len(table)},
+            artifacts={"clustering_metrics.csv": table.to_csv(index=False).encode()},
+            extra_metadata={"table": dg.MetadataValue.md(table.to_markdown(index=False, floatfmt=".3g"))})
+    return table
+
+
+def projections_asset(encoder: str) -> dg.AssetsDefinition:
+    """``projections_<encoder>``: UMAP and t-SNE of a sample of the embedding, and the figure."""
+    inputs = {"embedding": dg.AssetIn(f"embeddings_{encoder}"),
+              **{method: dg.AssetIn(f"clusters_{encoder}_{method}") for method in CLUSTERERS}}
+
+    @dg.asset(
+        name=f"projections_{encoder}", partitions_def=FLIGHTS, code_version=CODE_VERSIONS[f"projections_{encoder}"],
+        group_name="clustering", deps=[params_source_name("projections")], ins=inputs,
+        description=f"UMAP and t-SNE (2D and 3D) of a seeded sample of the {encoder} embedding: views.parquet "
+                    "(sample index and coordinates) and projections.png coloured by each clusterer, height, "
+                    "RGB and temperature when present.",
+    )
+    def projections(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                    fused_cloud: PointCloud, embedding: pd.DataFrame, **clusters: dict) -> dict:
+        started = time.perf_counter()
+        manifest = flights.manifest(context.partition_key)
+        views = project(embedding.to_numpy(np.float32), manifest.params("projections"))
+        colourings = {method: clusters[method]["labelled"].attrs["cluster"].astype(np.int32) for method in CLUSTERERS}
+        colourings["height"] = fused_cloud.xyz[:, 2] + fused_cloud.origin[2]
+        if all(band in fused_cloud.attrs for band in ("red", "green", "blue")):
+            colourings["RGB"] = np.column_stack([fused_cloud.attrs[band] for band in ("red", "green", "blue")])
+        if "temperature" in fused_cloud.attrs:
+            colourings["temperature"] = fused_cloud.attrs["temperature"]
+        figure = projection_figure(views, colourings, f"{manifest.name}: {encoder} embedding")
+        table = pd.DataFrame({"point": views.sample})
+        for view, coordinates in views.views.items():
+            for axis in range(coordinates.shape[1]):
+                table[f"{view}_{axis}"] = coordinates[:, axis]
+        _report(context, mlflow, manifest, "projections", started, {"sample_points": len(views.sample)},
+                artifacts={f"projections_{encoder}.png": figure}, extra_params={"encoder": encoder})
+        return {"views": table, "projections": figure}
+
+    return projections
+
+
+PROJECTIONS = [projections_asset(encoder) for encoder in ENCODERS]
 SOURCE_ASSETS = [flight_inputs, *STAGE_PARAM_SOURCES]
 FLIGHT_ASSETS = [sensor_clouds, aligned_clouds, change_distances, fused_cloud, *FUSED_COMBINATIONS,
-                 integration_metrics]
+                 integration_metrics, *EMBEDDINGS, *CLUSTERS, clustering_metrics, *PROJECTIONS]
 ALL_ASSETS = [*SOURCE_ASSETS, *FLIGHT_ASSETS]

@@ -117,10 +117,27 @@ def _parser() -> argparse.ArgumentParser:
     sfm.add_argument("--seed", type=int, default=0)
     sfm.set_defaults(run=_sfm)
 
+    cluster = commands.add_parser("cluster", help="unsupervised clusters of a cloud's points, written as 'cluster'")
+    cluster.add_argument("cloud", type=Path)
+    cluster.add_argument("--encoder", choices=("raw", "geometric"), default="geometric")
+    cluster.add_argument("--clusterer", choices=("kmeans", "dbscan", "hdbscan"), default="kmeans")
+    cluster.add_argument("--k", type=int, default=0, help="k-means K (default: elbow and silhouette)")
+    cluster.add_argument("--seed", type=int, default=42)
+    cluster.add_argument("--sample-size", type=int, default=50_000, help="points the clusterer is fitted on")
+    cluster.add_argument("--ignore-classes", default="1,7,18",
+                         help="ASPRS classes left out of ARI/NMI/mIoU (comma-separated; 64+ always are)")
+    cluster.add_argument("-o", "--output", type=Path, required=True,
+                         help="CLOUD with every dimension and 'cluster' (−1 noise), .laz/.las/.ply")
+    cluster.add_argument("--json", action="store_true", help="print the metrics row as JSON")
+    cluster.set_defaults(run=_cluster)
+
     materialize = commands.add_parser("materialize", help="materialize missing or stale flight products")
     materialize.add_argument("--flight", action="append", dest="flights", metavar="ID",
                              help="a flight id (repeatable); default every flight")
     materialize.add_argument("--flights-root", type=Path, help="default $GAUSSIANFUSION_FLIGHTS or fixtures/flights")
+    materialize.add_argument("--group", action="append", dest="groups", metavar="GROUP",
+                             choices=["integration", "change", "clustering"],
+                             help="only the assets of this group (repeatable): integration, change, clustering")
     materialize.set_defaults(run=_materialize)
     return parser
 
@@ -310,6 +327,33 @@ def _thermal(args) -> int:
     return 0
 
 
+def _cluster(args) -> int:
+    from gaussianfusion_assets.measure import measured
+    from gaussianfusion_core.cluster import ClusterParams, clustering_row
+    from gaussianfusion_core.features import embed
+    from gaussianfusion_core.io import read_cloud, write_cloud
+
+    try:
+        ignore = tuple(int(code) for code in args.ignore_classes.split(",") if code.strip())
+    except ValueError:
+        raise GaussianFusionError(f"--ignore-classes: not a list of class numbers: {args.ignore_classes!r}") from None
+    cloud = read_cloud(args.cloud)
+    params = ClusterParams(method=args.clusterer, k=args.k, seed=args.seed, sample_size=args.sample_size)
+    with measured() as cost:
+        embedding = embed(cloud, args.encoder)
+        clustering, row = clustering_row(embedding.values, cloud.xyz, cloud.attrs.get("classification"),
+                                         [params], ignore)
+    write_cloud(cloud.with_attrs(cluster=clustering.labels), args.output)
+    row = {"encoder": args.encoder, "clusterer": args.clusterer, **row, "seconds": cost["seconds"],
+           "peak RAM MB": cost["peak_ram_mb"], "points/s": len(cloud) / max(cost["seconds"], 1e-9)}
+    if args.json:
+        print(json.dumps(row, default=float))
+    else:
+        scores = f", ARI {row['ari']:.3f}, mIoU {row['miou']:.3f}" if "ari" in row else ""
+        print(f"{args.output}: {len(cloud)} points in {row['clusters']} clusters ({row['noise %']:.1f} % noise){scores}")
+    return 0
+
+
 def _transfer(args) -> int:
     from gaussianfusion_core.integrate import merged
     from gaussianfusion_core.io import read_cloud, write_cloud
@@ -373,7 +417,7 @@ def _materialize(args) -> int:
     console = Console(stderr=False)
     started = time.perf_counter()
     with console.status("materializing flights…"):
-        outcomes = materialize_flights(instance, settings, args.flights)
+        outcomes = materialize_flights(instance, settings, args.flights, args.groups)
     elapsed = time.perf_counter() - started
 
     table = Table(title="GaussianFusion flights")

@@ -34,6 +34,7 @@ from gaussianfusion_core.flight import discover_flights
 #: every event, failures included, is still in the instance's event log.
 QUIET_RUN = {"loggers": {"console": {"config": {"log_level": "CRITICAL"}}}}
 FLIGHT_ASSET_KEYS = [key for asset in FLIGHT_ASSETS for key in asset.keys]
+ASSET_GROUPS = {key: asset.group_names_by_key[key] for asset in FLIGHT_ASSETS for key in asset.keys}
 
 
 @dataclass(frozen=True)
@@ -84,11 +85,24 @@ def stale_status_resolver(instance: dg.DagsterInstance) -> CachingStaleStatusRes
     return CachingStaleStatusResolver(instance, graph, view)
 
 
-def assets_to_run(instance: dg.DagsterInstance, flight_id: str) -> list[dg.AssetKey]:
-    """Missing or stale assets of a flight and everything downstream of them, in graph order."""
+def flight_asset_keys(groups: Sequence[str] | None = None) -> list[dg.AssetKey]:
+    """The flight assets in graph order, or only those of the named groups (e.g. ``integration``)."""
+    if groups is None:
+        return FLIGHT_ASSET_KEYS
+    unknown = set(groups) - set(ASSET_GROUPS.values())
+    if unknown:
+        raise GaussianFusionError(f"unknown asset group {', '.join(sorted(unknown))} "
+                                  f"(groups: {', '.join(sorted(set(ASSET_GROUPS.values())))})")
+    return [key for key in FLIGHT_ASSET_KEYS if ASSET_GROUPS[key] in groups]
+
+
+def assets_to_run(instance: dg.DagsterInstance, flight_id: str,
+                  groups: Sequence[str] | None = None) -> list[dg.AssetKey]:
+    """Missing or stale assets of a flight and everything downstream of them, in graph order
+    (within ``groups`` when given)."""
     resolver = stale_status_resolver(instance)
     selected: list[dg.AssetKey] = []
-    for key in FLIGHT_ASSET_KEYS:  # FLIGHT_ASSETS is in topological order
+    for key in flight_asset_keys(groups):  # FLIGHT_ASSETS is in topological order
         upstream_selected = any(parent in selected for parent in resolver.asset_graph.get(key).parent_keys)
         status = resolver.get_status(key, flight_id)
         if upstream_selected or status in (StaleStatus.MISSING, StaleStatus.STALE):
@@ -97,13 +111,14 @@ def assets_to_run(instance: dg.DagsterInstance, flight_id: str) -> list[dg.Asset
 
 
 def materialize_flight(
-    instance: dg.DagsterInstance, settings: Settings, flight_id: str
+    instance: dg.DagsterInstance, settings: Settings, flight_id: str, groups: Sequence[str] | None = None
 ) -> list[AssetOutcome]:
-    """Observe a flight's sources and materialize what is missing or stale."""
+    """Observe a flight's sources and materialize what is missing or stale (in ``groups``)."""
     record_observations(instance, settings.flights_root, flight_id)
-    selection = assets_to_run(instance, flight_id)
+    keys = flight_asset_keys(groups)
+    selection = assets_to_run(instance, flight_id, groups)
     outcomes = {key: AssetOutcome(flight_id, key.to_user_string(), "up to date", 0.0)
-                for key in FLIGHT_ASSET_KEYS if key not in selection}
+                for key in keys if key not in selection}
     if selection:
         started = time.perf_counter()
         try:
@@ -117,20 +132,22 @@ def materialize_flight(
             message = str(cause)
             elapsed = time.perf_counter() - started
             return [outcomes.get(key) or AssetOutcome(flight_id, key.to_user_string(), "failed", elapsed, message)
-                    for key in FLIGHT_ASSET_KEYS]
+                    for key in keys]
         step_seconds = {event.step_key: event.event_specific_data.duration_ms / 1000
                         for event in result.all_events if event.is_step_success}
         for event in result.get_asset_materialization_events():
             key = event.materialization.asset_key
             outcomes[key] = AssetOutcome(flight_id, key.to_user_string(), "materialized",
                                          step_seconds.get(event.step_key, 0.0))
-    return [outcomes[key] for key in FLIGHT_ASSET_KEYS]
+    return [outcomes[key] for key in keys]
 
 
 def materialize_flights(
-    instance: dg.DagsterInstance, settings: Settings, flight_ids: Sequence[str] | None = None
+    instance: dg.DagsterInstance, settings: Settings, flight_ids: Sequence[str] | None = None,
+    groups: Sequence[str] | None = None,
 ) -> list[AssetOutcome]:
-    """Register the flights under the flights root and materialize each requested one."""
+    """Register the flights under the flights root and materialize each requested one (only the
+    assets of ``groups`` when given: ``integration``, ``change``, ``clustering``)."""
     register_flights(instance, settings.flights_root)
     available = discover_flights(settings.flights_root)
     wanted: Iterable[str] = available if flight_ids is None else flight_ids
@@ -139,5 +156,5 @@ def materialize_flights(
         if flight_id not in available:
             raise GaussianFusionError(f"{Path(settings.flights_root) / flight_id}: no such flight "
                                       f"(a folder with a flight.toml); known: {', '.join(available) or 'none'}")
-        outcomes += materialize_flight(instance, settings, flight_id)
+        outcomes += materialize_flight(instance, settings, flight_id, groups)
     return outcomes

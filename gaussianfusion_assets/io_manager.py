@@ -1,7 +1,8 @@
 """Products on disk: ``<products root>/<flight>/<asset>/``, written whole or not at all.
 
-A cloud is ``<asset>.laz`` (LAZ 1.4, attributes as extra bytes), a set of clouds is one
-``<name>.laz`` each, a table is ``<asset>.parquet``. Each product folder is first written under a
+A cloud is ``<asset>.laz`` (LAZ 1.4, attributes as extra bytes), a table ``<asset>.parquet``; a
+dict of named products is one file each — ``<name>.laz`` (cloud), ``<name>.parquet`` (table),
+``<name>.png`` (figure, bytes). Each product folder is first written under a
 temporary name and swapped in by rename, so a failed write leaves the previous product intact.
 Nothing is pickled.
 """
@@ -29,15 +30,15 @@ def write_product(folder: Path, asset: str, value: object) -> list[Path]:
     folder.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
     try:
-        if isinstance(value, PointCloud):
-            write_las(value, staging / f"{asset}.laz", las14=True)
-        elif isinstance(value, dict) and all(isinstance(v, PointCloud) for v in value.values()):
-            for name, cloud in value.items():
-                write_las(cloud, staging / f"{name}.laz", las14=True)
-        elif isinstance(value, pd.DataFrame):
-            value.to_parquet(staging / f"{asset}.parquet", index=False)
-        else:
-            raise TypeError(f"asset {asset!r} returned {type(value).__name__}, which has no product format")
+        for name, part in (value.items() if isinstance(value, dict) else [(asset, value)]):
+            if isinstance(part, PointCloud):
+                write_las(part, staging / f"{name}.laz", las14=True)
+            elif isinstance(part, pd.DataFrame):
+                part.to_parquet(staging / f"{name}.parquet", index=False)
+            elif isinstance(part, bytes) and isinstance(value, dict):
+                (staging / f"{name}.png").write_bytes(part)
+            else:
+                raise TypeError(f"asset {asset!r} returned {type(part).__name__}, which has no product format")
         retired = folder.with_name(f".{folder.name}.retired")
         shutil.rmtree(retired, ignore_errors=True)
         if folder.exists():
@@ -55,10 +56,12 @@ def read_product(folder: Path, asset: str) -> object:
         return pd.read_parquet(folder / f"{asset}.parquet")
     if (folder / f"{asset}.laz").is_file():
         return read_las(folder / f"{asset}.laz")
-    clouds = {path.stem: read_las(path) for path in sorted(folder.glob("*.laz"))}
-    if not clouds:
+    readers = {".laz": read_las, ".parquet": pd.read_parquet, ".png": Path.read_bytes}
+    parts = {path.stem: readers[path.suffix](path) for path in sorted(folder.iterdir()) if path.suffix in readers} \
+        if folder.is_dir() else {}
+    if not parts:
         raise FileNotFoundError(f"{folder}: no product found; materialize {asset!r} first")
-    return clouds
+    return parts
 
 
 class ProductsIOManager(dg.ConfigurableIOManager):

@@ -4,6 +4,7 @@ attributes, as PNG bytes (matplotlib, off-screen)."""
 from __future__ import annotations
 
 import io
+from typing import Sequence
 
 import numpy as np
 
@@ -12,8 +13,13 @@ from gaussianfusion_core.cloud import PointCloud
 MAX_PLOTTED_POINTS = 200_000
 
 
-def plan_view_png(cloud: PointCloud, title: str, seed: int = 0) -> bytes:
-    """Two panels seen from above: the cloud's RGB (NaN shown grey) and its ``confidence``.
+CATEGORICAL = ("cluster", "classification")
+
+
+def plan_view_png(cloud: PointCloud, title: str, seed: int = 0, attributes: Sequence[str] | None = None) -> bytes:
+    """Panels seen from above: by default the cloud's RGB (NaN shown grey) and its ``confidence``;
+    or one panel per name of ``attributes`` (``cluster`` and ``classification`` in categorical
+    colours, noise −1 grey).
 
     At most ``MAX_PLOTTED_POINTS`` points, a seeded sample, drawn lowest first so roofs cover ground.
     """
@@ -31,6 +37,9 @@ def plan_view_png(cloud: PointCloud, title: str, seed: int = 0) -> bytes:
         panels.append(("confidence", shown.attrs["confidence"][order]))
     if not panels:
         panels.append(("height", shown.xyz[order, 2] + shown.origin[2]))
+    if attributes is not None:
+        panels = [("colour", None) if name == "colour" else (name, shown.attrs[name][order]) for name in attributes
+                  if name == "colour" and has_rgb or name in shown.attrs]
 
     dpi, inches = 110, 6
     marker = float(np.clip((inches * dpi) ** 2 / max(len(shown), 1) / (dpi / 72) ** 2, 0.3, 20))
@@ -40,6 +49,11 @@ def plan_view_png(cloud: PointCloud, title: str, seed: int = 0) -> bytes:
             rgb = np.column_stack([shown.attrs[c][order] for c in ("red", "green", "blue")]).astype(float)
             rgb[np.isnan(rgb).any(axis=1)] = 0.5
             axis.scatter(x, y, c=np.clip(rgb, 0, 1), s=marker, linewidths=0)
+        elif name in CATEGORICAL:
+            codes = np.asarray(values).astype(np.int64)
+            colours = plt.get_cmap("tab20")(np.mod(codes, 20))
+            colours[codes < 0] = (0.6, 0.6, 0.6, 1.0)
+            axis.scatter(x, y, c=colours, s=marker, linewidths=0)
         else:
             image = axis.scatter(x, y, c=values, s=marker, linewidths=0, cmap="viridis",
                                  vmin=0 if name == "confidence" else None, vmax=1 if name == "confidence" else None)

@@ -13,8 +13,11 @@ from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from gaussianfusion_core.cluster import IGNORED_CLASSES, ClusterParams
 from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.features import DescriptorParams
 from gaussianfusion_core.io.raster import raster_sidecars
+from gaussianfusion_core.project import ProjectionParams
 from gaussianfusion_core.thermal import TauScale
 from gaussianfusion_core.transfer import SAMPLING_METHODS
 
@@ -114,12 +117,38 @@ class IntegrationMetricsParams:
     fscore_threshold: float = 0.05
 
 
+@dataclass(frozen=True)
+class ClustersParams:
+    """Every clusterer of the flight (see ``gaussianfusion_core.cluster.ClusterParams``), run once
+    per seed of ``seeds`` (the first seed's labels are the product); ``ignore_classes``: ASPRS classes
+    left out of the scores against the classification (user classes 64+ always are)."""
+
+    k: int = 0
+    k_range: tuple[int, int] = (3, 10)
+    eps: float = 0.0
+    knee_quantile: float = 0.9
+    min_samples: int = 10
+    min_cluster_size: int = 200
+    sample_size: int = 50_000
+    silhouette_sample: int = 5_000
+    regularise_k: int = 15
+    seeds: tuple[int, ...] = (42, 123, 2025)
+    ignore_classes: tuple[int, ...] = IGNORED_CLASSES
+
+    def for_run(self, method: str, seed: int) -> ClusterParams:
+        shared = {f.name: getattr(self, f.name) for f in fields(ClusterParams) if hasattr(self, f.name)}
+        return ClusterParams(**{**shared, "method": method, "seed": seed})
+
+
 STAGE_PARAMS: dict[str, type] = {
     "sensor_clouds": SensorCloudsParams,
     "aligned_clouds": AlignedCloudsParams,
     "change_distances": ChangeDistancesParams,
     "fused_cloud": FusedCloudParams,
     "integration_metrics": IntegrationMetricsParams,
+    "embeddings": DescriptorParams,
+    "clusters": ClustersParams,
+    "projections": ProjectionParams,
 }
 TOP_LEVEL_KEYS = ("flight", "inputs", *STAGE_PARAMS)
 FLIGHT_KEYS = ("name", "crs")
@@ -316,7 +345,14 @@ def _stage_params(path: Path, stage: str, cls: type, table: dict):
         elif not isinstance(value, type(default)):
             raise InputError(path, f"[{stage}] {f.name} must be {type(default).__name__}, got {value!r}")
         values[f.name] = value
-    params = cls(**values)
+    try:
+        params = cls(**values)
+        if stage == "clusters":
+            params.for_run("kmeans", params.seeds[0] if params.seeds else 0)
+    except InputError as error:
+        raise InputError(path, f"[{stage}] {error.problem}") from None
+    if stage == "clusters" and not params.seeds:
+        raise InputError(path, "[clusters] seeds must name at least one seed")
     if stage == "fused_cloud" and params.sampling not in SAMPLING_METHODS:
         raise InputError(path, f"[fused_cloud] sampling must be one of {SAMPLING_METHODS}")
     if stage == "aligned_clouds":

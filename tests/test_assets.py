@@ -41,12 +41,16 @@ def instance():
         yield instance
 
 
-def statuses(instance, settings, flight=IGN):
-    return {o.asset: o.status for o in materialize_flights(instance, settings, [flight])}
+#: The integration tests run the integration and change assets; clustering has tests of its own.
+GROUPS = ("integration", "change")
+
+
+def statuses(instance, settings, flight=IGN, groups=GROUPS):
+    return {o.asset: o.status for o in materialize_flights(instance, settings, [flight], groups)}
 
 
 def outcomes(instance, settings, flight=IGN):
-    return {o.asset: o for o in materialize_flights(instance, settings, [flight])}
+    return {o.asset: o for o in materialize_flights(instance, settings, [flight], GROUPS)}
 
 
 def snapshot(folder):
@@ -214,7 +218,8 @@ def test_sensor_registers_new_flight_folders_and_requests_their_runs(instance, s
 
     job = dg.Definitions(assets=ALL_ASSETS, jobs=[flight_job], resources=resources_for(settings)) \
         .resolve_job_def("flight_job")
-    assert job.execute_in_process(instance=instance, partition_key="autzen-copy").success
+    integration = [dg.AssetKey(name) for name in ALL]
+    assert job.execute_in_process(instance=instance, partition_key="autzen-copy", asset_selection=integration).success
     assert statuses(instance, settings, "autzen-copy") == dict.fromkeys(ALL, "up to date")
 
 
@@ -225,9 +230,13 @@ def persistent_instance():
 
 
 def test_nightly_schedule_requests_only_the_stale_assets(persistent_instance, settings):
+    """Every asset of the small BMX flight (clustering included), then two parameter edits."""
     instance = persistent_instance
+    for folder in settings.flights_root.iterdir():
+        if folder.name != "autzen-bmx":
+            shutil.rmtree(folder)
     resources = {"flights": FlightsResource(flights_root=str(settings.flights_root))}
-    materialize_flights(instance, settings)  # every flight under the root
+    materialize_flights(instance, settings)  # every flight under the root, every asset
     tonight = datetime(2026, 12, 15, 2, tzinfo=timezone.utc)
 
     def evaluate():
@@ -235,12 +244,18 @@ def test_nightly_schedule_requests_only_the_stale_assets(persistent_instance, se
                                        scheduled_execution_time=tonight) as context:
             return nightly_refresh(context)
 
-    quiet = evaluate()
-    assert isinstance(quiet, dg.SkipReason)
-    edit_manifest(settings, IGN, 'sampling = "bilinear"', 'sampling = "nearest"')
-    requests = evaluate()
-    assert [request.partition_key for request in requests] == [IGN]
-    assert [key.to_user_string() for key in requests[0].asset_selection] == [*FUSED, "integration_metrics"]
+    def requested():
+        requests = evaluate()
+        assert [request.partition_key for request in requests] == ["autzen-bmx"]
+        return [key.to_user_string() for key in requests[0].asset_selection]
+
+    assert isinstance(evaluate(), dg.SkipReason)
+    edit_manifest(settings, "autzen-bmx", "fscore_threshold = 0.5", "fscore_threshold = 0.6")
+    assert requested() == ["integration_metrics"]
+    edit_manifest(settings, "autzen-bmx", "fscore_threshold = 0.6", "fscore_threshold = 0.5\n[clusters]\nregularise_k = 9")
+    clustering = requested()  # a clustering parameter: the clusters and what is downstream of them
+    assert clustering[0].startswith("clusters_") and "clustering_metrics" in clustering
+    assert {name.split("_")[0] for name in clustering} == {"clusters", "clustering", "projections"}
 
 
 def _two_cloud_flight(settings, rgb_source, motion=None, extra=""):

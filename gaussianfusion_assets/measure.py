@@ -1,0 +1,38 @@
+"""Seconds and peak resident memory of a step, for the tables that report them."""
+
+from __future__ import annotations
+
+import resource
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+CLEAR_REFS, STATUS = Path("/proc/self/clear_refs"), Path("/proc/self/status")
+
+
+@contextmanager
+def measured():
+    """Yields a dict that gets ``seconds`` and ``peak_ram_mb`` when the block ends. On Linux the
+    process's peak RSS is reset first (``/proc/self/clear_refs``), so the peak is this block's;
+    elsewhere it is the process's peak so far."""
+    report: dict[str, float] = {}
+    try:
+        CLEAR_REFS.write_text("5")
+    except OSError:
+        pass
+    started = time.perf_counter()
+    try:
+        yield report
+    finally:
+        report["seconds"] = time.perf_counter() - started
+        report["peak_ram_mb"] = _peak_rss_mb()
+
+
+def _peak_rss_mb() -> float:
+    try:
+        for line in STATUS.read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

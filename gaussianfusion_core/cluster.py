@@ -1,0 +1,300 @@
+"""Unsupervised clustering of per-point embeddings, and how good the clusters are.
+
+Each clusterer is fitted on a seeded sample of the points (``sample_size``, about 50k by default)
+and then labels every point: k-means by nearest centroid, DBSCAN by the nearest core sample within
+eps, HDBSCAN by the label of the nearest fitted point (``hdbscan.approximate_predict`` took about
+40 × longer on the IGN tiles); noise is −1. K for k-means, when not given, is the
+larger of the elbow of the inertia curve and the K of best silhouette (silhouette alone favours the
+coarsest split, ground against everything else); eps for DBSCAN, when not given, is the knee of the
+sorted k-distance curve below its ``knee_quantile`` (the top of the curve is the noise tail, whose
+steep rise would otherwise pull the knee up to an eps that merges everything). An optional majority vote over each point's spatial neighbours removes
+salt-and-pepper fragments.
+
+Scores: silhouette on a seeded sample, Davies–Bouldin and Calinski–Harabasz (noise left out);
+against ground-truth classes, ARI, NMI, and overall accuracy / mIoU after one-to-one (Hungarian)
+matching of clusters to classes and after the many-to-one majority mapping. Points of the classes in
+``ignore`` (ASPRS 1 unclassified, 7 low noise, 18 high noise, 64+ user and withheld by default) are
+left out of every score against classes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gaussianfusion_core.errors import InputError
+
+CLUSTERERS = ("kmeans", "dbscan", "hdbscan")
+IGNORED_CLASSES = (1, 7, 18)
+FIRST_USER_CLASS = 64
+
+
+@dataclass(frozen=True)
+class ClusterParams:
+    """``k`` (0 = choose within ``k_range``), ``eps`` (0 = knee of the k-distance curve),
+    ``knee_quantile`` (share of the k-distance curve searched for that knee), ``min_samples`` (DBSCAN, HDBSCAN), ``min_cluster_size`` (HDBSCAN), ``sample_size`` points fitted,
+    ``silhouette_sample`` points scored, ``regularise_k`` spatial neighbours voting (0 = off)."""
+
+    method: str = "kmeans"
+    k: int = 0
+    k_range: tuple[int, int] = (3, 10)
+    eps: float = 0.0
+    knee_quantile: float = 0.9
+    min_samples: int = 10
+    min_cluster_size: int = 200
+    sample_size: int = 50_000
+    silhouette_sample: int = 5_000
+    regularise_k: int = 15
+    seed: int = 42
+
+    def __post_init__(self):
+        if self.method not in CLUSTERERS:
+            raise InputError(None, f"unknown clusterer {self.method!r} (use {', '.join(CLUSTERERS)})")
+        if self.k < 0 or not 2 <= self.k_range[0] <= self.k_range[1]:
+            raise InputError(None, f"k must be ≥ 0 and k_range 2 ≤ low ≤ high, got {self.k}, {self.k_range}")
+        if self.sample_size < 2 or self.min_samples < 1 or self.min_cluster_size < 2:
+            raise InputError(None, "sample_size ≥ 2, min_samples ≥ 1 and min_cluster_size ≥ 2 are needed")
+
+
+@dataclass(frozen=True)
+class Clustering:
+    """``labels`` (N,) int32 (−1 noise) and what was chosen on the way (K, eps, curves)."""
+
+    labels: np.ndarray
+    chosen: dict = field(default_factory=dict)
+
+    @property
+    def clusters(self) -> int:
+        return int(len(np.unique(self.labels[self.labels >= 0])))
+
+    @property
+    def noise_percent(self) -> float:
+        return float(100 * np.mean(self.labels < 0)) if len(self.labels) else 0.0
+
+
+def cluster(features: np.ndarray, xyz: np.ndarray, params: ClusterParams = ClusterParams()) -> Clustering:
+    """Cluster the rows of ``features`` (N, F); ``xyz`` (N, 3) serves the spatial vote."""
+    features = np.asarray(features, dtype=np.float32)
+    if features.ndim != 2 or len(features) < 2:
+        raise InputError(None, f"clustering needs at least 2 points, got {len(features)}")
+    if not np.isfinite(features).all():
+        raise InputError(None, "features hold NaN or infinite values (standardise them first)")
+    rng = np.random.default_rng(params.seed)
+    sample = np.sort(rng.choice(len(features), min(params.sample_size, len(features)), replace=False))
+    fitted = features[sample]
+    chosen: dict = {"sample_points": int(len(sample))}
+    if np.ptp(fitted, axis=0).max() == 0:  # constant features: one cluster, said so
+        chosen["note"] = "constant features: every point in one cluster"
+        return Clustering(np.zeros(len(features), dtype=np.int32), chosen)
+    if params.method == "kmeans":
+        labels = _kmeans(features, fitted, params, rng, chosen)
+    elif params.method == "dbscan":
+        labels = _dbscan(features, fitted, params, chosen)
+    else:
+        labels = _hdbscan(features, fitted, params, chosen)
+    if params.regularise_k > 1:
+        labels = spatial_vote(xyz, labels, params.regularise_k)
+    return Clustering(relabelled(labels), chosen)
+
+
+def _kmeans(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.ndarray:
+    from sklearn.cluster import KMeans
+
+    def fit(k: int):
+        return KMeans(k, n_init=3, random_state=params.seed).fit(fitted)
+
+    if params.k:
+        model = fit(min(params.k, len(fitted)))
+    else:
+        low, high = params.k_range[0], min(params.k_range[1], len(fitted) - 1)
+        if high < low:
+            model = fit(max(1, min(low, len(fitted))))
+        else:
+            scored = rng.choice(len(fitted), min(params.silhouette_sample, len(fitted)), replace=False)
+            models = {k: fit(k) for k in range(low, high + 1)}
+            silhouettes = {k: _silhouette(fitted[scored], m.labels_[scored]) for k, m in models.items()}
+            inertias = {k: float(m.inertia_) for k, m in models.items()}
+            elbow = knee(np.array(list(inertias.values())), decreasing=True)
+            best = max(silhouettes, key=silhouettes.get)
+            k = max(low + elbow, best)
+            chosen.update(k_elbow=low + elbow, k_silhouette=best, silhouette_by_k=silhouettes, inertia_by_k=inertias)
+            model = models[k]
+    chosen["k"] = int(model.n_clusters)
+    return _nearest_centroid(features, model.cluster_centers_)
+
+
+def _dbscan(features, fitted, params: ClusterParams, chosen: dict) -> np.ndarray:
+    from scipy.spatial import cKDTree
+    from sklearn.cluster import DBSCAN
+
+    tree = cKDTree(fitted)
+    eps = params.eps
+    if not eps:
+        distances = np.sort(tree.query(fitted, k=min(params.min_samples + 1, len(fitted)), workers=-1)[0][:, -1])
+        distances = distances[: max(3, int(len(distances) * params.knee_quantile))]
+        eps = float(distances[knee(distances, decreasing=False)])
+        eps = eps if eps > 0 else float(distances[distances > 0].min()) if (distances > 0).any() else 1.0
+    model = DBSCAN(eps=eps, min_samples=params.min_samples, n_jobs=-1).fit(fitted)
+    chosen.update(eps=eps, min_samples=params.min_samples)
+    core = model.core_sample_indices_
+    labels = np.full(len(features), -1, dtype=np.int32)
+    if len(core):
+        nearest, distance = _nearest(fitted[core], features, with_distance=True)
+        labels = np.where(distance <= eps, model.labels_[core][nearest], -1).astype(np.int32)
+    return labels
+
+
+def _hdbscan(features, fitted, params: ClusterParams, chosen: dict) -> np.ndarray:
+    import hdbscan
+
+    size = max(2, min(params.min_cluster_size, len(fitted) // 2))
+    model = hdbscan.HDBSCAN(min_cluster_size=size, min_samples=min(params.min_samples, len(fitted) - 1),
+                            prediction_data=True, core_dist_n_jobs=-1).fit(fitted)
+    chosen.update(min_cluster_size=size, min_samples=params.min_samples)
+    return model.labels_.astype(np.int32)[_nearest(fitted, features)]
+
+
+def knee(curve: np.ndarray, decreasing: bool) -> int:
+    """Index of the knee of a monotone curve: the point farthest from the chord between its ends
+    (both axes scaled to 0–1)."""
+    if len(curve) < 3:
+        return 0
+    x = np.linspace(0, 1, len(curve))
+    span = curve.max() - curve.min()
+    y = (curve - curve.min()) / span if span > 0 else np.zeros(len(curve))
+    chord = 1 - x if decreasing else x
+    return int(np.argmax(np.abs(y - chord)))
+
+
+def spatial_vote(xyz: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
+    """Each point takes the most frequent label among its ``k`` nearest spatial neighbours
+    (itself included; noise votes as a label of its own)."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(labels))
+    codes, inverse = np.unique(labels, return_inverse=True)
+    voted = np.empty(len(labels), dtype=np.int32)
+    tree = cKDTree(xyz)
+    for start in range(0, len(labels), 200_000):
+        block = slice(start, start + 200_000)
+        neighbours = tree.query(xyz[block], k=k, workers=-1)[1].reshape(-1, k)
+        counts = np.zeros((len(neighbours), len(codes)), dtype=np.int32)
+        rows = np.repeat(np.arange(len(neighbours)), k)
+        np.add.at(counts, (rows, inverse[neighbours].ravel()), 1)
+        voted[block] = codes[counts.argmax(axis=1)]
+    return voted
+
+
+def relabelled(labels: np.ndarray) -> np.ndarray:
+    """Labels renumbered 0, 1, … by decreasing cluster size (ties by old label); noise stays −1."""
+    out = np.full(len(labels), -1, dtype=np.int32)
+    kept = labels >= 0
+    if kept.any():
+        codes, inverse, counts = np.unique(labels[kept], return_inverse=True, return_counts=True)
+        rank = np.empty(len(codes), dtype=np.int32)
+        rank[np.lexsort((codes, -counts))] = np.arange(len(codes))
+        out[kept] = rank[inverse]
+    return out
+
+
+def _nearest_centroid(features: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    return _nearest(centres, features).astype(np.int32)
+
+
+def _nearest(reference: np.ndarray, query: np.ndarray, with_distance: bool = False):
+    """Index (and distance) of each query row's nearest reference row; multi-threaded KD-tree."""
+    from scipy.spatial import cKDTree
+
+    distance, index = cKDTree(reference).query(query, k=1, workers=-1)
+    return (index, distance) if with_distance else index
+
+
+def _silhouette(features: np.ndarray, labels: np.ndarray) -> float:
+    from sklearn.metrics import silhouette_score
+
+    return float(silhouette_score(features, labels)) if 1 < len(np.unique(labels)) < len(labels) else float("nan")
+
+
+# --- Scores ---------------------------------------------------------------------------------------
+
+def internal_metrics(features: np.ndarray, labels: np.ndarray, sample: int = 5_000, seed: int = 0) -> dict:
+    """Silhouette (on ``sample`` seeded non-noise points), Davies–Bouldin and Calinski–Harabasz (all
+    non-noise points); NaN when fewer than two clusters."""
+    from sklearn.metrics import calinski_harabasz_score, davies_bouldin_score
+
+    kept = np.flatnonzero(labels >= 0)
+    if len(np.unique(labels[kept])) < 2:
+        return {"silhouette": float("nan"), "davies_bouldin": float("nan"), "calinski_harabasz": float("nan")}
+    scored = np.random.default_rng(seed).choice(kept, min(sample, len(kept)), replace=False)
+    return {"silhouette": _silhouette(features[scored], labels[scored]),
+            "davies_bouldin": float(davies_bouldin_score(features[kept], labels[kept])),
+            "calinski_harabasz": float(calinski_harabasz_score(features[kept], labels[kept]))}
+
+
+def scored_classes(classes: np.ndarray, ignore: tuple[int, ...] = IGNORED_CLASSES) -> np.ndarray:
+    """(N,) bool: the points whose class is scored (not in ``ignore``, below the user classes)."""
+    classes = np.asarray(classes)
+    return ~np.isin(classes, ignore) & (classes < FIRST_USER_CLASS)
+
+
+def external_metrics(labels: np.ndarray, classes: np.ndarray, ignore: tuple[int, ...] = IGNORED_CLASSES) -> dict:
+    """ARI, NMI, and OA / mIoU after Hungarian (one-to-one) and majority (many-to-one) matching,
+    over the points of scored classes; noise points are never matched (they count as wrong)."""
+    from scipy.optimize import linear_sum_assignment
+    from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
+
+    scored = scored_classes(classes, ignore)
+    labels, classes = np.asarray(labels)[scored], np.asarray(classes)[scored]
+    if not len(labels):
+        raise InputError(None, "no point of a scored class: nothing to compare the clusters with")
+    class_codes, class_index = np.unique(classes, return_inverse=True)
+    cluster_codes, cluster_index = np.unique(labels, return_inverse=True)
+    contingency = np.zeros((len(cluster_codes), len(class_codes)), dtype=np.int64)
+    np.add.at(contingency, (cluster_index, class_index), 1)
+    matchable = contingency.copy()
+    matchable[cluster_codes < 0] = 0  # noise matches no class
+    rows, cols = linear_sum_assignment(-matchable)
+    hungarian = np.full(len(cluster_codes), -1)
+    hungarian[rows] = cols
+    majority = np.where(cluster_codes >= 0, matchable.argmax(axis=1), -1)
+    result = {"ari": float(adjusted_rand_score(classes, labels)),
+              "nmi": float(normalized_mutual_info_score(classes, labels)),
+              "scored_points": int(len(labels)), "scored_classes": [int(c) for c in class_codes]}
+    for name, mapping in (("hungarian", hungarian), ("majority", majority)):
+        predicted = mapping[cluster_index]
+        result[f"oa_{name}"] = float(np.mean(predicted == class_index))
+        result[f"miou_{name}"] = float(np.mean([_iou(predicted, class_index, c) for c in range(len(class_codes))]))
+    result["miou"] = result["miou_hungarian"]
+    return result
+
+
+def _iou(predicted: np.ndarray, truth: np.ndarray, code: int) -> float:
+    union = np.sum((predicted == code) | (truth == code))
+    return float(np.sum((predicted == code) & (truth == code)) / union) if union else 0.0
+
+
+def seed_agreement(labelings: dict[int, np.ndarray]) -> dict[str, float]:
+    """Pairwise ARI between the labelings of different seeds: ``ari_seed_42_123`` and so on."""
+    from itertools import combinations
+
+    from sklearn.metrics import adjusted_rand_score
+
+    return {f"ari_seed_{a}_{b}": float(adjusted_rand_score(labelings[a], labelings[b]))
+            for a, b in combinations(sorted(labelings), 2)}
+
+
+def clustering_row(features: np.ndarray, xyz: np.ndarray, classes: np.ndarray | None,
+                   runs: list[ClusterParams], ignore: tuple[int, ...] = IGNORED_CLASSES) -> tuple[Clustering, dict]:
+    """Cluster once per run (one per seed) and score: the first run's clustering, and its table row
+    (clusters, noise %, internal scores, ARI/NMI/OA/mIoU when ``classes`` is given, the pairwise ARI
+    between seeds)."""
+    clusterings = {run.seed: cluster(features, xyz, run) for run in runs}
+    first = clusterings[runs[0].seed]
+    row = {"points": len(features), "clusters": first.clusters, "noise %": first.noise_percent,
+           **internal_metrics(features, first.labels, runs[0].silhouette_sample, runs[0].seed)}
+    if classes is not None:
+        row.update({key: value for key, value in external_metrics(first.labels, classes, ignore).items()
+                    if key != "scored_classes"})
+    row.update(seed_agreement({seed: c.labels for seed, c in clusterings.items()}))
+    return first, row

@@ -1,0 +1,196 @@
+"""Per-point descriptors from KD-tree neighbourhoods, the embeddings that clustering works on.
+
+Geometry, at several neighbourhood sizes (k nearest points): the covariance eigenvalue features
+from pgeof — linearity, planarity, scattering, verticality, change of curvature — and what the
+eigenvalue ratios give besides (omnivariance, anisotropy, eigenentropy), the local density, the
+normal; then height above the local ground (a grid of lowest points, eroded so roofs do not count
+as ground) and height relative to the neighbourhood. Spectral and thermal attributes (RGB, NIR and
+NDVI, LiDAR intensity, τ) join when the cloud has them.
+
+Every column is standardised (zero mean, unit standard deviation), then each modality group is
+scaled by 1/√(its column count), so a group of many columns or a large unit never dominates the
+distances. Constant columns carry no information and become 0; missing values (NaN) become 0, the
+column's mean.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.errors import InputError
+
+EIGEN_FEATURES = ("linearity", "planarity", "scattering", "verticality", "curvature", "omnivariance",
+                  "anisotropy", "eigenentropy")
+#: pgeof's feature columns, in its order.
+PGEOF_COLUMNS = ("linearity", "planarity", "scattering", "verticality", "normal_x", "normal_y", "normal_z",
+                 "length", "surface", "volume", "curvature")
+ENCODERS = ("raw", "geometric")
+GEOMETRIC_SHAPE = ("linearity", "planarity", "scattering", "verticality")
+BLOCK = 200_000
+
+
+@dataclass(frozen=True)
+class DescriptorParams:
+    """``scales``: neighbourhood sizes (k nearest points, the point included); ``ground_cell`` (CRS
+    units): grid of the local ground; ``ground_window``: erosion window of that grid, wider than the
+    largest building (CRS units)."""
+
+    scales: tuple[int, ...] = (10, 30, 60)
+    ground_cell: float = 1.0
+    ground_window: float = 30.0
+
+    def __post_init__(self):
+        if not self.scales or min(self.scales) < 3:
+            raise InputError(None, f"descriptor scales need at least 3 neighbours each, got {self.scales}")
+
+
+@dataclass(frozen=True)
+class Embedding:
+    """``values`` (N, F) float32, standardised; ``names`` (F,) and ``groups`` (F,) per column."""
+
+    values: np.ndarray
+    names: tuple[str, ...]
+    groups: tuple[str, ...]
+
+
+def embed(cloud: PointCloud, encoder: str, params: DescriptorParams = DescriptorParams()) -> Embedding:
+    """The per-point embedding of ``encoder``, standardised per modality group.
+
+    ``raw`` (the baseline): x, y, z and the attributes as they are — RGB, NIR, LiDAR intensity
+    (log), τ. ``geometric``: log(1 + height above ground) as one group; linearity, planarity,
+    scattering and verticality at every scale as another (the other eigen features are near
+    copies of these: anisotropy = 1 − scattering, omnivariance, eigenentropy and curvature grow with
+    scattering; density follows the scan pattern more than the structure); NDVI and τ when present.
+    """
+    if encoder not in ENCODERS:
+        raise InputError(None, f"unknown encoder {encoder!r} (use {', '.join(ENCODERS)})")
+    if len(cloud) < 2:
+        raise InputError(None, f"a cloud of {len(cloud)} point(s) has no neighbourhoods to describe")
+    if encoder == "raw":
+        columns = {("position", axis): cloud.xyz[:, index] for index, axis in enumerate("xyz")}
+        columns.update({key: value for key, value in _attribute_columns(cloud).items() if key[1] != "ndvi"})
+        return standardised(columns)
+    descriptors = geometric_descriptors(cloud, params)
+    height = descriptors["geometry", "height_above_ground"]
+    columns = {("height", "log_height_above_ground"): np.log1p(np.maximum(height, 0))}
+    columns.update({("shape", name): values for (_, name), values in descriptors.items()
+                    if name.rsplit("_k", 1)[0] in GEOMETRIC_SHAPE})
+    columns.update({key: value for key, value in _attribute_columns(cloud).items()
+                    if key[1] in ("ndvi", "tau")})
+    return standardised(columns)
+
+
+def geometric_descriptors(cloud: PointCloud, params: DescriptorParams = DescriptorParams()) -> dict:
+    """(group, name) → (N,) float32 geometry columns: per scale k the eigen features, log density;
+    normal (middle scale); height above ground; relative height (largest scale)."""
+    import pgeof
+
+    xyz = (cloud.xyz - cloud.xyz.mean(axis=0)).astype(np.float32)
+    scales = sorted({min(k, len(cloud)) for k in params.scales})
+    largest = scales[-1]
+    neighbours, distances = _knn(xyz, largest)
+    columns: dict[tuple[str, str], np.ndarray] = {}
+    offsets = np.arange(0, len(xyz) * largest + 1, largest, dtype=np.uint32)
+    features = pgeof.compute_features_multiscale(xyz, neighbours.ravel(), offsets, scales)  # (N, S, 11)
+    for scale_index, k in enumerate(scales):
+        named = dict(zip(PGEOF_COLUMNS, features[:, scale_index].T))
+        for name, values in _eigen_features(named).items():
+            columns["geometry", f"{name}_k{k}"] = values
+        radius = np.maximum(distances[:, k - 1], 1e-6)
+        columns["geometry", f"log_density_k{k}"] = np.log(k / (4 / 3 * np.pi * radius ** 3)).astype(np.float32)
+    middle = dict(zip(PGEOF_COLUMNS, features[:, len(scales) // 2].T))
+    for axis in "xyz":
+        columns["geometry", f"normal_{axis}"] = np.abs(middle[f"normal_{axis}"]) if axis != "z" \
+            else middle["normal_z"]
+    columns["geometry", "height_above_ground"] = height_above_ground(cloud, params).astype(np.float32)
+    z = xyz[:, 2]
+    local = z[neighbours]
+    low, high = local.min(axis=1), local.max(axis=1)
+    columns["geometry", f"relative_height_k{largest}"] = np.where(high > low, (z - low) / np.maximum(high - low, 1e-9),
+                                                                  0.5).astype(np.float32)
+    return columns
+
+
+def height_above_ground(cloud: PointCloud, params: DescriptorParams = DescriptorParams()) -> np.ndarray:
+    """(N,) height of each point above the local ground (CRS units): the lowest point of each grid
+    cell, eroded by a minimum filter over ``ground_window`` so that roofs and canopy do not count as
+    ground, then smoothed over the same window."""
+    from scipy import ndimage
+
+    xy = cloud.xyz[:, :2]
+    cells = np.floor((xy - xy.min(axis=0)) / params.ground_cell).astype(np.int64)
+    shape = tuple(cells.max(axis=0) + 1)
+    lowest = np.full(shape, np.inf)
+    np.minimum.at(lowest, (cells[:, 0], cells[:, 1]), cloud.xyz[:, 2])
+    window = max(1, int(round(params.ground_window / params.ground_cell)))
+    ground = ndimage.minimum_filter(lowest, size=window, mode="nearest")
+    ground[~np.isfinite(ground)] = cloud.xyz[:, 2].min()
+    ground = ndimage.uniform_filter(ground, size=window, mode="nearest")
+    return cloud.xyz[:, 2] - ground[cells[:, 0], cells[:, 1]]
+
+
+def standardised(columns: dict[tuple[str, str], np.ndarray]) -> Embedding:
+    """Z-scores per column, each modality group scaled to unit total weight (see module)."""
+    keys = list(columns)
+    groups = [group for group, _ in keys]
+    values = np.empty((len(next(iter(columns.values()))), len(keys)), dtype=np.float32)
+    for column, key in enumerate(keys):
+        data = np.asarray(columns[key], dtype=np.float64)
+        finite = data[np.isfinite(data)]
+        centre = float(finite.mean()) if len(finite) else 0.0
+        spread = float(finite.std()) if len(finite) else 0.0
+        scaled = (data - centre) / spread if spread > 0 else np.zeros_like(data)
+        values[:, column] = np.nan_to_num(scaled, nan=0.0, posinf=0.0, neginf=0.0) / np.sqrt(groups.count(key[0]))
+    return Embedding(values, tuple(name for _, name in keys), tuple(groups))
+
+
+def _attribute_columns(cloud: PointCloud) -> dict:
+    """Spectral (RGB, NIR, NDVI), LiDAR intensity and thermal (τ) columns the cloud carries."""
+    attrs, columns = cloud.attrs, {}
+    for name in ("red", "green", "blue", "nir"):
+        if name in attrs:
+            columns["spectral", name] = attrs[name]
+    if "red" in attrs and "nir" in attrs:
+        red, nir = np.asarray(attrs["red"], np.float64), np.asarray(attrs["nir"], np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            columns["spectral", "ndvi"] = np.where(nir + red > 0, (nir - red) / (nir + red), 0.0)
+    if "intensity" in attrs:
+        columns["intensity", "log_intensity"] = np.log1p(np.asarray(attrs["intensity"], np.float64))
+    if "tau" in attrs:
+        columns["thermal", "tau"] = attrs["tau"]
+    return columns
+
+
+def _eigen_features(pgeof_columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The eigen features of one scale: pgeof's, and those its ratios give. With λ₁ ≥ λ₂ ≥ λ₃,
+    linearity = (λ₁ − λ₂)/λ₁ and scattering = λ₃/λ₁ give the relative eigenvalues (1, 1 − lin, scat)."""
+    linearity, scattering = pgeof_columns["linearity"], pgeof_columns["scattering"]
+    relative = np.stack([np.ones_like(linearity), 1 - linearity, scattering], axis=1).astype(np.float64)
+    share = relative / relative.sum(axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        entropy = -np.sum(np.where(share > 0, share * np.log(share), 0.0), axis=1)
+    return {
+        "linearity": linearity, "planarity": pgeof_columns["planarity"], "scattering": scattering,
+        "verticality": pgeof_columns["verticality"], "curvature": pgeof_columns["curvature"],
+        "omnivariance": np.cbrt(np.prod(share, axis=1)).astype(np.float32),
+        "anisotropy": (1 - scattering).astype(np.float32),
+        "eigenentropy": entropy.astype(np.float32),
+    }
+
+
+def _knn(xyz: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, k) uint32 neighbour indices (the point first) and float32 distances, nearest first;
+    the KD-tree queries use every core, in blocks."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(xyz)
+    neighbours = np.empty((len(xyz), k), dtype=np.uint32)
+    distances = np.empty((len(xyz), k), dtype=np.float32)
+    for start in range(0, len(xyz), BLOCK):
+        block = slice(start, start + BLOCK)
+        found, index = tree.query(xyz[block], k=k, workers=-1)
+        neighbours[block], distances[block] = index.reshape(-1, k), found.reshape(-1, k)
+    return neighbours, distances
