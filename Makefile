@@ -52,6 +52,7 @@ benchmark: install
 	$(BIN)/python benchmarks/transfer.py
 	$(BIN)/python benchmarks/sfm.py
 	$(BIN)/python benchmarks/accuracy.py
+	$(BIN)/python benchmarks/clustering.py
 
 clean:
 	rm -rf products .dagster .mlflow

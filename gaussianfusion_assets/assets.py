@@ -366,11 +366,21 @@ def clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
                    for key, value in row.items() if isinstance(value, (int, float, np.floating, np.integer))}
         chosen = {f"chosen.{key}": value for key, value in clustering.chosen.items() if np.isscalar(value)}
         _report(context, mlflow, manifest, "clusters", started, metrics,
-                artifacts={f"{name}_plan_view.png": figure},
+                artifacts={f"{name}_plan_view.png": figure, f"{name}.laz": laz_bytes(labelled)},
                 extra_params={"encoder": encoder, "clusterer": method, **chosen})
         return {"labelled": labelled, "metrics": pd.DataFrame([row]), "plan_view": figure}
 
     return clusters
+
+
+def laz_bytes(cloud: PointCloud) -> bytes:
+    """The cloud as LAZ 1.4 bytes (an MLflow artifact)."""
+    import tempfile
+
+    from gaussianfusion_core.io import write_las
+
+    with tempfile.TemporaryDirectory() as folder:
+        return write_las(cloud, Path(folder) / "cloud.laz", las14=True).read_bytes()
 
 
 EMBEDDINGS = [embeddings_asset(encoder) for encoder in ENCODERS]

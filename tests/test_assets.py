@@ -426,3 +426,34 @@ def test_tau_parameter_switches_between_robust_percentiles_and_min_max(instance,
     assert statuses(instance, settings, flight)["sensor_clouds"] == "materialized"
     tau = read_cloud(settings.products_root / flight / "sensor_clouds" / "thermal.laz").attrs["tau"]
     assert np.mean(tau == 0) == pytest.approx(0.05, abs=0.01) and np.mean(tau == 1) == pytest.approx(0.05, abs=0.01)
+
+
+def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(instance, settings, mlflow_store):
+    edit_manifest(settings, IGN, "sample_size = 20000", "sample_size = 6000\nseeds = [42, 123]\n[projections]\nsample_size = 400")
+    result = statuses(instance, settings, IGN, groups=("integration", "change", "clustering"))
+    assert set(result.values()) == {"materialized"}
+    product = settings.products_root / IGN
+    fused = read_cloud(product / "fused_cloud" / "fused_cloud.laz")
+    labelled = laspy.read(product / "clusters_geometric_kmeans" / "labelled.laz")
+    assert "cluster" in labelled.point_format.extra_dimension_names and len(labelled.points) == len(fused)
+    assert np.asarray(labelled.cluster).min() >= 0  # k-means leaves no noise
+    table = pd.read_parquet(product / "clustering_metrics" / "clustering_metrics.parquet")
+    assert len(table) == 6 and set(zip(table.encoder, table.clusterer)) == {
+        (e, c) for e in ("raw", "geometric") for c in ("kmeans", "dbscan", "hdbscan")}
+    for column in ("points", "clusters", "noise %", "silhouette", "davies_bouldin", "calinski_harabasz", "ari",
+                   "nmi", "miou", "seconds", "peak RAM MB", "points/s", "ari_seed_42_123"):
+        assert column in table.columns, column
+    assert (table.points == len(fused)).all()
+    assert (product / "projections_geometric" / "projections.png").stat().st_size > 10_000
+    views = pd.read_parquet(product / "projections_geometric" / "views.parquet")
+    assert len(views) == 400 and {"umap_2d_0", "tsne_3d_2"} <= set(views.columns)
+
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=mlflow_store[0])
+    experiment = client.get_experiment_by_name(f"gaussianfusion/{IGN}")
+    runs = client.search_runs([experiment.experiment_id], filter_string="tags.asset = 'clusters_geometric_hdbscan'")
+    assert runs[0].data.params["encoder"] == "geometric" and runs[0].data.params["clusterer"] == "hdbscan"
+    assert {"ari", "miou", "silhouette", "ari_seed_42_123"} <= set(runs[0].data.metrics)
+    artifacts = {item.path for item in client.list_artifacts(runs[0].info.run_id)}
+    assert {"clusters_geometric_hdbscan.laz", "clusters_geometric_hdbscan_plan_view.png"} <= artifacts

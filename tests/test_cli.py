@@ -128,8 +128,23 @@ def test_materialize_prints_the_summary_and_reports_up_to_date_on_the_second_run
     assert "nope: no such flight" in capsys.readouterr().err
 
 
+def test_cluster_writes_every_dimension_and_the_labels_and_prints_the_scores(tmp_path, capsys):
+    out = tmp_path / "clusters.ply"
+    assert main(["cluster", str(IGN_LAZ), "--encoder", "geometric", "--clusterer", "kmeans", "--k", "5",
+                 "--sample-size", "10000", "-o", str(out), "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    assert row["clusters"] == 5 and row["ari"] > 0.3 and 0 < row["miou"] <= 1 and row["points"] == 60653
+    from gaussianfusion_core.io import read_cloud
+
+    written, original = read_cloud(out), read_cloud(IGN_LAZ)
+    assert set(original.attrs) | {"cluster"} == set(written.attrs)
+    assert sorted(np.unique(written.attrs["cluster"]).tolist()) == [0, 1, 2, 3, 4]
+    assert main(["cluster", str(IGN_LAZ), "--ignore-classes", "one", "-o", str(out)]) == 2
+    assert "--ignore-classes" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("command", ["info", "compare", "colorize", "register", "m3c2", "thermal", "transfer",
-                                     "sfm", "materialize"])
+                                     "sfm", "cluster", "materialize"])
 def test_every_command_has_help(command):
     result = subprocess.run([sys.executable, "-m", "gaussianfusion_assets.cli", command, "--help"],
                             capture_output=True, text=True)
