@@ -35,11 +35,13 @@ GEOMETRIC_SHAPE = ("linearity", "planarity", "scattering", "verticality")
 class DescriptorParams:
     """``scales``: neighbourhood sizes (k nearest points, the point included); ``ground_cell`` (CRS
     units): grid of the local ground; ``ground_window``: erosion window of that grid, wider than the
-    largest building (CRS units)."""
+    largest building (CRS units); ``height_cap``: the geometric embedding's height above ground
+    saturates there (CRS units)."""
 
     scales: tuple[int, ...] = (10, 30, 60)
     ground_cell: float = 1.0
     ground_window: float = 30.0
+    height_cap: float = 3.0
 
     def __post_init__(self):
         if not self.scales or min(self.scales) < 3:
@@ -74,7 +76,7 @@ def embed(cloud: PointCloud, encoder: str, params: DescriptorParams = Descriptor
         return standardised(columns)
     descriptors = geometric_descriptors(cloud, params)
     height = descriptors["geometry", "height_above_ground"]
-    columns = {("height", "log_height_above_ground"): np.log1p(np.maximum(height, 0))}
+    columns = {("height", "height_above_ground_capped"): np.clip(height, 0, params.height_cap)}
     columns.update({("shape", name): values for (_, name), values in descriptors.items()
                     if name.rsplit("_k", 1)[0] in GEOMETRIC_SHAPE})
     columns.update({key: value for key, value in _attribute_columns(cloud).items()

@@ -38,14 +38,13 @@ def test_roofs_are_planar_trees_scattered_and_ground_is_at_height_zero(tile, des
 
 def test_descriptors_are_pgeofs_features_of_the_same_neighbourhoods(tile, descriptors):
     import pgeof
-    from scipy.spatial import cKDTree
 
     xyz = (tile.xyz - tile.xyz.mean(axis=0)).astype(np.float32)
-    neighbours = cKDTree(xyz).query(xyz, k=30)[1].astype(np.uint32)
+    neighbours = np.ascontiguousarray(pgeof.knn_search(xyz, xyz, 60)[0][:, :30])  # the 30 nearest
     direct = pgeof.compute_features(xyz, neighbours.ravel(), np.arange(0, len(xyz) * 30 + 1, 30, dtype=np.uint32))
     for name in ("linearity", "planarity", "scattering", "verticality", "curvature"):
-        same = np.isclose(descriptors["geometry", f"{name}_k30"], direct[:, PGEOF_COLUMNS.index(name)], atol=1e-5)
-        assert same.mean() > 0.9999, name  # a handful differ where the 30th neighbour ties with the 31st
+        np.testing.assert_allclose(descriptors["geometry", f"{name}_k30"], direct[:, PGEOF_COLUMNS.index(name)],
+                                   atol=1e-6, err_msg=name)
 
 
 def test_every_modality_group_weighs_the_same_after_standardisation(tile):
