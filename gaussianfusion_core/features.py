@@ -117,6 +117,40 @@ def height_above_ground(cloud: PointCloud, params: DescriptorParams = Descriptor
     return local_heights(cloud, params)[0]
 
 
+GAUSSIAN_K, GAUSSIAN_BLOCK = 20, 100_000
+
+
+def gaussian_descriptor(cloud: PointCloud, k: int = GAUSSIAN_K) -> dict[str, np.ndarray]:
+    """The Gaussian descriptor ``[μ; eig(Σ); α; r, g, b; τ; n]`` of each point's k-neighbourhood
+    (the point included): μ (3) the neighbourhood mean minus the point, eig(Σ) (3) the covariance
+    eigenvalues largest first (CRS units²), α the local density k / (4/3 π r_k³) over its 95th
+    percentile, clipped to 1 (the opacity a splat would take), r, g, b and τ when the cloud has them,
+    n (3) the normal (smallest eigenvector, +Z). Name → (N,) float32."""
+    xyz = (cloud.xyz - cloud.xyz.mean(axis=0)).astype(np.float32)
+    k = min(k, len(cloud))
+    neighbours, squared = _knn(xyz, k)
+    columns = {name: np.empty(len(cloud), dtype=np.float32)
+               for name in ("mu_x", "mu_y", "mu_z", "eig_1", "eig_2", "eig_3", "normal_x", "normal_y", "normal_z")}
+    for start in range(0, len(cloud), GAUSSIAN_BLOCK):
+        block = slice(start, start + GAUSSIAN_BLOCK)
+        points = xyz[neighbours[block]].astype(np.float64)  # (n, k, 3)
+        mean = points.mean(axis=1)
+        centred = points - mean[:, None]
+        values, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred) / k)
+        normal = vectors[:, :, 0] * np.where(vectors[:, 2:3, 0] < 0, -1, 1)
+        for axis, name in enumerate("xyz"):
+            columns[f"mu_{name}"][block] = mean[:, axis] - xyz[block, axis]
+            columns[f"normal_{name}"][block] = normal[:, axis]
+        for rank in range(3):
+            columns[f"eig_{rank + 1}"][block] = values[:, 2 - rank]
+    density = k / (4 / 3 * np.pi * np.maximum(np.sqrt(squared[:, -1]), 1e-6) ** 3)
+    columns["alpha"] = np.clip(density / np.percentile(density, 95), 0, 1).astype(np.float32)
+    for name in ("red", "green", "blue", "tau"):
+        if name in cloud.attrs:
+            columns[name] = np.asarray(cloud.attrs[name], dtype=np.float32)
+    return columns
+
+
 def local_heights(cloud: PointCloud, params: DescriptorParams = DescriptorParams()) -> tuple[np.ndarray, np.ndarray]:
     """(N,) height above the local ground, and (N,) relative height 0–1 between that ground and the
     local top. Ground: the lowest point of each ``ground_cell`` grid cell, eroded by a minimum filter

@@ -60,33 +60,48 @@ def project(features: np.ndarray, params: ProjectionParams = ProjectionParams())
 
 
 def projection_figure(projections: Projections, colourings: dict[str, np.ndarray], title: str) -> bytes:
-    """PNG: one row per 2D view (UMAP, t-SNE), one column per colouring. ``colourings`` maps a
-    name to per-point values (N,) — integer labels get a categorical palette, floats a colour
-    ramp — or (N, 3) RGB in 0–1."""
+    """PNG: one row per view (UMAP and t-SNE, 2D then 3D), one column per colouring. ``colourings``
+    maps a name to per-point values (N,) — integer labels get a categorical palette (noise −1
+    grey), floats a colour ramp — or (N, 3) RGB in 0–1."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    views = [name for name in projections.views if name.endswith("_2d")]
-    figure, axes = plt.subplots(len(views), len(colourings), figsize=(3.2 * len(colourings), 3.2 * len(views)),
-                                squeeze=False)
+    views = sorted(projections.views, key=lambda name: (name.endswith("_3d"), name))
+    figure = plt.figure(figsize=(3.2 * len(colourings), 3.2 * len(views)))
     for row, view in enumerate(views):
-        xy = projections.views[view]
+        coordinates = projections.views[view]
         for column, (name, values) in enumerate(colourings.items()):
-            axis = axes[row, column]
-            shown = np.asarray(values)[projections.sample]
-            if shown.ndim == 2:
-                axis.scatter(xy[:, 0], xy[:, 1], c=np.clip(np.nan_to_num(shown), 0, 1), s=2, linewidths=0)
-            elif shown.dtype.kind in "iu":
-                axis.scatter(xy[:, 0], xy[:, 1], c=shown % 20, cmap="tab20", vmin=0, vmax=19, s=2, linewidths=0)
-            else:
-                axis.scatter(xy[:, 0], xy[:, 1], c=shown, cmap="viridis", s=2, linewidths=0)
-            axis.set_title(f"{view.replace('_2d', '').upper()} — {name}", fontsize=8)
+            three = coordinates.shape[1] == 3
+            axis = figure.add_subplot(len(views), len(colourings), row * len(colourings) + column + 1,
+                                      projection="3d" if three else None)
+            axis.scatter(*coordinates.T, c=_colours(np.asarray(values)[projections.sample]), s=2, linewidths=0)
+            axis.set_title(f"{view.replace('_', ' ').upper()} — {name}", fontsize=8)
             axis.set_xticks([]), axis.set_yticks([])
+            if three:
+                axis.set_zticks([])
     figure.suptitle(title, fontsize=9)
     figure.tight_layout()
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=90)
     plt.close(figure)
     return buffer.getvalue()
+
+
+def _colours(values: np.ndarray) -> np.ndarray:
+    """(S, 4) RGBA for labels, a scalar or RGB."""
+    import matplotlib.pyplot as plt
+
+    if values.ndim == 2:
+        return np.column_stack([np.clip(np.nan_to_num(values, nan=0.5), 0, 1), np.ones(len(values))])
+    if values.dtype.kind in "iu":
+        colours = plt.get_cmap("tab20")(np.mod(values, 20))
+        colours[values < 0] = (0.6, 0.6, 0.6, 1.0)
+        return colours
+    finite = np.isfinite(values)
+    low, high = (np.percentile(values[finite], [2, 98]) if finite.any() else (0.0, 1.0))
+    scaled = np.clip((values - low) / (high - low if high > low else 1.0), 0, 1)
+    colours = plt.get_cmap("viridis")(np.nan_to_num(scaled, nan=0.0))
+    colours[~finite] = (0.6, 0.6, 0.6, 1.0)
+    return colours

@@ -117,10 +117,11 @@ def test_materialize_with_a_broken_manifest_exits_2_with_one_line(tmp_path, flig
 def test_materialize_prints_the_summary_and_reports_up_to_date_on_the_second_run(
         tmp_path, flights_root, monkeypatch, capsys):
     _point_materialize_at(tmp_path, monkeypatch)
-    args = ["materialize", "--flights-root", str(flights_root), "--flight", "autzen"]
+    args = ["materialize", "--flights-root", str(flights_root), "--flight", "autzen",
+            "--group", "integration", "--group", "change"]  # clustering has tests of its own
     assert main(args) == 0
     first = capsys.readouterr().out
-    assets = len(FLIGHT_ASSETS)
+    assets = len([asset for asset in FLIGHT_ASSETS if asset.group_names_by_key[asset.key] != "clustering"])
     assert first.count("materialized") == assets and "Dagster instance" in first and "MLflow store" in first
     assert main(args) == 0
     assert capsys.readouterr().out.count("up to date") == assets

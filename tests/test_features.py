@@ -74,3 +74,16 @@ def test_unknown_encoder_and_a_single_point_are_refused(tile):
         embed(tile, "pointnet")
     with pytest.raises(InputError, match="1 point"):
         embed(tile.select(np.array([0])), "geometric")
+
+
+def test_gaussian_descriptor_of_a_roof_is_flat_and_of_a_tree_is_round(tile):
+    from gaussianfusion_core.features import gaussian_descriptor
+
+    descriptor = gaussian_descriptor(tile)
+    classes = tile.attrs["classification"]
+    assert {"mu_x", "eig_1", "eig_2", "eig_3", "alpha", "normal_z"} <= set(descriptor)
+    flatness = descriptor["eig_3"] / descriptor["eig_1"]  # smallest over largest eigenvalue
+    assert _median(flatness, classes, HIGH_VEGETATION) > 5 * _median(flatness, classes, BUILDING)
+    assert (descriptor["eig_1"] >= descriptor["eig_2"]).all() and (descriptor["eig_2"] >= descriptor["eig_3"]).all()
+    assert _median(descriptor["normal_z"], classes, GROUND) > 0.95
+    assert 0 <= descriptor["alpha"].min() and descriptor["alpha"].max() == 1

@@ -1,0 +1,26 @@
+"""UMAP and t-SNE views of a real embedding: shapes, determinism, the figure."""
+
+import numpy as np
+import pytest
+
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.features import embed
+from gaussianfusion_core.io import read_cloud
+from gaussianfusion_core.project import ProjectionParams, project, projection_figure
+from tests.conftest import IGN_LAZ
+
+
+def test_projections_are_2d_and_3d_seeded_and_drawn():
+    tile = read_cloud(IGN_LAZ)
+    features = embed(tile, "geometric").values
+    params = ProjectionParams(sample_size=300)
+    first, second = project(features, params), project(features, params)
+    assert {name: view.shape for name, view in first.views.items()} == {
+        "umap_2d": (300, 2), "tsne_2d": (300, 2), "umap_3d": (300, 3), "tsne_3d": (300, 3)}
+    for name in first.views:
+        np.testing.assert_array_equal(first.views[name], second.views[name], err_msg=name)
+    png = projection_figure(first, {"class": tile.attrs["classification"].astype(np.int32),
+                                    "height": tile.xyz[:, 2]}, "IGN tile")
+    assert png.startswith(b"\x89PNG") and len(png) > 20_000
+    with pytest.raises(InputError, match="at least 5 points"):
+        project(features[:3])
