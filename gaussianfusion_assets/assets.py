@@ -13,7 +13,6 @@ import hashlib
 import json
 import time
 import warnings
-from dataclasses import asdict
 from pathlib import Path
 
 import dagster as dg
@@ -120,13 +119,14 @@ def _report(
     seconds = time.perf_counter() - started
     metrics = {**metrics, "seconds": seconds}
     context.add_output_metadata({**metrics, **(extra_metadata or {})})
-    params = {f"{stage}.{key}": value for key, value in asdict(manifest.params(stage)).items()}
+    settings = manifest.settings(stage)
+    params = {f"{stage}.{key}": value for key, value in settings.items()}
     params["inputs_fingerprint"] = inputs_fingerprint(manifest)[:16]
     params.update(extra_params or {})
     mlflow.log_run(
         manifest.flight_id, asset, params, metrics,
         tags={"code_version": CODE_VERSIONS[asset], "dagster_run_id": context.run.run_id},
-        artifacts={f"{stage}_params.json": params_json(manifest.params(stage)), **(artifacts or {})},
+        artifacts={f"{stage}_params.json": params_json(settings), **(artifacts or {})},
     )
 
 

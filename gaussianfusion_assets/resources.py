@@ -64,8 +64,6 @@ class MlflowTracker(dg.ConfigurableResource):
         return run_id
 
 
-def params_json(params: object) -> bytes:
+def params_json(settings: dict) -> bytes:
     """Stage parameters as a small JSON artifact."""
-    from dataclasses import asdict
-
-    return json.dumps(asdict(params), indent=2, default=str).encode()
+    return json.dumps(settings, indent=2, default=str).encode()

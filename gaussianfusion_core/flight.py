@@ -118,26 +118,22 @@ class IntegrationMetricsParams:
 
 
 @dataclass(frozen=True)
-class ClustersParams:
-    """Every clusterer of the flight (see ``gaussianfusion_core.cluster.ClusterParams``), run once
-    per seed of ``seeds`` (the first seed's labels are the product); ``ignore_classes``: ASPRS classes
-    left out of the scores against the classification (user classes 64+ always are)."""
+class ClustersParams(ClusterParams):
+    """Every clusterer of the flight, with the settings of ``gaussianfusion_core.cluster.ClusterParams``
+    (its ``method`` and ``seed`` are set per asset and run, not in the manifest), run once per seed of
+    ``seeds`` (the first seed's labels are the product); ``ignore_classes``: ASPRS classes left out of
+    the scores against the classification (user classes 64+ always are)."""
 
-    k: int = 0
-    k_range: tuple[int, int] = (3, 10)
-    eps: float = 0.0
-    knee_quantile: float = 0.9
-    min_samples: int = 10
-    min_cluster_size: int = 200
-    sample_size: int = 50_000
-    silhouette_sample: int = 5_000
-    regularise_k: int = 15
     seeds: tuple[int, ...] = (42, 123, 2025)
     ignore_classes: tuple[int, ...] = IGNORED_CLASSES
 
     def for_run(self, method: str, seed: int) -> ClusterParams:
-        shared = {f.name: getattr(self, f.name) for f in fields(ClusterParams) if hasattr(self, f.name)}
+        shared = {f.name: getattr(self, f.name) for f in fields(ClusterParams)}
         return ClusterParams(**{**shared, "method": method, "seed": seed})
+
+
+#: Fields of a stage's parameter class that the manifest may not set.
+NOT_IN_MANIFEST = {"clusters": ("method", "seed")}
 
 
 STAGE_PARAMS: dict[str, type] = {
@@ -173,6 +169,11 @@ class FlightManifest:
 
     def params(self, stage: str):
         return self.stages[stage]
+
+    def settings(self, stage: str) -> dict:
+        """A stage's parameters as the manifest sets them (defaults filled in), as a dict."""
+        return {key: value for key, value in asdict(self.stages[stage]).items()
+                if key not in NOT_IN_MANIFEST.get(stage, ())}
 
 
 def load_manifest(folder_or_file: str | Path) -> FlightManifest:
@@ -236,7 +237,7 @@ def inputs_fingerprint(manifest: FlightManifest) -> str:
 
 def stage_fingerprint(manifest: FlightManifest, stage: str) -> str:
     """SHA-256 of one stage's parameters with defaults filled in."""
-    return hashlib.sha256(_canonical(asdict(manifest.params(stage)))).hexdigest()
+    return hashlib.sha256(_canonical(manifest.settings(stage))).hexdigest()
 
 
 def file_sha256(path: Path, chunk_bytes: int = 1 << 22) -> str:
@@ -328,7 +329,7 @@ def _scale_offset(path: Path, owner: str, table: dict) -> tuple[float, float]:
 
 
 def _stage_params(path: Path, stage: str, cls: type, table: dict):
-    names = tuple(f.name for f in fields(cls))
+    names = tuple(f.name for f in fields(cls) if f.name not in NOT_IN_MANIFEST.get(stage, ()))
     _check_keys(path, table, names, f"parameter in [{stage}]")
     values = {}
     for f in fields(cls):
@@ -347,8 +348,6 @@ def _stage_params(path: Path, stage: str, cls: type, table: dict):
         values[f.name] = value
     try:
         params = cls(**values)
-        if stage == "clusters":
-            params.for_run("kmeans", params.seeds[0] if params.seeds else 0)
     except InputError as error:
         raise InputError(path, f"[{stage}] {error.problem}") from None
     if stage == "clusters" and not params.seeds:

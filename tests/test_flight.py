@@ -81,3 +81,15 @@ def test_raster_scale_is_part_of_the_inputs_fingerprint(tmp_path):
     first = inputs_fingerprint(load_manifest(_manifest_with(tmp_path / "a", base + "scale = 0.01\n")))
     second = inputs_fingerprint(load_manifest(_manifest_with(tmp_path / "b", base + "scale = 0.02\n")))
     assert first != second
+
+
+def test_clusters_table_sets_the_clusterers_settings_but_not_method_or_seed(tmp_path):
+    base = '[inputs.lidar]\ncloud = "test_data_77055_627760_LA93_IGN69.laz"\n[clusters]\n'
+    manifest = load_manifest(_manifest_with(tmp_path / "a", base + "k = 5\nseeds = [1, 2]\n"))
+    run = manifest.params("clusters").for_run("hdbscan", 2)
+    assert (run.k, run.method, run.seed) == (5, "hdbscan", 2)
+    assert "method" not in manifest.settings("clusters") and manifest.settings("clusters")["seeds"] == (1, 2)
+    with pytest.raises(InputError, match=r"unknown parameter in \[clusters\] 'method'"):
+        load_manifest(_manifest_with(tmp_path / "b", base + 'method = "kmeans"\n'))
+    with pytest.raises(InputError, match="seeds must name at least one seed"):
+        load_manifest(_manifest_with(tmp_path / "c", base + "seeds = []\n"))
