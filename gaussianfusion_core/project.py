@@ -21,7 +21,7 @@ class ProjectionParams:
     """``sample_size`` points projected (seeded by ``seed``); UMAP ``n_neighbors``, ``min_dist``;
     t-SNE ``perplexity``."""
 
-    sample_size: int = 2_000
+    sample_size: int = 1_000
     n_neighbors: int = 15
     min_dist: float = 0.1
     perplexity: float = 30.0
