@@ -73,8 +73,10 @@ class Clustering:
         return float(100 * np.mean(self.labels < 0)) if len(self.labels) else 0.0
 
 
-def cluster(features: np.ndarray, xyz: np.ndarray, params: ClusterParams = ClusterParams()) -> Clustering:
-    """Cluster the rows of ``features`` (N, F); ``xyz`` (N, 3) serves the spatial vote."""
+def cluster(features: np.ndarray, xyz: np.ndarray, params: ClusterParams = ClusterParams(),
+            neighbours: np.ndarray | None = None) -> Clustering:
+    """Cluster the rows of ``features`` (N, F); ``xyz`` (N, 3) serves the spatial vote, over
+    ``neighbours`` (``spatial_neighbours(xyz, params.regularise_k)``) when given."""
     features = np.asarray(features, dtype=np.float32)
     if features.ndim != 2 or len(features) < 2:
         raise InputError(None, f"clustering needs at least 2 points, got {len(features)}")
@@ -94,7 +96,7 @@ def cluster(features: np.ndarray, xyz: np.ndarray, params: ClusterParams = Clust
     else:
         labels = _hdbscan(features, fitted, params, chosen)
     if params.regularise_k > 1:
-        labels = spatial_vote(xyz, labels, params.regularise_k)
+        labels = spatial_vote(xyz, labels, params.regularise_k, neighbours)
     return Clustering(relabelled(labels), chosen)
 
 
@@ -167,22 +169,27 @@ def knee(curve: np.ndarray, decreasing: bool) -> int:
     return int(np.argmax(np.abs(y - chord)))
 
 
-def spatial_vote(xyz: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
-    """Each point takes the most frequent label among its ``k`` nearest spatial neighbours
-    (itself included; noise votes as a label of its own)."""
+def spatial_neighbours(xyz: np.ndarray, k: int) -> np.ndarray:
+    """(N, min(k, N)) int32 indices of each point's nearest spatial neighbours, itself included."""
     from scipy.spatial import cKDTree
 
-    k = min(k, len(labels))
+    k = min(k, len(xyz))
+    return cKDTree(xyz).query(xyz, k=k, workers=-1)[1].reshape(-1, k).astype(np.int32)
+
+
+def spatial_vote(xyz: np.ndarray, labels: np.ndarray, k: int, neighbours: np.ndarray | None = None) -> np.ndarray:
+    """Each point takes the most frequent label among its ``k`` nearest spatial neighbours
+    (itself included; noise votes as a label of its own). ``neighbours``: those indices, when
+    already known (the same for every clustering of one cloud)."""
+    neighbours = spatial_neighbours(xyz, k) if neighbours is None else neighbours
     codes, inverse = np.unique(labels, return_inverse=True)
     voted = np.empty(len(labels), dtype=np.int32)
-    tree = cKDTree(xyz)
     for start in range(0, len(labels), 200_000):
-        block = slice(start, start + 200_000)
-        neighbours = tree.query(xyz[block], k=k, workers=-1)[1].reshape(-1, k)
-        counts = np.zeros((len(neighbours), len(codes)), dtype=np.int32)
-        rows = np.repeat(np.arange(len(neighbours)), k)
-        np.add.at(counts, (rows, inverse[neighbours].ravel()), 1)
-        voted[block] = codes[counts.argmax(axis=1)]
+        block = neighbours[start:start + 200_000]
+        counts = np.zeros((len(block), len(codes)), dtype=np.int32)
+        rows = np.repeat(np.arange(len(block)), block.shape[1])
+        np.add.at(counts, (rows, inverse[block].ravel()), 1)
+        voted[start:start + len(block)] = codes[counts.argmax(axis=1)]
     return voted
 
 
@@ -289,7 +296,9 @@ def clustering_row(features: np.ndarray, xyz: np.ndarray, classes: np.ndarray | 
     """Cluster once per run (one per seed) and score: the first run's clustering, and its table row
     (clusters, noise %, internal scores, ARI/NMI/OA/mIoU when ``classes`` is given, the pairwise ARI
     between seeds)."""
-    clusterings = {run.seed: cluster(features, xyz, run) for run in runs}
+    votes = {run.regularise_k for run in runs}
+    neighbours = spatial_neighbours(xyz, votes.pop()) if len(votes) == 1 and runs[0].regularise_k > 1 else None
+    clusterings = {run.seed: cluster(features, xyz, run, neighbours) for run in runs}
     first = clusterings[runs[0].seed]
     row = {"points": len(features), "clusters": first.clusters, "noise %": first.noise_percent,
            **internal_metrics(features, first.labels, runs[0].silhouette_sample, runs[0].seed)}
