@@ -389,16 +389,16 @@ CLUSTERS = [clusters_asset(encoder, method) for encoder in ENCODERS for method i
 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["clustering_metrics"], group_name="clustering",
-    ins={asset.key.path[-1]: dg.AssetIn(asset.key) for asset in CLUSTERS},
+    ins={asset.key.path[-1]: dg.AssetIn(asset.key, metadata={"part": "metrics"}) for asset in CLUSTERS},
     description="One row per encoder × clusterer: points, clusters, noise %, silhouette, Davies–Bouldin, "
                 "Calinski–Harabasz, ARI, NMI, mIoU (Hungarian; OA and the majority mapping too), seconds, peak RAM "
                 "MB, points/s, and the ARI between seeds.",
 )
 def clustering_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
-                       **clusters: dict) -> pd.DataFrame:
+                       **clusters: pd.DataFrame) -> pd.DataFrame:
     started = time.perf_counter()
     manifest = flights.manifest(context.partition_key)
-    table = pd.concat([clusters[asset.key.path[-1]]["metrics"] for asset in CLUSTERS], ignore_index=True)
+    table = pd.concat([clusters[asset.key.path[-1]] for asset in CLUSTERS], ignore_index=True)
     _report(context, mlflow, manifest, "clusters", started, {"rows": len(table)},
             artifacts={"clustering_metrics.csv": table.to_csv(index=False).encode()},
             extra_metadata={"table": dg.MetadataValue.md(table.to_markdown(index=False, floatfmt=".3g"))})
@@ -408,7 +408,8 @@ def clustering_metrics(context: dg.AssetExecutionContext, flights: FlightsResour
 def projections_asset(encoder: str) -> dg.AssetsDefinition:
     """``projections_<encoder>``: UMAP and t-SNE of a sample of the embedding, and the figure."""
     inputs = {"embedding": dg.AssetIn(f"embeddings_{encoder}"),
-              **{method: dg.AssetIn(f"clusters_{encoder}_{method}") for method in CLUSTERERS}}
+              **{method: dg.AssetIn(f"clusters_{encoder}_{method}", metadata={"part": "labelled"})
+                 for method in CLUSTERERS}}
 
     @dg.asset(
         name=f"projections_{encoder}", partitions_def=FLIGHTS, code_version=CODE_VERSIONS[f"projections_{encoder}"],
@@ -418,11 +419,11 @@ def projections_asset(encoder: str) -> dg.AssetsDefinition:
                     "RGB and temperature when present.",
     )
     def projections(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
-                    fused_cloud: PointCloud, embedding: pd.DataFrame, **clusters: dict) -> dict:
+                    fused_cloud: PointCloud, embedding: pd.DataFrame, **clusters: PointCloud) -> dict:
         started = time.perf_counter()
         manifest = flights.manifest(context.partition_key)
         views = project(embedding.to_numpy(np.float32), manifest.params("projections"))
-        colourings = {method: clusters[method]["labelled"].attrs["cluster"].astype(np.int32) for method in CLUSTERERS}
+        colourings = {method: clusters[method].attrs["cluster"].astype(np.int32) for method in CLUSTERERS}
         colourings["height"] = fused_cloud.xyz[:, 2] + fused_cloud.origin[2]
         if all(band in fused_cloud.attrs for band in ("red", "green", "blue")):
             colourings["RGB"] = np.column_stack([fused_cloud.attrs[band] for band in ("red", "green", "blue")])
