@@ -52,7 +52,7 @@ warnings.filterwarnings("ignore", message="Function `observable_source_asset` is
 
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
-CODE_VERSIONS = {"sensor_clouds": "2", "aligned_clouds": "1", "change_distances": "1", "fused_cloud": "4",
+CODE_VERSIONS = {"sensor_clouds": "2", "aligned_clouds": "2", "change_distances": "1", "fused_cloud": "4",
                  **{f"fused_{combination}": "2" for combination in COMBINATIONS}, "integration_metrics": "3",
                  **{f"embeddings_{encoder}": "1" for encoder in ENCODERS},
                  **{f"clusters_{encoder}_{method}": "1" for encoder in ENCODERS for method in CLUSTERERS},

@@ -82,7 +82,8 @@ def align_sensor_clouds(
     clouds: dict[str, PointCloud], params: AlignedCloudsParams
 ) -> tuple[dict[str, PointCloud], dict[str, RegistrationResult]]:
     """Register every modality onto the reference; each aligned cloud gains ``residual``, its
-    distance to the reference (CRS units). Raises ``RegistrationFailed`` on a failed verdict."""
+    distance to the reference (CRS units), and PCA normals when it has none (``with_normals``: found
+    once here, not again by every fused product). Raises ``RegistrationFailed`` on a failed verdict."""
     reference = reference_modality(clouds)
     target = clouds[reference]
     aligned, results = {reference: target}, {}
@@ -99,7 +100,7 @@ def align_sensor_clouds(
         moved = in_common_crs(target, cloud).transform(result.transform)
         aligned[modality] = moved.with_attrs(residual=result.residuals.astype(np.float32))
         results[modality] = result
-    return aligned, results
+    return {modality: with_normals(cloud) for modality, cloud in aligned.items()}, results
 
 
 def change_against_previous_epoch(
@@ -202,10 +203,15 @@ def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedC
                 fused = merged(fused, {"tau": tau}, sample.confidence > 0)
             confidence = np.minimum(confidence, sample.confidence)
             modality_mask[sample.confidence > 0] |= MODALITY_BITS[modality]
-    if not all(f"normal_{axis}" in fused.attrs for axis in "xyz") and len(fused) >= NORMAL_K:
-        normals = local_shape(fused, NORMAL_K).normals.astype(np.float32)
-        fused = fused.with_attrs(normal_x=normals[:, 0], normal_y=normals[:, 1], normal_z=normals[:, 2])
-    return fused.with_attrs(confidence=confidence, source_modality=modality_mask)
+    return with_normals(fused).with_attrs(confidence=confidence, source_modality=modality_mask)
+
+
+def with_normals(cloud: PointCloud) -> PointCloud:
+    """The cloud with PCA normals (k = 20, towards +Z) when it has none and enough points."""
+    if all(f"normal_{axis}" in cloud.attrs for axis in "xyz") or len(cloud) < NORMAL_K:
+        return cloud
+    normals = local_shape(cloud, NORMAL_K).normals.astype(np.float32)
+    return cloud.with_attrs(normal_x=normals[:, 0], normal_y=normals[:, 1], normal_z=normals[:, 2])
 
 
 def scaled_raster(raster: Raster, raster_input: RasterInput) -> Raster:
