@@ -52,11 +52,15 @@ warnings.filterwarnings("ignore", message="Function `observable_source_asset` is
 
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
-CODE_VERSIONS = {"sensor_clouds": "2", "aligned_clouds": "2", "change_distances": "1", "fused_cloud": "4",
-                 **{f"fused_{combination}": "2" for combination in COMBINATIONS}, "integration_metrics": "3",
-                 **{f"embeddings_{encoder}": "1" for encoder in ENCODERS},
-                 **{f"clusters_{encoder}_{method}": "1" for encoder in ENCODERS for method in CLUSTERERS},
-                 "clustering_metrics": "1", **{f"projections_{encoder}": "1" for encoder in ENCODERS}}
+#: Bumped with issue 9 (DJI radiometry through DJI's SDK) from sensor_clouds down: the thermal
+#: cloud's °C and τ, every fused product and metric, and the clustering of the thermal flight change.
+CODE_VERSIONS = {"sensor_clouds": "3", "aligned_clouds": "3", "change_distances": "2", "fused_cloud": "5",
+                 **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "4",
+                 **{f"embeddings_{encoder}": "2" for encoder in ENCODERS},
+                 **{f"clusters_{encoder}_{method}": "2" for encoder in ENCODERS for method in CLUSTERERS},
+                 "clustering_metrics": "2", **{f"projections_{encoder}": "2" for encoder in ENCODERS}}
+#: An input that takes only the clouds of a product that also holds tables (sensor_clouds' frames).
+CLOUDS_ONLY = {"kind": "cloud"}
 
 
 def params_source_name(stage: str) -> str:
@@ -120,7 +124,7 @@ def _report(
     metrics = {**metrics, "seconds": seconds}
     context.add_output_metadata({**metrics, **(extra_metadata or {})})
     settings = manifest.settings(stage)
-    params = {f"{stage}.{key}": value for key, value in settings.items()}
+    params = _flat(stage, settings)
     params["inputs_fingerprint"] = inputs_fingerprint(manifest)[:16]
     params.update(extra_params or {})
     mlflow.log_run(
@@ -130,25 +134,51 @@ def _report(
     )
 
 
+def _flat(prefix: str, settings: dict) -> dict:
+    """``{prefix.key: value}``, sub-tables flattened (``sensor_clouds.thermal.emissivity``)."""
+    flat = {}
+    for key, value in settings.items():
+        flat.update(_flat(f"{prefix}.{key}", value) if isinstance(value, dict) else {f"{prefix}.{key}": value})
+    return flat
+
+
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["sensor_clouds"], group_name="integration",
     deps=[flight_inputs, params_source_name("sensor_clouds")],
-    description="Each modality that comes as a cloud, read with every attribute (LAZ 1.4 per modality).",
+    description="Each modality that comes as a cloud, read with every attribute, or reconstructed from its "
+                "images (LAZ 1.4 per modality); for an image folder also <modality>_frames.parquet: one row "
+                "per image with camera, radiometry backend, measurement parameters used and embedded, "
+                "position, attitude and GPS residual.",
 )
-def sensor_clouds(
-    context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker
-) -> dict[str, PointCloud]:
+def sensor_clouds(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker) -> dict:
     started = time.perf_counter()
     manifest = flights.manifest(context.partition_key)
-    clouds = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
-    _report(context, mlflow, manifest, "sensor_clouds", started,
-            {f"{modality}_points": len(cloud) for modality, cloud in clouds.items()})
-    return clouds
+    sensors = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
+    tables = {f"{modality}_frames": pd.DataFrame(rows) for modality, rows in sensors.frames.items()}
+    metrics = {f"{modality}_points": len(cloud) for modality, cloud in sensors.clouds.items()}
+    metadata, artifacts = {}, {}
+    for modality, report in sensors.reports.items():
+        metrics.update({f"{modality}_registered_images": report["registered"],
+                        f"{modality}_gps_residual_m": report["gps_residual_m"]})
+        metadata[f"{modality}_reconstruction"] = report["message"]
+        if report["radiometry"]:
+            metadata[f"{modality}_radiometry"] = dg.MetadataValue.json(report["radiometry"])
+            metadata[f"{modality}_conversion"] = "; ".join(report["radiometry"]["conversion"])
+        artifacts[f"{modality}_reconstruction.json"] = json.dumps(report, indent=2, default=str).encode()
+    for name, table in tables.items():
+        artifacts[f"{name}.csv"] = table.to_csv(index=False).encode()
+        shown = [c for c in ("frame", "registered", "camera", "backend", "measurement_emissivity",
+                             "measurement_distance", "gps_residual_m", "mean_celsius") if c in table]
+        metadata[name] = dg.MetadataValue.md(table[shown].to_markdown(index=False, floatfmt=".4g"))
+    approximate = any(report["radiometry"].get("approximate") for report in sensors.reports.values())
+    _report(context, mlflow, manifest, "sensor_clouds", started, metrics, artifacts=artifacts,
+            extra_metadata=metadata, extra_params={"thermal_approximate": approximate})
+    return {**sensors.clouds, **tables}
 
 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["aligned_clouds"], group_name="integration",
-    deps=[params_source_name("aligned_clouds")],
+    deps=[params_source_name("aligned_clouds")], ins={"sensor_clouds": dg.AssetIn(metadata=CLOUDS_ONLY)},
     description="Every modality registered onto the reference (LiDAR, else RGB), each with its "
                 "distance to the reference as the scalar field 'residual'. A failed registration fails "
                 "the asset: no aligned product.",
@@ -277,7 +307,7 @@ FUSED_COMBINATIONS = [fused_combination_asset(combination) for combination in CO
 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["integration_metrics"], group_name="integration",
-    deps=[params_source_name("integration_metrics")],
+    deps=[params_source_name("integration_metrics")], ins={"sensor_clouds": dg.AssetIn(metadata=CLOUDS_ONLY)},
     description="The method's tables (cloud 1, cloud 2, RMSE, Chamfer, Hausdorff, points, percentiles, "
                 "F-score, batch): registration (each modality before/after vs the reference), pairwise "
                 "(sensor clouds vs each other and vs each integration) and compound (RGB-T-L vs each pair).",

@@ -2,7 +2,8 @@
 
 A cloud is ``<asset>.laz`` (LAZ 1.4, attributes as extra bytes), a table ``<asset>.parquet``; a
 dict of named products is one file each — ``<name>.laz`` (cloud), ``<name>.parquet`` (table),
-``<name>.png`` (figure, bytes); an input declared with ``metadata={"part": name}`` reads only that one. Each product folder is first written under a
+``<name>.png`` (figure, bytes); an input declared with ``metadata={"part": name}`` reads only that one,
+with ``metadata={"kind": "cloud"}`` only the clouds. Each product folder is first written under a
 temporary name and swapped in by rename, so a failed write leaves the previous product intact.
 Nothing is pickled.
 """
@@ -50,13 +51,15 @@ def write_product(folder: Path, asset: str, value: object) -> list[Path]:
     return sorted(folder.iterdir())
 
 
-def read_product(folder: Path, asset: str, part: str | None = None) -> object:
-    """Read back what ``write_product`` wrote; ``part``: only that named product of a dict."""
+def read_product(folder: Path, asset: str, part: str | None = None, kind: str | None = None) -> object:
+    """Read back what ``write_product`` wrote; ``part``: only that named product of a dict;
+    ``kind="cloud"``: only its clouds."""
     if (folder / f"{asset}.parquet").is_file():
         return pd.read_parquet(folder / f"{asset}.parquet")
     if (folder / f"{asset}.laz").is_file():
         return read_las(folder / f"{asset}.laz")
-    readers = {".laz": read_las, ".parquet": pd.read_parquet, ".png": Path.read_bytes}
+    readers = {".laz": read_las} if kind == "cloud" else {".laz": read_las, ".parquet": pd.read_parquet,
+                                                           ".png": Path.read_bytes}
     parts = {path.stem: readers[path.suffix](path) for path in sorted(folder.iterdir())
              if path.suffix in readers and part in (None, path.stem)} if folder.is_dir() else {}
     if not parts:
@@ -83,6 +86,8 @@ class ProductsIOManager(dg.ConfigurableIOManager):
         })
 
     def load_input(self, context: dg.InputContext) -> object:
-        """The upstream product; an input whose metadata names a ``part`` gets only that file."""
+        """The upstream product; an input whose metadata names a ``part`` gets only that file, one
+        whose metadata says ``kind: cloud`` only the clouds."""
         folder, asset = self._folder(context)
-        return read_product(folder, asset, (context.definition_metadata or {}).get("part"))
+        metadata = context.definition_metadata or {}
+        return read_product(folder, asset, metadata.get("part"), metadata.get("kind"))

@@ -9,7 +9,7 @@ import difflib
 import hashlib
 import json
 import tomllib
-from dataclasses import MISSING, asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +18,8 @@ from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.features import DescriptorParams
 from gaussianfusion_core.io.raster import raster_sidecars
 from gaussianfusion_core.project import ProjectionParams
-from gaussianfusion_core.thermal import TauScale
+from gaussianfusion_core.io.exif import ALTITUDE_MODES
+from gaussianfusion_core.thermal import TauScale, ThermalParams
 from gaussianfusion_core.transfer import SAMPLING_METHODS
 
 MANIFEST_NAME = "flight.toml"
@@ -66,11 +67,21 @@ class ModalityInput:
 class SensorCloudsParams:
     """``lidar_classes``: ASPRS classes kept from the LiDAR (empty keeps every point).
     ``tau``: how °C becomes τ over the flight, ``percentile`` (robust, the ``tau_percentiles``
-    map to 0–1) or ``minmax`` (as in the method)."""
+    map to 0–1) or ``minmax`` (as in the method). ``altitude``: which altitude georeferences an
+    image folder, ``absolute`` (each frame's GNSS altitude) or ``relative`` (above take-off) +
+    ``takeoff_altitude`` (m). ``thermal`` (the ``[sensor_clouds.thermal]`` table): how
+    radiometric frames become °C — backend and measurement parameters (``ThermalParams``)."""
 
     lidar_classes: tuple[int, ...] = ()
     tau: str = "percentile"
     tau_percentiles: tuple[float, float] = (1.0, 99.0)
+    altitude: str = "absolute"
+    takeoff_altitude: float = 0.0
+    thermal: ThermalParams = field(default_factory=ThermalParams)
+
+    def __post_init__(self):
+        if self.altitude not in ALTITUDE_MODES:
+            raise InputError(None, f"altitude must be one of {', '.join(ALTITUDE_MODES)}, got {self.altitude!r}")
 
     @property
     def tau_scale(self) -> TauScale:
@@ -337,6 +348,9 @@ def _stage_params(path: Path, stage: str, cls: type, table: dict):
             continue
         value = table[f.name]
         default = f.default if f.default_factory is MISSING else f.default_factory()
+        if is_dataclass(default):
+            values[f.name] = _nested_params(path, f"{stage}.{f.name}", type(default), value)
+            continue
         if isinstance(default, tuple):
             if not isinstance(value, list):
                 raise InputError(path, f"[{stage}] {f.name} must be a list")
@@ -367,6 +381,17 @@ def _stage_params(path: Path, stage: str, cls: type, table: dict):
     if stage == "integration_metrics" and not params.fscore_threshold > 0:
         raise InputError(path, "[integration_metrics] fscore_threshold must be positive")
     return params
+
+
+def _nested_params(path: Path, table_name: str, cls: type, table: Any):
+    """A sub-table such as ``[sensor_clouds.thermal]``: known keys only, values checked by ``cls``."""
+    if not isinstance(table, dict):
+        raise InputError(path, f"[{table_name}] must be a table")
+    _check_keys(path, table, tuple(f.name for f in fields(cls)), f"parameter in [{table_name}]")
+    try:
+        return cls(**table)
+    except InputError as error:
+        raise InputError(path, f"[{table_name}] {error.problem}") from None
 
 
 def _check_registration_tables(path: Path, params: AlignedCloudsParams) -> None:

@@ -12,7 +12,7 @@ T–L and RGB–T–L — is a fusion of its own, made from just those modalitie
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from itertools import combinations
 from pathlib import Path
 from typing import Sequence
@@ -34,7 +34,7 @@ from gaussianfusion_core.flight import (
 from gaussianfusion_core.register import RegistrationParams, RegistrationResult, estimate_spacing, register
 from gaussianfusion_core.io import Raster, read_cloud, read_raster
 from gaussianfusion_core.prep import local_shape
-from gaussianfusion_core.thermal import TauScale, normalised_temperature
+from gaussianfusion_core.thermal import normalised_temperature
 from gaussianfusion_core.transfer import InterpolationParams, RasterSample, interpolate, sample_raster
 
 #: Bit of each modality in the per-point ``source_modality`` mask.
@@ -43,14 +43,34 @@ REFERENCE_ORDER = ("lidar", "rgb", "thermal")
 NORMAL_K = 20
 
 
-def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> dict[str, PointCloud]:
-    """Read each modality that comes as a cloud, or reconstruct it from its images; the
-    manifest's CRS fills in a missing one. A thermal cloud's ``tau`` is its ``temperature``
-    scaled over the flight by ``params.tau_scale``."""
+@dataclass(frozen=True)
+class SensorClouds:
+    """``clouds``: modality → cloud; for modalities reconstructed from images, ``frames``:
+    modality → one row per image (camera, radiometry and measurement parameters, pose, GPS
+    residual) and ``reports``: modality → what the reconstruction says (registered images,
+    georeferencing, the flight's radiometry)."""
+
+    clouds: dict[str, PointCloud]
+    frames: dict[str, list[dict]] = field(default_factory=dict)
+    reports: dict[str, dict] = field(default_factory=dict)
+
+
+def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> SensorClouds:
+    """Read each modality that comes as a cloud, or reconstruct it from its images (thermal frames
+    decoded with ``params.thermal``, georeferenced with ``params.altitude``); the manifest's CRS
+    fills in a missing one. A thermal cloud's ``tau`` is its ``temperature`` scaled over the
+    flight by ``params.tau_scale``."""
     clouds: dict[str, PointCloud] = {}
+    frames, reports = {}, {}
     for modality, spec in manifest.inputs.items():
         if spec.images is not None:
-            clouds[modality] = reconstruct_images(spec, tau_scale=params.tau_scale).cloud
+            result = reconstruct_images(spec, params)
+            clouds[modality], frames[modality] = result.cloud, result.frames
+            reports[modality] = {"images": result.images, "registered": result.registered,
+                                 "georeferenced": result.georeferenced, "message": result.message,
+                                 "gps_residual_m": result.gps_residual_m, "scale_ratio": result.scale_ratio,
+                                 "mean_reprojection_error": result.mean_reprojection_error,
+                                 "radiometry": result.radiometry}
             continue
         if spec.cloud is None:
             continue
@@ -71,7 +91,7 @@ def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> 
         clouds[modality] = cloud
     if not clouds:
         raise InputError(manifest.path, "the flight has no cloud input (lidar, rgb or thermal cloud)")
-    return clouds
+    return SensorClouds(clouds, frames, reports)
 
 
 class RegistrationFailed(GaussianFusionError):
@@ -119,7 +139,7 @@ def change_against_previous_epoch(
     return m3c2(previous, current, default_core_points(previous, resolved), resolved)
 
 
-def reconstruct_images(spec: ModalityInput, seed: int = 0, tau_scale: TauScale = TauScale()):
+def reconstruct_images(spec: ModalityInput, params: SensorCloudsParams, seed: int = 0):
     """Structure from motion of an input's image folder, worked in a temporary folder; the SfmResult."""
     import tempfile
 
@@ -128,7 +148,8 @@ def reconstruct_images(spec: ModalityInput, seed: int = 0, tau_scale: TauScale =
     if not spec.images.is_dir():
         raise InputError(spec.images, "image folder not found")
     with tempfile.TemporaryDirectory(prefix="gaussianfusion-sfm-") as work:
-        return reconstruct(spec.images, Path(work), seed, tau_scale, spec.scale, spec.offset)
+        return reconstruct(spec.images, Path(work), seed, params.tau_scale, spec.scale, spec.offset,
+                           params.thermal, params.altitude, params.takeoff_altitude)
 
 
 def reference_modality(clouds: dict[str, PointCloud]) -> str:

@@ -2,28 +2,40 @@
 cloud and camera poses with pycolmap, georeferenced by a similarity transform onto the frames'
 GPS positions (in the UTM zone of the flight), so the cloud is metric and in a CRS.
 
-Thermal frames are a camera of their own: they are decoded to °C, stretched to 8 bits over the
-flight's 1–99 % temperatures for feature extraction, and every reconstructed point takes the
-median temperature of the pixels it was observed at (bilinear), with the spread across views.
-Matching suits the set: sequential along a strip, exhaustive for small sets.
+Thermal frames are a camera of their own: they are decoded to °C (``ThermalParams``: the
+radiometry backend and measurement parameters), their raw counts stretched to 8 bits over the
+flight's 1–99 % for feature extraction — so measurement parameters change temperatures, never
+the geometry — and every reconstructed point takes the median temperature of the pixels it was
+observed at (bilinear), with the spread across views. Matching suits the set: sequential along a
+strip, exhaustive for small sets.
+
+Georeferencing uses each frame's EXIF/XMP position (``FramePose``) and the altitude the flight
+chooses: ``absolute`` (the GNSS altitude DJI records, often tens of metres off without RTK) or
+``relative`` (barometric, above take-off) + ``takeoff_altitude``. The residual of every
+registered frame's camera centre against its GPS position (east, north, up, metres) is reported.
 """
 
 from __future__ import annotations
 
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.io.exif import ALTITUDE_MODES, FramePose, read_pose
 from gaussianfusion_core.thermal import (
     TauScale,
     ThermalFrame,
+    ThermalParams,
+    flight_radiometry,
+    frame_row,
     is_radiometric,
     normalised_temperature,
+    radiometry_vlr,
     read_thermal_frames,
 )
 from gaussianfusion_core.transfer import PosedImage, bilinear_pixels
@@ -49,16 +61,21 @@ class SfmResult:
     seconds: dict[str, float] = field(default_factory=dict)
     message: str = ""
     posed_frames: list[PosedImage] = field(default_factory=list)
+    frames: list[dict] = field(default_factory=list)
+    radiometry: dict = field(default_factory=dict)
 
 
 def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
                 tau_scale: TauScale = TauScale(), tiff_scale: float | None = None,
-                tiff_offset: float = 0.0) -> SfmResult:
+                tiff_offset: float = 0.0, thermal: ThermalParams = ThermalParams(),
+                altitude: str = "absolute", takeoff_altitude: float = 0.0) -> SfmResult:
     """Reconstruct ``images_dir`` into ``work_dir`` (COLMAP database, ``sparse/`` text model).
 
-    Thermal points get °C from the frames that see them, and τ scaled over every pixel of the
-    flight's frames by ``tau_scale``. Integer temperature TIFF frames need ``tiff_scale``:
-    °C = value × tiff_scale + tiff_offset."""
+    Thermal points get °C from the frames that see them (decoded with ``thermal``), and τ scaled
+    over every pixel of the flight's frames by ``tau_scale``. Integer temperature TIFF frames need
+    ``tiff_scale``: °C = value × tiff_scale + tiff_offset. ``altitude``/``takeoff_altitude``: which
+    altitude georeferencing uses (see the module). ``frames`` of the result: one row per image
+    (camera, radiometry, measurement parameters, pose, GPS residual)."""
     import pycolmap
 
     images_dir, work_dir = Path(images_dir), Path(work_dir)
@@ -71,7 +88,9 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
     shutil.rmtree(work_dir, ignore_errors=True)
     prepared = work_dir / "images"
     prepared.mkdir(parents=True)
-    frames = _thermal_frames(paths, tiff_scale, tiff_offset)
+    if altitude not in ALTITUDE_MODES:
+        raise InputError(images_dir, f"altitude must be one of {', '.join(ALTITUDE_MODES)}, got {altitude!r}")
+    frames = _thermal_frames(paths, tiff_scale, tiff_offset, thermal)
     names = _prepare_images(paths, frames, prepared)
     timings["decode"] = time.perf_counter() - started
 
@@ -108,42 +127,52 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
     step = time.perf_counter()
     model = _read_text_model(text_model)
     by_name = dict(zip(names, paths))
-    positions = _gps_positions([by_name[name] for name in model["names"]], frames)
-    cloud, georeferenced, scale_ratio, gps_residual, message, similarity = _georeference(model, positions)
+    poses = {path: frame.pose for path, frame in zip(paths, frames)} if frames else \
+        {path: read_pose(path.read_bytes()) for path in paths}
+    positions = _gps_positions([poses[by_name[name]] for name in model["names"]], altitude, takeoff_altitude)
+    cloud, georeferenced, scale_ratio, gps_residual, message, similarity, residuals = _georeference(model, positions)
+    if georeferenced:
+        message += f" (altitude: {_ALTITUDE_WORDS[altitude].format(takeoff_altitude)})"
     spread = float("nan")
     posed: list[PosedImage] = []
+    frame_of, radiometry = dict(zip(names, frames)), {}
     if frames:
-        frame_of = {name: frame for name, frame in zip(names, frames)}
         temperature, spread_per_point, views = _point_temperatures(model, [frame_of[n] for n in model["names"]])
         all_celsius = np.concatenate([frame.celsius.ravel() for frame in frames])
         tau = normalised_temperature(temperature, tau_scale, over=all_celsius)
         cloud = cloud.with_attrs(temperature=temperature.astype(np.float32), tau=tau,
                                  temperature_spread=spread_per_point.astype(np.float32), views=views)
+        radiometry = flight_radiometry(frames)
+        cloud = replace(cloud, meta={**cloud.meta, "vlrs": [*cloud.meta.get("vlrs", []), radiometry_vlr(radiometry)]})
         spread = float(np.nanmedian(spread_per_point[views >= 2]))
         posed = _posed_frames(model, [frame_of[n] for n in model["names"]], similarity, cloud.origin,
                               _camera_parameters(text_model))
     timings["georeference_and_attributes"] = time.perf_counter() - step
     timings["total"] = time.perf_counter() - started
+    registered = dict(zip(model["names"], residuals)) if residuals is not None else {}
+    rows = [_frame_row(name, poses[path], frame_of.get(name), name in model["names"], registered.get(name),
+                       altitude, takeoff_altitude) for path, name in zip(paths, names)]
     return SfmResult(cloud, len(paths), int(reconstruction.num_reg_images()),
                      float(reconstruction.compute_mean_reprojection_error()), georeferenced, scale_ratio,
-                     gps_residual, spread, timings, message, posed)
+                     gps_residual, spread, timings, message, posed, rows, radiometry)
 
 
-def _thermal_frames(paths: list[Path], scale: float | None, offset: float) -> list[ThermalFrame]:
+def _thermal_frames(paths: list[Path], scale: float | None, offset: float, params: ThermalParams) -> list[ThermalFrame]:
     """Decoded frames when the folder holds radiometric thermal frames, else [] (photos)."""
-    return read_thermal_frames(paths, scale, offset) if is_radiometric(paths[0]) else []
+    return read_thermal_frames(paths, scale, offset, params) if is_radiometric(paths[0]) else []
 
 
 def _prepare_images(paths: list[Path], frames: list[ThermalFrame], folder: Path) -> list[str]:
-    """Images pycolmap reads: thermal frames stretched to 8 bits, photos copied; returns names."""
+    """Images pycolmap reads: thermal frames' feature images (raw counts, else °C) stretched to 8
+    bits over the flight's 1–99 %, photos copied; returns names."""
     from PIL import Image
 
     names = []
     if frames:
-        celsius = np.concatenate([frame.celsius.ravel() for frame in frames])
-        low, high = np.percentile(celsius, [1, 99])
+        values = np.concatenate([frame.feature_image.ravel() for frame in frames]).astype(np.float64)
+        low, high = np.nanpercentile(values, [1, 99])
         for frame in frames:
-            stretched = np.clip((frame.celsius - low) / (high - low), 0, 1) * 255
+            stretched = np.nan_to_num(np.clip((frame.feature_image - low) / max(high - low, 1e-9), 0, 1)) * 255
             name = f"{frame.path.stem}.png"
             Image.fromarray(stretched.astype(np.uint8)).save(folder / name)
             names.append(name)
@@ -182,35 +211,32 @@ def _quaternion_matrix(q: np.ndarray) -> np.ndarray:
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
-def _gps_positions(paths: list[Path], frames: list[ThermalFrame]) -> np.ndarray | None:
-    """(M, 3) latitude, longitude, altitude per registered image, or None when any lacks GPS."""
-    by_path = {frame.path: frame.gps for frame in frames}
+_ALTITUDE_WORDS = {"absolute": "absolute GNSS altitude of each frame",
+                   "relative": "relative altitude + take-off altitude {:g} m"}
+
+
+def _gps_positions(poses: list[FramePose], altitude: str, takeoff_altitude: float) -> np.ndarray | None:
+    """(M, 3) latitude, longitude, altitude per registered image, or None when any lacks them."""
     positions = []
-    for path in paths:
-        gps = by_path.get(path) if frames else _exif_gps(path)
-        if gps is None:
+    for pose in poses:
+        height = pose.altitude(altitude, takeoff_altitude)
+        if not pose.has_position or height is None:
             return None
-        positions.append(gps)
+        positions.append((pose.latitude, pose.longitude, height))
     return np.array(positions, dtype=float)
 
 
-def _exif_gps(path: Path) -> tuple[float, float, float] | None:
-    from PIL import Image
-
-    try:
-        gps = Image.open(path).getexif().get_ifd(0x8825)
-    except OSError:
-        return None
-    if not gps or 2 not in gps or 4 not in gps:
-        return None
-
-    def degrees(value, ref):
-        d, m, s = (float(v) for v in value)
-        sign = -1 if ref in ("S", "W") else 1
-        return sign * (d + m / 60 + s / 3600)
-
-    altitude = float(gps.get(6, 0.0))
-    return degrees(gps[2], gps.get(1, "N")), degrees(gps[4], gps.get(3, "E")), altitude
+def _frame_row(name: str, pose: FramePose, frame: ThermalFrame | None, registered: bool,
+               residual: np.ndarray | None, altitude: str, takeoff_altitude: float) -> dict:
+    """One row of ``SfmResult.frames``: the image, its pose, how it was decoded, its GPS residual."""
+    row = {"frame": frame.path.name if frame is not None else name, "registered": registered, **{f"pose_{k}": v for k, v in pose.as_dict().items()},
+           "altitude_used": pose.altitude(altitude, takeoff_altitude), "altitude_mode": altitude}
+    east, north, up = (None, None, None) if residual is None else (float(v) for v in residual)
+    row.update(gps_residual_east_m=east, gps_residual_north_m=north, gps_residual_up_m=up,
+               gps_residual_m=None if residual is None else float(np.linalg.norm(residual)))
+    if frame is not None:
+        row.update(frame_row(frame))
+    return row
 
 
 def _georeference(model: dict, positions: np.ndarray | None):
@@ -223,7 +249,7 @@ def _georeference(model: dict, positions: np.ndarray | None):
         message = "frames without GPS: the reconstruction is unreferenced (arbitrary scale, no CRS)"
         cloud = PointCloud.from_absolute(xyz, None, attrs)
         identity = (1.0, np.eye(3), -cloud.origin)
-        return cloud, False, float("nan"), float("nan"), message, identity
+        return cloud, False, float("nan"), float("nan"), message, identity, None
     from pyproj import CRS, Transformer
 
     latitude, longitude = positions[:, 0].mean(), positions[:, 1].mean()
@@ -236,12 +262,13 @@ def _georeference(model: dict, positions: np.ndarray | None):
     scale, rotation, translation = similarity_transform(model["centres"], gps_xyz - origin)
     georeferenced_xyz = scale * xyz @ rotation.T + translation
     fitted_centres = scale * model["centres"] @ rotation.T + translation
-    residual = float(np.sqrt(np.mean(np.sum((fitted_centres - (gps_xyz - origin)) ** 2, axis=1))))
+    residuals = fitted_centres - (gps_xyz - origin)  # (M, 3) east, north, up in metres
+    residual = float(np.sqrt(np.mean(np.sum(residuals ** 2, axis=1))))
     gps_baseline = np.linalg.norm(np.diff(gps_xyz, axis=0), axis=1).sum()
     fitted_baseline = np.linalg.norm(np.diff(fitted_centres, axis=0), axis=1).sum()
     cloud = PointCloud(georeferenced_xyz, origin, crs.to_wkt(), attrs)
     return (cloud, True, float(fitted_baseline / gps_baseline), residual, f"georeferenced to {crs.name}",
-            (scale, rotation, translation))
+            (scale, rotation, translation), residuals)
 
 
 def _camera_parameters(folder: Path) -> tuple[float, float, float, float]:

@@ -99,7 +99,8 @@ def write_las(
     """Write a cloud as LAS or LAZ (by extension), atomically.
 
     A cloud read from LAS keeps its version, point format, scales and offsets, so a read → write
-    round trip gives back identical integer coordinates. ``las14`` writes LAS 1.4 with the
+    round trip gives back identical integer coordinates; ``meta["vlrs"]`` (records with
+    ``user_id``, ``record_id``, ``description``, ``data``) are added as VLRs. ``las14`` writes LAS 1.4 with the
     matching point format 6–10 (the products' format). Attributes that are not dimensions of the
     point format become extra bytes. Clouds from elsewhere get a ``scale`` of 1 mm by default.
     """
@@ -121,6 +122,8 @@ def write_las(
     if extra_params:
         header.add_extra_dims(extra_params)
     _add_crs(header, cloud, layout, point_format)
+    for record in cloud.meta.get("vlrs", []):  # records a stage adds (e.g. the thermal radiometry)
+        header.vlrs.append(laspy.VLR(record["user_id"], record["record_id"], record["description"], record["data"]))
 
     points = laspy.ScaleAwarePointRecord.zeros(len(cloud), header=header)
     las = laspy.LasData(header=header, points=points)

@@ -20,6 +20,9 @@ from gaussianfusion_core.thermal.frame import (
     RANGEFINDER,
     ThermalFrame,
     ThermalParams,
+    flight_radiometry,
+    frame_row,
+    radiometry_vlr,
 )
 from gaussianfusion_core.thermal.jpeg import jpeg_segments
 from gaussianfusion_core.thermal.tau import TAU_METHODS, TauScale, normalised_temperature
@@ -27,7 +30,8 @@ from gaussianfusion_core.thermal.tiff import read_temperature_tiff
 
 __all__ = ["read_thermal", "read_thermal_frames", "is_radiometric", "ThermalFrame", "ThermalParams",
            "MEASUREMENT_PARAMETERS", "DJI_BACKEND_CHOICES", "RANGEFINDER", "FlirRadiometry", "TauScale",
-           "TAU_METHODS", "normalised_temperature", "dji_backend"]
+           "TAU_METHODS", "normalised_temperature", "dji_backend", "frame_row", "flight_radiometry",
+           "radiometry_vlr"]
 
 
 def read_thermal(path: str | Path, scale: float | None = None, offset: float = 0.0,

@@ -108,3 +108,43 @@ def _within(name: str, value: float) -> bool:
     if not math.isfinite(value) or (high is not None and value > high):
         return False
     return low is None or (value > low if name in ("emissivity", "distance") else value >= low)
+
+
+def frame_row(frame: ThermalFrame) -> dict:
+    """A frame's camera, radiometry and measurement parameters (used and embedded) and its °C
+    range, as one flat table row."""
+    meta = frame.metadata
+    row = {"camera": frame.camera, "format": meta.get("format"), "backend": meta.get("backend"),
+           "conversion": meta.get("conversion"), "approximate": bool(meta.get("approximate")),
+           "distance_source": meta.get("distance_source")}
+    for prefix in ("measurement", "embedded"):
+        row.update({f"{prefix}_{name}": meta.get(prefix, {}).get(name) for name in MEASUREMENT_PARAMETERS})
+    finite = frame.celsius[np.isfinite(frame.celsius)]
+    row.update(width=int(frame.celsius.shape[1]), height=int(frame.celsius.shape[0]),
+               pixels_without_temperature=int(frame.celsius.size - finite.size),
+               min_celsius=float(finite.min()) if finite.size else None,
+               max_celsius=float(finite.max()) if finite.size else None,
+               mean_celsius=float(finite.mean()) if finite.size else None,
+               notes="; ".join(meta.get("notes", [])))
+    return row
+
+
+def flight_radiometry(frames: list[ThermalFrame]) -> dict:
+    """How a flight's frames were decoded: camera, backend, conversion, whether approximate, and
+    the measurement parameters (one set when every frame used the same, else each frame's)."""
+    settings = [frame.metadata.get("measurement", {}) for frame in frames]
+    same = all(s == settings[0] for s in settings)
+    return {"camera": sorted({frame.camera for frame in frames}),
+            "backend": sorted({str(frame.metadata.get("backend")) for frame in frames}),
+            "conversion": sorted({str(frame.metadata.get("conversion")) for frame in frames}),
+            "approximate": any(frame.metadata.get("approximate") for frame in frames),
+            "frames": len(frames),
+            "measurement": settings[0] if same else {frame.path.name: s for frame, s in zip(frames, settings)}}
+
+
+def radiometry_vlr(radiometry: dict) -> dict:
+    """A LAS VLR record (the layout ``write_las`` copies) carrying ``radiometry`` as JSON."""
+    import json
+
+    return {"user_id": "GaussianFusion", "record_id": 1, "description": "thermal radiometry (JSON)",
+            "data": json.dumps(radiometry, sort_keys=True).encode()}
