@@ -13,9 +13,20 @@ export DAGSTER_DISABLE_TELEMETRY := 1
 export MLFLOW_DISABLE_TELEMETRY := true
 export DO_NOT_TRACK := 1
 
-.PHONY: install demo test test-slow ui mlflow benchmark clean
+.PHONY: install install-dji demo test test-slow ui mlflow benchmark clean
 
 install: $(VENV)/.installed
+
+# DJI radiometry: dji-thermal-cli (a pure-Python port of DJI Thermal SDK v1.8) is AGPL-3.0, so it
+# is an optional extra of this MIT project, installed for the demo and the tests. Every release
+# declares Python >= 3.12 although 1.4.0 runs on 3.11 (tests/test_thermal.py proves it), hence the
+# pin and --ignore-requires-python; its dependencies (numpy, Pillow) come with the project.
+DJI_THERMAL_CLI := dji-thermal-cli==1.4.0
+install-dji: $(VENV)/.installed-dji
+
+$(VENV)/.installed-dji: $(VENV)/.installed
+	$(BIN)/pip install -q --no-deps --ignore-requires-python '$(DJI_THERMAL_CLI)'
+	@touch $@
 
 # open3d needs the system library libusb-1.0 (Debian package libusb-1.0-0).
 $(VENV)/.installed: pyproject.toml
@@ -32,17 +43,17 @@ $(DAGSTER_HOME)/dagster.yaml: dagster.yaml
 	@mkdir -p $(DAGSTER_HOME)
 	cp dagster.yaml $@
 
-demo: install $(DAGSTER_HOME)/dagster.yaml
+demo: install-dji $(DAGSTER_HOME)/dagster.yaml
 	$(BIN)/gaussianfusion materialize
 
 # The suite without the tests marked slow (under 10 minutes on 2 cores); CI also runs test-slow.
-test: install
+test: install-dji
 	$(BIN)/python -m pytest -m "not slow"
 
-test-slow: install
+test-slow: install-dji
 	$(BIN)/python -m pytest -m slow
 
-ui: install $(DAGSTER_HOME)/dagster.yaml
+ui: install-dji $(DAGSTER_HOME)/dagster.yaml
 	$(BIN)/dagster dev -w workspace.yaml --host 127.0.0.1 --port 3000
 
 mlflow: install
@@ -50,10 +61,11 @@ mlflow: install
 	$(BIN)/mlflow ui --backend-store-uri $(MLFLOW_TRACKING_URI) \
 	  --default-artifact-root $(GAUSSIANFUSION_MLFLOW_ARTIFACTS) --host 127.0.0.1 --port 5000
 
-benchmark: install
+benchmark: install-dji
 	$(BIN)/python benchmarks/run.py
 	$(BIN)/python benchmarks/registration.py
 	$(BIN)/python benchmarks/transfer.py
+	$(BIN)/python benchmarks/thermal.py
 	$(BIN)/python benchmarks/sfm.py
 	$(BIN)/python benchmarks/accuracy.py
 	$(BIN)/python benchmarks/clustering.py

@@ -88,11 +88,27 @@ def _parser() -> argparse.ArgumentParser:
     m3c2.add_argument("--json", action="store_true", help="print one JSON object per core point")
     m3c2.set_defaults(run=_m3c2)
 
-    thermal = commands.add_parser("thermal", help="decode radiometric thermal frames to °C TIFFs")
+    thermal = commands.add_parser(
+        "thermal", help="decode radiometric thermal frames to °C TIFFs",
+        description="DJI R-JPEGs go through DJI's Thermal SDK (DJI_THERMAL_SDK / --dji-sdk) or "
+                    "dji-thermal-cli; measurement parameters default to each frame's embedded ones.")
     thermal.add_argument("frames", type=Path, nargs="+", metavar="FRAME")
     thermal.add_argument("-o", "--output-dir", type=Path, help="write <frame>_celsius.tif here")
     thermal.add_argument("--json", action="store_true",
-                         help="print per frame: camera, width, height, min, max, mean °C")
+                         help="print per frame: camera, backend, measurement parameters used and embedded, "
+                              "position, width, height, min, max, mean °C")
+    from gaussianfusion_core.thermal import DJI_BACKEND_CHOICES, MEASUREMENT_PARAMETERS
+
+    for name, (unit, _, _) in MEASUREMENT_PARAMETERS.items():
+        extra = " or 'rangefinder'" if name == "distance" else ""
+        thermal.add_argument(f"--{name.replace('_', '-')}", type=float if name != "distance" else _distance,
+                             help=f"override every frame's embedded {name.replace('_', ' ')} ({unit}{extra})")
+    thermal.add_argument("--backend", choices=DJI_BACKEND_CHOICES, default="auto",
+                         help="DJI radiometry: auto (DJI's SDK when its folder is set, else dji-thermal-cli)")
+    thermal.add_argument("--dji-sdk", default="", metavar="FOLDER",
+                         help="DJI Thermal SDK's libdirp folder (default: $DJI_THERMAL_SDK)")
+    thermal.add_argument("--approximate", action="store_true",
+                         help="DJI frames by the approximation (raw >> 2) × 0.0625 − 273.15 (not DJI's °C)")
     thermal.set_defaults(run=_thermal)
 
     transfer = commands.add_parser("transfer", help="move attributes from SOURCE points onto TARGET points")
@@ -309,21 +325,44 @@ def _m3c2(args) -> int:
     return 0
 
 
+def _distance(text: str) -> float | str:
+    from gaussianfusion_core.thermal import RANGEFINDER
+
+    return text if text == RANGEFINDER else float(text)
+
+
 def _thermal(args) -> int:
     from gaussianfusion_core.io.raster import write_single_band_tiff
-    from gaussianfusion_core.thermal import read_thermal_frames
+    from gaussianfusion_core.thermal import MEASUREMENT_PARAMETERS, ThermalParams, read_thermal
 
-    frames = read_thermal_frames(args.frames)
-    for frame in frames:
+    params = ThermalParams(backend=args.backend, dji_sdk=args.dji_sdk, approximate=args.approximate,
+                           **{name: getattr(args, name) for name in MEASUREMENT_PARAMETERS})
+    cameras = set()
+    for path in args.frames:  # one frame at a time: memory stays that of one frame
+        frame = read_thermal(path, params=params)
+        cameras.add(frame.camera)
+        if len(cameras) > 1:
+            raise GaussianFusionError(f"{path}: a mix of thermal cameras ({', '.join(sorted(cameras))})")
+        meta = frame.metadata
         if args.output_dir is not None:
-            tags = {key: value for key, value in frame.metadata.items()} | {"unit": "degC", "camera": frame.camera}
+            tags = {"unit": "degC", "camera": frame.camera, "backend": meta.get("backend"),
+                    "conversion": meta.get("conversion"), "approximate": meta.get("approximate"),
+                    "measurement": json.dumps(meta.get("measurement", {}))}
             write_single_band_tiff(frame.celsius, args.output_dir / f"{frame.path.stem}_celsius.tif", tags)
-        row = {"frame": str(frame.path), "camera": frame.camera, "width": frame.celsius.shape[1],
-               "height": frame.celsius.shape[0], "min": float(np.nanmin(frame.celsius)),
-               "max": float(np.nanmax(frame.celsius)), "mean": float(np.nanmean(frame.celsius))}
+        finite = frame.celsius[np.isfinite(frame.celsius)]
+        row = {"frame": str(frame.path), "camera": frame.camera, "model": meta.get("model"),
+               "format": meta.get("format"), "backend": meta.get("backend"), "conversion": meta.get("conversion"),
+               "approximate": meta.get("approximate"), "measurement": meta.get("measurement", {}),
+               "embedded": meta.get("embedded", {}), "distance_source": meta.get("distance_source"),
+               "pose": frame.pose.as_dict(), "notes": meta.get("notes", []),
+               "width": frame.celsius.shape[1], "height": frame.celsius.shape[0],
+               "pixels_without_temperature": int(frame.celsius.size - finite.size),
+               "min": float(finite.min()), "max": float(finite.max()), "mean": float(finite.mean())}
+        approximate = " APPROXIMATION" if row["approximate"] else ""
         print(json.dumps(row) if args.json else
               f"{frame.path.name}: {row['camera']} {row['width']}×{row['height']}, "
-              f"{row['min']:.2f}–{row['max']:.2f} °C (mean {row['mean']:.2f})")
+              f"{row['min']:.2f}–{row['max']:.2f} °C (mean {row['mean']:.2f}) by {row['backend']}{approximate}, "
+              + ", ".join(f"{k} {v:g}" for k, v in row["measurement"].items()))
     return 0
 
 

@@ -339,7 +339,65 @@ def test_thermal_flight_reconstructs_a_georeferenced_cloud_with_temperature(inst
     fused = laspy.read(settings.products_root / "thermal-m2ea" / "fused_cloud" / "fused_cloud.laz")
     assert {"temperature", "tau", "confidence"} <= set(fused.point_format.extra_dimension_names)
     assert "UTM zone 49N" in fused.header.parse_crs().name
-    assert 5 < np.asarray(fused.temperature).min() < np.asarray(fused.temperature).max() < 45
+    assert -5 < np.asarray(fused.temperature).min() < np.asarray(fused.temperature).max() < 50
+
+
+def _sensor_product(settings, flight="thermal-m2ea"):
+    folder = settings.products_root / flight / "sensor_clouds"
+    return read_cloud(folder / "thermal.laz"), pd.read_parquet(folder / "thermal_frames.parquet")
+
+
+def test_thermal_flight_decodes_as_dji_sdk_and_an_emissivity_change_recomputes_only_what_follows(instance, settings):
+    """The flight's frames through sensor_clouds: the °C of the six frames DJI's SDK measured
+    (``sdk-reference``) match, the radiometry is recorded in the products and metadata; changing
+    ``[sensor_clouds.thermal] emissivity`` from 1.0 to 0.95 recomputes that flight's thermal
+    products and what is downstream of them (all of its assets), not the other flight's, keeps the
+    geometry, and moves every point's °C the way DJI's SDK moves a pixel's."""
+    import json
+
+    from dji_thermal_cli import tsdk
+
+    edit_manifest(settings, "thermal-m2ea", "[integration_metrics]",
+                  "[sensor_clouds.thermal]\nemissivity = 1.0\n\n[integration_metrics]")
+    flights = ["thermal-m2ea", "autzen-bmx"]
+    first = {(o.flight_id, o.asset): o.status for o in materialize_flights(instance, settings, flights, GROUPS)}
+    assert set(first.values()) == {"materialized"}
+    cloud, frames = _sensor_product(settings)
+    assert len(frames) == 17 and frames["registered"].all() and (frames["backend"] == "dji_thermal_cli").all()
+    assert (frames["measurement_emissivity"] == 1.0).all() and (frames["embedded_emissivity"] == 0.95).all()
+    assert frames["camera"].eq("DJI MAVIC2-ENTERPRISE-ADVANCED").all()
+    residuals = frames[["gps_residual_east_m", "gps_residual_north_m", "gps_residual_up_m"]].to_numpy()
+    record = instance.fetch_materializations(
+        dg.AssetRecordsFilter(dg.AssetKey("sensor_clouds"), asset_partitions=["thermal-m2ea"]), limit=1
+    ).records[0].asset_materialization
+    assert np.sqrt(np.mean(np.sum(residuals ** 2, axis=1))) == pytest.approx(record.metadata["thermal_gps_residual_m"].value)
+    assert "absolute GNSS altitude" in record.metadata["thermal_reconstruction"].value
+    radiometry = next(json.loads(v["data"]) for v in cloud.meta["las"]["vlrs"] if v["user_id"] == "GaussianFusion")
+    assert radiometry["measurement"]["emissivity"] == 1.0 and radiometry["approximate"] is False
+
+    edit_manifest(settings, "thermal-m2ea", "emissivity = 1.0", "emissivity = 0.95")
+    second = {(o.flight_id, o.asset): o.status for o in materialize_flights(instance, settings, flights, GROUPS)}
+    assert {a: s for (f, a), s in second.items() if f == "thermal-m2ea"} == dict.fromkeys(ALL, "materialized")
+    assert {a: s for (f, a), s in second.items() if f == "autzen-bmx"} == dict.fromkeys(ALL, "up to date")
+    again, frames = _sensor_product(settings)
+    assert (frames["measurement_emissivity"] == 0.95).all()
+    np.testing.assert_array_equal(again.xyz, cloud.xyz)  # features come from raw counts: same geometry
+    # DJI's SDK called directly on the flight's frames gives the pixel map ε = 1.0 → ε = 0.95 (the 17
+    # frames share their embedded parameters); a point's °C (the median over its views) follows it.
+    by_emissivity = {1.0: [], 0.95: []}
+    for path in sorted((settings.flights_root / "thermal-m2ea" / "frames").glob("*.JPG")):
+        sdk = tsdk.open(path.read_bytes())
+        for emissivity, values in by_emissivity.items():
+            params = sdk.get_measurement_params()
+            params.emissivity = emissivity
+            sdk.set_measurement_params(params)
+            values.append(sdk.measure_temperature_c().ravel())
+    by_emissivity = {emissivity: np.concatenate(values) for emissivity, values in by_emissivity.items()}
+    order = np.argsort(by_emissivity[1.0])
+    expected = np.interp(cloud.attrs["temperature"], by_emissivity[1.0][order], by_emissivity[0.95][order])
+    seen = np.isfinite(cloud.attrs["temperature"])
+    assert np.abs(again.attrs["temperature"][seen] - expected[seen]).max() < 0.05
+    assert np.abs(again.attrs["temperature"][seen] - cloud.attrs["temperature"][seen]).mean() > 0.1  # it did move
 
 
 def _three_modality_flight(settings, extra=""):

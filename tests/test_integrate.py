@@ -14,7 +14,7 @@ from tests.conftest import AUTZEN_FLIGHT, IGN_FLIGHT, IGN_IRC, IGN_LAZ, IGN_RGB
 
 def _fused(folder):
     manifest = load_manifest(folder)
-    clouds = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
+    clouds = read_sensor_clouds(manifest, manifest.params("sensor_clouds")).clouds
     return clouds, fuse(manifest, clouds, manifest.params("fused_cloud"))
 
 
@@ -113,7 +113,7 @@ def test_combination_uses_only_its_modalities(tmp_path):
 
     folder = _thermal_raster_flight(tmp_path, "scale = 0.01\noffset = -273.15\n")
     manifest = load_manifest(folder)
-    clouds = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
+    clouds = read_sensor_clouds(manifest, manifest.params("sensor_clouds")).clouds
     lidar_alone = fuse(manifest, clouds, manifest.params("fused_cloud"), ("lidar",))
     assert "temperature" not in lidar_alone.attrs and (lidar_alone.attrs["source_modality"] == 1).all()
     assert unsupported_reason(manifest, ("rgb", "thermal")) == "the flight has no rgb input"
@@ -139,7 +139,7 @@ def _tiff_frames_flight(tmp_path, scale_lines):
 def test_integer_tiff_frames_take_the_manifest_scale_into_celsius(tmp_path):
     folder = _tiff_frames_flight(tmp_path, "scale = 0.01\noffset = -273.15\n")
     manifest = load_manifest(folder)
-    thermal = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))["thermal"]
+    thermal = read_sensor_clouds(manifest, manifest.params("sensor_clouds")).clouds["thermal"]
     assert len(thermal) > 100
     assert 5 < np.nanmin(thermal.attrs["temperature"]) < np.nanmax(thermal.attrs["temperature"]) < 45
     with pytest.raises(InputError, match="needs a scale"):

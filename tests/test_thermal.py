@@ -1,4 +1,5 @@
-"""Radiometric thermal frames to °C (real DJI Mavic 2 Enterprise Advanced R-JPEGs, real FLIR frames), and τ."""
+"""Radiometric thermal frames to °C (real DJI Mavic 2 Enterprise Advanced R-JPEGs against DJI Thermal SDK's
+own temperatures, real FLIR frames), measurement parameters, poses, and τ."""
 
 import csv
 
@@ -32,10 +33,10 @@ def test_all_33_frames_decode_to_640_by_512_celsius_in_the_expected_range(frames
     assert len(frames) == 33
     for frame in frames:
         assert frame.celsius.shape == (512, 640) and frame.celsius.dtype == np.float32
-        assert 5 < frame.celsius.min() < frame.celsius.max() < 45  # about 13–35 °C for this flight
+        assert -5 < np.nanmin(frame.celsius) < np.nanmax(frame.celsius) < 50  # DJI SDK: about 0–42 °C here
         assert frame.camera == "DJI MAVIC2-ENTERPRISE-ADVANCED"
-        assert "approximation" in frame.metadata["conversion"]
-        assert len(frame.metadata["dji_measurement_params"]) == 5
+        assert frame.metadata["backend"] == "dji_thermal_cli" and not frame.metadata["approximate"]
+        assert frame.counts.shape == (512, 640) and frame.counts.dtype == np.uint16
 
 
 def test_frame_positions_match_the_flights_gps_summary(frames, frames_folder):
@@ -43,9 +44,11 @@ def test_frame_positions_match_the_flights_gps_summary(frames, frames_folder):
         summary = {row["FileName"]: row for row in csv.DictReader(handle)}
     for frame in frames:
         row = summary[frame.path.name]
-        assert frame.gps[2] == pytest.approx(float(row["AbsoluteAltitude"]))
-        assert frame.metadata["RelativeAltitude"] == pytest.approx(float(row["RelativeAltitude"]))
-        assert frame.metadata["GimbalYawDegree"] == pytest.approx(float(row["GimbalYawDegree"]))
+        assert frame.pose.absolute_altitude == pytest.approx(float(row["AbsoluteAltitude"]))
+        assert frame.pose.relative_altitude == pytest.approx(float(row["RelativeAltitude"]))
+        assert frame.pose.gimbal_yaw == pytest.approx(float(row["GimbalYawDegree"]))
+        assert frame.pose.altitude("relative", 10.0) == pytest.approx(float(row["RelativeAltitude"]) + 10.0)
+        assert frame.pose.position_source == "DJI XMP"
 
 
 def test_celsius_tiff_round_trip_keeps_the_temperatures(frames, tmp_path):
@@ -126,13 +129,14 @@ def test_flir_fff_frame_gives_exiftools_calibration_gps_and_a_plausible_scene():
     frame = read_thermal(FLIR / "duo-pro-r.fff")
     reference = exiftool_reference()
     assert frame.camera == "FLIR " + reference["Camera Model"]
-    assert frame.metadata["planck_r1"] == float(reference["Planck R1"])
-    assert frame.metadata["planck_b"] == float(reference["Planck B"])
-    assert frame.metadata["planck_o"] == float(reference["Planck O"])
-    assert frame.metadata["planck_r2"] == float(reference["Planck R2"])
-    assert frame.metadata["emissivity"] == pytest.approx(float(reference["Emissivity"]), abs=1e-4)
-    assert frame.metadata["object_distance"] == pytest.approx(50.0)
-    latitude, longitude, altitude = frame.gps
+    calibration = frame.metadata["calibration"]
+    assert calibration["planck_r1"] == float(reference["Planck R1"])
+    assert calibration["planck_b"] == float(reference["Planck B"])
+    assert calibration["planck_o"] == float(reference["Planck O"])
+    assert calibration["planck_r2"] == float(reference["Planck R2"])
+    assert frame.metadata["embedded"]["emissivity"] == pytest.approx(float(reference["Emissivity"]), abs=1e-4)
+    assert frame.metadata["measurement"]["distance"] == pytest.approx(50.0)
+    latitude, longitude, altitude = frame.pose.latitude, frame.pose.longitude, frame.pose.absolute_altitude
     assert latitude == pytest.approx(53 + 26 / 60 + 56.06 / 3600, abs=1e-5)
     assert longitude == pytest.approx(-(2 + 48 / 60 + 54.09 / 3600), abs=1e-5)
     assert altitude == pytest.approx(float(reference["GPS Altitude"].split()[0]), abs=0.01)
@@ -144,7 +148,7 @@ def test_flir_conversion_inverts_plancks_law_and_corrects_for_emissivity():
     from dataclasses import replace
 
     frame = read_thermal(FLIR / "duo-pro-r.fff")
-    constants = {k: frame.metadata[k] for k in ("planck_r1", "planck_r2", "planck_b", "planck_f", "planck_o")}
+    constants = {k: frame.metadata["calibration"][k] for k in ("planck_r1", "planck_r2", "planck_b", "planck_f", "planck_o")}
     blackbody = FlirRadiometry(**constants)  # emissivity 1, no air, no window: Planck alone
     kelvin = np.array([[263.15, 283.15], [303.15, 353.15]])
     np.testing.assert_allclose(blackbody.celsius(blackbody.counts(kelvin)), kelvin - 273.15, atol=1e-4)

@@ -23,7 +23,7 @@ KELVIN = 273.15
 #: Measurement parameter → (unit, lowest, highest accepted value; None = unbounded). A camera's
 #: own ranges (narrower, e.g. distance 1–25 m on DJI iirp cameras) are checked at decoding.
 MEASUREMENT_PARAMETERS: dict[str, tuple[str, float | None, float | None]] = {
-    "emissivity": ("0–1", 0.0, 1.0),
+    "emissivity": ("(fraction)", 0.0, 1.0),
     "distance": ("m", 0.0, None),
     "humidity": ("%", 0.0, 100.0),
     "reflected_temperature": ("°C", -KELVIN, None),

@@ -8,7 +8,6 @@ with ``--ignore-requires-python``.
 
 from __future__ import annotations
 
-import importlib.util
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -24,7 +23,11 @@ class DjiThermalCli:
 
     @staticmethod
     def installed() -> bool:
-        return importlib.util.find_spec("dji_thermal_cli") is not None
+        try:
+            import dji_thermal_cli.tsdk  # noqa: F401
+        except ImportError:
+            return False
+        return True
 
     @property
     def description(self) -> str:
