@@ -102,7 +102,7 @@ def _parser() -> argparse.ArgumentParser:
     for name, (unit, _, _) in MEASUREMENT_PARAMETERS.items():
         extra = " or 'rangefinder'" if name == "distance" else ""
         thermal.add_argument(f"--{name.replace('_', '-')}", type=float if name != "distance" else _distance,
-                             help=f"override every frame's embedded {name.replace('_', ' ')} ({unit}{extra})")
+                             help=f"override every frame's embedded {name.replace('_', ' ')} ({unit.replace('%', '%%')}{extra})")
     thermal.add_argument("--backend", choices=DJI_BACKEND_CHOICES, default="auto",
                          help="DJI radiometry: auto (DJI's SDK when its folder is set, else dji-thermal-cli)")
     thermal.add_argument("--dji-sdk", default="", metavar="FOLDER",

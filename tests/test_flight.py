@@ -6,6 +6,7 @@ import pytest
 
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.flight import (
+    STAGE_PARAMS,
     discover_flights,
     inputs_fingerprint,
     load_manifest,
@@ -70,6 +71,13 @@ def test_inputs_fingerprint_follows_the_input_files_bytes(tmp_path):
     ('[inputs.lidar]\ncloud = "a.laz"\n[sensor_clouds]\ntau = "zscore"\n', "unknown τ normalisation 'zscore'"),
     ('[inputs.lidar]\ncloud = "a.laz"\n[sensor_clouds]\ntau_percentiles = [99, 1]\n', "0 ≤ low < high ≤ 100"),
     ('[inputs.lidar]\ncloud = "a.laz"\n[sensor_clouds]\ntau_percentiles = [1]\n', "must be two numbers"),
+    ('[inputs.lidar]\ncloud = "a.laz"\n[sensor_clouds]\naltitude = "baro"\n', "altitude must be one of absolute, relative"),
+    ('[inputs.lidar]\ncloud = "a.laz"\n[sensor_clouds.thermal]\nemisivity = 0.9\n',
+     r"unknown parameter in \[sensor_clouds.thermal\] 'emisivity' \(did you mean 'emissivity'\?\)"),
+    ('[inputs.lidar]\ncloud = "a.laz"\n[sensor_clouds.thermal]\nemissivity = 1.5\n',
+     r"\[sensor_clouds.thermal\] emissivity must be a number in 0.0 – 1.0"),
+    ('[inputs.lidar]\ncloud = "a.laz"\n[sensor_clouds.thermal]\ndistance = "far"\n', "distance must be a number"),
+    ('[inputs.lidar]\ncloud = "a.laz"\n[sensor_clouds.thermal]\nbackend = "flirpy"\n', "unknown thermal backend 'flirpy'"),
 ])
 def test_bad_thermal_scale_or_tau_parameters_are_rejected(tmp_path, text, message):
     with pytest.raises(InputError, match=message):
@@ -93,3 +101,17 @@ def test_clusters_table_sets_the_clusterers_settings_but_not_method_or_seed(tmp_
         load_manifest(_manifest_with(tmp_path / "b", base + 'method = "kmeans"\n'))
     with pytest.raises(InputError, match="seeds must name at least one seed"):
         load_manifest(_manifest_with(tmp_path / "c", base + "seeds = []\n"))
+
+
+def test_thermal_measurement_parameters_are_part_of_the_sensor_clouds_fingerprint_only(tmp_path):
+    base = '[inputs.lidar]\ncloud = "test_data_77055_627760_LA93_IGN69.laz"\n'
+    plain = load_manifest(_manifest_with(tmp_path / "a", base))
+    tuned = load_manifest(_manifest_with(tmp_path / "b", base + '[sensor_clouds.thermal]\nemissivity = 0.95\n'
+                                                            'distance = "rangefinder"\nhumidity = 40\n'))
+    thermal = tuned.params("sensor_clouds").thermal
+    assert (thermal.emissivity, thermal.distance, thermal.humidity) == (0.95, "rangefinder", 40.0)
+    assert plain.params("sensor_clouds").thermal.emissivity is None  # each frame keeps its embedded value
+    assert stage_fingerprint(plain, "sensor_clouds") != stage_fingerprint(tuned, "sensor_clouds")
+    assert all(stage_fingerprint(plain, stage) == stage_fingerprint(tuned, stage)
+               for stage in STAGE_PARAMS if stage != "sensor_clouds")
+    assert inputs_fingerprint(plain) == inputs_fingerprint(tuned)

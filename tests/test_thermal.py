@@ -107,16 +107,20 @@ def exiftool_reference() -> dict[str, str]:
     return {key.strip(): value.strip() for key, value in (line.split(":", 1) for line in lines)}
 
 
-def flir_jpeg(fff: bytes, path, drop: int | None = None):
-    """Wrap FFF data in a JPEG's APP1 ``FLIR`` segments, as FLIR cameras write radiometric JPEGs."""
+def flir_jpeg(fff: bytes, path, drop: int | None = None, exif=None, xmp: bytes = b""):
+    """Wrap FFF data in a JPEG's APP1 ``FLIR`` segments, as FLIR cameras write radiometric JPEGs
+    (with ``exif`` and an XMP packet ``xmp`` when given, as DJI's Zenmuse XT/XT2 add them)."""
     import io
     import struct
 
     from PIL import Image
 
     preview = io.BytesIO()
-    Image.new("L", (64, 48), 128).save(preview, "JPEG")
+    Image.new("L", (64, 48), 128).save(preview, "JPEG", **({"exif": exif} if exif is not None else {}))
     jpeg = preview.getvalue()
+    if xmp:
+        packet = b"http://ns.adobe.com/xap/1.0/\x00" + xmp
+        jpeg = jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(packet) + 2) + packet + jpeg[2:]
     chunks = [fff[start:start + 65000] for start in range(0, len(fff), 65000)]
     segments = b"".join(b"\xff\xe1" + struct.pack(">H", len(chunk) + 10) + b"FLIR\x00\x01"
                         + bytes([number, len(chunks) - 1]) + chunk
@@ -183,3 +187,40 @@ def test_truncated_flir_frame_is_reported_with_its_name(tmp_path):
     broken.write_bytes((FLIR / "duo-pro-r.fff").read_bytes()[:400_000])
     with pytest.raises(InputError, match="cut.fff: corrupt FLIR data"):
         read_thermal(broken)
+
+
+def test_flir_data_in_a_dji_file_takes_position_and_attitude_from_exif_gps_and_dji_xmp(tmp_path):
+    """Derived: the real Duo Pro R FFF data wrapped as a Zenmuse XT/XT2 writes its frames (FLIR APP1
+    segments in a JPEG with DJI's EXIF GPS block and drone-dji XMP); the values are a real M2EA
+    frame's XMP, so position and attitude must come from there, not from the FFF GPS record."""
+    from PIL import Image
+
+    exif = Image.Exif()
+    exif[0x010F], exif[0x0110] = "DJI", "XT2"
+    exif.get_ifd(0x8825).update({1: "N", 2: (23.0, 3.0, 50.37), 3: "E", 4: (113.0, 20.0, 5.49), 5: b"\x00", 6: 133.2})
+    xmp = (b'<x:xmpmeta><rdf:Description drone-dji:AbsoluteAltitude="+133.23" drone-dji:RelativeAltitude="+120.07" '
+           b'drone-dji:GimbalYawDegree="+34.20" drone-dji:GimbalPitchDegree="-90.00" drone-dji:FlightYawDegree="+90.10"/>'
+           b'</x:xmpmeta>')
+    jpeg = flir_jpeg((FLIR / "duo-pro-r.fff").read_bytes(), tmp_path / "DJI_0001.jpg", exif=exif, xmp=xmp)
+    frame = read_thermal(jpeg)
+    assert frame.pose.position_source == "EXIF GPS"
+    assert frame.pose.latitude == pytest.approx(23 + 3 / 60 + 50.37 / 3600)
+    assert frame.pose.longitude == pytest.approx(113 + 20 / 60 + 5.49 / 3600)
+    assert frame.pose.absolute_altitude == pytest.approx(133.23)  # DJI's AbsoluteAltitude before EXIF's
+    assert (frame.pose.relative_altitude, frame.pose.gimbal_pitch, frame.pose.flight_yaw) == (120.07, -90.0, 90.1)
+    np.testing.assert_array_equal(frame.celsius, read_thermal(FLIR / "duo-pro-r.fff").celsius)
+
+
+def test_flir_measurement_parameters_can_be_overridden_like_dji_ones():
+    from dataclasses import replace
+
+    from gaussianfusion_core.thermal import ThermalParams
+
+    embedded = read_thermal(FLIR / "duo-pro-r.fff")
+    tuned = read_thermal(FLIR / "duo-pro-r.fff", params=ThermalParams(emissivity=0.9, distance=10.0))
+    assert tuned.metadata["measurement"]["emissivity"] == pytest.approx(0.9)
+    assert tuned.metadata["measurement"]["distance"] == 10.0 and tuned.metadata["distance_source"] == "manifest"
+    constants = {k: embedded.metadata["calibration"][k] for k in FlirRadiometry.__dataclass_fields__
+                 if k in embedded.metadata["calibration"]}
+    plain = replace(FlirRadiometry(**constants), emissivity=0.9, object_distance=10.0)
+    np.testing.assert_allclose(tuned.celsius, plain.celsius(read_thermal(FLIR / "duo-pro-r.fff").counts), atol=1e-4)
