@@ -46,6 +46,7 @@ def test_frames_without_gps_reconstruct_unreferenced_and_say_so(tmp_path):
     stripped.mkdir()
     for path in source:
         data = path.read_bytes().replace(b"drone-dji:GpsLatitude=", b"drone-dji:GpsLatitudX=")
+        data = data.replace(b"\x25\x88\x04\x00", b"\x26\x88\x04\x00", 1)  # EXIF GPS IFD pointer → unknown tag
         (stripped / path.name).write_bytes(data)
     result = reconstruct(stripped, tmp_path / "work")
     assert not result.georeferenced and result.cloud.crs is None

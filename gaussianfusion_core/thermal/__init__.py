@@ -78,15 +78,9 @@ def is_radiometric(path: str | Path) -> bool:
 
 
 def read_thermal_frames(paths, scale: float | None = None, offset: float = 0.0,
-                        params: ThermalParams = ThermalParams(), progress=None) -> list[ThermalFrame]:
-    """Read several frames (``progress``: called with (done, total) after each); a mix of thermal
-    cameras is refused (one camera per flight)."""
-    paths = list(paths)
-    frames = []
-    for done, path in enumerate(paths, 1):
-        frames.append(read_thermal(path, scale, offset, params))
-        if progress is not None:
-            progress(done, len(paths))
+                        params: ThermalParams = ThermalParams()) -> list[ThermalFrame]:
+    """Read several frames; a mix of thermal cameras is refused (one camera per flight)."""
+    frames = [read_thermal(path, scale, offset, params) for path in paths]
     cameras = sorted({frame.camera for frame in frames})
     if len(cameras) > 1:
         raise InputError(frames[0].path.parent, f"a mix of thermal cameras ({', '.join(cameras)}): "
