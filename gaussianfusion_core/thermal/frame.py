@@ -11,7 +11,7 @@ Measurement parameters, with the names and units used everywhere in GaussianFusi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -96,10 +96,6 @@ class ThermalParams:
     def overrides(self) -> dict[str, float | str]:
         """The measurement parameters set here (name → value), the others keep each frame's own."""
         return {name: getattr(self, name) for name in MEASUREMENT_PARAMETERS if getattr(self, name) is not None}
-
-    def describe(self) -> dict:
-        """Every setting, for reports."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 def _within(name: str, value: float) -> bool:
