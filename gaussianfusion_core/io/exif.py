@@ -4,7 +4,8 @@ Every DJI frame — RGB photos, DJI R-JPEGs and the FLIR-format frames of the Ze
 carries the camera in EXIF (Make, Model) and the position in the EXIF GPS block; DJI adds
 ``drone-dji:`` XMP tags: latitude, longitude, absolute and relative altitude, gimbal and
 aircraft yaw/pitch/roll and, on cameras with a laser rangefinder (M30T, M4T, H20T/H30T), the
-rangefinder's status and target distance. ``read_pose`` gathers them into a ``FramePose``; a
+rangefinder's status and target distance. ``read_pose`` (or ``camera_and_pose``, with the
+camera) gathers them into a ``FramePose``; a
 field the file does not record is None, never 0.
 
 Altitudes: the EXIF ``GPSAltitude`` and DJI's ``AbsoluteAltitude`` come from the aircraft's GNSS
@@ -70,9 +71,14 @@ def xmp_fields(data: bytes) -> dict[str, str]:
     return found
 
 
-def camera_make_model(data: bytes) -> tuple[str | None, str | None]:
+def camera_and_pose(data: bytes) -> tuple[str | None, str | None, FramePose]:
+    """(Make, Model, FramePose) of an image's bytes, its EXIF parsed once."""
+    exif, gps = _exif(data)
+    return (*_make_model(data, exif), _pose(data, gps))
+
+
+def _make_model(data: bytes, exif: dict) -> tuple[str | None, str | None]:
     """(Make, Model) from EXIF, else from the XMP ``tiff:`` tags; None where neither says."""
-    exif = _exif(data)
     make, model = exif.get(EXIF_MAKE), exif.get(EXIF_MODEL)
     if make is None and (found := _XMP_MAKE.search(data)):
         make = found.group(1).decode("utf-8", "replace")
@@ -83,8 +89,11 @@ def camera_make_model(data: bytes) -> tuple[str | None, str | None]:
 
 def read_pose(data: bytes) -> FramePose:
     """The frame's ``FramePose`` from DJI XMP, filled in from the EXIF GPS block."""
+    return _pose(data, _exif(data)[1])
+
+
+def _pose(data: bytes, gps: dict) -> FramePose:
     xmp = xmp_fields(data)
-    gps = _exif(data, gps=True)
     latitude, longitude = _number(xmp, "GpsLatitude", "Latitude"), _number(xmp, "GpsLongitude", "Longitude")
     source = "DJI XMP" if latitude is not None and longitude is not None else None
     exif_altitude = None
@@ -110,16 +119,16 @@ def read_pose(data: bytes) -> FramePose:
         rangefinder_status=status, rangefinder_distance=distance, position_source=source)
 
 
-def _exif(data: bytes, gps: bool = False) -> dict:
-    """The EXIF IFD0 (or its GPS IFD) of an image's bytes; {} when it has none or is unreadable."""
+def _exif(data: bytes) -> tuple[dict, dict]:
+    """The EXIF IFD0 and GPS IFD of an image's bytes; {} where it has none or is unreadable."""
     from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(io.BytesIO(data)) as image:
             exif = image.getexif()
-            return dict(exif.get_ifd(EXIF_GPS_IFD)) if gps else dict(exif)
+            return dict(exif), dict(exif.get_ifd(EXIF_GPS_IFD))
     except (OSError, UnidentifiedImageError, ValueError, SyntaxError):
-        return {}
+        return {}, {}
 
 
 def _clean(value) -> str | None:

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from gaussianfusion_core.errors import InputError
-from gaussianfusion_core.io.exif import FramePose, camera_make_model, read_pose
+from gaussianfusion_core.io.exif import FramePose, camera_and_pose
 from gaussianfusion_core.thermal.frame import KELVIN, RANGEFINDER, ThermalFrame, ThermalParams
 
 FFF_MAGIC, FLIR_APP1 = b"FFF\x00", b"FLIR\x00"
@@ -169,10 +169,9 @@ def read_fff(path: Path, fff: bytes, params: ThermalParams = ThermalParams(), jp
                                                  for name, value in overrides.items()})
     offset, size = FLIR_MODEL_FIELD
     model = info[offset:offset + size].split(b"\x00")[0].decode("ascii", "replace").strip()
-    pose = read_pose(jpeg) if jpeg is not None else FramePose()
+    make, exif_model, pose = camera_and_pose(jpeg) if jpeg is not None else (None, None, FramePose())
     if not pose.has_position:
         pose = _fff_gps_pose(records.get(FFF_GPS_INFO), info_order) or pose
-    make, exif_model = camera_make_model(jpeg) if jpeg is not None else (None, None)
     if model:
         camera = model if model.upper().startswith("FLIR") else f"FLIR {model}"
     else:

@@ -27,7 +27,7 @@ from typing import Protocol
 import numpy as np
 
 from gaussianfusion_core.errors import InputError
-from gaussianfusion_core.io.exif import camera_make_model, read_pose
+from gaussianfusion_core.io.exif import camera_and_pose
 from gaussianfusion_core.thermal.frame import RANGEFINDER, ThermalFrame, ThermalParams
 
 SDK_ENVIRONMENT = "DJI_THERMAL_SDK"
@@ -91,8 +91,7 @@ def read_dji(path: Path, data: bytes, params: ThermalParams = ThermalParams()) -
     embedded ones, overridden by ``params``; ``distance = "rangefinder"`` takes the frame's laser
     rangefinder distance (clamped to the camera's range, with a note) where it has a valid one."""
     backend = dji_backend(params, path)
-    make, model = camera_make_model(data)
-    pose = read_pose(data)
+    make, model, pose = camera_and_pose(data)
     notes: list[str] = []
     with backend.open(data, path) as handle:
         ranges = handle.ranges()
