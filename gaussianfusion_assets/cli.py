@@ -135,8 +135,10 @@ def _parser() -> argparse.ArgumentParser:
 
     cluster = commands.add_parser("cluster", help="unsupervised clusters of a cloud's points, written as 'cluster'")
     cluster.add_argument("cloud", type=Path)
-    cluster.add_argument("--encoder", choices=("raw", "geometric"), default="geometric")
-    cluster.add_argument("--clusterer", choices=("kmeans", "dbscan", "hdbscan"), default="kmeans")
+    cluster.add_argument("--encoder", default="geometric", metavar="NAME",
+                         help="any encoder of `gaussianfusion encoders` (a learned one is trained on CLOUD first)")
+    cluster.add_argument("--weights", type=Path, help="a learned encoder's weights (.safetensors) instead of training")
+    cluster.add_argument("--clusterer", default="kmeans", metavar="NAME", help="kmeans, dbscan or hdbscan")
     cluster.add_argument("--k", type=int, default=0, help="k-means K (default: elbow and silhouette)")
     cluster.add_argument("--seed", type=int, default=42)
     cluster.add_argument("--sample-size", type=int, default=50_000, help="points the clusterer is fitted on")
@@ -147,13 +149,32 @@ def _parser() -> argparse.ArgumentParser:
     cluster.add_argument("--json", action="store_true", help="print the metrics row as JSON")
     cluster.set_defaults(run=_cluster)
 
+    embed = commands.add_parser("embed", help="per-point embedding of a cloud by any encoder → Parquet "
+                                               "(a learned encoder is trained on the cloud, or loaded)")
+    embed.add_argument("cloud", type=Path)
+    embed.add_argument("--encoder", required=True, metavar="NAME", help="see `gaussianfusion encoders`")
+    embed.add_argument("-o", "--output", type=Path, required=True,
+                       help="OUT.parquet, one row per point; a trained encoder also writes OUT.safetensors "
+                            "and OUT.model.json beside it")
+    embed.add_argument("--seed", type=int, help="training seed (default 0)")
+    embed.add_argument("--steps", type=int, help="training steps (default: the encoder's)")
+    embed.add_argument("--device", help="cpu (default), cuda or auto")
+    embed.add_argument("--weights", type=Path, help="weights (.safetensors) of an earlier training instead of training")
+    embed.add_argument("--json", action="store_true",
+                       help="print one object: encoder, points, dims, steps, loss_first, loss_last, seconds, device")
+    embed.set_defaults(run=_embed)
+
+    encoders = commands.add_parser("encoders", help="the registry of encoders and clusterers")
+    encoders.set_defaults(run=_encoders)
+
     materialize = commands.add_parser("materialize", help="materialize missing or stale flight products")
     materialize.add_argument("--flight", action="append", dest="flights", metavar="ID",
                              help="a flight id (repeatable); default every flight")
     materialize.add_argument("--flights-root", type=Path, help="default $GAUSSIANFUSION_FLIGHTS or fixtures/flights")
     materialize.add_argument("--group", action="append", dest="groups", metavar="GROUP",
-                             choices=["integration", "change", "clustering"],
-                             help="only the assets of this group (repeatable): integration, change, clustering")
+                             choices=["integration", "change", "encoders", "clustering"],
+                             help="only the assets of this group (repeatable): integration, change, encoders, "
+                                  "clustering")
     materialize.set_defaults(run=_materialize)
     return parser
 
@@ -368,29 +389,108 @@ def _thermal(args) -> int:
 
 def _cluster(args) -> int:
     from gaussianfusion_assets.measure import measured
-    from gaussianfusion_core.cluster import ClusterParams, clustering_row
-    from gaussianfusion_core.features import embed
+    from gaussianfusion_core.cluster import ClusterParams, clustering_row, stage_timings
+    from gaussianfusion_core.encoders import embed_cloud, get_encoder
     from gaussianfusion_core.io import read_cloud, write_cloud
 
     try:
         ignore = tuple(int(code) for code in args.ignore_classes.split(",") if code.strip())
     except ValueError:
         raise GaussianFusionError(f"--ignore-classes: not a list of class numbers: {args.ignore_classes!r}") from None
-    cloud = read_cloud(args.cloud)
+    get_encoder(args.encoder)
     params = ClusterParams(method=args.clusterer, k=args.k, seed=args.seed, sample_size=args.sample_size)
+    cloud = read_cloud(args.cloud)
+    with _progress_bar(f"{args.encoder}") as progress:
+        run = embed_cloud(cloud, args.encoder, weights=args.weights, progress=progress)
     with measured() as cost:
-        embedding = embed(cloud, args.encoder)
-        clustering, row = clustering_row(embedding.values, cloud.xyz, cloud.attrs.get("classification"),
+        clustering, row = clustering_row(run.embedding.values, cloud.xyz, cloud.attrs.get("classification"),
                                          [params], ignore)
     write_cloud(cloud.with_attrs(cluster=clustering.labels), args.output)
     row = {"encoder": args.encoder, "clusterer": args.clusterer, **row, "seconds": cost["seconds"],
-           "peak RAM MB": cost["peak_ram_mb"], "points/s": len(cloud) / max(cost["seconds"], 1e-9)}
+           "peak RAM MB": cost["peak_ram_mb"], "points/s": len(cloud) / max(cost["seconds"], 1e-9),
+           **stage_timings(run.seconds, cost["seconds"])}
     if args.json:
         print(json.dumps(row, default=float))
     else:
         scores = f", ARI {row['ari']:.3f}, mIoU {row['miou']:.3f}" if "ari" in row else ""
         print(f"{args.output}: {len(cloud)} points in {row['clusters']} clusters ({row['noise %']:.1f} % noise){scores}")
     return 0
+
+
+def _embed(args) -> int:
+    import pandas as pd
+
+    from gaussianfusion_core.encoders import embed_cloud, encoder_params, get_encoder, training
+    from gaussianfusion_core.io import read_cloud
+    from gaussianfusion_core.io.atomic import atomic_path
+
+    spec = get_encoder(args.encoder)
+    if args.output.suffix.lower() != ".parquet":
+        raise GaussianFusionError(f"{args.output}: the embedding is written as Parquet; name it .parquet")
+    options = {"seed": args.seed, "steps": args.steps, "device": args.device}
+    if not spec.learned and (any(v is not None for v in options.values()) or args.weights):
+        raise GaussianFusionError(f"encoder {args.encoder!r} is not trained: --seed, --steps, --device and "
+                                  "--weights do not apply")
+    params = encoder_params(args.encoder, **options) if spec.learned and args.weights is None else None
+    cloud = read_cloud(args.cloud)
+    started = time.perf_counter()
+    with _progress_bar(args.encoder) as progress:
+        run = embed_cloud(cloud, args.encoder, params, weights=args.weights, progress=progress)
+    seconds = time.perf_counter() - started
+    with atomic_path(args.output) as temporary:
+        pd.DataFrame(run.embedding.values, columns=list(run.embedding.names)).to_parquet(temporary, index=False)
+    card = run.trained.card if run.trained is not None else {}
+    if run.trained is not None and args.weights is None:
+        for suffix, content in ((".safetensors", training.weights_bytes(run.trained)),
+                                (".model.json", training.card_bytes(run.trained))):
+            with atomic_path(args.output.with_suffix(suffix)) as temporary:
+                temporary.write_bytes(content)
+    losses = card.get("loss") or [None]
+    summary = {"encoder": args.encoder, "points": len(cloud), "dims": int(run.embedding.values.shape[1]),
+               "steps": card.get("steps", 0), "loss_first": losses[0], "loss_last": losses[-1],
+               "seconds": seconds, "device": card.get("device", "cpu"),
+               "stage_seconds": run.seconds}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        trained = f", {summary['steps']} steps, loss {losses[0]:.4f} → {losses[-1]:.4f}" if losses[0] is not None else ""
+        print(f"{args.output}: {len(cloud)} points × {summary['dims']} dims by {args.encoder}{trained} "
+              f"in {seconds:.1f} s on {summary['device']}")
+    return 0
+
+
+def _encoders(args) -> int:
+    from gaussianfusion_core.cluster import CLUSTERERS
+    from gaussianfusion_core.encoders import ENCODERS
+
+    for name, spec in ENCODERS.items():
+        print(f"{name:18} {'learned' if spec.learned else 'descriptor':10} {spec.summary}")
+    print(f"clusterers: {', '.join(CLUSTERERS)}")
+    return 0
+
+
+class _progress_bar:
+    """A rich progress bar on stderr for training and embedding; yields the core's progress callback."""
+
+    def __init__(self, label: str):
+        self.label = label
+
+    def __enter__(self):
+        from rich.progress import Progress
+
+        self.bar = Progress(transient=True, console=None)
+        self.bar.__enter__()
+        self.tasks = {}
+
+        def progress(stage: str, done: int, total: int, loss) -> None:
+            if stage not in self.tasks:
+                self.tasks[stage] = self.bar.add_task(f"{self.label} {stage}", total=total)
+            suffix = f" (loss {loss:.4f})" if loss is not None else ""
+            self.bar.update(self.tasks[stage], completed=done, description=f"{self.label} {stage}{suffix}")
+        return progress
+
+    def __exit__(self, *exc):
+        self.bar.__exit__(*exc)
 
 
 def _transfer(args) -> int:

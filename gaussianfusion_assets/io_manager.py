@@ -2,7 +2,8 @@
 
 A cloud is ``<asset>.laz`` (LAZ 1.4, attributes as extra bytes), a table ``<asset>.parquet``; a
 dict of named products is one file each — ``<name>.laz`` (cloud), ``<name>.parquet`` (table),
-``<name>.png`` (figure, bytes); an input declared with ``metadata={"part": name}`` reads only that one,
+``<name>.png`` (figure, bytes), and bytes under a name with its own suffix (``weights.safetensors``,
+``model.json``) as that file; an input declared with ``metadata={"part": name}`` reads only that one,
 with ``metadata={"kind": "cloud"}`` only the clouds. Each product folder is first written under a
 temporary name and swapped in by rename, so a failed write leaves the previous product intact.
 Nothing is pickled.
@@ -22,6 +23,10 @@ from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.io import read_las, write_las
 
 
+#: Byte products kept under their own name; read back as bytes.
+BYTES_SUFFIXES = (".safetensors", ".json")
+
+
 def product_folder(products_root: str | Path, flight_id: str, asset: str) -> Path:
     return Path(products_root) / flight_id / asset
 
@@ -37,7 +42,7 @@ def write_product(folder: Path, asset: str, value: object) -> list[Path]:
             elif isinstance(part, pd.DataFrame):
                 part.to_parquet(staging / f"{name}.parquet", index=False)
             elif isinstance(part, bytes) and isinstance(value, dict):
-                (staging / f"{name}.png").write_bytes(part)
+                (staging / (name if Path(name).suffix in BYTES_SUFFIXES else f"{name}.png")).write_bytes(part)
             else:
                 raise TypeError(f"asset {asset!r} returned {type(part).__name__}, which has no product format")
         retired = folder.with_name(f".{folder.name}.retired")
@@ -58,8 +63,9 @@ def read_product(folder: Path, asset: str, part: str | None = None, kind: str | 
         return pd.read_parquet(folder / f"{asset}.parquet")
     if (folder / f"{asset}.laz").is_file():
         return read_las(folder / f"{asset}.laz")
-    readers = {".laz": read_las} if kind == "cloud" else {".laz": read_las, ".parquet": pd.read_parquet,
-                                                           ".png": Path.read_bytes}
+    readers = {".laz": read_las} if kind == "cloud" else {
+        ".laz": read_las, ".parquet": pd.read_parquet, ".png": Path.read_bytes,
+        **{suffix: Path.read_bytes for suffix in BYTES_SUFFIXES}}
     parts = {path.stem: readers[path.suffix](path) for path in sorted(folder.iterdir())
              if path.suffix in readers and part in (None, path.stem)} if folder.is_dir() else {}
     if not parts:

@@ -12,6 +12,9 @@ import dagster as dg
 from gaussianfusion_core.flight import FlightManifest, load_manifest
 
 
+METRICS_PER_BATCH = 1000  # MLflow's limit per log_batch call
+
+
 class FlightsResource(dg.ConfigurableResource):
     """The folder holding one sub-folder per flight."""
 
@@ -35,8 +38,11 @@ class MlflowTracker(dg.ConfigurableResource):
         metrics: Mapping[str, float],
         tags: Mapping[str, str],
         artifacts: Mapping[str, bytes] | None = None,
+        curves: Mapping[str, list[float]] | None = None,
     ) -> str:
-        """Create a finished run with its parameters, metrics, tags and small artifacts; returns its id."""
+        """Create a finished run with its parameters, metrics, tags and small artifacts; returns its
+        id. ``curves``: name → one value per step (a training loss), logged as a step metric so that
+        the MLflow UI draws it."""
         from mlflow.entities import Metric, Param, RunTag
         from mlflow.tracking import MlflowClient
 
@@ -50,12 +56,17 @@ class MlflowTracker(dg.ConfigurableResource):
         run = client.create_run(experiment_id, run_name=asset,
                                 tags={"flight": flight_id, "asset": asset, **tags})
         run_id = run.info.run_id
+        logged = [Metric(key, float(value), 0, 0) for key, value in metrics.items()] + [
+            Metric(key, float(value), 0, step) for key, values in (curves or {}).items()
+            for step, value in enumerate(values)]
         client.log_batch(
             run_id,
-            metrics=[Metric(key, float(value), 0, 0) for key, value in metrics.items()],
+            metrics=logged[:METRICS_PER_BATCH],
             params=[Param(key, str(value)[:6000]) for key, value in params.items()],
             tags=[RunTag("mlflow.source.name", "gaussianfusion")],
         )
+        for start in range(METRICS_PER_BATCH, len(logged), METRICS_PER_BATCH):
+            client.log_batch(run_id, metrics=logged[start:start + METRICS_PER_BATCH])
         with tempfile.TemporaryDirectory() as folder:
             for name, content in (artifacts or {}).items():
                 (Path(folder) / name).write_bytes(content)

@@ -25,7 +25,10 @@ import numpy as np
 
 from gaussianfusion_core.errors import InputError
 
-CLUSTERERS = ("kmeans", "dbscan", "hdbscan")
+#: The registry of clusterers: name → fit(features, fitted sample, params, rng, chosen) → (N,) labels.
+#: A new clusterer is one function decorated with ``@clusterer(name)``; the manifest, the command
+#: line, the asset factories and the contract tests read this registry.
+CLUSTERERS: dict = {}
 IGNORED_CLASSES = (1, 7, 18)
 FIRST_USER_CLASS = 64
 
@@ -73,10 +76,11 @@ class Clustering:
         return float(100 * np.mean(self.labels < 0)) if len(self.labels) else 0.0
 
 
-def cluster(features: np.ndarray, xyz: np.ndarray, params: ClusterParams = ClusterParams(),
+def cluster(features: np.ndarray, xyz: np.ndarray, params: ClusterParams | None = None,
             neighbours: np.ndarray | None = None) -> Clustering:
     """Cluster the rows of ``features`` (N, F); ``xyz`` (N, 3) serves the spatial vote, over
     ``neighbours`` (``spatial_neighbours(xyz, params.regularise_k)``) when given."""
+    params = ClusterParams() if params is None else params
     features = np.asarray(features, dtype=np.float32)
     if features.ndim != 2 or len(features) < 2:
         raise InputError(None, f"clustering needs at least 2 points, got {len(features)}")
@@ -89,17 +93,21 @@ def cluster(features: np.ndarray, xyz: np.ndarray, params: ClusterParams = Clust
     if np.ptp(fitted, axis=0).max() == 0:  # constant features: one cluster, said so
         chosen["note"] = "constant features: every point in one cluster"
         return Clustering(np.zeros(len(features), dtype=np.int32), chosen)
-    if params.method == "kmeans":
-        labels = _kmeans(features, fitted, params, rng, chosen)
-    elif params.method == "dbscan":
-        labels = _dbscan(features, fitted, params, chosen)
-    else:
-        labels = _hdbscan(features, fitted, params, chosen)
+    labels = CLUSTERERS[params.method](features, fitted, params, rng, chosen)
     if params.regularise_k > 1:
         labels = spatial_vote(xyz, labels, params.regularise_k, neighbours)
     return Clustering(relabelled(labels), chosen)
 
 
+def clusterer(name: str):
+    """Register a fit-and-assign function under ``name``."""
+    def register(fit):
+        CLUSTERERS[name] = fit
+        return fit
+    return register
+
+
+@clusterer("kmeans")
 def _kmeans(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.ndarray:
     from sklearn.cluster import KMeans
 
@@ -126,7 +134,8 @@ def _kmeans(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.nd
     return _nearest_centroid(features, model.cluster_centers_)
 
 
-def _dbscan(features, fitted, params: ClusterParams, chosen: dict) -> np.ndarray:
+@clusterer("dbscan")
+def _dbscan(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.ndarray:
     from scipy.spatial import cKDTree
     from sklearn.cluster import DBSCAN
 
@@ -147,7 +156,8 @@ def _dbscan(features, fitted, params: ClusterParams, chosen: dict) -> np.ndarray
     return labels
 
 
-def _hdbscan(features, fitted, params: ClusterParams, chosen: dict) -> np.ndarray:
+@clusterer("hdbscan")
+def _hdbscan(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.ndarray:
     import hdbscan
 
     size = max(2, min(params.min_cluster_size, len(fitted) // 2))
@@ -289,6 +299,19 @@ def seed_agreement(labelings: dict[int, np.ndarray]) -> dict[str, float]:
 
     return {f"ari_seed_{a}_{b}": float(adjusted_rand_score(labelings[a], labelings[b]))
             for a, b in combinations(sorted(labelings), 2)}
+
+
+STAGES = ("tokenisation", "training", "embedding")
+
+
+def stage_timings(embedding_seconds: dict, clustering_seconds: float) -> dict[str, float]:
+    """The method's per-stage timing columns of a metrics row: tokenisation, training, embedding
+    (from the embedding's ``seconds`` per stage; 0 where an encoder has no such stage),
+    clustering and total seconds."""
+    row = {f"{stage} s": float(embedding_seconds.get(stage, 0.0) or 0.0) for stage in STAGES}
+    row["clustering s"] = float(clustering_seconds)
+    row["total s"] = sum(row.values())
+    return row
 
 
 def clustering_row(features: np.ndarray, xyz: np.ndarray, classes: np.ndarray | None,

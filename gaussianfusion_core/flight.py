@@ -143,6 +143,30 @@ class ClustersParams(ClusterParams):
         return ClusterParams(**{**shared, "method": method, "seed": seed})
 
 
+@dataclass(frozen=True)
+class EncodersParams:
+    """``enabled``: the learned encoders this flight trains (registry names; the others are empty
+    products saying so); ``encoders``: name → that encoder's parameters (``[encoders.<name>]``,
+    defaults filled in) for every learned encoder."""
+
+    enabled: tuple[str, ...] = ()
+    encoders: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        from gaussianfusion_core.encoders import LEARNED, encoder_params, get_encoder
+
+        for name in self.enabled:
+            if not get_encoder(name).learned:
+                raise InputError(None, f"enabled: {name!r} is not a learned encoder (use {', '.join(LEARNED)})")
+        given = dict(self.encoders)
+        for name in given:
+            get_encoder(name)
+        object.__setattr__(self, "encoders", {name: given.get(name) or encoder_params(name) for name in LEARNED})
+
+    def params(self, name: str):
+        return self.encoders[name]
+
+
 #: Fields of a stage's parameter class that the manifest may not set.
 NOT_IN_MANIFEST = {"clusters": ("method", "seed")}
 
@@ -156,6 +180,7 @@ STAGE_PARAMS: dict[str, type] = {
     "embeddings": DescriptorParams,
     "clusters": ClustersParams,
     "projections": ProjectionParams,
+    "encoders": EncodersParams,
 }
 TOP_LEVEL_KEYS = ("flight", "inputs", *STAGE_PARAMS)
 FLIGHT_KEYS = ("name", "crs")
@@ -251,6 +276,18 @@ def stage_fingerprint(manifest: FlightManifest, stage: str) -> str:
     return hashlib.sha256(_canonical(manifest.settings(stage))).hexdigest()
 
 
+def encoder_settings(manifest: FlightManifest, name: str) -> dict:
+    """One learned encoder's settings: whether the flight enables it, and its parameters."""
+    encoders = manifest.params("encoders")
+    return {"enabled": name in encoders.enabled, **asdict(encoders.params(name))}
+
+
+def encoder_fingerprint(manifest: FlightManifest, name: str) -> str:
+    """SHA-256 of ``encoder_settings``: changing ``[encoders.<name>]`` (or enabling it) changes
+    this encoder's fingerprint only."""
+    return hashlib.sha256(_canonical(encoder_settings(manifest, name))).hexdigest()
+
+
 def file_sha256(path: Path, chunk_bytes: int = 1 << 22) -> str:
     digest = hashlib.sha256()
     with path.open("rb") as handle:
@@ -340,6 +377,8 @@ def _scale_offset(path: Path, owner: str, table: dict) -> tuple[float, float]:
 
 
 def _stage_params(path: Path, stage: str, cls: type, table: dict):
+    if stage == "encoders":
+        return _encoders_params(path, table)
     names = tuple(f.name for f in fields(cls) if f.name not in NOT_IN_MANIFEST.get(stage, ()))
     _check_keys(path, table, names, f"parameter in [{stage}]")
     values = {}
@@ -381,6 +420,30 @@ def _stage_params(path: Path, stage: str, cls: type, table: dict):
     if stage == "integration_metrics" and not params.fscore_threshold > 0:
         raise InputError(path, "[integration_metrics] fscore_threshold must be positive")
     return params
+
+
+def _encoders_params(path: Path, table: dict) -> EncodersParams:
+    """``[encoders]``: ``enabled`` (a list of names) and one ``[encoders.<name>]`` table per encoder."""
+    from gaussianfusion_core.encoders import ENCODERS, encoder_params
+
+    enabled = table.get("enabled", [])
+    if not isinstance(enabled, list) or not all(isinstance(name, str) for name in enabled):
+        raise InputError(path, "[encoders] enabled must be a list of encoder names")
+    given = {}
+    for name, settings in table.items():
+        if name == "enabled":
+            continue
+        _check_keys(path, {name: None}, ("enabled", *ENCODERS), "key in [encoders]")
+        if not isinstance(settings, dict):
+            raise InputError(path, f"[encoders.{name}] must be a table")
+        try:
+            given[name] = encoder_params(name, settings)
+        except InputError as error:
+            raise InputError(path, f"[encoders.{name}] {error.problem}") from None
+    try:
+        return EncodersParams(tuple(enabled), given)
+    except InputError as error:
+        raise InputError(path, f"[encoders] {error.problem}") from None
 
 
 def _nested_params(path: Path, table_name: str, cls: type, table: Any):

@@ -1,0 +1,29 @@
+"""The flight's asset graph, partitioned by flight, as one package per group.
+
+``flight_inputs`` (observed: hash of the manifest's inputs and the input files' bytes), one
+``<stage>_params`` source per stage and one ``encoder_<name>_params`` per learned encoder (observed:
+hash of those parameters) feed the groups: ``integration`` (sensor_clouds → aligned_clouds →
+fused_cloud, the fused combinations, integration_metrics), ``change`` (change_distances),
+``encoders`` (encoder_<name>) and ``clustering`` (embeddings, clusters, clustering_metrics,
+projections). Because each asset depends only on its own parameter sources, changing one stage's
+parameters (or one encoder's) makes that asset and what is downstream of it stale, and nothing upstream.
+"""
+
+import dagster as dg
+
+from gaussianfusion_assets.assets import change, clustering, encoders, integration
+from gaussianfusion_assets.assets.common import (
+    CODE_VERSIONS,
+    FLIGHTS,
+    SOURCE_ASSETS,
+    observed_versions,
+    params_source_name,
+)
+
+GROUPS = {"integration": integration, "change": change, "encoders": encoders, "clustering": clustering}
+FLIGHT_ASSETS = [asset for group, module in GROUPS.items()
+                 for asset in dg.load_assets_from_modules([module], group_name=group)]
+ALL_ASSETS = [*SOURCE_ASSETS, *FLIGHT_ASSETS]
+
+__all__ = ["ALL_ASSETS", "CODE_VERSIONS", "FLIGHTS", "FLIGHT_ASSETS", "GROUPS", "SOURCE_ASSETS",
+           "observed_versions", "params_source_name"]

@@ -1,0 +1,46 @@
+"""The change group: M3C2 distances of the LiDAR against its previous epoch (``change_distances``)."""
+
+import time
+
+import dagster as dg
+import numpy as np
+
+from gaussianfusion_assets.assets.common import (
+    CODE_VERSIONS,
+    FLIGHTS,
+    INPUTS_SOURCE,
+    empty_product,
+    params_source_name,
+    report,
+)
+from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
+from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.integrate import change_against_previous_epoch
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["change_distances"],
+    deps=[INPUTS_SOURCE, params_source_name("change_distances")],
+    description="M3C2 distances of the LiDAR against its previous epoch at core points (distance, "
+                "uncertainty, significant, std_dev1/2, count1/2); an empty cloud when the flight has "
+                "no previous epoch.",
+)
+def change_distances(
+    context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+    aligned_clouds: dict[str, PointCloud],
+) -> PointCloud:
+    started = time.perf_counter()
+    manifest = flights.manifest(context.partition_key)
+    change = change_against_previous_epoch(manifest, aligned_clouds, manifest.params("change_distances"))
+    if change is None:
+        return empty_product(context, mlflow, manifest, "change_distances", started, aligned_clouds,
+                              {"core_points": 0}, "no previous epoch in the manifest")
+    distance = change.attrs["distance"]
+    report(context, mlflow, manifest, "change_distances", started, {
+        "core_points": len(change),
+        "significant_points": int(change.attrs["significant"].sum()),
+        "median_distance": float(np.nanmedian(distance)),
+        "mean_uncertainty": float(np.nanmean(change.attrs["uncertainty"])),
+        "undefined_points": int(np.isnan(distance).sum()),
+    })
+    return change

@@ -1,0 +1,179 @@
+"""The clustering group: ``embeddings_<encoder>`` for every encoder of the registry (a descriptor
+computed, or a learned encoder's weights run over every point), ``clusters_<encoder>_<clusterer>``
+for every clusterer of its registry, ``clustering_metrics`` (one row per pair, with the method's
+per-stage timings) and ``projections_<encoder>``. A learned encoder the flight does not enable
+gives empty products that say so, all the way down.
+"""
+
+import json
+import time
+
+import dagster as dg
+import numpy as np
+import pandas as pd
+
+from gaussianfusion_assets.assets.common import (
+    CODE_VERSIONS,
+    FLIGHTS,
+    encoder_source_name,
+    laz_bytes,
+    params_source_name,
+    report,
+)
+from gaussianfusion_assets.measure import measured
+from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
+from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.cluster import CLUSTERERS, clustering_row, stage_timings
+from gaussianfusion_core.encoders import ENCODERS, embed_cloud, training
+from gaussianfusion_core.figures import plan_view_png
+from gaussianfusion_core.project import project, projection_figure
+
+EMBEDDING, TIMING = "embedding", "timing"
+
+
+def embeddings_asset(encoder: str) -> dg.AssetsDefinition:
+    """``embeddings_<encoder>``: the fused cloud's per-point embedding, one row per point, and the
+    seconds of its stages."""
+    spec = ENCODERS[encoder]
+    deps = [params_source_name("embeddings"), *([encoder_source_name(encoder)] if spec.learned else [])]
+    ins = {"model": dg.AssetIn(f"encoder_{encoder}")} if spec.learned else {}
+
+    @dg.asset(
+        name=f"embeddings_{encoder}", partitions_def=FLIGHTS, code_version=CODE_VERSIONS[f"embeddings_{encoder}"],
+        deps=deps, ins=ins,
+        description=f"The {encoder} embedding ({spec.summary}) of every point of fused_cloud, standardised per "
+                    "group: embedding.parquet (one column per feature) and timing.parquet (seconds per stage); "
+                    "empty, saying so, for a learned encoder the flight does not enable.",
+    )
+    def embeddings(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                   fused_cloud: PointCloud, **model: dict) -> dict:
+        started = time.perf_counter()
+        manifest = flights.manifest(context.partition_key)
+        trained = None
+        if spec.learned:
+            card = json.loads(model["model"]["model"])
+            if not card.get("enabled"):
+                context.add_output_metadata({"note": card["note"]})
+                return {EMBEDDING: pd.DataFrame(), TIMING: pd.DataFrame()}
+            trained = training.load(spec, model["model"]["weights"], card)
+        run = embed_cloud(fused_cloud, encoder, descriptors=manifest.params("embeddings"), trained=trained)
+        seconds = dict(run.seconds, training=trained.card["seconds"] if trained else 0.0)
+        report(context, mlflow, manifest, "embeddings", started,
+               {"points": len(fused_cloud), "dimensions": run.embedding.values.shape[1],
+                **{f"{stage}_seconds": value for stage, value in seconds.items()}},
+               extra_metadata={"columns": ", ".join(f"{g}/{n}" for g, n in zip(run.embedding.groups,
+                                                                              run.embedding.names))},
+               extra_params={"encoder": encoder})
+        return {EMBEDDING: pd.DataFrame(run.embedding.values, columns=list(run.embedding.names)),
+                TIMING: pd.DataFrame([{"encoder": encoder, **seconds}])}
+
+    return embeddings
+
+
+def clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
+    """``clusters_<encoder>_<clusterer>``: labels of every point (the first seed's) written into the
+    fused cloud's ``cluster`` field, the metrics row, a plan view by cluster."""
+    name = f"clusters_{encoder}_{method}"
+
+    @dg.asset(
+        name=name, partitions_def=FLIGHTS, code_version=CODE_VERSIONS[name], deps=[params_source_name("clusters")],
+        ins={"embedded": dg.AssetIn(f"embeddings_{encoder}")},
+        description=f"{method} on the {encoder} embedding, once per seed: labelled.laz (the fused cloud with "
+                    "'cluster', −1 noise), metrics.parquet (one row of clustering_metrics), plan_view.png; "
+                    "empty when the embedding is.",
+    )
+    def clusters(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                 fused_cloud: PointCloud, embedded: dict[str, pd.DataFrame]) -> dict:
+        started = time.perf_counter()
+        manifest = flights.manifest(context.partition_key)
+        embedding, timing = embedded[EMBEDDING], embedded[TIMING]
+        if embedding.empty:
+            context.add_output_metadata({"note": f"no {encoder} embedding: nothing to cluster"})
+            return {"labelled": fused_cloud.select(np.zeros(0, dtype=np.intp)), "metrics": pd.DataFrame()}
+        params = manifest.params("clusters")
+        classes = fused_cloud.attrs.get("classification")
+        runs = [params.for_run(method, seed) for seed in params.seeds]
+        with measured() as cost:
+            clustering, row = clustering_row(embedding.to_numpy(np.float32), fused_cloud.xyz, classes, runs,
+                                             tuple(params.ignore_classes))
+        row = {"encoder": encoder, "clusterer": method, **row, "seconds": cost["seconds"],
+               "peak RAM MB": cost["peak_ram_mb"], "points/s": len(fused_cloud) / max(cost["seconds"], 1e-9),
+               **stage_timings(timing.iloc[0].to_dict(), cost["seconds"])}
+        labelled = fused_cloud.with_attrs(cluster=clustering.labels)
+        panels = ["cluster", "classification"] if classes is not None else ["cluster"]
+        figure = plan_view_png(labelled, f"{manifest.name}: {encoder} + {method}", attributes=panels)
+        metrics = {key.replace(" ", "_").replace("%", "percent").replace("/", "_per_"): float(value)
+                   for key, value in row.items() if isinstance(value, (int, float, np.floating, np.integer))}
+        chosen = {f"chosen.{key}": value for key, value in clustering.chosen.items() if np.isscalar(value)}
+        report(context, mlflow, manifest, "clusters", started, metrics,
+               artifacts={f"{name}_plan_view.png": figure, f"{name}.laz": laz_bytes(labelled)},
+               extra_params={"encoder": encoder, "clusterer": method, **chosen})
+        return {"labelled": labelled, "metrics": pd.DataFrame([row]), "plan_view": figure}
+
+    return clusters
+
+
+EMBEDDINGS = [embeddings_asset(encoder) for encoder in ENCODERS]
+CLUSTERS = [clusters_asset(encoder, method) for encoder in ENCODERS for method in CLUSTERERS]
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["clustering_metrics"],
+    ins={asset.key.path[-1]: dg.AssetIn(asset.key, metadata={"part": "metrics"}) for asset in CLUSTERS},
+    description="One row per encoder × clusterer the flight made: points, clusters, noise %, silhouette, "
+                "Davies–Bouldin, Calinski–Harabasz, ARI, NMI, mIoU (Hungarian; OA and the majority mapping too), "
+                "seconds, peak RAM MB, points/s, the ARI between seeds, and the method's per-stage timing "
+                "(tokenisation, training, embedding, clustering, total seconds).",
+)
+def clustering_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                       **clusters: pd.DataFrame) -> pd.DataFrame:
+    started = time.perf_counter()
+    manifest = flights.manifest(context.partition_key)
+    rows = [clusters[asset.key.path[-1]] for asset in CLUSTERS if not clusters[asset.key.path[-1]].empty]
+    table = pd.concat(rows, ignore_index=True) if rows else pd.DataFrame()
+    report(context, mlflow, manifest, "clusters", started, {"rows": len(table)},
+           artifacts={"clustering_metrics.csv": table.to_csv(index=False).encode()},
+           extra_metadata={"table": dg.MetadataValue.md(table.to_markdown(index=False, floatfmt=".3g"))})
+    return table
+
+
+def projections_asset(encoder: str) -> dg.AssetsDefinition:
+    """``projections_<encoder>``: UMAP and t-SNE of a sample of the embedding, and the figure."""
+    inputs = {"embedding": dg.AssetIn(f"embeddings_{encoder}", metadata={"part": EMBEDDING}),
+              **{method: dg.AssetIn(f"clusters_{encoder}_{method}", metadata={"part": "labelled"})
+                 for method in CLUSTERERS}}
+
+    @dg.asset(
+        name=f"projections_{encoder}", partitions_def=FLIGHTS, code_version=CODE_VERSIONS[f"projections_{encoder}"],
+        deps=[params_source_name("projections")], ins=inputs,
+        description=f"UMAP and t-SNE (2D and 3D) of a seeded sample of the {encoder} embedding: views.parquet "
+                    "(sample index and coordinates) and projections.png coloured by each clusterer, height, "
+                    "RGB and temperature when present; empty when the embedding is.",
+    )
+    def projections(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                    fused_cloud: PointCloud, embedding: pd.DataFrame, **clusters: PointCloud) -> dict:
+        started = time.perf_counter()
+        manifest = flights.manifest(context.partition_key)
+        if embedding.empty:
+            context.add_output_metadata({"note": f"no {encoder} embedding: nothing to project"})
+            return {"views": pd.DataFrame()}
+        views = project(embedding.to_numpy(np.float32), manifest.params("projections"))
+        colourings = {method: clusters[method].attrs["cluster"].astype(np.int32) for method in CLUSTERERS}
+        colourings["height"] = fused_cloud.xyz[:, 2] + fused_cloud.origin[2]
+        if all(band in fused_cloud.attrs for band in ("red", "green", "blue")):
+            colourings["RGB"] = np.column_stack([fused_cloud.attrs[band] for band in ("red", "green", "blue")])
+        if "temperature" in fused_cloud.attrs:
+            colourings["temperature"] = fused_cloud.attrs["temperature"]
+        figure = projection_figure(views, colourings, f"{manifest.name}: {encoder} embedding")
+        table = pd.DataFrame({"point": views.sample})
+        for view, coordinates in views.views.items():
+            for axis in range(coordinates.shape[1]):
+                table[f"{view}_{axis}"] = coordinates[:, axis]
+        report(context, mlflow, manifest, "projections", started, {"sample_points": len(views.sample)},
+               artifacts={f"projections_{encoder}.png": figure}, extra_params={"encoder": encoder})
+        return {"views": table, "projections": figure}
+
+    return projections
+
+
+PROJECTIONS = [projections_asset(encoder) for encoder in ENCODERS]

@@ -1,0 +1,155 @@
+"""What every asset group shares: the flight partitions, the code versions, the observed sources
+(a flight's inputs, each stage's parameters, each learned encoder's parameters), and ``report``,
+the one helper that owns the timing, the Dagster metadata and the MLflow run of a finished step.
+"""
+
+import hashlib
+import time
+import warnings
+from pathlib import Path
+
+import dagster as dg
+import numpy as np
+
+from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, params_json
+from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.cluster import CLUSTERERS
+from gaussianfusion_core.encoders import ENCODERS, LEARNED
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.flight import (
+    MANIFEST_NAME,
+    STAGE_PARAMS,
+    FlightManifest,
+    encoder_fingerprint,
+    inputs_fingerprint,
+    load_manifest,
+    stage_fingerprint,
+)
+from gaussianfusion_core.integrate import COMBINATIONS, reference_modality
+
+warnings.filterwarnings("ignore", message="Function `observable_source_asset` is currently in beta")
+
+FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
+INPUTS_SOURCE = "flight_inputs"
+#: Bumped with issue 9 (DJI radiometry through DJI's SDK) from sensor_clouds down; with issue 10
+#: (learned encoders) the clustering products gained the stage timings and the encoder registry.
+CODE_VERSIONS = {"sensor_clouds": "3", "aligned_clouds": "3", "change_distances": "2", "fused_cloud": "5",
+                 **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "4",
+                 **{f"encoder_{name}": "1" for name in LEARNED},
+                 **{f"embeddings_{encoder}": "3" for encoder in ENCODERS},
+                 **{f"clusters_{encoder}_{method}": "3" for encoder in ENCODERS for method in CLUSTERERS},
+                 "clustering_metrics": "3", **{f"projections_{encoder}": "3" for encoder in ENCODERS}}
+#: An input that takes only the clouds of a product that also holds tables (sensor_clouds' frames).
+CLOUDS_ONLY = {"kind": "cloud"}
+
+
+def params_source_name(stage: str) -> str:
+    return f"{stage}_params"
+
+
+def encoder_source_name(name: str) -> str:
+    """The observed source of one learned encoder's settings (``encoder_pointnet_params``)."""
+    return params_source_name(f"encoder_{name}")
+
+
+SOURCE_NAMES = [INPUTS_SOURCE, *map(params_source_name, STAGE_PARAMS), *map(encoder_source_name, LEARNED)]
+
+
+def observed_versions(flights_root: str | Path, flight_id: str) -> dict[str, str]:
+    """Data version of every source asset for one flight: inputs, each stage's parameters and
+    each learned encoder's settings.
+
+    A manifest that cannot be read gets versions derived from its bytes, so that the assets run
+    again and fail with the manifest's error rather than silently keeping old products.
+    """
+    try:
+        manifest = load_manifest(Path(flights_root) / flight_id)
+    except InputError:
+        path = Path(flights_root) / flight_id / MANIFEST_NAME
+        broken = "invalid-" + hashlib.sha256(path.read_bytes() if path.is_file() else b"missing").hexdigest()
+        return {name: broken for name in SOURCE_NAMES}
+    versions = {INPUTS_SOURCE: inputs_fingerprint(manifest)}
+    versions.update({params_source_name(stage): stage_fingerprint(manifest, stage) for stage in STAGE_PARAMS})
+    versions.update({encoder_source_name(name): encoder_fingerprint(manifest, name) for name in LEARNED})
+    return versions
+
+
+def _observe(source: str):
+    def observe(context: dg.OpExecutionContext, flights: FlightsResource) -> dg.DataVersionsByPartition:
+        flight_ids = context.instance.get_dynamic_partitions(FLIGHTS.name)
+        return dg.DataVersionsByPartition(
+            {flight: observed_versions(flights.flights_root, flight)[source] for flight in flight_ids})
+
+    return observe
+
+
+def _source(name: str, description: str) -> dg.AssetsDefinition:
+    return dg.observable_source_asset(name=name, partitions_def=FLIGHTS, group_name="flight_sources",
+                                      description=description)(_observe(name))
+
+
+SOURCE_ASSETS = [
+    _source(INPUTS_SOURCE, "A flight's input files and the manifest tables naming them (data version: SHA-256)."),
+    *[_source(params_source_name(stage), f"The [{stage}] table of the flight manifest, defaults filled in.")
+      for stage in STAGE_PARAMS],
+    *[_source(encoder_source_name(name), f"Whether [encoders] enabled names {name}, and [encoders.{name}], "
+                                         "defaults filled in.") for name in LEARNED],
+]
+
+
+def report(
+    context: dg.AssetExecutionContext,
+    mlflow: MlflowTracker,
+    manifest: FlightManifest,
+    stage: str,
+    started: float,
+    metrics: dict[str, float],
+    artifacts: dict[str, bytes] | None = None,
+    extra_metadata: dict | None = None,
+    extra_params: dict | None = None,
+    settings: dict | None = None,
+    curves: dict[str, list[float]] | None = None,
+) -> None:
+    """Dagster metadata and one MLflow run (named after the asset) for a finished stage: the
+    stage's settings (``settings``, default the manifest's ``[stage]``) as parameters, ``metrics``
+    plus the seconds since ``started``, ``curves`` as step metrics, ``artifacts`` as files."""
+    asset = context.asset_key.path[-1]
+    seconds = time.perf_counter() - started
+    metrics = {**metrics, "seconds": seconds}
+    context.add_output_metadata({**metrics, **(extra_metadata or {})})
+    settings = manifest.settings(stage) if settings is None else settings
+    params = flat(stage, settings)
+    params["inputs_fingerprint"] = inputs_fingerprint(manifest)[:16]
+    params.update(extra_params or {})
+    mlflow.log_run(
+        manifest.flight_id, asset, params, metrics,
+        tags={"code_version": CODE_VERSIONS[asset], "dagster_run_id": context.run.run_id},
+        artifacts={f"{stage}_params.json": params_json(settings), **(artifacts or {})}, curves=curves,
+    )
+
+
+def flat(prefix: str, settings: dict) -> dict:
+    """``{prefix.key: value}``, sub-tables flattened (``sensor_clouds.thermal.emissivity``)."""
+    out = {}
+    for key, value in settings.items():
+        out.update(flat(f"{prefix}.{key}", value) if isinstance(value, dict) else {f"{prefix}.{key}": value})
+    return out
+
+
+def empty_product(context, mlflow, manifest, stage: str, started: float, aligned_clouds: dict[str, PointCloud],
+                  metrics: dict[str, float], note: str) -> PointCloud:
+    """An empty cloud (the reference's CRS and layout) for a product the flight cannot make, with
+    the reason as the ``note`` of its metadata."""
+    report(context, mlflow, manifest, stage, started, metrics, extra_metadata={"note": note})
+    reference = aligned_clouds[reference_modality(aligned_clouds)]
+    return reference.select(np.zeros(0, dtype=np.intp))
+
+
+def laz_bytes(cloud: PointCloud) -> bytes:
+    """The cloud as LAZ 1.4 bytes (an MLflow artifact)."""
+    import tempfile
+
+    from gaussianfusion_core.io import write_las
+
+    with tempfile.TemporaryDirectory() as folder:
+        return write_las(cloud, Path(folder) / "cloud.laz", las14=True).read_bytes()
