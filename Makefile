@@ -69,6 +69,7 @@ benchmark: install-dji
 	$(BIN)/python benchmarks/sfm.py
 	$(BIN)/python benchmarks/accuracy.py
 	$(BIN)/python benchmarks/clustering.py
+	$(BIN)/python benchmarks/encoders.py
 
 clean:
 	rm -rf products .dagster .mlflow

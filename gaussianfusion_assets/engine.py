@@ -33,7 +33,9 @@ from gaussianfusion_core.flight import discover_flights
 #: Dagster's console logger silenced: the command line prints its own summary and error line;
 #: every event, failures included, is still in the instance's event log.
 QUIET_RUN = {"loggers": {"console": {"config": {"log_level": "CRITICAL"}}}}
-FLIGHT_ASSET_KEYS = [key for asset in FLIGHT_ASSETS for key in asset.keys]
+#: The flight assets in topological order (the asset graph's, not the order of their modules).
+FLIGHT_ASSET_KEYS = [key for key in AssetGraph.from_assets(ALL_ASSETS).toposorted_asset_keys
+                     if any(key in asset.keys for asset in FLIGHT_ASSETS)]
 ASSET_GROUPS = {key: asset.group_names_by_key[key] for asset in FLIGHT_ASSETS for key in asset.keys}
 
 
@@ -102,7 +104,7 @@ def assets_to_run(instance: dg.DagsterInstance, flight_id: str,
     (within ``groups`` when given)."""
     resolver = stale_status_resolver(instance)
     selected: list[dg.AssetKey] = []
-    for key in flight_asset_keys(groups):  # FLIGHT_ASSETS is in topological order
+    for key in flight_asset_keys(groups):  # in topological order
         upstream_selected = any(parent in selected for parent in resolver.asset_graph.get(key).parent_keys)
         status = resolver.get_status(key, flight_id)
         if upstream_selected or status in (StaleStatus.MISSING, StaleStatus.STALE):

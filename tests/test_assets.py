@@ -487,8 +487,17 @@ def test_tau_parameter_switches_between_robust_percentiles_and_min_max(instance,
 
 
 def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(instance, settings, mlflow_store):
+    """Also the encoder products: safetensors + card, the MLflow loss curve, and that changing one
+    encoder's table retrains that encoder and recomputes only what is downstream of it."""
+    import json
+
+    from safetensors.torch import load_file
+
     edit_manifest(settings, IGN, "sample_size = 20000", "sample_size = 6000\nseeds = [42, 123]\n[projections]\nsample_size = 400")
-    result = statuses(instance, settings, IGN, groups=("integration", "change", "clustering"))
+    edit_manifest(settings, IGN, 'enabled = ["pointnet", "hybrid_geometric"]', 'enabled = ["pointnet"]')
+    edit_manifest(settings, IGN, "steps = 60", "steps = 6")
+    groups = ("integration", "encoders", "clustering")
+    result = statuses(instance, settings, IGN, groups=groups)
     assert set(result.values()) == {"materialized"}
     product = settings.products_root / IGN
     fused = read_cloud(product / "fused_cloud" / "fused_cloud.laz")
@@ -496,12 +505,19 @@ def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(in
     assert "cluster" in labelled.point_format.extra_dimension_names and len(labelled.points) == len(fused)
     assert np.asarray(labelled.cluster).min() >= 0  # k-means leaves no noise
     table = pd.read_parquet(product / "clustering_metrics" / "clustering_metrics.parquet")
-    assert len(table) == 6 and set(zip(table.encoder, table.clusterer)) == {
-        (e, c) for e in ("raw", "geometric") for c in ("kmeans", "dbscan", "hdbscan")}
+    assert len(table) == 9 and set(zip(table.encoder, table.clusterer)) == {
+        (e, c) for e in ("raw", "geometric", "pointnet") for c in ("kmeans", "dbscan", "hdbscan")}
     for column in ("points", "clusters", "noise %", "silhouette", "davies_bouldin", "calinski_harabasz", "ari",
-                   "nmi", "miou", "seconds", "peak RAM MB", "points/s", "ari_seed_42_123"):
+                   "nmi", "miou", "seconds", "peak RAM MB", "points/s", "ari_seed_42_123",
+                   "tokenisation s", "training s", "embedding s", "clustering s", "total s"):
         assert column in table.columns, column
     assert (table.points == len(fused)).all()
+    pointnet = table[table.encoder == "pointnet"]
+    assert pointnet["ari_seed_42_123"].notna().all()  # different seeds: the seed-ARI columns filled in
+    assert (pointnet["training s"] > 0).all() and (table[table.encoder == "geometric"]["training s"] == 0).all()
+    # an encoder the flight does not enable: empty products that say so, all the way down
+    assert pd.read_parquet(product / "embeddings_dgcnn" / "embedding.parquet").empty
+    assert len(laspy.read(product / "clusters_dgcnn_kmeans" / "labelled.laz").points) == 0
     assert (product / "projections_geometric" / "projections.png").stat().st_size > 10_000
     views = pd.read_parquet(product / "projections_geometric" / "views.parquet")
     assert len(views) == 400 and {"umap_2d_0", "tsne_3d_2"} <= set(views.columns)
@@ -515,3 +531,21 @@ def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(in
     assert {"ari", "miou", "silhouette", "ari_seed_42_123"} <= set(runs[0].data.metrics)
     artifacts = {item.path for item in client.list_artifacts(runs[0].info.run_id)}
     assert {"clusters_geometric_hdbscan.laz", "clusters_geometric_hdbscan_plan_view.png"} <= artifacts
+
+    card = json.loads((product / "encoder_pointnet" / "model.json").read_text())
+    assert card["enabled"] and card["steps"] == 6 and len(card["loss"]) == 6 and card["params"]["steps"] == 6
+    assert card["architecture"] == "PointNetAutoencoder" and card["device"] == "cpu" and card["seed"] == 0
+    state = load_file(product / "encoder_pointnet" / "weights.safetensors")
+    assert sum(value.numel() for value in state.values()) == card["parameters"]
+    assert not json.loads((product / "encoder_dgcnn" / "model.json").read_text())["enabled"]
+    run = client.search_runs([experiment.experiment_id], filter_string="tags.asset = 'encoder_pointnet'")[0]
+    history = client.get_metric_history(run.info.run_id, "loss")
+    assert [m.step for m in history] == list(range(6)) and [m.value for m in history] == pytest.approx(card["loss"])
+    assert run.data.params["encoders.pointnet.steps"] == "6"
+    assert {"weights.safetensors", "model.json"} <= {item.path for item in client.list_artifacts(run.info.run_id)}
+
+    edit_manifest(settings, IGN, "[encoders.pointnet]\nsteps = 6", "[encoders.pointnet]\nsteps = 7")
+    rerun = {asset for asset, status in statuses(instance, settings, IGN, groups).items() if status == "materialized"}
+    assert rerun == {"encoder_pointnet", "embeddings_pointnet", "projections_pointnet", "clustering_metrics",
+                     *{f"clusters_pointnet_{method}" for method in ("kmeans", "dbscan", "hdbscan")}}
+

@@ -121,7 +121,7 @@ def test_materialize_prints_the_summary_and_reports_up_to_date_on_the_second_run
             "--group", "integration", "--group", "change"]  # clustering has tests of its own
     assert main(args) == 0
     first = capsys.readouterr().out
-    assets = len([asset for asset in FLIGHT_ASSETS if asset.group_names_by_key[asset.key] != "clustering"])
+    assets = len([asset for asset in FLIGHT_ASSETS if asset.group_names_by_key[asset.key] in ("integration", "change")])
     assert first.count("materialized") == assets and "Dagster instance" in first and "MLflow store" in first
     assert main(args) == 0
     assert capsys.readouterr().out.count("up to date") == assets

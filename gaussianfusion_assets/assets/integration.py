@@ -51,20 +51,20 @@ def sensor_clouds(context: dg.AssetExecutionContext, flights: FlightsResource, m
     tables = {f"{modality}_frames": pd.DataFrame(rows) for modality, rows in sensors.frames.items()}
     metrics = {f"{modality}_points": len(cloud) for modality, cloud in sensors.clouds.items()}
     metadata, artifacts = {}, {}
-    for modality, report in sensors.reports.items():
-        metrics.update({f"{modality}_registered_images": report["registered"],
-                        f"{modality}_gps_residual_m": report["gps_residual_m"]})
-        metadata[f"{modality}_reconstruction"] = report["message"]
-        if report["radiometry"]:
-            metadata[f"{modality}_radiometry"] = dg.MetadataValue.json(report["radiometry"])
-            metadata[f"{modality}_conversion"] = "; ".join(report["radiometry"]["conversion"])
-        artifacts[f"{modality}_reconstruction.json"] = json.dumps(report, indent=2, default=str).encode()
+    for modality, reconstruction in sensors.reports.items():
+        metrics.update({f"{modality}_registered_images": reconstruction["registered"],
+                        f"{modality}_gps_residual_m": reconstruction["gps_residual_m"]})
+        metadata[f"{modality}_reconstruction"] = reconstruction["message"]
+        if reconstruction["radiometry"]:
+            metadata[f"{modality}_radiometry"] = dg.MetadataValue.json(reconstruction["radiometry"])
+            metadata[f"{modality}_conversion"] = "; ".join(reconstruction["radiometry"]["conversion"])
+        artifacts[f"{modality}_reconstruction.json"] = json.dumps(reconstruction, indent=2, default=str).encode()
     for name, table in tables.items():
         artifacts[f"{name}.csv"] = table.to_csv(index=False).encode()
         shown = [c for c in ("frame", "registered", "camera", "backend", "measurement_emissivity",
                              "measurement_distance", "gps_residual_m", "mean_celsius") if c in table]
         metadata[name] = dg.MetadataValue.md(table[shown].to_markdown(index=False, floatfmt=".4g"))
-    approximate = any(report["radiometry"].get("approximate") for report in sensors.reports.values())
+    approximate = any(r["radiometry"].get("approximate") for r in sensors.reports.values())
     report(context, mlflow, manifest, "sensor_clouds", started, metrics, artifacts=artifacts,
             extra_metadata=metadata, extra_params={"thermal_approximate": approximate})
     return {**sensors.clouds, **tables}

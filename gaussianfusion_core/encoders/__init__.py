@@ -91,13 +91,13 @@ def embed_cloud(cloud: PointCloud, name: str, params=None, descriptors: Descript
         return EncoderRun(embedding, None, {"embedding": time.perf_counter() - started})
     from gaussianfusion_core.encoders import training
 
-    params = params if params is not None else encoder_params(name)
-    seconds = {}
-    started = time.perf_counter()
-    tokens = training.tokens_for(cloud, trained.params if trained is not None else params)
-    seconds["tokenisation"] = time.perf_counter() - started
     if trained is None and weights is not None:
         trained = training.load(spec, Path(weights))
+    params = trained.params if trained is not None else params if params is not None else encoder_params(name)
+    seconds = {}
+    started = time.perf_counter()
+    tokens = training.tokens_for(cloud, params)
+    seconds["tokenisation"] = time.perf_counter() - started
     if trained is None:
         started = time.perf_counter()
         trained = training.train(spec, params, cloud, tokens, progress)

@@ -56,9 +56,13 @@ class Hybrid(PatchEncoder):
         return self.fuse(torch.cat([branch(batch) for branch in self.branches], dim=-1))
 
     def loss(self, batch: PatchBatch, generator: torch.Generator) -> torch.Tensor:
-        branches = sum(branch.loss(batch, generator) for branch in self.branches)
-        fused = group_reconstruction(self.decoder, gather_points(self(batch), batch.centres), batch)
-        return branches + fused
+        pointnet2, dgcnn, mae = self.branches
+        features = [pointnet2(batch), dgcnn(batch), mae(batch)]
+        losses = [group_reconstruction(branch.decoder, gather_points(values, batch.centres), batch)
+                  for branch, values in zip((pointnet2, dgcnn), features[:2])]
+        losses.append(mae.loss(batch, generator))
+        fused = self.fuse(torch.cat(features, dim=-1))
+        return sum(losses) + group_reconstruction(self.decoder, gather_points(fused, batch.centres), batch)
 
 
 SPECS = [

@@ -37,6 +37,7 @@ from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.features import _attribute_columns, standardised
 
 EMBED_CHUNK = 64  # patches per forward pass when embedding
+METADATA_KEY = "gaussianfusion"  # the safetensors metadata entry describing the weights
 #: Called as progress(stage, done, total, loss or None).
 Progress = Callable[[str, int, int, "float | None"], None]
 
@@ -158,12 +159,14 @@ def embed_points(trained: TrainedEncoder, cloud: PointCloud, tokens: Tokens | No
 
 
 def weights_bytes(trained: TrainedEncoder) -> bytes:
-    """The model's state as safetensors bytes, the card's name and params in its metadata."""
+    """The model's state as safetensors bytes; encoder name, params and input channels in its
+    metadata as one JSON entry (safetensors writes several entries in no fixed order, so one entry
+    keeps the bytes the same for the same weights)."""
     from safetensors.torch import save
 
     state = {key: value.detach().to("cpu").contiguous() for key, value in trained.model.state_dict().items()}
-    return save(state, metadata={"encoder": trained.spec.name, "params": json.dumps(asdict(trained.params)),
-                                 "channels": str(trained.card["channels"])})
+    described = {"encoder": trained.spec.name, "params": asdict(trained.params), "channels": trained.card["channels"]}
+    return save(state, metadata={METADATA_KEY: json.dumps(described, sort_keys=True)})
 
 
 def card_bytes(trained: TrainedEncoder) -> bytes:
@@ -180,14 +183,14 @@ def load(spec: EncoderSpec, weights: Path | bytes, card: dict | None = None) -> 
     try:
         data = weights if isinstance(weights, bytes) else Path(weights).read_bytes()
         header = json.loads(data[8:8 + int.from_bytes(data[:8], "little")])
-        metadata = header.get("__metadata__") or {}
+        metadata = json.loads((header.get("__metadata__") or {}).get(METADATA_KEY, "{}"))
         state = load_bytes(data)
     except (SafetensorError, OSError, ValueError, RuntimeError, UnicodeDecodeError) as error:
         raise InputError(where, f"not a readable safetensors weights file ({error})") from None
     if metadata.get("encoder") != spec.name:
         raise InputError(where, f"holds weights of encoder {metadata.get('encoder')!r}, not {spec.name!r}")
     try:
-        params = spec.params(**json.loads(metadata["params"]))
+        params = spec.params(**metadata["params"])
         channels = int(metadata["channels"])
     except (KeyError, TypeError, ValueError, InputError) as error:
         raise InputError(where, f"its metadata does not give {spec.name} parameters ({error})") from None

@@ -1,0 +1,163 @@
+"""Encoder benchmarks, each peer in the same run, on this machine's cores.
+
+1. Tokenisation of 1,000,000 real points (the IGN tiles replicated with 1 cm jitter, as in
+   ``benchmarks/run.py``): the method's FPS 1,024 centres + kNN 32 through ``fps_knn``, against
+   calling ``fpsample`` and scipy's ``cKDTree`` directly (same calls, same threads); and the whole
+   patch + group tokenisation of ``tokenise``. The method reported 2,340 s for its tokenisation.
+2. Inference on 1M points per learned encoder, in a fresh child process each: weights trained on
+   the IGN flight tile (120 steps), then every patch of the 1M points embedded; seconds, points/s
+   and peak RSS (target ≥ 100k points/s, ≤ 4 GB).
+3. On each of the four IGN tiles, every encoder trained (120 steps, seed 0, one set of
+   hyper-parameters for all tiles) → every clusterer (seed 42, automatic K / eps): ARI, NMI, mIoU,
+   silhouette, Davies–Bouldin, the method's per-stage seconds (tokenisation, training, embedding,
+   clustering), and the linear-probe mIoU of the trained encoder against the same architecture
+   untrained (spatially blocked folds, ASPRS 2–6).
+
+Usage: ``python benchmarks/encoders.py [--skip-million] [--skip-tiles] [--tiles N] [--steps S]``;
+``--csv FILE`` also writes the per-tile table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from benchmarks.run import million_point_cloud, table  # noqa: E402
+
+CHILD = r"""
+import json, sys, time
+sys.path.insert(0, {repo!r})
+from benchmarks.run import million_point_cloud
+from gaussianfusion_assets.measure import measured
+from gaussianfusion_core.encoders import encoder_params, get_encoder, training
+from gaussianfusion_core.io import read_cloud
+from tests.conftest import IGN_LAZ
+spec = get_encoder({name!r})
+trained = training.train(spec, encoder_params({name!r}, steps={steps}), read_cloud(IGN_LAZ))
+cloud = million_point_cloud(1)
+cloud = cloud.__class__(cloud.xyz, cloud.origin, cloud.crs,
+                        {{k: v for k, v in cloud.attrs.items() if k in ("red", "green", "blue", "nir", "intensity")}})
+with measured() as cost:
+    started = time.perf_counter()
+    tokens = training.tokens_for(cloud, trained.params)
+    tokenised = time.perf_counter() - started
+    values = training.embed_points(trained, cloud, tokens)
+print(json.dumps({{"points": len(cloud), "dims": int(values.shape[1]), "tokenisation_s": tokenised,
+                   "seconds": cost["seconds"], "peak_mb": cost["peak_ram_mb"],
+                   "training_s": trained.card["seconds"]}}))
+"""
+
+
+def tokenisation(cloud) -> None:
+    import fpsample
+    from scipy.spatial import cKDTree
+
+    from gaussianfusion_core.encoders.tokenise import fps_knn, tokenise
+
+    xyz = cloud.xyz - cloud.xyz.mean(axis=0)
+    points = np.ascontiguousarray(xyz, dtype=np.float32)
+
+    def plain():
+        centres = fpsample.bucket_fps_kdline_sampling(points, 1024, h=7)
+        return cKDTree(xyz).query(xyz[centres], k=32, workers=-1)[1]
+
+    rows, timings = [], {}
+    for name, function in (("fpsample + cKDTree called directly", plain),
+                           ("GaussianFusion fps_knn (1,024 × 32)", lambda: fps_knn(xyz, 1024, 32)),
+                           ("GaussianFusion tokenise (patches 512, groups 32 × 32)",
+                            lambda: tokenise(xyz, 512, 32, 32))):
+        started = time.perf_counter()
+        function()
+        timings[name] = time.perf_counter() - started
+    peer = timings["fpsample + cKDTree called directly"]
+    for name, seconds in timings.items():
+        rows.append([name, f"{seconds:.2f}", f"{seconds / peer:.2f}×", f"{2340 / seconds:,.0f}×"])
+    table(f"tokenisation of {len(cloud):,} real points (IGN tiles replicated with 1 cm jitter; 2 cores)",
+          ["implementation", "seconds", "vs direct calls", "faster than the method's 2,340 s"], rows)
+
+
+def inference(steps: int) -> None:
+    from gaussianfusion_core.encoders import LEARNED
+
+    rows = []
+    for name in LEARNED:
+        output = subprocess.run([sys.executable, "-c", CHILD.format(repo=str(REPO), name=name, steps=steps)],
+                                capture_output=True, text=True, check=True).stdout
+        report = json.loads(output.strip().splitlines()[-1])
+        rows.append([name, f"{report['points']:,}", report["dims"], f"{report['training_s']:.1f}",
+                     f"{report['tokenisation_s']:.1f}", f"{report['seconds']:.1f}",
+                     f"{report['points'] / report['seconds'] / 1000:.0f}k", f"{report['peak_mb']:.0f}"])
+        print(rows[-1], flush=True)
+    table(f"inference on 1M points (IGN tiles replicated with 1 cm jitter; RGB + NIR + intensity inputs), "
+          f"weights from {steps} steps on the IGN flight tile; 2 cores",
+          ["encoder", "points", "dims", "training s (60,653 pts)", "tokenisation s", "tokenise + embed s",
+           "points/s", "peak RSS MB"], rows)
+
+
+def tiles(count: int, steps: int, csv: Path | None) -> None:
+    import pandas as pd
+
+    from gaussianfusion_core.cluster import CLUSTERERS, ClusterParams, clustering_row, stage_timings
+    from gaussianfusion_core.encoders import ENCODERS, embed_cloud, encoder_params, training
+    from gaussianfusion_core.encoders.probe import probe_miou
+    from gaussianfusion_core.io import read_cloud
+    from tests.conftest import IGN_TILES
+
+    records = []
+    for path in IGN_TILES[:count]:
+        tile = read_cloud(path)
+        classes = tile.attrs["classification"]
+        for name, spec in ENCODERS.items():
+            params = encoder_params(name, steps=steps) if spec.learned else None
+            run = embed_cloud(tile, name, params)
+            probe = {"probe mIoU": probe_miou(run.embedding.values, tile.xyz, classes)}
+            if spec.learned:
+                untrained = embed_cloud(tile, name, trained=training.train(spec, params, tile, steps=0))
+                probe["probe mIoU untrained"] = probe_miou(untrained.embedding.values, tile.xyz, classes)
+                probe["loss first"], probe["loss last"] = run.trained.card["loss"][0], run.trained.card["loss"][-1]
+            for method in CLUSTERERS:
+                started = time.perf_counter()
+                _, row = clustering_row(run.embedding.values, tile.xyz, classes, [ClusterParams(method=method)])
+                seconds = time.perf_counter() - started
+                records.append({"tile": path.name[10:22], "encoder": name, "clusterer": method, **row, **probe,
+                                **stage_timings(run.seconds, seconds)})
+                print(f"{records[-1]['tile']} {name:16} {method:8} ARI {row['ari']:.3f} mIoU {row['miou']:.3f} "
+                      f"probe {probe['probe mIoU']:.3f} / {probe.get('probe mIoU untrained', float('nan')):.3f}",
+                      flush=True)
+    frame = pd.DataFrame(records)
+    if csv:
+        frame.to_csv(csv, index=False)
+    columns = ["tile", "encoder", "clusterer", "clusters", "ari", "nmi", "miou", "silhouette", "davies_bouldin",
+               "probe mIoU", "probe mIoU untrained", "tokenisation s", "training s", "embedding s",
+               "clustering s", "total s"]
+    table(f"every encoder × clusterer on each IGN tile ({steps} training steps, seed 0; clusterers seed 42)",
+          columns, [[f"{v:.3f}" if isinstance(v, float) else str(v) for v in row] for row in
+                    frame[columns].itertuples(index=False)])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--skip-million", action="store_true", help="leave out the 1M-point sections")
+    parser.add_argument("--skip-tiles", action="store_true", help="leave out the per-tile table")
+    parser.add_argument("--tiles", type=int, default=4)
+    parser.add_argument("--steps", type=int, default=120)
+    parser.add_argument("--csv", type=Path)
+    args = parser.parse_args()
+    if not args.skip_million:
+        tokenisation(million_point_cloud(1))
+        inference(args.steps)
+    if not args.skip_tiles:
+        tiles(args.tiles, args.steps, args.csv)
+
+
+if __name__ == "__main__":
+    main()
