@@ -83,14 +83,14 @@ def whole_clusters_step() -> None:
 
 def tiles_table() -> None:
     from gaussianfusion_core.cluster import CLUSTERERS, ClusterParams, cluster, external_metrics
-    from gaussianfusion_core.features import ENCODERS, embed
+    from gaussianfusion_core.features import DESCRIPTORS, embed
     from gaussianfusion_core.io import read_cloud
     from tests.conftest import IGN_TILES
 
     rows = []
     for path in IGN_TILES:
         tile = read_cloud(path)
-        for encoder in ENCODERS:
+        for encoder in DESCRIPTORS:
             embedding = embed(tile, encoder)
             for method in CLUSTERERS:
                 started = time.perf_counter()

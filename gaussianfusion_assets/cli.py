@@ -389,7 +389,7 @@ def _thermal(args) -> int:
 
 def _cluster(args) -> int:
     from gaussianfusion_assets.measure import measured
-    from gaussianfusion_core.cluster import ClusterParams, clustering_row, stage_timings
+    from gaussianfusion_core.cluster import ClusterParams, clustering_row, costed_row
     from gaussianfusion_core.encoders import embed_cloud, get_encoder
     from gaussianfusion_core.io import read_cloud, write_cloud
 
@@ -406,9 +406,7 @@ def _cluster(args) -> int:
         clustering, row = clustering_row(run.embedding.values, cloud.xyz, cloud.attrs.get("classification"),
                                          [params], ignore)
     write_cloud(cloud.with_attrs(cluster=clustering.labels), args.output)
-    row = {"encoder": args.encoder, "clusterer": args.clusterer, **row, "seconds": cost["seconds"],
-           "peak RAM MB": cost["peak_ram_mb"], "points/s": len(cloud) / max(cost["seconds"], 1e-9),
-           **stage_timings(run.seconds, cost["seconds"])}
+    row = costed_row(args.encoder, args.clusterer, row, len(cloud), cost["seconds"], cost["peak_ram_mb"], run.seconds)
     if args.json:
         print(json.dumps(row, default=float))
     else:

@@ -314,6 +314,21 @@ def stage_timings(embedding_seconds: dict, clustering_seconds: float) -> dict[st
     return row
 
 
+def costed_row(encoder: str, clusterer: str, row: dict, points: int, seconds: float, peak_ram_mb: float,
+               embedding_seconds: dict) -> dict:
+    """The full row of the clustering table: encoder, clusterer, ``row``'s scores, the clustering
+    step's seconds, peak RAM and points/s, and the per-stage timings (``stage_timings``)."""
+    return {"encoder": encoder, "clusterer": clusterer, **row, "seconds": seconds, "peak RAM MB": peak_ram_mb,
+            "points/s": points / max(seconds, 1e-9), **stage_timings(embedding_seconds, seconds)}
+
+
+def metric_names(row: dict) -> dict[str, float]:
+    """The numeric entries of a table row under MLflow-safe names (``noise %`` → ``noise_percent``)."""
+    return {key.replace(" ", "_").replace("%", "percent").replace("/", "_per_"): float(value)
+            for key, value in row.items()
+            if isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)}
+
+
 def clustering_row(features: np.ndarray, xyz: np.ndarray, classes: np.ndarray | None,
                    runs: list[ClusterParams], ignore: tuple[int, ...] = IGNORED_CLASSES) -> tuple[Clustering, dict]:
     """Cluster once per run (one per seed) and score: the first run's clustering, and its table row

@@ -27,7 +27,8 @@ EIGEN_FEATURES = ("linearity", "planarity", "scattering", "verticality", "curvat
 #: pgeof's feature columns, in its order.
 PGEOF_COLUMNS = ("linearity", "planarity", "scattering", "verticality", "normal_x", "normal_y", "normal_z",
                  "length", "surface", "volume", "curvature")
-ENCODERS = ("raw", "geometric")
+#: The hand-made embeddings this module computes (the encoder registry is gaussianfusion_core.encoders).
+DESCRIPTORS = ("raw", "geometric")
 GEOMETRIC_SHAPE = ("linearity", "planarity", "scattering", "verticality")
 
 
@@ -66,8 +67,8 @@ def embed(cloud: PointCloud, encoder: str, params: DescriptorParams = Descriptor
     copies of these: anisotropy = 1 − scattering, omnivariance, eigenentropy and curvature grow with
     scattering; density follows the scan pattern more than the structure); NDVI and τ when present.
     """
-    if encoder not in ENCODERS:
-        raise InputError(None, f"unknown encoder {encoder!r} (use {', '.join(ENCODERS)})")
+    if encoder not in DESCRIPTORS:
+        raise InputError(None, f"unknown encoder {encoder!r} (use {', '.join(DESCRIPTORS)})")
     if len(cloud) < 2:
         raise InputError(None, f"a cloud of {len(cloud)} point(s) has no neighbourhoods to describe")
     if encoder == "raw":

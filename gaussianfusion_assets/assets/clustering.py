@@ -23,7 +23,7 @@ from gaussianfusion_assets.assets.common import (
 from gaussianfusion_assets.measure import measured
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
 from gaussianfusion_core.cloud import PointCloud
-from gaussianfusion_core.cluster import CLUSTERERS, clustering_row, stage_timings
+from gaussianfusion_core.cluster import CLUSTERERS, clustering_row, costed_row, metric_names
 from gaussianfusion_core.encoders import ENCODERS, embed_cloud, training
 from gaussianfusion_core.figures import plan_view_png
 from gaussianfusion_core.project import project, projection_figure
@@ -96,14 +96,12 @@ def clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
         with measured() as cost:
             clustering, row = clustering_row(embedding.to_numpy(np.float32), fused_cloud.xyz, classes, runs,
                                              tuple(params.ignore_classes))
-        row = {"encoder": encoder, "clusterer": method, **row, "seconds": cost["seconds"],
-               "peak RAM MB": cost["peak_ram_mb"], "points/s": len(fused_cloud) / max(cost["seconds"], 1e-9),
-               **stage_timings(timing.iloc[0].to_dict(), cost["seconds"])}
+        row = costed_row(encoder, method, row, len(fused_cloud), cost["seconds"], cost["peak_ram_mb"],
+                         timing.iloc[0].to_dict())
         labelled = fused_cloud.with_attrs(cluster=clustering.labels)
         panels = ["cluster", "classification"] if classes is not None else ["cluster"]
         figure = plan_view_png(labelled, f"{manifest.name}: {encoder} + {method}", attributes=panels)
-        metrics = {key.replace(" ", "_").replace("%", "percent").replace("/", "_per_"): float(value)
-                   for key, value in row.items() if isinstance(value, (int, float, np.floating, np.integer))}
+        metrics = metric_names(row)
         chosen = {f"chosen.{key}": value for key, value in clustering.chosen.items() if np.isscalar(value)}
         report(context, mlflow, manifest, "clusters", started, metrics,
                artifacts={f"{name}_plan_view.png": figure, f"{name}.laz": laz_bytes(labelled)},

@@ -8,7 +8,6 @@ import json
 import time
 
 import dagster as dg
-import numpy as np
 import pandas as pd
 
 from gaussianfusion_assets.assets.common import (

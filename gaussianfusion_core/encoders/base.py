@@ -209,7 +209,9 @@ def propagate(centres: torch.Tensor, features: torch.Tensor, xyz: torch.Tensor) 
     distance, nearest = torch.cdist(xyz, centres).topk(k, dim=2, largest=False)
     weights = 1.0 / (distance + 1e-8)
     weights = weights / weights.sum(dim=2, keepdim=True)
-    return (gather_points(features, nearest) * weights[..., None]).sum(dim=2)
+    # the (B, S, G) interpolation matrix, three weights per row: one batched product
+    matrix = torch.zeros((*xyz.shape[:2], centres.shape[1]), dtype=features.dtype, device=features.device)
+    return torch.bmm(matrix.scatter_(2, nearest, weights), features)
 
 
 def knn_positions(points: torch.Tensor, k: int) -> torch.Tensor:

@@ -8,7 +8,7 @@ centres × 32 neighbours). Here the same two steps run at two levels:
    multi-threaded KD-tree). Centres are added from the points no patch holds until every point is
    in at least one patch, so every point gets an embedding.
 2. **Groups** inside each patch: ``groups`` centres by FPS over the patch's points (vectorised over
-   all patches at once, the first centre the patch's own centre), each group the ``group_points``
+   chunks of patches in torch, the first centre the patch's own centre), each group the ``group_points``
    nearest points of the patch. An FPS order's prefix is itself an FPS, so the first ``groups // 4``
    centres are the coarser level that PointNet++ needs.
 
@@ -26,6 +26,7 @@ from gaussianfusion_core.errors import InputError
 
 FPS_BUCKET_HEIGHT = 7  # fpsample's kd-line height: its documented default for ~1M points
 GROUP_CHUNK = 256      # patches whose group distances are held at once
+FPS_CHUNK = 2048       # patches sampled at once
 MIN_POINTS = 4
 
 
@@ -67,7 +68,7 @@ def fps_knn(xyz: np.ndarray, centres: int, neighbours: int, tree=None) -> tuple[
     return chosen, tree.query(xyz[chosen], k=k, workers=-1)[1].reshape(len(chosen), k).astype(np.int64)
 
 
-def tokenise(xyz: np.ndarray, patch_points: int, groups: int, group_points: int, overlap: float = 1.5) -> Tokens:
+def tokenise(xyz: np.ndarray, patch_points: int, groups: int, group_points: int, overlap: float = 1.0) -> Tokens:
     """Patches and groups of ``xyz`` (N, 3), CRS units (see the module). ``overlap``: about how many
     patches hold each point. A cloud smaller than a patch is one patch of all its points, and
     groups shrink to it; fewer than ``MIN_POINTS`` points is refused."""
@@ -99,30 +100,34 @@ def _patches(tree, xyz: np.ndarray, centres: np.ndarray, size: int) -> np.ndarra
 
 
 def _patch_fps(xyz: np.ndarray, patches: np.ndarray, count: int) -> np.ndarray:
-    """(P, count) FPS positions inside each patch, all patches at once, starting from position 0
-    (the patch centre)."""
-    points = xyz[patches]                                    # (P, S, 3)
-    chosen = np.zeros((len(patches), count), dtype=np.int64)
-    distance = np.full(patches.shape, np.inf)
-    rows = np.arange(len(patches))
-    for step in range(1, count):
-        last = points[rows, chosen[:, step - 1]]             # (P, 3)
-        distance = np.minimum(distance, np.sum((points - last[:, None]) ** 2, axis=2))
-        chosen[:, step] = distance.argmax(axis=1)
-    return chosen
+    """(P, count) FPS positions inside each patch, all patches at once (torch, float32, the
+    machine's threads), starting from position 0 (the patch centre)."""
+    import torch
+
+    chosen = torch.zeros((len(patches), count), dtype=torch.int64)
+    rows = torch.arange(len(patches))
+    for start in range(0, len(patches), FPS_CHUNK):
+        block = slice(start, start + FPS_CHUNK)
+        points = torch.from_numpy(xyz[patches[block]].astype(np.float32))      # (p, S, 3)
+        distance = torch.full(points.shape[:2], float("inf"))
+        picked = chosen[block]
+        for step in range(1, count):
+            last = points[rows[:len(points)], picked[:, step - 1]]             # (p, 3)
+            distance = torch.minimum(distance, ((points - last[:, None]) ** 2).sum(dim=2))
+            picked[:, step] = distance.argmax(dim=1)
+    return chosen.numpy()
 
 
 def _patch_knn(xyz: np.ndarray, patches: np.ndarray, centres: np.ndarray, k: int) -> np.ndarray:
-    """(P, G, k) positions of each group centre's k nearest points inside its patch, nearest first."""
+    """(P, G, k) positions of each group centre's k nearest points inside its patch, nearest first
+    (torch ``cdist`` + ``topk`` per chunk of patches)."""
+    import torch
+
     out = np.empty((*centres.shape, k), dtype=np.int64)
     for start in range(0, len(patches), GROUP_CHUNK):
         block = slice(start, start + GROUP_CHUNK)
-        points = xyz[patches[block]].astype(np.float32)                     # (p, S, 3)
-        anchors = np.take_along_axis(points, centres[block][:, :, None], axis=1)  # (p, G, 3)
-        squared = (np.sum(anchors ** 2, axis=2)[:, :, None] + np.sum(points ** 2, axis=2)[:, None]
-                   - 2 * np.einsum("pgi,psi->pgs", anchors, points))
-        nearest = np.argpartition(squared, k - 1, axis=2)[:, :, :k] if k < squared.shape[2] \
-            else np.broadcast_to(np.arange(k), squared.shape).copy()
-        order = np.argsort(np.take_along_axis(squared, nearest, axis=2), axis=2, kind="stable")
-        out[block] = np.take_along_axis(nearest, order, axis=2)
+        points = torch.from_numpy(xyz[patches[block]].astype(np.float32))                    # (p, S, 3)
+        anchors = torch.gather(points, 1, torch.from_numpy(centres[block])[..., None].expand(-1, -1, 3))
+        nearest = torch.cdist(anchors, points).topk(k, dim=2, largest=False, sorted=True).indices
+        out[block] = nearest.numpy()
     return out

@@ -133,7 +133,8 @@ def train(spec: EncoderSpec, params: EncoderParams, cloud: PointCloud, tokens: T
 
 def embed_points(trained: TrainedEncoder, cloud: PointCloud, tokens: Tokens | None = None,
                  progress: Progress | None = None) -> np.ndarray:
-    """(N, dims) float32 per-point features, averaged over the patches holding each point."""
+    """(N, dims) float32 per-point features, averaged over the patches holding each point
+    (accumulated in place in float32: memory N × dims × 4 bytes for the result)."""
     params, model = trained.params, trained.model
     device = next(model.parameters()).device
     tokens = tokens_for(cloud, params) if tokens is None else tokens
@@ -143,19 +144,19 @@ def embed_points(trained: TrainedEncoder, cloud: PointCloud, tokens: Tokens | No
                                f"columns ({', '.join(trained.card['input_columns'])}), the cloud gives "
                                f"{3 + inputs.shape[1]}")
     xyz = cloud.xyz - cloud.xyz.mean(axis=0)
-    total = torch.zeros((len(cloud), model.dims), dtype=torch.float64)
-    counts = torch.zeros(len(cloud), dtype=torch.float64)
+    total = torch.zeros((len(cloud), model.dims), dtype=torch.float32)
+    counts = torch.zeros(len(cloud), dtype=torch.float32)
     chunks = range(0, len(tokens.patches), EMBED_CHUNK)
     with torch.no_grad(), _deterministic():
         for done, start in enumerate(chunks):
             which = np.arange(start, min(start + EMBED_CHUNK, len(tokens.patches)))
-            features = model(patch_batch(xyz, inputs, tokens, which, device)).to("cpu", torch.float64)
+            features = model(patch_batch(xyz, inputs, tokens, which, device)).to("cpu", torch.float32)
             index = torch.from_numpy(tokens.patches[which].ravel())
             total.index_add_(0, index, features.reshape(-1, model.dims))
-            counts.index_add_(0, index, torch.ones(len(index), dtype=torch.float64))
+            counts.index_add_(0, index, torch.ones(len(index), dtype=torch.float32))
             if progress:
                 progress("embedding", done + 1, len(chunks), None)
-    return (total / counts[:, None]).to(torch.float32).numpy()
+    return total.div_(counts[:, None]).numpy()
 
 
 def weights_bytes(trained: TrainedEncoder) -> bytes:
