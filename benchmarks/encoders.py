@@ -8,12 +8,14 @@
    the IGN flight tile (120 steps), then every patch of the 1M points embedded; seconds, points/s
    and peak RSS (target ≥ 100k points/s, ≤ 4 GB).
 3. On each of the four IGN tiles, every encoder trained (120 steps, seed 0, one set of
-   hyper-parameters for all tiles) → every clusterer (seed 42, automatic K / eps): ARI, NMI, mIoU,
+   hyper-parameters for all tiles) → every clusterer (seed 42, automatic K / eps, fitted on 20,000
+   points as in the sample flights, every point assigned): ARI, NMI, mIoU,
    silhouette, Davies–Bouldin, the method's per-stage seconds (tokenisation, training, embedding,
    clustering), and the linear-probe mIoU of the trained encoder against the same architecture
    untrained (spatially blocked folds, ASPRS 2–6).
 
-Usage: ``python benchmarks/encoders.py [--skip-million] [--skip-tiles] [--tiles N] [--steps S]``;
+Usage: ``python benchmarks/encoders.py [--skip-million] [--skip-tiles] [--tiles N] [--first-tile I]
+[--clusterers kmeans,…] [--steps S]``;
 ``--csv FILE`` also writes the per-tile table.
 """
 
@@ -32,6 +34,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.run import million_point_cloud, table  # noqa: E402
+
+#: Points each clusterer is fitted on, as in the sample flights' manifests (HDBSCAN on 50k points of
+#: 128 dimensions takes minutes per row on 2 cores).
+CLUSTER_SAMPLE = 20_000
 
 CHILD = r"""
 import json, sys, time
@@ -103,7 +109,7 @@ def inference(steps: int) -> None:
            "points/s", "peak RSS MB"], rows)
 
 
-def tiles(count: int, steps: int, csv: Path | None) -> None:
+def tiles(count: int, steps: int, csv: Path | None, first: int = 0, clusterers: list[str] | None = None) -> None:
     import pandas as pd
 
     from gaussianfusion_core.cluster import CLUSTERERS, ClusterParams, clustering_row, stage_timings
@@ -113,7 +119,7 @@ def tiles(count: int, steps: int, csv: Path | None) -> None:
     from tests.conftest import IGN_TILES
 
     records = []
-    for path in IGN_TILES[:count]:
+    for path in IGN_TILES[first:first + count]:
         tile = read_cloud(path)
         classes = tile.attrs["classification"]
         for name, spec in ENCODERS.items():
@@ -124,15 +130,14 @@ def tiles(count: int, steps: int, csv: Path | None) -> None:
                 untrained = embed_cloud(tile, name, trained=training.train(spec, params, tile, steps=0))
                 probe["probe mIoU untrained"] = probe_miou(untrained.embedding.values, tile.xyz, classes)
                 probe["loss first"], probe["loss last"] = run.trained.card["loss"][0], run.trained.card["loss"][-1]
-            for method in CLUSTERERS:
+            for method in clusterers or CLUSTERERS:
                 started = time.perf_counter()
-                _, row = clustering_row(run.embedding.values, tile.xyz, classes, [ClusterParams(method=method)])
+                _, row = clustering_row(run.embedding.values, tile.xyz, classes,
+                                        [ClusterParams(method=method, sample_size=CLUSTER_SAMPLE)])
                 seconds = time.perf_counter() - started
                 records.append({"tile": path.name[10:22], "encoder": name, "clusterer": method, **row, **probe,
                                 **stage_timings(run.seconds, seconds)})
-                print(f"{records[-1]['tile']} {name:16} {method:8} ARI {row['ari']:.3f} mIoU {row['miou']:.3f} "
-                      f"probe {probe['probe mIoU']:.3f} / {probe.get('probe mIoU untrained', float('nan')):.3f}",
-                      flush=True)
+                print(json.dumps(records[-1], default=float), flush=True)
     frame = pd.DataFrame(records)
     if csv:
         frame.to_csv(csv, index=False)
@@ -148,7 +153,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-million", action="store_true", help="leave out the 1M-point sections")
     parser.add_argument("--skip-tiles", action="store_true", help="leave out the per-tile table")
-    parser.add_argument("--tiles", type=int, default=4)
+    parser.add_argument("--tiles", type=int, default=4, help="how many IGN tiles")
+    parser.add_argument("--first-tile", type=int, default=0, help="index of the first tile (sorted by name)")
+    parser.add_argument("--clusterers", help="comma-separated subset of the clusterers (default all)")
     parser.add_argument("--steps", type=int, default=120)
     parser.add_argument("--csv", type=Path)
     args = parser.parse_args()
@@ -156,7 +163,8 @@ def main() -> None:
         tokenisation(million_point_cloud(1))
         inference(args.steps)
     if not args.skip_tiles:
-        tiles(args.tiles, args.steps, args.csv)
+        tiles(args.tiles, args.steps, args.csv, args.first_tile,
+              args.clusterers.split(",") if args.clusterers else None)
 
 
 if __name__ == "__main__":

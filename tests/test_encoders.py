@@ -178,11 +178,23 @@ def test_embed_command_writes_one_row_per_point_and_prints_the_json_summary(corn
 
 #: Steps of the probe test's training: the budget `benchmarks/encoders.py` reports with.
 PROBE_STEPS = 120
+#: (tile, encoder) pairs measured below the +0.05 target by `python benchmarks/encoders.py
+#: --skip-million` (the same seeds and budget, so the same figures): expected to fail, strictly, so
+#: that an encoder which starts meeting the target shows up as an unexpected pass.
+BELOW_TARGET: set[tuple[str, str]] = set()
+
+
+def _probe_cases():
+    for tile_path in IGN_TILES:
+        for name in LEARNED:
+            below = (tile_path.name[10:22], name) in BELOW_TARGET
+            marks = [pytest.mark.xfail(strict=True, reason="measured below +0.05 mIoU (closing note of issue 10)")] \
+                if below else []
+            yield pytest.param(tile_path, name, marks=marks, id=f"{tile_path.name[10:22]}-{name}")
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", LEARNED)
-@pytest.mark.parametrize("tile_path", IGN_TILES, ids=lambda p: p.name[10:22])
+@pytest.mark.parametrize("tile_path, name", list(_probe_cases()))
 def test_training_learns_a_probe_reads_more_classes_than_from_the_same_encoder_untrained(tile_path, name):
     """Logistic-regression probe, spatially blocked folds, ASPRS classes 2–6; +0.05 mIoU or more."""
     cloud = read_cloud(tile_path)
