@@ -181,7 +181,34 @@ PROBE_STEPS = 120
 #: (tile, encoder) pairs measured below the +0.05 target by `python benchmarks/encoders.py
 #: --skip-million` (the same seeds and budget, so the same figures): expected to fail, strictly, so
 #: that an encoder which starts meeting the target shows up as an unexpected pass.
-BELOW_TARGET: set[tuple[str, str]] = set()
+BELOW_TARGET: set[tuple[str, str]] = {
+    ('77050_627755', 'dgcnn'),
+    ('77050_627755', 'hybrid'),
+    ('77050_627755', 'hybrid_geometric'),
+    ('77050_627755', 'point_bert'),
+    ('77050_627755', 'point_mae'),
+    ('77050_627755', 'pointnet'),
+    ('77050_627755', 'pointnet2'),
+    ('77050_627760', 'dgcnn'),
+    ('77050_627760', 'hybrid'),
+    ('77050_627760', 'hybrid_geometric'),
+    ('77050_627760', 'point_bert'),
+    ('77050_627760', 'point_mae'),
+    ('77050_627760', 'pointnet'),
+    ('77055_627755', 'dgcnn'),
+    ('77055_627755', 'hybrid'),
+    ('77055_627755', 'hybrid_geometric'),
+    ('77055_627755', 'point_bert'),
+    ('77055_627755', 'point_mae'),
+    ('77055_627755', 'pointnet'),
+    ('77055_627755', 'pointnet2'),
+    ('77055_627760', 'hybrid'),
+    ('77055_627760', 'hybrid_geometric'),
+    ('77055_627760', 'point_bert'),
+    ('77055_627760', 'point_mae'),
+    ('77055_627760', 'pointnet'),
+    ('77055_627760', 'pointnet2'),
+}
 
 
 def _probe_cases():
