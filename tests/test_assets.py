@@ -495,7 +495,7 @@ def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(in
 
     edit_manifest(settings, IGN, "sample_size = 20000", "sample_size = 6000\nseeds = [42, 123]\n[projections]\nsample_size = 400")
     edit_manifest(settings, IGN, 'enabled = ["pointnet", "hybrid_geometric"]', 'enabled = ["pointnet"]')
-    edit_manifest(settings, IGN, "steps = 60", "steps = 6")
+    edit_manifest(settings, IGN, "steps = 60", "steps = 6\nwidth = 8")  # 32 dims: quick to cluster
     groups = ("integration", "encoders", "clustering")
     result = statuses(instance, settings, IGN, groups=groups)
     assert set(result.values()) == {"materialized"}
