@@ -11,10 +11,15 @@
    hyper-parameters for all tiles) → every clusterer (seed 42, automatic K / eps, fitted on 20,000
    points as in the sample flights, every point assigned): ARI, NMI, mIoU,
    silhouette, Davies–Bouldin, the method's per-stage seconds (tokenisation, training, embedding,
-   clustering), and the linear-probe mIoU of the trained encoder against the same architecture
-   untrained (spatially blocked folds, ASPRS 2–6).
+   clustering), the linear-probe mIoU of the trained encoder against the same architecture
+   untrained (spatially blocked folds, ASPRS 2–6), and the participation ratio of each embedding
+   (how many directions its standardised columns spread over; training that collapses the
+   embedding shows here).
 
-Usage: ``python benchmarks/encoders.py [--skip-million] [--skip-tiles] [--tiles N] [--first-tile I]
+4. Each clusterer on the IGN flight tile's 256-column ``pointnet`` embedding, fitted on the
+   columns as they are and on their first 32 principal components (``reduce_dims``).
+
+Usage: ``python benchmarks/encoders.py [--skip-million] [--skip-tiles] [--skip-reduction] [--tiles N] [--first-tile I]
 [--clusterers kmeans,…] [--steps S]``;
 ``--csv FILE`` also writes the per-tile table.
 """
@@ -109,6 +114,39 @@ def inference(steps: int) -> None:
            "points/s", "peak RSS MB"], rows)
 
 
+def reduction(steps: int) -> None:
+    """Each clusterer on the IGN flight tile's ``pointnet`` embedding (256 columns), fitted on the
+    embedding as it is and on its first 32 principal components (``reduce_dims``): seconds, ARI, mIoU."""
+    from gaussianfusion_core.cluster import CLUSTERERS, cluster_params, clustering_row
+    from gaussianfusion_core.encoders import embed_cloud, encoder_params
+    from gaussianfusion_core.io import read_cloud
+    from tests.conftest import IGN_LAZ
+
+    tile = read_cloud(IGN_LAZ)
+    values = embed_cloud(tile, "pointnet", encoder_params("pointnet", steps=steps)).embedding.values
+    rows = []
+    for method in CLUSTERERS:
+        for dims in (0, 32):
+            started = time.perf_counter()
+            _, row = clustering_row(values, tile.xyz, tile.attrs["classification"],
+                                    [cluster_params(method, sample_size=CLUSTER_SAMPLE, reduce_dims=dims)])
+            rows.append([method, dims or values.shape[1], f"{time.perf_counter() - started:.1f}", row["clusters"],
+                         f"{row['ari']:.3f}", f"{row['miou']:.3f}"])
+            print(rows[-1], flush=True)
+    table(f"clusterers on the IGN flight tile's pointnet embedding ({values.shape[1]} columns, {steps} steps), "
+          f"fitted on {CLUSTER_SAMPLE:,} points as they are and on 32 principal components; 2 cores",
+          ["clusterer", "dims fitted", "seconds", "clusters", "ARI", "mIoU"], rows)
+
+
+def participation_ratio(values: np.ndarray) -> float:
+    """(Σλ)² / Σλ² of the eigenvalues λ of the z-scored columns' covariance: how many directions
+    the embedding really spreads over (1 = collapsed onto one; at most its width)."""
+    spread = values.std(axis=0)
+    z = (values[:, spread > 0] - values[:, spread > 0].mean(axis=0)) / spread[spread > 0]
+    eigenvalues = np.linalg.eigvalsh(np.cov(z[::4].T))
+    return float(eigenvalues.sum() ** 2 / (eigenvalues ** 2).sum())
+
+
 def tiles(count: int, steps: int, csv: Path | None, first: int = 0, clusterers: list[str] | None = None) -> None:
     import pandas as pd
 
@@ -125,10 +163,12 @@ def tiles(count: int, steps: int, csv: Path | None, first: int = 0, clusterers: 
         for name, spec in ENCODERS.items():
             params = encoder_params(name, steps=steps) if spec.learned else None
             run = embed_cloud(tile, name, params)
-            probe = {"probe mIoU": probe_miou(run.embedding.values, tile.xyz, classes)}
+            probe = {"probe mIoU": probe_miou(run.embedding.values, tile.xyz, classes),
+                     "participation": participation_ratio(run.embedding.values)}
             if spec.learned:
                 untrained = embed_cloud(tile, name, trained=training.train(spec, params, tile, steps=0))
                 probe["probe mIoU untrained"] = probe_miou(untrained.embedding.values, tile.xyz, classes)
+                probe["participation untrained"] = participation_ratio(untrained.embedding.values)
                 probe["loss first"], probe["loss last"] = run.trained.card["loss"][0], run.trained.card["loss"][-1]
             for method in clusterers or CLUSTERERS:
                 started = time.perf_counter()
@@ -142,7 +182,7 @@ def tiles(count: int, steps: int, csv: Path | None, first: int = 0, clusterers: 
     if csv:
         frame.to_csv(csv, index=False)
     columns = ["tile", "encoder", "clusterer", "clusters", "ari", "nmi", "miou", "silhouette", "davies_bouldin",
-               "probe mIoU", "probe mIoU untrained", "tokenisation s", "training s", "embedding s",
+               "probe mIoU", "probe mIoU untrained", "participation", "participation untrained", "tokenisation s", "training s", "embedding s",
                "clustering s", "total s"]
     table(f"every encoder × clusterer on each IGN tile ({steps} training steps, seed 0; clusterers seed 42)",
           columns, [[f"{v:.3f}" if isinstance(v, float) else str(v) for v in row] for row in
@@ -158,10 +198,14 @@ def main() -> None:
     parser.add_argument("--clusterers", help="comma-separated subset of the clusterers (default all)")
     parser.add_argument("--steps", type=int, default=120)
     parser.add_argument("--csv", type=Path)
+    parser.add_argument("--skip-reduction", action="store_true",
+                        help="leave out the clusterers with and without the PCA reduction")
     args = parser.parse_args()
     if not args.skip_million:
         tokenisation(million_point_cloud(1))
         inference(args.steps)
+    if not args.skip_reduction:
+        reduction(args.steps)
     if not args.skip_tiles:
         tiles(args.tiles, args.steps, args.csv, args.first_tile,
               args.clusterers.split(",") if args.clusterers else None)

@@ -138,8 +138,13 @@ def _parser() -> argparse.ArgumentParser:
     cluster.add_argument("--encoder", default="geometric", metavar="NAME",
                          help="any encoder of `gaussianfusion encoders` (a learned one is trained on CLOUD first)")
     cluster.add_argument("--weights", type=Path, help="a learned encoder's weights (.safetensors) instead of training")
-    cluster.add_argument("--clusterer", default="kmeans", metavar="NAME", help="kmeans, dbscan or hdbscan")
-    cluster.add_argument("--k", type=int, default=0, help="k-means K (default: elbow and silhouette)")
+    cluster.add_argument("--clusterer", default="kmeans", metavar="NAME", help="see `gaussianfusion encoders`")
+    cluster.add_argument("--k", type=int, help="k-means K (default: elbow and silhouette)")
+    cluster.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                         help="a parameter of the clusterer (repeatable), e.g. eps=0.5 for dbscan, "
+                              "min_cluster_size=500 for hdbscan")
+    cluster.add_argument("--reduce-dims", type=int, help="fit on this many principal components of a wider "
+                                                         "embedding (default 32; 0 = never)")
     cluster.add_argument("--seed", type=int, default=42)
     cluster.add_argument("--sample-size", type=int, default=50_000, help="points the clusterer is fitted on")
     cluster.add_argument("--ignore-classes", default="1,7,18",
@@ -389,7 +394,7 @@ def _thermal(args) -> int:
 
 def _cluster(args) -> int:
     from gaussianfusion_assets.measure import measured
-    from gaussianfusion_core.cluster import ClusterParams, clustering_row, costed_row
+    from gaussianfusion_core.cluster import cluster_params, clustering_row, costed_row
     from gaussianfusion_core.encoders import embed_cloud, get_encoder
     from gaussianfusion_core.io import read_cloud, write_cloud
 
@@ -398,7 +403,11 @@ def _cluster(args) -> int:
     except ValueError:
         raise GaussianFusionError(f"--ignore-classes: not a list of class numbers: {args.ignore_classes!r}") from None
     get_encoder(args.encoder)
-    params = ClusterParams(method=args.clusterer, k=args.k, seed=args.seed, sample_size=args.sample_size)
+    options = dict(_name_value(text, "--param") for text in args.param)
+    if args.k is not None:
+        options["k"] = args.k
+    params = cluster_params(args.clusterer, seed=args.seed, sample_size=args.sample_size,
+                            reduce_dims=args.reduce_dims, **options)
     cloud = read_cloud(args.cloud)
     with _progress_bar(f"{args.encoder}") as progress:
         run = embed_cloud(cloud, args.encoder, weights=args.weights, progress=progress)
@@ -413,6 +422,17 @@ def _cluster(args) -> int:
         scores = f", ARI {row['ari']:.3f}, mIoU {row['miou']:.3f}" if "ari" in row else ""
         print(f"{args.output}: {len(cloud)} points in {row['clusters']} clusters ({row['noise %']:.1f} % noise){scores}")
     return 0
+
+
+def _name_value(text: str, option: str) -> tuple[str, object]:
+    """``NAME=VALUE`` → (name, value as JSON when it parses — numbers, lists, true/false — else the text)."""
+    name, sep, value = text.partition("=")
+    if not sep or not name.strip():
+        raise GaussianFusionError(f"{option}: expected NAME=VALUE, got {text!r}")
+    try:
+        return name.strip(), json.loads(value)
+    except ValueError:
+        return name.strip(), value
 
 
 def _embed(args) -> int:
@@ -458,12 +478,16 @@ def _embed(args) -> int:
 
 
 def _encoders(args) -> int:
+    from dataclasses import asdict
+
     from gaussianfusion_core.cluster import CLUSTERERS
     from gaussianfusion_core.encoders import ENCODERS
 
     for name, spec in ENCODERS.items():
         print(f"{name:18} {'learned' if spec.learned else 'descriptor':10} {spec.summary}")
-    print(f"clusterers: {', '.join(CLUSTERERS)}")
+    for name, spec in CLUSTERERS.items():
+        defaults = ", ".join(f"{key} = {value}" for key, value in asdict(spec.params()).items())
+        print(f"{name:18} {'clusterer':10} {spec.summary} ({defaults})")
     return 0
 
 

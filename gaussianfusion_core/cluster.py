@@ -1,14 +1,17 @@
 """Unsupervised clustering of per-point embeddings, and how good the clusters are.
 
-Each clusterer is fitted on a seeded sample of the points (``sample_size``, about 50k by default)
-and then labels every point: k-means by nearest centroid, DBSCAN by the nearest core sample within
-eps, HDBSCAN by the label of the nearest fitted point (``hdbscan.approximate_predict`` took about
-40 × longer on the IGN tiles); noise is −1. K for k-means, when not given, is the
-larger of the elbow of the inertia curve and the K of best silhouette (silhouette alone favours the
-coarsest split, ground against everything else); eps for DBSCAN, when not given, is the knee of the
-sorted k-distance curve below its ``knee_quantile`` (the top of the curve is the noise tail, whose
-steep rise would otherwise pull the knee up to an eps that merges everything). An optional majority vote over each point's spatial neighbours removes
-salt-and-pepper fragments.
+The clusterers are a registry (``CLUSTERERS``: name → ``ClustererSpec`` with its own parameters
+dataclass — ``KMeansParams``, ``DBSCANParams``, ``HDBSCANParams``; ``ClusterParams`` holds what they
+share). Each is fitted on a seeded sample of the points (``sample_size``, about 50k by default),
+on the first ``reduce_dims`` principal components when the embedding is wider, and then labels
+every point: k-means by nearest centroid, DBSCAN by the nearest core sample within eps, HDBSCAN by
+the label of the nearest fitted point (``hdbscan.approximate_predict`` took about 40 × longer on
+the IGN tiles); noise is −1. K for k-means, when not given, is the larger of the elbow of the
+inertia curve and the K of best silhouette (silhouette alone favours the coarsest split, ground
+against everything else); eps for DBSCAN, when not given, is the knee of the sorted k-distance
+curve below its ``knee_quantile`` (the top of the curve is the noise tail, whose steep rise would
+otherwise pull the knee up to an eps that merges everything). An optional majority vote over each
+point's spatial neighbours removes salt-and-pepper fragments.
 
 Scores: silhouette on a seeded sample, Davies–Bouldin and Calinski–Harabasz (noise left out);
 against ground-truth classes, ARI, NMI, and overall accuracy / mIoU after one-to-one (Hungarian)
@@ -19,45 +22,146 @@ left out of every score against classes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from typing import Callable, ClassVar
 
 import numpy as np
 
+from gaussianfusion_core.constraints import AscendingPair, Between, Constrained
 from gaussianfusion_core.errors import InputError
 
-#: The registry of clusterers: name → fit(features, fitted sample, params, rng, chosen) → (N,) labels.
-#: A new clusterer is one function decorated with ``@clusterer(name)``; the manifest, the command
-#: line, the asset factories and the contract tests read this registry.
-CLUSTERERS: dict = {}
 IGNORED_CLASSES = (1, 7, 18)
 FIRST_USER_CLASS = 64
 
 
 @dataclass(frozen=True)
-class ClusterParams:
-    """``k`` (0 = choose within ``k_range``), ``eps`` (0 = knee of the k-distance curve),
-    ``knee_quantile`` (share of the k-distance curve searched for that knee), ``min_samples`` (DBSCAN, HDBSCAN), ``min_cluster_size`` (HDBSCAN), ``sample_size`` points fitted,
-    ``silhouette_sample`` points scored, ``regularise_k`` spatial neighbours voting (0 = off)."""
+class ClustererSpec:
+    """A registry entry: ``name``, a one-line ``summary``, ``params`` (its parameters dataclass, with
+    constraints) and ``fit(features, fitted, params, rng, chosen) → (N,) labels`` — ``features``
+    (N, F) every point, ``fitted`` the sample it is fitted on, ``params`` the ``ClusterParams`` of
+    the run (``params.settings`` an instance of ``params``), ``chosen`` a dict it records its
+    choices in."""
 
-    method: str = "kmeans"
+    name: str
+    summary: str
+    params: type
+    fit: Callable
+
+
+#: The registry of clusterers, name → ``ClustererSpec``. A new clusterer is one function decorated
+#: with ``@clusterer(name, ParamsClass, summary)``; the manifest (``[clusters.<name>]``), the command
+#: line, the asset factories and the contract tests read this registry.
+CLUSTERERS: dict[str, ClustererSpec] = {}
+
+
+def clusterer(name: str, params: type, summary: str):
+    """Register a fit-and-assign function under ``name`` with its parameters dataclass."""
+    def register(fit):
+        CLUSTERERS[name] = ClustererSpec(name, summary, params, fit)
+        return fit
+    return register
+
+
+@dataclass(frozen=True)
+class KMeansParams(Constrained):
+    """``k`` (0 = the larger of the inertia elbow and the best silhouette within ``k_range``),
+    ``n_init`` restarts per K."""
+
     k: int = 0
     k_range: tuple[int, int] = (3, 10)
+    n_init: int = 3
+
+    constraints: ClassVar[dict] = {"k": Between(int, 0), "k_range": AscendingPair(Between(int, 2)),
+                                   "n_init": Between(int, 1, 100)}
+
+
+@dataclass(frozen=True)
+class DBSCANParams(Constrained):
+    """``eps`` (feature units; 0 = the knee of the sorted k-distance curve below its
+    ``knee_quantile``), ``min_samples`` of a core point."""
+
     eps: float = 0.0
     knee_quantile: float = 0.9
     min_samples: int = 10
+
+    constraints: ClassVar[dict] = {"eps": Between(float, 0.0), "knee_quantile": Between(float, 0.05, 1.0),
+                                   "min_samples": Between(int, 1)}
+
+
+@dataclass(frozen=True)
+class HDBSCANParams(Constrained):
+    """``min_cluster_size`` (points; at most half the fitted sample is used), ``min_samples``."""
+
     min_cluster_size: int = 200
+    min_samples: int = 10
+
+    constraints: ClassVar[dict] = {"min_cluster_size": Between(int, 2), "min_samples": Between(int, 1)}
+
+
+@dataclass(frozen=True)
+class ClusterParams(Constrained):
+    """One clustering run: ``method`` (a registry name) and its ``settings`` (that clusterer's
+    parameters dataclass; None → its defaults), and what every clusterer shares: ``sample_size``
+    points fitted, ``silhouette_sample`` points scored, ``reduce_dims`` (features wider than this
+    are fitted and assigned on their first ``reduce_dims`` principal components, PCA fitted on the
+    sample; 0 = never), ``regularise_k`` spatial neighbours voting (0 = off), ``seed``."""
+
+    method: str = "kmeans"
     sample_size: int = 50_000
     silhouette_sample: int = 5_000
+    reduce_dims: int = 32
     regularise_k: int = 15
     seed: int = 42
+    settings: object = None
+
+    constraints: ClassVar[dict] = {"sample_size": Between(int, 2), "silhouette_sample": Between(int, 2),
+                                   "reduce_dims": Between(int, 0), "regularise_k": Between(int, 0),
+                                   "seed": Between(int, 0)}
 
     def __post_init__(self):
-        if self.method not in CLUSTERERS:
-            raise InputError(None, f"unknown clusterer {self.method!r} (use {', '.join(CLUSTERERS)})")
-        if self.k < 0 or not 2 <= self.k_range[0] <= self.k_range[1]:
-            raise InputError(None, f"k must be ≥ 0 and k_range 2 ≤ low ≤ high, got {self.k}, {self.k_range}")
-        if self.sample_size < 2 or self.min_samples < 1 or self.min_cluster_size < 2:
-            raise InputError(None, "sample_size ≥ 2, min_samples ≥ 1 and min_cluster_size ≥ 2 are needed")
+        spec = get_clusterer(self.method)
+        super().__post_init__()
+        if self.settings is None:
+            object.__setattr__(self, "settings", spec.params())
+        elif not isinstance(self.settings, spec.params):
+            raise InputError(None, f"settings of {self.method} must be {spec.params.__name__}, "
+                                   f"got {type(self.settings).__name__}")
+
+
+#: What every clusterer shares: the fields of ``ClusterParams`` other than ``method`` and ``settings``.
+SHARED_FIELDS = tuple(f.name for f in fields(ClusterParams) if f.name not in ("method", "settings"))
+
+
+def get_clusterer(name: str) -> ClustererSpec:
+    """The registry entry of ``name``; an unknown name is one clear line listing the known ones."""
+    if name not in CLUSTERERS:
+        raise InputError(None, f"unknown clusterer {name!r} (use {', '.join(CLUSTERERS)})")
+    return CLUSTERERS[name]
+
+
+def clusterer_settings(name: str, table: dict | None = None):
+    """``name``'s parameters dataclass from a table (manifest ``[clusters.<name>]``, CLI options),
+    validated; unknown keys refused naming the known ones."""
+    spec = get_clusterer(name)
+    values = dict(table or {})
+    known = {f.name: f for f in fields(spec.params)}
+    for key, value in list(values.items()):
+        if key not in known:
+            raise InputError(None, f"unknown parameter {key!r} of clusterer {name!r} (use {', '.join(known)})")
+        if isinstance(known[key].default, float) and isinstance(value, int) and not isinstance(value, bool):
+            values[key] = float(value)
+        if isinstance(known[key].default, tuple) and isinstance(value, list):
+            values[key] = tuple(value)
+    return spec.params(**values)
+
+
+def cluster_params(method: str = "kmeans", **values) -> ClusterParams:
+    """A ``ClusterParams`` from flat keyword values: the shared ones (``SHARED_FIELDS``) and the
+    method's own (``k`` for k-means, ``eps`` for DBSCAN, …); None values are left at their
+    defaults."""
+    values = {key: value for key, value in values.items() if value is not None}
+    shared = {key: values.pop(key) for key in list(values) if key in SHARED_FIELDS}
+    return ClusterParams(method=method, settings=clusterer_settings(method, values), **shared)
 
 
 @dataclass(frozen=True)
@@ -88,36 +192,45 @@ def cluster(features: np.ndarray, xyz: np.ndarray, params: ClusterParams | None 
         raise InputError(None, "features hold NaN or infinite values (standardise them first)")
     rng = np.random.default_rng(params.seed)
     sample = np.sort(rng.choice(len(features), min(params.sample_size, len(features)), replace=False))
-    fitted = features[sample]
     chosen: dict = {"sample_points": int(len(sample))}
-    if np.ptp(fitted, axis=0).max() == 0:  # constant features: one cluster, said so
+    if np.ptp(features[sample], axis=0).max() == 0:  # constant features: one cluster, said so
         chosen["note"] = "constant features: every point in one cluster"
         return Clustering(np.zeros(len(features), dtype=np.int32), chosen)
-    labels = CLUSTERERS[params.method](features, fitted, params, rng, chosen)
+    features = reduced(features, sample, params.reduce_dims, params.seed, chosen)
+    labels = CLUSTERERS[params.method].fit(features, features[sample], params, rng, chosen)
     if params.regularise_k > 1:
         labels = spatial_vote(xyz, labels, params.regularise_k, neighbours)
     return Clustering(relabelled(labels), chosen)
 
 
-def clusterer(name: str):
-    """Register a fit-and-assign function under ``name``."""
-    def register(fit):
-        CLUSTERERS[name] = fit
-        return fit
-    return register
+def reduced(features: np.ndarray, sample: np.ndarray, dims: int, seed: int, chosen: dict) -> np.ndarray:
+    """``features`` (N, F) on their first ``dims`` principal components (PCA fitted on the rows
+    ``sample``, seeded), float32, when F > ``dims`` > 0; unchanged otherwise. Density clusterers'
+    neighbour searches stop working in hundreds of dimensions (HDBSCAN's documentation advises
+    reducing first): on the IGN tile, HDBSCAN on a 256-column embedding took 220 s, on its first 32
+    components 11 s with the same ARI."""
+    if not 0 < dims < features.shape[1]:
+        return features
+    from sklearn.decomposition import PCA
+
+    pca = PCA(dims, random_state=seed).fit(features[sample])
+    chosen.update(reduced_dims=dims, reduced_variance=float(pca.explained_variance_ratio_.sum()))
+    return pca.transform(features).astype(np.float32)
 
 
-@clusterer("kmeans")
+@clusterer("kmeans", KMeansParams, "k-means, K by inertia elbow and silhouette; every point to its nearest centroid")
 def _kmeans(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.ndarray:
     from sklearn.cluster import KMeans
 
-    def fit(k: int):
-        return KMeans(k, n_init=3, random_state=params.seed).fit(fitted)
+    settings: KMeansParams = params.settings
 
-    if params.k:
-        model = fit(min(params.k, len(fitted)))
+    def fit(k: int):
+        return KMeans(k, n_init=settings.n_init, random_state=params.seed).fit(fitted)
+
+    if settings.k:
+        model = fit(min(settings.k, len(fitted)))
     else:
-        low, high = params.k_range[0], min(params.k_range[1], len(fitted) - 1)
+        low, high = settings.k_range[0], min(settings.k_range[1], len(fitted) - 1)
         if high < low:
             model = fit(max(1, min(low, len(fitted))))
         else:
@@ -134,20 +247,21 @@ def _kmeans(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.nd
     return _nearest_centroid(features, model.cluster_centers_)
 
 
-@clusterer("dbscan")
+@clusterer("dbscan", DBSCANParams, "DBSCAN, eps at the knee of the k-distance curve; others to the nearest core point")
 def _dbscan(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.ndarray:
     from scipy.spatial import cKDTree
     from sklearn.cluster import DBSCAN
 
+    settings: DBSCANParams = params.settings
     tree = cKDTree(fitted)
-    eps = params.eps
+    eps = settings.eps
     if not eps:
-        distances = np.sort(tree.query(fitted, k=min(params.min_samples + 1, len(fitted)), workers=-1)[0][:, -1])
-        distances = distances[: max(3, int(len(distances) * params.knee_quantile))]
+        distances = np.sort(tree.query(fitted, k=min(settings.min_samples + 1, len(fitted)), workers=-1)[0][:, -1])
+        distances = distances[: max(3, int(len(distances) * settings.knee_quantile))]
         eps = float(distances[knee(distances, decreasing=False)])
         eps = eps if eps > 0 else float(distances[distances > 0].min()) if (distances > 0).any() else 1.0
-    model = DBSCAN(eps=eps, min_samples=params.min_samples, n_jobs=-1).fit(fitted)
-    chosen.update(eps=eps, min_samples=params.min_samples)
+    model = DBSCAN(eps=eps, min_samples=settings.min_samples, n_jobs=-1).fit(fitted)
+    chosen.update(eps=eps, min_samples=settings.min_samples)
     core = model.core_sample_indices_
     labels = np.full(len(features), -1, dtype=np.int32)
     if len(core):
@@ -156,14 +270,15 @@ def _dbscan(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.nd
     return labels
 
 
-@clusterer("hdbscan")
+@clusterer("hdbscan", HDBSCANParams, "HDBSCAN; every point takes the label of its nearest fitted point")
 def _hdbscan(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.ndarray:
     import hdbscan
 
-    size = max(2, min(params.min_cluster_size, len(fitted) // 2))
-    model = hdbscan.HDBSCAN(min_cluster_size=size, min_samples=min(params.min_samples, len(fitted) - 1),
+    settings: HDBSCANParams = params.settings
+    size = max(2, min(settings.min_cluster_size, len(fitted) // 2))
+    model = hdbscan.HDBSCAN(min_cluster_size=size, min_samples=min(settings.min_samples, len(fitted) - 1),
                             prediction_data=True, core_dist_n_jobs=-1).fit(fitted)
-    chosen.update(min_cluster_size=size, min_samples=params.min_samples)
+    chosen.update(min_cluster_size=size, min_samples=settings.min_samples)
     return model.labels_.astype(np.int32)[_nearest(fitted, features)]
 
 

@@ -13,7 +13,7 @@ from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-from gaussianfusion_core.cluster import IGNORED_CLASSES, ClusterParams
+from gaussianfusion_core.cluster import IGNORED_CLASSES, SHARED_FIELDS, ClusterParams
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.features import DescriptorParams
 from gaussianfusion_core.io.raster import raster_sidecars
@@ -129,18 +129,33 @@ class IntegrationMetricsParams:
 
 
 @dataclass(frozen=True)
-class ClustersParams(ClusterParams):
-    """Every clusterer of the flight, with the settings of ``gaussianfusion_core.cluster.ClusterParams``
-    (its ``method`` and ``seed`` are set per asset and run, not in the manifest), run once per seed of
-    ``seeds`` (the first seed's labels are the product); ``ignore_classes``: ASPRS classes left out of
-    the scores against the classification (user classes 64+ always are)."""
+class ClustersParams:
+    """Every clusterer of the flight: what they share (``sample_size``, ``silhouette_sample``,
+    ``reduce_dims``, ``regularise_k``, as ``gaussianfusion_core.cluster.ClusterParams``; its
+    ``method`` and ``seed`` are set per asset and run, not in the manifest), ``clusterers``: name →
+    that clusterer's parameters (``[clusters.<name>]``, defaults filled in) for every registry
+    clusterer; each run once per seed of ``seeds`` (the first seed's labels are the product);
+    ``ignore_classes``: ASPRS classes left out of the scores against the classification (user
+    classes 64+ always are)."""
 
+    sample_size: int = ClusterParams.sample_size
+    silhouette_sample: int = ClusterParams.silhouette_sample
+    reduce_dims: int = ClusterParams.reduce_dims
+    regularise_k: int = ClusterParams.regularise_k
     seeds: tuple[int, ...] = (42, 123, 2025)
     ignore_classes: tuple[int, ...] = IGNORED_CLASSES
+    clusterers: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        from gaussianfusion_core.cluster import CLUSTERERS, clusterer_settings
+
+        given = dict(self.clusterers)
+        object.__setattr__(self, "clusterers", {name: given.get(name) or clusterer_settings(name) for name in CLUSTERERS})
+        self.for_run(next(iter(CLUSTERERS)), 0)  # the shared values checked by ClusterParams' constraints
 
     def for_run(self, method: str, seed: int) -> ClusterParams:
-        shared = {f.name: getattr(self, f.name) for f in fields(ClusterParams)}
-        return ClusterParams(**{**shared, "method": method, "seed": seed})
+        shared = {name: getattr(self, name) for name in SHARED_FIELDS if name != "seed"}
+        return ClusterParams(method=method, seed=seed, settings=self.clusterers[method], **shared)
 
 
 @dataclass(frozen=True)
@@ -167,8 +182,9 @@ class EncodersParams:
         return self.encoders[name]
 
 
-#: Fields of a stage's parameter class that the manifest may not set.
-NOT_IN_MANIFEST = {"clusters": ("method", "seed")}
+#: Fields of a stage's parameter class that are not keys of its table (``[clusters.<name>]`` sub-tables
+#: fill ``clusterers``).
+NOT_IN_MANIFEST = {"clusters": ("clusterers",)}
 
 
 STAGE_PARAMS: dict[str, type] = {
@@ -207,9 +223,8 @@ class FlightManifest:
         return self.stages[stage]
 
     def settings(self, stage: str) -> dict:
-        """A stage's parameters as the manifest sets them (defaults filled in), as a dict."""
-        return {key: value for key, value in asdict(self.stages[stage]).items()
-                if key not in NOT_IN_MANIFEST.get(stage, ())}
+        """A stage's parameters as the manifest sets them (defaults filled in, sub-tables as dicts)."""
+        return asdict(self.stages[stage])
 
 
 def load_manifest(folder_or_file: str | Path) -> FlightManifest:
@@ -379,9 +394,11 @@ def _scale_offset(path: Path, owner: str, table: dict) -> tuple[float, float]:
 def _stage_params(path: Path, stage: str, cls: type, table: dict):
     if stage == "encoders":
         return _encoders_params(path, table)
+    values = {}
+    if stage == "clusters":
+        table, values["clusterers"] = _clusterer_tables(path, table)
     names = tuple(f.name for f in fields(cls) if f.name not in NOT_IN_MANIFEST.get(stage, ()))
     _check_keys(path, table, names, f"parameter in [{stage}]")
-    values = {}
     for f in fields(cls):
         if f.name not in table:
             continue
@@ -434,16 +451,41 @@ def _encoders_params(path: Path, table: dict) -> EncodersParams:
         if name == "enabled":
             continue
         _check_keys(path, {name: None}, ("enabled", *ENCODERS), "key in [encoders]")
-        if not isinstance(settings, dict):
-            raise InputError(path, f"[encoders.{name}] must be a table")
-        try:
-            given[name] = encoder_params(name, settings)
-        except InputError as error:
-            raise InputError(path, f"[encoders.{name}] {error.problem}") from None
+        given[name] = _registry_table(path, f"encoders.{name}", settings, lambda values: encoder_params(name, values))
     try:
         return EncodersParams(tuple(enabled), given)
     except InputError as error:
         raise InputError(path, f"[encoders] {error.problem}") from None
+
+
+def _registry_table(path: Path, table_name: str, table: Any, parse):
+    """A registry entry's sub-table (``[encoders.<name>]``, ``[clusters.<name>]``) through ``parse``;
+    not a table, or refused by ``parse``: one line naming the file and the table."""
+    if not isinstance(table, dict):
+        raise InputError(path, f"[{table_name}] must be a table")
+    try:
+        return parse(table)
+    except InputError as error:
+        raise InputError(path, f"[{table_name}] {error.problem}") from None
+
+
+def _clusterer_tables(path: Path, table: dict) -> tuple[dict, dict]:
+    """``[clusters]`` split into its shared keys and one ``[clusters.<name>]`` table per registry
+    clusterer (validated by its parameters dataclass); a clusterer's own key given in ``[clusters]``
+    is refused naming the table it belongs in."""
+    from gaussianfusion_core.cluster import CLUSTERERS, clusterer_settings
+
+    shared, clusterers = {}, {}
+    for key, value in table.items():
+        if key in CLUSTERERS:
+            clusterers[key] = _registry_table(path, f"clusters.{key}", value, lambda values: clusterer_settings(key, values))
+            continue
+        owners = [name for name, spec in CLUSTERERS.items() if key in {f.name for f in fields(spec.params)}]
+        if owners:
+            raise InputError(path, f"[clusters] {key!r} is a parameter of {' and '.join(owners)}: set it in "
+                                   + " and ".join(f"[clusters.{name}]" for name in owners))
+        shared[key] = value
+    return shared, clusterers
 
 
 def _nested_params(path: Path, table_name: str, cls: type, table: Any):

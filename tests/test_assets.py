@@ -236,6 +236,8 @@ def test_nightly_schedule_requests_only_the_stale_assets(persistent_instance, se
         if folder.name != "autzen-bmx":
             shutil.rmtree(folder)
     resources = {"flights": FlightsResource(flights_root=str(settings.flights_root))}
+    edit_manifest(settings, "autzen-bmx", "fscore_threshold = 0.5", "fscore_threshold = 0.5\n[clusters]\n"
+                  "sample_size = 4000\nseeds = [42]\n[projections]\nsample_size = 300")  # quick clusters
     materialize_flights(instance, settings)  # every flight under the root, every asset
     tonight = datetime(2026, 12, 15, 2, tzinfo=timezone.utc)
 
@@ -252,7 +254,8 @@ def test_nightly_schedule_requests_only_the_stale_assets(persistent_instance, se
     assert isinstance(evaluate(), dg.SkipReason)
     edit_manifest(settings, "autzen-bmx", "fscore_threshold = 0.5", "fscore_threshold = 0.6")
     assert requested() == ["integration_metrics"]
-    edit_manifest(settings, "autzen-bmx", "fscore_threshold = 0.6", "fscore_threshold = 0.5\n[clusters]\nregularise_k = 9")
+    edit_manifest(settings, "autzen-bmx", "fscore_threshold = 0.6", "fscore_threshold = 0.5")
+    edit_manifest(settings, "autzen-bmx", "seeds = [42]", "seeds = [42]\nregularise_k = 9")
     clustering = requested()  # a clustering parameter: the clusters and what is downstream of them
     assert clustering[0].startswith("clusters_") and "clustering_metrics" in clustering
     assert {name.split("_")[0] for name in clustering} == {"clusters", "clustering", "projections"}
@@ -494,7 +497,7 @@ def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(in
     from safetensors.torch import load_file
 
     edit_manifest(settings, IGN, "sample_size = 20000", "sample_size = 6000\nseeds = [42, 123]\n[projections]\nsample_size = 400")
-    edit_manifest(settings, IGN, 'enabled = ["pointnet", "hybrid_geometric"]', 'enabled = ["pointnet"]')
+    edit_manifest(settings, IGN, 'enabled = ["hybrid_geometric"]', 'enabled = ["pointnet"]')
     edit_manifest(settings, IGN, "steps = 60", "steps = 6\nwidth = 8")  # 32 dims: quick to cluster
     groups = ("integration", "encoders", "clustering")
     result = statuses(instance, settings, IGN, groups=groups)

@@ -142,6 +142,13 @@ def test_cluster_writes_every_dimension_and_the_labels_and_prints_the_scores(tmp
     assert sorted(np.unique(written.attrs["cluster"]).tolist()) == [0, 1, 2, 3, 4]
     assert main(["cluster", str(IGN_LAZ), "--ignore-classes", "one", "-o", str(out)]) == 2
     assert "--ignore-classes" in capsys.readouterr().err
+    assert main(["cluster", str(IGN_LAZ), "--clusterer", "dbscan", "--param", "k=3", "-o", str(out)]) == 2
+    assert "unknown parameter 'k' of clusterer 'dbscan'" in capsys.readouterr().err
+    assert main(["cluster", str(IGN_LAZ), "--clusterer", "dbscan", "--param", "eps", "-o", str(out)]) == 2
+    assert "--param: expected NAME=VALUE" in capsys.readouterr().err
+    assert main(["cluster", str(IGN_LAZ), "--clusterer", "hdbscan", "--param", "min_cluster_size=400",
+                 "--sample-size", "5000", "-o", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["clusters"] >= 1
 
 
 @pytest.mark.parametrize("command", ["info", "compare", "colorize", "register", "m3c2", "thermal", "transfer",

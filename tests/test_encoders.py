@@ -2,12 +2,13 @@
 clusterer keeps, weights, bad input, and (slow) that training learns something a probe can read."""
 
 import json
+from dataclasses import fields
 
 import numpy as np
 import pytest
 
 from gaussianfusion_core.cloud import PointCloud
-from gaussianfusion_core.cluster import CLUSTERERS, ClusterParams, cluster
+from gaussianfusion_core.cluster import CLUSTERERS, ClusterParams, cluster, cluster_params, clusterer_settings
 from gaussianfusion_core.encoders import ENCODERS, LEARNED, embed_cloud, encoder_params, get_encoder, training
 from gaussianfusion_core.encoders.probe import probe_miou
 from gaussianfusion_core.encoders.tokenise import tokenise
@@ -64,6 +65,39 @@ def test_tokens_cover_every_point_and_each_group_is_its_centres_nearest_patch_po
             assert nearest[chosen[step]] == pytest.approx(nearest.max())
 
 
+def test_neighbour_search_and_edgeconv_equal_their_plain_definitions():
+    import torch
+    import torch.nn.functional as F
+
+    from gaussianfusion_core.encoders.base import knn_positions, neighbour_max
+    from gaussianfusion_core.encoders.dgcnn import EdgeConv
+
+    generator = torch.Generator().manual_seed(0)
+    points = torch.randn(3, 50, 6, generator=generator)
+    nearest = knn_positions(points, 7)
+    brute = torch.cdist(points, points).argsort(dim=2)[..., :7]          # ties are improbable
+    assert torch.equal(nearest.sort(dim=2).values, brute.sort(dim=2).values)
+    edges = torch.stack([points[b][nearest[b]] for b in range(3)])      # (B, S, k, C) by plain indexing
+    assert torch.equal(neighbour_max(points, nearest), edges.max(dim=2).values)
+    torch.manual_seed(1)
+    layer = EdgeConv(6, 5)
+    # DGCNN's edge function, written out: h([x_i, x_j − x_i]) with one linear layer, LeakyReLU 0.2, max over j
+    theta = torch.cat([layer.centre.weight, layer.neighbour.weight], dim=1)    # acts on [x_i, x_j − x_i]
+    features = torch.cat([points[:, :, None].expand_as(edges), edges - points[:, :, None]], dim=-1)
+    plain = F.leaky_relu(features @ theta.T + layer.centre.bias, 0.2).max(dim=2).values
+    torch.testing.assert_close(layer(points, nearest), plain, rtol=1e-5, atol=1e-5)
+
+
+def test_hybrid_geometric_scales_its_learned_columns_and_keeps_the_geometric_ones(corner):
+    geometric = embed_cloud(corner, "geometric").embedding
+    for weight in (0.0, 0.5):
+        run = _embed(corner, "hybrid_geometric", learned_weight=weight)
+        learned = [i for i, group in enumerate(run.embedding.groups) if group == "hybrid_geometric"]
+        full = _embed(corner, "hybrid_geometric", learned_weight=1.0).embedding.values[:, learned]
+        np.testing.assert_allclose(run.embedding.values[:, learned], weight * full, rtol=1e-6, atol=1e-7)
+        np.testing.assert_array_equal(run.embedding.values[:, len(learned):], geometric.values)
+
+
 @pytest.mark.parametrize("name", list(ENCODERS))
 def test_every_encoder_embeds_every_point_the_same_way_for_the_same_seed(corner, name):
     first, again = _embed(corner, name), _embed(corner, name)
@@ -107,6 +141,36 @@ def test_every_clusterer_labels_every_point_the_same_way_and_constant_features_f
     assert constant.clusters == 1 and (constant.labels == 0).all()
 
 
+def test_every_clusterer_has_a_parameters_dataclass_whose_constraints_are_checked():
+    for name, spec in CLUSTERERS.items():
+        assert isinstance(ClusterParams(method=name).settings, spec.params)
+        field = fields(spec.params)[0]
+        with pytest.raises(InputError, match=f"{field.name} must be"):
+            clusterer_settings(name, {field.name: -1})
+    with pytest.raises(InputError, match=r"unknown clusterer 'kmedoids' \(use kmeans, dbscan, hdbscan\)"):
+        cluster_params("kmedoids")
+    with pytest.raises(InputError, match="unknown parameter 'eps' of clusterer 'kmeans'"):
+        cluster_params("kmeans", eps=0.3)
+    assert cluster_params("dbscan", eps=0.3, sample_size=99).settings.eps == 0.3
+
+
+@pytest.mark.parametrize("method", list(CLUSTERERS))
+def test_a_wide_embedding_is_clustered_on_its_principal_components_as_sklearn_computes_them(tile, method):
+    from sklearn.decomposition import PCA
+
+    wide = _embed(tile.select(np.arange(6000)), "pointnet").embedding.values      # 256 columns
+    xyz = tile.xyz[:6000]
+    params = cluster_params(method, sample_size=2000, seed=5, reduce_dims=8)
+    reduced = cluster(wide, xyz, params)
+    sample = np.sort(np.random.default_rng(5).choice(6000, 2000, replace=False))
+    by_hand = PCA(8, random_state=5).fit(wide[sample]).transform(wide).astype(np.float32)
+    direct = cluster(by_hand, xyz, cluster_params(method, sample_size=2000, seed=5, reduce_dims=0))
+    assert reduced.chosen["reduced_dims"] == 8 and 0 < reduced.chosen["reduced_variance"] <= 1
+    np.testing.assert_array_equal(reduced.labels, direct.labels)
+    narrow = cluster(wide[:, :8], xyz, params)
+    assert "reduced_dims" not in narrow.chosen  # no wider than reduce_dims: left as it is
+
+
 def test_weights_round_trip_through_safetensors_and_bad_files_name_themselves(corner, tmp_path):
     run = _embed(corner, "point_mae")
     path = tmp_path / "model.safetensors"
@@ -139,16 +203,16 @@ def test_manifest_encoders_table_is_validated_against_the_registry(flights_root)
     path = flights_root / "ign-77055-627760" / "flight.toml"
     text = path.read_text()
     manifest = load_manifest(path)
-    assert manifest.params("encoders").enabled == ("pointnet", "hybrid_geometric")
+    assert manifest.params("encoders").enabled == ("hybrid_geometric",)
     assert manifest.params("encoders").params("pointnet").steps == 60
     before = {name: encoder_fingerprint(manifest, name) for name in LEARNED}
     path.write_text(text.replace("[encoders.pointnet]\nsteps = 60", "[encoders.pointnet]\nsteps = 61"))
     after = {name: encoder_fingerprint(load_manifest(path), name) for name in LEARNED}
     assert [name for name in LEARNED if before[name] != after[name]] == ["pointnet"]
     for old, new, message in [
-        ('enabled = ["pointnet", "hybrid_geometric"]', 'enabled = ["pointnet", "geometric"]',
+        ('enabled = ["hybrid_geometric"]', 'enabled = ["pointnet", "geometric"]',
          "'geometric' is not a learned encoder"),
-        ('enabled = ["pointnet", "hybrid_geometric"]', 'enabled = ["pointnot"]', "unknown encoder 'pointnot'"),
+        ('enabled = ["hybrid_geometric"]', 'enabled = ["pointnot"]', "unknown encoder 'pointnot'"),
         ("[encoders.pointnet]\nsteps = 60", '[encoders.pointnet]\nsteps = "many"', r"\[encoders.pointnet\] steps must be"),
         ("[encoders.pointnet]\nsteps = 60", "[encoders.pointnet]\nlayers = 3", "unknown parameter 'layers'"),
     ]:
@@ -178,16 +242,16 @@ def test_embed_command_writes_one_row_per_point_and_prints_the_json_summary(corn
 
 #: Steps of the probe test's training: the budget `benchmarks/encoders.py` reports with.
 PROBE_STEPS = 120
-#: (tile, encoder) pairs measured below the +0.05 target by `python benchmarks/encoders.py
-#: --skip-million` (the same seeds and budget, so the same figures): expected to fail, strictly, so
-#: that an encoder which starts meeting the target shows up as an unexpected pass.
+#: (tile, encoder) pairs measured below the +0.05 target by `python benchmarks/encoders.py`
+#: (the same functions, seeds and budget, so the same figures): expected to fail, strictly, so that
+#: an encoder which starts meeting the target shows up as an unexpected pass. They are also marked
+#: ``below_target``: `make test-slow` (and so CI) leaves them out — each costs about a minute and
+#: says only what the benchmark says — and `make test-below-target` runs them.
 BELOW_TARGET: set[tuple[str, str]] = {
-    ('77050_627755', 'dgcnn'),
     ('77050_627755', 'hybrid'),
     ('77050_627755', 'hybrid_geometric'),
     ('77050_627755', 'point_bert'),
     ('77050_627755', 'point_mae'),
-    ('77050_627755', 'pointnet'),
     ('77050_627755', 'pointnet2'),
     ('77050_627760', 'dgcnn'),
     ('77050_627760', 'hybrid'),
@@ -195,6 +259,7 @@ BELOW_TARGET: set[tuple[str, str]] = {
     ('77050_627760', 'point_bert'),
     ('77050_627760', 'point_mae'),
     ('77050_627760', 'pointnet'),
+    ('77050_627760', 'pointnet2'),
     ('77055_627755', 'dgcnn'),
     ('77055_627755', 'hybrid'),
     ('77055_627755', 'hybrid_geometric'),
@@ -206,8 +271,6 @@ BELOW_TARGET: set[tuple[str, str]] = {
     ('77055_627760', 'hybrid_geometric'),
     ('77055_627760', 'point_bert'),
     ('77055_627760', 'point_mae'),
-    ('77055_627760', 'pointnet'),
-    ('77055_627760', 'pointnet2'),
 }
 
 
@@ -215,8 +278,8 @@ def _probe_cases():
     for tile_path in IGN_TILES:
         for name in LEARNED:
             below = (tile_path.name[10:22], name) in BELOW_TARGET
-            marks = [pytest.mark.xfail(strict=True, reason="measured below +0.05 mIoU (closing note of issue 10)")] \
-                if below else []
+            marks = [pytest.mark.xfail(strict=True, reason="measured below +0.05 mIoU (closing note of issue 10)"),
+                     pytest.mark.below_target] if below else []
             yield pytest.param(tile_path, name, marks=marks, id=f"{tile_path.name[10:22]}-{name}")
 
 

@@ -91,16 +91,31 @@ def test_raster_scale_is_part_of_the_inputs_fingerprint(tmp_path):
     assert first != second
 
 
-def test_clusters_table_sets_the_clusterers_settings_but_not_method_or_seed(tmp_path):
+def test_clusters_table_sets_shared_settings_and_each_clusterer_its_own_but_not_method_or_seed(tmp_path):
     base = '[inputs.lidar]\ncloud = "test_data_77055_627760_LA93_IGN69.laz"\n[clusters]\n'
-    manifest = load_manifest(_manifest_with(tmp_path / "a", base + "k = 5\nseeds = [1, 2]\n"))
+    manifest = load_manifest(_manifest_with(tmp_path / "a", base + "seeds = [1, 2]\nreduce_dims = 8\n"
+                                                                   "[clusters.kmeans]\nk = 5\n"
+                                                                   "[clusters.hdbscan]\nmin_cluster_size = 50\n"))
     run = manifest.params("clusters").for_run("hdbscan", 2)
-    assert (run.k, run.method, run.seed) == (5, "hdbscan", 2)
-    assert "method" not in manifest.settings("clusters") and manifest.settings("clusters")["seeds"] == (1, 2)
+    assert (run.method, run.seed, run.reduce_dims, run.settings.min_cluster_size) == ("hdbscan", 2, 8, 50)
+    assert manifest.params("clusters").for_run("kmeans", 1).settings.k == 5
+    assert manifest.params("clusters").for_run("dbscan", 1).settings.eps == 0.0  # defaults filled in
+    settings = manifest.settings("clusters")
+    assert "method" not in settings and settings["seeds"] == (1, 2) and settings["clusterers"]["kmeans"]["k"] == 5
+    plain = load_manifest(_manifest_with(tmp_path / "p", base))
+    assert stage_fingerprint(plain, "clusters") != stage_fingerprint(manifest, "clusters")
     with pytest.raises(InputError, match=r"unknown parameter in \[clusters\] 'method'"):
         load_manifest(_manifest_with(tmp_path / "b", base + 'method = "kmeans"\n'))
     with pytest.raises(InputError, match="seeds must name at least one seed"):
         load_manifest(_manifest_with(tmp_path / "c", base + "seeds = []\n"))
+    with pytest.raises(InputError, match=r"'k' is a parameter of kmeans: set it in \[clusters.kmeans\]"):
+        load_manifest(_manifest_with(tmp_path / "d", base + "k = 5\n"))
+    with pytest.raises(InputError, match=r"\[clusters.dbscan\] unknown parameter 'k' of clusterer 'dbscan'"):
+        load_manifest(_manifest_with(tmp_path / "e", base + "[clusters.dbscan]\nk = 5\n"))
+    with pytest.raises(InputError, match=r"\[clusters.kmeans\] k_range must be \(low, high\) with low ≤ high"):
+        load_manifest(_manifest_with(tmp_path / "f", base + "[clusters.kmeans]\nk_range = [9, 3]\n"))
+    with pytest.raises(InputError, match=r"\[clusters\] reduce_dims must be a int in \[0"):
+        load_manifest(_manifest_with(tmp_path / "g", base + "reduce_dims = -1\n"))
 
 
 def test_thermal_measurement_parameters_are_part_of_the_sensor_clouds_fingerprint_only(tmp_path):

@@ -32,13 +32,15 @@ warnings.filterwarnings("ignore", message="Function `observable_source_asset` is
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
 #: Bumped with issue 9 (DJI radiometry through DJI's SDK) from sensor_clouds down; with issue 10
-#: (learned encoders) the clustering products gained the stage timings and the encoder registry.
+#: (learned encoders) the clustering products gained the stage timings and the encoder registry;
+#: then the encoders' faster layers (encoder 2) and the clusterers' own parameter tables and PCA
+#: reduction of wide embeddings (clusters 4).
 CODE_VERSIONS = {"sensor_clouds": "3", "aligned_clouds": "3", "change_distances": "2", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "4",
-                 **{f"encoder_{name}": "1" for name in LEARNED},
-                 **{f"embeddings_{encoder}": "3" for encoder in ENCODERS},
-                 **{f"clusters_{encoder}_{method}": "3" for encoder in ENCODERS for method in CLUSTERERS},
-                 "clustering_metrics": "3", **{f"projections_{encoder}": "3" for encoder in ENCODERS}}
+                 **{f"encoder_{name}": "2" for name in LEARNED},
+                 **{f"embeddings_{encoder}": "4" if encoder in LEARNED else "3" for encoder in ENCODERS},
+                 **{f"clusters_{encoder}_{method}": "4" for encoder in ENCODERS for method in CLUSTERERS},
+                 "clustering_metrics": "4", **{f"projections_{encoder}": "3" for encoder in ENCODERS}}
 #: An input that takes only the clouds of a product that also holds tables (sensor_clouds' frames).
 CLOUDS_ONLY = {"kind": "cloud"}
 

@@ -107,7 +107,8 @@ def embed_cloud(cloud: PointCloud, name: str, params=None, descriptors: Descript
     embedding = learned_embedding(name, values)
     if spec.with_geometric:
         geometric = embed(cloud, "geometric", descriptors)
-        embedding = Embedding(np.concatenate([embedding.values, geometric.values], axis=1),
+        learned = embedding.values * np.float32(params.learned_weight)
+        embedding = Embedding(np.concatenate([learned, geometric.values], axis=1),
                               embedding.names + geometric.names, embedding.groups + geometric.groups)
     seconds["embedding"] = time.perf_counter() - started
     return EncoderRun(embedding, trained, seconds)

@@ -10,46 +10,22 @@ by √(S / K) so that a group spans about as much as a patch does.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
+from gaussianfusion_core.constraints import Between, Constrained, OneOf
 from gaussianfusion_core.errors import InputError
 
 DEVICES = ("cpu", "cuda", "auto")
 
 
 @dataclass(frozen=True)
-class Between:
-    """A number within [low, high] (either end None: open), of ``kind``."""
-
-    kind: type
-    low: float | None = None
-    high: float | None = None
-
-    def check(self, name: str, value) -> None:
-        if not isinstance(value, self.kind) or isinstance(value, bool) or \
-                (self.low is not None and value < self.low) or (self.high is not None and value > self.high):
-            span = f"{'' if self.low is None else self.low} … {'' if self.high is None else self.high}"
-            raise InputError(None, f"{name} must be a {self.kind.__name__} in [{span}], got {value!r}")
-
-
-@dataclass(frozen=True)
-class OneOf:
-    """One of a fixed set of values."""
-
-    options: tuple
-
-    def check(self, name: str, value) -> None:
-        if value not in self.options:
-            raise InputError(None, f"{name} must be one of {', '.join(map(str, self.options))}, got {value!r}")
-
-
-@dataclass(frozen=True)
-class EncoderParams:
+class EncoderParams(Constrained):
     """Training budget and tokenisation shared by every learned encoder. ``steps`` optimiser
     steps of ``batch_patches`` patches; ``seconds``: wall-clock cap (hitting it stops early and is
     recorded, and the run is then no longer byte-reproducible); ``patch_points`` S,
@@ -75,12 +51,7 @@ class EncoderParams:
     }
 
     def __post_init__(self):
-        merged = {}
-        for cls in reversed(type(self).__mro__):
-            merged.update(cls.__dict__.get("constraints", {}))
-        for f in fields(self):
-            if f.name in merged:
-                merged[f.name].check(f.name, getattr(self, f.name))
+        super().__post_init__()
         if self.group_points > self.patch_points or self.groups > self.patch_points:
             raise InputError(None, f"groups ({self.groups}) and group_points ({self.group_points}) "
                                    f"cannot exceed patch_points ({self.patch_points})")
@@ -130,10 +101,26 @@ class PatchEncoder(nn.Module):
 
 
 def gather_points(points: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """``points`` (B, S, C) at ``index`` (B, …) → (B, …, C)."""
-    flat = index.reshape(index.shape[0], -1)
-    picked = torch.gather(points, 1, flat[..., None].expand(-1, -1, points.shape[-1]))
-    return picked.reshape(*index.shape, points.shape[-1])
+    """``points`` (B, S, C) at ``index`` (B, …) → (B, …, C) (one ``index_select`` of the flattened
+    batch, several times faster on CPU than ``gather`` over an expanded index)."""
+    batch, size, channels = points.shape
+    offsets = torch.arange(batch, device=index.device).reshape(-1, *([1] * (index.dim() - 1))) * size
+    picked = points.reshape(batch * size, channels).index_select(0, (index + offsets).reshape(-1))
+    return picked.reshape(*index.shape, channels)
+
+
+def neighbour_max(features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+    """(B, S, C) features max-pooled over each point's neighbours (B, S, k) → (B, S, C): a running
+    maximum over the k neighbour slots (k row selections of the flattened batch), several times
+    faster on CPU than gathering (B, S, k, C) and reducing it, and k times smaller."""
+    batch, size, channels = features.shape
+    flat = features.reshape(batch * size, channels)
+    offsets = torch.arange(batch, device=neighbours.device)[:, None] * size
+    slots = (neighbours + offsets[..., None]).reshape(batch * size, -1).t()
+    pooled = flat.index_select(0, slots[0])
+    for slot in slots[1:]:
+        pooled = torch.maximum(pooled, flat.index_select(0, slot))
+    return pooled.reshape(batch, size, channels)
 
 
 def mlp(*sizes: int, last_activation: bool = True) -> nn.Sequential:
@@ -148,17 +135,20 @@ def mlp(*sizes: int, last_activation: bool = True) -> nn.Sequential:
 
 class MiniPointNet(nn.Module):
     """Point-MAE's group embedding: shared MLP, max-pool, the pooled feature beside each point's,
-    a second shared MLP, max-pool. (…, K, C) → (…, out)."""
+    a second shared MLP, max-pool. (…, K, C) → (…, out). The second MLP's first layer on
+    ``[local, pooled]`` is written as ``A local + B pooled`` so that ``B`` runs once per group."""
 
     def __init__(self, channels: int, out: int):
         super().__init__()
         self.first = mlp(channels, out, out)
-        self.second = mlp(2 * out, out, out, last_activation=False)
+        self.local = nn.Linear(out, out)
+        self.pooled = nn.Linear(out, out, bias=False)
+        self.second = mlp(out, out, last_activation=False)
 
     def forward(self, grouped: torch.Tensor) -> torch.Tensor:
         local = self.first(grouped)
-        pooled = local.max(dim=-2, keepdim=True).values.expand_as(local)
-        return self.second(torch.cat([local, pooled], dim=-1)).max(dim=-2).values
+        pooled = self.pooled(local.amax(dim=-2, keepdim=True))
+        return self.second(F.gelu(self.local(local) + pooled)).amax(dim=-2)
 
 
 class GroupDecoder(nn.Module):
@@ -215,9 +205,12 @@ def propagate(centres: torch.Tensor, features: torch.Tensor, xyz: torch.Tensor) 
 
 
 def knn_positions(points: torch.Tensor, k: int) -> torch.Tensor:
-    """(B, S, k) positions of each point's k nearest points (itself included) in ``points`` (B, S, C):
-    quadratic in the patch size S only."""
-    return torch.cdist(points, points).topk(min(k, points.shape[1]), dim=2, largest=False).indices
+    """(B, S, k) positions of each point's k nearest points (itself included, in no particular
+    order) in ``points`` (B, S, C): quadratic in the patch size S only. Ranked by
+    |x_j|² − 2 x_i·x_j, which orders each row as the distance does, in one batched product."""
+    squared = (points * points).sum(dim=-1)
+    ranking = torch.baddbmm(squared[:, None, :], points, points.transpose(1, 2), alpha=-2.0)
+    return ranking.topk(min(k, points.shape[1]), dim=2, largest=False, sorted=False).indices
 
 
 class TransformerEncoder(nn.Module):

@@ -2,7 +2,7 @@
 
 EdgeConv 1 on the k = 20 nearest points in space, EdgeConv 2 on the k nearest in the first
 layer's feature space (the dynamic graph), each edge feature ``[x_i, x_j − x_i]`` through one shared
-layer and max-pooled over the neighbours; both layers' outputs concatenated and mixed by a linear
+layer with LeakyReLU and max-pooled over the neighbours; both layers' outputs concatenated and mixed by a linear
 layer. Self-supervised objective: each group rebuilt (Chamfer L2) from its centre point's
 feature, a local autoencoder of the neighbourhoods the graph sees.
 
@@ -20,8 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from gaussianfusion_core.constraints import Between
 from gaussianfusion_core.encoders.base import (
-    Between,
     EncoderParams,
     GroupDecoder,
     PatchBatch,
@@ -30,6 +30,7 @@ from gaussianfusion_core.encoders.base import (
     group_reconstruction,
     knn_positions,
     mlp,
+    neighbour_max,
 )
 from gaussianfusion_core.encoders.registry import EncoderSpec
 
@@ -45,8 +46,10 @@ class DGCNNParams(EncoderParams):
 
 class EdgeConv(nn.Module):
     """(B, S, C) features, (B, S, k) neighbour positions → (B, S, out): one shared layer on
-    ``[x_i, x_j − x_i]`` as in DGCNN, computed as ``(Θ − Φ) x_i + Φ x_j`` so that the layer runs
-    once per point and only a sum runs per edge; GELU, max over the neighbours."""
+    ``[x_i, x_j − x_i]`` with LeakyReLU (0.2), max over the neighbours, as in DGCNN. Written as
+    ``(Θ − Φ) x_i + Φ x_j``, and since LeakyReLU is increasing the max over j is taken before it:
+    ``LeakyReLU((Θ − Φ) x_i + max_j Φ x_j)`` — the same function, with only a gather and a max per
+    edge."""
 
     def __init__(self, channels: int, out: int):
         super().__init__()
@@ -54,9 +57,8 @@ class EdgeConv(nn.Module):
         self.neighbour = nn.Linear(channels, out, bias=False)
 
     def forward(self, features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
-        around = gather_points(self.neighbour(features), neighbours)               # (B, S, k, out)
-        centre = self.centre(features) - self.neighbour(features)
-        return F.gelu(centre[:, :, None] + around).max(dim=2).values
+        projected = self.neighbour(features)
+        return F.leaky_relu(self.centre(features) - projected + neighbour_max(projected, neighbours), 0.2)
 
 
 class DGCNN(PatchEncoder):

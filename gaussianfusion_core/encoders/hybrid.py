@@ -5,7 +5,8 @@ its own objective; their per-point features are concatenated and an MLP maps the
 ``out_dims`` (128). Training minimises the sum of the three branch objectives and the
 reconstruction of each group from the fused 128-d feature of its centre point, so the MLP is trained
 too. ``hybrid_geometric`` (our extension) is the same model with today's geometric descriptors
-beside its output, each group of columns standardised to unit weight.
+beside its output, each group of columns standardised to unit weight and the learned group scaled
+by ``learned_weight``.
 
 Deviations: those of the three branches (see their modules); the method trained the fusion
 jointly as well, with no further detail given, so the fusion objective is ours.
@@ -18,8 +19,8 @@ from typing import ClassVar
 
 import torch
 
+from gaussianfusion_core.constraints import Between
 from gaussianfusion_core.encoders.base import (
-    Between,
     GroupDecoder,
     PatchBatch,
     PatchEncoder,
@@ -40,6 +41,16 @@ class HybridParams(PointMAEParams, DGCNNParams, PointNet2Params):
     out_dims: int = 128
 
     constraints: ClassVar[dict] = {"out_dims": Between(int, 2, 4096)}
+
+
+@dataclass(frozen=True)
+class HybridGeometricParams(HybridParams):
+    """``learned_weight``: scale of the learned columns beside the geometric descriptors (1 = the
+    learned group weighs as much as one descriptor group; 0 = the descriptors alone)."""
+
+    learned_weight: float = 0.5
+
+    constraints: ClassVar[dict] = {"learned_weight": Between(float, 0.0, 10.0)}
 
 
 class Hybrid(PatchEncoder):
@@ -67,6 +78,6 @@ class Hybrid(PatchEncoder):
 
 SPECS = [
     EncoderSpec("hybrid", "the method's Concat[PointNet++, EdgeConv, MAE] → MLP → 128-d", HybridParams, Hybrid),
-    EncoderSpec("hybrid_geometric", "hybrid beside the geometric descriptors (our extension)", HybridParams, Hybrid,
-                with_geometric=True),
+    EncoderSpec("hybrid_geometric", "hybrid beside the geometric descriptors (our extension)", HybridGeometricParams,
+                Hybrid, with_geometric=True),
 ]

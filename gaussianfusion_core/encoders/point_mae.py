@@ -19,8 +19,8 @@ from typing import ClassVar
 import torch
 from torch import nn
 
+from gaussianfusion_core.constraints import Between
 from gaussianfusion_core.encoders.base import (
-    Between,
     EncoderParams,
     GroupDecoder,
     MiniPointNet,

@@ -18,8 +18,8 @@ from typing import ClassVar
 
 import torch
 
+from gaussianfusion_core.constraints import Between
 from gaussianfusion_core.encoders.base import (
-    Between,
     EncoderParams,
     GroupDecoder,
     PatchBatch,
@@ -52,7 +52,7 @@ class PointNetAutoencoder(PatchEncoder):
 
     def forward(self, batch: PatchBatch) -> torch.Tensor:
         local = self.points(batch.points)
-        code = local.max(dim=1, keepdim=True).values
+        code = local.amax(dim=1, keepdim=True)
         return torch.cat([local, code.expand_as(local)], dim=-1)
 
     def loss(self, batch: PatchBatch, generator: torch.Generator) -> torch.Tensor:

@@ -7,7 +7,8 @@ back to the G centres and then to every point, each concatenated with that level
 and a shared MLP. Self-supervised objective: each group is rebuilt (Chamfer L2) from the
 propagated feature of its centre point, so the whole down-and-up path is trained.
 
-Deviations for a 2-core CPU budget: two levels instead of four, SSG only (no MSG), width 64; the
+Deviations for a 2-core CPU budget: two levels instead of four, SSG only (no MSG), widths
+w = 64 at SA 1, FP 2 and FP 1 and 2w at SA 2 (PointNet++: 64 → 1,024); the
 objective is ours (PointNet++ was trained with labels).
 """
 
@@ -18,8 +19,8 @@ from typing import ClassVar
 
 import torch
 
+from gaussianfusion_core.constraints import Between
 from gaussianfusion_core.encoders.base import (
-    Between,
     EncoderParams,
     GroupDecoder,
     MiniPointNet,
@@ -48,16 +49,16 @@ class PointNet2(PatchEncoder):
         super().__init__()
         width = params.width
         self.coarse_neighbours = params.coarse_neighbours
-        self.sa1 = MiniPointNet(channels, 2 * width)
-        self.sa2 = MiniPointNet(3 + 2 * width, 4 * width)
-        self.fp2 = mlp(6 * width, 2 * width)
-        self.fp1 = mlp(2 * width + channels, 2 * width, width)
+        self.sa1 = MiniPointNet(channels, width)
+        self.sa2 = MiniPointNet(3 + width, 2 * width)
+        self.fp2 = mlp(3 * width, width)
+        self.fp1 = mlp(width + channels, width, width)
         self.decoder = GroupDecoder(width, params.group_points, channels - 3)
         self.dims = width
 
     def forward(self, batch: PatchBatch) -> torch.Tensor:
         centres = batch.centre_xyz()                                       # (B, G, 3)
-        level1 = self.sa1(batch.grouped())                                 # (B, G, 2w)
+        level1 = self.sa1(batch.grouped())                                 # (B, G, w)
         coarse = max(1, centres.shape[1] // 4)
         nearest = knn_positions(centres, self.coarse_neighbours)[:, :coarse]  # (B, G/4, k)
         offsets = gather_points(centres, nearest) - centres[:, :coarse, None]

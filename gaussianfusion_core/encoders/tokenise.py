@@ -6,7 +6,9 @@ centres × 32 neighbours). Here the same two steps run at two levels:
 1. **Patches** of the cloud: centres by farthest point sampling (``fpsample``'s bucket/kd-line
    FPS, O(N log N)), each patch the ``patch_points`` nearest points of its centre (a
    multi-threaded KD-tree). Centres are added from the points no patch holds until every point is
-   in at least one patch, so every point gets an embedding.
+   in at least one patch, so every point gets an embedding; each added centre is moved to the
+   uncovered point nearest the mean of the uncovered points around it, so that an added patch
+   holds as many of them as it can (fewer patches, less overlap).
 2. **Groups** inside each patch: ``groups`` centres by FPS over the patch's points (vectorised over
    chunks of patches in torch, the first centre the patch's own centre), each group the ``group_points``
    nearest points of the patch. An FPS order's prefix is itself an FPS, so the first ``groups // 4``
@@ -88,7 +90,7 @@ def tokenise(xyz: np.ndarray, patch_points: int, groups: int, group_points: int,
     while not covered.all():
         missing = np.flatnonzero(~covered)
         extra = missing[farthest_points(xyz[missing], max(1, int(np.ceil(len(missing) / size))))]
-        more = _patches(tree, xyz, extra, size)
+        more = _patches(tree, xyz, _recentred(xyz, covered, _patches(tree, xyz, extra, size)), size)
         covered[more.ravel()] = True
         patches = np.concatenate([patches, more])
     group_centres = _patch_fps(xyz, patches, min(groups, size))
@@ -97,6 +99,16 @@ def tokenise(xyz: np.ndarray, patch_points: int, groups: int, group_points: int,
 
 def _patches(tree, xyz: np.ndarray, centres: np.ndarray, size: int) -> np.ndarray:
     return tree.query(xyz[centres], k=size, workers=-1)[1].reshape(len(centres), size).astype(np.int64)
+
+
+def _recentred(xyz: np.ndarray, covered: np.ndarray, balls: np.ndarray) -> np.ndarray:
+    """(P,) for each ball (P, S) of point indices, the uncovered member nearest to the mean of its
+    uncovered members: an added patch centred on the points it is added for, not on their edge."""
+    uncovered = ~covered[balls]                                                       # (P, S)
+    points = xyz[balls]                                                               # (P, S, 3)
+    mean = (points * uncovered[..., None]).sum(axis=1) / uncovered.sum(axis=1)[:, None]
+    distance = np.where(uncovered, ((points - mean[:, None]) ** 2).sum(axis=2), np.inf)
+    return balls[np.arange(len(balls)), distance.argmin(axis=1)]
 
 
 def _patch_fps(xyz: np.ndarray, patches: np.ndarray, count: int) -> np.ndarray:

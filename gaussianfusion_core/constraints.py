@@ -1,0 +1,71 @@
+"""Parameters declared once with their constraints and checked where they enter (a manifest, the
+command line, a call), as scikit-learn's ``_parameter_constraints`` are.
+
+A parameters dataclass derives from ``Constrained`` and declares ``constraints: ClassVar[dict]``
+(field name → ``Between``, ``OneOf`` or ``AscendingPair``); the constraints of every class in its
+MRO are merged, so a subclass adds its own fields' checks to its parent's. A value that breaks one
+is an ``InputError`` naming the field, the rule and the value.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import ClassVar
+
+from gaussianfusion_core.errors import InputError
+
+
+@dataclass(frozen=True)
+class Between:
+    """A number within [low, high] (either end None: open), of ``kind``."""
+
+    kind: type
+    low: float | None = None
+    high: float | None = None
+
+    def check(self, name: str, value) -> None:
+        if not isinstance(value, self.kind) or isinstance(value, bool) or \
+                (self.low is not None and value < self.low) or (self.high is not None and value > self.high):
+            span = f"{'' if self.low is None else self.low} … {'' if self.high is None else self.high}"
+            raise InputError(None, f"{name} must be a {self.kind.__name__} in [{span}], got {value!r}")
+
+
+@dataclass(frozen=True)
+class OneOf:
+    """One of a fixed set of values."""
+
+    options: tuple
+
+    def check(self, name: str, value) -> None:
+        if value not in self.options:
+            raise InputError(None, f"{name} must be one of {', '.join(map(str, self.options))}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class AscendingPair:
+    """Two numbers (low, high) of ``kind``, low ≤ high, both within ``bounds``."""
+
+    bounds: Between
+
+    def check(self, name: str, value) -> None:
+        if not isinstance(value, (tuple, list)) or len(value) != 2:
+            raise InputError(None, f"{name} must be two numbers (low, high), got {value!r}")
+        for end in value:
+            self.bounds.check(name, end)
+        if value[0] > value[1]:
+            raise InputError(None, f"{name} must be (low, high) with low ≤ high, got {tuple(value)!r}")
+
+
+@dataclass(frozen=True)
+class Constrained:
+    """Checks every field that a ``constraints`` entry of the class or its parents names."""
+
+    constraints: ClassVar[dict] = {}
+
+    def __post_init__(self):
+        merged = {}
+        for cls in reversed(type(self).__mro__):
+            merged.update(cls.__dict__.get("constraints", {}))
+        for f in fields(self):
+            if f.name in merged:
+                merged[f.name].check(f.name, getattr(self, f.name))
