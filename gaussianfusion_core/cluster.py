@@ -27,7 +27,7 @@ from typing import Callable, ClassVar
 
 import numpy as np
 
-from gaussianfusion_core.constraints import AscendingPair, Between, Constrained
+from gaussianfusion_core.constraints import AscendingPair, Between, Constrained, from_values
 from gaussianfusion_core.errors import InputError
 
 IGNORED_CLASSES = (1, 7, 18)
@@ -142,17 +142,7 @@ def get_clusterer(name: str) -> ClustererSpec:
 def clusterer_settings(name: str, table: dict | None = None):
     """``name``'s parameters dataclass from a table (manifest ``[clusters.<name>]``, CLI options),
     validated; unknown keys refused naming the known ones."""
-    spec = get_clusterer(name)
-    values = dict(table or {})
-    known = {f.name: f for f in fields(spec.params)}
-    for key, value in list(values.items()):
-        if key not in known:
-            raise InputError(None, f"unknown parameter {key!r} of clusterer {name!r} (use {', '.join(known)})")
-        if isinstance(known[key].default, float) and isinstance(value, int) and not isinstance(value, bool):
-            values[key] = float(value)
-        if isinstance(known[key].default, tuple) and isinstance(value, list):
-            values[key] = tuple(value)
-    return spec.params(**values)
+    return from_values(get_clusterer(name).params, table or {}, f"clusterer {name!r}")
 
 
 def cluster_params(method: str = "kmeans", **values) -> ClusterParams:

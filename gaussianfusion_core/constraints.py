@@ -4,7 +4,8 @@ command line, a call), as scikit-learn's ``_parameter_constraints`` are.
 A parameters dataclass derives from ``Constrained`` and declares ``constraints: ClassVar[dict]``
 (field name → ``Between``, ``OneOf`` or ``AscendingPair``); the constraints of every class in its
 MRO are merged, so a subclass adds its own fields' checks to its parent's. A value that breaks one
-is an ``InputError`` naming the field, the rule and the value.
+is an ``InputError`` naming the field, the rule and the value; ``from_values`` builds one from a
+table, refusing keys it does not have.
 """
 
 from __future__ import annotations
@@ -69,3 +70,19 @@ class Constrained:
         for f in fields(self):
             if f.name in merged:
                 merged[f.name].check(f.name, getattr(self, f.name))
+
+
+def from_values(cls: type, values: dict, owner: str):
+    """``cls(**values)`` from a manifest table or command-line options: a key ``cls`` does not have
+    is refused naming ``owner`` and the keys it has; an int given for a float field is that float,
+    a list given for a tuple field that tuple; the constraints then check every value."""
+    known = {f.name: f for f in fields(cls)}
+    values = dict(values)
+    for key, value in values.items():
+        if key not in known:
+            raise InputError(None, f"unknown parameter {key!r} of {owner} (use {', '.join(known)})")
+        if isinstance(known[key].default, float) and isinstance(value, int) and not isinstance(value, bool):
+            values[key] = float(value)
+        elif isinstance(known[key].default, tuple) and isinstance(value, list):
+            values[key] = tuple(value)
+    return cls(**values)

@@ -16,12 +16,13 @@ from __future__ import annotations
 import importlib
 import pkgutil
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.constraints import from_values
 from gaussianfusion_core.encoders.registry import EncoderSpec
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.features import DescriptorParams, Embedding, embed, standardised
@@ -60,14 +61,7 @@ def encoder_params(name: str, table: dict | None = None, **overrides):
             raise InputError(None, f"encoder {name!r} is not trained and takes no parameters")
         return None
     values = {**(table or {}), **{k: v for k, v in overrides.items() if v is not None}}
-    known = {f.name: f for f in fields(spec.params)}
-    for key in values:
-        if key not in known:
-            raise InputError(None, f"unknown parameter {key!r} of encoder {name!r} (use {', '.join(known)})")
-    for key, value in values.items():
-        if isinstance(known[key].default, float) and isinstance(value, int) and not isinstance(value, bool):
-            values[key] = float(value)
-    return spec.params(**values)
+    return from_values(spec.params, values, f"encoder {name!r}")
 
 
 @dataclass
