@@ -53,7 +53,7 @@ test: install-dji
 test-slow: install-dji
 	$(BIN)/python -m pytest -m "slow and not below_target"
 
-# The probe cases measured below their +0.05 mIoU target (strict expected failures; about 25 min).
+# The probe cases measured below their +0.05 mIoU target (strict expected failures; about 20 min).
 test-below-target: install-dji
 	$(BIN)/python -m pytest -m below_target
 
