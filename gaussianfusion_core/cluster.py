@@ -99,24 +99,31 @@ class HDBSCANParams(Constrained):
 
 
 @dataclass(frozen=True)
-class ClusterParams(Constrained):
-    """One clustering run: ``method`` (a registry name) and its ``settings`` (that clusterer's
-    parameters dataclass; None → its defaults), and what every clusterer shares: ``sample_size``
-    points fitted, ``silhouette_sample`` points scored, ``reduce_dims`` (features wider than this
-    are fitted and assigned on their first ``reduce_dims`` principal components, PCA fitted on the
-    sample; 0 = never), ``regularise_k`` spatial neighbours voting (0 = off), ``seed``."""
+class SharedClusterSettings(Constrained):
+    """What every clusterer shares: ``sample_size`` points fitted, ``silhouette_sample`` points
+    scored, ``reduce_dims`` (features wider than this are fitted and assigned on their first
+    ``reduce_dims`` principal components, PCA fitted on the sample; 0 = never), ``regularise_k``
+    spatial neighbours voting (0 = off)."""
 
-    method: str = "kmeans"
     sample_size: int = 50_000
     silhouette_sample: int = 5_000
     reduce_dims: int = 32
     regularise_k: int = 15
+
+    constraints: ClassVar[dict] = {"sample_size": Between(int, 2), "silhouette_sample": Between(int, 2),
+                                   "reduce_dims": Between(int, 0), "regularise_k": Between(int, 0)}
+
+
+@dataclass(frozen=True)
+class ClusterParams(SharedClusterSettings):
+    """One clustering run: the shared settings, ``method`` (a registry name), its ``settings``
+    (that clusterer's parameters dataclass; None → its defaults) and ``seed``."""
+
+    method: str = "kmeans"
     seed: int = 42
     settings: object = None
 
-    constraints: ClassVar[dict] = {"sample_size": Between(int, 2), "silhouette_sample": Between(int, 2),
-                                   "reduce_dims": Between(int, 0), "regularise_k": Between(int, 0),
-                                   "seed": Between(int, 0)}
+    constraints: ClassVar[dict] = {"seed": Between(int, 0)}
 
     def __post_init__(self):
         spec = get_clusterer(self.method)
@@ -128,8 +135,8 @@ class ClusterParams(Constrained):
                                    f"got {type(self.settings).__name__}")
 
 
-#: What every clusterer shares: the fields of ``ClusterParams`` other than ``method`` and ``settings``.
-SHARED_FIELDS = tuple(f.name for f in fields(ClusterParams) if f.name not in ("method", "settings"))
+#: The shared settings' field names (``SharedClusterSettings``).
+SHARED_FIELDS = tuple(f.name for f in fields(SharedClusterSettings))
 
 
 def get_clusterer(name: str) -> ClustererSpec:
@@ -146,11 +153,11 @@ def clusterer_settings(name: str, table: dict | None = None):
 
 
 def cluster_params(method: str = "kmeans", **values) -> ClusterParams:
-    """A ``ClusterParams`` from flat keyword values: the shared ones (``SHARED_FIELDS``) and the
+    """A ``ClusterParams`` from flat keyword values: the shared ones (``SHARED_FIELDS``, ``seed``) and the
     method's own (``k`` for k-means, ``eps`` for DBSCAN, …); None values are left at their
     defaults."""
     values = {key: value for key, value in values.items() if value is not None}
-    shared = {key: values.pop(key) for key in list(values) if key in SHARED_FIELDS}
+    shared = {key: values.pop(key) for key in list(values) if key in (*SHARED_FIELDS, "seed")}
     return ClusterParams(method=method, settings=clusterer_settings(method, values), **shared)
 
 

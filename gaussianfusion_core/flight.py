@@ -13,7 +13,7 @@ from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-from gaussianfusion_core.cluster import IGNORED_CLASSES, SHARED_FIELDS, ClusterParams
+from gaussianfusion_core.cluster import IGNORED_CLASSES, SHARED_FIELDS, ClusterParams, SharedClusterSettings
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.features import DescriptorParams
 from gaussianfusion_core.io.raster import raster_sidecars
@@ -129,19 +129,14 @@ class IntegrationMetricsParams:
 
 
 @dataclass(frozen=True)
-class ClustersParams:
-    """Every clusterer of the flight: what they share (``sample_size``, ``silhouette_sample``,
-    ``reduce_dims``, ``regularise_k``, as ``gaussianfusion_core.cluster.ClusterParams``; its
-    ``method`` and ``seed`` are set per asset and run, not in the manifest), ``clusterers``: name →
-    that clusterer's parameters (``[clusters.<name>]``, defaults filled in) for every registry
-    clusterer; each run once per seed of ``seeds`` (the first seed's labels are the product);
-    ``ignore_classes``: ASPRS classes left out of the scores against the classification (user
-    classes 64+ always are)."""
+class ClustersParams(SharedClusterSettings):
+    """Every clusterer of the flight: the settings they share (``SharedClusterSettings``; each
+    run's ``method`` and ``seed`` are set per asset and run, not in the manifest), ``clusterers``:
+    name → that clusterer's parameters (``[clusters.<name>]``, defaults filled in) for every
+    registry clusterer; each run once per seed of ``seeds`` (the first seed's labels are the
+    product); ``ignore_classes``: ASPRS classes left out of the scores against the classification
+    (user classes 64+ always are)."""
 
-    sample_size: int = ClusterParams.sample_size
-    silhouette_sample: int = ClusterParams.silhouette_sample
-    reduce_dims: int = ClusterParams.reduce_dims
-    regularise_k: int = ClusterParams.regularise_k
     seeds: tuple[int, ...] = (42, 123, 2025)
     ignore_classes: tuple[int, ...] = IGNORED_CLASSES
     clusterers: dict = field(default_factory=dict)
@@ -149,12 +144,12 @@ class ClustersParams:
     def __post_init__(self):
         from gaussianfusion_core.cluster import CLUSTERERS, clusterer_settings
 
+        super().__post_init__()
         given = dict(self.clusterers)
         object.__setattr__(self, "clusterers", {name: given.get(name) or clusterer_settings(name) for name in CLUSTERERS})
-        self.for_run(next(iter(CLUSTERERS)), 0)  # the shared values checked by ClusterParams' constraints
 
     def for_run(self, method: str, seed: int) -> ClusterParams:
-        shared = {name: getattr(self, name) for name in SHARED_FIELDS if name != "seed"}
+        shared = {name: getattr(self, name) for name in SHARED_FIELDS}
         return ClusterParams(method=method, seed=seed, settings=self.clusterers[method], **shared)
 
 
