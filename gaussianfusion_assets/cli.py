@@ -169,6 +169,26 @@ def _parser() -> argparse.ArgumentParser:
                        help="print one object: encoder, points, dims, steps, loss_first, loss_last, seconds, device")
     embed.set_defaults(run=_embed)
 
+    splats = commands.add_parser("splats", help="one Gaussian splat per point of a cloud → 3DGS PLY or SPZ")
+    splats.add_argument("cloud", type=Path)
+    splats.add_argument("-o", "--output", type=Path, required=True, help="OUT.ply (3DGS layout, extras kept) or OUT.spz")
+    splats.add_argument("--colour", default="rgb", help="rgb, thermal (°C kept per splat) or cluster (labels kept)")
+    splats.add_argument("-k", type=int, default=20, help="neighbours of each splat's covariance (default 20)")
+    splats.add_argument("--json", action="store_true", help="print one object: splats, sh_degree, seconds, …")
+    splats.set_defaults(run=_splats)
+
+    render = commands.add_parser("render", help="splats (.ply/.spz) → PNG through a nadir or oblique view")
+    render.add_argument("splats", type=Path)
+    render.add_argument("--view", default="nadir",
+                        help="nadir (orthographic, north up), oblique (the four oblique views side by side) or "
+                             "one of oblique_000, oblique_090, oblique_180, oblique_270")
+    render.add_argument("-o", "--output", type=Path, required=True, help="OUT.png (transparent where no splat is)")
+    render.add_argument("--width", type=int, default=1024)
+    render.add_argument("--height", type=int, help="default: the scene's aspect (nadir) or 3/4 of the width")
+    render.add_argument("--mode", default="alpha", help="alpha (3DGS compositing) or normalised (the method's Eq. 4.11)")
+    render.add_argument("--json", action="store_true", help="print one object: views, pixels, pairs, seconds")
+    render.set_defaults(run=_render)
+
     encoders = commands.add_parser("encoders", help="the registry of encoders and clusterers")
     encoders.set_defaults(run=_encoders)
 
@@ -474,6 +494,69 @@ def _embed(args) -> int:
         trained = f", {summary['steps']} steps, loss {losses[0]:.4f} → {losses[-1]:.4f}" if losses[0] is not None else ""
         print(f"{args.output}: {len(cloud)} points × {summary['dims']} dims by {args.encoder}{trained} "
               f"in {seconds:.1f} s on {summary['device']}")
+    return 0
+
+
+def _splats(args) -> int:
+    from gaussianfusion_core.io import read_cloud
+    from gaussianfusion_core.splat.files import write_splats
+    from gaussianfusion_core.splat.initialise import SplatParams, splats_from_cloud
+
+    params = SplatParams(k=args.k, colour=args.colour)
+    cloud = read_cloud(args.cloud)
+    started = time.perf_counter()
+    try:
+        splats = splats_from_cloud(cloud, params)
+    except GaussianFusionError as error:
+        raise GaussianFusionError(f"{args.cloud}: {error}") from None
+    write_splats(splats, args.output)
+    unknown = int(len(splats) - splats.extras["colour_known"].sum())
+    summary = {"splats": len(splats), "sh_degree": splats.sh_degree, "colour": args.colour,
+               "unknown_colour": unknown, "extras": sorted(splats.extras), "seconds": time.perf_counter() - started,
+               "output": str(args.output)}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{args.output}: {len(splats)} splats coloured by {args.colour} ({unknown} of unknown colour, drawn "
+              f"magenta) in {summary['seconds']:.1f} s")
+    return 0
+
+
+def _render(args) -> int:
+    from gaussianfusion_core.splat.camera import nadir_view, oblique_views
+    from gaussianfusion_core.splat.files import read_splats, render_rgba, write_png
+    from gaussianfusion_core.splat.rasterise import MODES, gaussians_from_splats, render
+
+    if args.mode not in MODES:
+        raise GaussianFusionError(f"--mode {args.mode!r}: use {' or '.join(MODES)}")
+    if args.output.suffix.lower() != ".png":
+        raise GaussianFusionError(f"{args.output}: renders are written as PNG; name it .png")
+    splats = read_splats(args.splats)
+    if not len(splats):
+        raise GaussianFusionError(f"{args.splats}: holds no splats")
+    if args.view == "nadir":
+        cameras = [nadir_view(splats.centres, args.width, args.height)]
+    else:
+        obliques = {camera.name: camera for camera in oblique_views(splats.centres, width=args.width,
+                                                                     height=args.height or args.width * 3 // 4)}
+        if args.view != "oblique" and args.view not in obliques:
+            raise GaussianFusionError(f"--view {args.view!r}: use nadir, oblique or one of {', '.join(obliques)}")
+        cameras = list(obliques.values()) if args.view == "oblique" else [obliques[args.view]]
+    started, pairs, images = time.perf_counter(), 0, []
+    gaussians = gaussians_from_splats(splats)
+    for camera in cameras:
+        out = render(gaussians, camera, args.mode)
+        pairs += out.pairs
+        images.append(render_rgba(out.image.numpy(), out.coverage.numpy(), args.mode))
+    write_png(np.concatenate(images, axis=1), args.output)
+    summary = {"views": [camera.name for camera in cameras], "width": cameras[0].width, "height": cameras[0].height,
+               "splats": len(splats), "pairs": pairs, "mode": args.mode, "seconds": time.perf_counter() - started,
+               "output": str(args.output)}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{args.output}: {', '.join(summary['views'])} of {len(splats)} splats, {summary['width']} × "
+              f"{summary['height']} px, {args.mode} mode, in {summary['seconds']:.1f} s")
     return 0
 
 

@@ -16,6 +16,7 @@ column's mean.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -121,31 +122,53 @@ def height_above_ground(cloud: PointCloud, params: DescriptorParams = Descriptor
 GAUSSIAN_K, GAUSSIAN_BLOCK = 20, 100_000
 
 
-def gaussian_descriptor(cloud: PointCloud, k: int = GAUSSIAN_K) -> dict[str, np.ndarray]:
-    """The Gaussian descriptor ``[μ; eig(Σ); α; r, g, b; τ; n]`` of each point's k-neighbourhood
-    (the point included): μ (3) the neighbourhood mean minus the point, eig(Σ) (3) the covariance
-    eigenvalues largest first (CRS units²), α the local density k / (4/3 π r_k³) over its 95th
-    percentile, clipped to 1 (the opacity a splat would take), r, g, b and τ when the cloud has them,
-    n (3) the normal (smallest eigenvector, +Z). Name → (N,) float32."""
-    xyz = (cloud.xyz - cloud.xyz.mean(axis=0)).astype(np.float32)
-    k = min(k, len(cloud))
-    neighbours, squared = _knn(xyz, k)
-    columns = {name: np.empty(len(cloud), dtype=np.float32)
-               for name in ("mu_x", "mu_y", "mu_z", "eig_1", "eig_2", "eig_3", "normal_x", "normal_y", "normal_z")}
-    for start in range(0, len(cloud), GAUSSIAN_BLOCK):
+class LocalGaussians(NamedTuple):
+    """Each point's k-neighbourhood as a Gaussian: ``offset`` (N, 3) its mean minus the point,
+    ``eigenvalues`` (N, 3) of its covariance, ascending (CRS units²), ``eigenvectors`` (N, 3, 3)
+    the matching unit columns, ``opacity`` (N,) the local density k / (4/3 π r_k³) over its 95th
+    percentile, clipped to 1 (the method's splat opacity)."""
+
+    offset: np.ndarray
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray
+    opacity: np.ndarray
+
+
+def local_gaussians(xyz: np.ndarray, k: int = GAUSSIAN_K) -> LocalGaussians:
+    """``LocalGaussians`` of ``xyz`` (N, 3), the point itself among its k nearest (a multi-threaded
+    KD-tree; covariances in blocks of ``GAUSSIAN_BLOCK`` points, float64)."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    k = min(k, len(xyz))
+    neighbours, squared = _knn((xyz - xyz.mean(axis=0)).astype(np.float32), k)
+    offset = np.empty((len(xyz), 3))
+    eigenvalues, eigenvectors = np.empty((len(xyz), 3)), np.empty((len(xyz), 3, 3))
+    for start in range(0, len(xyz), GAUSSIAN_BLOCK):
         block = slice(start, start + GAUSSIAN_BLOCK)
-        points = xyz[neighbours[block]].astype(np.float64)  # (n, k, 3)
+        points = xyz[neighbours[block]]  # (n, k, 3)
         mean = points.mean(axis=1)
         centred = points - mean[:, None]
-        values, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred) / k)
-        normal = vectors[:, :, 0] * np.where(vectors[:, 2:3, 0] < 0, -1, 1)
-        for axis, name in enumerate("xyz"):
-            columns[f"mu_{name}"][block] = mean[:, axis] - xyz[block, axis]
-            columns[f"normal_{name}"][block] = normal[:, axis]
-        for rank in range(3):
-            columns[f"eig_{rank + 1}"][block] = values[:, 2 - rank]
+        eigenvalues[block], eigenvectors[block] = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred) / k)
+        offset[block] = mean - xyz[block]
     density = k / (4 / 3 * np.pi * np.maximum(np.sqrt(squared[:, -1]), 1e-6) ** 3)
-    columns["alpha"] = np.clip(density / np.percentile(density, 95), 0, 1).astype(np.float32)
+    return LocalGaussians(offset, np.maximum(eigenvalues, 0.0), eigenvectors,
+                          np.clip(density / np.percentile(density, 95), 0, 1))
+
+
+def gaussian_descriptor(cloud: PointCloud, k: int = GAUSSIAN_K) -> dict[str, np.ndarray]:
+    """The Gaussian descriptor ``[μ; eig(Σ); α; r, g, b; τ; n]`` of each point's k-neighbourhood
+    (``local_gaussians``): μ (3) the neighbourhood mean minus the point, eig(Σ) (3) the covariance
+    eigenvalues largest first (CRS units²), α the density opacity, r, g, b and τ when the cloud has
+    them, n (3) the normal (smallest eigenvector, +Z). Name → (N,) float32."""
+    local = local_gaussians(cloud.xyz, k)
+    normal = local.eigenvectors[:, :, 0] * np.where(local.eigenvectors[:, 2:3, 0] < 0, -1, 1)
+    columns = {}
+    for axis, name in enumerate("xyz"):
+        columns[f"mu_{name}"] = local.offset[:, axis].astype(np.float32)
+    for rank in range(3):
+        columns[f"eig_{rank + 1}"] = local.eigenvalues[:, 2 - rank].astype(np.float32)
+    for axis, name in enumerate("xyz"):
+        columns[f"normal_{name}"] = normal[:, axis].astype(np.float32)
+    columns["alpha"] = local.opacity.astype(np.float32)
     for name in ("red", "green", "blue", "tau"):
         if name in cloud.attrs:
             columns[name] = np.asarray(cloud.attrs[name], dtype=np.float32)
