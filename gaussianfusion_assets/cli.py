@@ -172,7 +172,8 @@ def _parser() -> argparse.ArgumentParser:
     splats = commands.add_parser("splats", help="one Gaussian splat per point of a cloud → 3DGS PLY or SPZ")
     splats.add_argument("cloud", type=Path)
     splats.add_argument("-o", "--output", type=Path, required=True, help="OUT.ply (3DGS layout, extras kept) or OUT.spz")
-    splats.add_argument("--colour", default="rgb", help="rgb, thermal (°C kept per splat) or cluster (labels kept)")
+    splats.add_argument("--colour", default="auto", help="auto (rgb, else thermal, else elevation), rgb, thermal "
+                                                         "(°C kept per splat), cluster (labels kept) or elevation")
     splats.add_argument("-k", type=int, default=20, help="neighbours of each splat's covariance (default 20)")
     splats.add_argument("--json", action="store_true", help="print one object: splats, sh_degree, seconds, …")
     splats.set_defaults(run=_splats)
@@ -197,9 +198,8 @@ def _parser() -> argparse.ArgumentParser:
                              help="a flight id (repeatable); default every flight")
     materialize.add_argument("--flights-root", type=Path, help="default $GAUSSIANFUSION_FLIGHTS or fixtures/flights")
     materialize.add_argument("--group", action="append", dest="groups", metavar="GROUP",
-                             choices=["integration", "change", "encoders", "clustering"],
                              help="only the assets of this group (repeatable): integration, change, encoders, "
-                                  "clustering")
+                                  "clustering, splats")
     materialize.set_defaults(run=_materialize)
     return parser
 
@@ -500,10 +500,12 @@ def _embed(args) -> int:
 def _splats(args) -> int:
     from gaussianfusion_core.io import read_cloud
     from gaussianfusion_core.splat.files import write_splats
-    from gaussianfusion_core.splat.initialise import SplatParams, splats_from_cloud
+    from gaussianfusion_core.splat.initialise import SplatParams, automatic_colouring, splats_from_cloud
 
-    params = SplatParams(k=args.k, colour=args.colour)
+    SplatParams(k=args.k, colour=args.colour)
     cloud = read_cloud(args.cloud)
+    colour = automatic_colouring(cloud) if args.colour == "auto" else args.colour
+    params = SplatParams(k=args.k, colour=colour)
     started = time.perf_counter()
     try:
         splats = splats_from_cloud(cloud, params)
@@ -511,13 +513,13 @@ def _splats(args) -> int:
         raise GaussianFusionError(f"{args.cloud}: {error}") from None
     write_splats(splats, args.output)
     unknown = int(len(splats) - splats.extras["colour_known"].sum())
-    summary = {"splats": len(splats), "sh_degree": splats.sh_degree, "colour": args.colour,
+    summary = {"splats": len(splats), "sh_degree": splats.sh_degree, "colour": colour,
                "unknown_colour": unknown, "extras": sorted(splats.extras), "seconds": time.perf_counter() - started,
                "output": str(args.output)}
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"{args.output}: {len(splats)} splats coloured by {args.colour} ({unknown} of unknown colour, drawn "
+        print(f"{args.output}: {len(splats)} splats coloured by {colour} ({unknown} of unknown colour, drawn "
               f"magenta) in {summary['seconds']:.1f} s")
     return 0
 
@@ -525,10 +527,11 @@ def _splats(args) -> int:
 def _render(args) -> int:
     from gaussianfusion_core.splat.camera import nadir_view, oblique_views
     from gaussianfusion_core.splat.files import read_splats, render_rgba, write_png
-    from gaussianfusion_core.splat.rasterise import MODES, gaussians_from_splats, render
+    from gaussianfusion_core.splat.gaussians import RENDER_MODES
+    from gaussianfusion_core.splat.rasterise import gaussians_from_splats, render
 
-    if args.mode not in MODES:
-        raise GaussianFusionError(f"--mode {args.mode!r}: use {' or '.join(MODES)}")
+    if args.mode not in RENDER_MODES:
+        raise GaussianFusionError(f"--mode {args.mode!r}: use {' or '.join(RENDER_MODES)}")
     if args.output.suffix.lower() != ".png":
         raise GaussianFusionError(f"{args.output}: renders are written as PNG; name it .png")
     splats = read_splats(args.splats)

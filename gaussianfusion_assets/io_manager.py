@@ -3,7 +3,8 @@
 A cloud is ``<asset>.laz`` (LAZ 1.4, attributes as extra bytes), a table ``<asset>.parquet``; a
 dict of named products is one file each — ``<name>.laz`` (cloud), ``<name>.parquet`` (table),
 ``<name>.png`` (figure, bytes), and bytes under a name with its own suffix (``weights.safetensors``,
-``model.json``) as that file; an input declared with ``metadata={"part": name}`` reads only that one,
+``model.json``, ``splats.ply``, ``splats.spz``) as that file. Read back, each part is keyed as the
+asset named it (``weights.safetensors``; ``plan_view`` for a figure); an input declared with ``metadata={"part": name}`` reads only that one,
 with ``metadata={"kind": "cloud"}`` only the clouds. Each product folder is first written under a
 temporary name and swapped in by rename, so a failed write leaves the previous product intact.
 Nothing is pickled.
@@ -24,7 +25,7 @@ from gaussianfusion_core.io import read_las, write_las
 
 
 #: Byte products kept under their own name; read back as bytes.
-BYTES_SUFFIXES = (".safetensors", ".json")
+BYTES_SUFFIXES = (".safetensors", ".json", ".ply", ".spz")
 
 
 def product_folder(products_root: str | Path, flight_id: str, asset: str) -> Path:
@@ -66,11 +67,16 @@ def read_product(folder: Path, asset: str, part: str | None = None, kind: str | 
     readers = {".laz": read_las} if kind == "cloud" else {
         ".laz": read_las, ".parquet": pd.read_parquet, ".png": Path.read_bytes,
         **{suffix: Path.read_bytes for suffix in BYTES_SUFFIXES}}
-    parts = {path.stem: readers[path.suffix](path) for path in sorted(folder.iterdir())
-             if path.suffix in readers and part in (None, path.stem)} if folder.is_dir() else {}
+    # each part under the name the asset gave it: byte files with their suffix, the rest by stem
+    parts = {_part_name(path): readers[path.suffix](path) for path in sorted(folder.iterdir())
+             if path.suffix in readers and part in (None, _part_name(path))} if folder.is_dir() else {}
     if not parts:
         raise FileNotFoundError(f"{folder}: no product found; materialize {asset!r} first")
     return parts if part is None else parts[part]
+
+
+def _part_name(path: Path) -> str:
+    return path.name if path.suffix in BYTES_SUFFIXES else path.stem
 
 
 class ProductsIOManager(dg.ConfigurableIOManager):

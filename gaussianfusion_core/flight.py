@@ -18,6 +18,8 @@ from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.features import DescriptorParams
 from gaussianfusion_core.io.raster import raster_sidecars
 from gaussianfusion_core.project import ProjectionParams
+from gaussianfusion_core.splat.initialise import SplatParams
+from gaussianfusion_core.splat.renders import RenderParams
 from gaussianfusion_core.io.exif import ALTITUDE_MODES
 from gaussianfusion_core.thermal import TauScale, ThermalParams
 from gaussianfusion_core.transfer import SAMPLING_METHODS
@@ -192,6 +194,8 @@ STAGE_PARAMS: dict[str, type] = {
     "clusters": ClustersParams,
     "projections": ProjectionParams,
     "encoders": EncodersParams,
+    "splats": SplatParams,
+    "renders": RenderParams,
 }
 TOP_LEVEL_KEYS = ("flight", "inputs", *STAGE_PARAMS)
 FLIGHT_KEYS = ("name", "crs")
@@ -279,6 +283,16 @@ def inputs_fingerprint(manifest: FlightManifest) -> str:
             digest.update(relative(file).encode())
             digest.update(file_sha256(file).encode() if file.is_file() else b"missing")
     return digest.hexdigest()
+
+
+def rgb_orthophoto(manifest: FlightManifest) -> RasterInput | None:
+    """The flight's first raster whose first three bands are red, green, blue (an orthophoto that
+    renders can be scored against), or None."""
+    for spec in manifest.inputs.values():
+        for raster in spec.rasters:
+            if tuple(raster.bands[:3]) == ("red", "green", "blue"):
+                return raster
+    return None
 
 
 def stage_fingerprint(manifest: FlightManifest, stage: str) -> str:

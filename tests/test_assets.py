@@ -552,3 +552,39 @@ def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(in
     assert rerun == {"encoder_pointnet", "embeddings_pointnet", "projections_pointnet", "clustering_metrics",
                      *{f"clusters_pointnet_{method}" for method in ("kmeans", "dbscan", "hdbscan")}}
 
+
+
+@pytest.mark.slow
+def test_splats_and_renders_are_products_scored_against_the_orthophoto(instance, settings, mlflow_store):
+    """The splats group on the IGN flight: 3DGS PLY + SPZ of every fused point, renders in every
+    colouring the flight has (rgb, and the clusters of clusters_geometric_kmeans), the nadir
+    render's PSNR against the orthophoto above a flat colour's, and a [renders] change re-rendering
+    only the renders."""
+    from matplotlib import image as mpimg
+    from mlflow.tracking import MlflowClient
+
+    from gaussianfusion_core.splat.files import read_splats
+
+    edit_manifest(settings, IGN, 'enabled = ["hybrid_geometric"]', "enabled = []")
+    edit_manifest(settings, IGN, "sample_size = 20000", "sample_size = 5000\n[projections]\nsample_size = 300")
+    groups = ("integration", "encoders", "clustering", "splats")
+    assert set(statuses(instance, settings, IGN, groups).values()) == {"materialized"}
+    product = settings.products_root / IGN
+    fused = read_cloud(product / "fused_cloud" / "fused_cloud.laz")
+    splats = read_splats(product / "splats" / "splats.ply")
+    assert len(splats) == len(fused) == len(read_splats(product / "splats" / "splats.spz"))
+    assert np.allclose(splats.centres + splats.origin, fused.xyz + fused.origin, atol=1e-3)
+    renders = {path.stem for path in (product / "renders").iterdir()}
+    assert renders == {"contact_sheet", *{f"{colouring}_{view}" for colouring in ("rgb", "cluster")
+                                          for view in ("nadir", "oblique_000", "oblique_090", "oblique_180", "oblique_270")}}
+    nadir = mpimg.imread(product / "renders" / "rgb_nadir.png")
+    assert nadir.shape[1] == 512 and nadir.shape[2] == 4 and nadir[..., 3].mean() > 0.5
+    client = MlflowClient(tracking_uri=mlflow_store[0])
+    experiment = client.get_experiment_by_name(f"gaussianfusion/{IGN}")
+    run = client.search_runs([experiment.experiment_id], filter_string="tags.asset = 'renders'")[0]
+    assert run.data.metrics["orthophoto_psnr_db"] > run.data.metrics["flat_colour_psnr_db"] + 5
+    assert "contact_sheet.png" in {item.path for item in client.list_artifacts(run.info.run_id)}
+    edit_manifest(settings, IGN, "[projections]", "[renders]\nwidth = 256\n[projections]")
+    rerun = {asset for asset, status in statuses(instance, settings, IGN, groups).items() if status == "materialized"}
+    assert rerun == {"renders"}
+    assert mpimg.imread(product / "renders" / "rgb_nadir.png").shape[1] == 256

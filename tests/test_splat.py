@@ -130,7 +130,8 @@ def test_thermal_colouring_keeps_celsius_and_cluster_colouring_keeps_labels(ign_
     assert np.array_equal(clusters.extras["cluster"], labels)
     assert np.allclose(clusters.colours()[labels == -1], 0.5, atol=1e-6)
     assert np.allclose(clusters.colours()[labels == 3], colormaps["tab20"].colors[3], atol=1e-6)
-    assert set(COLOURINGS) == {"rgb", "thermal", "cluster"}
+    assert set(COLOURINGS) == {"rgb", "thermal", "cluster", "elevation"}
+    assert "temperature" in splats_from_cloud(cloud).extras                 # auto: thermal here, °C kept
 
 
 def test_rotation_quaternion_round_trip_on_real_principal_axes(ign_splats):

@@ -4,14 +4,14 @@
 ``<stage>_params`` source per stage and one ``encoder_<name>_params`` per learned encoder (observed:
 hash of those parameters) feed the groups: ``integration`` (sensor_clouds → aligned_clouds →
 fused_cloud, the fused combinations, integration_metrics), ``change`` (change_distances),
-``encoders`` (encoder_<name>) and ``clustering`` (embeddings, clusters, clustering_metrics,
-projections). Because each asset depends only on its own parameter sources, changing one stage's
+``encoders`` (encoder_<name>), ``clustering`` (embeddings, clusters, clustering_metrics,
+projections) and ``splats`` (splats, renders). Because each asset depends only on its own parameter sources, changing one stage's
 parameters (or one encoder's) makes that asset and what is downstream of it stale, and nothing upstream.
 """
 
 import dagster as dg
 
-from gaussianfusion_assets.assets import change, clustering, encoders, integration
+from gaussianfusion_assets.assets import change, clustering, encoders, integration, splats
 from gaussianfusion_assets.assets.common import (
     CODE_VERSIONS,
     FLIGHTS,
@@ -20,7 +20,8 @@ from gaussianfusion_assets.assets.common import (
     params_source_name,
 )
 
-GROUPS = {"integration": integration, "change": change, "encoders": encoders, "clustering": clustering}
+GROUPS = {"integration": integration, "change": change, "encoders": encoders, "clustering": clustering,
+          "splats": splats}
 FLIGHT_ASSETS = [asset for group, module in GROUPS.items()
                  for asset in dg.load_assets_from_modules([module], group_name=group)]
 ALL_ASSETS = [*SOURCE_ASSETS, *FLIGHT_ASSETS]

@@ -51,11 +51,11 @@ def embeddings_asset(encoder: str) -> dg.AssetsDefinition:
         manifest = flights.manifest(context.partition_key)
         trained = None
         if spec.learned:
-            card = json.loads(model["model"]["model"])
+            card = json.loads(model["model"]["model.json"])
             if not card.get("enabled"):
                 context.add_output_metadata({"note": card["note"]})
                 return {EMBEDDING: pd.DataFrame(), TIMING: pd.DataFrame()}
-            trained = training.load(spec, model["model"]["weights"], card)
+            trained = training.load(spec, model["model"]["weights.safetensors"], card)
         run = embed_cloud(fused_cloud, encoder, descriptors=manifest.params("embeddings"), trained=trained)
         seconds = dict(run.seconds, training=trained.card["seconds"] if trained else 0.0)
         report(context, mlflow, manifest, "embeddings", started,

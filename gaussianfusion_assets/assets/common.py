@@ -40,7 +40,8 @@ CODE_VERSIONS = {"sensor_clouds": "3", "aligned_clouds": "3", "change_distances"
                  **{f"encoder_{name}": "2" for name in LEARNED},
                  **{f"embeddings_{encoder}": "4" if encoder in LEARNED else "3" for encoder in ENCODERS},
                  **{f"clusters_{encoder}_{method}": "4" for encoder in ENCODERS for method in CLUSTERERS},
-                 "clustering_metrics": "4", **{f"projections_{encoder}": "3" for encoder in ENCODERS}}
+                 "clustering_metrics": "4", **{f"projections_{encoder}": "3" for encoder in ENCODERS},
+                 "splats": "1", "renders": "1"}
 #: An input that takes only the clouds of a product that also holds tables (sensor_clouds' frames).
 CLOUDS_ONLY = {"kind": "cloud"}
 

@@ -51,13 +51,22 @@ def render_rgba(image: np.ndarray, coverage: np.ndarray, mode: str = "alpha") ->
     return np.round(rgba * 255).astype(np.uint8)
 
 
-def write_png(rgba: np.ndarray, path: str | Path) -> Path:
-    """Write an (H, W, 3 or 4) uint8 image as PNG, atomically."""
+def png_bytes(rgba: np.ndarray) -> bytes:
+    """An (H, W, 3 or 4) uint8 image as PNG bytes."""
+    import io
+
     from matplotlib import image as mpimg
 
+    buffer = io.BytesIO()
+    mpimg.imsave(buffer, rgba, format="png")
+    return buffer.getvalue()
+
+
+def write_png(rgba: np.ndarray, path: str | Path) -> Path:
+    """Write an (H, W, 3 or 4) uint8 image as PNG, atomically."""
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise InputError(path, "renders are written as PNG; name the file .png")
     with atomic_path(path) as temporary:
-        mpimg.imsave(temporary, rgba, format="png")
+        temporary.write_bytes(png_bytes(rgba))
     return path

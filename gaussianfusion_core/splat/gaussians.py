@@ -16,6 +16,8 @@ import numpy as np
 
 from gaussianfusion_core.errors import InputError
 
+#: How splats are composited (``rasterise``): 3DGS's front-to-back alpha, or the method's normalised weights.
+RENDER_MODES = ("alpha", "normalised")
 SH_C0 = 0.28209479177387814  # the degree-0 real spherical harmonic, 1 / (2√π)
 #: Coefficients per channel beyond the DC term for each SH degree.
 SH_REST = {0: 0, 1: 3, 2: 8, 3: 15}

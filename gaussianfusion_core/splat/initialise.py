@@ -15,7 +15,12 @@ Colourings (``COLOURINGS``, one function each; the CLI and the assets read this 
   matplotlib's ``inferno`` over the 2nd–98th percentile of the flight (clipped), the value kept
   per splat as the ``temperature`` (or ``tau``) extra;
 - ``cluster``: the ``cluster`` labels through matplotlib's ``tab20`` palette (label mod 20), noise
-  (−1) mid-grey, the label kept as the ``cluster`` extra.
+  (−1) mid-grey, the label kept as the ``cluster`` extra;
+- ``elevation``: z through matplotlib's ``viridis`` over the 2nd–98th percentile (for a cloud with
+  neither colour nor temperature).
+
+``auto`` (the default) picks ``rgb``, else ``thermal``, else ``elevation``. A ``temperature`` the
+cloud carries is kept as an extra whatever the colouring.
 
 A colour that is unknown (NaN in the cloud) is drawn magenta (1, 0, 1), never black, and the
 ``colour_known`` extra (1 known, 0 unknown) says which splats these are.
@@ -37,6 +42,7 @@ from gaussianfusion_core.splat.gaussians import Splats, logit, rgb_to_sh, rotati
 UNKNOWN_COLOUR = (1.0, 0.0, 1.0)
 NOISE_COLOUR = (0.5, 0.5, 0.5)
 THERMAL_COLOUR_MAP = "inferno"
+ELEVATION_COLOUR_MAP = "viridis"
 CLUSTER_PALETTE = "tab20"
 OPACITY_RANGE = (1 / 255, 254 / 255)
 
@@ -79,6 +85,15 @@ def thermal_colours(cloud: PointCloud) -> tuple[np.ndarray, dict[str, np.ndarray
     return rgb, {name: values.astype(np.float32)}
 
 
+@colouring("elevation")
+def elevation_colours(cloud: PointCloud) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    from matplotlib import colormaps
+
+    z = cloud.xyz[:, 2]
+    low, high = np.percentile(z, [2, 98])
+    return colormaps[ELEVATION_COLOUR_MAP](np.clip((z - low) / (high - low if high > low else 1.0), 0, 1))[:, :3], {}
+
+
 @colouring("cluster")
 def cluster_colours(cloud: PointCloud) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     from matplotlib import colormaps
@@ -94,14 +109,14 @@ def cluster_colours(cloud: PointCloud) -> tuple[np.ndarray, dict[str, np.ndarray
 @dataclass(frozen=True)
 class SplatParams(Constrained):
     """``k`` neighbours of each covariance; ``regularisation`` λ added to every covariance (CRS
-    units²); ``colour``: a name in ``COLOURINGS``."""
+    units²); ``colour``: ``auto`` or a name in ``COLOURINGS``."""
 
     k: int = 20
     regularisation: float = 1e-4
-    colour: str = "rgb"
+    colour: str = "auto"
 
     constraints: ClassVar[dict] = {"k": Between(int, 3, 256), "regularisation": Between(float, 0.0, 1e3),
-                                   "colour": OneOf(tuple(COLOURINGS))}
+                                   "colour": OneOf(("auto", *COLOURINGS))}
 
 
 def splats_from_cloud(cloud: PointCloud, params: SplatParams = SplatParams()) -> Splats:
@@ -110,7 +125,7 @@ def splats_from_cloud(cloud: PointCloud, params: SplatParams = SplatParams()) ->
         raise InputError(None, f"a cloud of {len(cloud)} points has fewer than k = {params.k} for each splat's covariance")
     if not np.isfinite(cloud.xyz).all():
         raise InputError(None, f"{int((~np.isfinite(cloud.xyz)).any(axis=1).sum())} points have non-finite coordinates")
-    rgb, extras = COLOURINGS[params.colour](cloud)
+    rgb, extras = COLOURINGS[automatic_colouring(cloud) if params.colour == "auto" else params.colour](cloud)
     local = local_gaussians(cloud.xyz, params.k)
     axes = local.eigenvectors.copy()
     axes[:, :, 0] *= np.sign(np.linalg.det(axes))[:, None]                 # right-handed: a rotation
@@ -119,10 +134,20 @@ def splats_from_cloud(cloud: PointCloud, params: SplatParams = SplatParams()) ->
         opacity = opacity * np.nan_to_num(np.clip(np.asarray(cloud.attrs["confidence"], float), 0, 1), nan=0.0)
     known = np.isfinite(rgb).all(axis=1)
     rgb = np.where(known[:, None], rgb, UNKNOWN_COLOUR)
+    if "temperature" in cloud.attrs:                                       # °C kept whatever the colouring
+        extras.setdefault("temperature", np.asarray(cloud.attrs["temperature"], dtype=np.float32))
     return Splats(centres=cloud.xyz, log_scales=0.5 * np.log(local.eigenvalues + params.regularisation),
                   quaternions=rotation_to_quaternion(axes), opacity_logits=logit(np.clip(opacity, *OPACITY_RANGE)),
                   sh_dc=rgb_to_sh(rgb), origin=cloud.origin, crs=cloud.crs,
                   extras={**extras, "colour_known": known.astype(np.uint8)})
+
+
+def automatic_colouring(cloud: PointCloud) -> str:
+    """``rgb`` when the cloud has red, green and blue, else ``thermal`` when it has a temperature
+    (or τ), else ``elevation``."""
+    if all(name in cloud.attrs for name in ("red", "green", "blue")):
+        return "rgb"
+    return "thermal" if "temperature" in cloud.attrs or "tau" in cloud.attrs else "elevation"
 
 
 def recoloured(splats: Splats, cloud: PointCloud, colour: str) -> Splats:

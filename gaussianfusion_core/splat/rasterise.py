@@ -32,9 +32,8 @@ import torch
 
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.splat.camera import Camera
-from gaussianfusion_core.splat.gaussians import Splats, covariance
+from gaussianfusion_core.splat.gaussians import RENDER_MODES, Splats, covariance
 
-MODES = ("alpha", "normalised")
 BAND_ROWS = 64
 LOW_PASS = 0.3          # px², 3DGS's dilation of every projected covariance (alpha mode)
 SIGMA_P = 1.8           # px, the method's footprint floor (normalised mode)
@@ -178,8 +177,8 @@ def render(gaussians: Gaussians, camera: Camera, mode: str = "alpha", background
            max_splats: int = 12) -> Render:
     """Render ``gaussians`` through ``camera`` (see the module); ``background`` (C,) defaults to 0
     in alpha mode's transmittance term and to NaN (no splat: unknown, not black) in the normalised mode."""
-    if mode not in MODES:
-        raise InputError(None, f"unknown render mode {mode!r} (use {', '.join(MODES)})")
+    if mode not in RENDER_MODES:
+        raise InputError(None, f"unknown render mode {mode!r} (use {', '.join(RENDER_MODES)})")
     projected = project(gaussians, camera, LOW_PASS if mode == "alpha" else SIGMA_P ** 2)
     colours = evaluate_colours(gaussians, camera)
     opacity = torch.sigmoid(gaussians.opacity_logits)
