@@ -158,6 +158,10 @@ def test_ply_we_write_reads_back_identically_with_plyfile_and_gsply(ign_splats, 
     back = read_splats(path)
     assert np.allclose(back.centres, ign_splats.centres, atol=1e-4)      # float32 offsets from the origin
     assert np.array_equal(back.origin, ign_splats.origin) and back.crs == ign_splats.crs
+    from dataclasses import replace
+
+    accented = replace(ign_splats, crs=ign_splats.crs.replace("Lambert-93", "Lambert-93 « réseau géodésique »\n"))
+    assert read_splats(write_splats(accented, tmp_path / "accented.ply")).crs == accented.crs
     assert np.array_equal(back.extras["colour_known"], ign_splats.extras["colour_known"])
 
 

@@ -10,12 +10,14 @@ back as integers.
 
 Centres are written relative to the splats' origin (float32 keeps sub-millimetre offsets within
 a few kilometres); the origin and the CRS travel in ``comment`` lines (``gaussianfusion origin X Y Z``,
-``gaussianfusion crs WKT``, ``gaussianfusion antialiased``), so that reading gives the float64 georeferenced splats back. A file
+``gaussianfusion crs "WKT"`` — the WKT as a JSON string, so any character fits PLY's ASCII
+comments —, ``gaussianfusion antialiased``), so that reading gives the float64 georeferenced splats back. A file
 without them reads with origin 0.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -60,8 +62,8 @@ def write_splats_ply(splats: Splats, path: str | Path) -> Path:
     comments = [f"{ORIGIN_COMMENT} {' '.join(repr(float(v)) for v in splats.origin)}"]
     if splats.antialiased:
         comments.append(ANTIALIASED_COMMENT)
-    if splats.crs and "\n" not in splats.crs:
-        comments.append(f"{CRS_COMMENT} {splats.crs}")
+    if splats.crs:
+        comments.append(f"{CRS_COMMENT} {json.dumps(splats.crs)}")     # a JSON string: ASCII, one line
     path = Path(path)
     with atomic_path(path) as temporary:
         PlyData([PlyElement.describe(vertices, "vertex")], text=False, byte_order="<",
@@ -103,7 +105,10 @@ def read_splats_ply(path: str | Path) -> Splats:
         elif comment.strip() == ANTIALIASED_COMMENT:
             antialiased = True
         elif comment.startswith(CRS_COMMENT):
-            crs = comment[len(CRS_COMMENT):].strip() or None
+            try:
+                crs = json.loads(comment[len(CRS_COMMENT):].strip()) or None
+            except json.JSONDecodeError:
+                raise InputError(path, f"unreadable CRS comment {comment[:60]!r}") from None
     sh_rest = stacked(*rest_names).reshape(n, 3, rest).transpose(0, 2, 1) if rest else None
     extras = {name: np.asarray(vertices[name]).astype(INTEGER_EXTRAS.get(name, np.float32)) for name in names
               if name not in STANDARD and not name.startswith("f_rest_")}

@@ -7,8 +7,9 @@
    behind ``near`` or whose 3σ footprint misses the image are culled.
 2. **Binning**: each splat's footprint, its 3σ box clipped to the image, is cut into the bands of
    ``BAND_ROWS`` image rows it touches; every (pixel, splat) pair of a band is listed, and the
-   pairs sorted by pixel and, within a pixel, by depth (one sort of integer keys; splats ranked by
-   depth once). Pairs outside the 3σ ellipse are dropped (the method's truncation).
+   pairs sorted by pixel and, within a pixel, by depth (splats sorted by depth once and their pairs
+   listed in that order, so one stable sort by pixel does it). Pairs outside the 3σ ellipse are
+   dropped (the method's truncation).
 3. **Compositing** along each pixel's sorted pairs, vectorised over all pairs of a band:
    - ``alpha`` (3DGS): αᵢ = min(0.99, oᵢ exp(−½ dᵀ Σ₂D⁻¹ d)), pairs with α < 1/255 skipped,
      C = Σ cᵢ αᵢ Tᵢ + T_end · background with Tᵢ = Πⱼ<ᵢ (1 − αⱼ) (a segmented cumulative sum of
@@ -191,12 +192,10 @@ def render(gaussians: Gaussians, camera: Camera, mode: str = "alpha", background
     width, height = camera.width, camera.height
     visible = torch.nonzero(projected.radii[:, 0] > 0).squeeze(1)
     order = visible[torch.argsort(projected.depths.detach()[visible], stable=True)]       # nearest first
-    rank = torch.empty(len(projected.depths), dtype=torch.int64)
-    rank[order] = torch.arange(len(order))
     bands, total_pairs = [], 0
     for top in range(0, height, BAND_ROWS):
         rows = min(BAND_ROWS, height - top)
-        pixel, splat = _band_pairs(projected, opacity, order, rank, top, rows, width, mode)
+        pixel, splat = _band_pairs(projected, opacity, order, top, rows, width, mode)
         band_image, band_coverage = _composite(projected, opacity, colours, pixel, splat, top, rows, width, mode,
                                                background, max_splats)
         total_pairs += len(pixel)
@@ -204,36 +203,37 @@ def render(gaussians: Gaussians, camera: Camera, mode: str = "alpha", background
     return Render(torch.cat([band for band, _ in bands]), torch.cat([coverage for _, coverage in bands]), total_pairs)
 
 
-def _band_pairs(projected: Projected, opacity: torch.Tensor, order: torch.Tensor, rank: torch.Tensor, top: int,
-                rows: int, width: int, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
+def _band_pairs(projected: Projected, opacity: torch.Tensor, order: torch.Tensor, top: int, rows: int,
+                width: int, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
     """(pixel index in the band, splat) of every pair whose pixel lies in the splat's 3σ ellipse
-    (and, in alpha mode, whose α reaches 1/255), sorted by pixel then depth."""
+    (and, in alpha mode, whose α reaches 1/255), sorted by pixel then depth: pairs are listed
+    splat by splat in depth ``order``, so one stable sort by pixel (int32 keys) orders them."""
     with torch.no_grad():
         centre, radii = projected.means2d.detach()[order], projected.radii[order]
-        x0 = torch.clamp(torch.floor(centre[:, 0] - radii[:, 0]), 0, width - 1).to(torch.int64)
-        x1 = torch.clamp(torch.ceil(centre[:, 0] + radii[:, 0]), 0, width - 1).to(torch.int64)
-        y0 = torch.clamp(torch.floor(centre[:, 1] - radii[:, 1]), top, top + rows - 1).to(torch.int64)
-        y1 = torch.clamp(torch.ceil(centre[:, 1] + radii[:, 1]), top, top + rows - 1).to(torch.int64)
         touches = (centre[:, 1] + radii[:, 1] >= top) & (centre[:, 1] - radii[:, 1] < top + rows)
-        x0, x1, y0, y1, splats = x0[touches], x1[touches], y0[touches], y1[touches], order[touches]
+        splats, centre, radii = order[touches], centre[touches], radii[touches]
+        x0 = torch.clamp(torch.floor(centre[:, 0] - radii[:, 0]), 0, width - 1).to(torch.int32)
+        x1 = torch.clamp(torch.ceil(centre[:, 0] + radii[:, 0]), 0, width - 1).to(torch.int32)
+        y0 = torch.clamp(torch.floor(centre[:, 1] - radii[:, 1]), top, top + rows - 1).to(torch.int32)
+        y1 = torch.clamp(torch.ceil(centre[:, 1] + radii[:, 1]), top, top + rows - 1).to(torch.int32)
         columns, counts = x1 - x0 + 1, (x1 - x0 + 1) * (y1 - y0 + 1)
-        owner = torch.repeat_interleave(torch.arange(len(splats)), counts)
-        starts = torch.cumsum(counts, 0) - counts
-        local = torch.arange(int(counts.sum())) - starts[owner]
-        px = x0[owner] + local % columns[owner]
-        py = y0[owner] + local // columns[owner]
-        splat = splats[owner]
-        delta_x = px.to(centre.dtype) + 0.5 - projected.means2d.detach()[splat, 0]
-        delta_y = py.to(centre.dtype) + 0.5 - projected.means2d.detach()[splat, 1]
-        conic = projected.conics.detach()[splat]
-        power = 0.5 * (conic[:, 0] * delta_x ** 2 + conic[:, 2] * delta_y ** 2) + conic[:, 1] * delta_x * delta_y
+        starts = torch.cumsum(counts, 0, dtype=torch.int32) - counts
+        # one gather per pair from a table per splat, integers and reals apart
+        integers = torch.stack([x0, y0 - top, columns, starts], 1)
+        reals = torch.cat([centre, projected.conics.detach()[splats], opacity.detach()[splats, None]], 1)
+        owner = torch.repeat_interleave(torch.arange(len(splats), dtype=torch.int32), counts)
+        table, values = integers[owner], reals[owner]
+        local = torch.arange(len(owner), dtype=torch.int32) - table[:, 3]
+        px, py = table[:, 0] + local % table[:, 2], table[:, 1] + local // table[:, 2]
+        delta_x = px.to(values.dtype) + 0.5 - values[:, 0]
+        delta_y = (py + top).to(values.dtype) + 0.5 - values[:, 1]
+        power = 0.5 * (values[:, 2] * delta_x ** 2 + values[:, 4] * delta_y ** 2) + values[:, 3] * delta_x * delta_y
         kept = power <= 0.5 * TRUNCATION ** 2
         if mode == "alpha":
-            kept &= opacity.detach()[splat] * torch.exp(-power) >= MIN_ALPHA
-        pixel, splat = ((py - top) * width + px)[kept], splat[kept]
-        key = pixel * (len(rank) + 1) + rank[splat]
-        sorted_keys = torch.sort(key).indices
-        return pixel[sorted_keys], splat[sorted_keys]
+            kept &= values[:, 5] * torch.exp(-power) >= MIN_ALPHA
+        pixel, owner = (py * width + px)[kept], owner[kept]
+        by_pixel = torch.argsort(pixel, stable=True)
+        return pixel[by_pixel].to(torch.int64), splats[owner[by_pixel].to(torch.int64)]
 
 
 def _composite(projected: Projected, opacity: torch.Tensor, colours: torch.Tensor, pixel: torch.Tensor,
