@@ -140,8 +140,10 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
         temperature, spread_per_point, views = _point_temperatures(model, [frame_of[n] for n in model["names"]])
         all_celsius = np.concatenate([frame.celsius.ravel() for frame in frames])
         tau = normalised_temperature(temperature, tau_scale, over=all_celsius)
-        cloud = cloud.with_attrs(temperature=temperature.astype(np.float32), tau=tau,
-                                 temperature_spread=spread_per_point.astype(np.float32), views=views)
+        # COLMAP's point colours here are the frames' 8-bit stretch of raw counts, not a colour: dropped
+        cloud = cloud.without_attrs("red", "green", "blue").with_attrs(
+            temperature=temperature.astype(np.float32), tau=tau,
+            temperature_spread=spread_per_point.astype(np.float32), views=views)
         radiometry = flight_radiometry(frames)
         cloud = replace(cloud, meta={**cloud.meta, "vlrs": [*cloud.meta.get("vlrs", []), radiometry_vlr(radiometry)]})
         spread = float(np.nanmedian(spread_per_point[views >= 2]))

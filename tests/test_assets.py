@@ -343,6 +343,7 @@ def test_thermal_flight_reconstructs_a_georeferenced_cloud_with_temperature(inst
     assert {"temperature", "tau", "confidence"} <= set(fused.point_format.extra_dimension_names)
     assert "UTM zone 49N" in fused.header.parse_crs().name
     assert -5 < np.asarray(fused.temperature).min() < np.asarray(fused.temperature).max() < 50
+    assert "red" not in read_cloud(settings.products_root / "thermal-m2ea" / "fused_cloud" / "fused_cloud.laz").attrs
 
 
 def _sensor_product(settings, flight="thermal-m2ea"):

@@ -34,8 +34,9 @@ INPUTS_SOURCE = "flight_inputs"
 #: Bumped with issue 9 (DJI radiometry through DJI's SDK) from sensor_clouds down; with issue 10
 #: (learned encoders) the clustering products gained the stage timings and the encoder registry;
 #: then the encoders' faster layers (encoder 2) and the clusterers' own parameter tables and PCA
-#: reduction of wide embeddings (clusters 4).
-CODE_VERSIONS = {"sensor_clouds": "3", "aligned_clouds": "3", "change_distances": "2", "fused_cloud": "5",
+#: reduction of wide embeddings (clusters 4); with issue 11 (splats) a thermal SfM cloud no longer
+#: carries COLMAP's grey point colours as RGB (sensor_clouds 4).
+CODE_VERSIONS = {"sensor_clouds": "4", "aligned_clouds": "3", "change_distances": "2", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "4",
                  **{f"encoder_{name}": "2" for name in LEARNED},
                  **{f"embeddings_{encoder}": "4" if encoder in LEARNED else "3" for encoder in ENCODERS},
