@@ -258,7 +258,8 @@ def test_nightly_schedule_requests_only_the_stale_assets(persistent_instance, se
     edit_manifest(settings, "autzen-bmx", "seeds = [42]", "seeds = [42]\nregularise_k = 9")
     clustering = requested()  # a clustering parameter: the clusters and what is downstream of them
     assert clustering[0].startswith("clusters_") and "clustering_metrics" in clustering
-    assert {name.split("_")[0] for name in clustering} == {"clusters", "clustering", "projections"}
+    # renders show the clusters of clusters_geometric_kmeans; splats do not depend on clustering
+    assert {name.split("_")[0] for name in clustering} == {"clusters", "clustering", "projections", "renders"}
 
 
 def _two_cloud_flight(settings, rgb_source, motion=None, extra=""):
