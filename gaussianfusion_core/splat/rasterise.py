@@ -5,8 +5,10 @@
    for orthographic) to the image: Σ₂D = J W Σ Wᵀ Jᵀ + s² I, with s² = 0.3 px² for alpha
    compositing (3DGS's low-pass filter) and s = σp = 1.8 px for the normalised mode. Splats
    behind ``near`` or whose 3σ footprint misses the image are culled.
-2. **Binning**: each splat's footprint, its 3σ box clipped to the image, is cut into the bands of
-   ``BAND_ROWS`` image rows it touches; every (pixel, splat) pair of a band is listed, and the
+2. **Binning**: each splat's footprint, its 3σ box clipped to the image (in alpha mode, the
+   smaller box where α can still reach 1/255), is cut into the bands of ``BAND_ROWS`` image rows
+   it touches, and each of its rows into the run of pixels inside its ellipse; every (pixel, splat)
+   pair of a band is listed, and the
    pairs sorted by pixel and, within a pixel, by depth (splats sorted by depth once and their pairs
    listed in that order, so one stable sort by pixel does it). Pairs outside the 3σ ellipse are
    dropped (the method's truncation).
@@ -190,12 +192,15 @@ def render(gaussians: Gaussians, camera: Camera, mode: str = "alpha", background
         background = torch.zeros(channels, dtype=dtype) if mode == "alpha" else torch.full((channels,), float("nan"), dtype=dtype)
     background = torch.as_tensor(background, dtype=dtype).reshape(channels)
     width, height = camera.width, camera.height
+    if mode == "alpha":
+        projected = projected._replace(radii=_alpha_reach(projected, opacity))
     visible = torch.nonzero(projected.radii[:, 0] > 0).squeeze(1)
     order = visible[torch.argsort(projected.depths.detach()[visible], stable=True)]       # nearest first
+    ordered = _DepthOrdered.of(projected, opacity, order)
     bands, total_pairs = [], 0
     for top in range(0, height, BAND_ROWS):
         rows = min(BAND_ROWS, height - top)
-        pixel, splat = _band_pairs(projected, opacity, order, top, rows, width, mode)
+        pixel, splat = _band_pairs(ordered, top, rows, width, mode)
         band_image, band_coverage = _composite(projected, opacity, colours, pixel, splat, top, rows, width, mode,
                                                background, max_splats)
         total_pairs += len(pixel)
@@ -203,35 +208,74 @@ def render(gaussians: Gaussians, camera: Camera, mode: str = "alpha", background
     return Render(torch.cat([band for band, _ in bands]), torch.cat([coverage for _, coverage in bands]), total_pairs)
 
 
-def _band_pairs(projected: Projected, opacity: torch.Tensor, order: torch.Tensor, top: int, rows: int,
-                width: int, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """(pixel index in the band, splat) of every pair whose pixel lies in the splat's 3σ ellipse
-    (and, in alpha mode, whose α reaches 1/255), sorted by pixel then depth: pairs are listed
-    splat by splat in depth ``order``, so one stable sort by pixel (int32 keys) orders them."""
+def _alpha_reach(projected: Projected, opacity: torch.Tensor) -> torch.Tensor:
+    """(N, 2) box half-widths, px, within which a splat can reach α ≥ 1/255: o exp(−½ r²) ≥ 1/255
+    holds up to r = √(2 ln(255 o)) σ, less than 3σ when o < 0.35 (and nowhere when o < 1/255), so
+    these boxes drop only pairs that alpha compositing skips anyway — the same image, fewer pairs."""
     with torch.no_grad():
-        centre, radii = projected.means2d.detach()[order], projected.radii[order]
+        reach = torch.sqrt(torch.clamp_min(2 * torch.log(opacity.detach() / MIN_ALPHA), 0.0)).clamp_max(TRUNCATION)
+        sigma = torch.sqrt(torch.stack([projected.covariances2d[:, 0, 0], projected.covariances2d[:, 1, 1]], -1)
+                           .detach().clamp_min(0))
+        radii = torch.ceil(reach[:, None] * sigma).to(torch.int64)
+        return torch.where((projected.radii > 0).all(-1, keepdim=True) & (reach[:, None] > 0), radii,
+                           torch.zeros_like(radii))
+
+
+class _DepthOrdered(NamedTuple):
+    """The visible splats nearest first: their indices and what binning reads of them (no grad)."""
+
+    splats: torch.Tensor
+    centre: torch.Tensor
+    radii: torch.Tensor
+    conic: torch.Tensor
+    opacity: torch.Tensor
+
+    @classmethod
+    def of(cls, projected: Projected, opacity: torch.Tensor, order: torch.Tensor) -> "_DepthOrdered":
+        return cls(order, projected.means2d.detach()[order], projected.radii[order],
+                   projected.conics.detach()[order], opacity.detach()[order])
+
+
+def _band_pairs(ordered: _DepthOrdered, top: int, rows: int, width: int, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(pixel index in the band, splat) of every pair whose pixel lies in the splat's 3σ ellipse
+    (and, in alpha mode, whose α reaches 1/255), sorted by pixel then depth. Each splat is cut
+    into the image rows its box crosses, each row into the run of pixels inside its ellipse (a
+    quadratic in x), and the run listed; pairs are listed splat by splat in depth order, so one
+    stable sort by pixel (int32 keys) orders them."""
+    with torch.no_grad():
+        centre, radii = ordered.centre, ordered.radii
         touches = (centre[:, 1] + radii[:, 1] >= top) & (centre[:, 1] - radii[:, 1] < top + rows)
-        splats, centre, radii = order[touches], centre[touches], radii[touches]
-        x0 = torch.clamp(torch.floor(centre[:, 0] - radii[:, 0]), 0, width - 1).to(torch.int32)
-        x1 = torch.clamp(torch.ceil(centre[:, 0] + radii[:, 0]), 0, width - 1).to(torch.int32)
+        splats, centre, radii = ordered.splats[touches], centre[touches], radii[touches]
+        conic, opacity = ordered.conic[touches], ordered.opacity[touches]
+        level = torch.full_like(centre[:, 0], 0.5 * TRUNCATION ** 2)       # the largest power kept
+        if mode == "alpha":
+            level = torch.minimum(level, torch.log(opacity / MIN_ALPHA))
         y0 = torch.clamp(torch.floor(centre[:, 1] - radii[:, 1]), top, top + rows - 1).to(torch.int32)
         y1 = torch.clamp(torch.ceil(centre[:, 1] + radii[:, 1]), top, top + rows - 1).to(torch.int32)
-        columns, counts = x1 - x0 + 1, (x1 - x0 + 1) * (y1 - y0 + 1)
-        starts = torch.cumsum(counts, 0, dtype=torch.int32) - counts
-        # one gather per pair from a table per splat, integers and reals apart
-        integers = torch.stack([x0, y0 - top, columns, starts], 1)
-        reals = torch.cat([centre, projected.conics.detach()[splats], opacity.detach()[splats, None]], 1)
-        owner = torch.repeat_interleave(torch.arange(len(splats), dtype=torch.int32), counts)
-        table, values = integers[owner], reals[owner]
-        local = torch.arange(len(owner), dtype=torch.int32) - table[:, 3]
-        px, py = table[:, 0] + local % table[:, 2], table[:, 1] + local // table[:, 2]
-        delta_x = px.to(values.dtype) + 0.5 - values[:, 0]
-        delta_y = (py + top).to(values.dtype) + 0.5 - values[:, 1]
-        power = 0.5 * (values[:, 2] * delta_x ** 2 + values[:, 4] * delta_y ** 2) + values[:, 3] * delta_x * delta_y
+        # rows of each splat's box …
+        row_counts = y1 - y0 + 1
+        row_owner = torch.repeat_interleave(torch.arange(len(splats), dtype=torch.int32), row_counts)
+        first_row = torch.cumsum(row_counts, 0, dtype=torch.int32) - row_counts
+        row_y = y0[row_owner] + torch.arange(len(row_owner), dtype=torch.int32) - first_row[row_owner]
+        # … and the run of pixel centres x + 0.5 where ½(a dx² + 2b dx dy + c dy²) ≤ level on each
+        a, b, c = conic[row_owner, 0], conic[row_owner, 1], conic[row_owner, 2]
+        dy = row_y.to(a.dtype) + 0.5 - centre[row_owner, 1]
+        half = torch.sqrt(torch.clamp_min(b * b * dy * dy - a * (c * dy * dy - 2 * level[row_owner]), 0.0)) / a
+        middle = centre[row_owner, 0] - b * dy / a - 0.5
+        margin = 1e-3                                                      # px: the exact test below decides
+        x0 = torch.clamp(torch.ceil(middle - half - margin), 0, width).to(torch.int32)
+        x1 = torch.clamp(torch.floor(middle + half + margin), -1, width - 1).to(torch.int32)
+        run = torch.clamp_min(x1 - x0 + 1, 0)
+        pair_row = torch.repeat_interleave(torch.arange(len(row_owner), dtype=torch.int32), run)
+        first_pixel = torch.cumsum(run, 0, dtype=torch.int32) - run
+        px = x0[pair_row] + torch.arange(len(pair_row), dtype=torch.int32) - first_pixel[pair_row]
+        py, owner = row_y[pair_row], row_owner[pair_row]
+        delta_x, delta_y = px.to(a.dtype) + 0.5 - centre[owner, 0], py.to(a.dtype) + 0.5 - centre[owner, 1]
+        power = 0.5 * (conic[owner, 0] * delta_x ** 2 + conic[owner, 2] * delta_y ** 2) + conic[owner, 1] * delta_x * delta_y
         kept = power <= 0.5 * TRUNCATION ** 2
         if mode == "alpha":
-            kept &= values[:, 5] * torch.exp(-power) >= MIN_ALPHA
-        pixel, owner = (py * width + px)[kept], owner[kept]
+            kept &= opacity[owner] * torch.exp(-power) >= MIN_ALPHA
+        pixel, owner = ((py - top) * width + px)[kept], owner[kept]
         by_pixel = torch.argsort(pixel, stable=True)
         return pixel[by_pixel].to(torch.int64), splats[owner[by_pixel].to(torch.int64)]
 
