@@ -547,8 +547,11 @@ def _render(args) -> int:
         cameras = list(obliques.values()) if args.view == "oblique" else [obliques[args.view]]
     started, pairs, images = time.perf_counter(), 0, []
     gaussians = gaussians_from_splats(splats)
-    for camera in cameras:
-        out = render(gaussians, camera, args.mode)
+    with _progress_bar("render") as progress:
+        renders = [render(gaussians, camera, args.mode,
+                          progress=lambda done, total, name=camera.name: progress(name, done, total, None))
+                   for camera in cameras]
+    for out in renders:
         pairs += out.pairs
         images.append(render_rgba(out.image.numpy(), out.coverage.numpy(), args.mode))
     write_png(np.concatenate(images, axis=1), args.output)
@@ -578,7 +581,8 @@ def _encoders(args) -> int:
 
 
 class _progress_bar:
-    """A rich progress bar on stderr for training and embedding; yields the core's progress callback."""
+    """A rich progress bar on stderr for training, embedding and rendering; yields the core's progress
+    callback."""
 
     def __init__(self, label: str):
         self.label = label

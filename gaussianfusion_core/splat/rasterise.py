@@ -28,7 +28,7 @@ Memory is proportional to the pairs of one band, never to pixels × splats.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -177,9 +177,10 @@ def spherical_harmonics(coefficients: torch.Tensor, directions: torch.Tensor) ->
 
 
 def render(gaussians: Gaussians, camera: Camera, mode: str = "alpha", background=None,
-           max_splats: int = 12) -> Render:
+           max_splats: int = 12, progress: Callable[[int, int], None] | None = None) -> Render:
     """Render ``gaussians`` through ``camera`` (see the module); ``background`` (C,) defaults to 0
-    in alpha mode's transmittance term and to NaN (no splat: unknown, not black) in the normalised mode."""
+    in alpha mode's transmittance term and to NaN (no splat: unknown, not black) in the normalised
+    mode; ``progress(bands done, bands)`` after each band of rows."""
     if mode not in RENDER_MODES:
         raise InputError(None, f"unknown render mode {mode!r} (use {', '.join(RENDER_MODES)})")
     projected = project(gaussians, camera, LOW_PASS if mode == "alpha" else SIGMA_P ** 2)
@@ -205,6 +206,8 @@ def render(gaussians: Gaussians, camera: Camera, mode: str = "alpha", background
                                                background, max_splats)
         total_pairs += len(pixel)
         bands.append((band_image, band_coverage))
+        if progress:
+            progress(len(bands), -(-height // BAND_ROWS))
     return Render(torch.cat([band for band, _ in bands]), torch.cat([coverage for _, coverage in bands]), total_pairs)
 
 
