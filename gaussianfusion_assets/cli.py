@@ -436,12 +436,9 @@ def _cluster(args) -> int:
                                          [params], ignore)
     write_cloud(cloud.with_attrs(cluster=clustering.labels), args.output)
     row = costed_row(args.encoder, args.clusterer, row, len(cloud), cost["seconds"], cost["peak_ram_mb"], run.seconds)
-    if args.json:
-        print(json.dumps(row, default=float))
-    else:
-        scores = f", ARI {row['ari']:.3f}, mIoU {row['miou']:.3f}" if "ari" in row else ""
-        print(f"{args.output}: {len(cloud)} points in {row['clusters']} clusters ({row['noise %']:.1f} % noise){scores}")
-    return 0
+    scores = f", ARI {row['ari']:.3f}, mIoU {row['miou']:.3f}" if "ari" in row else ""
+    return _summarised(args, row, f"{args.output}: {len(cloud)} points in {row['clusters']} clusters "
+                                  f"({row['noise %']:.1f} % noise){scores}")
 
 
 def _name_value(text: str, option: str) -> tuple[str, object]:
@@ -488,13 +485,9 @@ def _embed(args) -> int:
                "steps": card.get("steps", 0), "loss_first": losses[0], "loss_last": losses[-1],
                "seconds": seconds, "device": card.get("device", "cpu"),
                "stage_seconds": run.seconds}
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        trained = f", {summary['steps']} steps, loss {losses[0]:.4f} → {losses[-1]:.4f}" if losses[0] is not None else ""
-        print(f"{args.output}: {len(cloud)} points × {summary['dims']} dims by {args.encoder}{trained} "
-              f"in {seconds:.1f} s on {summary['device']}")
-    return 0
+    trained = f", {summary['steps']} steps, loss {losses[0]:.4f} → {losses[-1]:.4f}" if losses[0] is not None else ""
+    return _summarised(args, summary, f"{args.output}: {len(cloud)} points × {summary['dims']} dims by "
+                                      f"{args.encoder}{trained} in {seconds:.1f} s on {summary['device']}")
 
 
 def _splats(args) -> int:
@@ -516,12 +509,8 @@ def _splats(args) -> int:
     summary = {"splats": len(splats), "sh_degree": splats.sh_degree, "colour": colour,
                "unknown_colour": unknown, "extras": sorted(splats.extras), "seconds": time.perf_counter() - started,
                "output": str(args.output)}
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(f"{args.output}: {len(splats)} splats coloured by {colour} ({unknown} of unknown colour, drawn "
-              f"magenta) in {summary['seconds']:.1f} s")
-    return 0
+    return _summarised(args, summary, f"{args.output}: {len(splats)} splats coloured by {colour} ({unknown} of "
+                                      f"unknown colour, drawn magenta) in {summary['seconds']:.1f} s")
 
 
 def _render(args) -> int:
@@ -558,12 +547,9 @@ def _render(args) -> int:
     summary = {"views": [camera.name for camera in cameras], "width": cameras[0].width, "height": cameras[0].height,
                "splats": len(splats), "pairs": pairs, "mode": args.mode, "seconds": time.perf_counter() - started,
                "output": str(args.output)}
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(f"{args.output}: {', '.join(summary['views'])} of {len(splats)} splats, {summary['width']} × "
-              f"{summary['height']} px, {args.mode} mode, in {summary['seconds']:.1f} s")
-    return 0
+    return _summarised(args, summary, f"{args.output}: {', '.join(summary['views'])} of {len(splats)} splats, "
+                                      f"{summary['width']} × {summary['height']} px, {args.mode} mode, in "
+                                      f"{summary['seconds']:.1f} s")
 
 
 def _encoders(args) -> int:
@@ -577,6 +563,12 @@ def _encoders(args) -> int:
     for name, spec in CLUSTERERS.items():
         defaults = ", ".join(f"{key} = {value}" for key, value in asdict(spec.params()).items())
         print(f"{name:18} {'clusterer':10} {spec.summary} ({defaults})")
+    return 0
+
+
+def _summarised(args, summary: dict, line: str) -> int:
+    """Print ``summary`` as one JSON object with ``--json``, else the one ``line``; exit code 0."""
+    print(json.dumps(summary, default=float) if args.json else line)
     return 0
 
 
