@@ -33,6 +33,12 @@ def write_splats(splats: Splats, path: str | Path) -> Path:
     return _format(Path(path))[1](splats, path)
 
 
+def unpremultiplied(image: np.ndarray, coverage: np.ndarray) -> np.ndarray:
+    """An alpha-mode render's (H, W, C) colours over a zero background divided by its (H, W)
+    coverage: the splats' own colour where they cover a pixel (left as it is where nothing does)."""
+    return np.asarray(image, dtype=np.float64) / np.where(coverage > 0, coverage, 1)[..., None]
+
+
 def render_rgba(image: np.ndarray, coverage: np.ndarray, mode: str = "alpha") -> np.ndarray:
     """A render's (H, W, 3) colours (alpha mode over a zero background: premultiplied by coverage;
     normalised mode: NaN where no splat reached) and (H, W) coverage 0–1 → (H, W, 4) uint8 RGBA,
@@ -43,7 +49,7 @@ def render_rgba(image: np.ndarray, coverage: np.ndarray, mode: str = "alpha") ->
     known = np.isfinite(image).all(axis=2) & (coverage > 0)
     colour = np.nan_to_num(image)
     if mode == "alpha":
-        colour = colour / np.where(coverage > 0, coverage, 1)[..., None]
+        colour = unpremultiplied(colour, coverage)
         alpha = np.where(known, coverage, 0)
     else:
         alpha = known.astype(np.float64)

@@ -19,7 +19,7 @@ from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.constraints import Between, Constrained, OneOf
 from gaussianfusion_core.io.raster import Raster
 from gaussianfusion_core.splat.camera import Camera, grid_view, nadir_view, oblique_views
-from gaussianfusion_core.splat.files import render_rgba
+from gaussianfusion_core.splat.files import render_rgba, unpremultiplied
 from gaussianfusion_core.splat.gaussians import RENDER_MODES, Splats
 from gaussianfusion_core.splat.initialise import recoloured
 
@@ -121,7 +121,7 @@ def orthophoto_scores(splats: Splats, orthophoto: Raster) -> dict[str, float]:
     out = render(gaussians_from_splats(splats, splats.colours()), camera)
     coverage = out.coverage.numpy()
     covered = coverage >= 0.5
-    rendered = np.clip(out.image.numpy() / np.clip(coverage, 1e-6, None)[..., None], 0, 1)
+    rendered = np.clip(unpremultiplied(out.image.numpy(), coverage), 0, 1)
 
     def psnr(image: np.ndarray) -> float:
         return float(10 * np.log10(1.0 / np.mean((image[covered] - photo[covered]) ** 2)))
