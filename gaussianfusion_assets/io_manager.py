@@ -24,8 +24,9 @@ from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.io import read_las, write_las
 
 
-#: Byte products kept under their own name; read back as bytes.
-BYTES_SUFFIXES = (".safetensors", ".json", ".ply", ".spz")
+#: Byte products kept under their own name; read back as bytes. A name with a folder in it
+#: ("rgb_colmap/cameras.bin") is kept in that sub-folder (a COLMAP model is a folder of files).
+BYTES_SUFFIXES = (".safetensors", ".json", ".ply", ".spz", ".txt", ".bin")
 
 
 def product_folder(products_root: str | Path, flight_id: str, asset: str) -> Path:
@@ -43,7 +44,9 @@ def write_product(folder: Path, asset: str, value: object) -> list[Path]:
             elif isinstance(part, pd.DataFrame):
                 part.to_parquet(staging / f"{name}.parquet", index=False)
             elif isinstance(part, bytes) and isinstance(value, dict):
-                (staging / (name if Path(name).suffix in BYTES_SUFFIXES else f"{name}.png")).write_bytes(part)
+                target = staging / (name if Path(name).suffix in BYTES_SUFFIXES else f"{name}.png")
+                target.parent.mkdir(parents=True, exist_ok=True)
+                target.write_bytes(part)
             else:
                 raise TypeError(f"asset {asset!r} returned {type(part).__name__}, which has no product format")
         retired = folder.with_name(f".{folder.name}.retired")
@@ -54,29 +57,32 @@ def write_product(folder: Path, asset: str, value: object) -> list[Path]:
         shutil.rmtree(retired, ignore_errors=True)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    return sorted(folder.iterdir())
+    return sorted(path for path in folder.rglob("*") if path.is_file())
 
 
 def read_product(folder: Path, asset: str, part: str | None = None, kind: str | None = None) -> object:
     """Read back what ``write_product`` wrote; ``part``: only that named product of a dict;
-    ``kind="cloud"``: only its clouds."""
+    ``kind="cloud"``: only its clouds; ``kind="files"``: only its byte files (JSON, COLMAP text …)."""
     if (folder / f"{asset}.parquet").is_file():
         return pd.read_parquet(folder / f"{asset}.parquet")
     if (folder / f"{asset}.laz").is_file():
         return read_las(folder / f"{asset}.laz")
-    readers = {".laz": read_las} if kind == "cloud" else {
-        ".laz": read_las, ".parquet": pd.read_parquet, ".png": Path.read_bytes,
-        **{suffix: Path.read_bytes for suffix in BYTES_SUFFIXES}}
+    readers = {".laz": read_las} if kind == "cloud" else {suffix: Path.read_bytes for suffix in BYTES_SUFFIXES} \
+        if kind == "files" else {".laz": read_las, ".parquet": pd.read_parquet, ".png": Path.read_bytes,
+                                 **{suffix: Path.read_bytes for suffix in BYTES_SUFFIXES}}
     # each part under the name the asset gave it: byte files with their suffix, the rest by stem
-    parts = {_part_name(path): readers[path.suffix](path) for path in sorted(folder.iterdir())
-             if path.suffix in readers and part in (None, _part_name(path))} if folder.is_dir() else {}
-    if not parts:
+    files = sorted(path for path in folder.rglob("*") if path.is_file() and not path.name.startswith(".")) \
+        if folder.is_dir() else []
+    parts = {_part_name(folder, path): readers[path.suffix](path) for path in files
+             if path.suffix in readers and (path.parent == folder or path.suffix in BYTES_SUFFIXES)
+             and part in (None, _part_name(folder, path))}
+    if not parts and not (kind == "files" and folder.is_dir()):
         raise FileNotFoundError(f"{folder}: no product found; materialize {asset!r} first")
     return parts if part is None else parts[part]
 
 
-def _part_name(path: Path) -> str:
-    return path.name if path.suffix in BYTES_SUFFIXES else path.stem
+def _part_name(folder: Path, path: Path) -> str:
+    return path.relative_to(folder).as_posix() if path.suffix in BYTES_SUFFIXES else path.stem
 
 
 class ProductsIOManager(dg.ConfigurableIOManager):
@@ -93,7 +99,7 @@ class ProductsIOManager(dg.ConfigurableIOManager):
         files = write_product(folder, asset, obj)
         context.add_output_metadata({
             "path": dg.MetadataValue.path(str(folder)),
-            "files": ", ".join(path.name for path in files),
+            "files": ", ".join(path.relative_to(folder).as_posix() for path in files),
             "bytes": sum(path.stat().st_size for path in files),
         })
 

@@ -19,6 +19,7 @@ from gaussianfusion_core.features import DescriptorParams
 from gaussianfusion_core.io.raster import raster_sidecars
 from gaussianfusion_core.project import ProjectionParams
 from gaussianfusion_core.splat.initialise import SplatParams
+from gaussianfusion_core.splat.optimise import OptimiseParams
 from gaussianfusion_core.splat.renders import RenderParams
 from gaussianfusion_core.io.exif import ALTITUDE_MODES
 from gaussianfusion_core.thermal import TauScale, ThermalParams
@@ -71,7 +72,8 @@ class SensorCloudsParams:
     ``tau``: how °C becomes τ over the flight, ``percentile`` (robust, the ``tau_percentiles``
     map to 0–1) or ``minmax`` (as in the method). ``altitude``: which altitude georeferences an
     image folder, ``absolute`` (each frame's GNSS altitude) or ``relative`` (above take-off) +
-    ``takeoff_altitude`` (m). ``thermal`` (the ``[sensor_clouds.thermal]`` table): how
+    ``takeoff_altitude`` (m). ``max_image_size``: px, SfM features found on images scaled down to
+    at most this size (0: full size). ``thermal`` (the ``[sensor_clouds.thermal]`` table): how
     radiometric frames become °C — backend and measurement parameters (``ThermalParams``)."""
 
     lidar_classes: tuple[int, ...] = ()
@@ -79,11 +81,14 @@ class SensorCloudsParams:
     tau_percentiles: tuple[float, float] = (1.0, 99.0)
     altitude: str = "absolute"
     takeoff_altitude: float = 0.0
+    max_image_size: int = 0
     thermal: ThermalParams = field(default_factory=ThermalParams)
 
     def __post_init__(self):
         if self.altitude not in ALTITUDE_MODES:
             raise InputError(None, f"altitude must be one of {', '.join(ALTITUDE_MODES)}, got {self.altitude!r}")
+        if not isinstance(self.max_image_size, int) or self.max_image_size < 0:
+            raise InputError(None, f"max_image_size must be a whole number of pixels ≥ 0, got {self.max_image_size!r}")
 
     @property
     def tau_scale(self) -> TauScale:
@@ -196,6 +201,7 @@ STAGE_PARAMS: dict[str, type] = {
     "encoders": EncodersParams,
     "splats": SplatParams,
     "renders": RenderParams,
+    "splats_optimised": OptimiseParams,
 }
 TOP_LEVEL_KEYS = ("flight", "inputs", *STAGE_PARAMS)
 FLIGHT_KEYS = ("name", "crs")

@@ -47,12 +47,14 @@ NORMAL_K = 20
 class SensorClouds:
     """``clouds``: modality → cloud; for modalities reconstructed from images, ``frames``:
     modality → one row per image (camera, radiometry and measurement parameters, pose, GPS
-    residual) and ``reports``: modality → what the reconstruction says (registered images,
-    georeferencing, the flight's radiometry)."""
+    residual), ``reports``: modality → what the reconstruction says (registered images,
+    matching, every model, georeferencing, the flight's radiometry) and ``models``: modality →
+    the files of its georeferenced COLMAP model (name → bytes; ``splat.frames`` reads them)."""
 
     clouds: dict[str, PointCloud]
     frames: dict[str, list[dict]] = field(default_factory=dict)
     reports: dict[str, dict] = field(default_factory=dict)
+    models: dict[str, dict[str, bytes]] = field(default_factory=dict)
 
 
 def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> SensorClouds:
@@ -61,15 +63,16 @@ def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> 
     fills in a missing one. A thermal cloud's ``tau`` is its ``temperature`` scaled over the
     flight by ``params.tau_scale``."""
     clouds: dict[str, PointCloud] = {}
-    frames, reports = {}, {}
+    frames, reports, models = {}, {}, {}
     for modality, spec in manifest.inputs.items():
         if spec.images is not None:
             result = reconstruct_images(spec, params)
-            clouds[modality], frames[modality] = result.cloud, result.frames
+            clouds[modality], frames[modality], models[modality] = result.cloud, result.frames, result.model_files
             reports[modality] = {"images": result.images, "registered": result.registered,
                                  "georeferenced": result.georeferenced, "message": result.message,
                                  "gps_residual_m": result.gps_residual_m, "scale_ratio": result.scale_ratio,
                                  "mean_reprojection_error": result.mean_reprojection_error,
+                                 "matching": result.matching, "models": result.models,
                                  "radiometry": result.radiometry}
             continue
         if spec.cloud is None:
@@ -91,7 +94,7 @@ def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> 
         clouds[modality] = cloud
     if not clouds:
         raise InputError(manifest.path, "the flight has no cloud input (lidar, rgb or thermal cloud)")
-    return SensorClouds(clouds, frames, reports)
+    return SensorClouds(clouds, frames, reports, models)
 
 
 class RegistrationFailed(GaussianFusionError):
@@ -149,7 +152,7 @@ def reconstruct_images(spec: ModalityInput, params: SensorCloudsParams, seed: in
         raise InputError(spec.images, "image folder not found")
     with tempfile.TemporaryDirectory(prefix="gaussianfusion-sfm-") as work:
         return reconstruct(spec.images, Path(work), seed, params.tau_scale, spec.scale, spec.offset,
-                           params.thermal, params.altitude, params.takeoff_altitude)
+                           params.thermal, params.altitude, params.takeoff_altitude, params.max_image_size)
 
 
 def reference_modality(clouds: dict[str, PointCloud]) -> str:

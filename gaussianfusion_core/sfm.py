@@ -6,8 +6,18 @@ Thermal frames are a camera of their own: they are decoded to °C (``ThermalPara
 radiometry backend and measurement parameters), their raw counts stretched to 8 bits over the
 flight's 1–99 % for feature extraction — so measurement parameters change temperatures, never
 the geometry — and every reconstructed point takes the median temperature of the pixels it was
-observed at (bilinear), with the spread across views. Matching suits the set: sequential along a
-strip, exhaustive for small sets.
+observed at (bilinear), with the spread across views.
+
+Matching suits the set (``matching_plan``): every pair for up to ``EXHAUSTIVE_UP_TO`` images; for
+more, the ``SPATIAL_NEIGHBOURS`` nearest by GPS when every image has a position, else sequential
+neighbours in file order (loop closure would need a vocabulary tree, which nothing may download).
+Mapping starts from pycolmap's incremental defaults relaxed for the short baselines and weak
+texture of drone strips and walk-arounds (``MAPPING_OPTIONS``: a smaller initial triangulation
+angle and fewer inliers to start and to register an image). pycolmap may return several models:
+every one is kept (``models/<index>/``, with a row each in the report) and the one with the most
+registered images (then points) is used — the report says which and why. The used model is also
+written georeferenced (``sparse/``, COLMAP binary: coordinates relative to the cloud's origin, in its CRS, told
+by ``georeference.json``), so renders and optimisation can use its cameras with the cloud.
 
 Georeferencing uses each frame's EXIF/XMP position (``FramePose``) and the altitude the flight
 chooses: ``absolute`` (the GNSS altitude DJI records, often tens of metres off without RTK) or
@@ -41,7 +51,14 @@ from gaussianfusion_core.thermal import (
 from gaussianfusion_core.transfer import PosedImage, bilinear_pixels
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
-EXHAUSTIVE_UP_TO = 15
+EXHAUSTIVE_UP_TO = 50
+SPATIAL_NEIGHBOURS = 20
+SEQUENTIAL_OVERLAP = 10
+#: pycolmap ``IncrementalMapperOptions`` changed from its defaults (each default in the comment).
+MAPPING_OPTIONS = {"init_min_tri_angle": 4.0,          # 16°
+                   "init_min_num_inliers": 50,         # 100
+                   "abs_pose_min_num_inliers": 15,     # 30
+                   "abs_pose_min_inlier_ratio": 0.1}   # 0.25
 #: One thread per COLMAP stage: with more, matching and mapping order vary and so would the cloud.
 SFM_THREADS = 1
 
@@ -63,19 +80,24 @@ class SfmResult:
     posed_frames: list[PosedImage] = field(default_factory=list)
     frames: list[dict] = field(default_factory=list)
     radiometry: dict = field(default_factory=dict)
+    matching: dict = field(default_factory=dict)
+    models: list[dict] = field(default_factory=list)
+    model_files: dict[str, bytes] = field(default_factory=dict)
 
 
 def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
                 tau_scale: TauScale = TauScale(), tiff_scale: float | None = None,
                 tiff_offset: float = 0.0, thermal: ThermalParams = ThermalParams(),
-                altitude: str = "absolute", takeoff_altitude: float = 0.0) -> SfmResult:
-    """Reconstruct ``images_dir`` into ``work_dir`` (COLMAP database, ``sparse/`` text model).
+                altitude: str = "absolute", takeoff_altitude: float = 0.0, max_image_size: int = 0) -> SfmResult:
+    """Reconstruct ``images_dir`` into ``work_dir`` (COLMAP database, every model under
+    ``models/``, the used one georeferenced in ``sparse/``).
 
     Thermal points get °C from the frames that see them (decoded with ``thermal``), and τ scaled
     over every pixel of the flight's frames by ``tau_scale``. Integer temperature TIFF frames need
     ``tiff_scale``: °C = value × tiff_scale + tiff_offset. ``altitude``/``takeoff_altitude``: which
-    altitude georeferencing uses (see the module). ``frames`` of the result: one row per image
-    (camera, radiometry, measurement parameters, pose, GPS residual)."""
+    altitude georeferencing uses (see the module). ``max_image_size`` (px, 0: full size): features
+    are found on the images scaled down to at most this size (faster, fewer points). ``frames`` of
+    the result: one row per image (camera, radiometry, measurement parameters, pose, GPS residual)."""
     import pycolmap
 
     images_dir, work_dir = Path(images_dir), Path(work_dir)
@@ -100,35 +122,37 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
     step = time.perf_counter()
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = SFM_THREADS
+    if max_image_size:
+        extraction.max_image_size = max_image_size
     pycolmap.extract_features(database, prepared, camera_mode=pycolmap.CameraMode.SINGLE,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
     timings["features"] = time.perf_counter() - step
+    poses = {path: frame.pose for path, frame in zip(paths, frames)} if frames else \
+        {path: read_pose(path.read_bytes()) for path in paths}
     step = time.perf_counter()
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = SFM_THREADS
-    if len(paths) <= EXHAUSTIVE_UP_TO:
-        pycolmap.match_exhaustive(database, matching_options=matching, device=pycolmap.Device.cpu)
-    else:
-        pycolmap.match_sequential(database, matching_options=matching, device=pycolmap.Device.cpu)
+    plan = matching_plan([poses[path] for path in paths])
+    _match(pycolmap, database, plan)
     timings["matching"] = time.perf_counter() - step
     step = time.perf_counter()
     mapping = pycolmap.IncrementalPipelineOptions()
     mapping.num_threads = SFM_THREADS
     mapping.random_seed = seed
+    for name, value in MAPPING_OPTIONS.items():
+        setattr(mapping.mapper, name, value)
     reconstructions = pycolmap.incremental_mapping(database, prepared, work_dir / "colmap", mapping)
     timings["mapping"] = time.perf_counter() - step
     if not reconstructions:
-        raise InputError(images_dir, "structure from motion registered no image pair (too little overlap?)")
-    reconstruction = max(reconstructions.values(), key=lambda r: r.num_reg_images())
-    text_model = work_dir / "sparse"
+        raise InputError(images_dir, f"structure from motion registered no image pair ({plan['method']} matching; "
+                                     f"too little overlap or texture?)")
+    models, used = _every_model(reconstructions, work_dir / "models")
+    reconstruction = reconstructions[used]
+    text_model = work_dir / "sfm_frame"
     text_model.mkdir()
     reconstruction.write_text(str(text_model))
 
     step = time.perf_counter()
     model = _read_text_model(text_model)
     by_name = dict(zip(names, paths))
-    poses = {path: frame.pose for path, frame in zip(paths, frames)} if frames else \
-        {path: read_pose(path.read_bytes()) for path in paths}
     positions = _gps_positions([poses[by_name[name]] for name in model["names"]], altitude, takeoff_altitude)
     cloud, georeferenced, scale_ratio, gps_residual, message, similarity, residuals = _georeference(model, positions)
     if georeferenced:
@@ -149,6 +173,7 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
         spread = float(np.nanmedian(spread_per_point[views >= 2]))
         posed = _posed_frames(model, [frame_of[n] for n in model["names"]], similarity, cloud.origin,
                               _camera_parameters(text_model))
+    model_files = _georeferenced_model(reconstruction, similarity, cloud, work_dir / "sparse", models, used)
     timings["georeference_and_attributes"] = time.perf_counter() - step
     timings["total"] = time.perf_counter() - started
     registered = dict(zip(model["names"], residuals)) if residuals is not None else {}
@@ -156,7 +181,72 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
                        altitude, takeoff_altitude) for path, name in zip(paths, names)]
     return SfmResult(cloud, len(paths), int(reconstruction.num_reg_images()),
                      float(reconstruction.compute_mean_reprojection_error()), georeferenced, scale_ratio,
-                     gps_residual, spread, timings, message, posed, rows, radiometry)
+                     gps_residual, spread, timings, message, posed, rows, radiometry, plan, models, model_files)
+
+
+def matching_plan(poses: list[FramePose]) -> dict:
+    """Which pairs of images to match, and why: ``method`` exhaustive | spatial | sequential,
+    ``reason`` in words, and the method's setting (see the module)."""
+    count = len(poses)
+    if count <= EXHAUSTIVE_UP_TO:
+        return {"method": "exhaustive", "reason": f"{count} images ≤ {EXHAUSTIVE_UP_TO}: every pair is matched"}
+    if all(pose.has_position for pose in poses):
+        return {"method": "spatial", "neighbours": SPATIAL_NEIGHBOURS,
+                "reason": f"{count} images with GPS: each is matched with its {SPATIAL_NEIGHBOURS} nearest"}
+    return {"method": "sequential", "overlap": SEQUENTIAL_OVERLAP,
+            "reason": f"{count} images, not all with GPS: each is matched with the {SEQUENTIAL_OVERLAP} next "
+                      f"in file order (no loop closure: it needs a vocabulary tree)"}
+
+
+def _match(pycolmap, database: Path, plan: dict) -> None:
+    options = pycolmap.FeatureMatchingOptions()
+    options.num_threads = SFM_THREADS
+    if plan["method"] == "exhaustive":
+        pycolmap.match_exhaustive(database, matching_options=options, device=pycolmap.Device.cpu)
+    elif plan["method"] == "spatial":
+        pairing = pycolmap.SpatialPairingOptions()
+        pairing.max_num_neighbors = plan["neighbours"]
+        pycolmap.match_spatial(database, matching_options=options, pairing_options=pairing, device=pycolmap.Device.cpu)
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = plan["overlap"]
+        pycolmap.match_sequential(database, matching_options=options, pairing_options=pairing,
+                                  device=pycolmap.Device.cpu)
+
+
+def _every_model(reconstructions: dict, folder: Path) -> tuple[list[dict], int]:
+    """Write every model pycolmap returned under ``folder/<index>/``; a row each (``used`` and
+    why on the chosen one) and the index used: the most registered images, then the most points."""
+    rows = []
+    for index, reconstruction in sorted(reconstructions.items()):
+        (folder / str(index)).mkdir(parents=True)
+        reconstruction.write_text(str(folder / str(index)))
+        rows.append({"model": int(index), "registered": int(reconstruction.num_reg_images()),
+                     "points": int(reconstruction.num_points3D()),
+                     "mean_reprojection_error_px": float(reconstruction.compute_mean_reprojection_error())})
+    best = max(rows, key=lambda row: (row["registered"], row["points"]))
+    for row in rows:
+        row["used"] = row is best
+    best["why"] = ("the only model" if len(rows) == 1 else
+                   f"most registered images of {len(rows)} models ({', '.join(str(r['registered']) for r in rows)})")
+    return rows, best["model"]
+
+
+def _georeferenced_model(reconstruction, similarity, cloud: PointCloud, folder: Path, models: list[dict],
+                         used: int) -> dict[str, bytes]:
+    """The used model moved by the georeferencing similarity (relative to the cloud's origin),
+    written as a COLMAP binary model + ``georeference.json`` in ``folder``; its files as bytes."""
+    import pycolmap
+
+    from gaussianfusion_core.splat.frames import write_georeference
+
+    scale, rotation, translation = similarity
+    moved = pycolmap.Reconstruction(reconstruction)
+    moved.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(np.asarray(rotation, float)), np.asarray(translation, float)))
+    folder.mkdir()
+    moved.write_binary(str(folder))
+    write_georeference(folder, cloud.origin, cloud.crs, model=used, models=models)
+    return {path.name: path.read_bytes() for path in sorted(folder.iterdir())}
 
 
 def _thermal_frames(paths: list[Path], scale: float | None, offset: float, params: ThermalParams) -> list[ThermalFrame]:

@@ -268,9 +268,19 @@ def test_sfm_writes_the_colmap_model_the_cloud_and_a_report(tmp_path, capsys):
         (images / frame.name).write_bytes(frame.read_bytes())
     out = tmp_path / "sfm"
     assert main(["sfm", str(images), "-o", str(out)]) == 0
-    assert {"cameras.txt", "images.txt", "points3D.txt"} <= {p.name for p in (out / "sparse").iterdir()}
+    assert {"cameras.bin", "images.bin", "points3D.bin", "georeference.json"} <= {p.name for p in (out / "sparse").iterdir()}
+    assert (out / "models" / "0" / "cameras.txt").is_file()
     report = json.loads((out / "report.json").read_text())
     assert report["registered"] >= 5 and report["georeferenced"]
     cloud = laspy.read(out / "cloud.laz")
     assert "temperature" in cloud.point_format.extra_dimension_names
     assert "registered" in capsys.readouterr().out
+    # the georeferenced model's points are the cloud's points (origin + relative coordinates)
+    from scipy.spatial import cKDTree
+
+    from gaussianfusion_core.splat.frames import read_colmap_model
+
+    model = read_colmap_model(out / "sparse")
+    points = np.array([point.xyz for point in model.reconstruction.points3D.values()]) + model.origin
+    distances, _ = cKDTree(np.column_stack([cloud.x, cloud.y, cloud.z])).query(points)
+    assert len(points) == len(cloud.points) and distances.max() < 0.01

@@ -41,7 +41,8 @@ from gaussianfusion_core.integrate import (
     description="Each modality that comes as a cloud, read with every attribute, or reconstructed from its "
                 "images (LAZ 1.4 per modality); for an image folder also <modality>_frames.parquet: one row "
                 "per image with camera, radiometry backend, measurement parameters used and embedded, "
-                "position, attitude and GPS residual.",
+                "position, attitude and GPS residual, and <modality>_colmap/: the georeferenced COLMAP "
+                "model of its cameras and poses.",
 )
 def sensor_clouds(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker) -> dict:
     started = time.perf_counter()
@@ -54,6 +55,8 @@ def sensor_clouds(context: dg.AssetExecutionContext, flights: FlightsResource, m
         metrics.update({f"{modality}_registered_images": reconstruction["registered"],
                         f"{modality}_gps_residual_m": reconstruction["gps_residual_m"]})
         metadata[f"{modality}_reconstruction"] = reconstruction["message"]
+        metadata[f"{modality}_matching"] = reconstruction["matching"]["reason"]
+        metadata[f"{modality}_models"] = dg.MetadataValue.md(pd.DataFrame(reconstruction["models"]).to_markdown(index=False))
         if reconstruction["radiometry"]:
             metadata[f"{modality}_radiometry"] = dg.MetadataValue.json(reconstruction["radiometry"])
             metadata[f"{modality}_conversion"] = "; ".join(reconstruction["radiometry"]["conversion"])
@@ -66,7 +69,9 @@ def sensor_clouds(context: dg.AssetExecutionContext, flights: FlightsResource, m
     approximate = any(r["radiometry"].get("approximate") for r in sensors.reports.values())
     report(context, mlflow, manifest, "sensor_clouds", started, metrics, artifacts=artifacts,
             extra_metadata=metadata, extra_params={"thermal_approximate": approximate})
-    return {**sensors.clouds, **tables}
+    models = {f"{modality}_colmap/{name}": data for modality, files in sensors.models.items()
+              for name, data in files.items()}
+    return {**sensors.clouds, **tables, **models}
 
 
 @dg.asset(
