@@ -129,7 +129,8 @@ def _parser() -> argparse.ArgumentParser:
     sfm = commands.add_parser("sfm", help="images (RGB or thermal) → georeferenced sparse cloud and poses")
     sfm.add_argument("images_dir", type=Path)
     sfm.add_argument("-o", "--output-dir", type=Path, required=True,
-                     help="gets sparse/ (COLMAP text model), cloud.laz and report.json")
+                     help="gets sparse/ (the used COLMAP model, georeferenced like the cloud), models/ (every "
+                          "model pycolmap returned, in the SfM frame), cloud.laz and report.json")
     sfm.add_argument("--seed", type=int, default=0)
     sfm.set_defaults(run=_sfm)
 
@@ -178,17 +179,36 @@ def _parser() -> argparse.ArgumentParser:
     splats.add_argument("--json", action="store_true", help="print one object: splats, sh_degree, seconds, …")
     splats.set_defaults(run=_splats)
 
-    render = commands.add_parser("render", help="splats (.ply/.spz) → PNG through a nadir or oblique view")
+    render = commands.add_parser("render", help="splats (.ply/.spz) → PNG through a nadir or oblique view, or the "
+                                                "cameras of a COLMAP model")
     render.add_argument("splats", type=Path)
-    render.add_argument("--view", default="nadir",
-                        help="nadir (orthographic, north up), oblique (the four oblique views side by side) or "
-                             "one of oblique_000, oblique_090, oblique_180, oblique_270")
+    render.add_argument("--view", help="nadir (orthographic, north up; the default), oblique (the four oblique views "
+                                       "side by side) or one of oblique_000, oblique_090, oblique_180, oblique_270")
+    render.add_argument("--colmap", type=Path, metavar="MODEL_DIR",
+                        help="render into the registered cameras of this COLMAP model (undistorted to pinhole; "
+                             "GaussianFusion's models say their georeference)")
+    render.add_argument("--image", help="with --colmap: only this image (default: every registered image, tiled)")
     render.add_argument("-o", "--output", type=Path, required=True, help="OUT.png (transparent where no splat is)")
-    render.add_argument("--width", type=int, default=1024)
+    render.add_argument("--width", type=int, help="default 1024 for views, each frame's own for --colmap")
     render.add_argument("--height", type=int, help="default: the scene's aspect (nadir) or 3/4 of the width")
     render.add_argument("--mode", default="alpha", help="alpha (3DGS compositing) or normalised (the method's Eq. 4.11)")
     render.add_argument("--json", action="store_true", help="print one object: views, pixels, pairs, seconds")
     render.set_defaults(run=_render)
+
+    optimise = commands.add_parser("optimise-splats", help="splats fitted to the posed frames of a COLMAP model "
+                                                          "(3DGS: Adam, L1 + D-SSIM, densification), scored on "
+                                                          "frames held out")
+    optimise.add_argument("splats", type=Path)
+    optimise.add_argument("--colmap", type=Path, required=True, metavar="MODEL_DIR")
+    optimise.add_argument("--images", type=Path, required=True,
+                          help="the model's images: photos (RGB) or radiometric thermal frames (fitted in °C)")
+    optimise.add_argument("-o", "--output", type=Path, required=True, help="OUT.ply or OUT.spz")
+    for name, field_ in _optimise_fields().items():
+        optimise.add_argument(f"--{name.replace('_', '-')}", type=type(field_), default=field_,
+                              help=f"default {field_}")
+    optimise.add_argument("--json", action="store_true", help="print one object: PSNR and SSIM on the held-out "
+                                                             "frames before and after, steps, seconds, …")
+    optimise.set_defaults(run=_optimise_splats)
 
     encoders = commands.add_parser("encoders", help="the registry of encoders and clusterers")
     encoders.set_defaults(run=_encoders)
@@ -526,11 +546,22 @@ def _render(args) -> int:
     splats = read_splats(args.splats)
     if not len(splats):
         raise GaussianFusionError(f"{args.splats}: holds no splats")
-    if args.view == "nadir":
-        cameras = [nadir_view(splats.centres, args.width, args.height)]
+    if args.colmap is not None:
+        from gaussianfusion_core.splat.frames import model_cameras, read_colmap_model
+
+        if args.view is not None:
+            raise GaussianFusionError("--view and --colmap: give one of them")
+        cameras = model_cameras(read_colmap_model(args.colmap), splats.origin, splats.crs,
+                                [args.image] if args.image else None)
+        cameras = [camera.resized(args.width) for camera in cameras] if args.width else cameras
+    elif args.image:
+        raise GaussianFusionError("--image needs --colmap MODEL_DIR")
+    elif (args.view or "nadir") == "nadir":
+        cameras = [nadir_view(splats.centres, args.width or 1024, args.height)]
     else:
-        obliques = {camera.name: camera for camera in oblique_views(splats.centres, width=args.width,
-                                                                     height=args.height or args.width * 3 // 4)}
+        width = args.width or 1024
+        obliques = {camera.name: camera for camera in oblique_views(splats.centres, width=width,
+                                                                     height=args.height or width * 3 // 4)}
         if args.view != "oblique" and args.view not in obliques:
             raise GaussianFusionError(f"--view {args.view!r}: use nadir, oblique or one of {', '.join(obliques)}")
         cameras = list(obliques.values()) if args.view == "oblique" else [obliques[args.view]]
@@ -543,13 +574,64 @@ def _render(args) -> int:
     for out in renders:
         pairs += out.pairs
         images.append(render_rgba(out.image.numpy(), out.coverage.numpy(), args.mode))
-    write_png(np.concatenate(images, axis=1), args.output)
+    write_png(_tiled(images), args.output)
     summary = {"views": [camera.name for camera in cameras], "width": cameras[0].width, "height": cameras[0].height,
                "splats": len(splats), "pairs": pairs, "mode": args.mode, "seconds": time.perf_counter() - started,
                "output": str(args.output)}
     return _summarised(args, summary, f"{args.output}: {', '.join(summary['views'])} of {len(splats)} splats, "
                                       f"{summary['width']} × {summary['height']} px, {args.mode} mode, in "
                                       f"{summary['seconds']:.1f} s")
+
+
+def _tiled(images: list[np.ndarray], columns: int = 6) -> np.ndarray:
+    """RGBA images side by side (up to ``columns`` a row; transparent where a row is short)."""
+    if len(images) <= columns and len({image.shape for image in images}) == 1:
+        return np.concatenate(images, axis=1)
+    height, width = max(image.shape[0] for image in images), max(image.shape[1] for image in images)
+    rows = -(-len(images) // columns)
+    sheet = np.zeros((rows * height, min(columns, len(images)) * width, 4), dtype=images[0].dtype)
+    for index, image in enumerate(images):
+        top, left = (index // columns) * height, (index % columns) * width
+        sheet[top:top + image.shape[0], left:left + image.shape[1]] = image
+    return sheet
+
+
+def _optimise_fields() -> dict:
+    """The command-line options of ``optimise-splats``: OptimiseParams' fields and defaults."""
+    from dataclasses import fields
+
+    from gaussianfusion_core.splat.optimise import OptimiseParams
+
+    shown = ("steps", "seconds", "seed", "holdout_every", "max_width", "sh_degree")
+    return {f.name: f.default for f in fields(OptimiseParams) if f.name in shown}
+
+
+def _optimise_splats(args) -> int:
+    from gaussianfusion_core.splat.files import read_splats, write_splats
+    from gaussianfusion_core.splat.frames import read_colmap_model
+    from gaussianfusion_core.splat.optimise import OptimiseParams, held_out_scores, optimise, posed_split
+
+    if args.output.suffix.lower() not in (".ply", ".spz"):
+        raise GaussianFusionError(f"{args.output}: optimised splats are written as .ply or .spz")
+    params = OptimiseParams(**{name: getattr(args, name) for name in _optimise_fields()})
+    splats = read_splats(args.splats)
+    training, held_out, values = posed_split(read_colmap_model(args.colmap), args.images, splats, params)
+    with _progress_bar("optimise") as progress:
+        result = optimise(splats, training, params, values,
+                          progress=lambda step, steps, loss: progress("steps", step, steps, loss))
+    write_splats(result.splats, args.output)
+    rows = held_out_scores(splats, result.splats, held_out, values, training)
+    mean = lambda key: float(np.mean([row[key] for row in rows]))  # noqa: E731
+    summary = {"frames": values.kind, "training_frames": len(training), "held_out_frames": [row["frame"] for row in rows],
+               "init_psnr_db": mean("init_psnr_db"), "optimised_psnr_db": mean("optimised_psnr_db"),
+               "init_ssim": mean("init_ssim"), "optimised_ssim": mean("optimised_ssim"),
+               "splats_before": len(splats), "splats_after": len(result.splats), "steps": result.steps,
+               "ended_by": result.ended_by, "seconds": result.seconds, "steps_per_second": result.steps_per_second,
+               "per_frame": rows, "output": str(args.output)}
+    return _summarised(args, summary, f"{args.output}: {len(result.splats)} splats after {result.steps} steps "
+                                      f"({result.seconds:.1f} s); held-out PSNR {summary['init_psnr_db']:.2f} → "
+                                      f"{summary['optimised_psnr_db']:.2f} dB, SSIM {summary['init_ssim']:.3f} → "
+                                      f"{summary['optimised_ssim']:.3f} over {len(rows)} frames")
 
 
 def _encoders(args) -> int:
@@ -626,6 +708,7 @@ def _sfm(args) -> int:
     try:
         result = reconstruct(args.images_dir, staging / "work", args.seed)
         shutil.move(str(staging / "work" / "sparse"), staging / "sparse")
+        shutil.move(str(staging / "work" / "models"), staging / "models")
         shutil.rmtree(staging / "work")
         write_las(result.cloud, staging / "cloud.laz")
         report = {"images": result.images, "registered": result.registered,
@@ -633,7 +716,8 @@ def _sfm(args) -> int:
                   "georeferenced": result.georeferenced, "scale_ratio_to_gps_baseline": result.scale_ratio,
                   "gps_residual_m": result.gps_residual_m, "points": len(result.cloud),
                   "temperature_spread_median_c": result.temperature_spread_median,
-                  "seconds": result.seconds, "message": result.message}
+                  "seconds": result.seconds, "message": result.message, "matching": result.matching,
+                  "models": result.models}
         report = {key: _finite_or_none(value) if isinstance(value, float) else value for key, value in report.items()}
         (staging / "report.json").write_text(json.dumps(report, indent=2))
         if args.output_dir.exists():

@@ -3,25 +3,33 @@ Appendix C makes them: ``splats.ply`` in the standard 3DGS layout with the extra
 ``splats.spz``) and ``renders`` (every colouring the flight has — RGB, thermal, and the clusters of
 ``clusters_geometric_kmeans`` — through the nadir view and the oblique views, one PNG each, and
 a contact sheet; where the flight has an RGB orthophoto, the nadir render on its pixel grid scored
-against it by PSNR beside a flat mean-colour image). MLflow logs the files and the scores.
+against it by PSNR beside a flat mean-colour image); where a modality came from images through
+SfM, ``splats_optimised`` (the splats fitted to its training frames) and ``render_metrics`` (PSNR
+and SSIM on the held-out frames, init-only against optimised). MLflow logs the files and scores.
 """
 
+import json
 import tempfile
 import time
 from pathlib import Path
 
 import dagster as dg
+import numpy as np
+import pandas as pd
 
-from gaussianfusion_assets.assets.common import CODE_VERSIONS, FLIGHTS, params_source_name, report
+from gaussianfusion_assets.assets.common import CODE_VERSIONS, FILES_ONLY, FLIGHTS, params_source_name, report
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.flight import rgb_orthophoto
-from gaussianfusion_core.integrate import scaled_raster
+from gaussianfusion_core.integrate import REFERENCE_ORDER, scaled_raster
 from gaussianfusion_core.io import read_raster
 from gaussianfusion_core.splat.files import png_bytes, read_splats, write_splats
+from gaussianfusion_core.splat.frames import colmap_model_from_files, model_cameras
 from gaussianfusion_core.splat.initialise import recoloured, splats_from_cloud
-from gaussianfusion_core.splat.renders import contact_sheet, flight_views, orthophoto_scores, render_colourings
+from gaussianfusion_core.splat.optimise import held_out_scores, optimise, posed_split
+from gaussianfusion_core.splat.renders import (comparison_strip, contact_sheet, flight_views, orthophoto_scores,
+                                               render_colourings)
 
 CLUSTER_COLOURING = "clusters_geometric_kmeans"  # the clustering whose labels the cluster renders show
 
@@ -37,8 +45,7 @@ def splats(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: 
     started = time.perf_counter()
     manifest = flights.manifest(context.partition_key)
     made = splats_from_cloud(fused_cloud, manifest.params("splats"))
-    with tempfile.TemporaryDirectory() as folder:
-        files = {name: write_splats(made, Path(folder) / name).read_bytes() for name in ("splats.ply", "splats.spz")}
+    files = {name: _splat_bytes(made, name) for name in ("splats.ply", "splats.spz")}
     report(context, mlflow, manifest, "splats", started,
            {"splats": len(made), "unknown_colour": int(len(made) - made.extras["colour_known"].sum()),
             "ply_bytes": len(files["splats.ply"]), "spz_bytes": len(files["splats.spz"])},
@@ -49,23 +56,24 @@ def splats(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["renders"], deps=[params_source_name("renders")],
     ins={"splat_files": dg.AssetIn("splats"),
-         "clustered": dg.AssetIn(CLUSTER_COLOURING, metadata={"part": "labelled"})},
+         "clustered": dg.AssetIn(CLUSTER_COLOURING, metadata={"part": "labelled"}),
+         "sensor_files": dg.AssetIn("sensor_clouds", metadata=FILES_ONLY)},
     description="The splats rendered in every colouring the flight has (rgb, thermal, the clusters of "
-                f"{CLUSTER_COLOURING}) through the nadir and oblique views: <colouring>_<view>.png "
+                f"{CLUSTER_COLOURING}) through the nadir and oblique views, or for a flight with SfM cameras "
+                "through [renders] frames of its real frames' viewpoints: <colouring>_<view>.png "
                 "(transparent where no splat is) and contact_sheet.png; with an RGB orthophoto, the nadir "
                 "render's PSNR against it and a flat mean-colour image's.",
 )
 def renders(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
-            fused_cloud: PointCloud, splat_files: dict, clustered: PointCloud) -> dict:
+            fused_cloud: PointCloud, splat_files: dict, clustered: PointCloud, sensor_files: dict) -> dict:
     started = time.perf_counter()
     manifest = flights.manifest(context.partition_key)
     params = manifest.params("renders")
-    with tempfile.TemporaryDirectory() as folder:
-        path = Path(folder) / "splats.ply"
-        path.write_bytes(splat_files["splats.ply"])
-        made = read_splats(path)
+    made = _splats_of(splat_files["splats.ply"])
     labels = clustered.attrs["cluster"] if len(clustered) == len(fused_cloud) and "cluster" in clustered.attrs else None
-    images, pairs = render_colourings(made, fused_cloud, labels, flight_views(made, params), params.mode)
+    posed = [camera for files in _posed_models(context, manifest, sensor_files).values()
+             for camera in model_cameras(colmap_model_from_files(files), made.origin, made.crs)]
+    images, pairs = render_colourings(made, fused_cloud, labels, flight_views(made, params, posed), params.mode)
     files = {f"{colouring}_{view}": png_bytes(image) for (colouring, view), image in images.items()}
     if images:
         files["contact_sheet"] = contact_sheet(images, f"{manifest.name}: splats, {params.mode} compositing")
@@ -80,3 +88,112 @@ def renders(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow:
     report(context, mlflow, manifest, "renders", started, metrics,
            artifacts={f"{name}.png": content for name, content in files.items()})
     return files
+
+
+def _posed_models(context, manifest, sensor_files: dict) -> dict[str, dict[str, bytes]]:
+    """modality → the files of its georeferenced COLMAP model, for the reference modality when it
+    has one: the fused cloud (and so the splats) lies in the reference's frame, and another
+    modality's cameras would need its registration too, which they are not given yet."""
+    models: dict[str, dict[str, bytes]] = {}
+    for name, data in sensor_files.items():
+        folder, _, file_name = name.partition("_colmap/")
+        if file_name:
+            models.setdefault(folder, {})[file_name] = data
+    reference = next((modality for modality in REFERENCE_ORDER if modality in manifest.inputs
+                      and (manifest.inputs[modality].cloud or manifest.inputs[modality].images)), None)
+    for modality in sorted(set(models) - {reference}):
+        context.log.warning(f"{modality}: its SfM cameras are not in the frame of the reference ({reference}) "
+                            "the splats lie in; not used")
+    return {modality: files for modality, files in models.items() if modality == reference}
+
+
+def _flight_frames(manifest, modality: str, model_files: dict, made, params):
+    settings = manifest.params("sensor_clouds")
+    spec = manifest.inputs[modality]
+    return posed_split(colmap_model_from_files(model_files), spec.images, made, params, settings.thermal,
+                       spec.scale, spec.offset)
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["splats_optimised"], deps=[params_source_name("splats_optimised")],
+    ins={"splat_files": dg.AssetIn("splats"), "sensor_files": dg.AssetIn("sensor_clouds", metadata=FILES_ONLY)},
+    description="For each modality with posed frames (an image folder reconstructed by SfM): the splats fitted "
+                "to its training frames — RGB photos, or radiometric frames in °C — by 3DGS optimisation "
+                "(Adam, L1 + 0.2 D-SSIM, densification and pruning; [splats_optimised] budgets): "
+                "<modality>.ply and <modality>_history.json. Flights without posed frames get only "
+                "summary.json saying so.",
+)
+def splats_optimised(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                     splat_files: dict, sensor_files: dict) -> dict:
+    started = time.perf_counter()
+    manifest = flights.manifest(context.partition_key)
+    params = manifest.params("splats_optimised")
+    made = _splats_of(splat_files["splats.ply"])
+    files, metrics, curves = {}, {}, {}
+    models = _posed_models(context, manifest, sensor_files)
+    for modality, model_files in models.items():
+        training, _, values = _flight_frames(manifest, modality, model_files, made, params)
+        fitted = optimise(made, training, params, values,
+                          progress=lambda step, steps, loss: context.log.info(f"{modality}: step {step}/{steps}, "
+                                                                              f"loss {loss:.4f}")
+                          if step % 100 == 0 else None)
+        files[f"{modality}.ply"] = _splat_bytes(fitted.splats, "splats.ply")
+        files[f"{modality}_history.json"] = json.dumps(
+            {"steps": fitted.steps, "seconds": fitted.seconds, "ended_by": fitted.ended_by,
+             "training_frames": [frame.name for frame in training], "history": fitted.history}, indent=2).encode()
+        metrics.update({f"{modality}_steps": fitted.steps, f"{modality}_steps_per_second": fitted.steps_per_second,
+                        f"{modality}_splats": len(fitted.splats)})
+        curves[f"{modality}_splats"] = [row["splats"] for row in fitted.history]
+    summary = {"modalities": sorted(models), "note": "" if models else "no posed frames: nothing to optimise against"}
+    files["summary.json"] = json.dumps(summary).encode()
+    report(context, mlflow, manifest, "splats_optimised", started, metrics, artifacts=files,
+           extra_metadata={"note": summary["note"]} if not models else None)
+    return files
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["render_metrics"], deps=[params_source_name("splats_optimised")],
+    ins={"splat_files": dg.AssetIn("splats"), "optimised_files": dg.AssetIn("splats_optimised"),
+         "sensor_files": dg.AssetIn("sensor_clouds", metadata=FILES_ONLY)},
+    description="The held-out frames (every [splats_optimised] holdout_every-th) scored: PSNR (dB) and SSIM of "
+                "the method's init-only render (normalised compositing) and of the optimised splats (alpha), "
+                "one row per frame in render_metrics.parquet, and heldout_<frame>.png (frame | init | "
+                "optimised). Flights without posed frames: an empty table.",
+)
+def render_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                   splat_files: dict, optimised_files: dict, sensor_files: dict) -> dict:
+    started = time.perf_counter()
+    manifest = flights.manifest(context.partition_key)
+    params = manifest.params("splats_optimised")
+    made = _splats_of(splat_files["splats.ply"])
+    rows, files, metrics = [], {}, {}
+    for modality, model_files in _posed_models(context, manifest, sensor_files).items():
+        training, held_out, values = _flight_frames(manifest, modality, model_files, made, params)
+        images: dict = {}
+        scores = held_out_scores(made, _splats_of(optimised_files[f"{modality}.ply"]), held_out, values, training, images)
+        rows += [{"modality": modality, **row} for row in scores]
+        for name, (target, init, fitted) in images.items():
+            files[f"heldout_{modality}_{Path(name).stem}"] = png_bytes(comparison_strip(target, init, fitted))
+        for key in ("init_psnr_db", "optimised_psnr_db", "init_ssim", "optimised_ssim"):
+            metrics[f"{modality}_{key}"] = float(np.mean([row[key] for row in scores]))
+    table = pd.DataFrame(rows, columns=None if rows else ["modality", "frame", "init_psnr_db", "optimised_psnr_db",
+                                                          "init_ssim", "optimised_ssim"])
+    report(context, mlflow, manifest, "render_metrics", started, metrics,
+           artifacts={"render_metrics.csv": table.to_csv(index=False).encode(),
+                      **{f"{name}.png": content for name, content in files.items()}},
+           settings=manifest.settings("splats_optimised"),
+           extra_metadata={"held_out": dg.MetadataValue.md(table.to_markdown(index=False, floatfmt=".3f"))} if rows else
+           {"note": "no posed frames: nothing to score"})
+    return {"render_metrics": table, **files}
+
+
+def _splats_of(data: bytes):
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "splats.ply"
+        path.write_bytes(data)
+        return read_splats(path)
+
+
+def _splat_bytes(made, name: str) -> bytes:
+    with tempfile.TemporaryDirectory() as folder:
+        return write_splats(made, Path(folder) / name).read_bytes()

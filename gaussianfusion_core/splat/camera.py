@@ -53,6 +53,14 @@ class Camera:
         rotation, translation = self.world_to_camera[:3, :3], self.world_to_camera[:3, 3]
         return -rotation.T @ translation
 
+    def resized(self, width: int) -> "Camera":
+        """The same view ``width`` px wide (the height and intrinsics scaled to match)."""
+        factor = width / self.width
+        intrinsics = self.intrinsics.copy()
+        intrinsics[:2] *= factor
+        return Camera(width, max(1, int(round(self.height * factor))), intrinsics, self.world_to_camera,
+                      self.model, self.name, self.near)
+
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
     """(4, 4) world → camera for a camera at ``eye`` looking at ``target``, ``up`` up in the image."""

@@ -78,11 +78,14 @@ class Projected(NamedTuple):
 @dataclass(frozen=True)
 class Render:
     """``image`` (H, W, C); ``coverage`` (H, W) 1 − the transmittance left (alpha mode) or the
-    summed weight clipped to 1 (normalised); ``pairs``: (pixel, splat) pairs composited."""
+    summed weight clipped to 1 (normalised); ``pairs``: (pixel, splat) pairs composited;
+    ``projection``: the splats as projected (when asked for: optimisation reads the gradient of
+    their image-space centres)."""
 
     image: torch.Tensor
     coverage: torch.Tensor
     pairs: int
+    projection: Projected | None = None
 
 
 def gaussians_from_splats(splats: Splats, colours: np.ndarray | None = None, dtype=torch.float32,
@@ -177,10 +180,12 @@ def spherical_harmonics(coefficients: torch.Tensor, directions: torch.Tensor) ->
 
 
 def render(gaussians: Gaussians, camera: Camera, mode: str = "alpha", background=None,
-           max_splats: int = 12, progress: Callable[[int, int], None] | None = None) -> Render:
+           max_splats: int = 12, progress: Callable[[int, int], None] | None = None,
+           keep_projection: bool = False) -> Render:
     """Render ``gaussians`` through ``camera`` (see the module); ``background`` (C,) defaults to 0
     in alpha mode's transmittance term and to NaN (no splat: unknown, not black) in the normalised
-    mode; ``progress(bands done, bands)`` after each band of rows."""
+    mode; ``progress(bands done, bands)`` after each band of rows; ``keep_projection``: the
+    result keeps the projected splats."""
     if mode not in RENDER_MODES:
         raise InputError(None, f"unknown render mode {mode!r} (use {', '.join(RENDER_MODES)})")
     projected = project(gaussians, camera, LOW_PASS if mode == "alpha" else SIGMA_P ** 2)
@@ -208,7 +213,8 @@ def render(gaussians: Gaussians, camera: Camera, mode: str = "alpha", background
         bands.append((band_image, band_coverage))
         if progress:
             progress(len(bands), -(-height // BAND_ROWS))
-    return Render(torch.cat([band for band, _ in bands]), torch.cat([coverage for _, coverage in bands]), total_pairs)
+    return Render(torch.cat([band for band, _ in bands]), torch.cat([coverage for _, coverage in bands]), total_pairs,
+                  projected if keep_projection else None)
 
 
 def _alpha_reach(projected: Projected, opacity: torch.Tensor) -> torch.Tensor:

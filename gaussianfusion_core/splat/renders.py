@@ -4,13 +4,15 @@ contact sheet, and the nadir render scored against the flight's orthophoto.
 Every colouring is rendered in the same pass (their RGB stacked as channels: the projection,
 sorting and compositing are shared). Colourings: ``rgb`` when the cloud has red, green, blue;
 ``thermal`` when it has a temperature (or τ); ``cluster`` when labels are given. Views: the nadir
-orthographic view and ``obliques`` oblique views (``camera``).
+orthographic view and ``obliques`` oblique views (``camera``), or, for a flight with posed frames
+(SfM cameras), the viewpoints of some of its frames.
 """
 
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
@@ -27,15 +29,18 @@ from gaussianfusion_core.splat.initialise import recoloured
 @dataclass(frozen=True)
 class RenderParams(Constrained):
     """``width`` of every render (px; the height follows the view); ``mode`` alpha or normalised;
-    ``obliques`` views around the scene at ``elevation`` degrees."""
+    ``obliques`` views around the scene at ``elevation`` degrees; for a flight with posed frames,
+    ``frames`` of their viewpoints instead (evenly spaced by name)."""
 
     width: int = 512
     mode: str = "alpha"
     obliques: int = 4
     elevation: float = 45.0
+    frames: int = 4
 
     constraints: ClassVar[dict] = {"width": Between(int, 16, 8192), "mode": OneOf(RENDER_MODES),
-                                   "obliques": Between(int, 0, 36), "elevation": Between(float, 1.0, 89.0)}
+                                   "obliques": Between(int, 0, 36), "elevation": Between(float, 1.0, 89.0),
+                                   "frames": Between(int, 1, 1000)}
 
 
 def colourings_of(cloud: PointCloud, labels: np.ndarray | None) -> list[str]:
@@ -50,7 +55,14 @@ def colourings_of(cloud: PointCloud, labels: np.ndarray | None) -> list[str]:
     return names
 
 
-def flight_views(splats: Splats, params: RenderParams) -> list[Camera]:
+def flight_views(splats: Splats, params: RenderParams, posed: list[Camera] | None = None) -> list[Camera]:
+    """The views a flight is rendered through: ``params.frames`` of its ``posed`` cameras (evenly
+    spaced by name, ``params.width`` wide, named by the frame's stem) when it has any, else the
+    nadir view and the oblique views."""
+    if posed:
+        chosen = sorted(posed, key=lambda camera: camera.name)
+        picks = np.unique(np.linspace(0, len(chosen) - 1, min(params.frames, len(chosen))).round().astype(int))
+        return [replace(chosen[index].resized(params.width), name=Path(chosen[index].name).stem) for index in picks]
     views = [nadir_view(splats.centres, params.width)]
     if params.obliques:
         views += oblique_views(splats.centres, params.obliques, params.elevation, params.width, params.width * 3 // 4)
@@ -129,3 +141,20 @@ def orthophoto_scores(splats: Splats, orthophoto: Raster) -> dict[str, float]:
     return {"orthophoto_psnr_db": psnr(rendered),
             "flat_colour_psnr_db": psnr(np.broadcast_to(photo[covered].mean(axis=0), photo.shape)),
             "orthophoto_covered_fraction": float(covered.mean())}
+
+
+def comparison_strip(target: np.ndarray, *renders: np.ndarray) -> np.ndarray:
+    """A held-out frame and its renders side by side, each (H, W, C) 0–1 (C = 3 RGB, or 1 — °C
+    scaled to the flight's span — drawn through ``inferno``) → (H, (1 + R) W, 4) uint8 RGBA,
+    transparent where the frame is unknown (NaN)."""
+    from matplotlib import colormaps
+
+    from gaussianfusion_core.splat.initialise import THERMAL_COLOUR_MAP
+
+    panels = []
+    for image in (target, *renders):
+        known = np.isfinite(image).all(axis=2)
+        values = np.clip(np.nan_to_num(image), 0, 1)
+        rgb = colormaps[THERMAL_COLOUR_MAP](values[..., 0])[..., :3] if image.shape[2] == 1 else values
+        panels.append(np.concatenate([rgb, known[..., None].astype(float)], axis=2))
+    return np.round(np.concatenate(panels, axis=1) * 255).astype(np.uint8)

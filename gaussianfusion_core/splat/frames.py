@@ -1,0 +1,240 @@
+"""Posed frames: the real cameras of a flight's structure from motion, and the images they took.
+
+A COLMAP model (``cameras``, ``images``, ``points3D``, read by pycolmap) gives each registered
+image a camera model (pinhole, radial, OpenCV, fisheye …) and a pose. GaussianFusion's SfM writes
+its models georeferenced: coordinates relative to an origin in a CRS, told by the model folder's
+``georeference.json`` (``origin`` (3,), ``crs`` WKT or null); a model without it is in its own
+frame (origin 0, no CRS), so only splats in that same frame fit it.
+
+The rasteriser renders pinhole cameras, so every frame is **undistorted** onto the pinhole camera
+with the model's focal lengths and principal point: each pinhole pixel centre's ray is mapped
+through the model's own camera (pycolmap ``img_from_cam``, every COLMAP model) into the photo and
+sampled bilinearly, any number of channels (RGB 0–1 or °C); pixels whose ray leaves the photo are
+NaN (unknown, never scored). Frames can be read at a bounded width (an integer factor down, block
+means, the camera rescaled) for optimisation on the CPU.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.splat.camera import Camera
+
+GEOREFERENCE_FILE = "georeference.json"
+PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
+
+
+@dataclass(frozen=True, eq=False)
+class PosedFrame:
+    """A frame to render into and score against: ``camera`` (pinhole, in the splats' frame),
+    ``image`` (H, W, C) float32 — RGB 0–1 or °C, NaN where unknown — and the image's ``name``."""
+
+    camera: Camera
+    image: np.ndarray
+    name: str
+
+
+@dataclass(frozen=True, eq=False)
+class ColmapModel:
+    """A pycolmap ``reconstruction`` and where it lies: ``origin`` (3,) float64 and ``crs``."""
+
+    reconstruction: object
+    origin: np.ndarray
+    crs: str | None
+    folder: Path
+
+    def image_names(self) -> list[str]:
+        """Names of the registered images, sorted (the order frames are held out in)."""
+        return sorted(image.name for image in self.reconstruction.images.values() if image.has_pose)
+
+
+def read_colmap_model(folder: str | Path) -> ColmapModel:
+    """The COLMAP model in ``folder`` (binary or text), with its georeference when it has one."""
+    import pycolmap
+
+    folder = Path(folder)
+    if not folder.is_dir() or not any((folder / f"cameras.{kind}").is_file() for kind in ("bin", "txt")):
+        raise InputError(folder, "not a COLMAP model folder (no cameras.bin or cameras.txt)")
+    try:
+        reconstruction = pycolmap.Reconstruction(str(folder))
+    except Exception as error:  # pycolmap raises its own types for unreadable models
+        raise InputError(folder, f"COLMAP model does not read (a truncated or corrupt file?): {error}") from None
+    georeference = folder / GEOREFERENCE_FILE
+    origin, crs = np.zeros(3), None
+    if georeference.is_file():
+        try:
+            told = json.loads(georeference.read_text())
+            origin, crs = np.asarray(told["origin"], dtype=np.float64).reshape(3), told.get("crs")
+        except (ValueError, KeyError) as error:
+            raise InputError(georeference, f"georeference is not origin + crs JSON: {error}") from None
+    if not reconstruction.num_reg_images():
+        raise InputError(folder, "the COLMAP model has no registered image")
+    return ColmapModel(reconstruction, origin, crs, folder)
+
+
+def colmap_model_from_files(files: dict[str, bytes]) -> ColmapModel:
+    """A model kept as a product's files (name → bytes, as ``sensor_clouds`` keeps it)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="gaussianfusion-colmap-") as folder:
+        for name, data in files.items():
+            (Path(folder) / Path(name).name).write_bytes(data)
+        model = read_colmap_model(folder)
+    return ColmapModel(model.reconstruction, model.origin, model.crs, Path(folder))
+
+
+def write_georeference(folder: str | Path, origin: np.ndarray, crs: str | None, **told) -> None:
+    """Say in a model ``folder`` where its coordinates lie (and anything ``told`` beside)."""
+    (Path(folder) / GEOREFERENCE_FILE).write_text(json.dumps(
+        {"origin": [float(v) for v in np.asarray(origin).reshape(3)], "crs": crs, **told}, indent=2, default=str))
+
+
+def model_cameras(model: ColmapModel, splats_origin: np.ndarray, splats_crs: str | None = None,
+                  names: list[str] | None = None) -> list[Camera]:
+    """The pinhole cameras of the model's registered images (``names``, default all, sorted), in
+    the frame of splats relative to ``splats_origin``; splats in another CRS than the model's
+    are refused."""
+    _check_same_frame(model, splats_crs)
+    by_name = {image.name: image for image in model.reconstruction.images.values() if image.has_pose}
+    shift = np.asarray(splats_origin, dtype=np.float64) - model.origin  # splat frame → model frame
+    cameras = []
+    for name in names if names is not None else sorted(by_name):
+        if name not in by_name:
+            raise InputError(model.folder, f"image {name!r} is not registered in the model "
+                                           f"(registered: {', '.join(sorted(by_name)[:5])}…)")
+        image = by_name[name]
+        cameras.append(_pinhole(model.reconstruction.cameras[image.camera_id], image.cam_from_world().matrix(),
+                                shift, name))
+    return cameras
+
+
+def _pinhole(colmap_camera, pose: np.ndarray, shift: np.ndarray, name: str) -> Camera:
+    """Our pinhole camera of a pycolmap camera's size, focal lengths and principal point, posed by
+    ``pose`` (3, 4) cam_from_world, for splats whose frame is the model's moved by ``shift`` (3,)."""
+    matrix = np.eye(4)
+    matrix[:3, :3], matrix[:3, 3] = pose[:, :3], pose[:, 3] + pose[:, :3] @ shift
+    intrinsics = np.array([[colmap_camera.focal_length_x, 0, colmap_camera.principal_point_x],
+                           [0, colmap_camera.focal_length_y, colmap_camera.principal_point_y], [0, 0, 1]])
+    return Camera(int(colmap_camera.width), int(colmap_camera.height), intrinsics, matrix, "pinhole", name)
+
+
+def _check_same_frame(model: ColmapModel, splats_crs: str | None) -> None:
+    """Refuse splats whose CRS is not the model's (or that are georeferenced when it is not)."""
+    if splats_crs and model.crs and _crs_differs(splats_crs, model.crs):
+        raise InputError(model.folder, "the splats and the COLMAP model are in different CRSs")
+    if bool(splats_crs) != bool(model.crs):
+        where = "georeferenced" if model.crs else "in its own SfM frame"
+        raise InputError(model.folder, f"the COLMAP model is {where} but the splats are "
+                                       f"{'not' if model.crs else 'georeferenced'}: they do not share a frame")
+
+
+def _crs_differs(first: str, second: str) -> bool:
+    from pyproj import CRS
+
+    return not CRS.from_user_input(first).equals(CRS.from_user_input(second))
+
+
+def undistorted(values: np.ndarray, colmap_camera) -> np.ndarray:
+    """``values`` (H, W) or (H, W, C) taken by ``colmap_camera`` → (H, W, C) float32 on the pinhole
+    camera of the same focal lengths and principal point (NaN where the ray leaves the photo)."""
+    from gaussianfusion_core.transfer import bilinear_pixels
+
+    values = np.asarray(values, dtype=np.float32)
+    values = values[..., None] if values.ndim == 2 else values
+    height, width = values.shape[:2]
+    if colmap_camera.model.name in PINHOLE_MODELS:
+        return values
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64) + 0.5
+    rays = np.stack([(u.ravel() - colmap_camera.principal_point_x) / colmap_camera.focal_length_x,
+                     (v.ravel() - colmap_camera.principal_point_y) / colmap_camera.focal_length_y,
+                     np.ones(u.size)], axis=1)
+    source = colmap_camera.img_from_cam(rays)
+    inside = np.isfinite(source).all(1) & (source[:, 0] >= 0) & (source[:, 0] <= width) \
+        & (source[:, 1] >= 0) & (source[:, 1] <= height)
+    result = np.full((u.size, values.shape[2]), np.nan, dtype=np.float32)
+    for channel in range(values.shape[2]):  # a loop over channels, vectorised over pixels
+        result[inside, channel] = bilinear_pixels(values[..., channel], source[inside, 0] - 0.5, source[inside, 1] - 0.5)
+    return result.reshape(height, width, values.shape[2])
+
+
+def posed_frames(model: ColmapModel, images: Callable[[str], np.ndarray], splats_origin: np.ndarray,
+                 splats_crs: str | None = None, max_width: int | None = None) -> list[PosedFrame]:
+    """Every registered image of ``model`` as a posed, undistorted frame; ``images(name)`` gives
+    the (H, W[, C]) values of the image the model calls ``name`` (RGB 0–1 or °C). ``max_width``:
+    each image first scaled down by the smallest integer factor that brings it to at most that
+    many pixels wide (block means, NaN-aware), its camera rescaled to match (pycolmap), then
+    undistorted."""
+    import copy
+
+    _check_same_frame(model, splats_crs)
+    shift = np.asarray(splats_origin, dtype=np.float64) - model.origin
+    frames = []
+    for image in sorted((image for image in model.reconstruction.images.values() if image.has_pose),
+                        key=lambda image: image.name):
+        colmap_camera = copy.copy(model.reconstruction.cameras[image.camera_id])
+        values = np.asarray(images(image.name), dtype=np.float32)
+        values = values[..., None] if values.ndim == 2 else values
+        if values.shape[:2] != (colmap_camera.height, colmap_camera.width):
+            raise InputError(model.folder, f"image {image.name!r} is {values.shape[1]} × {values.shape[0]} px, "
+                                           f"its camera {colmap_camera.width} × {colmap_camera.height}")
+        factor = 1 if max_width is None else max(1, -(-colmap_camera.width // max_width))
+        if factor > 1:
+            values = block_means(values, factor)
+            colmap_camera.rescale(values.shape[1], values.shape[0])
+        camera = _pinhole(colmap_camera, image.cam_from_world().matrix(), shift, image.name)
+        frames.append(PosedFrame(camera, undistorted(values, colmap_camera), image.name))
+    return frames
+
+
+def image_reader(folder: str | Path, thermal=None, tiff_scale: float | None = None,
+                 tiff_offset: float = 0.0) -> tuple[str, Callable[[str], np.ndarray]]:
+    """(``rgb`` | ``thermal``, ``images(name)``) for a folder of photos (RGB 0–1, (H, W, 3)) or of
+    radiometric frames (°C, (H, W), decoded with ``thermal`` ``ThermalParams``); a model's image
+    name is matched to a file by name, else by stem (SfM names thermal frames ``<stem>.png``)."""
+    from gaussianfusion_core.sfm import IMAGE_SUFFIXES
+    from gaussianfusion_core.thermal import ThermalParams, is_radiometric, read_thermal_frames
+
+    folder = Path(folder)
+    paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES) if folder.is_dir() else []
+    if not paths:
+        raise InputError(folder, "no images in the folder")
+    by_name = {**{path.stem: path for path in paths}, **{path.name: path for path in paths}}
+
+    def path_of(name: str) -> Path:
+        path = by_name.get(name) or by_name.get(Path(name).stem)
+        if path is None:
+            raise InputError(folder / name, "the model's image is not in the images folder")
+        return path
+
+    if is_radiometric(paths[0]):
+        decoded = {frame.path: frame.celsius for frame in
+                   read_thermal_frames(paths, tiff_scale, tiff_offset, thermal or ThermalParams())}
+        return "thermal", lambda name: decoded[path_of(name)]
+
+    def photo(name: str) -> np.ndarray:
+        from PIL import Image
+
+        path = path_of(name)
+        try:
+            with Image.open(path) as image:
+                return np.asarray(image.convert("RGB"), dtype=np.float32) / 255
+        except OSError as error:
+            raise InputError(path, f"image does not read: {error}") from None
+    return "rgb", photo
+
+
+def block_means(values: np.ndarray, factor: int) -> np.ndarray:
+    """(H, W, C) → (H // factor, W // factor, C): the mean of each factor × factor block, NaN-aware
+    (NaN where a whole block is unknown)."""
+    height, width = values.shape[0] // factor, values.shape[1] // factor
+    blocks = values[:height * factor, :width * factor].reshape(height, factor, width, factor, -1)
+    known = np.isfinite(blocks)
+    count = known.sum(axis=(1, 3))
+    total = np.where(known, blocks, 0).sum(axis=(1, 3))
+    return np.where(count > 0, total / np.maximum(count, 1), np.nan).astype(np.float32)
