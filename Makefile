@@ -74,6 +74,8 @@ benchmark: install-dji
 	$(BIN)/python benchmarks/accuracy.py
 	$(BIN)/python benchmarks/clustering.py
 	$(BIN)/python benchmarks/encoders.py
+	$(BIN)/python benchmarks/splats.py
+	$(BIN)/python benchmarks/optimise.py
 
 clean:
 	rm -rf products .dagster .mlflow

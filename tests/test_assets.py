@@ -590,3 +590,40 @@ def test_splats_and_renders_are_products_scored_against_the_orthophoto(instance,
     rerun = {asset for asset, status in statuses(instance, settings, IGN, groups).items() if status == "materialized"}
     assert rerun == {"renders"}
     assert mpimg.imread(product / "renders" / "rgb_nadir.png").shape[1] == 256
+
+
+@pytest.mark.slow
+def test_a_posed_flight_fits_splats_to_its_photos_and_scores_the_held_out_ones(instance, settings, mlflow_store):
+    """The lund flight (29 real photos through SfM): sensor_clouds keeps the georeferenced COLMAP
+    model, renders show the real frames' viewpoints, splats_optimised fits the splats to the
+    training photos and render_metrics scores every 8th photo (init-only and optimised, one row
+    each, PNG strips, MLflow); a [splats_optimised] change reruns only those two."""
+    from mlflow.tracking import MlflowClient
+
+    from gaussianfusion_core.splat.files import read_splats
+    from gaussianfusion_core.splat.frames import read_colmap_model
+
+    flight = "lund"
+    edit_manifest(settings, flight, "steps = 300", "steps = 20")
+    edit_manifest(settings, flight, "max_width = 256", "max_width = 96\n[projections]\nsample_size = 300")
+    groups = ("integration", "clustering", "splats")
+    assert set(statuses(instance, settings, flight, groups).values()) == {"materialized"}
+    product = settings.products_root / flight
+    model = read_colmap_model(product / "sensor_clouds" / "rgb_colmap")
+    rgb = read_cloud(product / "sensor_clouds" / "rgb.laz")
+    assert model.reconstruction.num_reg_images() == 29 and model.reconstruction.num_points3D() == len(rgb)
+    renders = {path.stem for path in (product / "renders").iterdir()}
+    assert renders == {"contact_sheet", *{f"{colouring}_{frame}" for colouring in ("rgb", "cluster")
+                                          for frame in ("01", "10", "20", "29")}}
+    assert read_splats(product / "splats_optimised" / "rgb.ply").extras.keys() >= {"colour_known"}
+    table = pd.read_parquet(product / "render_metrics" / "render_metrics.parquet")
+    assert list(table["frame"]) == ["01.jpg", "09.jpg", "17.jpg", "25.jpg"]
+    assert np.isfinite(table[["init_psnr_db", "optimised_psnr_db", "init_ssim", "optimised_ssim"]].to_numpy()).all()
+    assert {f"heldout_rgb_{stem}" for stem in ("01", "09", "17", "25")} <= {p.stem for p in (product / "render_metrics").iterdir()}
+    client = MlflowClient(tracking_uri=mlflow_store[0])
+    experiment = client.get_experiment_by_name(f"gaussianfusion/{flight}")
+    run = client.search_runs([experiment.experiment_id], filter_string="tags.asset = 'render_metrics'")[0]
+    assert run.data.metrics["rgb_optimised_psnr_db"] == pytest.approx(table["optimised_psnr_db"].mean())
+    edit_manifest(settings, flight, "steps = 20", "steps = 25")
+    rerun = {asset for asset, status in statuses(instance, settings, flight, groups).items() if status == "materialized"}
+    assert rerun == {"splats_optimised", "render_metrics"}
