@@ -208,8 +208,8 @@ def test_sensor_registers_new_flight_folders_and_requests_their_runs(instance, s
             return new_flights_sensor(context)
 
     result = evaluate()
-    assert sorted(request.partition_key for request in result) == ["autzen", "autzen-bmx", IGN, "thermal-m2ea"]
-    assert sorted(instance.get_dynamic_partitions("flights")) == ["autzen", "autzen-bmx", IGN, "thermal-m2ea"]
+    assert sorted(request.partition_key for request in result) == ["autzen", "autzen-bmx", IGN, "lund", "thermal-m2ea"]
+    assert sorted(instance.get_dynamic_partitions("flights")) == ["autzen", "autzen-bmx", IGN, "lund", "thermal-m2ea"]
     again = evaluate()
     assert isinstance(again, dg.SkipReason)
     shutil.copytree(settings.flights_root / "autzen", settings.flights_root / "autzen-copy")
@@ -606,7 +606,7 @@ def test_a_posed_flight_fits_splats_to_its_photos_and_scores_the_held_out_ones(i
     flight = "lund"
     edit_manifest(settings, flight, "steps = 300", "steps = 20")
     edit_manifest(settings, flight, "max_width = 256", "max_width = 96\n[projections]\nsample_size = 300")
-    groups = ("integration", "clustering", "splats")
+    groups = ("integration", "encoders", "clustering", "splats")
     assert set(statuses(instance, settings, flight, groups).values()) == {"materialized"}
     product = settings.products_root / flight
     model = read_colmap_model(product / "sensor_clouds" / "rgb_colmap")

@@ -16,7 +16,7 @@ from tests.conftest import FLIGHTS, IGN_FLIGHT
 
 
 def test_sample_flights_are_discovered_and_parsed():
-    assert discover_flights(FLIGHTS) == ["autzen", "autzen-bmx", "ign-77055-627760", "thermal-m2ea"]
+    assert discover_flights(FLIGHTS) == ["autzen", "autzen-bmx", "ign-77055-627760", "lund", "thermal-m2ea"]
     manifest = load_manifest(IGN_FLIGHT)
     assert manifest.flight_id == "ign-77055-627760"
     assert manifest.inputs["lidar"].cloud.is_file()
