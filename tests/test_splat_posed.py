@@ -186,3 +186,17 @@ def test_products_keep_a_model_folder_and_files_only_inputs_read_just_its_files(
     assert {path.relative_to(folder).as_posix() for path in written} == {"rgb.laz", *files}
     assert read_product(folder, "sensor_clouds", kind="files") == files
     assert set(read_product(folder, "sensor_clouds", kind="cloud")) == {"rgb"}
+
+
+def test_a_frame_that_sees_no_splat_leaves_the_splats_as_they_are(model, lund_splats):
+    from dataclasses import replace as replaced
+
+    from gaussianfusion_core.splat.frames import PosedFrame
+
+    frame = posed_frames(model, image_reader(PHOTOS)[1], lund_splats.origin, lund_splats.crs, max_width=32)[0]
+    away = frame.camera.world_to_camera.copy()
+    away[:3] = np.diag([-1.0, 1.0, -1.0]) @ away[:3]                       # turned round: everything behind
+    blind = PosedFrame(replaced(frame.camera, world_to_camera=away), frame.image, frame.name)
+    result = optimise(lund_splats, [blind], OptimiseParams(steps=3, max_width=32))
+    assert result.steps == 3 and np.allclose(result.splats.centres, lund_splats.centres, atol=1e-4)
+    assert np.isfinite(result.splats.sh_dc).all()

@@ -144,9 +144,10 @@ def splats_optimised(context: dg.AssetExecutionContext, flights: FlightsResource
         metrics.update({f"{modality}_steps": fitted.steps, f"{modality}_steps_per_second": fitted.steps_per_second,
                         f"{modality}_splats": len(fitted.splats)})
         curves[f"{modality}_splats"] = [row["splats"] for row in fitted.history]
+        curves[f"{modality}_loss"] = [row["loss"] for row in fitted.history]
     summary = {"modalities": sorted(models), "note": "" if models else "no posed frames: nothing to optimise against"}
     files["summary.json"] = json.dumps(summary).encode()
-    report(context, mlflow, manifest, "splats_optimised", started, metrics, artifacts=files,
+    report(context, mlflow, manifest, "splats_optimised", started, metrics, artifacts=files, curves=curves,
            extra_metadata={"note": summary["note"]} if not models else None)
     return files
 

@@ -24,7 +24,8 @@ and scored on frames held out of it.
   ``prune_opacity`` or larger than ``prune_scale`` × extent are removed (3DGS's pruning; the large
   ones would cover whole frames and cost every pixel a pair); at most ``max_splats`` splats. Adam's moments follow the splats
   (new ones start at zero). 3DGS's periodic opacity reset is not done (schedules here are short).
-- **Schedule**: one training frame per step, frames in a seeded order; at most ``steps`` steps and
+- **Schedule**: one training frame per step, frames in a seeded order (a frame that sees no splat
+  or knows no pixel is a step without an update); at most ``steps`` steps and
   (when ``seconds`` > 0) at most that wall time — the result says which ended it. For a seed and
   a step bound every run takes the same frames and densifies the same splats, and the values agree
   to float32 rounding (torch's multi-threaded sums are not bit-reproducible); a time bound can end
@@ -157,6 +158,8 @@ def optimise(splats: Splats, frames: list[PosedFrame], params: OptimiseParams = 
 
     if not len(splats):
         raise InputError(None, "no splats to optimise")
+    if not frames:
+        raise InputError(None, "no training frames to optimise against")
     values = values or FrameValues.of(frames)
     targets = [torch.as_tensor(values.normalised(frame.image), dtype=torch.float32) for frame in frames]
     background = _mean_colour(targets)
@@ -178,13 +181,15 @@ def optimise(splats: Splats, frames: list[PosedFrame], params: OptimiseParams = 
         frame, target = frames[index], targets[index]
         _set_position_rate(optimiser, params, extent, step)
         result = render(state.gaussians(), frame.camera, "alpha", background=background, keep_projection=True)
+        step += 1
+        if not result.image.requires_grad or not torch.isfinite(target).any():
+            continue                    # the frame sees no splat, or knows no pixel: nothing to learn from it
         result.projection.means2d.retain_grad()
         loss = _loss(result.image, target, params.ssim_weight, ssim)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
         loss_value = float(loss.detach())
-        step += 1
         with torch.no_grad():
             grad = result.projection.means2d.grad
             visible = result.projection.radii[:, 0] > 0
