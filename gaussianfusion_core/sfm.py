@@ -9,8 +9,9 @@ the geometry — and every reconstructed point takes the median temperature of t
 observed at (bilinear), with the spread across views.
 
 Matching suits the set (``matching_plan``): every pair for up to ``EXHAUSTIVE_UP_TO`` images; for
-more, the ``SPATIAL_NEIGHBOURS`` nearest by GPS when every image has a position, else sequential
-neighbours in file order (loop closure would need a vocabulary tree, which nothing may download).
+more, the ``SPATIAL_NEIGHBOURS`` nearest by GPS when every photo has a position (pycolmap reads it
+from the EXIF; thermal frames are re-encoded for features and lose it), else sequential neighbours
+in file order (loop closure would need a vocabulary tree, which nothing may download).
 Mapping starts from pycolmap's incremental defaults relaxed for the short baselines and weak
 texture of drone strips and walk-arounds (``MAPPING_OPTIONS``: a smaller initial triangulation
 angle and fewer inliers to start and to register an image). pycolmap may return several models:
@@ -130,7 +131,7 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
     poses = {path: frame.pose for path, frame in zip(paths, frames)} if frames else \
         {path: read_pose(path.read_bytes()) for path in paths}
     step = time.perf_counter()
-    plan = matching_plan([poses[path] for path in paths])
+    plan = matching_plan([poses[path] for path in paths], positions_reach_colmap=not frames)
     _match(pycolmap, database, plan)
     timings["matching"] = time.perf_counter() - step
     step = time.perf_counter()
@@ -184,17 +185,20 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
                      gps_residual, spread, timings, message, posed, rows, radiometry, plan, models, model_files)
 
 
-def matching_plan(poses: list[FramePose]) -> dict:
+def matching_plan(poses: list[FramePose], positions_reach_colmap: bool = True) -> dict:
     """Which pairs of images to match, and why: ``method`` exhaustive | spatial | sequential,
-    ``reason`` in words, and the method's setting (see the module)."""
+    ``reason`` in words, and the method's setting (see the module). ``positions_reach_colmap``:
+    whether pycolmap reads the GPS from the images it is given (photos keep their EXIF; thermal
+    frames are re-encoded for features without it, so they are matched sequentially)."""
     count = len(poses)
     if count <= EXHAUSTIVE_UP_TO:
         return {"method": "exhaustive", "reason": f"{count} images ≤ {EXHAUSTIVE_UP_TO}: every pair is matched"}
-    if all(pose.has_position for pose in poses):
+    if positions_reach_colmap and all(pose.has_position for pose in poses):
         return {"method": "spatial", "neighbours": SPATIAL_NEIGHBOURS,
                 "reason": f"{count} images with GPS: each is matched with its {SPATIAL_NEIGHBOURS} nearest"}
+    why = "not all with GPS" if positions_reach_colmap else "feature images without their GPS"
     return {"method": "sequential", "overlap": SEQUENTIAL_OVERLAP,
-            "reason": f"{count} images, not all with GPS: each is matched with the {SEQUENTIAL_OVERLAP} next "
+            "reason": f"{count} images, {why}: each is matched with the {SEQUENTIAL_OVERLAP} next "
                       f"in file order (no loop closure: it needs a vocabulary tree)"}
 
 

@@ -138,6 +138,7 @@ def test_matching_plan_is_exhaustive_for_small_sets_then_by_gps_then_sequential(
     assert matching_plan([with_gps] * EXHAUSTIVE_UP_TO)["method"] == "exhaustive"
     assert matching_plan([with_gps] * (EXHAUSTIVE_UP_TO + 1))["method"] == "spatial"
     assert matching_plan([with_gps] * EXHAUSTIVE_UP_TO + [without])["method"] == "sequential"
+    assert matching_plan([with_gps] * (EXHAUSTIVE_UP_TO + 1), positions_reach_colmap=False)["method"] == "sequential"
 
 
 def test_render_colmap_image_and_optimise_splats_from_the_command_line(tmp_path, lund_splats, capsys):
