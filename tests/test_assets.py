@@ -491,6 +491,7 @@ def test_tau_parameter_switches_between_robust_percentiles_and_min_max(instance,
     assert np.mean(tau == 0) == pytest.approx(0.05, abs=0.01) and np.mean(tau == 1) == pytest.approx(0.05, abs=0.01)
 
 
+@pytest.mark.slow  # ≈ 90 s: marked so the default suite stays under 10 minutes; CI runs it with test-slow
 def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(instance, settings, mlflow_store):
     """Also the encoder products: safetensors + card, the MLflow loss curve, and that changing one
     encoder's table retrains that encoder and recomputes only what is downstream of it."""
