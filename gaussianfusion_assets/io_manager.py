@@ -67,9 +67,7 @@ def read_product(folder: Path, asset: str, part: str | None = None, kind: str | 
         return pd.read_parquet(folder / f"{asset}.parquet")
     if (folder / f"{asset}.laz").is_file():
         return read_las(folder / f"{asset}.laz")
-    readers = {".laz": read_las} if kind == "cloud" else {suffix: Path.read_bytes for suffix in BYTES_SUFFIXES} \
-        if kind == "files" else {".laz": read_las, ".parquet": pd.read_parquet, ".png": Path.read_bytes,
-                                 **{suffix: Path.read_bytes for suffix in BYTES_SUFFIXES}}
+    readers = _READERS[kind]
     # each part under the name the asset gave it: byte files with their suffix, the rest by stem
     files = sorted(path for path in folder.rglob("*") if path.is_file() and not path.name.startswith(".")) \
         if folder.is_dir() else []
@@ -79,6 +77,12 @@ def read_product(folder: Path, asset: str, part: str | None = None, kind: str | 
     if not parts and not (kind == "files" and folder.is_dir()):
         raise FileNotFoundError(f"{folder}: no product found; materialize {asset!r} first")
     return parts if part is None else parts[part]
+
+
+_BYTES_READERS = {suffix: Path.read_bytes for suffix in BYTES_SUFFIXES}
+#: What each kind of input reads: everything, only the clouds, only the byte files.
+_READERS = {None: {".laz": read_las, ".parquet": pd.read_parquet, ".png": Path.read_bytes, **_BYTES_READERS},
+            "cloud": {".laz": read_las}, "files": _BYTES_READERS}
 
 
 def _part_name(folder: Path, path: Path) -> str:

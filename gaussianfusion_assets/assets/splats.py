@@ -71,8 +71,9 @@ def renders(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow:
     params = manifest.params("renders")
     made = _splats_of(splat_files["splats.ply"])
     labels = clustered.attrs["cluster"] if len(clustered) == len(fused_cloud) and "cluster" in clustered.attrs else None
-    posed = [camera for files in _posed_models(context, manifest, sensor_files).values()
-             for camera in model_cameras(colmap_model_from_files(files), made.origin, made.crs)]
+    posed = [camera for modality, files in _posed_models(context, manifest, sensor_files).items()
+             for camera in model_cameras(colmap_model_from_files(files, f"sensor_clouds/{modality}_colmap"),
+                                         made.origin, made.crs)]
     images, pairs = render_colourings(made, fused_cloud, labels, flight_views(made, params, posed), params.mode)
     files = {f"{colouring}_{view}": png_bytes(image) for (colouring, view), image in images.items()}
     if images:
@@ -110,8 +111,8 @@ def _posed_models(context, manifest, sensor_files: dict) -> dict[str, dict[str, 
 def _flight_frames(manifest, modality: str, model_files: dict, made, params):
     settings = manifest.params("sensor_clouds")
     spec = manifest.inputs[modality]
-    return posed_split(colmap_model_from_files(model_files), spec.images, made, params, settings.thermal,
-                       spec.scale, spec.offset)
+    return posed_split(colmap_model_from_files(model_files, f"sensor_clouds/{modality}_colmap"), spec.images, made,
+                       params, settings.thermal, spec.scale, spec.offset)
 
 
 @dg.asset(

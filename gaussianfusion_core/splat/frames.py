@@ -78,15 +78,19 @@ def read_colmap_model(folder: str | Path) -> ColmapModel:
     return ColmapModel(reconstruction, origin, crs, folder)
 
 
-def colmap_model_from_files(files: dict[str, bytes]) -> ColmapModel:
-    """A model kept as a product's files (name → bytes, as ``sensor_clouds`` keeps it)."""
+def colmap_model_from_files(files: dict[str, bytes], source: str | Path = "COLMAP model") -> ColmapModel:
+    """A model kept as a product's files (name → bytes, as ``sensor_clouds`` keeps it); errors
+    name ``source`` (where the files are kept), not the temporary folder they are read from."""
     import tempfile
 
     with tempfile.TemporaryDirectory(prefix="gaussianfusion-colmap-") as folder:
         for name, data in files.items():
             (Path(folder) / Path(name).name).write_bytes(data)
-        model = read_colmap_model(folder)
-    return ColmapModel(model.reconstruction, model.origin, model.crs, Path(folder))
+        try:
+            model = read_colmap_model(folder)
+        except InputError as error:
+            raise InputError(source, error.problem) from None
+    return ColmapModel(model.reconstruction, model.origin, model.crs, Path(source))
 
 
 def write_georeference(folder: str | Path, origin: np.ndarray, crs: str | None, **told) -> None:
