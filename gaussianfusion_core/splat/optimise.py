@@ -247,9 +247,7 @@ class _Trainable:
         if values.kind == "thermal":
             if "temperature" not in splats.extras:
                 raise InputError(None, "the splats carry no temperature: they cannot be fitted to °C frames")
-            celsius = np.asarray(splats.extras["temperature"], dtype=np.float64)
-            celsius = np.where(np.isfinite(celsius), celsius, np.nanmean(celsius) if np.isfinite(celsius).any() else values.low)
-            dc = ((values.normalised(celsius) - 0.5) / SH_C0)[:, None]
+            dc = ((values.normalised(_known_temperatures(splats, values)) - 0.5) / SH_C0)[:, None]
         else:
             dc = splats.sh_dc.astype(np.float64)
         channels = dc.shape[1]
@@ -391,10 +389,15 @@ def _score_gaussians(splats: Splats, values: FrameValues) -> Gaussians:
     from gaussianfusion_core.splat.rasterise import gaussians_from_splats
 
     if values.kind == "thermal":
-        celsius = np.asarray(splats.extras["temperature"], dtype=np.float64)
-        celsius = np.where(np.isfinite(celsius), celsius, np.nanmean(celsius))
-        return gaussians_from_splats(splats, colours=values.normalised(celsius)[:, None])
+        return gaussians_from_splats(splats, colours=values.normalised(_known_temperatures(splats, values))[:, None])
     return gaussians_from_splats(splats)
+
+
+def _known_temperatures(splats: Splats, values: FrameValues) -> np.ndarray:
+    """(N,) the splats' °C, an unknown one taking the splats' mean (the frames' low end if none is known)."""
+    celsius = np.asarray(splats.extras["temperature"], dtype=np.float64)
+    known = np.isfinite(celsius)
+    return np.where(known, celsius, celsius[known].mean() if known.any() else values.low)
 
 
 def psnr(image: torch.Tensor, target: torch.Tensor) -> float:
