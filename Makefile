@@ -13,9 +13,17 @@ export DAGSTER_DISABLE_TELEMETRY := 1
 export MLFLOW_DISABLE_TELEMETRY := true
 export DO_NOT_TRACK := 1
 
-.PHONY: install install-dji demo test test-slow test-below-target ui mlflow benchmark clean
+.PHONY: install install-dji kernels demo test test-slow test-below-target ui mlflow benchmark clean
 
-install: $(VENV)/.installed
+install: $(VENV)/.installed kernels
+
+# The rasteriser's compiled loops (numba), compiled once and cached beside their module (about 25 s;
+# again only when the module changes), so no demo step or test pays for it.
+kernels: $(VENV)/.kernels
+
+$(VENV)/.kernels: $(VENV)/.installed gaussianfusion_core/splat/composite.py
+	$(BIN)/python -c 'from gaussianfusion_core.splat.composite import compile_kernels; compile_kernels()'
+	@touch $@
 
 # DJI radiometry: dji-thermal-cli (a pure-Python port of DJI Thermal SDK v1.8) is AGPL-3.0, so it
 # is an optional extra of this MIT project, installed for the demo and the tests. Every release
@@ -43,21 +51,21 @@ $(DAGSTER_HOME)/dagster.yaml: dagster.yaml
 	@mkdir -p $(DAGSTER_HOME)
 	cp dagster.yaml $@
 
-demo: install-dji $(DAGSTER_HOME)/dagster.yaml
+demo: install-dji kernels $(DAGSTER_HOME)/dagster.yaml
 	$(BIN)/gaussianfusion materialize
 
 # The suite without the tests marked slow (under 10 minutes on 2 cores); CI also runs test-slow.
-test: install-dji
+test: install-dji kernels
 	$(BIN)/python -m pytest -m "not slow"
 
-test-slow: install-dji
+test-slow: install-dji kernels
 	$(BIN)/python -m pytest -m "slow and not below_target"
 
 # The probe cases measured below their +0.05 mIoU target (strict expected failures; about 20 min).
-test-below-target: install-dji
+test-below-target: install-dji kernels
 	$(BIN)/python -m pytest -m below_target
 
-ui: install-dji $(DAGSTER_HOME)/dagster.yaml
+ui: install-dji kernels $(DAGSTER_HOME)/dagster.yaml
 	$(BIN)/dagster dev -w workspace.yaml --host 127.0.0.1 --port 3000
 
 mlflow: install
@@ -65,7 +73,7 @@ mlflow: install
 	$(BIN)/mlflow ui --backend-store-uri $(MLFLOW_TRACKING_URI) \
 	  --default-artifact-root $(GAUSSIANFUSION_MLFLOW_ARTIFACTS) --host 127.0.0.1 --port 5000
 
-benchmark: install-dji
+benchmark: install-dji kernels
 	$(BIN)/python benchmarks/run.py
 	$(BIN)/python benchmarks/registration.py
 	$(BIN)/python benchmarks/transfer.py

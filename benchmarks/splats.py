@@ -6,7 +6,8 @@ down (seeded) to 100k and 300k; coloured by height through ``inferno`` (the tile
 The camera is the first oblique view (45° elevation, 60° field of view) around them. Backward is
 the gradient of Σ image × w (w a fixed random image) with respect to means, log-scales,
 quaternions, opacity logits and colours. Each case runs in its own process (peak RSS from
-``getrusage``), the splats built before the timed region; best of ``--repeat``.
+``getrusage``), the splats built and the compiled loops loaded (one render) before the timed
+region (``make kernels`` compiles them once); best of ``--repeat``.
 
 Peer in the same run: the compositing written out per pixel (``tests/test_splat.py``'s
 reference, plain Python loops) on a small real scene (a 6 m crop of one tile, 40 × 30 px) against
@@ -61,6 +62,8 @@ def case(count: int, width: int, height: int, repeat: int) -> dict:
     base = gaussians_from_splats(splats, splats.colours())
     weights = torch.as_tensor(np.random.default_rng(1).normal(size=(height, width, 3)), dtype=torch.float32)
     forward, backward, pairs = [], [], 0
+    with torch.no_grad():
+        render(base, camera)                       # loads the compiled loops, outside the timed region
     for _ in range(repeat):
         leaves = {name: getattr(base, name).clone().requires_grad_(True)
                   for name in ("means", "log_scales", "quaternions", "opacity_logits", "colours")}
@@ -98,6 +101,7 @@ def reference_peer() -> dict:
     splats = splats_from_cloud(cloud)
     gaussians = gaussians_from_splats(splats, splats.colours(), dtype=torch.float64)
     camera = oblique_views(splats.centres, width=40, height=30)[2]
+    render(gaussians, camera)                      # loads the compiled loops, outside the timed region
     started = time.perf_counter()
     ours = render(gaussians, camera).image.numpy()
     ours_s = time.perf_counter() - started

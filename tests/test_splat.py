@@ -21,10 +21,8 @@ from gaussianfusion_core.splat.camera import Camera, grid_view, look_at, nadir_v
 from gaussianfusion_core.splat.files import read_splats, render_rgba, write_splats
 from gaussianfusion_core.splat.gaussians import Splats, covariance, quaternion_to_rotation, rotation_to_quaternion
 from gaussianfusion_core.splat.initialise import COLOURINGS, UNKNOWN_COLOUR, SplatParams, splats_from_cloud
+from gaussianfusion_core.splat.composite import MAX_ALPHA, MIN_ALPHA, MIN_TRANSMITTANCE
 from gaussianfusion_core.splat.rasterise import (
-    MAX_ALPHA,
-    MIN_ALPHA,
-    MIN_TRANSMITTANCE,
     Gaussians,
     gaussians_from_splats,
     project,
@@ -324,15 +322,19 @@ def test_compositing_agrees_with_a_per_pixel_reference_on_a_real_scene(ign_cloud
     assert np.allclose(np.nan_to_num(ours), np.nan_to_num(expected), atol=1e-9)
 
 
-def test_gradients_agree_with_finite_differences(ign_cloud):
+@pytest.mark.parametrize("mode", ["alpha", "normalised"])
+def test_gradients_of_image_and_coverage_agree_with_finite_differences(ign_cloud, mode):
     splats = splats_from_cloud(_crop(ign_cloud, 3.0))
     base = gaussians_from_splats(splats, splats.colours(), dtype=torch.float64)
     camera = oblique_views(splats.centres, width=24, height=18)[0]
     rng = np.random.default_rng(3)
-    weights = torch.as_tensor(rng.normal(size=(18, 24, 3)))
+    weights, coverage_weights = torch.as_tensor(rng.normal(size=(18, 24, 3))), torch.as_tensor(rng.normal(size=(18, 24)))
+    background = torch.tensor([0.2, 0.5, 0.7], dtype=torch.float64)
 
     def loss(fields: dict) -> torch.Tensor:
-        return (render(base._replace(**fields), camera).image * weights).sum()
+        out = render(base._replace(**{name: value for name, value in fields.items() if name != "background"}),
+                     camera, mode, background=fields.get("background", background))
+        return (out.image * weights).sum() + (out.coverage * coverage_weights).sum()
 
     def numeric(name: str, value: torch.Tensor, flat: int, step: float) -> float:
         plus, minus = value.detach().clone().reshape(-1), value.detach().clone().reshape(-1)
@@ -340,11 +342,11 @@ def test_gradients_agree_with_finite_differences(ign_cloud):
         minus[flat] -= step
         return float(loss({name: plus.reshape(value.shape)}) - loss({name: minus.reshape(value.shape)})) / (2 * step)
 
-    for name in ("means", "log_scales", "quaternions", "opacity_logits", "colours"):
-        value = getattr(base, name).clone().requires_grad_(True)
+    for name in ("means", "log_scales", "quaternions", "opacity_logits", "colours", "background"):
+        value = (background if name == "background" else getattr(base, name)).clone().requires_grad_(True)
         loss({name: value}).backward()
         analytic = value.grad.reshape(-1).numpy()
-        checked = 0
+        checked, wanted = 0, min(6, analytic.size)
         for flat in rng.permutation(analytic.size)[:40]:
             coarse, fine = numeric(name, value, flat, 1e-6), numeric(name, value, flat, 5e-7)
             # a pair crossing the 3σ edge, the α floor or the termination between the two steps is a
@@ -353,9 +355,9 @@ def test_gradients_agree_with_finite_differences(ign_cloud):
                 continue
             assert abs(fine - analytic[flat]) <= 1e-5 + 1e-4 * abs(fine), (name, flat, fine, analytic[flat])
             checked += 1
-            if checked == 6:
+            if checked == wanted:
                 break
-        assert checked == 6, name
+        assert checked == wanted, name
 
 
 def test_fourth_st_renders_an_image_whose_colours_come_from_its_splats(fourth_st):
@@ -383,10 +385,17 @@ def test_nadir_render_of_the_ign_flight_resembles_its_orthophoto_better_than_a_f
     assert psnr(rendered) > psnr(np.broadcast_to(photo.mean(axis=(0, 1)), photo.shape)) + 5
 
 
-def test_same_inputs_render_identical_bytes_and_a_camera_seeing_nothing_gives_no_nan(ign_splats):
+def _image_and_gradient(splats: Splats, camera: Camera) -> tuple[bytes, bytes]:
+    gaussians = gaussians_from_splats(splats)
+    means = gaussians.means.clone().requires_grad_(True)
+    image = render(gaussians._replace(means=means), camera).image
+    (image * torch.linspace(-1, 1, image.numel()).reshape(image.shape)).sum().backward()
+    return image.detach().numpy().tobytes(), means.grad.numpy().tobytes()
+
+
+def test_same_inputs_render_identical_bytes_and_gradients_and_a_camera_seeing_nothing_gives_no_nan(ign_splats):
     camera = _cameras(ign_splats)[0]
-    first, second = (render(gaussians_from_splats(ign_splats), camera).image.numpy() for _ in range(2))
-    assert first.tobytes() == second.tobytes()
+    assert _image_and_gradient(ign_splats, camera) == _image_and_gradient(ign_splats, camera)
     away = Camera(64, 48, np.array([[50.0, 0, 32], [0, 50, 24], [0, 0, 1]]),
                   look_at(ign_splats.centres.mean(axis=0) + [0, 0, 500], ign_splats.centres.mean(axis=0) + [0, 0, 1000]))
     for mode in ("alpha", "normalised"):

@@ -5,24 +5,17 @@
    for orthographic) to the image: Σ₂D = J W Σ Wᵀ Jᵀ + s² I, with s² = 0.3 px² for alpha
    compositing (3DGS's low-pass filter) and s = σp = 1.8 px for the normalised mode. Splats
    behind ``near`` or whose 3σ footprint misses the image are culled.
-2. **Binning**: each splat's footprint, its 3σ box clipped to the image (in alpha mode, the
-   smaller box where α can still reach 1/255), is cut into the bands of ``BAND_ROWS`` image rows
-   it touches, and each of its rows into the run of pixels inside its ellipse; every (pixel, splat)
-   pair of a band is listed, and the
-   pairs sorted by pixel and, within a pixel, by depth (splats sorted by depth once and their pairs
-   listed in that order, so one stable sort by pixel does it). Pairs outside the 3σ ellipse are
-   dropped (the method's truncation).
-3. **Compositing** along each pixel's sorted pairs, vectorised over all pairs of a band:
-   - ``alpha`` (3DGS): αᵢ = min(0.99, oᵢ exp(−½ dᵀ Σ₂D⁻¹ d)), pairs with α < 1/255 skipped,
-     C = Σ cᵢ αᵢ Tᵢ + T_end · background with Tᵢ = Πⱼ<ᵢ (1 − αⱼ) (a segmented cumulative sum of
-     log(1 − α) in float64), stopping before the splat that would take T below 1e-4 (3DGS's early
-     termination);
-   - ``normalised`` (the method's Eq. 4.11): C = Σ wᵢ cᵢ / Σ wᵢ, wᵢ = oᵢ exp(−½ dᵀ Σ₂D⁻¹ d), over the
-     ``max_splats`` (12) nearest splats of the pixel; a pixel no splat reaches takes the background.
+2. **Compositing** (``composite``, compiled loops with a hand-written backward pass): splats
+   binned into tiles nearest first, then each pixel walks its tile's list front to back —
+   ``alpha`` (3DGS: αᵢ = min(0.99, oᵢ exp(−½ dᵀ Σ₂D⁻¹ d)), pairs with α < 1/255 skipped, stopping
+   before T would fall below 1e-4) or ``normalised`` (the method's Eq. 4.11 over the ``max_splats``
+   (12) nearest splats holding the pixel). In alpha mode each footprint is first shrunk to the box
+   where α can still reach 1/255; pairs outside the 3σ ellipse are dropped in both (the method's
+   truncation).
 
 Colours are any number of channels per splat (RGB, or °C for thermal), or spherical harmonics
 evaluated for each splat's viewing direction (degrees 0–3, 3DGS's real basis and + 0.5 offset).
-Memory is proportional to the pairs of one band, never to pixels × splats.
+Memory is proportional to the (tile, splat) pairs, never to pixels × splats.
 """
 
 from __future__ import annotations
@@ -35,13 +28,11 @@ import torch
 
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.splat.camera import Camera
+from gaussianfusion_core.splat.composite import MIN_ALPHA, TRUNCATION, composite
 from gaussianfusion_core.splat.gaussians import RENDER_MODES, Splats, covariance
 
-BAND_ROWS = 64
 LOW_PASS = 0.3          # px², 3DGS's dilation of every projected covariance (alpha mode)
 SIGMA_P = 1.8           # px, the method's footprint floor (normalised mode)
-MAX_ALPHA, MIN_ALPHA, MIN_TRANSMITTANCE = 0.99, 1 / 255, 1e-4
-TRUNCATION = 3.0        # σ
 SH_C1 = 0.4886025119029199
 SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
 SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
@@ -197,24 +188,18 @@ def render(gaussians: Gaussians, camera: Camera, mode: str = "alpha", background
     if background is None:
         background = torch.zeros(channels, dtype=dtype) if mode == "alpha" else torch.full((channels,), float("nan"), dtype=dtype)
     background = torch.as_tensor(background, dtype=dtype).reshape(channels)
-    width, height = camera.width, camera.height
     if mode == "alpha":
         projected = projected._replace(radii=_alpha_reach(projected, opacity))
     visible = torch.nonzero(projected.radii[:, 0] > 0).squeeze(1)
     order = visible[torch.argsort(projected.depths.detach()[visible], stable=True)]       # nearest first
-    ordered = _DepthOrdered.of(projected, opacity, order)
-    bands, total_pairs = [], 0
-    for top in range(0, height, BAND_ROWS):
-        rows = min(BAND_ROWS, height - top)
-        pixel, splat = _band_pairs(ordered, top, rows, width, mode)
-        band_image, band_coverage = _composite(projected, opacity, colours, pixel, splat, top, rows, width, mode,
-                                               background, max_splats)
-        total_pairs += len(pixel)
-        bands.append((band_image, band_coverage))
-        if progress:
-            progress(len(bands), -(-height // BAND_ROWS))
-    return Render(torch.cat([band for band, _ in bands]), torch.cat([coverage for _, coverage in bands]), total_pairs,
-                  projected if keep_projection else None)
+    if not len(order):
+        image = background.expand(camera.height, camera.width, channels).clone()
+        coverage = torch.zeros((camera.height, camera.width), dtype=dtype)
+        return Render(image, coverage, 0, projected if keep_projection else None)
+    image, coverage, pairs = composite(projected.means2d[order], projected.conics[order], opacity[order],
+                                       colours[order], background, projected.radii[order], camera.width,
+                                       camera.height, mode, max_splats, progress)
+    return Render(image, coverage, pairs, projected if keep_projection else None)
 
 
 def _alpha_reach(projected: Projected, opacity: torch.Tensor) -> torch.Tensor:
@@ -228,113 +213,3 @@ def _alpha_reach(projected: Projected, opacity: torch.Tensor) -> torch.Tensor:
         radii = torch.ceil(reach[:, None] * sigma).to(torch.int64)
         return torch.where((projected.radii > 0).all(-1, keepdim=True) & (reach[:, None] > 0), radii,
                            torch.zeros_like(radii))
-
-
-class _DepthOrdered(NamedTuple):
-    """The visible splats nearest first: their indices and what binning reads of them (no grad)."""
-
-    splats: torch.Tensor
-    centre: torch.Tensor
-    radii: torch.Tensor
-    conic: torch.Tensor
-    opacity: torch.Tensor
-
-    @classmethod
-    def of(cls, projected: Projected, opacity: torch.Tensor, order: torch.Tensor) -> "_DepthOrdered":
-        return cls(order, projected.means2d.detach()[order], projected.radii[order],
-                   projected.conics.detach()[order], opacity.detach()[order])
-
-
-def _band_pairs(ordered: _DepthOrdered, top: int, rows: int, width: int, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """(pixel index in the band, splat) of every pair whose pixel lies in the splat's 3σ ellipse
-    (and, in alpha mode, whose α reaches 1/255), sorted by pixel then depth. Each splat is cut
-    into the image rows its box crosses, each row into the run of pixels inside its ellipse (a
-    quadratic in x), and the run listed; pairs are listed splat by splat in depth order, so one
-    stable sort by pixel (int32 keys) orders them."""
-    with torch.no_grad():
-        centre, radii = ordered.centre, ordered.radii
-        touches = (centre[:, 1] + radii[:, 1] >= top) & (centre[:, 1] - radii[:, 1] < top + rows)
-        splats, centre, radii = ordered.splats[touches], centre[touches], radii[touches]
-        conic, opacity = ordered.conic[touches], ordered.opacity[touches]
-        level = torch.full_like(centre[:, 0], 0.5 * TRUNCATION ** 2)       # the largest power kept
-        if mode == "alpha":
-            level = torch.minimum(level, torch.log(opacity / MIN_ALPHA))
-        y0 = torch.clamp(torch.floor(centre[:, 1] - radii[:, 1]), top, top + rows - 1).to(torch.int32)
-        y1 = torch.clamp(torch.ceil(centre[:, 1] + radii[:, 1]), top, top + rows - 1).to(torch.int32)
-        # rows of each splat's box …
-        row_counts = y1 - y0 + 1
-        row_owner = torch.repeat_interleave(torch.arange(len(splats), dtype=torch.int32), row_counts)
-        first_row = torch.cumsum(row_counts, 0, dtype=torch.int32) - row_counts
-        row_y = y0[row_owner] + torch.arange(len(row_owner), dtype=torch.int32) - first_row[row_owner]
-        # … and the run of pixel centres x + 0.5 where ½(a dx² + 2b dx dy + c dy²) ≤ level on each
-        a, b, c = conic[row_owner, 0], conic[row_owner, 1], conic[row_owner, 2]
-        dy = row_y.to(a.dtype) + 0.5 - centre[row_owner, 1]
-        half = torch.sqrt(torch.clamp_min(b * b * dy * dy - a * (c * dy * dy - 2 * level[row_owner]), 0.0)) / a
-        middle = centre[row_owner, 0] - b * dy / a - 0.5
-        margin = 1e-3                                                      # px: the exact test below decides
-        x0 = torch.clamp(torch.ceil(middle - half - margin), 0, width).to(torch.int32)
-        x1 = torch.clamp(torch.floor(middle + half + margin), -1, width - 1).to(torch.int32)
-        run = torch.clamp_min(x1 - x0 + 1, 0)
-        pair_row = torch.repeat_interleave(torch.arange(len(row_owner), dtype=torch.int32), run)
-        first_pixel = torch.cumsum(run, 0, dtype=torch.int32) - run
-        px = x0[pair_row] + torch.arange(len(pair_row), dtype=torch.int32) - first_pixel[pair_row]
-        py, owner = row_y[pair_row], row_owner[pair_row]
-        delta_x, delta_y = px.to(a.dtype) + 0.5 - centre[owner, 0], py.to(a.dtype) + 0.5 - centre[owner, 1]
-        power = 0.5 * (conic[owner, 0] * delta_x ** 2 + conic[owner, 2] * delta_y ** 2) + conic[owner, 1] * delta_x * delta_y
-        kept = power <= 0.5 * TRUNCATION ** 2
-        if mode == "alpha":
-            kept &= opacity[owner] * torch.exp(-power) >= MIN_ALPHA
-        pixel, owner = ((py - top) * width + px)[kept], owner[kept]
-        by_pixel = torch.argsort(pixel, stable=True)
-        return pixel[by_pixel].to(torch.int64), splats[owner[by_pixel].to(torch.int64)]
-
-
-def _composite(projected: Projected, opacity: torch.Tensor, colours: torch.Tensor, pixel: torch.Tensor,
-               splat: torch.Tensor, top: int, rows: int, width: int, mode: str, background: torch.Tensor,
-               max_splats: int) -> tuple[torch.Tensor, torch.Tensor]:
-    channels, dtype, size = colours.shape[1], colours.dtype, rows * width
-    px = (pixel % width).to(dtype) + 0.5
-    py = (pixel // width + top).to(dtype) + 0.5
-    delta_x, delta_y = px - projected.means2d[splat, 0], py - projected.means2d[splat, 1]
-    conic = projected.conics[splat]
-    power = 0.5 * (conic[:, 0] * delta_x ** 2 + conic[:, 2] * delta_y ** 2) + conic[:, 1] * delta_x * delta_y
-    gaussian = torch.exp(-power) * opacity[splat]
-    if mode == "alpha":
-        alpha = torch.clamp_max(gaussian, MAX_ALPHA)
-        log_pass = torch.log1p(-alpha.to(torch.float64))
-        cumulative = torch.cumsum(log_pass, 0)
-        first = _segment_starts(pixel)
-        segment = torch.cumsum(first.to(torch.int64), 0) - 1
-        log_after = cumulative - (cumulative - log_pass)[first][segment]      # log T after this pair
-        included = (log_after.detach() >= np.log(MIN_TRANSMITTANCE))
-        transmittance_before = torch.exp(log_after - log_pass).to(dtype)
-        weight = torch.where(included, alpha * transmittance_before, torch.zeros_like(alpha))
-        image = torch.zeros((size, channels), dtype=dtype).index_add(0, pixel, weight[:, None] * colours[splat])
-        covered = torch.zeros(size, dtype=dtype).index_add(0, pixel, weight)
-        image = image + (1 - covered)[:, None] * background
-        coverage = covered
-    else:
-        position = _rank_in_segment(pixel)
-        weight = torch.where(position < max_splats, gaussian, torch.zeros_like(gaussian))
-        total = torch.zeros(size, dtype=dtype).index_add(0, pixel, weight)
-        summed = torch.zeros((size, channels), dtype=dtype).index_add(0, pixel, weight[:, None] * colours[splat])
-        reached = total > 0
-        image = torch.where(reached[:, None], summed / torch.where(reached, total, torch.ones_like(total))[:, None],
-                            background.expand(size, channels))
-        coverage = torch.clamp_max(total, 1.0)
-    return image.reshape(rows, width, channels), coverage.reshape(rows, width)
-
-
-def _segment_starts(pixel: torch.Tensor) -> torch.Tensor:
-    """(M,) bool: the first pair of each pixel in pixel-sorted pairs."""
-    starts = torch.ones(len(pixel), dtype=torch.bool)
-    if len(pixel) > 1:
-        starts[1:] = pixel[1:] != pixel[:-1]
-    return starts
-
-
-def _rank_in_segment(pixel: torch.Tensor) -> torch.Tensor:
-    """(M,) each pair's position among its pixel's pairs (0 = nearest) in pixel-sorted pairs."""
-    starts = _segment_starts(pixel)
-    first_of_segment = torch.nonzero(starts).squeeze(1)
-    return torch.arange(len(pixel)) - first_of_segment[torch.cumsum(starts.to(torch.int64), 0) - 1]
