@@ -628,3 +628,47 @@ def test_a_posed_flight_fits_splats_to_its_photos_and_scores_the_held_out_ones(i
     edit_manifest(settings, flight, "steps = 20", "steps = 25")
     rerun = {asset for asset, status in statuses(instance, settings, flight, groups).items() if status == "materialized"}
     assert rerun == {"splats_optimised", "render_metrics"}
+
+
+@pytest.mark.slow
+def test_photos_registered_onto_lidar_lend_their_moved_cameras_to_renders_and_scores(instance, settings):
+    """A flight whose photos are not the reference: the lund photos beside a LiDAR stand-in — our
+    SfM cloud of those photos (fixtures/splats/lund_model, derived) moved by a known rigid motion,
+    every point a real reconstruction, the motion disclosed here. aligned_clouds registers the
+    photos' cloud onto it (pinned motion, then ICP) and keeps the transform in registration.json;
+    renders and render_metrics then see through the photos' cameras moved by it, so the held-out
+    photos are covered and fitted as in the lund flight, not missed."""
+    import json
+
+    from gaussianfusion_core.cloud import PointCloud
+    from gaussianfusion_core.io import write_las
+    from gaussianfusion_core.splat.frames import read_colmap_model
+
+    model = read_colmap_model(FIXTURES / "splats" / "lund_model")
+    xyz = np.array([point.xyz for point in model.reconstruction.points3D.values()])
+    angle = np.radians(30.0)
+    motion = np.eye(4)
+    motion[:3, :3] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+    motion[:3, 3] = (np.eye(3) - motion[:3, :3]) @ model.origin + [40.0, -25.0, 2.0]   # about the origin, then shifted
+    folder = settings.flights_root / "lund-on-lidar"
+    folder.mkdir()
+    shutil.copytree(settings.flights_root / "lund" / "images", folder / "images")
+    write_las(PointCloud(xyz, model.origin, model.crs, {}).transform(motion), folder / "lidar.laz")
+    rows = ", ".join(f"[{', '.join(repr(float(v)) for v in row)}]" for row in motion)
+    (folder / "flight.toml").write_text(
+        '[inputs.lidar]\ncloud = "lidar.laz"\n[inputs.rgb]\nimages = "images"\n'
+        "[sensor_clouds]\nmax_image_size = 640\n[splats_optimised]\nsteps = 40\nmax_width = 96\n"
+        f"[projections]\nsample_size = 300\n[aligned_clouds.pinned]\nrgb = [{rows}]\n")
+    groups = ("integration", "encoders", "clustering", "splats")
+    assert set(statuses(instance, settings, "lund-on-lidar", groups).values()) == {"materialized"}
+    product = settings.products_root / "lund-on-lidar"
+    registration = json.loads((product / "aligned_clouds" / "registration.json").read_text())
+    assert registration["rgb"]["verdict"] == "converged"
+    assert np.allclose(registration["rgb"]["transform"], motion, atol=0.05)
+    renders = {path.stem for path in (product / "renders").iterdir()}
+    assert {f"rgb_{frame}" for frame in ("01", "10", "20", "29")} <= renders
+    table = pd.read_parquet(product / "render_metrics" / "render_metrics.parquet")
+    assert list(table["frame"]) == ["01.jpg", "09.jpg", "17.jpg", "25.jpg"]
+    # cameras left where SfM put them would look 40 m away from every splat: coverage 0, nothing fitted
+    assert (table["optimised_coverage"] > 0.1).all(), table
+    assert table["optimised_coverage"].mean() > 0.4 and (table["optimised_psnr_db"] > table["init_psnr_db"] + 1).all(), table

@@ -17,7 +17,7 @@ from gaussianfusion_core.io.exif import FramePose
 from gaussianfusion_core.sfm import EXHAUSTIVE_UP_TO, matching_plan
 from gaussianfusion_core.splat.files import write_splats
 from gaussianfusion_core.splat.frames import (image_reader, model_cameras, posed_frames, read_colmap_model,
-                                              undistorted)
+                                              registered, undistorted)
 from gaussianfusion_core.splat.initialise import splats_from_cloud
 from gaussianfusion_core.splat.optimise import OptimiseParams, held_out_scores, optimise, split_frames
 
@@ -58,6 +58,37 @@ def test_model_cameras_put_each_point_on_the_keypoint_colmap_observed(model):
         errors.append(np.hypot(f * x * radial + cx - keypoints[:, 0], f * y * radial + cy - keypoints[:, 1]))
     errors = np.concatenate(errors)
     assert np.median(errors) < 1.0 and np.percentile(errors, 95) < 4.0
+
+
+def _pixels(camera, xyz: np.ndarray) -> np.ndarray:
+    """(N, 2) pixels of points (N, 3) in the camera's frame: K [R | t] x written out."""
+    local = xyz @ camera.world_to_camera[:3, :3].T + camera.world_to_camera[:3, 3]
+    return (local[:, :2] / local[:, 2:]) @ camera.intrinsics[:2, :2].T + camera.intrinsics[:2, 2]
+
+
+def test_registered_model_cameras_see_the_registered_points_where_the_original_cameras_saw_them(model):
+    """A registration (a known rigid motion in absolute coordinates, as aligned_clouds reports it)
+    moves the cameras with the points: each point moved by it projects through the moved cameras
+    onto the pixel it had before."""
+    angle = np.radians(25.0)
+    motion = np.eye(4)
+    motion[:3, :3] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+    motion[:3, 3] = [35.0, -12.0, 3.0]
+    xyz = np.array([point.xyz for point in model.reconstruction.points3D.values()])   # relative to the origin
+    absolute = xyz + model.origin
+    moved = absolute @ motion[:3, :3].T + motion[:3, 3] - model.origin
+    before = model_cameras(model, model.origin, model.crs)
+    after = model_cameras(registered(model, motion, model.crs), model.origin, model.crs)
+    assert [camera.name for camera in before] == [camera.name for camera in after]
+    for old, new in zip(before, after):
+        assert np.allclose(_pixels(old, xyz), _pixels(new, moved), atol=1e-6)
+    assert not np.allclose(before[0].world_to_camera, after[0].world_to_camera)
+    sheared = motion.copy()
+    sheared[0, 1] += 0.2
+    with pytest.raises(InputError, match="not a similarity"):
+        registered(model, sheared, model.crs)
+    with pytest.raises(InputError, match="do not share a frame"):
+        registered(model, motion, None)
 
 
 def test_undistorted_frame_samples_the_photo_where_the_radial_model_puts_each_ray(model):

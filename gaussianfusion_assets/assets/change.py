@@ -6,6 +6,7 @@ import dagster as dg
 import numpy as np
 
 from gaussianfusion_assets.assets.common import (
+    CLOUDS_ONLY,
     CODE_VERSIONS,
     FLIGHTS,
     INPUTS_SOURCE,
@@ -20,7 +21,7 @@ from gaussianfusion_core.integrate import change_against_previous_epoch
 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["change_distances"],
-    deps=[INPUTS_SOURCE, params_source_name("change_distances")],
+    deps=[INPUTS_SOURCE, params_source_name("change_distances")], ins={"aligned_clouds": dg.AssetIn(metadata=CLOUDS_ONLY)},
     description="M3C2 distances of the LiDAR against its previous epoch at core points (distance, "
                 "uncertainty, significant, std_dev1/2, count1/2); an empty cloud when the flight has "
                 "no previous epoch.",

@@ -36,17 +36,20 @@ INPUTS_SOURCE = "flight_inputs"
 #: then the encoders' faster layers (encoder 2) and the clusterers' own parameter tables and PCA
 #: reduction of wide embeddings (clusters 4); with issue 11 (splats) a thermal SfM cloud no longer
 #: carries COLMAP's grey point colours as RGB (sensor_clouds 4), then matching chosen from the image
-#: set, relaxed mapping and the georeferenced COLMAP model kept (sensor_clouds 5).
-CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "3", "change_distances": "2", "fused_cloud": "5",
+#: set, relaxed mapping and the georeferenced COLMAP model kept (sensor_clouds 5); registration.json
+#: in aligned_clouds' product (4), so the splat assets move a registered modality's cameras with it (renders
+#: 3, splats_optimised 2, render_metrics 2).
+CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "4", "change_distances": "2", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "4",
                  **{f"encoder_{name}": "2" for name in LEARNED},
                  **{f"embeddings_{encoder}": "4" if encoder in LEARNED else "3" for encoder in ENCODERS},
                  **{f"clusters_{encoder}_{method}": "4" for encoder in ENCODERS for method in CLUSTERERS},
                  "clustering_metrics": "4", **{f"projections_{encoder}": "3" for encoder in ENCODERS},
-                 "splats": "1", "renders": "2", "splats_optimised": "1", "render_metrics": "1"}
+                 "splats": "1", "renders": "3", "splats_optimised": "2", "render_metrics": "2"}
 #: An input that takes only the clouds of a product that also holds tables (sensor_clouds' frames).
 CLOUDS_ONLY = {"kind": "cloud"}
-#: An input that takes only the byte files of a product (sensor_clouds' COLMAP models).
+#: An input that takes only the byte files of a product (sensor_clouds' COLMAP models, aligned_clouds'
+#: registration.json).
 FILES_ONLY = {"kind": "files"}
 
 

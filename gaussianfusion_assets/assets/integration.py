@@ -78,13 +78,14 @@ def sensor_clouds(context: dg.AssetExecutionContext, flights: FlightsResource, m
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["aligned_clouds"],
     deps=[params_source_name("aligned_clouds")], ins={"sensor_clouds": dg.AssetIn(metadata=CLOUDS_ONLY)},
     description="Every modality registered onto the reference (LiDAR, else RGB), each with its "
-                "distance to the reference as the scalar field 'residual'. A failed registration fails "
+                "distance to the reference as the scalar field 'residual', and registration.json (each "
+                "modality's verdict and 4 × 4 transform onto the reference). A failed registration fails "
                 "the asset: no aligned product.",
 )
 def aligned_clouds(
     context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
     sensor_clouds: dict[str, PointCloud],
-) -> dict[str, PointCloud]:
+) -> dict:
     started = time.perf_counter()
     manifest = flights.manifest(context.partition_key)
     aligned, results = align_sensor_clouds(sensor_clouds, manifest.params("aligned_clouds"))
@@ -98,13 +99,14 @@ def aligned_clouds(
         diagnostics[modality] = result.as_dict()
         if result.verdict == "degenerate":
             context.log.warning(f"{modality}: {result.reason}")
+    registration = json.dumps(diagnostics, indent=2).encode()
     report(context, mlflow, manifest, "aligned_clouds", started, metrics,
-            artifacts={"registration.json": json.dumps(diagnostics, indent=2).encode()},
+            artifacts={"registration.json": registration},
             extra_metadata={"reference": reference_modality(sensor_clouds),
                             **{f"{m}_verdict": f"{r.verdict}: {r.reason}" for m, r in results.items()},
                             **{f"{m}_transform": dg.MetadataValue.json(r.transform.tolist())
                                for m, r in results.items()}})
-    return aligned
+    return {**aligned, "registration.json": registration}
 
 
 def _fused_report(context, mlflow, manifest, started, fused: PointCloud, title: str) -> None:
@@ -119,7 +121,7 @@ def _fused_report(context, mlflow, manifest, started, fused: PointCloud, title: 
 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["fused_cloud"],
-    deps=[INPUTS_SOURCE, params_source_name("fused_cloud")],
+    deps=[INPUTS_SOURCE, params_source_name("fused_cloud")], ins={"aligned_clouds": dg.AssetIn(metadata=CLOUDS_ONLY)},
     description="Every modality of the flight fused: the reference cloud with the other aligned clouds' "
                 "attributes and the flight's raster bands moved onto it, plus per-point confidence and "
                 "source modality. The input of the later stages.",
@@ -142,7 +144,7 @@ def fused_combination_asset(combination: str) -> dg.AssetsDefinition:
 
     @dg.asset(
         name=f"fused_{combination}", partitions_def=FLIGHTS, code_version=CODE_VERSIONS[f"fused_{combination}"],
-        deps=[INPUTS_SOURCE, params_source_name("fused_cloud")],
+        deps=[INPUTS_SOURCE, params_source_name("fused_cloud")], ins={"aligned_clouds": dg.AssetIn(metadata=CLOUDS_ONLY)},
         description=f"The {label} integration: {' + '.join(modalities)} fused onto the reference among them "
                     "(same attributes as fused_cloud); an empty cloud when the flight lacks one of them.",
     )
@@ -168,7 +170,8 @@ FUSED_COMBINATIONS = [fused_combination_asset(combination) for combination in CO
 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["integration_metrics"],
-    deps=[params_source_name("integration_metrics")], ins={"sensor_clouds": dg.AssetIn(metadata=CLOUDS_ONLY)},
+    deps=[params_source_name("integration_metrics")],
+    ins={"sensor_clouds": dg.AssetIn(metadata=CLOUDS_ONLY), "aligned_clouds": dg.AssetIn(metadata=CLOUDS_ONLY)},
     description="The method's tables (cloud 1, cloud 2, RMSE, Chamfer, Hausdorff, points, percentiles, "
                 "F-score, batch): registration (each modality before/after vs the reference), pairwise "
                 "(sensor clouds vs each other and vs each integration) and compound (RGB-T-L vs each pair).",

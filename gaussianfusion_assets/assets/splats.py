@@ -22,10 +22,10 @@ from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.flight import rgb_orthophoto
-from gaussianfusion_core.integrate import REFERENCE_ORDER, scaled_raster
+from gaussianfusion_core.integrate import scaled_raster
 from gaussianfusion_core.io import read_raster
 from gaussianfusion_core.splat.files import png_bytes, read_splats, write_splats
-from gaussianfusion_core.splat.frames import colmap_model_from_files, model_cameras
+from gaussianfusion_core.splat.frames import ColmapModel, colmap_model_from_files, model_cameras, registered
 from gaussianfusion_core.splat.initialise import recoloured, splats_from_cloud
 from gaussianfusion_core.splat.optimise import held_out_scores, optimise, posed_split
 from gaussianfusion_core.splat.renders import (comparison_strip, contact_sheet, flight_views, orthophoto_scores,
@@ -57,7 +57,8 @@ def splats(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: 
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["renders"], deps=[params_source_name("renders")],
     ins={"splat_files": dg.AssetIn("splats"),
          "clustered": dg.AssetIn(CLUSTER_COLOURING, metadata={"part": "labelled"}),
-         "sensor_files": dg.AssetIn("sensor_clouds", metadata=FILES_ONLY)},
+         "sensor_files": dg.AssetIn("sensor_clouds", metadata=FILES_ONLY),
+         "aligned_files": dg.AssetIn("aligned_clouds", metadata=FILES_ONLY)},
     description="The splats rendered in every colouring the flight has (rgb, thermal, the clusters of "
                 f"{CLUSTER_COLOURING}) through the nadir and oblique views, or for a flight with SfM cameras "
                 "through [renders] frames of its real frames' viewpoints: <colouring>_<view>.png "
@@ -65,15 +66,15 @@ def splats(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: 
                 "render's PSNR against it and a flat mean-colour image's.",
 )
 def renders(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
-            fused_cloud: PointCloud, splat_files: dict, clustered: PointCloud, sensor_files: dict) -> dict:
+            fused_cloud: PointCloud, splat_files: dict, clustered: PointCloud, sensor_files: dict,
+            aligned_files: dict) -> dict:
     started = time.perf_counter()
     manifest = flights.manifest(context.partition_key)
     params = manifest.params("renders")
     made = _splats_of(splat_files["splats.ply"])
     labels = clustered.attrs["cluster"] if len(clustered) == len(fused_cloud) and "cluster" in clustered.attrs else None
-    posed = [camera for modality, files in _posed_models(context, manifest, sensor_files).items()
-             for camera in model_cameras(colmap_model_from_files(files, f"sensor_clouds/{modality}_colmap"),
-                                         made.origin, made.crs)]
+    posed = [camera for model in _posed_models(context, manifest, sensor_files, aligned_files, made.crs).values()
+             for camera in model_cameras(model, made.origin, made.crs)]
     images, pairs = render_colourings(made, fused_cloud, labels, flight_views(made, params, posed), params.mode)
     files = {f"{colouring}_{view}": png_bytes(image) for (colouring, view), image in images.items()}
     if images:
@@ -91,33 +92,38 @@ def renders(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow:
     return files
 
 
-def _posed_models(context, manifest, sensor_files: dict) -> dict[str, dict[str, bytes]]:
-    """modality → the files of its georeferenced COLMAP model, for the reference modality when it
-    has one: the fused cloud (and so the splats) lies in the reference's frame, and another
-    modality's cameras would need its registration too, which they are not given yet."""
-    models: dict[str, dict[str, bytes]] = {}
+def _posed_models(context, manifest, sensor_files: dict, aligned_files: dict, crs: str | None) -> dict[str, ColmapModel]:
+    """modality → its georeferenced COLMAP model in the splats' frame (``crs``): the reference
+    modality's as it is (the fused cloud, and so the splats, lie in its frame), another modality's
+    moved by its registration onto the reference (``aligned_clouds``' registration.json). A model
+    that cannot follow (another CRS than the reference's) is left out with a warning."""
+    folders: dict[str, dict[str, bytes]] = {}
     for name, data in sensor_files.items():
         folder, _, file_name = name.partition("_colmap/")
         if file_name:
-            models.setdefault(folder, {})[file_name] = data
-    reference = next((modality for modality in REFERENCE_ORDER if modality in manifest.inputs
-                      and (manifest.inputs[modality].cloud or manifest.inputs[modality].images)), None)
-    for modality in sorted(set(models) - {reference}):
-        context.log.warning(f"{modality}: its SfM cameras are not in the frame of the reference ({reference}) "
-                            "the splats lie in; not used")
-    return {modality: files for modality, files in models.items() if modality == reference}
+            folders.setdefault(folder, {})[file_name] = data
+    registration = json.loads(aligned_files["registration.json"])
+    models = {}
+    for modality, files in sorted(folders.items()):
+        model = colmap_model_from_files(files, f"sensor_clouds/{modality}_colmap")
+        try:
+            models[modality] = (registered(model, np.array(registration[modality]["transform"]), crs)
+                                if modality in registration else model)
+        except InputError as error:
+            context.log.warning(f"{modality}: its SfM cameras cannot follow its registration ({error}); not used")
+    return models
 
 
-def _flight_frames(manifest, modality: str, model_files: dict, made, params):
+def _flight_frames(manifest, modality: str, model: ColmapModel, made, params):
     settings = manifest.params("sensor_clouds")
     spec = manifest.inputs[modality]
-    return posed_split(colmap_model_from_files(model_files, f"sensor_clouds/{modality}_colmap"), spec.images, made,
-                       params, settings.thermal, spec.scale, spec.offset)
+    return posed_split(model, spec.images, made, params, settings.thermal, spec.scale, spec.offset)
 
 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["splats_optimised"], deps=[params_source_name("splats_optimised")],
-    ins={"splat_files": dg.AssetIn("splats"), "sensor_files": dg.AssetIn("sensor_clouds", metadata=FILES_ONLY)},
+    ins={"splat_files": dg.AssetIn("splats"), "sensor_files": dg.AssetIn("sensor_clouds", metadata=FILES_ONLY),
+         "aligned_files": dg.AssetIn("aligned_clouds", metadata=FILES_ONLY)},
     description="For each modality with posed frames (an image folder reconstructed by SfM): the splats fitted "
                 "to its training frames — RGB photos, or radiometric frames in °C — by 3DGS optimisation "
                 "(Adam, L1 + 0.2 D-SSIM, densification and pruning; [splats_optimised] budgets): "
@@ -125,15 +131,15 @@ def _flight_frames(manifest, modality: str, model_files: dict, made, params):
                 "summary.json saying so.",
 )
 def splats_optimised(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
-                     splat_files: dict, sensor_files: dict) -> dict:
+                     splat_files: dict, sensor_files: dict, aligned_files: dict) -> dict:
     started = time.perf_counter()
     manifest = flights.manifest(context.partition_key)
     params = manifest.params("splats_optimised")
     made = _splats_of(splat_files["splats.ply"])
     files, metrics, curves = {}, {}, {}
-    models = _posed_models(context, manifest, sensor_files)
-    for modality, model_files in models.items():
-        training, _, values = _flight_frames(manifest, modality, model_files, made, params)
+    models = _posed_models(context, manifest, sensor_files, aligned_files, made.crs)
+    for modality, model in models.items():
+        training, _, values = _flight_frames(manifest, modality, model, made, params)
         fitted = optimise(made, training, params, values,
                           progress=lambda step, steps, loss: context.log.info(f"{modality}: step {step}/{steps}, "
                                                                               f"loss {loss:.4f}")
@@ -156,21 +162,22 @@ def splats_optimised(context: dg.AssetExecutionContext, flights: FlightsResource
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["render_metrics"], deps=[params_source_name("splats_optimised")],
     ins={"splat_files": dg.AssetIn("splats"), "optimised_files": dg.AssetIn("splats_optimised"),
-         "sensor_files": dg.AssetIn("sensor_clouds", metadata=FILES_ONLY)},
+         "sensor_files": dg.AssetIn("sensor_clouds", metadata=FILES_ONLY),
+         "aligned_files": dg.AssetIn("aligned_clouds", metadata=FILES_ONLY)},
     description="The held-out frames (every [splats_optimised] holdout_every-th) scored: PSNR (dB) and SSIM of "
                 "the method's init-only render (normalised compositing) and of the optimised splats (alpha), "
                 "one row per frame in render_metrics.parquet, and heldout_<frame>.png (frame | init | "
                 "optimised). Flights without posed frames: an empty table.",
 )
 def render_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
-                   splat_files: dict, optimised_files: dict, sensor_files: dict) -> dict:
+                   splat_files: dict, optimised_files: dict, sensor_files: dict, aligned_files: dict) -> dict:
     started = time.perf_counter()
     manifest = flights.manifest(context.partition_key)
     params = manifest.params("splats_optimised")
     made = _splats_of(splat_files["splats.ply"])
     rows, files, metrics = [], {}, {}
-    for modality, model_files in _posed_models(context, manifest, sensor_files).items():
-        training, held_out, values = _flight_frames(manifest, modality, model_files, made, params)
+    for modality, model in _posed_models(context, manifest, sensor_files, aligned_files, made.crs).items():
+        training, held_out, values = _flight_frames(manifest, modality, model, made, params)
         images: dict = {}
         scores = held_out_scores(made, _splats_of(optimised_files[f"{modality}.ply"]), held_out, values, training, images)
         rows += [{"modality": modality, **row} for row in scores]

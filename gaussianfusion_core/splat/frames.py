@@ -99,6 +99,28 @@ def write_georeference(folder: str | Path, origin: np.ndarray, crs: str | None, 
         {"origin": [float(v) for v in np.asarray(origin).reshape(3)], "crs": crs, **told}, indent=2, default=str))
 
 
+def registered(model: ColmapModel, transform: np.ndarray, crs: str | None) -> ColmapModel:
+    """The model moved by ``transform`` (4 × 4, absolute coordinates of ``crs``: a registration
+    onto another modality, as ``aligned_clouds`` reports it), its cameras and points alike, still
+    relative to its own origin; a model in another CRS than ``crs``, or a transform that is not a
+    similarity, is refused."""
+    import pycolmap
+
+    _check_same_frame(model, crs)
+    matrix = np.asarray(transform, dtype=np.float64)
+    if matrix.shape != (4, 4) or not np.isfinite(matrix).all() or not np.allclose(matrix[3], [0, 0, 0, 1]):
+        raise InputError(model.folder, "a registration must be a finite 4 × 4 transform")
+    linear, translation = matrix[:3, :3], matrix[:3, 3]
+    scale = float(np.cbrt(np.linalg.det(linear)))
+    if not scale > 0 or not np.allclose(linear.T @ linear, scale ** 2 * np.eye(3), atol=1e-9 * max(1.0, scale ** 2)):
+        raise InputError(model.folder, "the registration is not a similarity (rotation, translation, scale): "
+                                       "cameras cannot follow it")
+    relative = linear @ model.origin + translation - model.origin      # as PointCloud.transform
+    moved = pycolmap.Reconstruction(model.reconstruction)
+    moved.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(linear / scale), relative))
+    return ColmapModel(moved, model.origin, model.crs, model.folder)
+
+
 def model_cameras(model: ColmapModel, splats_origin: np.ndarray, splats_crs: str | None = None,
                   names: list[str] | None = None) -> list[Camera]:
     """The pinhole cameras of the model's registered images (``names``, default all, sorted), in
