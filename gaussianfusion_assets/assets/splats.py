@@ -73,7 +73,7 @@ def renders(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow:
     params = manifest.params("renders")
     made = _splats_of(splat_files["splats.ply"])
     labels = clustered.attrs["cluster"] if len(clustered) == len(fused_cloud) and "cluster" in clustered.attrs else None
-    posed = [camera for model in _posed_models(context, manifest, sensor_files, aligned_files, made.crs).values()
+    posed = [camera for model in _posed_models(context, sensor_files, aligned_files, made.crs).values()
              for camera in model_cameras(model, made.origin, made.crs)]
     images, pairs = render_colourings(made, fused_cloud, labels, flight_views(made, params, posed), params.mode)
     files = {f"{colouring}_{view}": png_bytes(image) for (colouring, view), image in images.items()}
@@ -92,7 +92,7 @@ def renders(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow:
     return files
 
 
-def _posed_models(context, manifest, sensor_files: dict, aligned_files: dict, crs: str | None) -> dict[str, ColmapModel]:
+def _posed_models(context, sensor_files: dict, aligned_files: dict, crs: str | None) -> dict[str, ColmapModel]:
     """modality → its georeferenced COLMAP model in the splats' frame (``crs``): the reference
     modality's as it is (the fused cloud, and so the splats, lie in its frame), another modality's
     moved by its registration onto the reference (``aligned_clouds``' registration.json). A model
@@ -137,7 +137,7 @@ def splats_optimised(context: dg.AssetExecutionContext, flights: FlightsResource
     params = manifest.params("splats_optimised")
     made = _splats_of(splat_files["splats.ply"])
     files, metrics, curves = {}, {}, {}
-    models = _posed_models(context, manifest, sensor_files, aligned_files, made.crs)
+    models = _posed_models(context, sensor_files, aligned_files, made.crs)
     for modality, model in models.items():
         training, _, values = _flight_frames(manifest, modality, model, made, params)
         fitted = optimise(made, training, params, values,
@@ -176,7 +176,7 @@ def render_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, 
     params = manifest.params("splats_optimised")
     made = _splats_of(splat_files["splats.ply"])
     rows, files, metrics = [], {}, {}
-    for modality, model in _posed_models(context, manifest, sensor_files, aligned_files, made.crs).items():
+    for modality, model in _posed_models(context, sensor_files, aligned_files, made.crs).items():
         training, held_out, values = _flight_frames(manifest, modality, model, made, params)
         images: dict = {}
         scores = held_out_scores(made, _splats_of(optimised_files[f"{modality}.ply"]), held_out, values, training, images)

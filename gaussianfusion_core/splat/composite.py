@@ -1,4 +1,4 @@
-"""Compositing of projected splats into pixels: tile binning and the per-pixel loops, compiled.
+"""Compositing of projected splats into pixels: tile binning and the compositing loops, compiled.
 
 The rasteriser's second half (``rasterise`` projects; this module composites), written as loops
 over each pixel's depth-sorted splats, the way 3DGS's CUDA rasteriser is written, and compiled for
@@ -8,15 +8,16 @@ a hand-written backward pass, so everything upstream (projection, SH, opacity) s
 1. **Binning**: the image is cut into ``TILE`` × ``TILE`` px tiles; each splat, nearest first, is
    listed in every tile its footprint box touches (a counting sort, so each tile's list keeps depth
    order). Memory: one entry per (tile, splat) pair.
-2. **Forward**, tiles in parallel, each pixel on its own (pixel centres at x + 0.5, y + 0.5),
-   walking its tile's list nearest first and skipping splats whose 3σ ellipse misses the pixel
-   (power ½ dᵀ Σ₂D⁻¹ d > 4.5, the method's truncation):
+2. **Forward**, tiles in parallel: each tile walks its list nearest first, each splat over the
+   tile's pixels inside its box (pixel centres at x + 0.5, y + 0.5), so every pixel meets its
+   splats in depth order; a pixel skips a splat whose 3σ ellipse misses it (power ½ dᵀ Σ₂D⁻¹ d >
+   4.5, the method's truncation), and stops once it is done, the tile once all its pixels are:
    - ``alpha`` (3DGS): αᵢ = min(0.99, oᵢ exp(−power)), skipped when α < 1/255;
      C = Σ cᵢ αᵢ Tᵢ + T_end · background, Tᵢ = Πⱼ<ᵢ (1 − αⱼ), stopping before the splat that
      would take T below 1e-4 (3DGS's early termination); coverage = 1 − T_end;
    - ``normalised`` (the method's Eq. 4.11): C = Σ wᵢ cᵢ / Σ wᵢ, wᵢ = oᵢ exp(−power), over the
      first ``max_splats`` splats holding the pixel; background where none does; coverage = min(Σ w, 1).
-3. **Backward**: each pixel's walk again, back to front in alpha mode (Tᵢ recovered as
+3. **Backward**: the same walk again, back to front in alpha mode (Tᵢ recovered as
    Tᵢ₊₁ / (1 − αᵢ), as 3DGS does), giving the gradient of image and coverage with respect to the
    2D centres, conics, opacities, colours and background. Each (tile, splat) pair accumulates in
    its own slot, pixel by pixel in a fixed order, and the slots are summed per splat in pair order:
@@ -24,7 +25,8 @@ a hand-written backward pass, so everything upstream (projection, SH, opacity) s
 
 Arrays: ``means2d`` (V, 2) px, ``conics`` (V, 3) the upper triangle (a, b, c) of Σ₂D⁻¹,
 ``opacity`` (V,), ``colours`` (V, C), ``radii`` (V, 2) int px, V the visible splats nearest
-first; all float arrays of one dtype (float32 or float64; the loops run in it).
+first; all float arrays of one dtype (float32 or float64: colours are summed in it, transmittance
+and weight sums in float64).
 """
 
 from __future__ import annotations
@@ -201,7 +203,8 @@ def _backward(starts, pair_splats, means2d, conics, opacity, colours, background
                         before = transmittance[u, v] / (1 - alpha)            # T before this splat
                         grad_alpha = grad_coverage[y, x] * state[y, x] / (1 - alpha)
                         for k in range(channels):
-                            grad_alpha += grad_image[y, x, k] * (colours[s, k] * before - after_colour[u, v, k] / (1 - alpha))
+                            grad_alpha += grad_image[y, x, k] * (colours[s, k] * before
+                                                                 - after_colour[u, v, k] / (1 - alpha))
                             pair_grads[j, 6 + k] += grad_image[y, x, k] * alpha * before
                             after_colour[u, v, k] += colours[s, k] * alpha * before
                         transmittance[u, v] = before
