@@ -255,6 +255,16 @@ def _info(args) -> int:
     return 0
 
 
+def _warn_unknown_crs(command: str, *inputs: tuple[Path, str | None]) -> None:
+    """One stderr line per input without a CRS when another input has one: it is taken to be in
+    that CRS, unchecked."""
+    known = [path for path, crs in inputs if crs is not None]
+    for path, crs in inputs:
+        if crs is None and known:
+            print(f"gaussianfusion {command}: warning: {path}: no CRS; taken to be in the CRS of {known[0]} "
+                  "without a check", file=sys.stderr)
+
+
 def _crs_name(crs: str | None) -> str | None:
     if crs is None:
         return None
@@ -269,7 +279,9 @@ def _compare(args) -> int:
     from gaussianfusion_core.compare import compare_clouds
     from gaussianfusion_core.io import read_cloud
 
-    row = compare_clouds(read_cloud(args.cloud1), read_cloud(args.cloud2), args.threshold).as_dict()
+    first, second = read_cloud(args.cloud1), read_cloud(args.cloud2)
+    _warn_unknown_crs("compare", (args.cloud1, first.crs), (args.cloud2, second.crs))
+    row = compare_clouds(first, second, args.threshold).as_dict()
     if args.json:
         print(json.dumps(row))
     else:
@@ -283,6 +295,7 @@ def _colorize(args) -> int:
     from gaussianfusion_core.io import read_cloud, read_raster, write_cloud
 
     cloud, raster = read_cloud(args.cloud), read_raster(args.raster)
+    _warn_unknown_crs("colorize", (args.cloud, cloud.crs), (args.raster, raster.crs))
     bands = [name.strip() for name in args.bands.split(",")]
     coloured, sample = colorize(cloud, raster, bands, args.sampling)
     write_cloud(coloured.with_attrs(confidence=sample.confidence), args.output)
@@ -314,6 +327,7 @@ def _register(args) -> int:
     if (source_anchors is None) != (target_anchors is None):
         raise GaussianFusionError("--source-anchors and --target-anchors go together")
     source, target = read_cloud(args.source), read_cloud(args.target)
+    _warn_unknown_crs(args.command, (args.source, source.crs), (args.target, target.crs))
     params = RegistrationParams(fine_method=args.fine_method, kernel=args.kernel, seed=args.seed)
     anchors = None if source_anchors is None else (source_anchors, target_anchors)
     result = register(source, target, params, anchors=anchors)
@@ -364,6 +378,7 @@ def _m3c2(args) -> int:
     from gaussianfusion_core.register import estimate_spacing
 
     reference, compared = read_cloud(args.reference), read_cloud(args.compared)
+    _warn_unknown_crs("m3c2", (args.reference, reference.crs), (args.compared, compared.crs))
     check_cloud(reference, 3, "reference cloud", args.reference)
     check_cloud(compared, 1, "compared cloud", args.compared)
     for name in ("normal_radius", "cylinder_radius", "cylinder_halflength"):
@@ -384,7 +399,7 @@ def _m3c2(args) -> int:
             print(json.dumps({k: _finite_or_none(v) if isinstance(v, float) else v for k, v in row.items()}))
     else:
         distance = result.attrs["distance"]
-        print(f"{len(result)} core points, {int(result.attrs['significant'].sum())} significant; "
+        print(f"{len(result)} core points, {int((result.attrs['significant'] == 1).sum())} significant; "
               f"median distance {np.nanmedian(distance):.4g}, {int(np.isnan(distance).sum())} undefined; "
               f"normal radius {params.normal_radius:.4g}, cylinder radius {params.cylinder_radius:.4g}, "
               f"half-length {params.cylinder_halflength:.4g}")
@@ -685,6 +700,7 @@ def _transfer(args) -> int:
     from gaussianfusion_core.transfer import InterpolationParams, interpolate
 
     source, target = read_cloud(args.source), read_cloud(args.target)
+    _warn_unknown_crs(args.command, (args.source, source.crs), (args.target, target.crs))
     names = [name.strip() for name in args.attrs.split(",") if name.strip()]
     chosen = {"sigma_factor": args.sigma_factor} if args.sigma_factor is not None else {}
     params = InterpolationParams(k=args.k, guide=args.guide, max_distance=args.max_distance, metric=args.metric,
@@ -759,9 +775,15 @@ def _materialize(args) -> int:
     console.print(f"Dagster instance: {settings.dagster_home}", soft_wrap=True)
     console.print(f"MLflow store:     {settings.mlflow_tracking_uri}", soft_wrap=True)
     console.print(f"MLflow artifacts: {settings.mlflow_artifacts}", soft_wrap=True)
+    skipped = sum(outcome.status == "not run" for outcome in outcomes)
+    if skipped:
+        console.print(f"{skipped} assets not run: an asset upstream of them failed")
+    for outcome in outcomes:
+        for line in outcome.warnings:
+            print(f"gaussianfusion materialize: warning: {outcome.flight_id}/{outcome.asset}: {line}", file=sys.stderr)
     failures = [outcome for outcome in outcomes if outcome.status == "failed"]
-    for message in dict.fromkeys(outcome.error for outcome in failures):
-        print(f"gaussianfusion materialize: error: {message}", file=sys.stderr)
+    for outcome in failures:
+        print(f"gaussianfusion materialize: error: {outcome.flight_id}/{outcome.asset}: {outcome.error}", file=sys.stderr)
     return EXIT_BAD_INPUT if failures else 0
 
 

@@ -8,7 +8,6 @@ stale and run those and everything downstream of them.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -24,6 +23,7 @@ from dagster._core.definitions.data_version import (
 from dagster._time import get_current_datetime
 
 from gaussianfusion_assets.assets import ALL_ASSETS, FLIGHT_ASSETS, FLIGHTS, observed_versions
+from gaussianfusion_assets.assets.common import WARNINGS
 from gaussianfusion_assets.io_manager import ProductsIOManager
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
 from gaussianfusion_assets.settings import Settings
@@ -41,21 +41,23 @@ ASSET_GROUPS = {key: asset.group_names_by_key[key] for asset in FLIGHT_ASSETS fo
 
 @dataclass(frozen=True)
 class AssetOutcome:
-    """What happened to one asset of one flight: ``materialized``, ``up to date`` or ``failed``."""
+    """What happened to one asset of one flight: ``materialized``, ``up to date``, ``failed``
+    (``error``: its own error) or ``not run`` (``error``: the upstream asset that failed)."""
 
     flight_id: str
     asset: str
     status: str
     seconds: float
     error: str | None = None
+    warnings: tuple[str, ...] = ()
 
 
 def resources_for(settings: Settings) -> dict[str, object]:
+    mlflow = MlflowTracker(tracking_uri=settings.mlflow_tracking_uri, artifact_root=str(settings.mlflow_artifacts))
     return {
         "flights": FlightsResource(flights_root=str(settings.flights_root)),
-        "mlflow": MlflowTracker(tracking_uri=settings.mlflow_tracking_uri,
-                                artifact_root=str(settings.mlflow_artifacts)),
-        "io_manager": ProductsIOManager(products_root=str(settings.products_root)),
+        "mlflow": mlflow,
+        "io_manager": ProductsIOManager(products_root=str(settings.products_root), mlflow=mlflow),
     }
 
 
@@ -122,26 +124,52 @@ def materialize_flight(
     outcomes = {key: AssetOutcome(flight_id, key.to_user_string(), "up to date", 0.0)
                 for key in keys if key not in selection}
     if selection:
-        started = time.perf_counter()
-        try:
-            result = dg.materialize(ALL_ASSETS, instance=instance, resources=resources_for(settings),
-                                    partition_key=flight_id, selection=selection,
-                                    tags={"gaussianfusion/flight": flight_id}, run_config=QUIET_RUN)
-        except (GaussianFusionError, dg.DagsterExecutionStepExecutionError) as error:
-            cause = getattr(error, "user_exception", error)
-            if not isinstance(cause, GaussianFusionError):
-                raise
-            message = str(cause)
-            elapsed = time.perf_counter() - started
-            return [outcomes.get(key) or AssetOutcome(flight_id, key.to_user_string(), "failed", elapsed, message)
-                    for key in keys]
+        result = dg.materialize(ALL_ASSETS, instance=instance, resources=resources_for(settings),
+                                partition_key=flight_id, selection=selection, raise_on_error=False,
+                                tags={"gaussianfusion/flight": flight_id}, run_config=QUIET_RUN)
         step_seconds = {event.step_key: event.event_specific_data.duration_ms / 1000
                         for event in result.all_events if event.is_step_success}
+        errors = {event.step_key: _error_line(event.step_failure_data.error)
+                  for event in result.all_events if event.is_step_failure}
         for event in result.get_asset_materialization_events():
             key = event.materialization.asset_key
+            warned = event.materialization.metadata.get(WARNINGS)
             outcomes[key] = AssetOutcome(flight_id, key.to_user_string(), "materialized",
-                                         step_seconds.get(event.step_key, 0.0))
+                                         step_seconds.get(event.step_key, 0.0),
+                                         warnings=tuple(warned.value.splitlines()) if warned else ())
+        graph = AssetGraph.from_assets(ALL_ASSETS)
+        failed_upstream: dict[dg.AssetKey, list[str]] = {}   # not-run asset → the failed assets that stopped it
+        for key in selection:                                  # graph order: parents are settled first
+            if key in outcomes:
+                continue
+            name = key.to_user_string()
+            if name in errors:
+                outcomes[key] = AssetOutcome(flight_id, name, "failed", 0.0, errors[name])
+                continue
+            parents = graph.get(key).parent_keys
+            causes = sorted({cause for parent in parents for cause in failed_upstream.get(parent, [])}
+                            | {parent.to_user_string() for parent in parents
+                               if parent in outcomes and outcomes[parent].status == "failed"})
+            failed_upstream[key] = causes
+            reason = f"upstream {', '.join(causes)} failed" if causes else "the run ended before this step"
+            outcomes[key] = AssetOutcome(flight_id, name, "not run", 0.0, reason)
     return [outcomes[key] for key in keys]
+
+
+def _error_line(info) -> str:
+    """One line for a failed step: the project's own error as it was raised (Dagster wraps it in a
+    step execution error; its message leads with the exception's qualified class name), any
+    other exception with its class name."""
+    cause = info.cause or info
+    text = cause.message.strip()
+    qualified, separator, message = text.partition(": ")
+    if separator and qualified.endswith(cause.cls_name):
+        text = message if cause.cls_name in _subclass_names(GaussianFusionError) else f"{cause.cls_name}: {message}"
+    return text.splitlines()[0] if text else cause.cls_name
+
+
+def _subclass_names(cls: type) -> set[str]:
+    return {cls.__name__}.union(*(_subclass_names(sub) for sub in cls.__subclasses__()))
 
 
 def materialize_flights(

@@ -20,10 +20,13 @@ from pathlib import Path
 import dagster as dg
 import pandas as pd
 
+from gaussianfusion_assets.resources import MlflowTracker
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.io import read_las, write_las
 
 
+#: The output metadata key under which ``report`` leaves the asset's MLflow run id.
+MLFLOW_RUN_ID = "mlflow_run_id"
 #: Byte products kept under their own name; read back as bytes. A name with a folder in it
 #: ("rgb_colmap/cameras.bin") is kept in that sub-folder (a COLMAP model is a folder of files).
 BYTES_SUFFIXES = (".safetensors", ".json", ".ply", ".spz", ".txt", ".bin")
@@ -90,9 +93,12 @@ def _part_name(folder: Path, path: Path) -> str:
 
 
 class ProductsIOManager(dg.ConfigurableIOManager):
-    """Maps each (asset, flight partition) to its product folder."""
+    """Maps each (asset, flight partition) to its product folder, and ends the asset's MLflow run
+    (``mlflow_run_id`` in its output metadata) once the product is in place: FINISHED, or FAILED
+    when the product could not be written (the previous product then stays)."""
 
     products_root: str
+    mlflow: MlflowTracker
 
     def _folder(self, context) -> tuple[Path, str]:
         asset = context.asset_key.path[-1]
@@ -100,7 +106,16 @@ class ProductsIOManager(dg.ConfigurableIOManager):
 
     def handle_output(self, context: dg.OutputContext, obj: object) -> None:
         folder, asset = self._folder(context)
-        files = write_product(folder, asset, obj)
+        run_id = context.output_metadata.get(MLFLOW_RUN_ID)
+        run_id = getattr(run_id, "value", run_id)
+        try:
+            files = write_product(folder, asset, obj)
+        except BaseException:
+            if run_id:
+                self.mlflow.end_run(run_id, "FAILED")
+            raise
+        if run_id:
+            self.mlflow.end_run(run_id, "FINISHED")
         context.add_output_metadata({
             "path": dg.MetadataValue.path(str(folder)),
             "files": ", ".join(path.relative_to(folder).as_posix() for path in files),

@@ -40,9 +40,10 @@ class MlflowTracker(dg.ConfigurableResource):
         artifacts: Mapping[str, bytes] | None = None,
         curves: Mapping[str, list[float]] | None = None,
     ) -> str:
-        """Create a finished run with its parameters, metrics, tags and small artifacts; returns its
-        id. ``curves``: name → one value per step (a training loss), logged as a step metric so that
-        the MLflow UI draws it."""
+        """Create a run with its parameters, metrics, tags and small artifacts; returns its id. The
+        run stays RUNNING until ``end_run``: the IO manager ends it once the product is in place
+        (FINISHED), or as FAILED when the product could not be written. ``curves``: name → one
+        value per step (a training loss), logged as a step metric so that the MLflow UI draws it."""
         from mlflow.entities import Metric, Param, RunTag
         from mlflow.tracking import MlflowClient
 
@@ -71,8 +72,13 @@ class MlflowTracker(dg.ConfigurableResource):
             for name, content in (artifacts or {}).items():
                 (Path(folder) / name).write_bytes(content)
                 client.log_artifact(run_id, str(Path(folder) / name))
-        client.set_terminated(run_id)
         return run_id
+
+    def end_run(self, run_id: str, status: str) -> None:
+        """End a run ``log_run`` made: ``FINISHED`` (its product is in place) or ``FAILED``."""
+        from mlflow.tracking import MlflowClient
+
+        MlflowClient(tracking_uri=self.tracking_uri).set_terminated(run_id, status)
 
 
 def params_json(settings: dict) -> bytes:

@@ -5,7 +5,8 @@ on coordinates relative to the first cloud's origin so projected coordinates kee
 Directed metrics (RMSE, percentiles) run from cloud 1 to cloud 2; symmetric ones use both ways:
 
 - RMSE: sqrt(mean(d₁₂²)), d₁₂ the distance of each cloud-1 point to its nearest cloud-2 point;
-- Chamfer: (mean(d₁₂) + mean(d₂₁)) / 2, the mean nearest-neighbour distance in both directions;
+- Chamfer: mean(d₁₂) + mean(d₂₁), the method's Eq. 4.20 (the sum of the mean nearest-neighbour
+  distances both ways, not their average);
 - Hausdorff: max(max(d₁₂), max(d₂₁));
 - F-score at threshold t: precision = share of d₁₂ ≤ t, recall = share of d₂₁ ≤ t, F = 2PR/(P+R).
 """
@@ -84,7 +85,7 @@ def compare_indexed(
     percentiles = np.percentile(forward, PERCENTILES)
     return CloudComparison(
         rmse=float(np.sqrt(np.mean(forward**2))),
-        chamfer=float((forward.mean() + backward.mean()) / 2),
+        chamfer=float(forward.mean() + backward.mean()),
         hausdorff=float(max(forward.max(), backward.max())),
         p50=float(percentiles[0]), p90=float(percentiles[1]),
         p95=float(percentiles[2]), p99=float(percentiles[3]),
@@ -130,6 +131,9 @@ def batch_table(
 # --- Change distances --------------------------------------------------------------------------
 
 M3C2_FIELDS = ("distance", "uncertainty", "significant", "std_dev1", "std_dev2", "count1", "count2")
+#: ``significant`` of a core point whose cylinder holds fewer than 2 points on a side: no distance
+#: and no level of detection, so neither significant (1) nor measured and not significant (0).
+SIGNIFICANT_UNDEFINED = 255
 CORE_BLOCK = 20_000
 
 
@@ -177,10 +181,12 @@ def m3c2(
     """M3C2 distances of ``compared`` against ``reference`` at the ``core`` points.
 
     Returns the core points with attributes ``distance`` (mean of compared minus mean of
-    reference along the normal; NaN where a cylinder is empty), ``uncertainty`` (level of
-    detection at 95 %: 1.96·(√(σ₁²/n₁ + σ₂²/n₂) + registration error)), ``significant``
-    (|distance| > uncertainty), ``std_dev1/2`` (population standard deviations along the normal),
-    ``count1/2`` and ``normal_x/y/z``. Pairs come from KD-tree ball queries in blocks of cores.
+    reference along the normal), ``uncertainty`` (level of detection at 95 %:
+    1.96·(√(σ₁²/n₁ + σ₂²/n₂) + registration error)), ``significant`` (uint8: 1 where |distance| >
+    uncertainty, 0 where not), ``std_dev1/2`` (population standard deviations along the normal),
+    ``count1/2`` and ``normal_x/y/z``. A core whose cylinder holds fewer than 2 points on a side is
+    undefined: distance and uncertainty NaN, ``significant`` = ``SIGNIFICANT_UNDEFINED`` (255).
+    Pairs come from KD-tree ball queries in blocks of cores.
     """
     for cloud, what in ((reference, "reference"), (compared, "compared"), (core, "core")):
         if not len(cloud):
@@ -204,13 +210,13 @@ def m3c2(
                                                     params.cylinder_radius, params.cylinder_halflength)
             stats[f"mean{suffix}"][block], stats[f"std_dev{suffix}"][block] = mean, std
             counts[f"count{suffix}"][block] = count
-    distance = stats["mean2"] - stats["mean1"]
     both = (counts["count1"] >= 2) & (counts["count2"] >= 2)
+    distance = np.where(both, stats["mean2"] - stats["mean1"], np.nan)
     uncertainty = np.full(len(core), np.nan)
     uncertainty[both] = 1.96 * (np.sqrt(stats["std_dev1"][both] ** 2 / counts["count1"][both]
                                         + stats["std_dev2"][both] ** 2 / counts["count2"][both])
                                 + params.registration_error)
-    significant = np.zeros(len(core), dtype=np.uint8)
+    significant = np.full(len(core), SIGNIFICANT_UNDEFINED, dtype=np.uint8)
     significant[both] = np.abs(distance[both]) > uncertainty[both]
     return core.with_attrs(
         distance=distance, uncertainty=uncertainty, significant=significant,

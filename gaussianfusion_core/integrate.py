@@ -32,7 +32,7 @@ from gaussianfusion_core.flight import (
     SensorCloudsParams,
 )
 from gaussianfusion_core.register import RegistrationParams, RegistrationResult, estimate_spacing, register
-from gaussianfusion_core.io import Raster, read_cloud, read_raster
+from gaussianfusion_core.io import Raster, raster_crs, read_cloud, read_raster
 from gaussianfusion_core.prep import local_shape
 from gaussianfusion_core.thermal import normalised_temperature
 from gaussianfusion_core.transfer import InterpolationParams, RasterSample, interpolate, sample_raster
@@ -80,11 +80,7 @@ def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> 
         cloud = read_cloud(spec.cloud)
         if not len(cloud):
             raise InputError(spec.cloud, "cloud has no points")
-        if cloud.crs is None and manifest.crs is not None:
-            from pyproj import CRS
-
-            cloud = PointCloud(cloud.xyz, cloud.origin, CRS.from_user_input(manifest.crs).to_wkt(),
-                               cloud.attrs, cloud.meta)
+        cloud = with_manifest_crs(cloud, manifest)
         if modality == "lidar" and params.lidar_classes:
             if "classification" not in cloud.attrs:
                 raise InputError(spec.cloud, "lidar_classes is set but the cloud has no classification")
@@ -219,7 +215,7 @@ def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedC
     tau_scale = manifest.params("sensor_clouds").tau_scale
     for modality in (m for m in modalities if m in manifest.inputs):
         for raster_input in manifest.inputs[modality].rasters:
-            raster = scaled_raster(read_raster(raster_input.path), raster_input)
+            raster = with_manifest_crs(scaled_raster(read_raster(raster_input.path), raster_input), manifest)
             fused, sample = colorize(fused, raster, raster_input.bands, params.sampling)
             if modality == "thermal" and "temperature" in sample.values:
                 band = raster.data[raster_input.bands.index("temperature")]
@@ -236,6 +232,32 @@ def with_normals(cloud: PointCloud) -> PointCloud:
         return cloud
     normals = local_shape(cloud, NORMAL_K).normals.astype(np.float32)
     return cloud.with_attrs(normal_x=normals[:, 0], normal_y=normals[:, 1], normal_z=normals[:, 2])
+
+
+def with_manifest_crs(data: PointCloud | Raster, manifest: FlightManifest) -> PointCloud | Raster:
+    """A cloud or raster without a CRS given the manifest's ``[flight] crs`` (when it has one)."""
+    if data.crs is not None or manifest.crs is None:
+        return data
+    from pyproj import CRS
+
+    return replace(data, crs=CRS.from_user_input(manifest.crs).to_wkt())
+
+
+def unknown_crs_warnings(manifest: FlightManifest, clouds: dict[str, PointCloud]) -> list[str]:
+    """One line per input with no CRS while another input has one and the manifest names none:
+    such an input is taken to lie in the others' CRS, unchecked ("[flight] crs" settles it)."""
+    if manifest.crs is not None:
+        return []
+    crs_of = {f"{modality} cloud {manifest.inputs[modality].cloud or manifest.inputs[modality].images}": cloud.crs
+              for modality, cloud in clouds.items()}
+    for modality, spec in manifest.inputs.items():
+        for raster_input in spec.rasters:
+            crs_of[f"{modality} raster {raster_input.path}"] = raster_crs(raster_input.path)
+    known = sorted(name for name, crs in crs_of.items() if crs is not None)
+    if not known:
+        return []
+    return [f"{name}: no CRS; taken to be in the CRS of {known[0]} without a check (name it with [flight] crs)"
+            for name, crs in sorted(crs_of.items()) if crs is None]
 
 
 def scaled_raster(raster: Raster, raster_input: RasterInput) -> Raster:

@@ -306,14 +306,20 @@ def test_aligned_clouds_register_the_rgb_cloud_and_metrics_show_before_and_after
     assert fused.red.max() > 0 and np.mean(np.asarray(fused.confidence) > 0) > 0.95
 
 
-def test_failed_registration_fails_the_asset_and_leaves_no_aligned_product(instance, settings):
+def test_failed_registration_fails_that_asset_alone_and_its_downstream_is_reported_not_run(instance, settings):
     other_tile = settings.flights_root.parent / "elsewhere.laz"
     shutil.copy(FIXTURES / "ign-lidarhd" / "test_data_77050_627755_LA93_IGN69.laz", other_tile)  # the diagonal tile
     flight, _ = _two_cloud_flight(settings, other_tile)
     result = outcomes(instance, settings, flight)
     assert result["aligned_clouds"].status == "failed"
-    assert "registering rgb onto lidar failed" in result["aligned_clouds"].error
+    assert result["aligned_clouds"].error.startswith("registering rgb onto lidar failed")
     assert not (settings.products_root / flight / "aligned_clouds").exists()
+    # the asset that materialized in the same run says so, and each downstream one names the failure
+    assert result["sensor_clouds"].status == "materialized"
+    assert (settings.products_root / flight / "sensor_clouds").is_dir()
+    downstream = set(ALL) - {"sensor_clouds", "aligned_clouds"}
+    assert {result[name].status for name in downstream} == {"not run"}
+    assert {result[name].error for name in downstream} == {"upstream aligned_clouds failed"}
 
 
 def test_pinned_registration_is_used_and_reported(instance, settings):
@@ -335,7 +341,7 @@ def test_change_distances_of_the_bmx_epochs_are_a_product(instance, settings):
     change = laspy.read(settings.products_root / "autzen-bmx" / "change_distances" / "change_distances.laz")
     names = set(change.point_format.extra_dimension_names)
     assert {"distance", "uncertainty", "significant", "std_dev1", "std_dev2", "count1", "count2"} <= names
-    assert np.asarray(change.significant).sum() > len(change.points) / 2
+    assert (np.asarray(change.significant) == 1).sum() > len(change.points) / 2
 
 
 def test_thermal_flight_reconstructs_a_georeferenced_cloud_with_temperature(instance, settings):
@@ -672,3 +678,42 @@ def test_photos_registered_onto_lidar_lend_their_moved_cameras_to_renders_and_sc
     # cameras left where SfM put them would look 40 m away from every splat: coverage 0, nothing fitted
     assert (table["optimised_coverage"] > 0.1).all(), table
     assert table["optimised_coverage"].mean() > 0.4 and (table["optimised_psnr_db"] > table["init_psnr_db"] + 1).all(), table
+
+
+def test_mlflow_runs_finish_after_their_product_is_written_and_a_failed_write_leaves_its_run_failed(
+        instance, settings, mlflow_store, monkeypatch):
+    """Every run of a materialization ends FINISHED only once its product is in place; a write
+    that fails (here: the disk full when integration_metrics is written) ends that asset's run
+    FAILED, fails the asset with the write's error, and leaves the previous product as it was."""
+    from mlflow.tracking import MlflowClient
+
+    import gaussianfusion_assets.io_manager as io_manager
+
+    import time
+
+    started = time.time() * 1000                               # the MLflow store is shared by the module's tests
+    assert set(statuses(instance, settings).values()) == {"materialized"}
+    client = MlflowClient(tracking_uri=mlflow_store[0])
+    experiment = client.get_experiment_by_name(f"gaussianfusion/{IGN}")
+    finished = client.search_runs([experiment.experiment_id], f"attributes.start_time >= {int(started)}")
+    assert len(finished) == len(ALL) and {run.info.status for run in finished} == {"FINISHED"}
+    product = settings.products_root / IGN / "integration_metrics"
+    (run,) = [run for run in finished if run.data.tags["asset"] == "integration_metrics"]
+    assert run.info.end_time / 1000 >= max(path.stat().st_mtime for path in product.iterdir()) - 1e-3
+    before = snapshot(product)
+    written = io_manager.write_product
+
+    def disk_full(folder, asset, obj):
+        if asset == "integration_metrics":
+            raise OSError(28, "No space left on device")
+        return written(folder, asset, obj)
+
+    monkeypatch.setattr(io_manager, "write_product", disk_full)
+    edit_manifest(settings, IGN, "fscore_threshold = 0.05", "fscore_threshold = 0.1")
+    result = outcomes(instance, settings)
+    assert result["integration_metrics"].status == "failed"
+    assert "No space left on device" in result["integration_metrics"].error
+    latest = client.search_runs([experiment.experiment_id], "tags.asset = 'integration_metrics'",
+                                order_by=["attributes.start_time DESC"])[0]
+    assert latest.info.status == "FAILED" and latest.data.params["integration_metrics.fscore_threshold"] == "0.1"
+    assert snapshot(product) == before

@@ -34,6 +34,19 @@ def test_compare_json_prints_one_object_with_every_metric(capsys):
     assert row["points_1"] == 687 and row["threshold"] == 0.5 and row["rmse"] > 0
 
 
+def test_compare_of_a_cloud_without_a_crs_warns_on_stderr_and_still_compares(tmp_path, capsys):
+    """A PLY has no CRS: compared with the CRS-bearing LAZ it came from, it is taken to be in that
+    CRS — said in one warning line naming it — and the distances are 0 (the same points)."""
+    from gaussianfusion_core.io import read_cloud, write_ply
+
+    ply = tmp_path / "no_crs.ply"
+    write_ply(read_cloud(IGN_LAZ), ply)
+    assert main(["compare", str(IGN_LAZ), str(ply), "--json"]) == 0
+    captured = capsys.readouterr()
+    assert captured.err.count("\n") == 1 and f"warning: {ply}: no CRS; taken to be in the CRS of {IGN_LAZ}" in captured.err
+    assert json.loads(captured.out)["hausdorff"] == pytest.approx(0, abs=1e-6)
+
+
 def test_colorize_writes_the_cloud_with_colour_and_confidence(tmp_path, capsys):
     out = tmp_path / "coloured.laz"
     assert main(["colorize", str(IGN_LAZ), str(IGN_RGB), "-o", str(out)]) == 0

@@ -17,7 +17,7 @@ def _direct(first: PointCloud, second: PointCloud, threshold: float) -> dict:
     precision, recall = np.mean(forward <= threshold), np.mean(backward <= threshold)
     return {
         "rmse": np.sqrt(np.mean(forward**2)),
-        "chamfer": (forward.mean() + backward.mean()) / 2,
+        "chamfer": forward.mean() + backward.mean(),          # the method's Eq. 4.20: the sum
         "hausdorff": max(forward.max(), backward.max()),
         "p50": np.percentile(forward, 50), "p90": np.percentile(forward, 90),
         "p95": np.percentile(forward, 95), "p99": np.percentile(forward, 99),

@@ -145,3 +145,28 @@ def test_integer_tiff_frames_take_the_manifest_scale_into_celsius(tmp_path):
     with pytest.raises(InputError, match="needs a scale"):
         manifest = load_manifest(_tiff_frames_flight(tmp_path / "unscaled", ""))
         read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
+
+
+def test_an_input_without_a_crs_is_named_in_a_warning_until_the_manifest_names_the_crs(tmp_path):
+    """Autzen's orthophoto (a JPEG + world file) has no CRS, its LiDAR has one: without [flight]
+    crs the raster is named in one warning line; with it (EPSG:2994, which pyproj finds equal to
+    the LiDAR's WKT) nothing is warned and the raster is sampled in that CRS, the same colours."""
+    import re
+    import shutil
+
+    from gaussianfusion_core.integrate import unknown_crs_warnings
+
+    folder = tmp_path / "autzen"
+    shutil.copytree(AUTZEN_FLIGHT, folder)
+    manifest_path = folder / "flight.toml"
+    named = load_manifest(folder)
+    assert named.crs == "EPSG:2994"
+    manifest_path.write_text(re.sub(r"(?m)^crs = .*\n", "", manifest_path.read_text()))
+    unnamed = load_manifest(folder)
+    clouds = read_sensor_clouds(unnamed, unnamed.params("sensor_clouds")).clouds
+    warnings = unknown_crs_warnings(unnamed, clouds)
+    assert len(warnings) == 1 and "autzen.jpg: no CRS" in warnings[0] and "lidar cloud" in warnings[0]
+    assert unknown_crs_warnings(named, read_sensor_clouds(named, named.params("sensor_clouds")).clouds) == []
+    with_crs, without_crs = (fuse(m, read_sensor_clouds(m, m.params("sensor_clouds")).clouds, m.params("fused_cloud"))
+                             for m in (named, unnamed))
+    np.testing.assert_array_equal(with_crs.attrs["red"], without_crs.attrs["red"])

@@ -121,3 +121,47 @@ def test_laz_that_is_not_laz_is_reported(tmp_path):
 def test_missing_cloud_file_is_reported(tmp_path):
     with pytest.raises(InputError, match="absent.laz: file not found"):
         read_cloud(tmp_path / "absent.laz")
+
+
+@pytest.mark.parametrize("point_format, with_rgb", [(0, 2), (1, 3), (6, 7)])
+def test_colour_given_to_a_format_without_rgb_moves_it_to_the_matching_format_with_16_bit_colour(
+        tmp_path, point_format, with_rgb):
+    """The IGN tile converted to a format without RGB, then coloured (the orthophoto's kind of
+    values, here seeded): the product is the matching format with RGB, every field of the source
+    kept, the colour in the RGB fields at 16 bits — not float extra bytes CloudCompare ignores."""
+    source = tmp_path / f"format{point_format}.laz"
+    laspy.convert(laspy.read(IGN_LAZ), point_format_id=point_format,
+                  file_version=LAS_VERSION_OF_FORMAT[point_format]).write(source)
+    cloud = read_cloud(source)
+    colour = np.random.default_rng(point_format).uniform(0, 1, (len(cloud), 3)).astype(np.float32)
+    write_cloud(cloud.with_attrs(red=colour[:, 0], green=colour[:, 1], blue=colour[:, 2]), tmp_path / "out.laz")
+    original, written = laspy.read(source), laspy.read(tmp_path / "out.laz")
+    assert written.header.point_format.id == with_rgb and not list(written.point_format.extra_dimension_names)
+    assert str(written.header.version) == LAS_VERSION_OF_FORMAT[with_rgb]
+    _assert_same_points(original, written, original.point_format.dimension_names)
+    for axis, name in enumerate(("red", "green", "blue")):
+        np.testing.assert_array_equal(np.asarray(written[name]), np.round(colour[:, axis] * 65535).astype(np.uint16))
+
+
+def test_unknown_colour_is_zero_with_a_colour_known_flag_and_reads_back_as_nan(tmp_path):
+    """Points whose colour is unknown (NaN) cannot be NaN in integer fields: LAS and PLY carry
+    colour_known = 0 for them (1 elsewhere), and reading gives NaN back, never black."""
+    from gaussianfusion_core.io import read_ply, write_ply
+
+    cloud = read_cloud(AUTZEN_LAS)
+    unknown = np.zeros(len(cloud), dtype=bool)
+    unknown[::3] = True
+    colours = {name: np.where(unknown, np.nan, cloud.attrs[name]).astype(np.float32) for name in ("red", "green", "blue")}
+    coloured = cloud.with_attrs(**colours)
+    write_cloud(coloured, tmp_path / "out.laz")
+    write_ply(coloured, tmp_path / "out.ply")
+    raw = laspy.read(tmp_path / "out.laz")
+    np.testing.assert_array_equal(np.asarray(raw.colour_known), (~unknown).astype(np.uint8))
+    assert not np.asarray(raw.red)[unknown].any()
+    for back in (read_cloud(tmp_path / "out.laz"), read_ply(tmp_path / "out.ply")):
+        assert "colour_known" not in back.attrs
+        for name in ("red", "green", "blue"):
+            assert np.isnan(back.attrs[name][unknown]).all()
+            np.testing.assert_allclose(back.attrs[name][~unknown], cloud.attrs[name][~unknown], atol=1 / 255)
+    ply_header = (tmp_path / "out.ply").read_bytes().split(b"end_header")[0]
+    assert b"property uchar colour_known" in ply_header

@@ -1,10 +1,12 @@
 """M3C2 change distances on the real Autzen BMX epochs, against a direct per-core computation."""
 
+import warnings
+
 import numpy as np
 import pytest
 
 from gaussianfusion_core.cloud import PointCloud
-from gaussianfusion_core.compare import M3C2Params, default_core_points, m3c2, signed_distances
+from gaussianfusion_core.compare import SIGNIFICANT_UNDEFINED, M3C2Params, default_core_points, m3c2, signed_distances
 from gaussianfusion_core.io import read_cloud
 from gaussianfusion_core.prep import local_shape
 from gaussianfusion_core.register import estimate_spacing
@@ -51,13 +53,33 @@ def test_m3c2_matches_the_direct_definition_at_core_points(epochs):
         assert result.attrs["significant"][i] == (abs(expected["distance"]) > expected["uncertainty"])
 
 
+def test_cores_with_an_empty_cylinder_on_a_side_are_undefined_not_insignificant(epochs):
+    """The compared epoch cut to its western half: cores in the east have nothing to compare with.
+    They must read as undefined (NaN distance, significant = 255), never as measured and not
+    significant (0); which cores those are is counted plainly per core."""
+    reference, compared = epochs
+    west = compared.select(np.flatnonzero(compared.xyz[:, 0] < np.median(compared.xyz[:, 0])))
+    core = reference.select(np.arange(0, len(reference), 40))
+    result = m3c2(reference, west, core, PARAMS)
+    with warnings.catch_warnings():                    # the plain definition's means of empty cylinders
+        warnings.simplefilter("ignore", RuntimeWarning)
+        counts = np.array([[_direct(reference, west, point, PARAMS)[f"count{side}"] for side in "12"]
+                           for point in core.absolute_xyz])
+    undefined = (counts < 2).any(axis=1)
+    assert 0.2 < undefined.mean() < 0.8
+    assert np.array_equal(result.attrs["significant"] == SIGNIFICANT_UNDEFINED, undefined)
+    assert np.isnan(result.attrs["distance"][undefined]).all() and np.isnan(result.attrs["uncertainty"][undefined]).all()
+    assert np.isfinite(result.attrs["distance"][~undefined]).all()
+    assert set(np.unique(result.attrs["significant"][~undefined])) <= {0, 1}
+
+
 def test_a_cloud_against_itself_has_zero_distance_and_nothing_significant(epochs):
     reference, _ = epochs
     result = m3c2(reference, reference, reference, PARAMS)
     defined = ~np.isnan(result.attrs["distance"])
     assert defined.mean() > 0.9
     np.testing.assert_allclose(result.attrs["distance"][defined], 0, atol=1e-9)
-    assert result.attrs["significant"].sum() == 0
+    assert not (result.attrs["significant"] == 1).any()
 
 
 def test_a_known_vertical_shift_is_measured_along_the_normals(epochs):
@@ -75,7 +97,7 @@ def test_the_2023_survey_shows_significant_change_against_2010(epochs):
     reference, compared = epochs
     params = M3C2Params().resolved(estimate_spacing(reference))
     result = m3c2(reference, compared, default_core_points(reference, params), params)
-    assert result.attrs["significant"].sum() > len(result) / 2
+    assert (result.attrs["significant"] == 1).sum() > len(result) / 2
     assert set(result.attrs) >= {"distance", "uncertainty", "significant", "std_dev1", "std_dev2",
                                  "count1", "count2"}
 

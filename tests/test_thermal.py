@@ -162,6 +162,25 @@ def test_flir_conversion_inverts_plancks_law_and_corrects_for_emissivity():
     assert grey.celsius(counts)[0, 0] > blackbody.celsius(counts)[0, 0]
 
 
+def test_flir_counts_outside_the_planck_range_are_counted_and_a_mostly_unusable_frame_is_refused():
+    """The real T420 frame under measurement parameters its counts cannot all satisfy: with an
+    emissivity of 0.1 and surroundings at 30 °C, the coldest pixels' counts are below what the
+    reflection alone would give, so they have no temperature: NaN, exactly the pixels under one
+    count level (the object's counts grow with the raw counts), counted in the metadata and a
+    note; at 150 °C no pixel has one, and the frame is refused instead of returned all NaN."""
+    from gaussianfusion_core.thermal.frame import ThermalParams
+
+    path = FLIR / "t420.fff"
+    frame = read_thermal(path, params=ThermalParams(emissivity=0.1, reflected_temperature=30.0))
+    missing = np.isnan(frame.celsius)
+    assert 0.05 < missing.mean() < 0.5
+    assert frame.counts[missing].max() < frame.counts[~missing].min()
+    assert frame.metadata["pixels_without_temperature"] == missing.sum()
+    assert any(f"{missing.sum()} of {missing.size} pixels" in note for note in frame.metadata["notes"])
+    with pytest.raises(InputError, match=r"t420.fff: 100 % of the pixels' counts lie outside the Planck range"):
+        read_thermal(path, params=ThermalParams(emissivity=0.3, reflected_temperature=150.0))
+
+
 def test_flir_radiometric_jpeg_reads_the_same_temperatures_as_its_fff(tmp_path):
     fff = (FLIR / "duo-pro-r.fff").read_bytes()
     jpeg = flir_jpeg(fff, tmp_path / "FLIR0001.jpg")

@@ -39,7 +39,7 @@ def change_distances(
     distance = change.attrs["distance"]
     report(context, mlflow, manifest, "change_distances", started, {
         "core_points": len(change),
-        "significant_points": int(change.attrs["significant"].sum()),
+        "significant_points": int((change.attrs["significant"] == 1).sum()),
         "median_distance": float(np.nanmedian(distance)),
         "mean_uncertainty": float(np.nanmean(change.attrs["uncertainty"])),
         "undefined_points": int(np.isnan(distance).sum()),

@@ -11,6 +11,7 @@ from pathlib import Path
 import dagster as dg
 import numpy as np
 
+from gaussianfusion_assets.io_manager import MLFLOW_RUN_ID
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, params_json
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.cluster import CLUSTERERS
@@ -38,14 +39,18 @@ INPUTS_SOURCE = "flight_inputs"
 #: carries COLMAP's grey point colours as RGB (sensor_clouds 4), then matching chosen from the image
 #: set, relaxed mapping and the georeferenced COLMAP model kept (sensor_clouds 5); registration.json
 #: in aligned_clouds' product (4), so the splat assets move a registered modality's cameras with it (renders
-#: 3, splats_optimised 2, render_metrics 2).
-CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "4", "change_distances": "2", "fused_cloud": "5",
-                 **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "4",
+#: 3, splats_optimised 2, render_metrics 2). Issue 12 (trust): Chamfer as the method's sum
+#: (integration_metrics 5); M3C2 cores with < 2 points on a side undefined, not insignificant (change_distances 3).
+CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "4", "change_distances": "3", "fused_cloud": "5",
+                 **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "2" for name in LEARNED},
                  **{f"embeddings_{encoder}": "4" if encoder in LEARNED else "3" for encoder in ENCODERS},
                  **{f"clusters_{encoder}_{method}": "4" for encoder in ENCODERS for method in CLUSTERERS},
                  "clustering_metrics": "4", **{f"projections_{encoder}": "3" for encoder in ENCODERS},
                  "splats": "1", "renders": "3", "splats_optimised": "2", "render_metrics": "2"}
+#: The metadata key of what a user should know about a product that is not an error (one line each):
+#: the command line prints them after its summary.
+WARNINGS = "warnings"
 #: An input that takes only the clouds of a product that also holds tables (sensor_clouds' frames).
 CLOUDS_ONLY = {"kind": "cloud"}
 #: An input that takes only the byte files of a product (sensor_clouds' COLMAP models, aligned_clouds'
@@ -122,20 +127,22 @@ def report(
 ) -> None:
     """Dagster metadata and one MLflow run (named after the asset) for a finished stage: the
     stage's settings (``settings``, default the manifest's ``[stage]``) as parameters, ``metrics``
-    plus the seconds since ``started``, ``curves`` as step metrics, ``artifacts`` as files."""
+    plus the seconds since ``started``, ``curves`` as step metrics, ``artifacts`` as files. The
+    run's id goes into the metadata (``mlflow_run_id``); the IO manager ends the run FINISHED once
+    the product is written, FAILED if it is not — so the last thing an asset does is this call."""
     asset = context.asset_key.path[-1]
     seconds = time.perf_counter() - started
     metrics = {**metrics, "seconds": seconds}
-    context.add_output_metadata({**metrics, **(extra_metadata or {})})
     settings = manifest.settings(stage) if settings is None else settings
     params = flat(stage, settings)
     params["inputs_fingerprint"] = inputs_fingerprint(manifest)[:16]
     params.update(extra_params or {})
-    mlflow.log_run(
+    run_id = mlflow.log_run(
         manifest.flight_id, asset, params, metrics,
         tags={"code_version": CODE_VERSIONS[asset], "dagster_run_id": context.run.run_id},
         artifacts={f"{stage}_params.json": params_json(settings), **(artifacts or {})}, curves=curves,
     )
+    context.add_output_metadata({**metrics, **(extra_metadata or {}), MLFLOW_RUN_ID: run_id})
 
 
 def flat(prefix: str, settings: dict) -> dict:

@@ -15,6 +15,7 @@ from gaussianfusion_assets.assets.common import (
     CODE_VERSIONS,
     FLIGHTS,
     INPUTS_SOURCE,
+    WARNINGS,
     empty_product,
     params_source_name,
     report,
@@ -31,6 +32,7 @@ from gaussianfusion_core.integrate import (
     integration_batches,
     read_sensor_clouds,
     reference_modality,
+    unknown_crs_warnings,
     unsupported_reason,
 )
 
@@ -67,6 +69,11 @@ def sensor_clouds(context: dg.AssetExecutionContext, flights: FlightsResource, m
                              "measurement_distance", "gps_residual_m", "mean_celsius") if c in table]
         metadata[name] = dg.MetadataValue.md(table[shown].to_markdown(index=False, floatfmt=".4g"))
     approximate = any(r["radiometry"].get("approximate") for r in sensors.reports.values())
+    crs_warnings = unknown_crs_warnings(manifest, sensors.clouds)
+    for line in crs_warnings:
+        context.log.warning(line)
+    if crs_warnings:
+        metadata[WARNINGS] = "\n".join(crs_warnings)
     report(context, mlflow, manifest, "sensor_clouds", started, metrics, artifacts=artifacts,
             extra_metadata=metadata, extra_params={"thermal_approximate": approximate})
     models = {f"{modality}_colmap/{name}": data for modality, files in sensors.models.items()

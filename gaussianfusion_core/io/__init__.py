@@ -8,12 +8,12 @@ from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.las import read_las, write_las
 from gaussianfusion_core.io.ply import read_ply, write_ply
-from gaussianfusion_core.io.raster import Raster, read_raster
+from gaussianfusion_core.io.raster import Raster, raster_crs, read_raster
 
 CLOUD_SUFFIXES = {".las": "las", ".laz": "las", ".ply": "ply"}
 
 __all__ = ["read_cloud", "write_cloud", "read_las", "write_las", "read_ply", "write_ply",
-           "Raster", "read_raster", "CLOUD_SUFFIXES"]
+           "Raster", "raster_crs", "read_raster", "CLOUD_SUFFIXES"]
 
 
 def read_cloud(path: str | Path) -> PointCloud:

@@ -19,12 +19,15 @@ import numpy as np
 from gaussianfusion_core.cloud import PointCloud, same_crs
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.atomic import atomic_path
+from gaussianfusion_core.io.known import unknown_where_flagged, with_known_flags
 
 COLOUR_DIMENSIONS = ("red", "green", "blue", "nir")
 COORDINATE_DIMENSIONS = ("X", "Y", "Z")
 CRS_VLR_RECORD_IDS = {2111, 2112, 34735, 34736, 34737}
 #: Point formats of LAS 1.4 that replace the legacy formats 0–5 when a product is written.
 LAS14_POINT_FORMAT = {0: 6, 1: 6, 2: 7, 3: 7, 4: 9, 5: 10, 6: 6, 7: 7, 8: 8, 9: 9, 10: 10}
+#: Point formats with RGB fields that hold what the format without them holds.
+WITH_RGB = {0: 2, 1: 3, 4: 5, 6: 7, 9: 10}
 #: LAS 1.4 scan angle unit (degrees per count) replacing the legacy whole-degree scan angle rank.
 SCAN_ANGLE_DEGREES_PER_COUNT = 0.006
 DEFAULT_SCALE = 0.001
@@ -70,6 +73,7 @@ def read_las(path: str | Path) -> PointCloud:
             values = (values / float(2**colour_depth - 1)).astype(np.float32)
         attrs[name] = values
 
+    attrs = unknown_where_flagged(attrs)
     crs = _parse_crs(header, path)
     meta = {
         "las": {
@@ -101,13 +105,16 @@ def write_las(
     A cloud read from LAS keeps its version, point format, scales and offsets, so a read → write
     round trip gives back identical integer coordinates; ``meta["vlrs"]`` (records with
     ``user_id``, ``record_id``, ``description``, ``data``) are added as VLRs. ``las14`` writes LAS 1.4 with the
-    matching point format 6–10 (the products' format). Attributes that are not dimensions of the
-    point format become extra bytes. Clouds from elsewhere get a ``scale`` of 1 mm by default.
+    matching point format 6–10 (the products' format). Colour on a point format without RGB
+    fields moves the file to the matching format with them (16-bit colour). Attributes that are
+    not dimensions of the point format become extra bytes; unknown (NaN) colour is written as 0
+    with a ``colour_known`` flag beside it (``io.known``). Clouds from elsewhere get a ``scale``
+    of 1 mm by default.
     """
     path = Path(path)
     layout: dict[str, Any] = dict(cloud.meta.get("las", {}))
     point_format = _target_point_format(cloud, layout, las14)
-    version = "1.4" if las14 or not layout else layout["version"]
+    version = "1.4" if las14 or not layout or point_format >= 6 else max(layout["version"], "1.2")  # RGB: ≥ 1.2
     header = laspy.LasHeader(version=version, point_format=point_format)
     scales = np.asarray(layout.get("scales", [scale] * 3), dtype=np.float64)
     offsets = np.asarray(layout.get("offsets", np.floor(cloud.origin)), dtype=np.float64)
@@ -117,7 +124,7 @@ def write_las(
     header.generating_software = "GaussianFusion"
 
     standard = set(header.point_format.dimension_names)
-    attrs = _legacy_attrs_upgraded(dict(cloud.attrs), standard)
+    attrs = with_known_flags(_legacy_attrs_upgraded(dict(cloud.attrs), standard), standard)
     extra_params, extra_values = _extra_dimensions(attrs, standard, layout)
     if extra_params:
         header.add_extra_dims(extra_params)
@@ -182,13 +189,20 @@ def _extra_dim_params(header: laspy.LasHeader, name: str) -> dict[str, Any]:
 
 
 def _target_point_format(cloud: PointCloud, layout: dict, las14: bool) -> int:
-    if layout:
-        source = int(layout["point_format"])
-        return LAS14_POINT_FORMAT[source] if las14 else source
+    """The source's point format (its LAS 1.4 match with ``las14``), moved to the matching format
+    with RGB fields when the cloud has colour the source format cannot hold (0, 1, 4, 6, 9 → 2, 3,
+    5, 7, 10), and in LAS 1.4 to format 8 when it also has NIR; clouds from elsewhere: 6, 7 or 8."""
     has_rgb = all(name in cloud.attrs for name in ("red", "green", "blue"))
-    if has_rgb and "nir" in cloud.attrs:
-        return 8
-    return 7 if has_rgb else 6
+    if not layout:
+        return (8 if "nir" in cloud.attrs else 7) if has_rgb else 6
+    target = int(layout["point_format"])
+    if has_rgb:
+        target = WITH_RGB.get(target, target)
+    if las14:
+        target = LAS14_POINT_FORMAT[target]
+    if has_rgb and "nir" in cloud.attrs and target == 7:
+        target = 8
+    return target
 
 
 def _legacy_attrs_upgraded(attrs: dict[str, np.ndarray], standard: set[str]) -> dict[str, np.ndarray]:

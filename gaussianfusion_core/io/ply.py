@@ -3,7 +3,8 @@
 Vertices are read whole into a structured numpy array (no per-point Python). x/y/z stay float64
 when the file stores doubles. ``red/green/blue`` become float 0–1 and ``nx/ny/nz`` become
 ``normal_x/y/z``; every other property keeps its name and type. The original property types are
-remembered so that a read → write round trip gives the same properties back.
+remembered so that a read → write round trip gives the same properties back. Unknown (NaN)
+integer colour is written as 0 with a ``colour_known`` flag beside it (``io.known``).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.atomic import atomic_path
+from gaussianfusion_core.io.known import unknown_where_flagged, with_known_flags
 
 PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -54,7 +56,8 @@ def read_ply(path: str | Path) -> PointCloud:
             values = (values / float(np.iinfo(values.dtype).max)).astype(np.float32)
         attrs[CANONICAL_NAMES.get(name, name)] = values
     property_types = {name: vertices.dtype[name].base.str[1:] for name in names}
-    return PointCloud(absolute - origin, origin, None, attrs, {"ply": {"property_types": property_types}})
+    return PointCloud(absolute - origin, origin, None, unknown_where_flagged(attrs),
+                      {"ply": {"property_types": property_types}})
 
 
 def write_ply(cloud: PointCloud, path: str | Path, *, binary: bool = True) -> Path:
@@ -66,7 +69,8 @@ def write_ply(cloud: PointCloud, path: str | Path, *, binary: bool = True) -> Pa
     columns: list[tuple[str, np.ndarray]] = []
     for axis, name in enumerate("xyz"):
         columns.append((name, absolute[:, axis].astype(original_types.get(name, "f8"))))
-    for name, values in cloud.attrs.items():
+    integer_colour = {name for name in COLOUR_NAMES if np.dtype(original_types.get(name, "u1")).kind in "iu"}
+    for name, values in with_known_flags(dict(cloud.attrs), integer_colour).items():
         ply_name = reverse_names.get(name, name)
         values = np.asarray(values)
         if values.dtype == bool:

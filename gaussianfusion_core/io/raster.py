@@ -84,6 +84,21 @@ def read_raster(path: str | Path) -> Raster:
     return Raster(data, transform, crs, nodata, path)
 
 
+def raster_crs(path: str | Path) -> str | None:
+    """A raster's CRS (WKT) from its header alone, or None when it has none (or cannot be read:
+    reading it whole says why)."""
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            with rasterio.open(path) as dataset:
+                return None if dataset.crs is None else dataset.crs.to_wkt()
+    except RasterioIOError:
+        return None
+
+
 def read_raster_pixels(path: str | Path) -> tuple[np.ndarray, float | None]:
     """The first band (H, W) and no-data value of any raster GDAL reads, georeferenced or not."""
     import rasterio

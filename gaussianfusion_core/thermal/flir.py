@@ -34,6 +34,9 @@ FLIR_CAMERA_FIELDS = {
     "planck_o": (0x308, "i"), "planck_r2": (0x30C, "f"),
 }
 FLIR_MODEL_FIELD = (0xD4, 32)
+#: A frame with more of its pixels than this outside the Planck range is refused (their counts
+#: cannot be a temperature under its measurement parameters); fewer are NaN, counted in a note.
+MAX_OUT_OF_RANGE = 0.5
 
 
 @dataclass(frozen=True)
@@ -178,6 +181,14 @@ def read_fff(path: Path, fff: bytes, params: ThermalParams = ThermalParams(), jp
         camera = " ".join(part for part in (make, exif_model) if part) or "FLIR"
     celsius = radiometry.celsius(counts)
     missing = ~np.isfinite(celsius)
+    share = float(missing.mean())
+    if share > MAX_OUT_OF_RANGE:
+        raise InputError(path, f"{100 * share:.0f} % of the pixels' counts lie outside the Planck range of the "
+                               f"measurement parameters (emissivity {radiometry.emissivity:g}, reflected "
+                               f"{radiometry.reflected_temperature - KELVIN:.1f} °C): no temperature; check them")
+    if missing.any():
+        notes.append(f"{int(missing.sum())} of {missing.size} pixels ({100 * share:.1f} %) have counts outside the "
+                     "Planck range of the measurement parameters: no temperature (NaN)")
     metadata = {
         "format": kind, "model": model or exif_model, "backend": "flir_planck",
         "conversion": "Planck inversion with emissivity, reflected, atmospheric and window terms",
