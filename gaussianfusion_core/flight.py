@@ -359,7 +359,6 @@ def _modality_input(path: Path, modality: str, spec: Any) -> ModalityInput:
     if not isinstance(spec, dict):
         raise InputError(path, f"[inputs.{modality}] must be a table")
     _check_keys(path, spec, INPUT_KEYS, f"key in [inputs.{modality}]")
-    folder = path.parent
     rasters = [{"path": spec["raster"], **{key: spec[key] for key in RASTER_KEYS[1:] if key in spec}}] \
         if "raster" in spec else []
     for key in RASTER_KEYS[1:]:
@@ -383,19 +382,35 @@ def _modality_input(path: Path, modality: str, spec: Any) -> ModalityInput:
         if not all(isinstance(band, str) for band in bands):
             raise InputError(path, f"band names of {raster['path']!r} must be strings")
         scale, offset = _scale_offset(path, repr(raster["path"]), raster)
-        raster_inputs.append(RasterInput(folder / raster["path"], tuple(bands), scale, offset))
+        raster_inputs.append(RasterInput(_inside(path, modality, "raster", raster["path"]), tuple(bands), scale, offset))
     frame_scale, frame_offset = None, 0.0
     if "images" in spec and ("scale" in spec or "offset" in spec):
         frame_scale, frame_offset = _scale_offset(path, f"the images of [inputs.{modality}]", spec)
     return ModalityInput(
         modality,
-        cloud=folder / spec["cloud"] if "cloud" in spec else None,
+        cloud=_inside(path, modality, "cloud", spec["cloud"]) if "cloud" in spec else None,
         rasters=tuple(raster_inputs),
-        images=folder / spec["images"] if "images" in spec else None,
-        previous_epoch=folder / spec["previous_epoch"] if "previous_epoch" in spec else None,
+        images=_inside(path, modality, "images", spec["images"]) if "images" in spec else None,
+        previous_epoch=_inside(path, modality, "previous_epoch", spec["previous_epoch"]) if "previous_epoch" in spec else None,
         scale=frame_scale,
         offset=frame_offset,
     )
+
+
+def _inside(path: Path, modality: str, key: str, value: Any) -> Path:
+    """The input ``value`` names, relative to the flight folder (the manifest's), refused when it
+    is not text or leads outside the folder, by ``..``, an absolute path or a symlink: a flight
+    folder holds its own inputs, so that its fingerprint, its copies and its products stay its own."""
+    if not isinstance(value, str) or not value:
+        raise InputError(path, f"[inputs.{modality}] {key} must be a file name (text)")
+    folder = path.parent
+    target = folder / value
+    if not target.resolve().is_relative_to(folder.resolve()):
+        how = ("through a symlink" if target.absolute().is_relative_to(folder.absolute()) and ".." not in Path(value).parts
+               else "")
+        raise InputError(path, f"[inputs.{modality}] {key} {value!r} leads outside the flight folder"
+                               f"{' ' + how if how else ''}: inputs must lie inside it")
+    return target
 
 
 def _scale_offset(path: Path, owner: str, table: dict) -> tuple[float, float]:

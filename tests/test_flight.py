@@ -130,3 +130,16 @@ def test_thermal_measurement_parameters_are_part_of_the_sensor_clouds_fingerprin
     assert all(stage_fingerprint(plain, stage) == stage_fingerprint(tuned, stage)
                for stage in STAGE_PARAMS if stage != "sensor_clouds")
     assert inputs_fingerprint(plain) == inputs_fingerprint(tuned)
+
+
+@pytest.mark.parametrize("where", ["parent", "absolute", "symlink"])
+def test_an_input_outside_the_flight_folder_is_refused_naming_the_manifest(tmp_path, where):
+    folder = _manifest_with(tmp_path, "")
+    outside = tmp_path / "elsewhere.laz"
+    shutil.copy(folder / "test_data_77055_627760_LA93_IGN69.laz", outside)
+    if where == "symlink":
+        (folder / "linked.laz").symlink_to(outside)
+    name = {"parent": "../elsewhere.laz", "absolute": str(outside), "symlink": "linked.laz"}[where]
+    (folder / "flight.toml").write_text(f'[inputs.lidar]\ncloud = "{name}"\n')
+    with pytest.raises(InputError, match=r"flight.toml: \[inputs.lidar\] cloud .* leads outside the flight folder"):
+        load_manifest(folder)

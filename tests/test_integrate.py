@@ -1,5 +1,7 @@
 """The fused cloud on real flights: LiDAR geometry and dimensions kept, orthophoto bands added."""
 
+import shutil
+
 import numpy as np
 import pytest
 
@@ -51,7 +53,8 @@ def test_points_off_the_orthophoto_keep_their_own_colour_with_confidence_zero():
 def test_single_modality_without_raster_passes_through(tmp_path):
     folder = tmp_path / "lidar-only"
     folder.mkdir()
-    (folder / "flight.toml").write_text(f'[inputs.lidar]\ncloud = "{IGN_FLIGHT / "test_data_77055_627760_LA93_IGN69.laz"}"\n')
+    shutil.copy(IGN_LAZ, folder / "tile.laz")
+    (folder / "flight.toml").write_text('[inputs.lidar]\ncloud = "tile.laz"\n')
     clouds, fused = _fused(folder)
     np.testing.assert_array_equal(fused.xyz, clouds["lidar"].xyz)
     assert (fused.attrs["confidence"] == 1).all()
@@ -61,9 +64,8 @@ def test_single_modality_without_raster_passes_through(tmp_path):
 def test_lidar_classes_parameter_keeps_only_those_classes(tmp_path, classes, expected):
     folder = tmp_path / "ground"
     folder.mkdir()
-    (folder / "flight.toml").write_text(
-        f'[inputs.lidar]\ncloud = "{IGN_FLIGHT / "test_data_77055_627760_LA93_IGN69.laz"}"\n'
-        f"[sensor_clouds]\nlidar_classes = {classes}\n")
+    shutil.copy(IGN_LAZ, folder / "tile.laz")
+    (folder / "flight.toml").write_text(f'[inputs.lidar]\ncloud = "tile.laz"\n[sensor_clouds]\nlidar_classes = {classes}\n')
     clouds, _ = _fused(folder)
     assert set(np.unique(clouds["lidar"].attrs["classification"]).tolist()) == expected
 
@@ -83,8 +85,9 @@ def _thermal_raster_flight(tmp_path, scale_lines):
     folder = tmp_path / "lidar-thermal-ortho"
     folder.mkdir()
     draped_thermal_raster(folder / "thermal_centikelvin.tif", "uint16")
+    shutil.copy(IGN_LAZ, folder / "tile.laz")
     (folder / "flight.toml").write_text(
-        f'[inputs.lidar]\ncloud = "{IGN_LAZ}"\n'
+        '[inputs.lidar]\ncloud = "tile.laz"\n'
         f'[inputs.thermal]\nraster = "thermal_centikelvin.tif"\nbands = ["temperature"]\n{scale_lines}')
     return folder
 
@@ -152,7 +155,6 @@ def test_an_input_without_a_crs_is_named_in_a_warning_until_the_manifest_names_t
     crs the raster is named in one warning line; with it (EPSG:2994, which pyproj finds equal to
     the LiDAR's WKT) nothing is warned and the raster is sampled in that CRS, the same colours."""
     import re
-    import shutil
 
     from gaussianfusion_core.integrate import unknown_crs_warnings
 
