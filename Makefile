@@ -84,6 +84,7 @@ benchmark: install-dji kernels
 	$(BIN)/python benchmarks/encoders.py
 	$(BIN)/python benchmarks/splats.py
 	$(BIN)/python benchmarks/optimise.py
+	$(BIN)/python benchmarks/fuzz.py
 
 clean:
 	rm -rf products .dagster .mlflow

@@ -24,13 +24,22 @@ EXIT_FAILED = 4
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    _WARNINGS.clear()
     try:
-        return args.run(args)
+        code = args.run(args)
     except GaussianFusionError as error:
-        print(f"gaussianfusion {args.command}: error: {error}", file=sys.stderr)
+        print(f"gaussianfusion {args.command}: error: {error}", file=sys.stderr)  # the one line, no warnings
         return EXIT_BAD_INPUT
     except BrokenPipeError:  # output piped into head or less and closed early
         return 0
+    for line in _WARNINGS:
+        print(f"gaussianfusion {args.command}: warning: {line}", file=sys.stderr)
+    return code
+
+
+#: Warnings a command raised on its way (an input without a CRS), printed once it has run; a
+#: command that fails on bad input prints its one error line only.
+_WARNINGS: list[str] = []
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -255,14 +264,12 @@ def _info(args) -> int:
     return 0
 
 
-def _warn_unknown_crs(command: str, *inputs: tuple[Path, str | None]) -> None:
-    """One stderr line per input without a CRS when another input has one: it is taken to be in
-    that CRS, unchecked."""
+def _warn_unknown_crs(*inputs: tuple[Path, str | None]) -> None:
+    """A warning per input without a CRS when another input has one: it is taken to be in that
+    CRS, unchecked."""
     known = [path for path, crs in inputs if crs is not None]
-    for path, crs in inputs:
-        if crs is None and known:
-            print(f"gaussianfusion {command}: warning: {path}: no CRS; taken to be in the CRS of {known[0]} "
-                  "without a check", file=sys.stderr)
+    _WARNINGS.extend(f"{path}: no CRS; taken to be in the CRS of {known[0]} without a check"
+                     for path, crs in inputs if crs is None and known)
 
 
 def _crs_name(crs: str | None) -> str | None:
@@ -280,7 +287,7 @@ def _compare(args) -> int:
     from gaussianfusion_core.io import read_cloud
 
     first, second = read_cloud(args.cloud1), read_cloud(args.cloud2)
-    _warn_unknown_crs("compare", (args.cloud1, first.crs), (args.cloud2, second.crs))
+    _warn_unknown_crs((args.cloud1, first.crs), (args.cloud2, second.crs))
     row = compare_clouds(first, second, args.threshold).as_dict()
     if args.json:
         print(json.dumps(row))
@@ -295,7 +302,7 @@ def _colorize(args) -> int:
     from gaussianfusion_core.io import read_cloud, read_raster, write_cloud
 
     cloud, raster = read_cloud(args.cloud), read_raster(args.raster)
-    _warn_unknown_crs("colorize", (args.cloud, cloud.crs), (args.raster, raster.crs))
+    _warn_unknown_crs((args.cloud, cloud.crs), (args.raster, raster.crs))
     bands = [name.strip() for name in args.bands.split(",")]
     coloured, sample = colorize(cloud, raster, bands, args.sampling)
     write_cloud(coloured.with_attrs(confidence=sample.confidence), args.output)
@@ -327,7 +334,7 @@ def _register(args) -> int:
     if (source_anchors is None) != (target_anchors is None):
         raise GaussianFusionError("--source-anchors and --target-anchors go together")
     source, target = read_cloud(args.source), read_cloud(args.target)
-    _warn_unknown_crs(args.command, (args.source, source.crs), (args.target, target.crs))
+    _warn_unknown_crs((args.source, source.crs), (args.target, target.crs))
     params = RegistrationParams(fine_method=args.fine_method, kernel=args.kernel, seed=args.seed)
     anchors = None if source_anchors is None else (source_anchors, target_anchors)
     result = register(source, target, params, anchors=anchors)
@@ -378,7 +385,7 @@ def _m3c2(args) -> int:
     from gaussianfusion_core.register import estimate_spacing
 
     reference, compared = read_cloud(args.reference), read_cloud(args.compared)
-    _warn_unknown_crs("m3c2", (args.reference, reference.crs), (args.compared, compared.crs))
+    _warn_unknown_crs((args.reference, reference.crs), (args.compared, compared.crs))
     check_cloud(reference, 3, "reference cloud", args.reference)
     check_cloud(compared, 1, "compared cloud", args.compared)
     for name in ("normal_radius", "cylinder_radius", "cylinder_halflength"):
@@ -700,7 +707,7 @@ def _transfer(args) -> int:
     from gaussianfusion_core.transfer import InterpolationParams, interpolate
 
     source, target = read_cloud(args.source), read_cloud(args.target)
-    _warn_unknown_crs(args.command, (args.source, source.crs), (args.target, target.crs))
+    _warn_unknown_crs((args.source, source.crs), (args.target, target.crs))
     names = [name.strip() for name in args.attrs.split(",") if name.strip()]
     chosen = {"sigma_factor": args.sigma_factor} if args.sigma_factor is not None else {}
     params = InterpolationParams(k=args.k, guide=args.guide, max_distance=args.max_distance, metric=args.metric,

@@ -165,3 +165,21 @@ def test_unknown_colour_is_zero_with_a_colour_known_flag_and_reads_back_as_nan(t
             np.testing.assert_allclose(back.attrs[name][~unknown], cloud.attrs[name][~unknown], atol=1 / 255)
     ply_header = (tmp_path / "out.ply").read_bytes().split(b"end_header")[0]
     assert b"property uchar colour_known" in ply_header
+
+
+@pytest.mark.parametrize("field, value, problem", [
+    ("points", 10 ** 9, "the header declares 1000000000 points, more than 100× compression"),
+    ("vlrs", 10 ** 9, "the header declares 1000000000 VLRs, which do not fit"),
+])
+def test_a_header_claiming_far_more_than_the_file_holds_is_refused_at_once(tmp_path, field, value, problem):
+    """A real 300-point LAZ whose header claims 10⁹ points (or VLRs) is refused from its size
+    before anything is allocated by the claim (laspy would allocate 10⁹ records, 34 GB)."""
+    from tests.fuzz_cases import _las_seed
+
+    data = bytearray(_las_seed(compress=True))
+    offset = {"points": 107, "vlrs": 100}[field]
+    data[offset:offset + 4] = value.to_bytes(4, "little")
+    path = tmp_path / "claims.laz"
+    path.write_bytes(bytes(data))
+    with pytest.raises(InputError, match=problem):
+        read_cloud(path)

@@ -79,3 +79,13 @@ def test_truncated_binary_ply_is_reported(tmp_path, tile):
     broken.write_bytes(path.read_bytes()[:-100])
     with pytest.raises(InputError, match="cut.ply: truncated"):
         read_ply(broken)
+
+
+def test_a_ply_header_claiming_a_billion_vertices_is_refused_before_reading(tmp_path, tile):
+    """The claim is checked against the bytes the file has left, not read into memory first."""
+    path = tmp_path / "claims.ply"
+    write_ply(tile, path)
+    data = path.read_bytes().replace(f"element vertex {len(tile)}".encode(), b"element vertex 1000000000", 1)
+    path.write_bytes(data)
+    with pytest.raises(InputError, match="truncated: expected 1000000000 vertices"):
+        read_ply(path)

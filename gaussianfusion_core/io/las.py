@@ -9,6 +9,7 @@ fields, as PDAL and many scanners write them, or full 16 bits) is remembered for
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,9 @@ WITH_RGB = {0: 2, 1: 3, 4: 5, 6: 7, 9: 10}
 #: LAS 1.4 scan angle unit (degrees per count) replacing the legacy whole-degree scan angle rank.
 SCAN_ANGLE_DEGREES_PER_COUNT = 0.006
 DEFAULT_SCALE = 0.001
+#: A LAZ file's declared points × record size may be at most this many times its byte size (LAZ
+#: compresses LiDAR 5–15×): a header claiming more is corrupt, and is refused before allocation.
+MAX_LAZ_RATIO = 100
 
 
 def read_las(path: str | Path) -> PointCloud:
@@ -38,6 +42,7 @@ def read_las(path: str | Path) -> PointCloud:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "file not found")
+    _check_declared_sizes(path)
     try:
         with laspy.open(path) as reader:
             header = reader.header
@@ -45,9 +50,13 @@ def read_las(path: str | Path) -> PointCloud:
         raise InputError(path, f"not a readable LAS/LAZ file ({error})") from None
     declared = header.point_count
     expected_bytes = header.offset_to_point_data + declared * header.point_format.size
-    if not header.are_points_compressed and path.stat().st_size < expected_bytes:
+    size = path.stat().st_size
+    if not header.are_points_compressed and size < expected_bytes:
         raise InputError(path, f"truncated: the header declares {declared} points ({expected_bytes} bytes), "
-                               f"the file has {path.stat().st_size} bytes")
+                               f"the file has {size} bytes")
+    if header.are_points_compressed and declared * header.point_format.size > MAX_LAZ_RATIO * size:
+        raise InputError(path, f"the header declares {declared} points, more than {MAX_LAZ_RATIO}× compression "
+                               f"of its {size} bytes could hold (a corrupt header)")
     try:
         las = laspy.read(path, laz_backend=laspy.LazBackend.LazrsParallel)
     except (laspy.errors.LaspyException, lazrs.LazrsError, ValueError, OSError, EOFError) as error:
@@ -58,9 +67,15 @@ def read_las(path: str | Path) -> PointCloud:
         raise InputError(path, f"truncated: the header declares {declared} points, the file holds {len(las.points)}")
     origin = np.floor(header.mins) if declared else np.zeros(3)
     xyz = np.empty((declared, 3), dtype=np.float64)
-    for axis, name in enumerate(COORDINATE_DIMENSIONS):  # integers × scale, straight into the origin's frame
-        np.multiply(las.points.array[name], header.scales[axis], out=xyz[:, axis])
-        xyz[:, axis] += header.offsets[axis] - origin[axis]
+    if not (np.isfinite(header.scales).all() and np.isfinite(header.offsets).all() and np.isfinite(origin).all()):
+        raise InputError(path, f"the header's scales {header.scales.tolist()} or offsets {header.offsets.tolist()} "
+                               "are not finite numbers")
+    with np.errstate(over="ignore", invalid="ignore"):
+        for axis, name in enumerate(COORDINATE_DIMENSIONS):  # integers × scale, straight into the origin's frame
+            np.multiply(las.points.array[name], header.scales[axis], out=xyz[:, axis])
+            xyz[:, axis] += header.offsets[axis] - origin[axis]
+    if not np.isfinite(xyz).all():
+        raise InputError(path, "coordinates overflow: the header's scales and offsets give no finite position")
 
     extra_names = list(header.point_format.extra_dimension_names)
     colour_depth = _colour_depth(las, header.point_format.dimension_names)
@@ -152,6 +167,26 @@ def write_las(
         las.write(temporary, do_compress=path.suffix.lower() == ".laz",
                   laz_backend=laspy.LazBackend.LazrsParallel)
     return path
+
+
+def _check_declared_sizes(path: Path) -> None:
+    """Refuse a header whose counts cannot fit the file before anything is allocated by them: the
+    VLRs it declares (54 bytes at least each) between the header and the points, the extended
+    VLRs (60 bytes at least each) in the file."""
+    with path.open("rb") as handle:
+        head = handle.read(375)
+    if len(head) < 227 or head[:4] != b"LASF":
+        return                                              # laspy says what is wrong with it
+    size = path.stat().st_size
+    header_size, point_offset, vlrs = struct.unpack_from("<HII", head, 94)
+    if header_size + 54 * vlrs > min(point_offset, size):
+        raise InputError(path, f"the header declares {vlrs} VLRs, which do not fit the {size} bytes before "
+                               "its points (a corrupt header)")
+    if head[25] >= 4 and len(head) >= 244:                   # LAS 1.4: extended VLRs
+        evlr_start, evlrs = struct.unpack_from("<QI", head, 235)
+        if evlrs and (evlr_start > size or evlr_start + 60 * evlrs > size):
+            raise InputError(path, f"the header declares {evlrs} extended VLRs at byte {evlr_start}, past the end "
+                                   f"of the {size}-byte file")
 
 
 def _colour_depth(las: laspy.LasData, dimension_names) -> int:

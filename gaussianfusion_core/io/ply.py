@@ -118,13 +118,19 @@ def _read_header(handle: BinaryIO, path: Path) -> tuple[str, list[dict[str, Any]
             continue
         if words[0] == "end_header":
             break
+        if len(words) < 2 or (words[0] in ("element", "property") and len(words) < 3):
+            raise InputError(path, f"PLY header line {line.strip()[:40]!r} is incomplete")
         if words[0] == "format":
             if words[1] not in FORMATS:
                 raise InputError(path, f"unknown PLY format {words[1]!r}")
             file_format = words[1]
         elif words[0] == "element":
+            if not words[2].isdigit():
+                raise InputError(path, f"PLY element {words[1]!r} has no count ({words[2][:20]!r})")
             elements.append({"name": words[1], "count": int(words[2]), "properties": []})
         elif words[0] == "property" and elements:
+            if words[1] == "list" and len(words) < 5:
+                raise InputError(path, f"PLY list property line {line.strip()[:40]!r} is incomplete")
             if words[1] == "list":
                 elements[-1]["properties"].append((words[4], "list", words[2], words[3]))
             elif words[1] in PLY_TYPES:
@@ -164,6 +170,11 @@ def _read_block(handle: BinaryIO, path: Path, dtype: np.dtype, count: int, byte_
         for column, name in enumerate(dtype.names):
             block[name] = table[:, column]
         return block
+    position = handle.tell()
+    remaining = handle.seek(0, 2) - position
+    handle.seek(position)
+    if dtype.itemsize * count > remaining:                  # refused before a read sized by the header
+        raise InputError(path, f"truncated: expected {count} vertices of {dtype.itemsize} bytes")
     data = handle.read(dtype.itemsize * count)
     if len(data) < dtype.itemsize * count:
         raise InputError(path, f"truncated: expected {count} vertices of {dtype.itemsize} bytes")

@@ -64,7 +64,7 @@ def raster_sidecars(path: Path) -> list[Path]:
 def read_raster(path: str | Path) -> Raster:
     """Read every band of a georeferenced raster with rasterio."""
     import rasterio
-    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+    from rasterio.errors import CRSError, NotGeoreferencedWarning, RasterioIOError
 
     path = Path(path)
     if not path.is_file():
@@ -77,8 +77,10 @@ def read_raster(path: str | Path) -> Raster:
                 transform = tuple(dataset.transform)[:6]
                 crs = None if dataset.crs is None else dataset.crs.to_wkt()
                 nodata = dataset.nodata
-    except RasterioIOError as error:
+    except (RasterioIOError, UnicodeDecodeError) as error:      # UnicodeDecodeError: a corrupt text tag
         raise InputError(path, f"not a readable raster ({error})") from None
+    except CRSError as error:
+        raise InputError(path, f"its CRS cannot be read ({error})") from None
     if transform == (1.0, 0.0, 0.0, 0.0, 1.0, 0.0):
         raise InputError(path, "raster has no georeferencing (no GeoTIFF tags and no world file)")
     return Raster(data, transform, crs, nodata, path)
@@ -88,14 +90,14 @@ def raster_crs(path: str | Path) -> str | None:
     """A raster's CRS (WKT) from its header alone, or None when it has none (or cannot be read:
     reading it whole says why)."""
     import rasterio
-    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+    from rasterio.errors import CRSError, NotGeoreferencedWarning, RasterioIOError
 
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NotGeoreferencedWarning)
             with rasterio.open(path) as dataset:
                 return None if dataset.crs is None else dataset.crs.to_wkt()
-    except RasterioIOError:
+    except (RasterioIOError, UnicodeDecodeError, CRSError):
         return None
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import gzip
 import struct
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -78,7 +79,7 @@ def read_splats_spz(path: str | Path) -> Splats:
     if raw[:2] == b"\x1f\x8b":
         try:
             payload = gzip.decompress(raw)
-        except (OSError, EOFError, ValueError) as error:
+        except (OSError, EOFError, ValueError, zlib.error) as error:
             raise InputError(path, f"not a readable gzip stream ({error})") from None
         if len(payload) < _HEADER_V3.size:
             raise InputError(path, "SPZ header truncated")

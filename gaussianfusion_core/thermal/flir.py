@@ -92,15 +92,15 @@ class FlirRadiometry:
         that sum for the object's own counts and inverting Planck's law gives its temperature.
         """
         emissivity, window = self.emissivity, self.window_transmission
-        tau1 = tau2 = self.transmission(self.object_distance / 2)
-        atmosphere = self.counts(self.atmospheric_temperature)
-        own = (raw.astype(np.float64)
-               - (1 - tau2) * atmosphere
-               - tau2 * (1 - window) * self.counts(self.window_temperature)
-               - tau2 * window * (1 - tau1) * atmosphere
-               - tau2 * window * tau1 * (1 - emissivity) * self.counts(self.reflected_temperature)) \
-            / (tau2 * window * tau1 * emissivity)
-        with np.errstate(invalid="ignore", divide="ignore"):
+        with np.errstate(all="ignore"):             # a count no temperature gives is NaN, counted by the reader
+            tau1 = tau2 = self.transmission(self.object_distance / 2)
+            atmosphere = self.counts(self.atmospheric_temperature)
+            own = (raw.astype(np.float64)
+                   - (1 - tau2) * atmosphere
+                   - tau2 * (1 - window) * self.counts(self.window_temperature)
+                   - tau2 * window * (1 - tau1) * atmosphere
+                   - tau2 * window * tau1 * (1 - emissivity) * self.counts(self.reflected_temperature)) \
+                / (tau2 * window * tau1 * emissivity)
             return (self.kelvin(own) - KELVIN).astype(np.float32)
 
 
@@ -152,7 +152,17 @@ FLIR_MEASUREMENT = {
 def read_fff(path: Path, fff: bytes, params: ThermalParams = ThermalParams(), jpeg: bytes | None = None,
              kind: str = "FLIR FFF") -> ThermalFrame:
     """Decode FFF data (a bare ``.fff`` file, or what a FLIR JPEG's APP1 segments carry — ``jpeg``
-    its bytes, for the EXIF/XMP pose and camera) with ``params``' measurement overrides."""
+    its bytes, for the EXIF/XMP pose and camera) with ``params``' measurement overrides; a record
+    shorter than its fields, or a raw image PIL cannot read, is an error naming the file."""
+    from PIL import UnidentifiedImageError
+
+    try:
+        return _decoded_fff(path, fff, params, jpeg, kind)
+    except (struct.error, UnidentifiedImageError, OSError) as error:    # OSError: PIL's truncated image data
+        raise InputError(path, f"corrupt FLIR data ({error})") from None
+
+
+def _decoded_fff(path: Path, fff: bytes, params: ThermalParams, jpeg: bytes | None, kind: str) -> ThermalFrame:
     records = _fff_records(fff, path)
     if FFF_RAW_DATA not in records or FFF_CAMERA_INFO not in records:
         raise InputError(path, "FLIR file without radiometric data (no raw thermal image or no camera "
@@ -205,6 +215,8 @@ def _raw_counts(path: Path, raw: bytes) -> np.ndarray:
     """The RawData record's 16-bit counts (H, W): raw words or a PNG of byte-swapped words."""
     order = _record_order(raw)
     width, height = struct.unpack(order + "HH", raw[2:6])
+    if not width or not height:
+        raise InputError(path, f"corrupt FLIR data: a raw image of {width} × {height} pixels")
     pixels = raw[32:]
     if pixels.startswith(b"\x89PNG"):
         import io

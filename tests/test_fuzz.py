@@ -1,0 +1,23 @@
+"""Every reader against mutated real files (``tests/fuzz_cases.py``): a short seeded run; the
+benchmark (``benchmarks/fuzz.py``) runs 10,000 cases per reader. A mutated file is read or refused
+with the project's input error — never another exception — and no case takes over 2 s."""
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+
+from tests.fuzz_cases import TARGETS, mutated
+
+EXAMPLES = 100
+
+
+@pytest.mark.parametrize("name", sorted(TARGETS))
+def test_a_reader_reads_or_refuses_every_mutated_real_file(name, tmp_path):
+    target = TARGETS[name]
+
+    @settings(max_examples=EXAMPLES, deadline=2000, derandomize=True, database=None,
+              suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    @given(mutated(target.seed))
+    def case(data: bytes) -> None:
+        target.run(data, tmp_path / "case")
+
+    case()
