@@ -18,6 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import traceback
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -53,6 +54,7 @@ def fuzz(name: str, cases: int) -> dict:
         case()
     except BaseException as error:                          # a finding: report it, whatever it is
         finding = f"{type(error).__name__}: {str(error).splitlines()[0][:300] if str(error) else ''}"
+        traceback.print_exc()
     return {"reader": name, "seed_bytes": len(seed), "cases": len(timings), "finding": finding,
             "slowest_s": max(timings, default=0.0), "wall_s": time.perf_counter() - started}
 

@@ -767,7 +767,8 @@ def _materialize(args) -> int:
     console = Console(stderr=False)
     started = time.perf_counter()
     with console.status("materializing flights…"):
-        outcomes = materialize_flights(instance, settings, args.flights, args.groups)
+        outcomes = materialize_flights(instance, settings, args.flights, args.groups, on_wait=lambda: console.print(
+            f"waiting: another materialize is writing into {settings.products_root}"))
     elapsed = time.perf_counter() - started
 
     table = Table(title="GaussianFusion flights")

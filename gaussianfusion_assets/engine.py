@@ -8,6 +8,8 @@ stale and run those and everything downstream of them.
 
 from __future__ import annotations
 
+import fcntl
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -24,7 +26,7 @@ from dagster._time import get_current_datetime
 
 from gaussianfusion_assets.assets import ALL_ASSETS, FLIGHT_ASSETS, FLIGHTS, observed_versions
 from gaussianfusion_assets.assets.common import WARNINGS
-from gaussianfusion_assets.io_manager import ProductsIOManager
+from gaussianfusion_assets.io_manager import ProductsIOManager, recover_products
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
 from gaussianfusion_assets.settings import Settings
 from gaussianfusion_core.errors import GaussianFusionError
@@ -33,6 +35,10 @@ from gaussianfusion_core.flight import discover_flights
 #: Dagster's console logger silenced: the command line prints its own summary and error line;
 #: every event, failures included, is still in the instance's event log.
 QUIET_RUN = {"loggers": {"console": {"config": {"log_level": "CRITICAL"}}}}
+#: The lock file in the products root that one materialize holds at a time.
+LOCK_NAME = ".materialize.lock"
+#: The run tag naming the products root a run writes into (to find its orphaned runs).
+PRODUCTS_TAG = "gaussianfusion/products"
 #: The flight assets in topological order (the asset graph's, not the order of their modules).
 FLIGHT_ASSET_KEYS = [key for key in AssetGraph.from_assets(ALL_ASSETS).toposorted_asset_keys
                      if any(key in asset.keys for asset in FLIGHT_ASSETS)]
@@ -126,7 +132,9 @@ def materialize_flight(
     if selection:
         result = dg.materialize(ALL_ASSETS, instance=instance, resources=resources_for(settings),
                                 partition_key=flight_id, selection=selection, raise_on_error=False,
-                                tags={"gaussianfusion/flight": flight_id}, run_config=QUIET_RUN)
+                                tags={"gaussianfusion/flight": flight_id,
+                                      PRODUCTS_TAG: str(Path(settings.products_root).resolve())},
+                                run_config=QUIET_RUN)
         step_seconds = {event.step_key: event.event_specific_data.duration_ms / 1000
                         for event in result.all_events if event.is_step_success}
         errors = {event.step_key: _error_line(event.step_failure_data.error)
@@ -174,17 +182,55 @@ def _subclass_names(cls: type) -> set[str]:
 
 def materialize_flights(
     instance: dg.DagsterInstance, settings: Settings, flight_ids: Sequence[str] | None = None,
-    groups: Sequence[str] | None = None,
+    groups: Sequence[str] | None = None, on_wait=None,
 ) -> list[AssetOutcome]:
     """Register the flights under the flights root and materialize each requested one (only the
-    assets of ``groups`` when given: ``integration``, ``change``, ``clustering``)."""
-    register_flights(instance, settings.flights_root)
+    assets of ``groups`` when given: ``integration``, ``change``, ``clustering``), holding the
+    products root's lock (``on_wait()`` when another materialize holds it); first repair what a
+    killed run left there (``recover_products``) and mark its runs failed."""
     available = discover_flights(settings.flights_root)
     wanted: Iterable[str] = available if flight_ids is None else flight_ids
+    unknown = [flight_id for flight_id in wanted if flight_id not in available]
+    if unknown:
+        raise GaussianFusionError(f"{Path(settings.flights_root) / unknown[0]}: no such flight "
+                                  f"(a folder with a flight.toml); known: {', '.join(available) or 'none'}")
     outcomes: list[AssetOutcome] = []
-    for flight_id in wanted:
-        if flight_id not in available:
-            raise GaussianFusionError(f"{Path(settings.flights_root) / flight_id}: no such flight "
-                                      f"(a folder with a flight.toml); known: {', '.join(available) or 'none'}")
-        outcomes += materialize_flight(instance, settings, flight_id, groups)
+    with products_lock(settings.products_root, on_wait):
+        recover_products(settings.products_root)
+        fail_orphaned_runs(instance, settings.products_root)
+        register_flights(instance, settings.flights_root)
+        for flight_id in wanted:
+            outcomes += materialize_flight(instance, settings, flight_id, groups)
     return outcomes
+
+
+@contextmanager
+def products_lock(products_root: str | Path, on_wait=None):
+    """One ``materialize`` at a time per products root: an exclusive ``flock`` on
+    ``<root>/.materialize.lock``, released when the process ends however it ends (kill -9
+    included). A second one waits for it (``on_wait()`` is called first)."""
+    root = Path(products_root)
+    root.mkdir(parents=True, exist_ok=True)
+    with (root / LOCK_NAME).open("a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if on_wait:
+                on_wait()
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def fail_orphaned_runs(instance: dg.DagsterInstance, products_root: str | Path) -> list[str]:
+    """Runs of this products root still marked started or starting although no materialize holds
+    its lock (a process killed mid-run) are marked failed, so none stays "started" forever.
+    Call with the lock held; returns their ids."""
+    orphaned = instance.get_runs(filters=dg.RunsFilter(
+        statuses=[dg.DagsterRunStatus.STARTED, dg.DagsterRunStatus.STARTING, dg.DagsterRunStatus.NOT_STARTED],
+        tags={PRODUCTS_TAG: str(Path(products_root).resolve())}))
+    for run in orphaned:
+        instance.report_run_failed(run, "the materialize process ended without finishing this run (killed?)")
+    return [run.run_id for run in orphaned]

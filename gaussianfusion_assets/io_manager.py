@@ -12,6 +12,7 @@ Nothing is pickled.
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import tempfile
@@ -22,6 +23,7 @@ import pandas as pd
 
 from gaussianfusion_assets.resources import MlflowTracker
 from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.errors import GaussianFusionError
 from gaussianfusion_core.io import read_las, write_las
 
 
@@ -41,26 +43,58 @@ def write_product(folder: Path, asset: str, value: object) -> list[Path]:
     folder.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
     try:
-        for name, part in (value.items() if isinstance(value, dict) else [(asset, value)]):
-            if isinstance(part, PointCloud):
-                write_las(part, staging / f"{name}.laz", las14=True)
-            elif isinstance(part, pd.DataFrame):
-                part.to_parquet(staging / f"{name}.parquet", index=False)
-            elif isinstance(part, bytes) and isinstance(value, dict):
-                target = staging / (name if Path(name).suffix in BYTES_SUFFIXES else f"{name}.png")
-                target.parent.mkdir(parents=True, exist_ok=True)
-                target.write_bytes(part)
-            else:
-                raise TypeError(f"asset {asset!r} returned {type(part).__name__}, which has no product format")
-        retired = folder.with_name(f".{folder.name}.retired")
-        shutil.rmtree(retired, ignore_errors=True)
-        if folder.exists():
-            os.replace(folder, retired)
-        os.replace(staging, folder)
-        shutil.rmtree(retired, ignore_errors=True)
+        _write_parts(staging, folder, asset, value)
+    except OSError as error:
+        if error.errno == errno.ENOSPC or "No space left on device" in str(error):
+            raise ProductWriteError(f"{folder}: the disk is full (no space left on device) while writing this "
+                                    "product; the previous product is intact") from None
+        raise
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return sorted(path for path in folder.rglob("*") if path.is_file())
+
+
+class ProductWriteError(GaussianFusionError):
+    """A product could not be written (the disk is full): the previous one stays in place."""
+
+
+def _write_parts(staging: Path, folder: Path, asset: str, value: object) -> None:
+    """Each part of ``value`` into ``staging``, then ``staging`` swapped in for ``folder``."""
+    for name, part in (value.items() if isinstance(value, dict) else [(asset, value)]):
+        if isinstance(part, PointCloud):
+            write_las(part, staging / f"{name}.laz", las14=True)
+        elif isinstance(part, pd.DataFrame):
+            part.to_parquet(staging / f"{name}.parquet", index=False)
+        elif isinstance(part, bytes) and isinstance(value, dict):
+            target = staging / (name if Path(name).suffix in BYTES_SUFFIXES else f"{name}.png")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(part)
+        else:
+            raise TypeError(f"asset {asset!r} returned {type(part).__name__}, which has no product format")
+    retired = folder.with_name(f".{folder.name}.retired")
+    shutil.rmtree(retired, ignore_errors=True)
+    if folder.exists():
+        os.replace(folder, retired)
+    os.replace(staging, folder)
+    shutil.rmtree(retired, ignore_errors=True)
+
+
+def recover_products(products_root: str | Path) -> list[str]:
+    """Undo what a crash (kill -9, power loss) can leave of ``write_product``: a staging folder
+    (``.<asset>.<random>``) is removed; a previous product set aside (``.<asset>.retired``) goes
+    back in place when no product took it, else is removed. So every product is the previous one
+    or the new one. Returns one line per repair."""
+    repairs = []
+    for flight in sorted(path for path in Path(products_root).iterdir() if path.is_dir()) \
+            if Path(products_root).is_dir() else []:
+        for entry in sorted(path for path in flight.iterdir() if path.is_dir() and path.name.startswith(".")):
+            if entry.name.endswith(".retired") and not (product := flight / entry.name[1:-len(".retired")]).exists():
+                os.replace(entry, product)
+                repairs.append(f"{product}: the previous product put back (a write was interrupted)")
+            else:
+                shutil.rmtree(entry, ignore_errors=True)
+                repairs.append(f"{entry}: an interrupted write's leftovers removed")
+    return repairs
 
 
 def read_product(folder: Path, asset: str, part: str | None = None, kind: str | None = None) -> object:

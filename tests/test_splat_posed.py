@@ -124,7 +124,7 @@ def test_a_truncated_model_is_one_clear_error(tmp_path):
     for path in MODEL.iterdir():
         data = path.read_bytes()
         (tmp_path / path.name).write_bytes(data[:3000] if path.name == "images.bin" else data)
-    with pytest.raises(InputError, match="does not read .*corrupt"):
+    with pytest.raises(InputError, match=r"images.bin: an image declares 2592 2D points, more than the file holds"):
         read_colmap_model(tmp_path)
 
 

@@ -170,15 +170,18 @@ def write_las(
 
 
 def _check_declared_sizes(path: Path) -> None:
-    """Refuse a header whose counts cannot fit the file before anything is allocated by them: the
-    VLRs it declares (54 bytes at least each) between the header and the points, the extended
-    VLRs (60 bytes at least each) in the file."""
+    """Refuse a header whose sizes cannot fit the file before anything is allocated by them: the
+    offset of the points, the VLRs it declares (54 bytes at least each) between the header and
+    the points, the extended VLRs (60 bytes at least each) in the file."""
     with path.open("rb") as handle:
         head = handle.read(375)
     if len(head) < 227 or head[:4] != b"LASF":
         return                                              # laspy says what is wrong with it
     size = path.stat().st_size
     header_size, point_offset, vlrs = struct.unpack_from("<HII", head, 94)
+    if point_offset > size or header_size > point_offset:
+        raise InputError(path, f"the header puts its points at byte {point_offset} (header of {header_size} bytes) "
+                               f"in a file of {size} bytes (a corrupt header)")
     if header_size + 54 * vlrs > min(point_offset, size):
         raise InputError(path, f"the header declares {vlrs} VLRs, which do not fit the {size} bytes before "
                                "its points (a corrupt header)")

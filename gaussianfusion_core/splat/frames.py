@@ -17,6 +17,7 @@ means, the camera rescaled) for optimisation on the CPU.
 from __future__ import annotations
 
 import json
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -61,6 +62,7 @@ def read_colmap_model(folder: str | Path) -> ColmapModel:
     folder = Path(folder)
     if not folder.is_dir() or not any((folder / f"cameras.{kind}").is_file() for kind in ("bin", "txt")):
         raise InputError(folder, "not a COLMAP model folder (no cameras.bin or cameras.txt)")
+    _check_binary_counts(folder)
     try:
         reconstruction = pycolmap.Reconstruction(str(folder))
     except Exception as error:  # pycolmap raises its own types for unreadable models
@@ -76,6 +78,41 @@ def read_colmap_model(folder: str | Path) -> ColmapModel:
     if not reconstruction.num_reg_images():
         raise InputError(folder, "the COLMAP model has no registered image")
     return ColmapModel(reconstruction, origin, crs, folder)
+
+
+#: Fewest bytes one record of a COLMAP binary file takes (cameras: ids, model, size, ≥ 1
+#: parameter; points3D: id, xyz, colour, error, track length).
+MIN_RECORD_BYTES = {"cameras.bin": 32, "points3D.bin": 51}
+
+
+def _check_binary_counts(folder: Path) -> None:
+    """Refuse counts in a binary model's headers that its file sizes cannot hold, before
+    pycolmap reads them: cameras, 3D points, images and each image's 2D points (24 bytes each)."""
+    for name, least in MIN_RECORD_BYTES.items():
+        path = folder / name
+        if path.is_file() and path.stat().st_size >= 8:
+            with path.open("rb") as handle:
+                (count,) = struct.unpack("<Q", handle.read(8))
+            if count * least > path.stat().st_size:
+                raise InputError(path, f"declares {count} records, more than its {path.stat().st_size} bytes hold "
+                                       "(a corrupt file)")
+    path = folder / "images.bin"
+    if not path.is_file():
+        return
+    data = path.read_bytes()
+    if len(data) < 8:
+        raise InputError(path, "truncated: no image count")
+    (images,), offset = struct.unpack_from("<Q", data), 8
+    if images * 73 > len(data):                              # id, pose, camera, empty name, point count
+        raise InputError(path, f"declares {images} images, more than its {len(data)} bytes hold (a corrupt file)")
+    for _ in range(images):                                 # a loop over images, each skipped by its counts
+        end = data.find(b"\0", offset + 64)
+        if end < 0 or end + 9 > len(data):
+            raise InputError(path, "truncated: an image record runs past the end of the file")
+        (points,) = struct.unpack_from("<Q", data, end + 1)
+        offset = end + 9 + 24 * points
+        if offset > len(data):
+            raise InputError(path, f"an image declares {points} 2D points, more than the file holds (a corrupt file)")
 
 
 def colmap_model_from_files(files: dict[str, bytes], source: str | Path = "COLMAP model") -> ColmapModel:
