@@ -30,7 +30,7 @@ ADDRESS_SPACE = 4 * 2 ** 30
 def fuzz(name: str, cases: int) -> dict:
     from hypothesis import HealthCheck, given, settings
 
-    from tests.fuzz_cases import TARGETS, mutated
+    from tests.fuzz_cases import TARGETS, mutated, mutations
 
     resource.setrlimit(resource.RLIMIT_AS, (ADDRESS_SPACE, ADDRESS_SPACE))
     target = TARGETS[name]
@@ -40,11 +40,11 @@ def fuzz(name: str, cases: int) -> dict:
 
     @settings(max_examples=cases, deadline=2000, derandomize=True, database=None,
               suppress_health_check=list(HealthCheck))
-    @given(mutated(seed))
-    def case(data: bytes) -> None:
+    @given(mutations(len(seed)))
+    def case(edits: tuple) -> None:
         started = time.perf_counter()
         try:
-            target.run(data, folder / "case")
+            target.run(mutated(seed, edits), folder / "case")
         finally:
             timings.append(time.perf_counter() - started)
 

@@ -63,29 +63,28 @@ class FuzzTarget:
             pass
 
 
-def mutated(seed: bytes) -> st.SearchStrategy[bytes]:
-    """The seed with up to 8 bytes overwritten, up to 3 integer fields set to extremes and maybe cut."""
-    size = len(seed)
+def mutations(size: int) -> st.SearchStrategy[tuple]:
+    """Edits of a seed of ``size`` bytes: up to 8 bytes overwritten, up to 3 integer fields set to
+    extremes, maybe a cut. Hypothesis draws (and shrinks) only these small tuples; ``mutated``
+    applies them, so a large seed is not kept per case."""
     overwrite = st.lists(st.tuples(st.integers(0, size - 1), st.integers(0, 255)), max_size=8)
     fields = st.lists(st.tuples(st.integers(0, max(0, min(size, 512) - 8)), st.sampled_from(EXTREMES),
                                 st.sampled_from(["<i", ">i", "<I", ">I", "<q", "<H", ">H"])), max_size=3)
-    cut = st.one_of(st.none(), st.integers(0, size))
+    return st.tuples(overwrite, fields, st.one_of(st.none(), st.integers(0, size)))
 
-    def apply(edits) -> bytes:
-        bytes_, integers, length = edits
-        data = bytearray(seed)
-        for position, value in bytes_:
-            data[position] = value
-        for position, value, code in integers:
-            fmt = code[0] + ("q" if code[1] == "q" else code[1])
-            bits = struct.calcsize(fmt) * 8
-            signed = code[1] in "iq"
-            value = max(-(2 ** (bits - 1)), min(value, 2 ** (bits - 1) - 1)) if signed else value % 2 ** bits
-            packed = struct.pack(fmt, value)
-            data[position:position + len(packed)] = packed
-        return bytes(data[:length] if length is not None else data)
 
-    return st.tuples(overwrite, fields, cut).map(apply)
+def mutated(seed: bytes, edits: tuple) -> bytes:
+    """``seed`` with ``edits`` (from ``mutations``) applied."""
+    bytes_, integers, length = edits
+    data = bytearray(seed)
+    for position, value in bytes_:
+        data[position] = value
+    for position, value, code in integers:
+        bits = struct.calcsize(code) * 8
+        value = max(-(2 ** (bits - 1)), min(value, 2 ** (bits - 1) - 1)) if code[1] in "iq" else value % 2 ** bits
+        packed = struct.pack(code, value)
+        data[position:position + len(packed)] = packed
+    return bytes(data[:length] if length is not None else data)
 
 
 # --- seeds -----------------------------------------------------------------------------------------

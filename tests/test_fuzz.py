@@ -5,7 +5,7 @@ with the project's input error — never another exception — and no case takes
 import pytest
 from hypothesis import HealthCheck, given, settings
 
-from tests.fuzz_cases import TARGETS, mutated
+from tests.fuzz_cases import TARGETS, mutated, mutations
 
 EXAMPLES = 100
 
@@ -16,8 +16,8 @@ def test_a_reader_reads_or_refuses_every_mutated_real_file(name, tmp_path):
 
     @settings(max_examples=EXAMPLES, deadline=2000, derandomize=True, database=None,
               suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-    @given(mutated(target.seed))
-    def case(data: bytes) -> None:
-        target.run(data, tmp_path / "case")
+    @given(mutations(len(target.seed)))
+    def case(edits: tuple) -> None:
+        target.run(mutated(target.seed, edits), tmp_path / "case")
 
     case()
