@@ -4,7 +4,8 @@ fixtures, bytes overwritten, integer header fields set to extremes, files cut sh
 Each reader runs in its own process under a 4 GiB address-space limit, so an allocation sized by
 a header field rather than the file shows up as a MemoryError — a finding, like any exception
 other than the project's input error, or a case over 2 s. Hypothesis draws the cases,
-derandomized (the same cases on every run). Printed per reader: cases, findings (the first one
+derandomized (the same cases on every run), after one read of the seed (imports outside the
+timed cases). Printed per reader: cases, findings (the first one
 shrunk, with its exception), the slowest case, cases per second and wall time.
 Usage: ``python benchmarks/fuzz.py [--cases 10000] [--only las,ply,...]``.
 """
@@ -36,6 +37,7 @@ def fuzz(name: str, cases: int) -> dict:
     target = TARGETS[name]
     seed = target.seed
     folder = Path(tempfile.mkdtemp())
+    target.run(seed, folder / "warm-up")                 # the reader's imports, outside the timed cases
     timings: list[float] = []
 
     @settings(max_examples=cases, deadline=2000, derandomize=True, database=None,

@@ -49,9 +49,9 @@ class FuzzTarget:
     def beside(self) -> dict[str, bytes]:
         return self.companions()
 
-    def run(self, data: bytes, folder: Path) -> None:
-        """Read ``data`` as this target's file in ``folder`` (emptied first); the project's input
-        error is an accepted outcome, anything else propagates."""
+    def run(self, data: bytes, folder: Path) -> str:
+        """Read ``data`` as this target's file in ``folder`` (emptied first): ``read``, or
+        ``refused`` with the project's input error; anything else propagates."""
         shutil.rmtree(folder, ignore_errors=True)
         folder.mkdir(parents=True)
         for name, content in self.beside.items():
@@ -59,8 +59,10 @@ class FuzzTarget:
         (folder / self.file_name).write_bytes(data)
         try:
             self.read(folder / self.file_name)
-        except GaussianFusionError:
-            pass
+        except GaussianFusionError as error:
+            assert "\n" not in str(error), error        # one line
+            return "refused"
+        return "read"
 
 
 def mutations(size: int) -> st.SearchStrategy[tuple]:
