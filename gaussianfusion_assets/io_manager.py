@@ -27,6 +27,8 @@ from gaussianfusion_core.errors import GaussianFusionError
 from gaussianfusion_core.io import read_las, write_las
 
 
+#: A product set aside while its successor is swapped in: ``.<asset>.retired`` beside it.
+RETIRED = ".retired"
 #: The output metadata key under which ``report`` leaves the asset's MLflow run id.
 MLFLOW_RUN_ID = "mlflow_run_id"
 #: Byte products kept under their own name; read back as bytes. A name with a folder in it
@@ -71,7 +73,7 @@ def _write_parts(staging: Path, folder: Path, asset: str, value: object) -> None
             target.write_bytes(part)
         else:
             raise TypeError(f"asset {asset!r} returned {type(part).__name__}, which has no product format")
-    retired = folder.with_name(f".{folder.name}.retired")
+    retired = folder.with_name(f".{folder.name}{RETIRED}")
     shutil.rmtree(retired, ignore_errors=True)
     if folder.exists():
         os.replace(folder, retired)
@@ -88,7 +90,7 @@ def recover_products(products_root: str | Path) -> list[str]:
     for flight in sorted(path for path in Path(products_root).iterdir() if path.is_dir()) \
             if Path(products_root).is_dir() else []:
         for entry in sorted(path for path in flight.iterdir() if path.is_dir() and path.name.startswith(".")):
-            if entry.name.endswith(".retired") and not (product := flight / entry.name[1:-len(".retired")]).exists():
+            if entry.name.endswith(RETIRED) and not (product := flight / entry.name[1:-len(RETIRED)]).exists():
                 os.replace(entry, product)
                 repairs.append(f"{product}: the previous product put back (a write was interrupted)")
             else:

@@ -53,8 +53,7 @@ def _set_parameters(flights_root, value):
 
 
 def _runs(tmp_path, products):
-    os.environ["DAGSTER_HOME"] = str(tmp_path / "dagster")
-    with dg.DagsterInstance.get() as instance:
+    with dg.DagsterInstance.from_config(str(tmp_path / "dagster")) as instance:   # the processes' instance
         return instance.get_runs(filters=dg.RunsFilter(tags={PRODUCTS_TAG: str(products.resolve())}))
 
 

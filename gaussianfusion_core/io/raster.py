@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,22 +62,32 @@ def raster_sidecars(path: Path) -> list[Path]:
     return [candidate for candidate in candidates if candidate.is_file() and candidate != path]
 
 
+@contextmanager
+def _opened(path: Path):
+    """The rasterio dataset of ``path``, GDAL's "not georeferenced" warning silenced (every
+    reader here decides itself what a raster without georeferencing means)."""
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotGeoreferencedWarning)
+        with rasterio.open(path) as dataset:
+            yield dataset
+
+
 def read_raster(path: str | Path) -> Raster:
     """Read every band of a georeferenced raster with rasterio."""
-    import rasterio
-    from rasterio.errors import CRSError, NotGeoreferencedWarning, RasterioIOError
+    from rasterio.errors import CRSError, RasterioIOError
 
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "file not found")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NotGeoreferencedWarning)
-            with rasterio.open(path) as dataset:
-                data = dataset.read()
-                transform = tuple(dataset.transform)[:6]
-                crs = None if dataset.crs is None else dataset.crs.to_wkt()
-                nodata = dataset.nodata
+        with _opened(path) as dataset:
+            data = dataset.read()
+            transform = tuple(dataset.transform)[:6]
+            crs = None if dataset.crs is None else dataset.crs.to_wkt()
+            nodata = dataset.nodata
     except (RasterioIOError, UnicodeDecodeError) as error:      # UnicodeDecodeError: a corrupt text tag
         raise InputError(path, f"not a readable raster ({error})") from None
     except CRSError as error:
@@ -89,29 +100,23 @@ def read_raster(path: str | Path) -> Raster:
 def raster_crs(path: str | Path) -> str | None:
     """A raster's CRS (WKT) from its header alone, or None when it has none (or cannot be read:
     reading it whole says why)."""
-    import rasterio
-    from rasterio.errors import CRSError, NotGeoreferencedWarning, RasterioIOError
+    from rasterio.errors import CRSError, RasterioIOError
 
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NotGeoreferencedWarning)
-            with rasterio.open(path) as dataset:
-                return None if dataset.crs is None else dataset.crs.to_wkt()
+        with _opened(Path(path)) as dataset:
+            return None if dataset.crs is None else dataset.crs.to_wkt()
     except (RasterioIOError, UnicodeDecodeError, CRSError):
         return None
 
 
 def read_raster_pixels(path: str | Path) -> tuple[np.ndarray, float | None]:
     """The first band (H, W) and no-data value of any raster GDAL reads, georeferenced or not."""
-    import rasterio
-    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+    from rasterio.errors import RasterioIOError
 
     path = Path(path)
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NotGeoreferencedWarning)
-            with rasterio.open(path) as dataset:
-                return dataset.read(1), dataset.nodata
+        with _opened(path) as dataset:
+            return dataset.read(1), dataset.nodata
     except RasterioIOError as error:
         raise InputError(path, f"not a readable raster ({error})") from None
 
