@@ -1,8 +1,10 @@
 """Registration and change benchmarks, each against its peer in the same run; prints tables.
 
-1. Fine alignment from the same start on the same real clouds: GaussianFusion's coarse-to-fine
-   GICP (``register.refine``) vs Open3D point-to-plane ICP over the same voxel schedule. Clouds:
-   two random halves of each IGN tile, one moved by a seeded small motion (≤ 3° yaw, ≤ 1 m).
+1. Fine alignment from the same start on the same real clouds, like with like: GICP against
+   small-gicp's and Open3D's GICP, point-to-plane against theirs, over the same voxel schedule
+   (4, 2, 1 × spacing), the same threads (every core), imports outside the timed region, best of 3;
+   then how many distinct transforms five runs of each give. Clouds: two random halves of each
+   IGN tile, one moved by a seeded small motion (≤ 3° yaw, ≤ 1 m).
 2. Global registration (no initial guess) of two real 100k-point clouds: two disjoint random
    100k subsets of the decimated 1 × 1 km IGN tile, one moved by 10 seeded rigid motions (yaw up to
    180°, roll/pitch up to 5°, translation up to 30 m): seconds and success rate.
@@ -13,6 +15,7 @@ Usage: ``python benchmarks/registration.py``.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -22,7 +25,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks.run import table  # noqa: E402
+import open3d as o3d  # noqa: E402  (imported outside every timed region)
+import small_gicp  # noqa: E402
+
+from benchmarks.run import table, timed_runs  # noqa: E402
 from gaussianfusion_core.compare import M3C2Params, default_core_points, m3c2  # noqa: E402
 from gaussianfusion_core.io import read_cloud  # noqa: E402
 from gaussianfusion_core.register import (  # noqa: E402
@@ -38,6 +44,8 @@ SHARED = REPO.parent / "shared" / "data" / "ign-lidarhd"
 TILES = sorted(SHARED.glob("test_data_*_LA93_IGN69.laz"))
 SEMIS = SHARED / "test_semis_2023_0292_6833_LA93_IGN69.laz"
 BMX = REPO / "fixtures" / "flights" / "autzen-bmx"
+#: Threads for every implementation: this machine's cores.
+THREADS = os.cpu_count()
 #: Success for the 1 km tile: the max point error over the whole kilometre within 20 cm.
 SUCCESS_ERROR = 0.20
 
@@ -53,28 +61,49 @@ def small_motion(cloud, rng) -> np.ndarray:
     return matrix
 
 
-def open3d_point_to_plane(source_xyz, target_xyz, start, spacing, scales) -> np.ndarray:
-    import open3d as o3d
+def small_gicp_stages(source_xyz, target_xyz, start, spacing, params, registration_type) -> np.ndarray:
+    """small-gicp over the same voxel schedule, downsampling, neighbours, pairing distance and
+    stopping rule as ours, on ``THREADS`` threads."""
+    current = start
+    for scale in params.fine_scales:
+        voxel = scale * spacing
+        target_points, target_index = small_gicp.preprocess_points(target_xyz, voxel / 4, params.covariance_k, THREADS)
+        source_points, _ = small_gicp.preprocess_points(source_xyz, voxel / 4, params.covariance_k, THREADS)
+        current = small_gicp.align(target_points, source_points, target_index, current,
+                                   registration_type=registration_type, num_threads=THREADS,
+                                   max_correspondence_distance=params.correspondence_factor * voxel,
+                                   max_iterations=50, rotation_epsilon=2e-5,
+                                   translation_epsilon=1e-4 * spacing).T_target_source
+    return np.asarray(current)
 
+
+def open3d_stages(source_xyz, target_xyz, start, spacing, params, method) -> np.ndarray:
+    """Open3D over the same voxel schedule (its voxel centroids at voxel / 4, covariances or normals
+    from the same k neighbours, the same pairing distance, at most 50 iterations; its own stopping
+    rule: relative fitness and RMSE change below 1e-6). Open3D runs on OpenMP's threads: this
+    machine's ``THREADS`` cores."""
     registration = o3d.pipelines.registration
     current = start
-    for scale in scales:
+    for scale in params.fine_scales:
         voxel = scale * spacing
-        clouds = []
-        for xyz in (source_xyz, target_xyz):
-            points = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz)).voxel_down_sample(voxel / 4)
-            points.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
-            clouds.append(points)
-        result = registration.registration_icp(
-            clouds[0], clouds[1], 3 * voxel, current, registration.TransformationEstimationPointToPlane(),
-            registration.ICPConvergenceCriteria(max_iteration=50, relative_fitness=1e-7, relative_rmse=1e-7))
-        current = np.asarray(result.transformation)
+        clouds = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz)).voxel_down_sample(voxel / 4)
+                  for xyz in (source_xyz, target_xyz)]
+        search = o3d.geometry.KDTreeSearchParamKNN(params.covariance_k)
+        for cloud in clouds:
+            if method == "gicp":
+                cloud.estimate_covariances(search)
+            else:
+                cloud.estimate_normals(search)
+        estimation = (registration.TransformationEstimationForGeneralizedICP() if method == "gicp"
+                      else registration.TransformationEstimationPointToPlane())
+        run = registration.registration_generalized_icp if method == "gicp" else registration.registration_icp
+        current = np.asarray(run(clouds[0], clouds[1], params.correspondence_factor * voxel, current, estimation,
+                                 registration.ICPConvergenceCriteria(max_iteration=50)).transformation)
     return current
 
 
-def bench_fine() -> None:
+def bench_fine(repeat: int = 3) -> None:
     rows = []
-    params = RegistrationParams(fine_method="gicp")
     for path in TILES:
         tile = read_cloud(path)
         rng = np.random.default_rng(7)
@@ -83,19 +112,27 @@ def bench_fine() -> None:
         source_xyz = moved.xyz_relative_to(target.origin)
         spacing = estimate_spacing(target)
         start = np.eye(4)
+        for method, registration_type in (("gicp", "GICP"), ("point_to_plane", "PLANE_ICP")):
+            params = RegistrationParams(fine_method=method)
+            runs = {
+                "GaussianFusion": lambda: refine(moved, source_xyz, target, start, spacing, params, method),
+                "small-gicp": lambda: small_gicp_stages(source_xyz, target.xyz, start, spacing, params,
+                                                        registration_type),
+                "Open3D": lambda: open3d_stages(source_xyz, target.xyz, start, spacing, params, method),
+            }
+            timed = {name: timed_runs(repeat, run) for name, run in runs.items()}
+            ours_seconds = timed["GaussianFusion"][0]
+            for name, (seconds, results) in timed.items():
+                error = max_point_error(moved, _to_absolute(results[0], target.origin), half)
+                ratio = "" if name == "GaussianFusion" else f"{ours_seconds / seconds:.2f}"
+                distinct = len({result.tobytes() for result in results})
+                rows.append([path.stem[10:22], method, name, f"{len(source_xyz)}", f"{error * 100:.2f}",
+                             f"{seconds:.3f}", ratio, str(distinct)])
+    table(f"fine alignment from the same start, {THREADS} threads each, best of {repeat} (halves of each real "
+          "IGN tile, one moved ≤ 3° / ≤ 1 m by a seeded motion)",
+          ["tile", "method", "implementation", "source points", "max point error cm", "seconds",
+           "ours / theirs time", f"distinct transforms in {repeat} runs"], rows)
 
-        started = time.perf_counter()
-        ours = refine(moved, source_xyz, target, start, spacing, params, "gicp")
-        ours_seconds = time.perf_counter() - started
-        started = time.perf_counter()
-        theirs = open3d_point_to_plane(source_xyz, target.xyz, start, spacing, params.fine_scales)
-        theirs_seconds = time.perf_counter() - started
-        for name, relative, seconds in (("GaussianFusion GICP", ours, ours_seconds),
-                                        ("Open3D point-to-plane", theirs, theirs_seconds)):
-            error = max_point_error(moved, _to_absolute(relative, target.origin), half)
-            rows.append([path.stem[10:22], name, f"{error * 100:.2f}", f"{seconds:.2f}"])
-    table("fine alignment from the same start (halves of each IGN tile, ≤ 3° / ≤ 1 m apart)",
-          ["tile", "method", "max point error cm", "seconds"], rows)
 
 
 def bench_global() -> None:

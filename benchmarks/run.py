@@ -45,13 +45,20 @@ def million_point_cloud(seed: int, target: int = 1_000_000) -> PointCloud:
                       tiles.meta)
 
 
-def best_of(repeat: int, function) -> tuple[float, object]:
-    times, result = [], None
+def timed_runs(repeat: int, function) -> tuple[float, list]:
+    """The best wall time (s) of ``repeat`` calls and every call's result."""
+    times, results = [], []
     for _ in range(repeat):
         started = time.perf_counter()
-        result = function()
+        results.append(function())
         times.append(time.perf_counter() - started)
-    return min(times), result
+    return min(times), results
+
+
+def best_of(repeat: int, function) -> tuple[float, object]:
+    """The best wall time (s) of ``repeat`` calls and the last call's result."""
+    seconds, results = timed_runs(repeat, function)
+    return seconds, results[-1]
 
 
 def table(title: str, header: list[str], rows: list[list[str]]) -> None:

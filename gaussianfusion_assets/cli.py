@@ -456,7 +456,7 @@ def _thermal(args) -> int:
 
 def _cluster(args) -> int:
     from gaussianfusion_assets.measure import measured
-    from gaussianfusion_core.cluster import cluster_params, clustering_row, costed_row
+    from gaussianfusion_core.cluster import cluster_params, clustering_row, cost_row
     from gaussianfusion_core.encoders import embed_cloud, get_encoder
     from gaussianfusion_core.io import read_cloud, write_cloud
 
@@ -477,7 +477,8 @@ def _cluster(args) -> int:
         clustering, row = clustering_row(run.embedding.values, cloud.xyz, cloud.attrs.get("classification"),
                                          [params], ignore)
     write_cloud(cloud.with_attrs(cluster=clustering.labels), args.output)
-    row = costed_row(args.encoder, args.clusterer, row, len(cloud), cost["seconds"], cost["peak_ram_mb"], run.seconds)
+    row = {**row, **cost_row(args.encoder, args.clusterer, len(cloud), cost["seconds"], cost["peak_ram_mb"],
+                             run.seconds)}
     scores = f", ARI {row['ari']:.3f}, mIoU {row['miou']:.3f}" if "ari" in row else ""
     return _summarised(args, row, f"{args.output}: {len(cloud)} points in {row['clusters']} clusters "
                                   f"({row['noise %']:.1f} % noise){scores}")

@@ -34,6 +34,20 @@ MLFLOW_RUN_ID = "mlflow_run_id"
 #: Byte products kept under their own name; read back as bytes. A name with a folder in it
 #: ("rgb_colmap/cameras.bin") is kept in that sub-folder (a COLMAP model is a folder of files).
 BYTES_SUFFIXES = (".safetensors", ".json", ".ply", ".spz", ".txt", ".bin")
+#: The part of a product that measures its run (seconds, peak RAM, points/s): ``timing.parquet`` or
+#: ``timing.json``. Every other file of a product is the same bytes for the same inputs and seeds.
+TIMING_PART = "timing"
+
+
+def product_hashes(products_root: str | Path) -> dict[str, str]:
+    """SHA-256 of every product file under ``products_root``, by path relative to it (sorted),
+    the run-measuring ``timing`` parts left out."""
+    import hashlib
+
+    root = Path(products_root)
+    files = sorted(path for path in root.rglob("*") if path.is_file() and path.stem != TIMING_PART
+                   and not any(part.startswith(".") for part in path.relative_to(root).parts))
+    return {path.relative_to(root).as_posix(): hashlib.sha256(path.read_bytes()).hexdigest() for path in files}
 
 
 def product_folder(products_root: str | Path, flight_id: str, asset: str) -> Path:
@@ -101,7 +115,8 @@ def recover_products(products_root: str | Path) -> list[str]:
 
 def read_product(folder: Path, asset: str, part: str | None = None, kind: str | None = None) -> object:
     """Read back what ``write_product`` wrote; ``part``: only that named product of a dict;
-    ``kind="cloud"``: only its clouds; ``kind="files"``: only its byte files (JSON, COLMAP text …)."""
+    ``kind="cloud"``: only its clouds; ``kind="files"``: only its byte files (JSON, COLMAP text …);
+    ``kind="tables"``: only its tables."""
     if (folder / f"{asset}.parquet").is_file():
         return pd.read_parquet(folder / f"{asset}.parquet")
     if (folder / f"{asset}.laz").is_file():
@@ -119,9 +134,9 @@ def read_product(folder: Path, asset: str, part: str | None = None, kind: str | 
 
 
 _BYTES_READERS = {suffix: Path.read_bytes for suffix in BYTES_SUFFIXES}
-#: What each kind of input reads: everything, only the clouds, only the byte files.
+#: What each kind of input reads: everything, only the clouds, only the byte files, only the tables.
 _READERS = {None: {".laz": read_las, ".parquet": pd.read_parquet, ".png": Path.read_bytes, **_BYTES_READERS},
-            "cloud": {".laz": read_las}, "files": _BYTES_READERS}
+            "cloud": {".laz": read_las}, "files": _BYTES_READERS, "tables": {".parquet": pd.read_parquet}}
 
 
 def _part_name(folder: Path, path: Path) -> str:

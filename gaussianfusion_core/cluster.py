@@ -426,11 +426,12 @@ def stage_timings(embedding_seconds: dict, clustering_seconds: float) -> dict[st
     return row
 
 
-def costed_row(encoder: str, clusterer: str, row: dict, points: int, seconds: float, peak_ram_mb: float,
-               embedding_seconds: dict) -> dict:
-    """The full row of the clustering table: encoder, clusterer, ``row``'s scores, the clustering
-    step's seconds, peak RAM and points/s, and the per-stage timings (``stage_timings``)."""
-    return {"encoder": encoder, "clusterer": clusterer, **row, "seconds": seconds, "peak RAM MB": peak_ram_mb,
+def cost_row(encoder: str, clusterer: str, points: int, seconds: float, peak_ram_mb: float,
+             embedding_seconds: dict) -> dict:
+    """The cost row of the clustering table (what the run took, beside the scores): encoder,
+    clusterer, the clustering step's seconds, peak RAM and points/s, and the per-stage timings
+    (``stage_timings``)."""
+    return {"encoder": encoder, "clusterer": clusterer, "seconds": seconds, "peak RAM MB": peak_ram_mb,
             "points/s": points / max(seconds, 1e-9), **stage_timings(embedding_seconds, seconds)}
 
 

@@ -5,8 +5,9 @@ could not be done.
 2. Coarse alignment, from what the flight offers: a pinned transform, manual anchor pairs, or
    automatic global registration (FPFH features from Open3D, mutual matches, and a seeded,
    vectorised RANSAC over rigid hypotheses from three matches with edge-length checks).
-3. Fine alignment, coarse to fine over voxel sizes: point-to-point, point-to-plane or GICP with
-   small-gicp, point-to-plane with a Huber or Tukey kernel, or coloured ICP with Open3D.
+3. Fine alignment, coarse to fine over voxel sizes: point-to-point, point-to-plane or GICP, each
+   optionally with a Huber or Tukey kernel (``fine_alignment``: the same bytes on any number of
+   threads), or coloured ICP with Open3D.
 4. Diagnostics and verdict: overlap (fitness), inlier RMSE, residual percentiles and histogram,
    the rotation and translation found, and the conditioning of the point-to-plane normal
    equations. ``failed`` when the overlap is too small, ``degenerate`` when some directions are
@@ -25,16 +26,13 @@ from scipy.spatial import cKDTree
 
 from gaussianfusion_core.cloud import PointCloud, in_common_crs
 from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.fine_alignment import KERNELS, METHODS, StageSettings, align_stage
 from gaussianfusion_core.prep import check_cloud, local_shape, voxel_downsample
 
-FINE_METHODS = ("auto", "point_to_point", "point_to_plane", "gicp", "colored")
-KERNELS = ("none", "huber", "tukey")
+FINE_METHODS = ("auto", *METHODS, "colored")
 MOTION_NAMES = ("rotation about x", "rotation about y", "rotation about z",
                 "translation along x", "translation along y", "translation along z")
 RESIDUAL_PERCENTILES = (50, 90, 95, 99)
-#: small-gicp threads. One thread: its multi-threaded reductions sum in a varying order, so two
-#: runs on the same input could differ in the last bits; one thread keeps products reproducible.
-FINE_THREADS = 1
 
 
 @dataclass(frozen=True)
@@ -294,35 +292,26 @@ def refine(
     current = initial
     for scale in params.fine_scales:
         voxel = scale * spacing
-        if method == "colored" or params.kernel != "none":
-            current = _refine_open3d(source, source_xyz, target, current, voxel, params, method)
+        if method == "colored":
+            current = _coloured_icp(source, source_xyz, target, current, voxel, params)
             continue
-        import small_gicp
-
-        registration_type = {"point_to_point": "ICP", "point_to_plane": "PLANE_ICP", "gicp": "GICP"}[method]
-        target_points, target_index = small_gicp.preprocess_points(
-            target.xyz, downsampling_resolution=voxel / 4, num_neighbors=params.covariance_k, num_threads=FINE_THREADS)
-        source_points, _ = small_gicp.preprocess_points(
-            source_xyz, downsampling_resolution=voxel / 4, num_neighbors=params.covariance_k, num_threads=FINE_THREADS)
-        result = small_gicp.align(target_points, source_points, target_index, current,
-                                  registration_type=registration_type,
-                                  max_correspondence_distance=params.correspondence_factor * voxel,
-                                  num_threads=FINE_THREADS, max_iterations=50, rotation_epsilon=2e-5,
-                                  translation_epsilon=1e-4 * spacing)
-        current = np.asarray(result.T_target_source)
+        width = {"none": 0.0, "huber": voxel, "tukey": 3 * voxel}[params.kernel]
+        current = align_stage(source_xyz, target.xyz, current, StageSettings(
+            method, voxel, params.correspondence_factor * voxel, params.covariance_k, params.kernel, width,
+            translation_epsilon=1e-4 * spacing))
     return current
 
 
-def _refine_open3d(source, source_xyz, target, current, voxel, params, method):
+def _coloured_icp(source, source_xyz, target, current, voxel, params):
+    """Open3D's coloured ICP (Park et al. 2017) for one stage."""
     import open3d as o3d
 
     registration = o3d.pipelines.registration
 
     def as_open3d(cloud, xyz):
         points = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
-        if method == "colored":
-            rgb = np.column_stack([np.nan_to_num(cloud.attrs[c]) for c in ("red", "green", "blue")])
-            points.colors = o3d.utility.Vector3dVector(np.clip(rgb, 0, 1).astype(np.float64))
+        rgb = np.column_stack([np.nan_to_num(cloud.attrs[c]) for c in ("red", "green", "blue")])
+        points.colors = o3d.utility.Vector3dVector(np.clip(rgb, 0, 1).astype(np.float64))
         points = points.voxel_down_sample(voxel / 2)
         points.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
         points.orient_normals_to_align_with_direction(np.array([0.0, 0.0, 1.0]))
@@ -331,15 +320,9 @@ def _refine_open3d(source, source_xyz, target, current, voxel, params, method):
     source_o3d, target_o3d = as_open3d(source, source_xyz), as_open3d(target, target.xyz)
     loss = {"none": registration.L2Loss(), "huber": registration.HuberLoss(k=voxel),
             "tukey": registration.TukeyLoss(k=3 * voxel)}[params.kernel]
-    criteria = registration.ICPConvergenceCriteria(max_iteration=50)
-    if method == "colored":
-        result = registration.registration_colored_icp(
-            source_o3d, target_o3d, 3 * voxel, current,
-            registration.TransformationEstimationForColoredICP(kernel=loss), criteria)
-    else:
-        result = registration.registration_icp(
-            source_o3d, target_o3d, 3 * voxel, current,
-            registration.TransformationEstimationPointToPlane(loss), criteria)
+    result = registration.registration_colored_icp(
+        source_o3d, target_o3d, 3 * voxel, current, registration.TransformationEstimationForColoredICP(kernel=loss),
+        registration.ICPConvergenceCriteria(max_iteration=50))
     return np.asarray(result.transformation)
 
 

@@ -213,6 +213,26 @@ def _read_colmap(path: Path):
     return read_colmap_model(path.parent)
 
 
+def _read_weights(path: Path):
+    from gaussianfusion_core.encoders import get_encoder
+    from gaussianfusion_core.encoders.training import load
+
+    return load(get_encoder("point_mae"), path)
+
+
+def _weights_seed() -> bytes:
+    """Point-MAE weights trained 2 steps on 2,000 real points of the IGN tile (a small model)."""
+    from gaussianfusion_core.encoders import encoder_params, get_encoder
+    from gaussianfusion_core.encoders.training import train, weights_bytes
+    from gaussianfusion_core.io import read_cloud
+
+    tile = read_cloud(FLIGHTS / "ign-77055-627760" / "test_data_77055_627760_LA93_IGN69.laz")
+    corner = tile.select(np.sort(np.argsort(tile.xyz[:, 0] + tile.xyz[:, 1])[:2000]))
+    params = encoder_params("point_mae", steps=2, batch_patches=2, patch_points=128, groups=8, group_points=16,
+                            width=16, heads=2)
+    return weights_bytes(train(get_encoder("point_mae"), params, corner))
+
+
 def _manifest_seed() -> bytes:
     return (FLIGHTS / "ign-77055-627760" / "flight.toml").read_bytes()
 
@@ -244,6 +264,10 @@ TARGETS = {target.name: target for target in [
     FuzzTarget("colmap_images", "images.bin",
                lambda: (FIXTURES / "splats" / "lund_model" / "images.bin").read_bytes(), _read_colmap,
                _colmap_companions("images.bin")),
+    FuzzTarget("colmap_points", "points3D.bin",
+               lambda: (FIXTURES / "splats" / "lund_model" / "points3D.bin").read_bytes(), _read_colmap,
+               _colmap_companions("points3D.bin")),
+    FuzzTarget("weights", "weights.safetensors", _weights_seed, _read_weights),
     FuzzTarget("splats_ply", "splats.ply", lambda: _splat_seed(".ply"), _read_splats),
     FuzzTarget("splats_spz", "splats.spz", lambda: _splat_seed(".spz"), _read_splats),
 ]}

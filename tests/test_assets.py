@@ -520,13 +520,18 @@ def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(in
     assert len(table) == 9 and set(zip(table.encoder, table.clusterer)) == {
         (e, c) for e in ("raw", "geometric", "pointnet") for c in ("kmeans", "dbscan", "hdbscan")}
     for column in ("points", "clusters", "noise %", "silhouette", "davies_bouldin", "calinski_harabasz", "ari",
-                   "nmi", "miou", "seconds", "peak RAM MB", "points/s", "ari_seed_42_123",
-                   "tokenisation s", "training s", "embedding s", "clustering s", "total s"):
+                   "nmi", "miou", "ari_seed_42_123"):
         assert column in table.columns, column
+    costs = pd.read_parquet(product / "clustering_metrics" / "timing.parquet")  # what the run took, apart
+    assert list(zip(costs.encoder, costs.clusterer)) == list(zip(table.encoder, table.clusterer))
+    for column in ("seconds", "peak RAM MB", "points/s", "tokenisation s", "training s", "embedding s",
+                   "clustering s", "total s"):
+        assert column in costs.columns and column not in table.columns, column
     assert (table.points == len(fused)).all()
     pointnet = table[table.encoder == "pointnet"]
     assert pointnet["ari_seed_42_123"].notna().all()  # different seeds: the seed-ARI columns filled in
-    assert (pointnet["training s"] > 0).all() and (table[table.encoder == "geometric"]["training s"] == 0).all()
+    assert (costs[costs.encoder == "pointnet"]["training s"] > 0).all()
+    assert (costs[costs.encoder == "geometric"]["training s"] == 0).all()
     # an encoder the flight does not enable: empty products that say so, all the way down
     assert pd.read_parquet(product / "embeddings_dgcnn" / "embedding.parquet").empty
     assert len(laspy.read(product / "clusters_dgcnn_kmeans" / "labelled.laz").points) == 0

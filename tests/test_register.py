@@ -155,3 +155,55 @@ def test_coloured_icp_is_chosen_when_both_clouds_carry_rgb(tile):
     result = register(moved, target, RegistrationParams(seed=2))
     assert result.fine == "colored" and result.verdict == "converged"
     assert max_point_error(moved, result.transform, half) < 0.15
+
+
+def _small_motion_pair(tile, seed):
+    rng = np.random.default_rng(seed)
+    target, half = random_halves(tile, rng)
+    motion = np.eye(4)
+    motion[:3, :3] = Rotation.from_euler("z", rng.uniform(-3, 3), degrees=True).as_matrix()
+    centre = half.absolute_xyz.mean(axis=0)
+    motion[:3, 3] = centre + rng.uniform(-1, 1, 3) - motion[:3, :3] @ centre
+    moved = half.transform(motion)
+    return target, half, moved, moved.xyz_relative_to(target.origin)
+
+
+@pytest.mark.parametrize("method", ["gicp", "point_to_plane"])
+def test_fine_alignment_gives_the_same_bytes_on_one_thread_and_on_every_thread(tile, method, monkeypatch):
+    from gaussianfusion_core import fine_alignment
+    from gaussianfusion_core.register import estimate_spacing, refine
+
+    target, _, moved, source_xyz = _small_motion_pair(tile, 21)
+    params = RegistrationParams(fine_method=method, kernel="huber")
+    spacing = estimate_spacing(target)
+    every_thread = refine(moved, source_xyz, target, np.eye(4), spacing, params, method)
+    monkeypatch.setattr(fine_alignment, "WORKERS", 1)
+    one_thread = refine(moved, source_xyz, target, np.eye(4), spacing, params, method)
+    assert every_thread.tobytes() == one_thread.tobytes()
+
+
+@pytest.mark.parametrize("method, registration_type", [("gicp", "GICP"), ("point_to_plane", "PLANE_ICP")])
+def test_fine_alignment_lands_at_least_as_close_as_small_gicp_from_the_same_start(tile, method, registration_type):
+    """small-gicp (one thread, its own downsampling and covariances) as the peer, the known motion
+    as the truth: our largest point error is at most the peer's + 1 mm (GICP: the two land within
+    1 cm of each other; point-to-plane: measured 1.4 cm for us, 5.2 cm for small-gicp)."""
+    import small_gicp
+
+    from gaussianfusion_core.register import _to_absolute, estimate_spacing, refine
+
+    target, half, moved, source_xyz = _small_motion_pair(tile, 22)
+    params = RegistrationParams(fine_method=method)
+    spacing = estimate_spacing(target)
+    ours = refine(moved, source_xyz, target, np.eye(4), spacing, params, method)
+    peer = np.eye(4)
+    for scale in params.fine_scales:
+        voxel = scale * spacing
+        target_points, target_index = small_gicp.preprocess_points(target.xyz, voxel / 4, params.covariance_k, 1)
+        source_points, _ = small_gicp.preprocess_points(source_xyz, voxel / 4, params.covariance_k, 1)
+        peer = small_gicp.align(target_points, source_points, target_index, peer, registration_type=registration_type,
+                                max_correspondence_distance=3 * voxel, num_threads=1, max_iterations=50,
+                                rotation_epsilon=2e-5, translation_epsilon=1e-4 * spacing).T_target_source
+    ours, peer = _to_absolute(ours, target.origin), _to_absolute(np.asarray(peer), target.origin)
+    assert max_point_error(moved, ours, half) <= max_point_error(moved, peer, half) + 0.001
+    if method == "gicp":
+        assert np.linalg.norm(moved.transform(ours).absolute_xyz - moved.transform(peer).absolute_xyz, axis=1).max() < 0.01

@@ -128,6 +128,20 @@ def test_a_truncated_model_is_one_clear_error(tmp_path):
         read_colmap_model(tmp_path)
 
 
+@pytest.mark.parametrize("edit, message", [
+    (lambda data: b"", r"points3D.bin: truncated: no record count"),
+    # the first point's track length (bytes 51–58) set to 2³⁰: 8 GiB that pycolmap would allocate
+    (lambda data: data[:51] + (1 << 30).to_bytes(8, "little") + data[59:], r"points3D.bin: a 3D point's track runs past"),
+    (lambda data: data + b"\0" * 5, r"points3D.bin: its records end at byte 88918 of 88923"),
+])
+def test_a_points3d_file_whose_tracks_do_not_fit_it_is_refused_before_pycolmap_reads_it(tmp_path, edit, message):
+    for path in MODEL.iterdir():
+        data = path.read_bytes()
+        (tmp_path / path.name).write_bytes(edit(data) if path.name == "points3D.bin" else data)
+    with pytest.raises(InputError, match=message):
+        read_colmap_model(tmp_path)
+
+
 def test_every_eighth_frame_is_held_out_from_the_first_by_name(model, lund_splats):
     frames = posed_frames(model, image_reader(PHOTOS)[1], lund_splats.origin, lund_splats.crs, max_width=64)
     training, held_out = split_frames(frames, 8)

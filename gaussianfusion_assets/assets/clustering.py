@@ -15,20 +15,22 @@ import pandas as pd
 from gaussianfusion_assets.assets.common import (
     CODE_VERSIONS,
     FLIGHTS,
+    TABLES_ONLY,
     encoder_source_name,
     laz_bytes,
     params_source_name,
     report,
 )
+from gaussianfusion_assets.io_manager import TIMING_PART
 from gaussianfusion_assets.measure import measured
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
 from gaussianfusion_core.cloud import PointCloud
-from gaussianfusion_core.cluster import CLUSTERERS, clustering_row, costed_row, metric_names
+from gaussianfusion_core.cluster import CLUSTERERS, clustering_row, cost_row, metric_names
 from gaussianfusion_core.encoders import ENCODERS, embed_cloud, training
 from gaussianfusion_core.figures import plan_view_png
 from gaussianfusion_core.project import project, projection_figure
 
-EMBEDDING, TIMING = "embedding", "timing"
+EMBEDDING, TIMING = "embedding", TIMING_PART
 
 
 def embeddings_asset(encoder: str) -> dg.AssetsDefinition:
@@ -57,7 +59,7 @@ def embeddings_asset(encoder: str) -> dg.AssetsDefinition:
                 return {EMBEDDING: pd.DataFrame(), TIMING: pd.DataFrame()}
             trained = training.load(spec, model["model"]["weights.safetensors"], card)
         run = embed_cloud(fused_cloud, encoder, descriptors=manifest.params("embeddings"), trained=trained)
-        seconds = dict(run.seconds, training=trained.card["seconds"] if trained else 0.0)
+        seconds = dict(run.seconds, **(json.loads(model["model"]["timing.json"]) if trained else {"training": 0.0}))
         report(context, mlflow, manifest, "embeddings", started,
                {"points": len(fused_cloud), "dimensions": run.embedding.values.shape[1],
                 **{f"{stage}_seconds": value for stage, value in seconds.items()}},
@@ -89,24 +91,26 @@ def clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
         embedding, timing = embedded[EMBEDDING], embedded[TIMING]
         if embedding.empty:
             context.add_output_metadata({"note": f"no {encoder} embedding: nothing to cluster"})
-            return {"labelled": fused_cloud.select(np.zeros(0, dtype=np.intp)), "metrics": pd.DataFrame()}
+            return {"labelled": fused_cloud.select(np.zeros(0, dtype=np.intp)), "metrics": pd.DataFrame(),
+                    TIMING: pd.DataFrame()}
         params = manifest.params("clusters")
         classes = fused_cloud.attrs.get("classification")
         runs = [params.for_run(method, seed) for seed in params.seeds]
         with measured() as cost:
             clustering, row = clustering_row(embedding.to_numpy(np.float32), fused_cloud.xyz, classes, runs,
                                              tuple(params.ignore_classes))
-        row = costed_row(encoder, method, row, len(fused_cloud), cost["seconds"], cost["peak_ram_mb"],
+        costs = cost_row(encoder, method, len(fused_cloud), cost["seconds"], cost["peak_ram_mb"],
                          timing.iloc[0].to_dict())
         labelled = fused_cloud.with_attrs(cluster=clustering.labels)
         panels = ["cluster", "classification"] if classes is not None else ["cluster"]
         figure = plan_view_png(labelled, f"{manifest.name}: {encoder} + {method}", attributes=panels)
-        metrics = metric_names(row)
+        metrics = metric_names({**row, **costs})
         chosen = {f"chosen.{key}": value for key, value in clustering.chosen.items() if np.isscalar(value)}
         report(context, mlflow, manifest, "clusters", started, metrics,
                artifacts={f"{name}_plan_view.png": figure, f"{name}.laz": laz_bytes(labelled)},
                extra_params={"encoder": encoder, "clusterer": method, **chosen})
-        return {"labelled": labelled, "metrics": pd.DataFrame([row]), "plan_view": figure}
+        return {"labelled": labelled, "metrics": pd.DataFrame([{"encoder": encoder, "clusterer": method, **row}]),
+                TIMING: pd.DataFrame([costs]), "plan_view": figure}
 
     return clusters
 
@@ -117,22 +121,24 @@ CLUSTERS = [clusters_asset(encoder, method) for encoder in ENCODERS for method i
 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["clustering_metrics"],
-    ins={asset.key.path[-1]: dg.AssetIn(asset.key, metadata={"part": "metrics"}) for asset in CLUSTERS},
-    description="One row per encoder × clusterer the flight made: points, clusters, noise %, silhouette, "
-                "Davies–Bouldin, Calinski–Harabasz, ARI, NMI, mIoU (Hungarian; OA and the majority mapping too), "
-                "seconds, peak RAM MB, points/s, the ARI between seeds, and the method's per-stage timing "
-                "(tokenisation, training, embedding, clustering, total seconds).",
+    ins={asset.key.path[-1]: dg.AssetIn(asset.key, metadata=TABLES_ONLY) for asset in CLUSTERS},
+    description="One row per encoder × clusterer the flight made. clustering_metrics.parquet: points, clusters, "
+                "noise %, silhouette, Davies–Bouldin, Calinski–Harabasz, ARI, NMI, mIoU (Hungarian; OA and the "
+                "majority mapping too), the ARI between seeds; timing.parquet: seconds, peak RAM MB, points/s "
+                "and the method's per-stage timing (tokenisation, training, embedding, clustering, total seconds).",
 )
 def clustering_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
-                       **clusters: pd.DataFrame) -> pd.DataFrame:
+                       **clusters: dict[str, pd.DataFrame]) -> dict[str, pd.DataFrame]:
     started = time.perf_counter()
     manifest = flights.manifest(context.partition_key)
-    rows = [clusters[asset.key.path[-1]] for asset in CLUSTERS if not clusters[asset.key.path[-1]].empty]
-    table = pd.concat(rows, ignore_index=True) if rows else pd.DataFrame()
-    report(context, mlflow, manifest, "clusters", started, {"rows": len(table)},
-           artifacts={"clustering_metrics.csv": table.to_csv(index=False).encode()},
-           extra_metadata={"table": dg.MetadataValue.md(table.to_markdown(index=False, floatfmt=".3g"))})
-    return table
+    made = [clusters[asset.key.path[-1]] for asset in CLUSTERS if not clusters[asset.key.path[-1]]["metrics"].empty]
+    tables = {part: pd.concat([parts[part] for parts in made], ignore_index=True) if made else pd.DataFrame()
+              for part in ("metrics", TIMING)}
+    shown = tables["metrics"].merge(tables[TIMING], on=["encoder", "clusterer"]) if made else pd.DataFrame()
+    report(context, mlflow, manifest, "clusters", started, {"rows": len(shown)},
+           artifacts={"clustering_metrics.csv": shown.to_csv(index=False).encode()},
+           extra_metadata={"table": dg.MetadataValue.md(shown.to_markdown(index=False, floatfmt=".3g"))})
+    return {"clustering_metrics": tables["metrics"], TIMING: tables[TIMING]}
 
 
 def projections_asset(encoder: str) -> dg.AssetsDefinition:

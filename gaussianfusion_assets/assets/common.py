@@ -41,13 +41,16 @@ INPUTS_SOURCE = "flight_inputs"
 #: in aligned_clouds' product (4), so the splat assets move a registered modality's cameras with it (renders
 #: 3, splats_optimised 2, render_metrics 2). Issue 12 (trust): Chamfer as the method's sum
 #: (integration_metrics 5); M3C2 cores with < 2 points on a side undefined, not insignificant (change_distances 3).
-CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "4", "change_distances": "3", "fused_cloud": "5",
+#: Reproducible bytes: run measures in timing parts only (encoder_* 3, learned embeddings 5, clusters 5,
+#: clustering_metrics 5, splats_optimised 3); SPZ without a gzip time stamp (splats 2); fine alignment
+#: with fixed-order sums (aligned_clouds 5).
+CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
-                 **{f"encoder_{name}": "2" for name in LEARNED},
-                 **{f"embeddings_{encoder}": "4" if encoder in LEARNED else "3" for encoder in ENCODERS},
-                 **{f"clusters_{encoder}_{method}": "4" for encoder in ENCODERS for method in CLUSTERERS},
-                 "clustering_metrics": "4", **{f"projections_{encoder}": "3" for encoder in ENCODERS},
-                 "splats": "1", "renders": "3", "splats_optimised": "2", "render_metrics": "2"}
+                 **{f"encoder_{name}": "3" for name in LEARNED},
+                 **{f"embeddings_{encoder}": "5" if encoder in LEARNED else "3" for encoder in ENCODERS},
+                 **{f"clusters_{encoder}_{method}": "5" for encoder in ENCODERS for method in CLUSTERERS},
+                 "clustering_metrics": "5", **{f"projections_{encoder}": "3" for encoder in ENCODERS},
+                 "splats": "2", "renders": "3", "splats_optimised": "3", "render_metrics": "2"}
 #: The metadata key of what a user should know about a product that is not an error (one line each):
 #: the command line prints them after its summary.
 WARNINGS = "warnings"
@@ -56,6 +59,8 @@ CLOUDS_ONLY = {"kind": "cloud"}
 #: An input that takes only the byte files of a product (sensor_clouds' COLMAP models, aligned_clouds'
 #: registration.json).
 FILES_ONLY = {"kind": "files"}
+#: An input that takes only the tables of a product (clusters' metrics and timing, not its cloud).
+TABLES_ONLY = {"kind": "tables"}
 
 
 def params_source_name(stage: str) -> str:

@@ -29,7 +29,8 @@ def encoder_asset(name: str) -> dg.AssetsDefinition:
         name=f"encoder_{name}", partitions_def=FLIGHTS, code_version=CODE_VERSIONS[f"encoder_{name}"],
         deps=[encoder_source_name(name)],
         description=f"{spec.summary}, trained on fused_cloud: weights.safetensors + model.json (architecture, "
-                    "hyper-parameters, seed, loss per step, seconds, device); only model.json, saying so, when "
+                    "hyper-parameters, seed, loss per step, device) + timing.json (training seconds); only "
+                    "model.json, saying so, when "
                     "[encoders] enabled does not name it.",
     )
     def encoder(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
@@ -44,7 +45,8 @@ def encoder_asset(name: str) -> dg.AssetsDefinition:
                                  progress=_progress(context, name))
         card = dict(trained.card, enabled=True)
         trained.card = card
-        files = {"weights.safetensors": training.weights_bytes(trained), "model.json": training.card_bytes(trained)}
+        files = {"weights.safetensors": training.weights_bytes(trained), "model.json": training.card_bytes(trained),
+                 "timing.json": training.timing_bytes(trained)}
         report(context, mlflow, manifest, f"encoders.{name}", started,
                {"steps": card["steps"], "loss_first": card["loss"][0], "loss_last": card["loss"][-1],
                 "parameters": card["parameters"], "patches": card["patches"], "training_seconds": card["seconds"]},

@@ -127,7 +127,8 @@ def _flight_frames(manifest, modality: str, model: ColmapModel, made, params):
     description="For each modality with posed frames (an image folder reconstructed by SfM): the splats fitted "
                 "to its training frames — RGB photos, or radiometric frames in °C — by 3DGS optimisation "
                 "(Adam, L1 + 0.2 D-SSIM, densification and pruning; [splats_optimised] budgets): "
-                "<modality>.ply and <modality>_history.json. Flights without posed frames get only "
+                "<modality>.ply, <modality>_history.json (loss and splats per 50 steps) and timing.json "
+                "(seconds in all and at each history row). Flights without posed frames get only "
                 "summary.json saying so.",
 )
 def splats_optimised(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
@@ -136,7 +137,7 @@ def splats_optimised(context: dg.AssetExecutionContext, flights: FlightsResource
     manifest = flights.manifest(context.partition_key)
     params = manifest.params("splats_optimised")
     made = _splats_of(splat_files["splats.ply"])
-    files, metrics, curves = {}, {}, {}
+    files, metrics, curves, timing = {}, {}, {}, {}
     models = _posed_models(context, sensor_files, aligned_files, made.crs)
     for modality, model in models.items():
         training, _, values = _flight_frames(manifest, modality, model, made, params)
@@ -146,14 +147,18 @@ def splats_optimised(context: dg.AssetExecutionContext, flights: FlightsResource
                           if step % 100 == 0 else None)
         files[f"{modality}.ply"] = _splat_bytes(fitted.splats, "splats.ply")
         files[f"{modality}_history.json"] = json.dumps(
-            {"steps": fitted.steps, "seconds": fitted.seconds, "ended_by": fitted.ended_by,
-             "training_frames": [frame.name for frame in training], "history": fitted.history}, indent=2).encode()
+            {"steps": fitted.steps, "ended_by": fitted.ended_by, "training_frames": [frame.name for frame in training],
+             "history": [{k: v for k, v in row.items() if k != "seconds"} for row in fitted.history]},
+            indent=2).encode()
+        timing[modality] = {"seconds": fitted.seconds, "history_seconds": [row["seconds"] for row in fitted.history]}
         metrics.update({f"{modality}_steps": fitted.steps, f"{modality}_steps_per_second": fitted.steps_per_second,
                         f"{modality}_splats": len(fitted.splats)})
         curves[f"{modality}_splats"] = [row["splats"] for row in fitted.history]
         curves[f"{modality}_loss"] = [row["loss"] for row in fitted.history]
     summary = {"modalities": sorted(models), "note": "" if models else "no posed frames: nothing to optimise against"}
     files["summary.json"] = json.dumps(summary).encode()
+    if timing:
+        files["timing.json"] = json.dumps(timing, indent=2).encode()
     report(context, mlflow, manifest, "splats_optimised", started, metrics, artifacts=files, curves=curves,
            extra_metadata={"note": summary["note"]} if not models else None)
     return files

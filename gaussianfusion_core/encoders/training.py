@@ -15,7 +15,9 @@ each point's features averaged over the patches that hold it (memory: N × dims 
 a chunk of patches for the rest).
 
 Weights are saved with ``safetensors`` (never pickled) beside ``model.json``, the model card:
-architecture, every hyper-parameter, seed, loss per step, seconds, device.
+architecture, every hyper-parameter, seed, loss per step, device. The training's seconds measure
+the run, not the model, so they go to ``timing.json`` (``timing_bytes``), and the same seed
+writes the same bytes.
 """
 
 from __future__ import annotations
@@ -170,8 +172,18 @@ def weights_bytes(trained: TrainedEncoder) -> bytes:
     return save(state, metadata={METADATA_KEY: json.dumps(described, sort_keys=True)})
 
 
+#: Card entries that measure the run rather than describe the model: kept out of ``model.json``.
+RUN_MEASURES = ("seconds",)
+
+
 def card_bytes(trained: TrainedEncoder) -> bytes:
-    return json.dumps(trained.card, indent=2).encode()
+    """``model.json``: the card without its run measures (``RUN_MEASURES``)."""
+    return json.dumps({k: v for k, v in trained.card.items() if k not in RUN_MEASURES}, indent=2).encode()
+
+
+def timing_bytes(trained: TrainedEncoder) -> bytes:
+    """``timing.json``: the training's run measures, ``{"training": seconds}``."""
+    return json.dumps({"training": trained.card.get("seconds", 0.0)}).encode()
 
 
 def load(spec: EncoderSpec, weights: Path | bytes, card: dict | None = None) -> TrainedEncoder:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import numba
 import numpy as np
 
 from gaussianfusion_core.errors import InputError
@@ -87,21 +88,31 @@ MIN_RECORD_BYTES = {"cameras.bin": 32, "points3D.bin": 51}
 
 def _check_binary_counts(folder: Path) -> None:
     """Refuse counts in a binary model's headers that its file sizes cannot hold, before
-    pycolmap reads them: cameras, 3D points, images and each image's 2D points (24 bytes each)."""
+    pycolmap reads them (it would allocate what they say): a file without its 8-byte count, the
+    cameras, the 3D points and each one's track, the images and each image's 2D points (24 bytes each)."""
+    for name in (*MIN_RECORD_BYTES, "images.bin", "rigs.bin", "frames.bin"):
+        path = folder / name
+        if path.is_file() and path.stat().st_size < 8:
+            raise InputError(path, "truncated: no record count")
     for name, least in MIN_RECORD_BYTES.items():
         path = folder / name
-        if path.is_file() and path.stat().st_size >= 8:
+        if path.is_file():
             with path.open("rb") as handle:
                 (count,) = struct.unpack("<Q", handle.read(8))
             if count * least > path.stat().st_size:
                 raise InputError(path, f"declares {count} records, more than its {path.stat().st_size} bytes hold "
                                        "(a corrupt file)")
+    points = folder / "points3D.bin"
+    if points.is_file():
+        data = np.fromfile(points, dtype=np.uint8)
+        end = _points3d_end(data)
+        if end != len(data):
+            raise InputError(points, "a 3D point's track runs past the end of the file (a corrupt file)" if end < 0
+                             else f"its records end at byte {end} of {len(data)} (a corrupt file)")
     path = folder / "images.bin"
     if not path.is_file():
         return
     data = path.read_bytes()
-    if len(data) < 8:
-        raise InputError(path, "truncated: no image count")
     (images,), offset = struct.unpack_from("<Q", data), 8
     if images * 73 > len(data):                              # id, pose, camera, empty name, point count
         raise InputError(path, f"declares {images} images, more than its {len(data)} bytes hold (a corrupt file)")
@@ -113,6 +124,27 @@ def _check_binary_counts(folder: Path) -> None:
         offset = end + 9 + 24 * points
         if offset > len(data):
             raise InputError(path, f"an image declares {points} 2D points, more than the file holds (a corrupt file)")
+
+
+@numba.njit(cache=True)
+def _points3d_end(data: np.ndarray) -> int:
+    """Where the records of a points3D.bin (bytes (N,) uint8) end, walking each record by its
+    track length (51 bytes + 8 per track element); −1 when a record runs past the end. Compiled:
+    records have variable length, so the walk is sequential."""
+    count = 0
+    for shift in range(8):
+        count |= np.int64(data[shift]) << (8 * shift)
+    offset = 8
+    for _ in range(count):
+        if offset + 51 > len(data):
+            return -1
+        track = 0
+        for shift in range(8):
+            track |= np.int64(data[offset + 43 + shift]) << (8 * shift)
+        if track < 0 or track > (len(data) - offset - 51) // 8:
+            return -1
+        offset += 51 + 8 * track
+    return offset
 
 
 def colmap_model_from_files(files: dict[str, bytes], source: str | Path = "COLMAP model") -> ColmapModel:

@@ -144,11 +144,19 @@ def quaternion_to_rotation(quaternions):
     return xp.stack(rows, -1).reshape(*quaternions.shape[:-1], 3, 3)
 
 
+def small_matmul(a, b):
+    """(…, n, k) × (…, k, m) → (…, n, m) for small n, k, m (NumPy or torch, broadcasting), as a
+    product summed over k in a fixed order. Not ``@``: torch hands batched products to MKL, whose
+    kernels for tiny matrices depend on each one's memory alignment, so the same splats projected
+    in two processes differed in their last bits (measured on autzen's nadir view)."""
+    return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
+
+
 def covariance(quaternions, scales):
     """(…, 4) quaternions and (…, 3) standard deviations → (…, 3, 3) Σ = R S Sᵀ Rᵀ (NumPy or torch)."""
     xp = _namespace(quaternions)
     m = quaternion_to_rotation(quaternions) * scales[..., None, :]
-    return m @ (m.transpose(-1, -2) if xp is not np else np.swapaxes(m, -1, -2))
+    return small_matmul(m, m.transpose(-1, -2) if xp is not np else np.swapaxes(m, -1, -2))
 
 
 def rotation_to_quaternion(rotations: np.ndarray) -> np.ndarray:

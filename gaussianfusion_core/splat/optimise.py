@@ -50,7 +50,7 @@ from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.constraints import Between, Constrained
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.splat.frames import PosedFrame
-from gaussianfusion_core.splat.gaussians import SH_C0, SH_REST, Splats, logit, quaternion_to_rotation
+from gaussianfusion_core.splat.gaussians import SH_C0, SH_REST, Splats, logit, quaternion_to_rotation, small_matmul
 from gaussianfusion_core.splat.initialise import recoloured
 from gaussianfusion_core.splat.rasterise import Gaussians, render
 
@@ -301,7 +301,7 @@ class _Trainable:
                 offsets = torch.randn(len(halves), 3, generator=generator) * scales
                 rotations = quaternion_to_rotation(t["quaternions"][halves])
                 start = len(keep) + len(cloned)
-                new["means"][start:] += (rotations @ offsets[:, :, None]).squeeze(-1)
+                new["means"][start:] += small_matmul(rotations, offsets[:, :, None]).squeeze(-1)
                 new["log_scales"][start:] -= np.log(SPLIT_SHRINK)
             self.tensors = {name: values.requires_grad_(True) for name, values in new.items()}
             self.source = self.source[index.numpy()]

@@ -29,7 +29,7 @@ import torch
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.splat.camera import Camera
 from gaussianfusion_core.splat.composite import MIN_ALPHA, TRUNCATION, composite
-from gaussianfusion_core.splat.gaussians import RENDER_MODES, Splats, covariance
+from gaussianfusion_core.splat.gaussians import RENDER_MODES, Splats, covariance, small_matmul
 
 LOW_PASS = 0.3          # px², 3DGS's dilation of every projected covariance (alpha mode)
 SIGMA_P = 1.8           # px, the method's footprint floor (normalised mode)
@@ -98,7 +98,7 @@ def project(gaussians: Gaussians, camera: Camera, low_pass: float = LOW_PASS) ->
     rotation, translation = view[:3, :3], view[:3, 3]
     means = gaussians.means @ rotation.T + translation
     sigma = covariance(gaussians.quaternions, torch.exp(gaussians.log_scales))
-    sigma = rotation @ sigma @ rotation.T
+    sigma = small_matmul(small_matmul(rotation, sigma), rotation.T)
     k = camera.intrinsics
     fx, fy, cx, cy = float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
     x, y, z = means.unbind(-1)
@@ -116,7 +116,7 @@ def project(gaussians: Gaussians, camera: Camera, low_pass: float = LOW_PASS) ->
         jacobian = torch.tensor([[fx, 0.0, 0.0], [0.0, fy, 0.0]], dtype=dtype).expand(len(z), 2, 3)
         means2d = torch.stack([fx * x + cx, fy * y + cy], -1)
         in_front = z > 0
-    undilated = jacobian @ sigma @ jacobian.transpose(-1, -2)
+    undilated = small_matmul(small_matmul(jacobian, sigma), jacobian.transpose(-1, -2))
     covariances2d = undilated + low_pass * torch.eye(2, dtype=dtype)
     a, b, c = covariances2d[:, 0, 0], covariances2d[:, 0, 1], covariances2d[:, 1, 1]
     determinant = (a * c - b * b).clamp_min(1e-12)

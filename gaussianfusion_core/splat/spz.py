@@ -56,7 +56,7 @@ def write_splats_spz(splats: Splats, path: str | Path, version: int = 3) -> Path
     sections = _pack(splats, bits, version)
     header = (MAGIC, version, len(splats), splats.sh_degree, bits, FLAG_ANTIALIASED if splats.antialiased else 0)
     if version < 4:
-        data = gzip.compress(_HEADER_V3.pack(*header, 0) + b"".join(sections), compresslevel=6)
+        data = gzip.compress(_HEADER_V3.pack(*header, 0) + b"".join(sections), compresslevel=6, mtime=0)
     else:
         import zstandard
 
