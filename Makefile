@@ -85,6 +85,7 @@ benchmark: install-dji kernels
 	$(BIN)/python benchmarks/splats.py
 	$(BIN)/python benchmarks/optimise.py
 	$(BIN)/python benchmarks/fuzz.py
+	$(BIN)/python benchmarks/orchestration.py
 	$(BIN)/python benchmarks/reproducibility.py
 
 clean:

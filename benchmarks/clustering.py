@@ -26,7 +26,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks.run import million_point_cloud, table  # noqa: E402
+from benchmarks.run import JITTERED, million_point_cloud, table  # noqa: E402
 
 CHILD = r"""
 import json, sys, time
@@ -67,7 +67,7 @@ def descriptors_against_pgeof(cloud) -> None:
     peer = timings["pgeof directly (knn_search + multiscale features)"]
     for name, seconds in timings.items():
         rows.append([name, f"{seconds:.2f}", f"{len(cloud) / seconds / 1000:.0f}k", f"{seconds / peer:.2f}×"])
-    table(f"descriptors on {len(cloud):,} real points (k = 10/30/60, 2 cores)",
+    table(f"descriptors on {len(cloud):,} points ({JITTERED}; k = 10/30/60, 2 cores)",
           ["implementation", "seconds", "points/s", "vs pgeof"], rows)
 
 
@@ -75,7 +75,8 @@ def whole_clusters_step() -> None:
     output = subprocess.run([sys.executable, "-c", CHILD.format(repo=str(REPO))], capture_output=True, text=True,
                             check=True).stdout
     report = json.loads(output.strip().splitlines()[-1])
-    table("clusters step on 1M points: geometric embedding + HDBSCAN on a 50k sample + assignment + vote",
+    table(f"clusters step on 1M points ({JITTERED}): geometric embedding + HDBSCAN on a 50k sample + "
+          "assignment + vote",
           ["points", "descriptors s", "total s", "peak RSS MB", "clusters", "noise %"],
           [[f"{report['points']:,}", f"{report['descriptors_s']:.1f}", f"{report['seconds']:.1f}",
             f"{report['peak_mb']:.0f}", report["clusters"], f"{report['noise']:.1f}"]])

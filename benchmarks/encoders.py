@@ -38,7 +38,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks.run import million_point_cloud, table  # noqa: E402
+from benchmarks.run import JITTERED, million_point_cloud, table  # noqa: E402
 
 #: Points each clusterer is fitted on, as in the sample flights' manifests (HDBSCAN on 50k points of
 #: 128 dimensions takes minutes per row on 2 cores).
@@ -92,7 +92,7 @@ def tokenisation(cloud) -> None:
     peer = timings["fpsample + cKDTree called directly"]
     for name, seconds in timings.items():
         rows.append([name, f"{seconds:.2f}", f"{seconds / peer:.2f}×", f"{2340 / seconds:,.0f}×"])
-    table(f"tokenisation of {len(cloud):,} real points (IGN tiles replicated with 1 cm jitter; 2 cores)",
+    table(f"tokenisation of {len(cloud):,} points ({JITTERED}; 2 cores)",
           ["implementation", "seconds", "vs direct calls", "faster than the method's 2,340 s"], rows)
 
 
@@ -108,7 +108,7 @@ def inference(steps: int) -> None:
                      f"{report['tokenisation_s']:.1f}", f"{report['seconds']:.1f}",
                      f"{report['points'] / report['seconds'] / 1000:.0f}k", f"{report['peak_mb']:.0f}"])
         print(rows[-1], flush=True)
-    table(f"inference on 1M points (IGN tiles replicated with 1 cm jitter; RGB + NIR + intensity inputs), "
+    table(f"inference on 1M points ({JITTERED}; RGB + NIR + intensity inputs), "
           f"weights from {steps} steps on the IGN flight tile; 2 cores",
           ["encoder", "points", "dims", "training s (60,653 pts)", "tokenisation s", "tokenise + embed s",
            "points/s", "peak RSS MB"], rows)

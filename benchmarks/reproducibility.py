@@ -14,6 +14,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -56,7 +57,9 @@ def main() -> int:
     table("SHA-256 (first 16 hex digits) of every product file, two clean materializes",
           ["product file", "first run", "second run", ""], rows)
     different = [row[0] for row in rows if row[3] != "same"]
-    print(f"\nrun measures left out ({len(timing)} '{TIMING_PART}' parts): {', '.join(timing)}")
+    kinds = Counter(path.split("/")[1].split("_")[0] for path in timing)
+    print(f"\nrun measures left out: {len(timing)} '{TIMING_PART}' parts, of the "
+          + ", ".join(f"{kind}_* ({count})" for kind, count in sorted(kinds.items())) + " products")
     print(f"materialize wall time: {seconds[0]:.1f} s and {seconds[1]:.1f} s")
     print(f"{len(paths) - len(different)} of {len(paths)} product files byte-identical; "
           f"different: {', '.join(different) or 'none'}")

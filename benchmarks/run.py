@@ -34,6 +34,10 @@ SHARED = REPO.parent / "shared" / "data"
 TILES = sorted((SHARED / "ign-lidarhd").glob("test_data_*_LA93_IGN69.laz"))
 
 
+#: How every table built on ``million_point_cloud`` names its data: derived, not a 1M-point survey.
+JITTERED = "the real IGN tiles copied with 1 cm jitter: derived"
+
+
 def million_point_cloud(seed: int, target: int = 1_000_000) -> PointCloud:
     """The real IGN tiles, replicated with 1 cm jitter until at least ``target`` points."""
     tiles = concat([read_cloud(path) for path in TILES])
@@ -87,7 +91,7 @@ def bench_compare(repeat: int) -> None:
     o3d_seconds, (forward, backward) = best_of(repeat, open3d_both_ways)
     o3d_rmse = float(np.sqrt(np.mean(forward**2)))
     o3d_hausdorff = float(max(forward.max(), backward.max()))
-    table(f"compare: {len(first):,} vs {len(second):,} real points (best of {repeat})",
+    table(f"compare: {len(first):,} vs {len(second):,} points ({JITTERED}; best of {repeat})",
           ["implementation", "seconds", "RMSE m", "Hausdorff m", "ratio to Open3D"],
           [["gaussianfusion compare_clouds (all metrics)", f"{ours_seconds:.2f}", f"{ours.rmse:.6f}",
             f"{ours.hausdorff:.6f}", f"{ours_seconds / o3d_seconds:.2f}x"],
@@ -109,7 +113,7 @@ def bench_laz(repeat: int) -> None:
 
         plain_seconds, _ = best_of(repeat, plain)
         same = np.array_equal(laspy.read(ours_out).X, laspy.read(plain_out).X)
-        table(f"LAZ read + write: {len(cloud):,} real points, point format {cloud.meta['las']['point_format']} "
+        table(f"LAZ read + write: {len(cloud):,} points ({JITTERED}), point format {cloud.meta['las']['point_format']} "
               f"(best of {repeat})", ["implementation", "seconds", "ratio to laspy", "same X"],
               [["gaussianfusion read_las + write_las", f"{ours_seconds:.2f}",
                 f"{ours_seconds / plain_seconds:.2f}x", str(same)],

@@ -125,6 +125,7 @@ def main() -> None:
     if args.peer:
         print(json.dumps(reference_peer()))
         return
+    print("splats from the real IGN tiles (1M: the tiles copied with 1 cm jitter, derived)")
     print("splats | image | pairs | forward s | backward s | backward / forward | peak RSS GB")
     for count in (int(size) for size in args.sizes.split(",")):
         for width, height in IMAGES:

@@ -8,8 +8,6 @@ stale and run those and everything downstream of them.
 
 from __future__ import annotations
 
-import fcntl
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -27,6 +25,7 @@ from dagster._time import get_current_datetime
 from gaussianfusion_assets.assets import ALL_ASSETS, FLIGHT_ASSETS, FLIGHTS, observed_versions
 from gaussianfusion_assets.assets.common import WARNINGS
 from gaussianfusion_assets.io_manager import ProductsIOManager, recover_products
+from gaussianfusion_assets.locks import products_lock
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
 from gaussianfusion_assets.settings import Settings
 from gaussianfusion_core.errors import GaussianFusionError
@@ -35,8 +34,6 @@ from gaussianfusion_core.flight import discover_flights
 #: Dagster's console logger silenced: the command line prints its own summary and error line;
 #: every event, failures included, is still in the instance's event log.
 QUIET_RUN = {"loggers": {"console": {"config": {"log_level": "CRITICAL"}}}}
-#: The lock file in the products root that one materialize holds at a time.
-LOCK_NAME = ".materialize.lock"
 #: The run tag naming the products root a run writes into (to find its orphaned runs).
 PRODUCTS_TAG = "gaussianfusion/products"
 #: The flight assets in topological order (the asset graph's, not the order of their modules).
@@ -202,26 +199,6 @@ def materialize_flights(
         for flight_id in wanted:
             outcomes += materialize_flight(instance, settings, flight_id, groups)
     return outcomes
-
-
-@contextmanager
-def products_lock(products_root: str | Path, on_wait=None):
-    """One ``materialize`` at a time per products root: an exclusive ``flock`` on
-    ``<root>/.materialize.lock``, released when the process ends however it ends (kill -9
-    included). A second one waits for it (``on_wait()`` is called first)."""
-    root = Path(products_root)
-    root.mkdir(parents=True, exist_ok=True)
-    with (root / LOCK_NAME).open("a") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            if on_wait:
-                on_wait()
-            fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def fail_orphaned_runs(instance: dg.DagsterInstance, products_root: str | Path) -> list[str]:

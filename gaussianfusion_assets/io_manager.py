@@ -16,11 +16,14 @@ import errno
 import os
 import shutil
 import tempfile
+from contextlib import ExitStack
 from pathlib import Path
 
 import dagster as dg
 import pandas as pd
+from pydantic import PrivateAttr
 
+from gaussianfusion_assets.locks import held_here, products_lock
 from gaussianfusion_assets.resources import MlflowTracker
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import GaussianFusionError
@@ -150,6 +153,25 @@ class ProductsIOManager(dg.ConfigurableIOManager):
 
     products_root: str
     mlflow: MlflowTracker
+    _lock: ExitStack | None = PrivateAttr(default=None)
+
+    def setup_for_execution(self, context: dg.InitResourceContext) -> None:
+        """A run Dagster launched itself (UI, sensor, schedule) holds the products root's lock
+        shared while its step runs (``locks``): it waits for a ``materialize``, and one waits for it."""
+        if held_here(self.products_root):
+            return
+
+        def on_wait():
+            if context.log:
+                context.log.info(f"waiting for the materialize that holds {self.products_root}")
+
+        self._lock = ExitStack()
+        self._lock.enter_context(products_lock(self.products_root, on_wait, shared=True))
+
+    def teardown_after_execution(self, context: dg.InitResourceContext) -> None:
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
 
     def _folder(self, context) -> tuple[Path, str]:
         asset = context.asset_key.path[-1]

@@ -20,8 +20,11 @@ One stage at voxel ``v`` (lengths in CRS units, points relative to one origin):
    the kernel's IRLS weight of √(eᵀ W e) (Huber: 1 up to k, then k / r; Tukey: (1 − (r / k)²)² up
    to k, then 0); solves (H + λI) δ = −g with H = Σ Jᵀ W J, g = Σ Jᵀ W e; accepts the step when the
    weighted error with the same pairs does not grow (λ / 10), else retries with λ × 10.
-4. It stops when ‖ω‖ < ``rotation_epsilon`` (rad) and ‖v‖ < ``translation_epsilon``, after
-   ``max_iterations``, or when fewer than 6 pairs are left.
+4. It stops when ‖ω‖ < ``rotation_epsilon`` (rad) and ‖v‖ < ``translation_epsilon``; when
+   ``PATIENCE`` (3) iterations in a row bring no mean weighted error (eᵀWe over each iteration's
+   own pairs) lower than the lowest so far by ``relative_error`` (near the optimum the pairing
+   flips a few pairs back and forth and the steps would alternate without end: seen on an IGN
+   tile, 50 iterations of ± 5e-5 m); after ``max_iterations``; or when fewer than 6 pairs are left.
 """
 
 from __future__ import annotations
@@ -43,6 +46,8 @@ INITIAL_LAMBDA = 1e-3
 LAMBDA_FACTOR = 10.0
 MAX_LAMBDA_TRIES = 10
 MIN_PAIRS = 6
+#: Iterations in a row without a new lowest mean error (by ``relative_error``) that end a stage.
+PATIENCE = 3
 #: KD-tree query threads (-1: every core). Results do not depend on it; tests set it to 1.
 WORKERS = -1
 
@@ -61,6 +66,7 @@ class StageSettings:
     max_iterations: int = 50
     rotation_epsilon: float = 2e-5
     translation_epsilon: float = 1e-4
+    relative_error: float = 1e-4
 
 
 @dataclass(frozen=True)
@@ -79,24 +85,29 @@ def align_stage(source_xyz: np.ndarray, target_xyz: np.ndarray, initial: np.ndar
     tree = cKDTree(target.points)
     centre = target.points.mean(axis=0)
     current = np.array(initial, dtype=np.float64)
+    lowest, stalled = np.inf, 0
     damping = INITIAL_LAMBDA
     for _ in range(settings.max_iterations):
         moved = source.points @ current[:3, :3].T + current[:3, 3]
         distance, nearest = tree.query(moved, k=1, distance_upper_bound=settings.max_distance, workers=WORKERS)
-        paired = np.isfinite(distance)
-        if paired.sum() < MIN_PAIRS:
+        paired = np.flatnonzero(np.isfinite(distance))
+        if len(paired) < MIN_PAIRS:
             break
-        weights = _weights(source, target, current[:3, :3], np.flatnonzero(paired), nearest[paired], settings.method)
         anchors = target.points[nearest[paired]]
-        points = moved[paired]
-        residual = points - anchors
-        kernel = _kernel_weights(np.sqrt(np.einsum("ni,nij,nj->n", residual, weights, residual)), settings)
-        weights = weights * kernel[:, None, None]
-        jacobian = _jacobian(points - centre)
+        residual = moved[paired] - anchors
+        weights = _weights(source, target, current[:3, :3], paired, nearest[paired], settings.method)
+        weights *= _kernel_weights(np.sqrt(_quadratic(weights, residual)), settings)[:, None, None]
+        error = _quadratic(weights, residual).sum()
+        if error / len(paired) < lowest * (1 - settings.relative_error):
+            lowest, stalled = error / len(paired), 0
+        else:
+            stalled += 1
+            if stalled == PATIENCE:
+                break
+        jacobian = _jacobian(moved[paired] - centre)
         weighted = np.einsum("nij,njk->nik", weights, jacobian)           # W J, (n, 3, 6)
         hessian = np.einsum("nji,njk->ik", jacobian, weighted)            # Σ Jᵀ W J, fixed order
         gradient = np.einsum("nji,nj->i", weighted, residual)             # Σ Jᵀ W e
-        error = np.einsum("ni,nij,nj->", residual, weights, residual)
         step = None
         for _ in range(MAX_LAMBDA_TRIES):
             try:
@@ -104,17 +115,21 @@ def align_stage(source_xyz: np.ndarray, target_xyz: np.ndarray, initial: np.ndar
             except np.linalg.LinAlgError:
                 break
             candidate = _perturbed(current, delta, centre)
-            moved_pairs = source.points[paired] @ candidate[:3, :3].T + candidate[:3, 3] - anchors
-            if np.einsum("ni,nij,nj->", moved_pairs, weights, moved_pairs) <= error:
+            candidate_residual = source.points[paired] @ candidate[:3, :3].T + candidate[:3, 3] - anchors
+            if _quadratic(weights, candidate_residual).sum() <= error:
                 damping /= LAMBDA_FACTOR
-                step = delta
-                current = candidate
+                step, current = delta, candidate
                 break
             damping *= LAMBDA_FACTOR
         if step is None or (np.linalg.norm(step[:3]) < settings.rotation_epsilon
                             and np.linalg.norm(step[3:]) < settings.translation_epsilon):
             break
     return current
+
+
+def _quadratic(weights: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """eᵀ W e per pair (n,) for W (n, 3, 3) and e (n, 3)."""
+    return (np.einsum("nij,nj->ni", weights, residual) * residual).sum(axis=1)
 
 
 def _surface(xyz: np.ndarray, settings: StageSettings, role: str) -> _Surface:
@@ -143,9 +158,19 @@ def _weights(source: _Surface, target: _Surface, rotation, source_index, target_
     if method == "point_to_plane":
         normals = target.normals[target_index]
         return np.einsum("ni,nj->nij", normals, normals)
-    combined = target.covariances[target_index] + np.einsum(
-        "ij,njk,lk->nil", rotation, source.covariances[source_index], rotation)
-    return np.linalg.inv(combined)
+    rotated = np.einsum("ij,njk->nik", rotation, source.covariances[source_index])
+    return _symmetric_inverse(target.covariances[target_index] + np.einsum("nik,lk->nil", rotated, rotation))
+
+
+def _symmetric_inverse(matrices: np.ndarray) -> np.ndarray:
+    """Inverses (n, 3, 3) of symmetric positive-definite 3 × 3 matrices, by their adjugates."""
+    a, b, c = matrices[:, 0, 0], matrices[:, 0, 1], matrices[:, 0, 2]
+    d, e, f = matrices[:, 1, 1], matrices[:, 1, 2], matrices[:, 2, 2]
+    cofactors = np.stack([d * f - e * e, c * e - b * f, b * e - c * d,
+                          c * e - b * f, a * f - c * c, b * c - a * e,
+                          b * e - c * d, b * c - a * e, a * d - b * b], axis=1).reshape(-1, 3, 3)
+    determinant = a * cofactors[:, 0, 0] + b * cofactors[:, 0, 1] + c * cofactors[:, 0, 2]
+    return cofactors / determinant[:, None, None]
 
 
 def _kernel_weights(residual: np.ndarray, settings: StageSettings) -> np.ndarray:
@@ -160,10 +185,12 @@ def _kernel_weights(residual: np.ndarray, settings: StageSettings) -> np.ndarray
 def _jacobian(offsets: np.ndarray) -> np.ndarray:
     """∂q/∂(ω, v) (n, 3, 6) of q = c + exp([ω]×)(q − c) + v at zero: [−[q − c]×, I]."""
     x, y, z = offsets.T
-    zero, one = np.zeros_like(x), np.ones_like(x)
-    return np.stack([np.stack([zero, z, -y, one, zero, zero], axis=1),
-                     np.stack([-z, zero, x, zero, one, zero], axis=1),
-                     np.stack([y, -x, zero, zero, zero, one], axis=1)], axis=1)
+    jacobian = np.zeros((len(offsets), 3, 6))
+    jacobian[:, 0, 1], jacobian[:, 0, 2] = z, -y
+    jacobian[:, 1, 0], jacobian[:, 1, 2] = -z, x
+    jacobian[:, 2, 0], jacobian[:, 2, 1] = y, -x
+    jacobian[:, [0, 1, 2], [3, 4, 5]] = 1.0
+    return jacobian
 
 
 def _perturbed(transform: np.ndarray, delta: np.ndarray, centre: np.ndarray) -> np.ndarray:

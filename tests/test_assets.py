@@ -722,3 +722,29 @@ def test_mlflow_runs_finish_after_their_product_is_written_and_a_failed_write_le
                                 order_by=["attributes.start_time DESC"])[0]
     assert latest.info.status == "FAILED" and latest.data.params["integration_metrics.fscore_threshold"] == "0.1"
     assert snapshot(product) == before
+
+
+def test_a_run_dagster_launches_waits_while_a_materialize_holds_the_products_root(instance, settings):
+    """A UI / sensor / schedule run (no command line around it) holds the lock shared: while another
+    process holds it exclusively, as ``materialize`` does, the run's step waits, then writes."""
+    import subprocess
+    import sys
+    import threading
+
+    from gaussianfusion_assets.engine import materialize_flight, register_flights
+
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from gaussianfusion_assets.locks import products_lock\n"
+         f"with products_lock({str(settings.products_root)!r}):\n    print('held', flush=True); time.sleep(6)"],
+        stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    register_flights(instance, settings.flights_root)
+    done = []
+    run = threading.Thread(target=lambda: done.extend(
+        materialize_flight(instance, settings, "autzen-bmx", list(GROUPS))))
+    run.start()
+    run.join(timeout=3)
+    assert run.is_alive() and not (settings.products_root / "autzen-bmx" / "sensor_clouds").exists()
+    holder.wait()
+    run.join(timeout=120)
+    assert {outcome.status for outcome in done} == {"materialized"}, [outcome.error for outcome in done]
