@@ -229,6 +229,7 @@ def persistent_instance():
         yield instance
 
 
+@pytest.mark.slow  # about 50 s: the default suite stays under 10 minutes
 def test_nightly_schedule_requests_only_the_stale_assets(persistent_instance, settings):
     """Every asset of the small BMX flight (clustering included), then two parameter edits."""
     instance = persistent_instance
@@ -358,6 +359,7 @@ def _sensor_product(settings, flight="thermal-m2ea"):
     return read_cloud(folder / "thermal.laz"), pd.read_parquet(folder / "thermal_frames.parquet")
 
 
+@pytest.mark.slow  # about 50 s: the default suite stays under 10 minutes
 def test_thermal_flight_decodes_as_dji_sdk_and_an_emissivity_change_recomputes_only_what_follows(instance, settings):
     """The flight's frames through sensor_clouds: the °C of the six frames DJI's SDK measured
     (``sdk-reference``) match, the radiometry is recorded in the products and metadata; changing
