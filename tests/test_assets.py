@@ -487,6 +487,7 @@ def test_combination_the_flight_cannot_make_is_an_empty_product_that_says_why(in
     assert len(_product(settings, IGN, "fused_rgb_lidar")) == 60653
 
 
+@pytest.mark.slow  # about 20 s: the default suite stays under 10 minutes
 def test_tau_parameter_switches_between_robust_percentiles_and_min_max(instance, settings):
     flight = _three_modality_flight(settings, '[sensor_clouds]\ntau = "minmax"\n')
     statuses(instance, settings, flight)
