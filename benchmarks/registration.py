@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import open3d as o3d  # noqa: E402  (imported outside every timed region)
-import small_gicp  # noqa: E402
+import small_gicp  # noqa: E402, F401  (imported outside every timed region)
 
 from benchmarks.run import table, timed_runs  # noqa: E402
 from gaussianfusion_core.compare import M3C2Params, default_core_points, m3c2  # noqa: E402
@@ -38,6 +38,7 @@ from gaussianfusion_core.register import (  # noqa: E402
     refine,
     register,
 )
+from tests.peers import small_gicp_stages  # noqa: E402
 from tests.test_register import max_point_error, random_halves, random_motion  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "data" / "ign-lidarhd"
@@ -59,22 +60,6 @@ def small_motion(cloud, rng) -> np.ndarray:
     matrix[:3, :3] = rotation
     matrix[:3, 3] = centre + rng.uniform(-1, 1, 3) - rotation @ centre
     return matrix
-
-
-def small_gicp_stages(source_xyz, target_xyz, start, spacing, params, registration_type) -> np.ndarray:
-    """small-gicp over the same voxel schedule, downsampling, neighbours, pairing distance and
-    stopping rule as ours, on ``THREADS`` threads."""
-    current = start
-    for scale in params.fine_scales:
-        voxel = scale * spacing
-        target_points, target_index = small_gicp.preprocess_points(target_xyz, voxel / 4, params.covariance_k, THREADS)
-        source_points, _ = small_gicp.preprocess_points(source_xyz, voxel / 4, params.covariance_k, THREADS)
-        current = small_gicp.align(target_points, source_points, target_index, current,
-                                   registration_type=registration_type, num_threads=THREADS,
-                                   max_correspondence_distance=params.correspondence_factor * voxel,
-                                   max_iterations=50, rotation_epsilon=2e-5,
-                                   translation_epsilon=1e-4 * spacing).T_target_source
-    return np.asarray(current)
 
 
 def open3d_stages(source_xyz, target_xyz, start, spacing, params, method) -> np.ndarray:
@@ -117,7 +102,7 @@ def bench_fine(repeat: int = 3) -> None:
             runs = {
                 "GaussianFusion": lambda: refine(moved, source_xyz, target, start, spacing, params, method),
                 "small-gicp": lambda: small_gicp_stages(source_xyz, target.xyz, start, spacing, params,
-                                                        registration_type),
+                                                        registration_type, THREADS),
                 "Open3D": lambda: open3d_stages(source_xyz, target.xyz, start, spacing, params, method),
             }
             timed = {name: timed_runs(repeat, run) for name, run in runs.items()}

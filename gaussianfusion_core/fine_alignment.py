@@ -72,6 +72,7 @@ class StageSettings:
 @dataclass(frozen=True)
 class _Surface:
     points: np.ndarray                 # (N, 3)
+    tree: cKDTree | None               # on ``points``: the target's always, the source's for GICP
     covariances: np.ndarray | None     # (N, 3, 3), GICP only
     normals: np.ndarray | None         # (N, 3), point-to-plane only
 
@@ -82,7 +83,7 @@ def align_stage(source_xyz: np.ndarray, target_xyz: np.ndarray, initial: np.ndar
     to one origin) refined by one stage; returns the 4 × 4 transform."""
     source = _surface(source_xyz, settings, role="source")
     target = _surface(target_xyz, settings, role="target")
-    tree = cKDTree(target.points)
+    tree = target.tree
     centre = target.points.mean(axis=0)
     current = np.array(initial, dtype=np.float64)
     lowest, stalled = np.inf, 0
@@ -137,17 +138,18 @@ def _surface(xyz: np.ndarray, settings: StageSettings, role: str) -> _Surface:
     points = cloud.xyz
     needs_covariance = settings.method == "gicp"
     needs_normals = settings.method == "point_to_plane" and role == "target"
+    tree = cKDTree(points) if role == "target" or needs_covariance else None
     if not (needs_covariance or needs_normals) or len(points) < 3:
-        return _Surface(points, None, None)
+        return _Surface(points, tree, None, None)
     k = min(settings.covariance_k, len(points))
-    _, index = cKDTree(points).query(points, k=k, workers=WORKERS)
+    _, index = tree.query(points, k=k, workers=WORKERS)
     neighbours = points[index]
     centred = neighbours - neighbours.mean(axis=1, keepdims=True)
     values, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred) / k)
     if needs_normals:
-        return _Surface(points, None, vectors[:, :, 0])
+        return _Surface(points, tree, None, vectors[:, :, 0])
     regularised = np.array([PLANE_EPSILON, 1.0, 1.0])
-    return _Surface(points, np.einsum("nij,j,nkj->nik", vectors, regularised, vectors), None)
+    return _Surface(points, tree, np.einsum("nij,j,nkj->nik", vectors, regularised, vectors), None)
 
 
 def _weights(source: _Surface, target: _Surface, rotation, source_index, target_index, method) -> np.ndarray:

@@ -187,22 +187,14 @@ def test_fine_alignment_lands_at_least_as_close_as_small_gicp_from_the_same_star
     """small-gicp (one thread, its own downsampling and covariances) as the peer, the known motion
     as the truth: our largest point error is at most the peer's + 1 mm (GICP: the two land within
     1 cm of each other; point-to-plane: measured 1.4 cm for us, 5.2 cm for small-gicp)."""
-    import small_gicp
-
     from gaussianfusion_core.register import _to_absolute, estimate_spacing, refine
+    from tests.peers import small_gicp_stages
 
     target, half, moved, source_xyz = _small_motion_pair(tile, 22)
     params = RegistrationParams(fine_method=method)
     spacing = estimate_spacing(target)
     ours = refine(moved, source_xyz, target, np.eye(4), spacing, params, method)
-    peer = np.eye(4)
-    for scale in params.fine_scales:
-        voxel = scale * spacing
-        target_points, target_index = small_gicp.preprocess_points(target.xyz, voxel / 4, params.covariance_k, 1)
-        source_points, _ = small_gicp.preprocess_points(source_xyz, voxel / 4, params.covariance_k, 1)
-        peer = small_gicp.align(target_points, source_points, target_index, peer, registration_type=registration_type,
-                                max_correspondence_distance=3 * voxel, num_threads=1, max_iterations=50,
-                                rotation_epsilon=2e-5, translation_epsilon=1e-4 * spacing).T_target_source
+    peer = small_gicp_stages(source_xyz, target.xyz, np.eye(4), spacing, params, registration_type)
     ours, peer = _to_absolute(ours, target.origin), _to_absolute(np.asarray(peer), target.origin)
     assert max_point_error(moved, ours, half) <= max_point_error(moved, peer, half) + 0.001
     if method == "gicp":
