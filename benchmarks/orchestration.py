@@ -11,7 +11,6 @@ orthophotos). Usage: ``python benchmarks/orchestration.py``.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -22,6 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.run import table  # noqa: E402
+from gaussianfusion_assets.settings import store_environment  # noqa: E402
 
 FLIGHTS = ("autzen-bmx", "ign-77055-627760")
 
@@ -75,10 +75,7 @@ def main() -> None:
     for flight in FLIGHTS:
         with tempfile.TemporaryDirectory() as folder:
             store = Path(folder)
-            env = {**os.environ, "GAUSSIANFUSION_PRODUCTS": str(store / "products"),
-                   "DAGSTER_HOME": str(store / "dagster"), "MLFLOW_TRACKING_URI": f"sqlite:///{store / 'mlflow.db'}",
-                   "GAUSSIANFUSION_MLFLOW_ARTIFACTS": str(store / "artifacts")}
-            (store / "dagster").mkdir()
+            env = store_environment(store)
             (store / "plain").mkdir()
             ours, _ = timed([sys.executable, "-m", "gaussianfusion_assets.cli", "materialize", "--flights-root",
                              str(flights_root), "--flight", flight, "--group", "integration", "--group", "change"], env)

@@ -9,7 +9,6 @@ Usage: ``python benchmarks/reproducibility.py [--flight ID ...] [--keep DIR]``.
 from __future__ import annotations
 
 import argparse
-import os
 import subprocess
 import sys
 import tempfile
@@ -22,14 +21,12 @@ sys.path.insert(0, str(REPO))
 
 from benchmarks.run import table  # noqa: E402
 from gaussianfusion_assets.io_manager import TIMING_PART, product_hashes  # noqa: E402
+from gaussianfusion_assets.settings import store_environment  # noqa: E402
 
 
 def materialize(store: Path, flights: list[str]) -> float:
     """One clean materialize into ``store``; its wall seconds."""
-    environment = {**os.environ, "GAUSSIANFUSION_PRODUCTS": str(store / "products"),
-                   "DAGSTER_HOME": str(store / "dagster"), "MLFLOW_TRACKING_URI": f"sqlite:///{store / 'mlflow.db'}",
-                   "GAUSSIANFUSION_MLFLOW_ARTIFACTS": str(store / "artifacts")}
-    (store / "dagster").mkdir(parents=True)
+    environment = store_environment(store)
     selection = [argument for flight in flights for argument in ("--flight", flight)]
     started = time.perf_counter()
     done = subprocess.run([sys.executable, "-m", "gaussianfusion_assets.cli", "materialize",

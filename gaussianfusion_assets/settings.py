@@ -39,3 +39,14 @@ def settings_from_environment() -> Settings:
         mlflow_tracking_uri=os.environ.get("MLFLOW_TRACKING_URI", f"sqlite:///{mlflow_dir / 'mlflow.db'}"),
         mlflow_artifacts=Path(os.environ.get("GAUSSIANFUSION_MLFLOW_ARTIFACTS", mlflow_dir / "artifacts")).resolve(),
     )
+
+
+def store_environment(folder: str | Path, products: str | Path | None = None) -> dict[str, str]:
+    """This process's environment with every store in fresh places under ``folder``: the Dagster
+    instance (``dagster/``, created), MLflow (``mlflow.db``, ``artifacts/``) and the products
+    (``products`` when given, else ``folder/products``), for a ``gaussianfusion`` child process."""
+    folder = Path(folder)
+    (folder / "dagster").mkdir(parents=True, exist_ok=True)
+    return {**os.environ, "GAUSSIANFUSION_PRODUCTS": str(products or folder / "products"),
+            "DAGSTER_HOME": str(folder / "dagster"), "MLFLOW_TRACKING_URI": f"sqlite:///{folder / 'mlflow.db'}",
+            "GAUSSIANFUSION_MLFLOW_ARTIFACTS": str(folder / "artifacts")}

@@ -3,7 +3,6 @@
 Each runs the real command line in its own processes on the autzen-bmx sample flight (two real
 LiDAR epochs), with the integration and change groups (a few seconds a run)."""
 
-import os
 import signal
 import subprocess
 import sys
@@ -15,15 +14,10 @@ import pytest
 
 from gaussianfusion_assets.engine import PRODUCTS_TAG
 from gaussianfusion_assets.io_manager import read_product
+from gaussianfusion_assets.settings import store_environment
 
 FLIGHT = "autzen-bmx"
 GROUPS = ["--group", "integration", "--group", "change"]
-
-
-def _environment(tmp_path, products):
-    return {**os.environ, "GAUSSIANFUSION_PRODUCTS": str(products), "DAGSTER_HOME": str(tmp_path / "dagster"),
-            "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'mlflow.db'}",
-            "GAUSSIANFUSION_MLFLOW_ARTIFACTS": str(tmp_path / "artifacts")}
 
 
 def _materialize(flights_root, environment, **kwargs):
@@ -64,7 +58,7 @@ def test_materialize_killed_at_random_moments_leaves_whole_products_and_no_start
     kill left (a staging folder, a product set aside) and marks the killed run failed; at the
     end a run completes, every product reads back whole and no run stays started."""
     products = tmp_path / "products"
-    environment = _environment(tmp_path, products)
+    environment = store_environment(tmp_path, products)
     first = _materialize(flights_root, environment)
     assert first.wait(timeout=600) == 0, first.stderr.read()
     rng = np.random.default_rng(0)
@@ -87,7 +81,7 @@ def test_two_materialize_at_once_take_turns_on_the_products_root(tmp_path, fligh
     """The second waits for the first's lock: both succeed, the second finds everything up to
     date, the products read back whole and both runs are recorded."""
     products = tmp_path / "products"
-    environment = _environment(tmp_path, products)
+    environment = store_environment(tmp_path, products)
     runs = [_materialize(flights_root, environment) for _ in range(2)]
     outputs = [run.communicate(timeout=900) for run in runs]
     assert [run.returncode for run in runs] == [0, 0], outputs
@@ -106,7 +100,7 @@ def test_a_full_disk_fails_the_asset_with_one_clear_line_and_keeps_earlier_produ
     if mounted.returncode:
         pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.decode().strip()}")
     try:
-        run = _materialize(flights_root, _environment(tmp_path, products))
+        run = _materialize(flights_root, store_environment(tmp_path, products))
         _, error = run.communicate(timeout=600)
         assert run.returncode == 2
         full = [line for line in error.splitlines() if "the disk is full" in line]

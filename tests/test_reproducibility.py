@@ -4,23 +4,20 @@ core (clustering, splats and renders included); only the ``timing`` parts differ
 does the first for every sample flight and lists the hashes."""
 
 import json
-import os
 import subprocess
 import sys
 
 import pytest
 
 from gaussianfusion_assets.io_manager import TIMING_PART, product_hashes
+from gaussianfusion_assets.settings import store_environment
 from tests.conftest import FLIGHTS, IGN_LAZ
 
 FLIGHT = "autzen-bmx"   # two epochs: change, clusters, splats and renders
 
 
 def _materialize(store):
-    environment = {**os.environ, "GAUSSIANFUSION_PRODUCTS": str(store / "products"),
-                   "DAGSTER_HOME": str(store / "dagster"), "MLFLOW_TRACKING_URI": f"sqlite:///{store / 'mlflow.db'}",
-                   "GAUSSIANFUSION_MLFLOW_ARTIFACTS": str(store / "artifacts")}
-    (store / "dagster").mkdir(parents=True)
+    environment = store_environment(store)
     done = subprocess.run([sys.executable, "-m", "gaussianfusion_assets.cli", "materialize", "--flights-root",
                            str(FLIGHTS), "--flight", FLIGHT], env=environment, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-2000:]
