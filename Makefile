@@ -13,7 +13,7 @@ export DAGSTER_DISABLE_TELEMETRY := 1
 export MLFLOW_DISABLE_TELEMETRY := true
 export DO_NOT_TRACK := 1
 
-.PHONY: install install-dji kernels demo test test-slow test-below-target ui mlflow benchmark clean
+.PHONY: install install-dji kernels system-tools report demo test test-slow test-below-target ui mlflow benchmark clean
 
 install: $(VENV)/.installed kernels
 
@@ -54,11 +54,21 @@ $(DAGSTER_HOME)/dagster.yaml: dagster.yaml
 demo: install-dji kernels $(DAGSTER_HOME)/dagster.yaml
 	$(BIN)/gaussianfusion materialize
 
+# Debian tools the tests drive: chromium + its WebDriver (the report page and the Dagster and MLflow
+# UIs in a real browser) and CloudCompare (our PLY fields as its scalar fields, offscreen).
+SYSTEM_TOOLS := chromium:chromium chromedriver:chromium-driver CloudCompare:cloudcompare
+system-tools:
+	@missing=$$(for tool in $(SYSTEM_TOOLS); do command -v $${tool%%:*} >/dev/null || echo $${tool#*:}; done); \
+	if [ -n "$$missing" ]; then \
+	  echo "installing $$missing"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq $$missing >/dev/null; fi
+
 # The suite without the tests marked slow (under 10 minutes on 2 cores); CI also runs test-slow.
-test: install-dji kernels
+test: install-dji kernels system-tools
 	$(BIN)/python -m pytest -m "not slow"
 
-test-slow: install-dji kernels
+test-slow: install-dji kernels system-tools
 	$(BIN)/python -m pytest -m "slow and not below_target"
 
 # The probe cases measured below their +0.05 mIoU target (strict expected failures; about 20 min).

@@ -5,6 +5,15 @@ when the file stores doubles. ``red/green/blue`` become float 0–1 and ``nx/ny/
 ``normal_x/y/z``; every other property keeps its name and type. The original property types are
 remembered so that a read → write round trip gives the same properties back. Unknown (NaN)
 integer colour is written as 0 with a ``colour_known`` flag beside it (``io.known``).
+
+Per-point fields beyond position, colour and normal (cluster, classification, residual,
+temperature, τ, confidence, …) are written as ``scalar_<name>`` properties: CloudCompare loads
+those as scalar fields by itself and drops other names. Reading takes both spellings
+(``scalar_cluster`` and ``cluster`` become ``cluster``).
+
+Coordinates are written absolute, as doubles: a viewer that ignores a comment would otherwise
+place a local-frame file silently at the wrong place. CloudCompare offers (and in ``-SILENT``
+mode applies) a global shift for such files; the shift is lossless.
 """
 
 from __future__ import annotations
@@ -30,6 +39,26 @@ NUMPY_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort",
 FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
 CANONICAL_NAMES = {"nx": "normal_x", "ny": "normal_y", "nz": "normal_z"}
 COLOUR_NAMES = ("red", "green", "blue")
+#: Property names every viewer knows; any other per-point field is written as ``scalar_<name>``.
+STANDARD_NAMES = {"x", "y", "z", *COLOUR_NAMES, "alpha", *CANONICAL_NAMES}
+SCALAR_PREFIX = "scalar_"
+
+
+def field_name(ply_name: str, taken: set[str]) -> str:
+    """The attribute a PLY property becomes: ``scalar_cluster`` → ``cluster`` (unless the file
+    also holds ``cluster``), ``nx`` → ``normal_x``, any other name as it is."""
+    bare = ply_name[len(SCALAR_PREFIX):] if ply_name.startswith(SCALAR_PREFIX) else ply_name
+    if bare != ply_name and (bare in taken or bare in STANDARD_NAMES or not bare):
+        bare = ply_name
+    return CANONICAL_NAMES.get(bare, bare)
+
+
+def property_name(field: str) -> str:
+    """The PLY property a cloud attribute is written as (the inverse of ``field_name``)."""
+    reverse = {canonical: name for name, canonical in CANONICAL_NAMES.items()}
+    if field in reverse:
+        return reverse[field]
+    return field if field in STANDARD_NAMES else SCALAR_PREFIX + field
 
 
 def read_ply(path: str | Path) -> PointCloud:
@@ -54,8 +83,9 @@ def read_ply(path: str | Path) -> PointCloud:
         values = np.ascontiguousarray(vertices[name]).astype(vertices.dtype[name].newbyteorder("="))
         if name in COLOUR_NAMES and values.dtype.kind == "u":
             values = (values / float(np.iinfo(values.dtype).max)).astype(np.float32)
-        attrs[CANONICAL_NAMES.get(name, name)] = values
-    property_types = {name: vertices.dtype[name].base.str[1:] for name in names}
+        attrs[field_name(name, set(names))] = values
+    property_types = {field_name(name, set(names)) if name not in "xyz" else name: vertices.dtype[name].base.str[1:]
+                      for name in names}
     return PointCloud(absolute - origin, origin, None, unknown_where_flagged(attrs),
                       {"ply": {"property_types": property_types}})
 
@@ -64,14 +94,13 @@ def write_ply(cloud: PointCloud, path: str | Path, *, binary: bool = True) -> Pa
     """Write the cloud's points and attributes as PLY vertices (binary little endian by default)."""
     path = Path(path)
     original_types = cloud.meta.get("ply", {}).get("property_types", {})
-    reverse_names = {canonical: name for name, canonical in CANONICAL_NAMES.items()}
     absolute = cloud.absolute_xyz
     columns: list[tuple[str, np.ndarray]] = []
     for axis, name in enumerate("xyz"):
         columns.append((name, absolute[:, axis].astype(original_types.get(name, "f8"))))
     integer_colour = {name for name in COLOUR_NAMES if np.dtype(original_types.get(name, "u1")).kind in "iu"}
     for name, values in with_known_flags(dict(cloud.attrs), integer_colour).items():
-        ply_name = reverse_names.get(name, name)
+        ply_name = property_name(name)
         values = np.asarray(values)
         if values.dtype == bool:
             values = values.astype(np.uint8)
@@ -79,8 +108,8 @@ def write_ply(cloud: PointCloud, path: str | Path, *, binary: bool = True) -> Pa
             colour_type = np.dtype(original_types.get(ply_name, "u1"))
             values = np.round(np.nan_to_num(np.clip(values, 0, 1)) * np.iinfo(colour_type).max)
             values = values.astype(colour_type)
-        elif ply_name in original_types:
-            values = values.astype(original_types[ply_name])
+        elif name in original_types:
+            values = values.astype(original_types[name])
         if values.dtype.kind not in "iuf" or values.dtype.str[1:] not in NUMPY_TO_PLY:
             values = values.astype(np.float64 if values.dtype.kind == "f" else np.int32)
         if values.ndim == 1:
