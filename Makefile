@@ -13,7 +13,7 @@ export DAGSTER_DISABLE_TELEMETRY := 1
 export MLFLOW_DISABLE_TELEMETRY := true
 export DO_NOT_TRACK := 1
 
-.PHONY: install install-dji kernels system-tools report demo test test-slow test-below-target ui mlflow benchmark clean
+.PHONY: install install-dji kernels system-tools demo report test test-slow test-below-target ui mlflow benchmark clean
 
 install: $(VENV)/.installed kernels
 
@@ -53,6 +53,13 @@ $(DAGSTER_HOME)/dagster.yaml: dagster.yaml
 
 demo: install-dji kernels $(DAGSTER_HOME)/dagster.yaml
 	$(BIN)/gaussianfusion materialize
+	$(BIN)/gaussianfusion report -o $(CURDIR)/report
+	@echo "open file://$(CURDIR)/report/index.html"
+
+# One self-contained HTML page per flight (from the products) and an index of them, in report/.
+report: install $(DAGSTER_HOME)/dagster.yaml
+	$(BIN)/gaussianfusion report -o $(CURDIR)/report
+	@echo "open file://$(CURDIR)/report/index.html"
 
 # Debian tools the tests drive: chromium + its WebDriver (the report page and the Dagster and MLflow
 # UIs in a real browser) and CloudCompare (our PLY fields as its scalar fields, offscreen).
@@ -99,4 +106,4 @@ benchmark: install-dji kernels
 	$(BIN)/python benchmarks/reproducibility.py
 
 clean:
-	rm -rf products .dagster .mlflow
+	rm -rf products .dagster .mlflow report test-artifacts

@@ -228,8 +228,15 @@ def _parser() -> argparse.ArgumentParser:
     materialize.add_argument("--flights-root", type=Path, help="default $GAUSSIANFUSION_FLIGHTS or fixtures/flights")
     materialize.add_argument("--group", action="append", dest="groups", metavar="GROUP",
                              help="only the assets of this group (repeatable): integration, change, encoders, "
-                                  "clustering, splats")
+                                  "clustering, splats, report")
     materialize.set_defaults(run=_materialize)
+
+    report = commands.add_parser(
+        "report", help="one self-contained HTML page per flight and an index of flights, from the products",
+        description="Pages open from file:// with no server and no network; product links point at the products root.")
+    report.add_argument("flights", nargs="*", metavar="FLIGHT", help="flight ids (default every flight with products)")
+    report.add_argument("-o", "--output-dir", type=Path, required=True, help="gets <flight>.html and index.html")
+    report.set_defaults(run=_report)
     return parser
 
 
@@ -337,7 +344,8 @@ def _register(args) -> int:
     _warn_unknown_crs((args.source, source.crs), (args.target, target.crs))
     params = RegistrationParams(fine_method=args.fine_method, kernel=args.kernel, seed=args.seed)
     anchors = None if source_anchors is None else (source_anchors, target_anchors)
-    result = register(source, target, params, anchors=anchors)
+    with _progress_bar("register", enabled=not args.json) as progress:
+        result = register(source, target, params, anchors=anchors, progress=progress)
     if args.output is not None and result.verdict != "failed":
         moved = in_common_crs(target, source).transform(result.transform)
         write_cloud(moved.with_attrs(residual=result.residuals.astype(np.float32)), args.output)
@@ -471,7 +479,7 @@ def _cluster(args) -> int:
     params = cluster_params(args.clusterer, seed=args.seed, sample_size=args.sample_size,
                             reduce_dims=args.reduce_dims, **options)
     cloud = read_cloud(args.cloud)
-    with _progress_bar(f"{args.encoder}") as progress:
+    with _progress_bar(args.encoder, enabled=not getattr(args, "json", False)) as progress:
         run = embed_cloud(cloud, args.encoder, weights=args.weights, progress=progress)
     with measured() as cost:
         clustering, row = clustering_row(run.embedding.values, cloud.xyz, cloud.attrs.get("classification"),
@@ -512,7 +520,7 @@ def _embed(args) -> int:
     params = encoder_params(args.encoder, **options) if spec.learned and args.weights is None else None
     cloud = read_cloud(args.cloud)
     started = time.perf_counter()
-    with _progress_bar(args.encoder) as progress:
+    with _progress_bar(args.encoder, enabled=not getattr(args, "json", False)) as progress:
         run = embed_cloud(cloud, args.encoder, params, weights=args.weights, progress=progress)
     seconds = time.perf_counter() - started
     with atomic_path(args.output) as temporary:
@@ -590,7 +598,7 @@ def _render(args) -> int:
         cameras = list(obliques.values()) if args.view == "oblique" else [obliques[args.view]]
     started, pairs, images = time.perf_counter(), 0, []
     gaussians = gaussians_from_splats(splats)
-    with _progress_bar("render") as progress:
+    with _progress_bar("render", enabled=not getattr(args, "json", False)) as progress:
         renders = [render(gaussians, camera, args.mode,
                           progress=lambda done, total, name=camera.name: progress(name, done, total, None))
                    for camera in cameras]
@@ -639,7 +647,7 @@ def _optimise_splats(args) -> int:
     params = OptimiseParams(**{name: getattr(args, name) for name in _optimise_fields()})
     splats = read_splats(args.splats)
     training, held_out, values = posed_split(read_colmap_model(args.colmap), args.images, splats, params)
-    with _progress_bar("optimise") as progress:
+    with _progress_bar("optimise", enabled=not getattr(args, "json", False)) as progress:
         result = optimise(splats, training, params, values,
                           progress=lambda step, steps, loss: progress("steps", step, steps, loss))
     write_splats(result.splats, args.output)
@@ -678,16 +686,21 @@ def _summarised(args, summary: dict, line: str) -> int:
 
 
 class _progress_bar:
-    """A rich progress bar on stderr for training, embedding and rendering; yields the core's progress
-    callback."""
+    """A rich progress bar on a terminal's stderr for a long command (training, embedding, SfM,
+    registration, rendering, optimisation); yields the core's progress callback. Nothing is drawn
+    when stderr is not a terminal (piped, CI) or when ``enabled`` is false (``--json``)."""
 
-    def __init__(self, label: str):
+    def __init__(self, label: str, enabled: bool = True):
         self.label = label
+        self.enabled = enabled and sys.stderr.isatty()
 
     def __enter__(self):
+        if not self.enabled:
+            return lambda stage, done, total, loss: None
+        from rich.console import Console
         from rich.progress import Progress
 
-        self.bar = Progress(transient=True, console=None)
+        self.bar = Progress(transient=True, console=Console(stderr=True))
         self.bar.__enter__()
         self.tasks = {}
 
@@ -699,7 +712,8 @@ class _progress_bar:
         return progress
 
     def __exit__(self, *exc):
-        self.bar.__exit__(*exc)
+        if self.enabled:
+            self.bar.__exit__(*exc)
 
 
 def _transfer(args) -> int:
@@ -730,7 +744,8 @@ def _sfm(args) -> int:
     args.output_dir.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{args.output_dir.name}.", dir=args.output_dir.parent))
     try:
-        result = reconstruct(args.images_dir, staging / "work", args.seed)
+        with _progress_bar("sfm", enabled=not getattr(args, "json", False)) as progress:
+            result = reconstruct(args.images_dir, staging / "work", args.seed, progress=progress)
         shutil.move(str(staging / "work" / "sparse"), staging / "sparse")
         shutil.move(str(staging / "work" / "models"), staging / "models")
         shutil.rmtree(staging / "work")
@@ -763,13 +778,14 @@ def _materialize(args) -> int:
     from gaussianfusion_assets.engine import materialize_flights
     from gaussianfusion_assets.settings import settings_from_environment
 
+    _quiet_library_logs()
     settings = settings_from_environment()
     instance = _dagster_instance(settings.dagster_home)
     console = Console(stderr=False)
     started = time.perf_counter()
-    with console.status("materializing flights…"):
-        outcomes = materialize_flights(instance, settings, args.flights, args.groups, on_wait=lambda: console.print(
-            f"waiting: another materialize is writing into {settings.products_root}"))
+    with _MaterializeProgress(started) as progress:
+        outcomes = materialize_flights(instance, settings, args.flights, args.groups, progress=progress, on_wait=lambda: (
+            console.print(f"waiting: another materialize is writing into {settings.products_root}")))
     elapsed = time.perf_counter() - started
 
     table = Table(title="GaussianFusion flights")
@@ -794,6 +810,153 @@ def _materialize(args) -> int:
     for outcome in failures:
         print(f"gaussianfusion materialize: error: {outcome.flight_id}/{outcome.asset}: {outcome.error}", file=sys.stderr)
     return EXIT_BAD_INPUT if failures else 0
+
+
+def _report(args) -> int:
+    from gaussianfusion_assets.assets import PRODUCT_ASSETS
+    from gaussianfusion_assets.assets.report import flight_report_page
+    from gaussianfusion_assets.resources import MlflowTracker
+    from gaussianfusion_assets.settings import settings_from_environment
+    from gaussianfusion_core.flight import load_manifest
+    from gaussianfusion_core.io.atomic import atomic_path
+    from gaussianfusion_core.report import index_html, page_html
+
+    settings = settings_from_environment()
+    root = settings.products_root
+    available = sorted(path.name for path in root.iterdir() if path.is_dir() and not path.name.startswith(".")) \
+        if root.is_dir() else []
+    wanted = args.flights or available
+    missing = [flight for flight in wanted if flight not in available]
+    if missing or not wanted:
+        raise GaussianFusionError(f"{root / (missing[0] if missing else '')}: no products for "
+                                  f"{'flight ' + missing[0] if missing else 'any flight'} (run `gaussianfusion "
+                                  f"materialize` first); flights with products: {', '.join(available) or 'none'}")
+    instance = _dagster_instance(settings.dagster_home)
+    mlflow = MlflowTracker(tracking_uri=settings.mlflow_tracking_uri, artifact_root=str(settings.mlflow_artifacts))
+    keys = [key for asset in PRODUCT_ASSETS for key in asset.keys]
+    generated = f"made {time.strftime('%Y-%m-%d %H:%M')} from {root}"
+    pages = []
+    with _status_line() as status:
+        for number, flight_id in enumerate(wanted, 1):
+            try:
+                title = load_manifest(settings.flights_root / flight_id).name
+            except GaussianFusionError:
+                title = flight_id
+            page = flight_report_page(flight_id, title, root, instance, keys, mlflow,
+                                      link_base=lambda path: path.resolve().as_uri(),
+                                      progress=lambda section: status(f"report {number}/{len(wanted)} "
+                                                                      f"{flight_id}: {section}"))
+            target = args.output_dir / f"{flight_id}.html"
+            with atomic_path(target) as temporary:
+                temporary.write_text(page_html(page, generated), encoding="utf-8")
+            pages.append((page, target.name))
+            print(f"{target}: {len(page.sections)} sections, {target.stat().st_size / 1e6:.1f} MB")
+    with atomic_path(args.output_dir / "index.html") as temporary:
+        temporary.write_text(index_html(pages, generated), encoding="utf-8")
+    print(f"{args.output_dir / 'index.html'}: {len(pages)} flights")
+    return 0
+
+
+class _status_line:
+    """A one-line rich status on a terminal's stderr (nothing when stderr is piped); yields a
+    function that sets its text."""
+
+    def __enter__(self):
+        if not sys.stderr.isatty():
+            return lambda text: None
+        from rich.console import Console
+
+        self.status = Console(stderr=True).status("")
+        self.status.__enter__()
+        return self.status.update
+
+    def __exit__(self, *exc):
+        if hasattr(self, "status"):
+            self.status.__exit__(*exc)
+
+
+def _quiet_library_logs() -> None:
+    """Keep MLflow's and its database migrations' INFO lines (and Dagster's own) out of the terminal:
+    MLflow sets its loggers' level when imported, from ``MLFLOW_LOGGING_LEVEL``."""
+    import logging
+
+    os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")
+    for name in ("mlflow", "alembic", "dagster"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
+class _MaterializeProgress:
+    """Live progress of a materialize: on a terminal, a rich bar per flight (assets done of those
+    to run, elapsed time) with the running asset and its last logged line; piped, one line per
+    finished asset and per logged line, and a "still running" line after ``QUIET_SECONDS`` without
+    one. Called with each ``engine.StepProgress``."""
+
+    QUIET_SECONDS = 10.0
+
+    def __init__(self, started: float):
+        import threading
+
+        self.started = started
+        self.live = sys.stdout.isatty()
+        self.last_line, self.running = time.perf_counter(), None
+        self.stop = threading.Event()
+        self.watcher = threading.Thread(target=self._still_running, daemon=True)
+
+    def _still_running(self) -> None:
+        while not self.stop.wait(1.0):
+            quiet = time.perf_counter() - self.last_line
+            if self.running and quiet >= self.QUIET_SECONDS:
+                flight, asset, since = self.running
+                self._line(f"{flight} {asset}: still running ({time.perf_counter() - since:.0f} s)")
+
+    def _line(self, text: str) -> None:
+        self.last_line = time.perf_counter()
+        print(f"[{self.last_line - self.started:6.1f} s] {text}", flush=True)
+
+    def __enter__(self):
+        if not self.live:
+            self.watcher.start()
+        if self.live:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self.bar = Progress(TextColumn("{task.fields[flight]}"), BarColumn(), MofNCompleteColumn(),
+                                TimeElapsedColumn(), TextColumn("{task.description}"), transient=False)
+            self.bar.__enter__()
+            self.tasks = {}
+        return self
+
+    def __call__(self, event) -> None:
+        if event.kind == "started":
+            self.running = (event.flight_id, event.asset, time.perf_counter())
+        elif event.kind in ("materialized", "failed"):
+            self.running = None
+        if not self.live:
+            if event.kind in ("materialized", "failed"):
+                self._line(f"{event.flight_id} {event.done}/{event.total} {event.asset} {event.kind}")
+            elif event.kind == "planned":
+                self._line(f"{event.flight_id}: {event.total} assets to run")
+            elif event.kind == "message":
+                self._line(f"{event.flight_id} {event.asset}: {event.message.splitlines()[0]}")
+            return
+        if event.kind == "planned":
+            self.tasks[event.flight_id] = self.bar.add_task(
+                "up to date" if not event.total else "", total=max(event.total, 1), flight=event.flight_id,
+                completed=0 if event.total else 1)
+            return
+        task = self.tasks[event.flight_id]
+        if event.kind == "started":
+            self.bar.update(task, description=event.asset)
+        elif event.kind == "message":
+            self.bar.update(task, description=f"{event.asset}: {event.message.splitlines()[0][:70]}")
+        else:
+            done = event.done == event.total
+            self.bar.update(task, completed=event.done,
+                            description="done" if done else f"{event.asset} {event.kind}")
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        if self.live:
+            self.bar.__exit__(*exc)
 
 
 def _dagster_instance(dagster_home: Path):

@@ -8,9 +8,10 @@ stale and run those and everything downstream of them.
 
 from __future__ import annotations
 
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import dagster as dg
 from dagster._core.definitions.assets.graph.asset_graph import AssetGraph
@@ -53,6 +54,24 @@ class AssetOutcome:
     seconds: float
     error: str | None = None
     warnings: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class StepProgress:
+    """What a running materialize is doing, as it happens: ``kind`` is ``planned`` (the flight's
+    ``total`` assets to run are known), ``started`` / ``materialized`` / ``failed`` (one asset's
+    step), or ``message`` (a line the step logged, e.g. a training step); ``done`` of ``total``
+    assets of this flight are finished."""
+
+    flight_id: str
+    kind: str
+    asset: str
+    done: int
+    total: int
+    message: str = ""
+
+
+ProgressCallback = Callable[[StepProgress], None]
 
 
 def resources_for(settings: Settings) -> dict[str, object]:
@@ -118,20 +137,20 @@ def assets_to_run(instance: dg.DagsterInstance, flight_id: str,
 
 
 def materialize_flight(
-    instance: dg.DagsterInstance, settings: Settings, flight_id: str, groups: Sequence[str] | None = None
+    instance: dg.DagsterInstance, settings: Settings, flight_id: str, groups: Sequence[str] | None = None,
+    progress: ProgressCallback | None = None,
 ) -> list[AssetOutcome]:
-    """Observe a flight's sources and materialize what is missing or stale (in ``groups``)."""
+    """Observe a flight's sources and materialize what is missing or stale (in ``groups``),
+    telling ``progress`` each step's start and end and each line a step logs as it happens."""
     record_observations(instance, settings.flights_root, flight_id)
     keys = flight_asset_keys(groups)
     selection = assets_to_run(instance, flight_id, groups)
     outcomes = {key: AssetOutcome(flight_id, key.to_user_string(), "up to date", 0.0)
                 for key in keys if key not in selection}
+    if progress:
+        progress(StepProgress(flight_id, "planned", "", 0, len(selection)))
     if selection:
-        result = dg.materialize(ALL_ASSETS, instance=instance, resources=resources_for(settings),
-                                partition_key=flight_id, selection=selection, raise_on_error=False,
-                                tags={"gaussianfusion/flight": flight_id,
-                                      PRODUCTS_TAG: str(Path(settings.products_root).resolve())},
-                                run_config=QUIET_RUN)
+        result = _materialize_run(instance, settings, flight_id, selection, progress)
         step_seconds = {event.step_key: event.event_specific_data.duration_ms / 1000
                         for event in result.all_events if event.is_step_success}
         errors = {event.step_key: _error_line(event.step_failure_data.error)
@@ -161,6 +180,43 @@ def materialize_flight(
     return [outcomes[key] for key in keys]
 
 
+def _materialize_run(instance: dg.DagsterInstance, settings: Settings, flight_id: str,
+                     selection: Sequence[dg.AssetKey], progress: ProgressCallback | None):
+    """``dg.materialize`` of ``selection`` for one flight, in process, with a run id known
+    beforehand so that ``progress`` hears the run's events as the instance stores them."""
+    defs = dg.Definitions(assets=ALL_ASSETS, resources=resources_for(settings),
+                          jobs=[dg.define_asset_job(MATERIALIZE_JOB, selection=selection)])
+    run_id = str(uuid.uuid4())
+    if progress:
+        instance.add_event_listener(run_id, _progress_listener(flight_id, len(selection), progress))
+    return defs.resolve_job_def(MATERIALIZE_JOB).execute_in_process(
+        run_config=QUIET_RUN, instance=instance, partition_key=flight_id, raise_on_error=False, run_id=run_id,
+        tags={"gaussianfusion/flight": flight_id, PRODUCTS_TAG: str(Path(settings.products_root).resolve())})
+
+
+#: The in-process job a materialize runs (the runs' job name in the Dagster UI).
+MATERIALIZE_JOB = "materialize_flight"
+
+
+def _progress_listener(flight_id: str, total: int, progress: ProgressCallback):
+    done = 0
+
+    def listen(entry) -> None:
+        nonlocal done
+        event = entry.dagster_event
+        step = entry.step_key or ""
+        if event is None:
+            if entry.user_message and step:
+                progress(StepProgress(flight_id, "message", step, done, total, entry.user_message))
+        elif event.is_step_start:
+            progress(StepProgress(flight_id, "started", step, done, total))
+        elif event.is_step_success or event.is_step_failure:
+            done += 1
+            progress(StepProgress(flight_id, "materialized" if event.is_step_success else "failed", step, done, total))
+
+    return listen
+
+
 def _error_line(info) -> str:
     """One line for a failed step: the project's own error as it was raised (Dagster wraps it in a
     step execution error; its message leads with the exception's qualified class name), any
@@ -179,12 +235,13 @@ def _subclass_names(cls: type) -> set[str]:
 
 def materialize_flights(
     instance: dg.DagsterInstance, settings: Settings, flight_ids: Sequence[str] | None = None,
-    groups: Sequence[str] | None = None, on_wait=None,
+    groups: Sequence[str] | None = None, on_wait=None, progress: ProgressCallback | None = None,
 ) -> list[AssetOutcome]:
     """Register the flights under the flights root and materialize each requested one (only the
     assets of ``groups`` when given: ``integration``, ``change``, ``clustering``), holding the
     products root's lock (``on_wait()`` when another materialize holds it); first repair what a
-    killed run left there (``recover_products``) and mark its runs failed."""
+    killed run left there (``recover_products``) and mark its runs failed. ``progress`` hears
+    every step as it runs (``StepProgress``)."""
     available = discover_flights(settings.flights_root)
     wanted: Iterable[str] = available if flight_ids is None else flight_ids
     unknown = [flight_id for flight_id in wanted if flight_id not in available]
@@ -197,7 +254,7 @@ def materialize_flights(
         fail_orphaned_runs(instance, settings.products_root)
         register_flights(instance, settings.flights_root)
         for flight_id in wanted:
-            outcomes += materialize_flight(instance, settings, flight_id, groups)
+            outcomes += materialize_flight(instance, settings, flight_id, groups, progress)
     return outcomes
 
 

@@ -28,6 +28,7 @@ from gaussianfusion_assets.resources import MlflowTracker
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import GaussianFusionError
 from gaussianfusion_core.io import read_las, write_las
+from gaussianfusion_core.io.atomic import FOLDER_MODE
 
 
 #: A product set aside while its successor is swapped in: ``.<asset>.retired`` beside it.
@@ -36,19 +37,22 @@ RETIRED = ".retired"
 MLFLOW_RUN_ID = "mlflow_run_id"
 #: Byte products kept under their own name; read back as bytes. A name with a folder in it
 #: ("rgb_colmap/cameras.bin") is kept in that sub-folder (a COLMAP model is a folder of files).
-BYTES_SUFFIXES = (".safetensors", ".json", ".ply", ".spz", ".txt", ".bin")
+BYTES_SUFFIXES = (".safetensors", ".json", ".ply", ".spz", ".txt", ".bin", ".html")
 #: The part of a product that measures its run (seconds, peak RAM, points/s): ``timing.parquet`` or
 #: ``timing.json``. Every other file of a product is the same bytes for the same inputs and seeds.
 TIMING_PART = "timing"
+#: The report asset's page shows every stage's run measures, so it too differs from run to run.
+MEASURED_PRODUCTS = ("report",)
 
 
 def product_hashes(products_root: str | Path) -> dict[str, str]:
     """SHA-256 of every product file under ``products_root``, by path relative to it (sorted),
-    the run-measuring ``timing`` parts left out."""
+    the run-measuring ``timing`` parts and ``MEASURED_PRODUCTS`` left out."""
     import hashlib
 
     root = Path(products_root)
     files = sorted(path for path in root.rglob("*") if path.is_file() and path.stem != TIMING_PART
+                   and path.parent.name not in MEASURED_PRODUCTS
                    and not any(part.startswith(".") for part in path.relative_to(root).parts))
     return {path.relative_to(root).as_posix(): hashlib.sha256(path.read_bytes()).hexdigest() for path in files}
 
@@ -61,6 +65,7 @@ def write_product(folder: Path, asset: str, value: object) -> list[Path]:
     """Write an asset's value into ``folder`` atomically; returns the files written."""
     folder.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    os.chmod(staging, FOLDER_MODE)
     try:
         _write_parts(staging, folder, asset, value)
     except OSError as error:

@@ -16,19 +16,25 @@ def measured():
     process's peak RSS is reset first (``/proc/self/clear_refs``), so the peak is this block's;
     elsewhere it is the process's peak so far."""
     report: dict[str, float] = {}
-    try:
-        CLEAR_REFS.write_text("5")
-    except OSError:
-        pass
+    reset_peak()
     started = time.perf_counter()
     try:
         yield report
     finally:
         report["seconds"] = time.perf_counter() - started
-        report["peak_ram_mb"] = _peak_rss_mb()
+        report["peak_ram_mb"] = peak_rss_mb()
 
 
-def _peak_rss_mb() -> float:
+def reset_peak() -> None:
+    """Start the process's peak RSS afresh (Linux; elsewhere the peak stays the process's)."""
+    try:
+        CLEAR_REFS.write_text("5")
+    except OSError:
+        pass
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory (MB) since the last ``reset_peak`` (Linux), else of the process."""
     try:
         for line in STATUS.read_text().splitlines():
             if line.startswith("VmHWM:"):

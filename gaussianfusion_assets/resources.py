@@ -29,6 +29,15 @@ class MlflowTracker(dg.ConfigurableResource):
 
     tracking_uri: str
     artifact_root: str
+    #: Where ``make mlflow`` serves the UI (the report links a flight's experiment there).
+    ui_url: str = "http://127.0.0.1:5000"
+
+    def experiment_url(self, flight_id: str) -> str | None:
+        """The MLflow UI's page of a flight's experiment, or None when it has none yet."""
+        from mlflow.tracking import MlflowClient
+
+        experiment = MlflowClient(tracking_uri=self.tracking_uri).get_experiment_by_name(f"gaussianfusion/{flight_id}")
+        return f"{self.ui_url.rstrip('/')}/#/experiments/{experiment.experiment_id}/runs" if experiment else None
 
     def log_run(
         self,

@@ -33,6 +33,22 @@ ATTRIBUTE_UNITS: dict[str, str] = {
     "source_modality": "bit mask of contributing modalities: 1 lidar, 2 rgb, 4 thermal",
 }
 
+#: ASPRS standard point classes (LAS 1.4 R15, table 17); 19–63 reserved, 64–255 user definable.
+ASPRS_CLASSES: dict[int, str] = {
+    0: "never classified", 1: "unclassified", 2: "ground", 3: "low vegetation", 4: "medium vegetation",
+    5: "high vegetation", 6: "building", 7: "low point (noise)", 8: "reserved (model key point)", 9: "water",
+    10: "rail", 11: "road surface", 12: "reserved (overlap)", 13: "wire – guard", 14: "wire – conductor",
+    15: "transmission tower", 16: "wire-structure connector", 17: "bridge deck", 18: "high noise",
+}
+
+
+def asprs_class_name(code: int) -> str:
+    """The ASPRS name of a class code (``6`` → ``building``; 64+ → ``user class 64``)."""
+    code = int(code)
+    if code in ASPRS_CLASSES:
+        return ASPRS_CLASSES[code]
+    return f"user class {code}" if code >= 64 else f"reserved class {code}"
+
 
 @dataclass(frozen=True, eq=False)
 class PointCloud:

@@ -8,7 +8,7 @@ from typing import Sequence
 
 import numpy as np
 
-from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.cloud import PointCloud, asprs_class_name
 
 MAX_PLOTTED_POINTS = 200_000
 
@@ -43,7 +43,8 @@ def plan_view_png(cloud: PointCloud, title: str, seed: int = 0, attributes: Sequ
 
     dpi, inches = 110, 6
     marker = float(np.clip((inches * dpi) ** 2 / max(len(shown), 1) / (dpi / 72) ** 2, 0.3, 20))
-    figure, axes = plt.subplots(1, len(panels), figsize=(inches * len(panels), inches), squeeze=False)
+    legend_inches = 1.8 if any(name == "classification" for name, _ in panels) else 0.0
+    figure, axes = plt.subplots(1, len(panels), figsize=(inches * len(panels) + legend_inches, inches), squeeze=False)
     for axis, (name, values) in zip(axes[0], panels):
         if name == "colour":
             rgb = np.column_stack([shown.attrs[c][order] for c in ("red", "green", "blue")]).astype(float)
@@ -54,6 +55,8 @@ def plan_view_png(cloud: PointCloud, title: str, seed: int = 0, attributes: Sequ
             colours = plt.get_cmap("tab20")(np.mod(codes, 20))
             colours[codes < 0] = (0.6, 0.6, 0.6, 1.0)
             axis.scatter(x, y, c=colours, s=marker, linewidths=0)
+            if name == "classification":
+                _asprs_legend(axis, np.unique(codes), plt.get_cmap("tab20"))
         else:
             image = axis.scatter(x, y, c=values, s=marker, linewidths=0, cmap="viridis",
                                  vmin=0 if name == "confidence" else None, vmax=1 if name == "confidence" else None)
@@ -68,3 +71,12 @@ def plan_view_png(cloud: PointCloud, title: str, seed: int = 0, attributes: Sequ
     figure.savefig(buffer, format="png", dpi=dpi)
     plt.close(figure)
     return buffer.getvalue()
+
+
+def _asprs_legend(axis, codes: np.ndarray, colour_map) -> None:
+    """A legend naming each ASPRS class of the panel (``6 building``), in the panel's colours."""
+    from matplotlib.patches import Patch
+
+    handles = [Patch(color=colour_map(int(code) % 20), label=f"{int(code)} {asprs_class_name(code)}") for code in codes]
+    axis.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, frameon=False,
+                title="ASPRS class", title_fontsize=8)

@@ -34,6 +34,7 @@ from gaussianfusion_core.flight import (
 from gaussianfusion_core.register import RegistrationParams, RegistrationResult, estimate_spacing, register
 from gaussianfusion_core.io import Raster, raster_crs, read_cloud, read_raster
 from gaussianfusion_core.prep import local_shape
+from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.thermal import normalised_temperature
 from gaussianfusion_core.transfer import InterpolationParams, RasterSample, interpolate, sample_raster
 
@@ -57,16 +58,18 @@ class SensorClouds:
     models: dict[str, dict[str, bytes]] = field(default_factory=dict)
 
 
-def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams) -> SensorClouds:
+def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams,
+                       progress: Progress | None = None) -> SensorClouds:
     """Read each modality that comes as a cloud, or reconstruct it from its images (thermal frames
-    decoded with ``params.thermal``, georeferenced with ``params.altitude``); the manifest's CRS
-    fills in a missing one. A thermal cloud's ``tau`` is its ``temperature`` scaled over the
+    decoded with ``params.thermal``, georeferenced with ``params.altitude``; ``progress`` hears
+    each SfM stage as ``<modality> <stage>``); the manifest's CRS fills in a missing one. A thermal cloud's ``tau`` is its ``temperature`` scaled over the
     flight by ``params.tau_scale``."""
     clouds: dict[str, PointCloud] = {}
     frames, reports, models = {}, {}, {}
     for modality, spec in manifest.inputs.items():
         if spec.images is not None:
-            result = reconstruct_images(spec, params)
+            result = reconstruct_images(spec, params, progress=None if progress is None else (
+                lambda stage, done, total, loss, modality=modality: progress(f"{modality} {stage}", done, total, loss)))
             clouds[modality], frames[modality], models[modality] = result.cloud, result.frames, result.model_files
             reports[modality] = {"images": result.images, "registered": result.registered,
                                  "georeferenced": result.georeferenced, "message": result.message,
@@ -138,7 +141,8 @@ def change_against_previous_epoch(
     return m3c2(previous, current, default_core_points(previous, resolved), resolved)
 
 
-def reconstruct_images(spec: ModalityInput, params: SensorCloudsParams, seed: int = 0):
+def reconstruct_images(spec: ModalityInput, params: SensorCloudsParams, seed: int = 0,
+                       progress: Progress | None = None):
     """Structure from motion of an input's image folder, worked in a temporary folder; the SfmResult."""
     import tempfile
 
@@ -148,7 +152,8 @@ def reconstruct_images(spec: ModalityInput, params: SensorCloudsParams, seed: in
         raise InputError(spec.images, "image folder not found")
     with tempfile.TemporaryDirectory(prefix="gaussianfusion-sfm-") as work:
         return reconstruct(spec.images, Path(work), seed, params.tau_scale, spec.scale, spec.offset,
-                           params.thermal, params.altitude, params.takeoff_altitude, params.max_image_size)
+                           params.thermal, params.altitude, params.takeoff_altitude, params.max_image_size,
+                           progress)
 
 
 def reference_modality(clouds: dict[str, PointCloud]) -> str:

@@ -28,6 +28,7 @@ from gaussianfusion_core.cloud import PointCloud, in_common_crs
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.fine_alignment import KERNELS, METHODS, StageSettings, align_stage
 from gaussianfusion_core.prep import check_cloud, local_shape, voxel_downsample
+from gaussianfusion_core.progress import Progress
 
 FINE_METHODS = ("auto", *METHODS, "colored")
 MOTION_NAMES = ("rotation about x", "rotation about y", "rotation about z",
@@ -143,8 +144,11 @@ def register(
     params: RegistrationParams = RegistrationParams(),
     anchors: tuple[np.ndarray, np.ndarray] | None = None,
     pinned: np.ndarray | None = None,
+    progress: Progress | None = None,
 ) -> RegistrationResult:
-    """Register ``source`` onto ``target``; see the module text for the stages."""
+    """Register ``source`` onto ``target``; see the module text for the stages. ``progress``
+    hears each: ``coarse`` (0/1, 1/1) and ``fine`` (one unit per scale of the schedule)."""
+    report = progress or (lambda stage, done, total, loss: None)
     check_cloud(source, params.normal_k, "source cloud")
     check_cloud(target, params.normal_k, "target cloud")
     timings: dict[str, float] = {}
@@ -162,8 +166,10 @@ def register(
         if anchors is not None:
             relative, coarse = _to_relative(anchor_transform(*anchors), target.origin), "anchors"
         else:
+            report("coarse (FPFH + RANSAC)", 0, 1, None)
             relative, inliers = global_registration(source_xyz, target.xyz, spacing * params.global_voxel_factor,
                                                     params)
+            report("coarse (FPFH + RANSAC)", 1, 1, None)
             coarse = f"fpfh+ransac ({inliers} feature inliers)"
             if inliers < params.min_feature_inliers:
                 return _failed(f"no consistent feature matches ({inliers} inliers, at least "
@@ -172,7 +178,7 @@ def register(
         timings["coarse"] = time.perf_counter() - coarse_started
         fine_started = time.perf_counter()
         fine = _fine_method(params, source, target)
-        relative = refine(source, source_xyz, target, relative, spacing, params, fine)
+        relative = refine(source, source_xyz, target, relative, spacing, params, fine, report)
         timings["fine"] = time.perf_counter() - fine_started
     result = diagnose(source_xyz, target, target_tree, relative, spacing, params, coarse, fine, timings)
     timings["total"] = time.perf_counter() - started
@@ -286,11 +292,14 @@ def _fine_method(params: RegistrationParams, source: PointCloud, target: PointCl
 
 def refine(
     source: PointCloud, source_xyz: np.ndarray, target: PointCloud, initial: np.ndarray,
-    spacing: float, params: RegistrationParams, method: str,
+    spacing: float, params: RegistrationParams, method: str, progress: Progress | None = None,
 ) -> np.ndarray:
-    """Coarse-to-fine ICP from ``initial`` (4 × 4, target frame); returns the refined transform."""
+    """Coarse-to-fine ICP from ``initial`` (4 × 4, target frame); returns the refined transform.
+    ``progress`` hears ``fine (<method>)`` once per scale done."""
     current = initial
-    for scale in params.fine_scales:
+    for done, scale in enumerate(params.fine_scales):
+        if progress:
+            progress(f"fine ({method})", done, len(params.fine_scales), None)
         voxel = scale * spacing
         if method == "colored":
             current = _coloured_icp(source, source_xyz, target, current, voxel, params)
@@ -299,6 +308,8 @@ def refine(
         current = align_stage(source_xyz, target.xyz, current, StageSettings(
             method, voxel, params.correspondence_factor * voxel, params.covariance_k, params.kernel, width,
             translation_epsilon=1e-4 * spacing))
+    if progress:
+        progress(f"fine ({method})", len(params.fine_scales), len(params.fine_scales), None)
     return current
 
 

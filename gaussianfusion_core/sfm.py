@@ -38,6 +38,7 @@ import numpy as np
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.exif import ALTITUDE_MODES, FramePose, read_pose
+from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.thermal import (
     TauScale,
     ThermalFrame,
@@ -89,7 +90,8 @@ class SfmResult:
 def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
                 tau_scale: TauScale = TauScale(), tiff_scale: float | None = None,
                 tiff_offset: float = 0.0, thermal: ThermalParams = ThermalParams(),
-                altitude: str = "absolute", takeoff_altitude: float = 0.0, max_image_size: int = 0) -> SfmResult:
+                altitude: str = "absolute", takeoff_altitude: float = 0.0, max_image_size: int = 0,
+                progress: Progress | None = None) -> SfmResult:
     """Reconstruct ``images_dir`` into ``work_dir`` (COLMAP database, every model under
     ``models/``, the used one georeferenced in ``sparse/``).
 
@@ -98,8 +100,11 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
     ``tiff_scale``: °C = value × tiff_scale + tiff_offset. ``altitude``/``takeoff_altitude``: which
     altitude georeferencing uses (see the module). ``max_image_size`` (px, 0: full size): features
     are found on the images scaled down to at most this size (faster, fewer points). ``frames`` of
-    the result: one row per image (camera, radiometry, measurement parameters, pose, GPS residual)."""
+    the result: one row per image (camera, radiometry, measurement parameters, pose, GPS residual).
+    ``progress`` hears each stage (decode, features, matching, mapping image by image, georeference)."""
     import pycolmap
+
+    report = progress or (lambda stage, done, total, loss: None)
 
     images_dir, work_dir = Path(images_dir), Path(work_dir)
     paths = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES) \
@@ -113,6 +118,7 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
     prepared.mkdir(parents=True)
     if altitude not in ALTITUDE_MODES:
         raise InputError(images_dir, f"altitude must be one of {', '.join(ALTITUDE_MODES)}, got {altitude!r}")
+    report("decode", 0, len(paths), None)
     frames = _thermal_frames(paths, tiff_scale, tiff_offset, thermal)
     names = _prepare_images(paths, frames, prepared)
     timings["decode"] = time.perf_counter() - started
@@ -121,6 +127,7 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
     pycolmap.set_random_seed(seed)
     database = work_dir / "database.db"
     step = time.perf_counter()
+    report("features", 0, len(paths), None)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = SFM_THREADS
     if max_image_size:
@@ -132,6 +139,7 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
         {path: read_pose(path.read_bytes()) for path in paths}
     step = time.perf_counter()
     plan = matching_plan([poses[path] for path in paths], positions_reach_colmap=not frames)
+    report(f"matching ({plan['method']})", 0, len(paths), None)
     _match(pycolmap, database, plan)
     timings["matching"] = time.perf_counter() - step
     step = time.perf_counter()
@@ -140,7 +148,16 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
     mapping.random_seed = seed
     for name, value in MAPPING_OPTIONS.items():
         setattr(mapping.mapper, name, value)
-    reconstructions = pycolmap.incremental_mapping(database, prepared, work_dir / "colmap", mapping)
+    placed = 0
+
+    def next_image() -> None:
+        nonlocal placed
+        placed += 1
+        report("mapping (images placed)", min(placed, len(paths)), len(paths), None)
+
+    report("mapping (images placed)", 0, len(paths), None)
+    reconstructions = pycolmap.incremental_mapping(database, prepared, work_dir / "colmap", mapping,
+                                                   next_image_callback=next_image)
     timings["mapping"] = time.perf_counter() - step
     if not reconstructions:
         raise InputError(images_dir, f"structure from motion registered no image pair ({plan['method']} matching; "
@@ -152,6 +169,7 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
     reconstruction.write_text(str(text_model))
 
     step = time.perf_counter()
+    report("georeference", 0, 1, None)
     model = _read_text_model(text_model)
     by_name = dict(zip(names, paths))
     positions = _gps_positions([poses[by_name[name]] for name in model["names"]], altitude, takeoff_altitude)

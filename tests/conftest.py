@@ -88,3 +88,25 @@ def derived_thermal_cloud(path: Path, motion=None, seed: int = 4):
     half = PointCloud(half.xyz, half.origin, half.crs, {"temperature": temperature})
     write_las(half if motion is None else half.transform(motion), path)
     return half
+
+
+@pytest.fixture(scope="session")
+def lund_flight(tmp_path_factory):
+    """Every asset of the lund flight (29 real photos: SfM, splats fitted to posed frames, the
+    report), materialized once per session into fresh stores with a persistent Dagster instance
+    (the UIs read it). Yields ``(settings, instance)``."""
+    import dagster as dg
+
+    from gaussianfusion_assets.engine import materialize_flights
+    from gaussianfusion_assets.settings import Settings
+
+    folder = tmp_path_factory.mktemp("lund-stores")
+    settings = Settings(FLIGHTS, folder / "products", folder / "dagster", f"sqlite:///{folder / 'mlflow.db'}",
+                        folder / "artifacts")
+    settings.dagster_home.mkdir()
+    shutil.copyfile(FIXTURES.parent / "dagster.yaml", settings.dagster_home / "dagster.yaml")
+    with dg.DagsterInstance.from_config(str(settings.dagster_home)) as instance:
+        outcomes = materialize_flights(instance, settings, ["lund"])
+        failed = [outcome for outcome in outcomes if outcome.status != "materialized"]
+        assert not failed, failed
+        yield settings, instance

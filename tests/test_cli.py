@@ -61,8 +61,8 @@ def test_colorize_to_ply_keeps_lidar_dimensions(tmp_path):
     out = tmp_path / "autzen.ply"
     assert main(["colorize", str(AUTZEN_LAS), str(AUTZEN_JPG), "-o", str(out)]) == 0
     header = out.read_bytes()[:2000].decode("ascii", "replace")
-    assert "property double x" in header and "property float confidence" in header
-    assert "property ushort intensity" in header
+    assert "property double x" in header and "property float scalar_confidence" in header
+    assert "property ushort scalar_intensity" in header
 
 
 @pytest.mark.parametrize("args, message", [
@@ -297,3 +297,52 @@ def test_sfm_writes_the_colmap_model_the_cloud_and_a_report(tmp_path, capsys):
     points = np.array([point.xyz for point in model.reconstruction.points3D.values()]) + model.origin
     distances, _ = cKDTree(np.column_stack([cloud.x, cloud.y, cloud.z])).query(points)
     assert len(points) == len(cloud.points) and distances.max() < 0.01
+
+
+def _on_a_terminal(command: list[str]) -> tuple[int, str, str]:
+    """Run ``command`` with its stderr on a pseudo-terminal (as in an interactive shell) and its
+    stdout piped; returns the exit code, what stdout got and what the terminal showed."""
+    import os
+    import pty
+    import threading
+
+    leader, follower = pty.openpty()
+    shown = bytearray()
+
+    def drain():
+        while True:
+            try:
+                chunk = os.read(leader, 4096)
+            except OSError:
+                return
+            if not chunk:
+                return
+            shown.extend(chunk)
+
+    reader = threading.Thread(target=drain, daemon=True)
+    reader.start()
+    process = subprocess.run(command, stdout=subprocess.PIPE, stderr=follower, timeout=300)
+    os.close(follower)
+    reader.join(10)
+    os.close(leader)
+    return process.returncode, process.stdout.decode(), shown.decode(errors="replace")
+
+
+def test_register_draws_a_progress_bar_on_a_terminal_and_none_when_piped_or_with_json(tmp_path):
+    from gaussianfusion_core.io import read_cloud, write_las
+    from tests.test_register import random_halves, random_motion
+
+    rng = np.random.default_rng(3)
+    tile = read_cloud(IGN_LAZ).subsample(20_000, seed=3)
+    target, source = random_halves(tile, rng)
+    write_las(target, tmp_path / "target.laz")
+    write_las(source.transform(random_motion(source, rng)), tmp_path / "source.laz")
+    command = [sys.executable, "-m", "gaussianfusion_assets.cli", "register", str(tmp_path / "source.laz"),
+               str(tmp_path / "target.laz")]
+    code, out, terminal = _on_a_terminal(command)
+    assert code == 0 and "register coarse (FPFH + RANSAC)" in terminal and "register fine" in terminal
+    code, out, terminal = _on_a_terminal([*command, "--json"])
+    assert code == 0 and "register coarse" not in terminal
+    assert json.loads(out)["verdict"] == "converged"
+    piped = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert piped.returncode == 0 and "register coarse" not in piped.stderr

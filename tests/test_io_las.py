@@ -164,7 +164,7 @@ def test_unknown_colour_is_zero_with_a_colour_known_flag_and_reads_back_as_nan(t
             assert np.isnan(back.attrs[name][unknown]).all()
             np.testing.assert_allclose(back.attrs[name][~unknown], cloud.attrs[name][~unknown], atol=1 / 255)
     ply_header = (tmp_path / "out.ply").read_bytes().split(b"end_header")[0]
-    assert b"property uchar colour_known" in ply_header
+    assert b"property uchar scalar_colour_known" in ply_header  # a scalar field in CloudCompare
 
 
 @pytest.mark.parametrize("field, value, problem", [
@@ -183,3 +183,16 @@ def test_a_header_claiming_far_more_than_the_file_holds_is_refused_at_once(tmp_p
     path.write_bytes(bytes(data))
     with pytest.raises(InputError, match=problem):
         read_cloud(path)
+
+
+def test_a_written_product_gets_the_mode_of_any_file_the_user_writes_not_a_private_temporary_one(tmp_path):
+    """The temporary file is private (mkstemp: 0o600); the product takes the umask's mode, so a
+    shared products root stays readable by the group."""
+    import os
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    written = write_cloud(read_cloud(IGN_LAZ).subsample(100, seed=0), tmp_path / "product.laz")
+    assert oct(written.stat().st_mode & 0o777) == oct(plain.stat().st_mode & 0o777) == oct(0o666 & ~mask)

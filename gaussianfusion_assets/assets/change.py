@@ -1,6 +1,5 @@
 """The change group: M3C2 distances of the LiDAR against its previous epoch (``change_distances``)."""
 
-import time
 
 import dagster as dg
 import numpy as np
@@ -13,6 +12,7 @@ from gaussianfusion_assets.assets.common import (
     empty_product,
     params_source_name,
     report,
+    step_started,
 )
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
 from gaussianfusion_core.cloud import PointCloud
@@ -30,7 +30,7 @@ def change_distances(
     context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
     aligned_clouds: dict[str, PointCloud],
 ) -> PointCloud:
-    started = time.perf_counter()
+    started = step_started()
     manifest = flights.manifest(context.partition_key)
     change = change_against_previous_epoch(manifest, aligned_clouds, manifest.params("change_distances"))
     if change is None:

@@ -6,7 +6,6 @@ gives empty products that say so, all the way down.
 """
 
 import json
-import time
 
 import dagster as dg
 import numpy as np
@@ -20,6 +19,7 @@ from gaussianfusion_assets.assets.common import (
     laz_bytes,
     params_source_name,
     report,
+    step_started,
 )
 from gaussianfusion_assets.io_manager import TIMING_PART
 from gaussianfusion_assets.measure import measured
@@ -49,7 +49,7 @@ def embeddings_asset(encoder: str) -> dg.AssetsDefinition:
     )
     def embeddings(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                    fused_cloud: PointCloud, **model: dict) -> dict:
-        started = time.perf_counter()
+        started = step_started()
         manifest = flights.manifest(context.partition_key)
         trained = None
         if spec.learned:
@@ -86,7 +86,7 @@ def clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
     )
     def clusters(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                  fused_cloud: PointCloud, embedded: dict[str, pd.DataFrame]) -> dict:
-        started = time.perf_counter()
+        started = step_started()
         manifest = flights.manifest(context.partition_key)
         embedding, timing = embedded[EMBEDDING], embedded[TIMING]
         if embedding.empty:
@@ -129,7 +129,7 @@ CLUSTERS = [clusters_asset(encoder, method) for encoder in ENCODERS for method i
 )
 def clustering_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                        **clusters: dict[str, pd.DataFrame]) -> dict[str, pd.DataFrame]:
-    started = time.perf_counter()
+    started = step_started()
     manifest = flights.manifest(context.partition_key)
     made = [clusters[asset.key.path[-1]] for asset in CLUSTERS if not clusters[asset.key.path[-1]]["metrics"].empty]
     tables = {part: pd.concat([parts[part] for parts in made], ignore_index=True) if made else pd.DataFrame()
@@ -156,7 +156,7 @@ def projections_asset(encoder: str) -> dg.AssetsDefinition:
     )
     def projections(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                     fused_cloud: PointCloud, embedding: pd.DataFrame, **clusters: PointCloud) -> dict:
-        started = time.perf_counter()
+        started = step_started()
         manifest = flights.manifest(context.partition_key)
         if embedding.empty:
             context.add_output_metadata({"note": f"no {encoder} embedding: nothing to project"})

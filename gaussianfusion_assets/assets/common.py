@@ -12,6 +12,7 @@ import dagster as dg
 import numpy as np
 
 from gaussianfusion_assets.io_manager import MLFLOW_RUN_ID
+from gaussianfusion_assets.measure import peak_rss_mb, reset_peak
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, params_json
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.cluster import CLUSTERERS
@@ -43,14 +44,14 @@ INPUTS_SOURCE = "flight_inputs"
 #: (integration_metrics 5); M3C2 cores with < 2 points on a side undefined, not insignificant (change_distances 3).
 #: Reproducible bytes: run measures in timing parts only (encoder_* 3, learned embeddings 5, clusters 5,
 #: clustering_metrics 5, splats_optimised 3); SPZ without a gzip time stamp (splats 2); fine alignment
-#: with fixed-order sums (aligned_clouds 5).
+#: with fixed-order sums (aligned_clouds 5). Issue 13: the plan views name the ASPRS classes (clusters 6).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "3" for name in LEARNED},
                  **{f"embeddings_{encoder}": "5" if encoder in LEARNED else "3" for encoder in ENCODERS},
-                 **{f"clusters_{encoder}_{method}": "5" for encoder in ENCODERS for method in CLUSTERERS},
+                 **{f"clusters_{encoder}_{method}": "6" for encoder in ENCODERS for method in CLUSTERERS},
                  "clustering_metrics": "5", **{f"projections_{encoder}": "3" for encoder in ENCODERS},
-                 "splats": "2", "renders": "3", "splats_optimised": "3", "render_metrics": "2"}
+                 "splats": "2", "renders": "3", "splats_optimised": "3", "render_metrics": "2", "report": "1"}
 #: The metadata key of what a user should know about a product that is not an error (one line each):
 #: the command line prints them after its summary.
 WARNINGS = "warnings"
@@ -117,6 +118,24 @@ SOURCE_ASSETS = [
 ]
 
 
+def log_progress(context: dg.AssetExecutionContext, label: str, seconds: float = 3.0):
+    """A core ``Progress`` callback that logs into the run (a Dagster log event, which the command
+    line shows live) at most every ``seconds`` per stage, and at each stage's end."""
+    from gaussianfusion_core.progress import throttled
+
+    def log(stage: str, done: int, total: int, loss: float | None) -> None:
+        context.log.info(f"{label} {stage}: {done}/{total}" + (f", loss {loss:.4f}" if loss is not None else ""))
+
+    return throttled(log, seconds)
+
+
+def step_started() -> float:
+    """Mark a step's start: the clock ``report`` measures seconds from, and the peak RSS it
+    reports (``peak_ram_mb``) started afresh."""
+    reset_peak()
+    return time.perf_counter()
+
+
 def report(
     context: dg.AssetExecutionContext,
     mlflow: MlflowTracker,
@@ -132,22 +151,46 @@ def report(
 ) -> None:
     """Dagster metadata and one MLflow run (named after the asset) for a finished stage: the
     stage's settings (``settings``, default the manifest's ``[stage]``) as parameters, ``metrics``
-    plus the seconds since ``started``, ``curves`` as step metrics, ``artifacts`` as files. The
-    run's id goes into the metadata (``mlflow_run_id``); the IO manager ends the run FINISHED once
-    the product is written, FAILED if it is not — so the last thing an asset does is this call."""
+    plus the seconds since ``started`` (``step_started``) and the step's peak RSS, ``curves`` as
+    step metrics, ``artifacts`` as files. The run's id goes into the metadata (``mlflow_run_id``),
+    and each PNG artifact as a figure (``figure_markdown``, keyed by its name less the asset's:
+    ``plan_view``); the IO manager ends the run FINISHED once the product is written, FAILED if it
+    is not — so the last thing an asset does is this call."""
     asset = context.asset_key.path[-1]
     seconds = time.perf_counter() - started
-    metrics = {**metrics, "seconds": seconds}
+    metrics = {**metrics, "seconds": seconds, "peak_ram_mb": peak_rss_mb()}
     settings = manifest.settings(stage) if settings is None else settings
     params = flat(stage, settings)
     params["inputs_fingerprint"] = inputs_fingerprint(manifest)[:16]
     params.update(extra_params or {})
+    figures = {name.removesuffix(".png").removeprefix(f"{asset}_"): figure_markdown(content, name)
+               for name, content in (artifacts or {}).items() if name.endswith(".png")}
     run_id = mlflow.log_run(
         manifest.flight_id, asset, params, metrics,
         tags={"code_version": CODE_VERSIONS[asset], "dagster_run_id": context.run.run_id},
         artifacts={f"{stage}_params.json": params_json(settings), **(artifacts or {})}, curves=curves,
     )
-    context.add_output_metadata({**metrics, **(extra_metadata or {}), MLFLOW_RUN_ID: run_id})
+    context.add_output_metadata({**metrics, **figures, **(extra_metadata or {}), MLFLOW_RUN_ID: run_id})
+
+
+#: The longest side (px) of a figure shown in the Dagster UI; the product keeps the full figure.
+FIGURE_THUMBNAIL_PX = 560
+
+
+def figure_markdown(png: bytes, caption: str) -> dg.MetadataValue:
+    """A figure for the Dagster UI: markdown holding a JPEG thumbnail as a data URI (about 20 kB,
+    so the instance's event log stays small), which the asset's metadata shows as the image."""
+    import base64
+    import io
+
+    from PIL import Image
+
+    with Image.open(io.BytesIO(png)) as image:
+        image.thumbnail((FIGURE_THUMBNAIL_PX, FIGURE_THUMBNAIL_PX))
+        buffer = io.BytesIO()
+        image.convert("RGB").save(buffer, format="JPEG", quality=82)
+    data = base64.b64encode(buffer.getvalue()).decode("ascii")
+    return dg.MetadataValue.md(f"![{caption}](data:image/jpeg;base64,{data})")
 
 
 def flat(prefix: str, settings: dict) -> dict:

@@ -6,11 +6,17 @@ not enabled is a ``model.json`` that says so.
 """
 
 import json
-import time
 
 import dagster as dg
 
-from gaussianfusion_assets.assets.common import CODE_VERSIONS, FLIGHTS, encoder_source_name, report
+from gaussianfusion_assets.assets.common import (
+    CODE_VERSIONS,
+    FLIGHTS,
+    encoder_source_name,
+    log_progress,
+    report,
+    step_started,
+)
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.encoders import ENCODERS, LEARNED, training
@@ -35,14 +41,14 @@ def encoder_asset(name: str) -> dg.AssetsDefinition:
     )
     def encoder(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                 fused_cloud: PointCloud) -> dict:
-        started = time.perf_counter()
+        started = step_started()
         manifest = flights.manifest(context.partition_key)
         if name not in manifest.params("encoders").enabled:
             card = not_enabled_card(name)
             context.add_output_metadata({"note": card["note"]})
             return {"model.json": json.dumps(card).encode()}
         trained = training.train(spec, manifest.params("encoders").params(name), fused_cloud,
-                                 progress=_progress(context, name))
+                                 progress=log_progress(context, name))
         card = dict(trained.card, enabled=True)
         trained.card = card
         files = {"weights.safetensors": training.weights_bytes(trained), "model.json": training.card_bytes(trained),
@@ -55,14 +61,6 @@ def encoder_asset(name: str) -> dg.AssetsDefinition:
         return files
 
     return encoder
-
-
-def _progress(context: dg.AssetExecutionContext, name: str):
-    """Training progress into the run's log, every tenth of the steps."""
-    def progress(stage: str, done: int, total: int, loss: float | None) -> None:
-        if stage == "training" and (done == total or done % max(1, total // 10) == 0):
-            context.log.info(f"{name}: step {done}/{total}, loss {loss:.4f}")
-    return progress
 
 
 ENCODER_ASSETS = [encoder_asset(name) for name in LEARNED]

@@ -5,7 +5,6 @@ thin call into ``gaussianfusion_core``.
 """
 
 import json
-import time
 
 import dagster as dg
 import pandas as pd
@@ -17,8 +16,10 @@ from gaussianfusion_assets.assets.common import (
     INPUTS_SOURCE,
     WARNINGS,
     empty_product,
+    log_progress,
     params_source_name,
     report,
+    step_started,
 )
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
 from gaussianfusion_core.cloud import PointCloud
@@ -47,9 +48,9 @@ from gaussianfusion_core.integrate import (
                 "model of its cameras and poses.",
 )
 def sensor_clouds(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker) -> dict:
-    started = time.perf_counter()
+    started = step_started()
     manifest = flights.manifest(context.partition_key)
-    sensors = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
+    sensors = read_sensor_clouds(manifest, manifest.params("sensor_clouds"), log_progress(context, "SfM"))
     tables = {f"{modality}_frames": pd.DataFrame(rows) for modality, rows in sensors.frames.items()}
     metrics = {f"{modality}_points": len(cloud) for modality, cloud in sensors.clouds.items()}
     metadata, artifacts = {}, {}
@@ -93,7 +94,7 @@ def aligned_clouds(
     context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
     sensor_clouds: dict[str, PointCloud],
 ) -> dict:
-    started = time.perf_counter()
+    started = step_started()
     manifest = flights.manifest(context.partition_key)
     aligned, results = align_sensor_clouds(sensor_clouds, manifest.params("aligned_clouds"))
     metrics: dict[str, float] = {"reference_points": len(aligned[reference_modality(sensor_clouds)])}
@@ -137,7 +138,7 @@ def fused_cloud(
     context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
     aligned_clouds: dict[str, PointCloud],
 ) -> PointCloud:
-    started = time.perf_counter()
+    started = step_started()
     manifest = flights.manifest(context.partition_key)
     fused = fuse(manifest, aligned_clouds, manifest.params("fused_cloud"))
     _fused_report(context, mlflow, manifest, started, fused, "fused cloud")
@@ -159,7 +160,7 @@ def fused_combination_asset(combination: str) -> dg.AssetsDefinition:
         context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
         aligned_clouds: dict[str, PointCloud],
     ) -> PointCloud:
-        started = time.perf_counter()
+        started = step_started()
         manifest = flights.manifest(context.partition_key)
         reason = unsupported_reason(manifest, modalities)
         if reason is not None:
@@ -189,7 +190,7 @@ def integration_metrics(
     fused_rgb_thermal: PointCloud, fused_rgb_lidar: PointCloud, fused_thermal_lidar: PointCloud,
     fused_rgb_thermal_lidar: PointCloud,
 ):
-    started = time.perf_counter()
+    started = step_started()
     manifest = flights.manifest(context.partition_key)
     made = {"rgb_thermal": fused_rgb_thermal, "rgb_lidar": fused_rgb_lidar, "thermal_lidar": fused_thermal_lidar,
             "rgb_thermal_lidar": fused_rgb_thermal_lidar}

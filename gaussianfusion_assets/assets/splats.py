@@ -10,14 +10,20 @@ and SSIM on the held-out frames, init-only against optimised). MLflow logs the f
 
 import json
 import tempfile
-import time
 from pathlib import Path
 
 import dagster as dg
 import numpy as np
 import pandas as pd
 
-from gaussianfusion_assets.assets.common import CODE_VERSIONS, FILES_ONLY, FLIGHTS, params_source_name, report
+from gaussianfusion_assets.assets.common import (
+    CODE_VERSIONS,
+    FILES_ONLY,
+    FLIGHTS,
+    params_source_name,
+    report,
+    step_started,
+)
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
@@ -42,7 +48,7 @@ CLUSTER_COLOURING = "clusters_geometric_kmeans"  # the clustering whose labels t
 )
 def splats(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
            fused_cloud: PointCloud) -> dict:
-    started = time.perf_counter()
+    started = step_started()
     manifest = flights.manifest(context.partition_key)
     made = splats_from_cloud(fused_cloud, manifest.params("splats"))
     files = {name: _splat_bytes(made, name) for name in ("splats.ply", "splats.spz")}
@@ -68,7 +74,7 @@ def splats(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: 
 def renders(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
             fused_cloud: PointCloud, splat_files: dict, clustered: PointCloud, sensor_files: dict,
             aligned_files: dict) -> dict:
-    started = time.perf_counter()
+    started = step_started()
     manifest = flights.manifest(context.partition_key)
     params = manifest.params("renders")
     made = _splats_of(splat_files["splats.ply"])
@@ -133,7 +139,7 @@ def _flight_frames(manifest, modality: str, model: ColmapModel, made, params):
 )
 def splats_optimised(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                      splat_files: dict, sensor_files: dict, aligned_files: dict) -> dict:
-    started = time.perf_counter()
+    started = step_started()
     manifest = flights.manifest(context.partition_key)
     params = manifest.params("splats_optimised")
     made = _splats_of(splat_files["splats.ply"])
@@ -176,7 +182,7 @@ def splats_optimised(context: dg.AssetExecutionContext, flights: FlightsResource
 )
 def render_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                    splat_files: dict, optimised_files: dict, sensor_files: dict, aligned_files: dict) -> dict:
-    started = time.perf_counter()
+    started = step_started()
     manifest = flights.manifest(context.partition_key)
     params = manifest.params("splats_optimised")
     made = _splats_of(splat_files["splats.ply"])

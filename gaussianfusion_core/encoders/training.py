@@ -26,7 +26,6 @@ import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -37,11 +36,10 @@ from gaussianfusion_core.encoders.registry import EncoderSpec
 from gaussianfusion_core.encoders.tokenise import Tokens, tokenise
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.features import _attribute_columns, standardised
+from gaussianfusion_core.progress import Progress
 
 EMBED_CHUNK = 64  # patches per forward pass when embedding
 METADATA_KEY = "gaussianfusion"  # the safetensors metadata entry describing the weights
-#: Called as progress(stage, done, total, loss or None).
-Progress = Callable[[str, int, int, "float | None"], None]
 
 
 @dataclass

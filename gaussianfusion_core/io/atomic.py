@@ -9,6 +9,18 @@ from pathlib import Path
 from typing import Iterator
 
 
+def _process_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+#: The modes a plain ``open`` would give (files 0o666, folders 0o777, less the umask): temporary
+#: files and folders are created private (0o600 / 0o700), which a shared products root cannot read.
+FILE_MODE = 0o666 & ~_process_umask()
+FOLDER_MODE = 0o777 & ~_process_umask()
+
+
 @contextlib.contextmanager
 def atomic_path(target: str | Path) -> Iterator[Path]:
     """Yield a temporary path with the target's suffix; rename it onto ``target`` on success.
@@ -24,6 +36,7 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
     temporary_path = Path(temporary)
     try:
         yield temporary_path
+        os.chmod(temporary_path, FILE_MODE)
         os.replace(temporary_path, target)
     finally:
         temporary_path.unlink(missing_ok=True)
