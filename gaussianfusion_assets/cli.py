@@ -236,6 +236,8 @@ def _parser() -> argparse.ArgumentParser:
         description="Pages open from file:// with no server and no network; product links point at the products root.")
     report.add_argument("flights", nargs="*", metavar="FLIGHT", help="flight ids (default every flight with products)")
     report.add_argument("-o", "--output-dir", type=Path, required=True, help="gets <flight>.html and index.html")
+    report.add_argument("--force", action="store_true",
+                        help="rebuild every page (default: a page newer than all its flight's products is kept)")
     report.set_defaults(run=_report)
     return parser
 
@@ -819,7 +821,7 @@ def _report(args) -> int:
     from gaussianfusion_assets.settings import settings_from_environment
     from gaussianfusion_core.flight import load_manifest
     from gaussianfusion_core.io.atomic import atomic_path
-    from gaussianfusion_core.report import index_html, page_html
+    from gaussianfusion_core.report import index_html, page_html, page_summary
 
     settings = settings_from_environment()
     root = settings.products_root
@@ -835,26 +837,41 @@ def _report(args) -> int:
     mlflow = MlflowTracker(tracking_uri=settings.mlflow_tracking_uri, artifact_root=str(settings.mlflow_artifacts))
     keys = [key for asset in PRODUCT_ASSETS for key in asset.keys]
     generated = f"made {time.strftime('%Y-%m-%d %H:%M')} from {root}"
-    pages = []
+    pages, rebuilt = [], 0
     with _status_line() as status:
         for number, flight_id in enumerate(wanted, 1):
             try:
                 title = load_manifest(settings.flights_root / flight_id).name
             except GaussianFusionError:
                 title = flight_id
+            target = args.output_dir / f"{flight_id}.html"
+            if not args.force and _page_is_current(target, root / flight_id):
+                pages.append((page_summary(flight_id, title, root / flight_id), target.name))
+                print(f"{target}: up to date")
+                continue
             page = flight_report_page(flight_id, title, root, instance, keys, mlflow,
                                       link_base=lambda path: path.resolve().as_uri(),
                                       progress=lambda section: status(f"report {number}/{len(wanted)} "
                                                                       f"{flight_id}: {section}"))
-            target = args.output_dir / f"{flight_id}.html"
             with atomic_path(target) as temporary:
                 temporary.write_text(page_html(page, generated), encoding="utf-8")
             pages.append((page, target.name))
+            rebuilt += 1
             print(f"{target}: {len(page.sections)} sections, {target.stat().st_size / 1e6:.1f} MB")
-    with atomic_path(args.output_dir / "index.html") as temporary:
-        temporary.write_text(index_html(pages, generated), encoding="utf-8")
+    index = args.output_dir / "index.html"
+    if rebuilt or not index.is_file() or args.force:
+        with atomic_path(index) as temporary:
+            temporary.write_text(index_html(pages, generated), encoding="utf-8")
     print(f"{args.output_dir / 'index.html'}: {len(pages)} flights")
     return 0
+
+
+def _page_is_current(page: Path, products: Path) -> bool:
+    """Whether ``page`` was written after every product file of its flight (as ``make`` decides)."""
+    if not page.is_file():
+        return False
+    newest = max((path.stat().st_mtime for path in products.rglob("*") if path.is_file()), default=0.0)
+    return page.stat().st_mtime >= newest
 
 
 class _status_line:

@@ -556,6 +556,11 @@ def flight_page(flight_id: str, title: str, products: Path, *, stage_costs: pd.D
         if progress:
             progress(name)
         sections.append(build())
+    return FlightPage(flight_id, title, tuple(sections), page_summary(flight_id, title, products).summary)
+
+
+def page_summary(flight_id: str, title: str, products: Path) -> FlightPage:
+    """A page with no sections, only the summary the index shows: modalities and fused points."""
     summary = {"modalities": ", ".join(path.stem for path in _modality_files(products / "sensor_clouds")) or "—"}
     fused = products / "fused_cloud" / "fused_cloud.laz"
     if fused.is_file():
@@ -563,7 +568,7 @@ def flight_page(flight_id: str, title: str, products: Path, *, stage_costs: pd.D
 
         with laspy.open(fused) as reader:
             summary["fused points"] = f"{reader.header.point_count:,}"
-    return FlightPage(flight_id, title, tuple(sections), summary)
+    return FlightPage(flight_id, title, (), summary)
 
 
 STYLE = """

@@ -135,9 +135,16 @@ def test_materialize_prints_the_summary_and_reports_up_to_date_on_the_second_run
     assert main(args) == 0
     first = capsys.readouterr().out
     assets = len([asset for asset in FLIGHT_ASSETS if asset.group_names_by_key[asset.key] in ("integration", "change")])
-    assert first.count("materialized") == assets and "Dagster instance" in first and "MLflow store" in first
+    table_rows = [line for line in first.splitlines() if line.startswith("│")]
+    assert sum("│ materialized │" in line for line in table_rows) == assets
+    assert "Dagster instance" in first and "MLflow store" in first
+    # piped, the progress came first: one line per finished asset, numbered
+    progress = [line for line in first.splitlines() if line.startswith("[") and line.endswith(" materialized")]
+    assert len(progress) == assets and progress[-1].split()[-3] == f"{assets}/{assets}"
     assert main(args) == 0
-    assert capsys.readouterr().out.count("up to date") == assets
+    second = capsys.readouterr().out
+    assert sum("│ up to date │" in line for line in second.splitlines()) == assets
+    assert "autzen: 0 assets to run" in second
     assert main(["materialize", "--flights-root", str(flights_root), "--flight", "nope"]) == 2
     assert "nope: no such flight" in capsys.readouterr().err
 
@@ -346,3 +353,15 @@ def test_register_draws_a_progress_bar_on_a_terminal_and_none_when_piped_or_with
     assert json.loads(out)["verdict"] == "converged"
     piped = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert piped.returncode == 0 and "register coarse" not in piped.stderr
+
+
+def test_a_piped_materialize_prints_progress_and_keeps_library_log_lines_out(tmp_path, flights_root):
+    """A fresh process (MLflow creates its database and logs it at INFO) into fresh stores."""
+    from gaussianfusion_assets.settings import store_environment
+
+    command = [sys.executable, "-m", "gaussianfusion_assets.cli", "materialize", "--flights-root", str(flights_root),
+               "--flight", "autzen", "--group", "integration"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300, env=store_environment(tmp_path))
+    assert done.returncode == 0, done.stderr
+    assert "autzen: 8 assets to run" in done.stdout and "autzen 8/8" in done.stdout
+    assert "INFO" not in done.stderr and "mlflow" not in done.stderr.lower(), done.stderr

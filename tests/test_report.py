@@ -2,6 +2,7 @@
 (made by the ``report`` asset and by ``gaussianfusion report``) with every section and nothing
 fetched from a network."""
 
+import os
 import re
 from html.parser import HTMLParser
 
@@ -103,6 +104,16 @@ def test_the_report_command_writes_a_page_per_flight_and_an_index_linking_them(l
     assert costs.count("<tr>") - 1 == len([key for key in instance.get_asset_keys()
                                           if instance.get_latest_materialization_event(key) and key.path[-1] != "report"])
     assert "lund.html" in capsys.readouterr().out
+    # run again: the page is newer than every product, so it is kept; a changed product rebuilds it
+    written = (tmp_path / "site" / "lund.html").stat().st_mtime_ns
+    assert main(["report", "-o", str(tmp_path / "site")]) == 0
+    assert "lund.html: up to date" in capsys.readouterr().out
+    assert (tmp_path / "site" / "lund.html").stat().st_mtime_ns == written
+    assert parsed(tmp_path / "site" / "index.html").links == ["lund.html"]
+    product = settings.products_root / "lund" / "integration_metrics" / "integration_metrics.parquet"
+    os.utime(product, ns=(written + 10**9, written + 10**9))
+    assert main(["report", "-o", str(tmp_path / "site")]) == 0
+    assert "lund.html: 10 sections" in capsys.readouterr().out
 
 
 def test_the_report_command_names_a_flight_without_products_in_one_line(tmp_path, monkeypatch, capsys):
@@ -112,3 +123,29 @@ def test_the_report_command_names_a_flight_without_products_in_one_line(tmp_path
     error = capsys.readouterr().err.strip()
     assert error.count("\n") == 0 and "nowhere" in error and "autzen" in error
     assert not (tmp_path / "site").exists()
+
+
+def test_the_report_of_a_registered_flight_shows_the_verdict_residual_figures_and_a_residual_colouring(tmp_path,
+                                                                                                  flights_root):
+    """The RGB cloud is half of the real IGN tile moved by a known motion (derived data)."""
+    from gaussianfusion_assets.engine import materialize_flights
+    from gaussianfusion_assets.settings import Settings
+    from gaussianfusion_core.io import read_cloud
+    from tests.test_assets import IGN, _two_cloud_flight
+    from tests.test_register import random_motion
+
+    settings = Settings(flights_root, tmp_path / "products", tmp_path / "dagster", f"sqlite:///{tmp_path / 'mlflow.db'}",
+                        tmp_path / "artifacts")
+    motion = random_motion(read_cloud(flights_root / IGN / "test_data_77055_627760_LA93_IGN69.laz"),
+                           np.random.default_rng(12))
+    flight, _ = _two_cloud_flight(settings, None, motion)
+    with dg.DagsterInstance.ephemeral() as instance:
+        outcomes = materialize_flights(instance, settings, [flight], ("integration", "change", "report"))
+    assert {outcome.status for outcome in outcomes} == {"materialized"}
+    text = (settings.products_root / flight / "report" / "report.html").read_text(encoding="utf-8")
+    registration = text[text.index("id='registration'"):text.index("id='integration'")]
+    assert "<td>converged</td>" in registration
+    assert "alt='rgb: residual histogram'" in registration and "alt='rgb: residual map (seen from above)'" in registration
+    assert '"label": "residual (' in text or '"label":"residual (' in text
+    clustering = text[text.index("id='clustering'"):text.index("id='projections'")]
+    assert "clustering_metrics was not made" in clustering  # the clustering group was not run: said, not hidden
