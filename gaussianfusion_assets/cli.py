@@ -908,7 +908,7 @@ class _MaterializeProgress:
     finished asset and per logged line, and a "still running" line after ``QUIET_SECONDS`` without
     one. Called with each ``engine.StepProgress``."""
 
-    QUIET_SECONDS = 10.0
+    QUIET_SECONDS = 8.0
 
     def __init__(self, started: float):
         import threading

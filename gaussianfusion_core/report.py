@@ -82,9 +82,26 @@ def table_html(frame: pd.DataFrame, caption: str = "", digits: int = 4) -> str:
     return f"<div class='table'><table>{caption_html}<thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table></div>"
 
 
+#: A figure larger than this (bytes) is embedded with a 256-colour palette (about 4× smaller for
+#: the plan views of 60,000 points); the product file it came from stays full colour.
+COMPACT_ABOVE = 150_000
+
+
+def compact_png(png: bytes) -> bytes:
+    """``png`` as a 256-colour (adaptive palette) PNG when that is smaller, else as it is."""
+    if len(png) <= COMPACT_ABOVE:
+        return png
+    from PIL import Image
+
+    with Image.open(io.BytesIO(png)) as image:
+        buffer = io.BytesIO()
+        image.convert("RGB").quantize(256).save(buffer, format="PNG", optimize=True)
+    return buffer.getvalue() if buffer.tell() < len(png) else png
+
+
 def figure_html(png: bytes, caption: str) -> str:
-    """A PNG embedded as a data URI, with its caption."""
-    data = base64.b64encode(png).decode("ascii")
+    """A PNG embedded as a data URI (``compact_png``), with its caption."""
+    data = base64.b64encode(compact_png(png)).decode("ascii")
     return (f"<figure><img alt='{escape(caption)}' src='data:image/png;base64,{data}'>"
             f"<figcaption>{escape(caption)}</figcaption></figure>")
 
