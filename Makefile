@@ -52,8 +52,7 @@ $(DAGSTER_HOME)/dagster.yaml: dagster.yaml
 	cp dagster.yaml $@
 
 demo: install-dji kernels $(DAGSTER_HOME)/dagster.yaml
-	$(BIN)/gaussianfusion materialize
-	$(BIN)/gaussianfusion report -o $(CURDIR)/report
+	$(BIN)/gaussianfusion materialize --report $(CURDIR)/report
 	@echo "open file://$(CURDIR)/report/index.html"
 
 # One self-contained HTML page per flight (from the products) and an index of them, in report/.

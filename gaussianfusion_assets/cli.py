@@ -229,6 +229,8 @@ def _parser() -> argparse.ArgumentParser:
     materialize.add_argument("--group", action="append", dest="groups", metavar="GROUP",
                              help="only the assets of this group (repeatable): integration, change, encoders, "
                                   "clustering, splats, report")
+    materialize.add_argument("--report", type=Path, metavar="DIR",
+                             help="then write the flights' report pages and index into DIR (as `report -o DIR`)")
     materialize.set_defaults(run=_materialize)
 
     report = commands.add_parser(
@@ -811,6 +813,8 @@ def _materialize(args) -> int:
     failures = [outcome for outcome in outcomes if outcome.status == "failed"]
     for outcome in failures:
         print(f"gaussianfusion materialize: error: {outcome.flight_id}/{outcome.asset}: {outcome.error}", file=sys.stderr)
+    if args.report is not None:  # the pages say which products are missing
+        _report(argparse.Namespace(flights=args.flights or [], output_dir=args.report, force=False))
     return EXIT_BAD_INPUT if failures else 0
 
 

@@ -92,15 +92,18 @@ def register_flights(instance: dg.DagsterInstance, flights_root: str | Path) -> 
     return new
 
 
-def record_observations(instance: dg.DagsterInstance, flights_root: str | Path, flight_id: str) -> None:
-    """Record the current data version of each source asset of a flight (when it changed)."""
+def record_observations(instance: dg.DagsterInstance, flights_root: str | Path, flight_id: str) -> dict[str, str]:
+    """Record the current data version of each source asset of a flight (when it changed);
+    returns them."""
     resolver = stale_status_resolver(instance)
-    for source, version in observed_versions(flights_root, flight_id).items():
+    versions = observed_versions(flights_root, flight_id)
+    for source, version in versions.items():
         key = dg.AssetKey(source)
         if resolver.get_current_data_version(key, flight_id).value == version:
             continue
         instance.report_runless_asset_event(
             dg.AssetObservation(asset_key=key, partition=flight_id, tags={DATA_VERSION_TAG: version}))
+    return versions
 
 
 def stale_status_resolver(instance: dg.DagsterInstance) -> CachingStaleStatusResolver:
@@ -142,9 +145,13 @@ def materialize_flight(
 ) -> list[AssetOutcome]:
     """Observe a flight's sources and materialize what is missing or stale (in ``groups``),
     telling ``progress`` each step's start and end and each line a step logs as it happens."""
-    record_observations(instance, settings.flights_root, flight_id)
+    sources = record_observations(instance, settings.flights_root, flight_id)
     keys = flight_asset_keys(groups)
-    selection = assets_to_run(instance, flight_id, groups)
+    verified = _verified_key(flight_id, groups)
+    if instance.run_storage.get_cursor_values({verified}).get(verified) == _instance_state(instance, sources):
+        selection = []  # nothing was materialized or observed since every asset was last found up to date
+    else:
+        selection = assets_to_run(instance, flight_id, groups)
     outcomes = {key: AssetOutcome(flight_id, key.to_user_string(), "up to date", 0.0)
                 for key in keys if key not in selection}
     if progress:
@@ -177,7 +184,44 @@ def materialize_flight(
             failed_upstream[key] = causes
             reason = f"upstream {', '.join(causes)} failed" if causes else "the run ended before this step"
             outcomes[key] = AssetOutcome(flight_id, name, "not run", 0.0, reason)
+    if all(outcome.status in ("up to date", "materialized") for outcome in outcomes.values()):
+        instance.run_storage.set_cursor_values({verified: _instance_state(instance, sources)})
     return [outcomes[key] for key in keys]
+
+
+def _verified_key(flight_id: str, groups: Sequence[str] | None) -> str:
+    return f"gaussianfusion/up_to_date/{flight_id}/{','.join(sorted(groups)) if groups else 'all'}"
+
+
+def _graph_fingerprint() -> str:
+    """Every asset of the graph with its code version and its parents, hashed."""
+    import hashlib
+
+    graph = AssetGraph.from_assets(ALL_ASSETS)
+    nodes = sorted((key.to_user_string(), str(graph.get(key).code_version),
+                    sorted(parent.to_user_string() for parent in graph.get(key).parent_keys))
+                   for key in graph.get_all_asset_keys())
+    return hashlib.sha256(repr(nodes).encode()).hexdigest()[:16]
+
+
+GRAPH_FINGERPRINT = _graph_fingerprint()
+ALL_ASSET_KEYS = sorted(AssetGraph.from_assets(ALL_ASSETS).get_all_asset_keys(), key=lambda key: key.to_user_string())
+
+
+def _instance_state(instance: dg.DagsterInstance, sources: dict[str, str]) -> str:
+    """What a flight's stale status depends on: its sources' data versions (``sources``: inputs
+    and parameters), each asset's last event in the instance (a materialization from the UI, the
+    sensor or another materialize moves it; a wipe removes it or stamps its wipe time) and the asset
+    graph (assets, code versions, dependencies), hashed; one query. When it is as it was when every asset of the flight was last found or made
+    up to date, Dagster's stale-status check (about 2.5 s per flight of 67 assets) would find
+    nothing to run, and is skipped."""
+    import hashlib
+
+    records = {record.asset_entry.asset_key: record.asset_entry for record in instance.get_asset_records(ALL_ASSET_KEYS)}
+    state = [(key.to_user_string(), entry.last_event_storage_id,
+              entry.asset_details.last_wipe_timestamp if entry.asset_details else None)
+             for key, entry in sorted(records.items(), key=lambda item: item[0].to_user_string())]
+    return f"{hashlib.sha256(repr((state, sorted(sources.items()))).encode()).hexdigest()[:24]}:{GRAPH_FINGERPRINT}"
 
 
 def _materialize_run(instance: dg.DagsterInstance, settings: Settings, flight_id: str,

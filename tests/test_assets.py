@@ -71,6 +71,27 @@ def test_second_run_over_unchanged_inputs_recomputes_nothing(instance, settings)
     assert snapshot(settings.products_root) == before
 
 
+def test_an_unchanged_flight_skips_the_stale_check_until_the_instance_changes(instance, settings, monkeypatch):
+    """After a run that left every asset up to date, the next finds nothing to run without asking
+    Dagster's stale-status resolver; wiping an asset's materialization (the UI's Wipe) makes it
+    ask again, and that asset runs."""
+    import gaussianfusion_assets.engine as engine
+
+    assert statuses(instance, settings) == dict.fromkeys(ALL, "materialized")
+    resolve = engine.assets_to_run
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the stale-status check ran")
+
+    monkeypatch.setattr(engine, "assets_to_run", refuse)
+    assert statuses(instance, settings) == dict.fromkeys(ALL, "up to date")
+    instance.wipe_assets([dg.AssetKey("integration_metrics")])
+    with pytest.raises(AssertionError, match="the stale-status check ran"):
+        statuses(instance, settings)
+    monkeypatch.setattr(engine, "assets_to_run", resolve)
+    assert statuses(instance, settings) == {**dict.fromkeys(ALL, "up to date"), "integration_metrics": "materialized"}
+
+
 def test_changing_a_stage_parameter_recomputes_that_stage_and_downstream_only(instance, settings):
     statuses(instance, settings)
     edit_manifest(settings, IGN, 'sampling = "bilinear"', 'sampling = "nearest"')
@@ -254,13 +275,14 @@ def test_nightly_schedule_requests_only_the_stale_assets(persistent_instance, se
 
     assert isinstance(evaluate(), dg.SkipReason)
     edit_manifest(settings, "autzen-bmx", "fscore_threshold = 0.5", "fscore_threshold = 0.6")
-    assert requested() == ["integration_metrics"]
+    assert requested() == ["integration_metrics", "report"]  # the report shows every product
     edit_manifest(settings, "autzen-bmx", "fscore_threshold = 0.6", "fscore_threshold = 0.5")
     edit_manifest(settings, "autzen-bmx", "seeds = [42]", "seeds = [42]\nregularise_k = 9")
     clustering = requested()  # a clustering parameter: the clusters and what is downstream of them
     assert clustering[0].startswith("clusters_") and "clustering_metrics" in clustering
     # renders show the clusters of clusters_geometric_kmeans; splats do not depend on clustering
-    assert {name.split("_")[0] for name in clustering} == {"clusters", "clustering", "projections", "renders"}
+    assert {name.split("_")[0] for name in clustering} == {"clusters", "clustering", "projections", "renders",
+                                                           "report"}
 
 
 def _two_cloud_flight(settings, rgb_source, motion=None, extra=""):

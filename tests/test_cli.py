@@ -141,10 +141,13 @@ def test_materialize_prints_the_summary_and_reports_up_to_date_on_the_second_run
     # piped, the progress came first: one line per finished asset, numbered
     progress = [line for line in first.splitlines() if line.startswith("[") and line.endswith(" materialized")]
     assert len(progress) == assets and progress[-1].split()[-3] == f"{assets}/{assets}"
-    assert main(args) == 0
+    assert main([*args, "--report", str(tmp_path / "site")]) == 0
     second = capsys.readouterr().out
     assert sum("│ up to date │" in line for line in second.splitlines()) == assets
     assert "autzen: 0 assets to run" in second
+    page = (tmp_path / "site" / "autzen.html").read_text(encoding="utf-8")  # what was made, and what was not
+    assert "id='integration'" in page and "clustering_metrics was not made" in page
+    assert "href='autzen.html'" in (tmp_path / "site" / "index.html").read_text(encoding="utf-8")
     assert main(["materialize", "--flights-root", str(flights_root), "--flight", "nope"]) == 2
     assert "nope: no such flight" in capsys.readouterr().err
 
