@@ -102,6 +102,7 @@ benchmark: install-dji kernels
 	$(BIN)/python benchmarks/optimise.py
 	$(BIN)/python benchmarks/fuzz.py
 	$(BIN)/python benchmarks/orchestration.py
+	$(BIN)/python benchmarks/first_hour.py
 	$(BIN)/python benchmarks/reproducibility.py
 
 clean:

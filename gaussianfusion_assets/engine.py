@@ -299,6 +299,13 @@ def materialize_flights(
         register_flights(instance, settings.flights_root)
         for flight_id in wanted:
             outcomes += materialize_flight(instance, settings, flight_id, groups, progress)
+        # a later flight's run moved the asset records each earlier flight was marked with; flights
+        # are independent partitions, so every flight found or made up to date still is
+        for flight_id in wanted:
+            if all(o.status in ("up to date", "materialized") for o in outcomes if o.flight_id == flight_id):
+                sources = observed_versions(settings.flights_root, flight_id)
+                instance.run_storage.set_cursor_values(
+                    {_verified_key(flight_id, groups): _instance_state(instance, sources)})
     return outcomes
 
 

@@ -353,7 +353,8 @@ def registration_section(products: Path) -> Section:
         else:
             rows.append({"modality": path.stem, "verdict": "reference frame (not registered)", "points": len(cloud)})
         if "residual" in cloud.attrs:
-            figures.append((histogram_png(cloud.attrs["residual"], f"{path.stem} residual"), f"{path.stem}: residual histogram"))
+            figures.append((histogram_png(cloud.attrs["residual"], f"{path.stem} residual"),
+                            f"{path.stem}: residual histogram"))
             figures.append((scalar_map_png(cloud, cloud.attrs["residual"], f"{path.stem} residual", "m"),
                             f"{path.stem}: residual map (seen from above)"))
     body = table_html(pd.DataFrame(rows), "registration to the reference frame (aligned_clouds)")
@@ -405,7 +406,8 @@ def clustering_section(products: Path) -> Section:
     body = table_html(scores, "encoder × clusterer: internal scores, scores against the classification, costs")
     views = sorted((products).glob("clusters_*/plan_view.png"))
     body += gallery_html([(path.read_bytes(), path.parent.name.removeprefix("clusters_").replace("_", " "))
-                          for path in views], f"plan views of the {len(views)} clusterings (cluster | ASPRS classification)")
+                          for path in views],
+                         f"plan views of the {len(views)} clusterings (cluster | ASPRS classification)")
     return Section("clustering", "Clustering", body)
 
 
@@ -486,8 +488,8 @@ def view_section(products: Path, seed: int = 0) -> Section:
     splats = _splat_centres(products, cloud.origin, seed)
     legend = ", ".join(colourings) + (", splats" if splats is not None else "")
     view = point_view_html(shown.xyz, colourings, splats, f"{len(shown):,} of {len(cloud):,} fused points")
-    return Section("view", "3D view", note_html(f"Drag to turn, scroll to zoom; buttons switch the colouring ({legend}). "
-                                                "Grey: no value.") + view)
+    guide = note_html(f"Drag to turn, scroll to zoom; buttons switch the colouring ({legend}). Grey: no value.")
+    return Section("view", "3D view", guide + view)
 
 
 def _chosen_clusters(products: Path, labelled: list[Path]) -> Path | None:
@@ -562,10 +564,14 @@ def flight_page(flight_id: str, title: str, products: Path, *, stage_costs: pd.D
     if not products.is_dir():
         raise InputError(products, "no products for this flight (run `gaussianfusion materialize` first)")
     link_base = link_base or (lambda path: "../" + path.relative_to(products).as_posix())
-    builders = [("inputs", lambda: inputs_section(products)), ("registration", lambda: registration_section(products)),
-                ("integration", lambda: integration_section(products)), ("change", lambda: change_section(products)),
-                ("clustering", lambda: clustering_section(products)), ("projections", lambda: projections_section(products)),
-                ("renders", lambda: renders_section(products)), ("costs", lambda: costs_section(stage_costs)),
+    builders = [("inputs", lambda: inputs_section(products)),
+                ("registration", lambda: registration_section(products)),
+                ("integration", lambda: integration_section(products)),
+                ("change", lambda: change_section(products)),
+                ("clustering", lambda: clustering_section(products)),
+                ("projections", lambda: projections_section(products)),
+                ("renders", lambda: renders_section(products)),
+                ("costs", lambda: costs_section(stage_costs)),
                 ("view", lambda: view_section(products)),
                 ("products", lambda: links_section(products, link_base, mlflow_url))]
     sections = []

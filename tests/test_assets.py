@@ -72,19 +72,22 @@ def test_second_run_over_unchanged_inputs_recomputes_nothing(instance, settings)
 
 
 def test_an_unchanged_flight_skips_the_stale_check_until_the_instance_changes(instance, settings, monkeypatch):
-    """After a run that left every asset up to date, the next finds nothing to run without asking
-    Dagster's stale-status resolver; wiping an asset's materialization (the UI's Wipe) makes it
-    ask again, and that asset runs."""
+    """After a run that left every asset of two flights up to date, the next finds nothing to run
+    for either without asking Dagster's stale-status resolver (the second flight's run does not
+    undo the first's mark); wiping an asset's materialization (the UI's Wipe) makes it ask again,
+    and that asset runs."""
     import gaussianfusion_assets.engine as engine
 
-    assert statuses(instance, settings) == dict.fromkeys(ALL, "materialized")
+    flights = [IGN, "autzen-bmx"]
+    first = materialize_flights(instance, settings, flights, GROUPS)
+    assert {outcome.status for outcome in first} == {"materialized"}
     resolve = engine.assets_to_run
 
     def refuse(*args, **kwargs):
         raise AssertionError("the stale-status check ran")
 
     monkeypatch.setattr(engine, "assets_to_run", refuse)
-    assert statuses(instance, settings) == dict.fromkeys(ALL, "up to date")
+    assert {outcome.status for outcome in materialize_flights(instance, settings, flights, GROUPS)} == {"up to date"}
     instance.wipe_assets([dg.AssetKey("integration_metrics")])
     with pytest.raises(AssertionError, match="the stale-status check ran"):
         statuses(instance, settings)

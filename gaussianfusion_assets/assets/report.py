@@ -1,8 +1,7 @@
 """The report group: one self-contained HTML page per flight (``report/report.html``), read from the
 flight's products by ``gaussianfusion_core.report``, with each stage's costs from the Dagster
-instance's materializations. ``stage_costs`` and ``flight_report_html`` serve the command line too.
+instance's materializations. ``stage_costs`` and ``flight_report_page`` serve the command line too.
 """
-
 
 import time
 from pathlib import Path
@@ -12,7 +11,7 @@ import dagster as dg
 import pandas as pd
 
 from gaussianfusion_assets.assets.common import CODE_VERSIONS, FLIGHTS, report, step_started
-from gaussianfusion_assets.io_manager import ProductsIOManager, product_folder
+from gaussianfusion_assets.io_manager import ProductsIOManager
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
 from gaussianfusion_core.report import FlightPage, flight_page, page_html
 
@@ -45,7 +44,7 @@ def flight_report_page(flight_id: str, title: str, products_root: str | Path, in
                        link_base: Callable[[Path], str] | None = None,
                        progress: Callable[[str], None] | None = None) -> FlightPage:
     """The page of one flight from its products, its costs and its MLflow experiment."""
-    return flight_page(flight_id, title, product_folder(products_root, flight_id, "").parent / flight_id,
+    return flight_page(flight_id, title, Path(products_root) / flight_id,
                        stage_costs=stage_costs(instance, flight_id, keys), mlflow_url=mlflow.experiment_url(flight_id),
                        link_base=link_base, progress=progress)
 
@@ -54,7 +53,8 @@ def report_asset(upstream: Sequence[dg.AssetKey]) -> dg.AssetsDefinition:
     """The ``report`` asset, after every asset of ``upstream`` (all other flight assets)."""
 
     @dg.asset(
-        name="report", group_name="report", partitions_def=FLIGHTS, code_version=CODE_VERSIONS["report"], deps=list(upstream),
+        name="report", group_name="report", partitions_def=FLIGHTS, code_version=CODE_VERSIONS["report"],
+        deps=list(upstream),
         description="One self-contained HTML page of the flight (report.html, opens from file:// with no "
                     "server): inputs, registration, integration tables, change map, clustering table and "
                     "plan views, UMAP / t-SNE, renders and held-out PSNR, per-stage costs, a 3D view "
