@@ -37,8 +37,10 @@ from gaussianfusion_core.flight import discover_flights
 QUIET_RUN = {"loggers": {"console": {"config": {"log_level": "CRITICAL"}}}}
 #: The run tag naming the products root a run writes into (to find its orphaned runs).
 PRODUCTS_TAG = "gaussianfusion/products"
+#: The asset graph, built once.
+GRAPH = AssetGraph.from_assets(ALL_ASSETS)
 #: The flight assets in topological order (the asset graph's, not the order of their modules).
-FLIGHT_ASSET_KEYS = [key for key in AssetGraph.from_assets(ALL_ASSETS).toposorted_asset_keys
+FLIGHT_ASSET_KEYS = [key for key in GRAPH.toposorted_asset_keys
                      if any(key in asset.keys for asset in FLIGHT_ASSETS)]
 ASSET_GROUPS = {key: asset.group_names_by_key[key] for asset in FLIGHT_ASSETS for key in asset.keys}
 
@@ -107,11 +109,10 @@ def record_observations(instance: dg.DagsterInstance, flights_root: str | Path, 
 
 
 def stale_status_resolver(instance: dg.DagsterInstance) -> CachingStaleStatusResolver:
-    graph = AssetGraph.from_assets(ALL_ASSETS)
     view = AssetGraphView(
         temporal_context=TemporalContext(effective_dt=get_current_datetime(), last_event_id=None),
-        instance=instance, asset_graph=graph)
-    return CachingStaleStatusResolver(instance, graph, view)
+        instance=instance, asset_graph=GRAPH)
+    return CachingStaleStatusResolver(instance, GRAPH, view)
 
 
 def flight_asset_keys(groups: Sequence[str] | None = None) -> list[dg.AssetKey]:
@@ -168,7 +169,6 @@ def materialize_flight(
             outcomes[key] = AssetOutcome(flight_id, key.to_user_string(), "materialized",
                                          step_seconds.get(event.step_key, 0.0),
                                          warnings=tuple(warned.value.splitlines()) if warned else ())
-        graph = AssetGraph.from_assets(ALL_ASSETS)
         failed_upstream: dict[dg.AssetKey, list[str]] = {}   # not-run asset → the failed assets that stopped it
         for key in selection:                                  # graph order: parents are settled first
             if key in outcomes:
@@ -177,7 +177,7 @@ def materialize_flight(
             if name in errors:
                 outcomes[key] = AssetOutcome(flight_id, name, "failed", 0.0, errors[name])
                 continue
-            parents = graph.get(key).parent_keys
+            parents = GRAPH.get(key).parent_keys
             causes = sorted({cause for parent in parents for cause in failed_upstream.get(parent, [])}
                             | {parent.to_user_string() for parent in parents
                                if parent in outcomes and outcomes[parent].status == "failed"})
@@ -185,8 +185,13 @@ def materialize_flight(
             reason = f"upstream {', '.join(causes)} failed" if causes else "the run ended before this step"
             outcomes[key] = AssetOutcome(flight_id, name, "not run", 0.0, reason)
     if all(outcome.status in ("up to date", "materialized") for outcome in outcomes.values()):
-        instance.run_storage.set_cursor_values({verified: _instance_state(instance, sources)})
+        _mark_up_to_date(instance, flight_id, groups, sources)
     return [outcomes[key] for key in keys]
+
+
+def _mark_up_to_date(instance: dg.DagsterInstance, flight_id: str, groups: Sequence[str] | None,
+                     sources: dict[str, str]) -> None:
+    instance.run_storage.set_cursor_values({_verified_key(flight_id, groups): _instance_state(instance, sources)})
 
 
 def _verified_key(flight_id: str, groups: Sequence[str] | None) -> str:
@@ -197,24 +202,23 @@ def _graph_fingerprint() -> str:
     """Every asset of the graph with its code version and its parents, hashed."""
     import hashlib
 
-    graph = AssetGraph.from_assets(ALL_ASSETS)
-    nodes = sorted((key.to_user_string(), str(graph.get(key).code_version),
-                    sorted(parent.to_user_string() for parent in graph.get(key).parent_keys))
-                   for key in graph.get_all_asset_keys())
+    nodes = sorted((key.to_user_string(), str(GRAPH.get(key).code_version),
+                    sorted(parent.to_user_string() for parent in GRAPH.get(key).parent_keys))
+                   for key in GRAPH.get_all_asset_keys())
     return hashlib.sha256(repr(nodes).encode()).hexdigest()[:16]
 
 
 GRAPH_FINGERPRINT = _graph_fingerprint()
-ALL_ASSET_KEYS = sorted(AssetGraph.from_assets(ALL_ASSETS).get_all_asset_keys(), key=lambda key: key.to_user_string())
+ALL_ASSET_KEYS = sorted(GRAPH.get_all_asset_keys(), key=lambda key: key.to_user_string())
 
 
 def _instance_state(instance: dg.DagsterInstance, sources: dict[str, str]) -> str:
     """What a flight's stale status depends on: its sources' data versions (``sources``: inputs
     and parameters), each asset's last event in the instance (a materialization from the UI, the
-    sensor or another materialize moves it; a wipe removes it or stamps its wipe time) and the asset
-    graph (assets, code versions, dependencies), hashed; one query. When it is as it was when every asset of the flight was last found or made
-    up to date, Dagster's stale-status check (about 2.5 s per flight of 67 assets) would find
-    nothing to run, and is skipped."""
+    sensor or another materialize moves it; a wipe removes it or stamps its wipe time) and the
+    asset graph (assets, code versions, dependencies), hashed; one query. When it is as it was
+    when every asset of the flight was last found or made up to date, Dagster's stale-status check
+    (about 2.5 s per flight of 67 assets) would find nothing to run, and is skipped."""
     import hashlib
 
     records = {record.asset_entry.asset_key: record.asset_entry for record in instance.get_asset_records(ALL_ASSET_KEYS)}
@@ -303,9 +307,7 @@ def materialize_flights(
         # are independent partitions, so every flight found or made up to date still is
         for flight_id in wanted:
             if all(o.status in ("up to date", "materialized") for o in outcomes if o.flight_id == flight_id):
-                sources = observed_versions(settings.flights_root, flight_id)
-                instance.run_storage.set_cursor_values(
-                    {_verified_key(flight_id, groups): _instance_state(instance, sources)})
+                _mark_up_to_date(instance, flight_id, groups, observed_versions(settings.flights_root, flight_id))
     return outcomes
 
 

@@ -94,14 +94,21 @@ def derived_thermal_cloud(path: Path, motion=None, seed: int = 4):
 def lund_flight(tmp_path_factory):
     """Every asset of the lund flight (29 real photos: SfM, splats fitted to posed frames, the
     report), materialized once per session into fresh stores with a persistent Dagster instance
-    (the UIs read it). Yields ``(settings, instance)``."""
+    (the UIs read it), with quicker settings than the sample's (100 optimisation steps, one
+    clustering seed, 300 projected points). Yields ``(settings, instance)``."""
     import dagster as dg
 
     from gaussianfusion_assets.engine import materialize_flights
     from gaussianfusion_assets.settings import Settings
 
     folder = tmp_path_factory.mktemp("lund-stores")
-    settings = Settings(FLIGHTS, folder / "products", folder / "dagster", f"sqlite:///{folder / 'mlflow.db'}",
+    shutil.copytree(FLIGHTS / "lund", folder / "flights" / "lund")
+    manifest = folder / "flights" / "lund" / "flight.toml"
+    text = manifest.read_text()
+    assert "steps = 300" in text
+    manifest.write_text(text.replace("steps = 300", "steps = 100", 1)
+                        + "\n[clusters]\nseeds = [42]\n[projections]\nsample_size = 300\n")
+    settings = Settings(folder / "flights", folder / "products", folder / "dagster", f"sqlite:///{folder / 'mlflow.db'}",
                         folder / "artifacts")
     settings.dagster_home.mkdir()
     shutil.copyfile(FIXTURES.parent / "dagster.yaml", settings.dagster_home / "dagster.yaml")
