@@ -782,14 +782,19 @@ def _materialize(args) -> int:
     from gaussianfusion_assets.engine import materialize_flights
     from gaussianfusion_assets.settings import settings_from_environment
 
+    from gaussianfusion_assets.locks import products_lock
+
     _quiet_library_logs()
     settings = settings_from_environment()
-    instance = _dagster_instance(settings.dagster_home)
     console = Console(stderr=False)
     started = time.perf_counter()
-    with _MaterializeProgress(started) as progress:
-        outcomes = materialize_flights(instance, settings, args.flights, args.groups, progress=progress, on_wait=lambda: (
-            console.print(f"waiting: another materialize is writing into {settings.products_root}")))
+    # the lock first: a second materialize started at the same moment must not create the
+    # Dagster instance's storage at the same time as this one
+    with products_lock(settings.products_root, lambda: console.print(
+            f"waiting: another materialize is writing into {settings.products_root}")):
+        instance = _dagster_instance(settings.dagster_home)
+        with _MaterializeProgress(started) as progress:
+            outcomes = materialize_flights(instance, settings, args.flights, args.groups, progress=progress)
     elapsed = time.perf_counter() - started
 
     table = Table(title="GaussianFusion flights")

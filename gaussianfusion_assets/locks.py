@@ -8,7 +8,9 @@
   may overlap one another (each product is written to a staging folder and swapped in whole) but
   never a ``materialize``: whichever comes second waits.
 - ``flock`` locks end with their process, kill -9 included; a process that already holds the
-  exclusive lock (the command line's in-process run) does not lock again (``held_here``).
+  exclusive lock (the command line's in-process run) does not lock again (``held_here``): the
+  lock is re-entrant, so the command line takes it before it creates the Dagster instance's
+  storage, which two processes starting at once must not create together.
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ def products_lock(products_root: str | Path, on_wait=None, shared: bool = False)
     """Hold ``products_root``'s lock (exclusive, or ``shared``) for the ``with`` block; when another
     process holds it in a conflicting mode, call ``on_wait()`` once, then wait for it."""
     root = Path(products_root).resolve()
+    if root in _HELD:  # this process holds it exclusively already
+        yield
+        return
     root.mkdir(parents=True, exist_ok=True)
     mode = fcntl.LOCK_SH if shared else fcntl.LOCK_EX
     with (root / LOCK_NAME).open("a") as handle:
