@@ -15,6 +15,7 @@ with no colour or temperature is drawn grey and said so, never black or 0.
 from __future__ import annotations
 
 import base64
+import functools
 import html
 import io
 import json
@@ -286,9 +287,19 @@ def _read_table(path: Path) -> pd.DataFrame | None:
 
 
 def _read_cloud(path: Path) -> PointCloud | None:
+    """The cloud at ``path`` (None when there is none), read once per version of the file: the
+    registration section and the 3D view both read the aligned clouds."""
+    if not path.is_file():
+        return None
+    status = path.stat()
+    return _read_cloud_version(path, status.st_mtime_ns, status.st_size)
+
+
+@functools.lru_cache(maxsize=4)
+def _read_cloud_version(path: Path, mtime_ns: int, size: int) -> PointCloud:
     from gaussianfusion_core.io import read_cloud
 
-    return read_cloud(path) if path.is_file() else None
+    return read_cloud(path)
 
 
 def _modality_files(folder: Path) -> list[Path]:
@@ -320,10 +331,11 @@ def inputs_section(products: Path) -> Section:
                      "temperature °C": _range(cloud.attrs.get("temperature")),
                      "colour": "yes" if rgb_colours(cloud) is not None else "no"})
         attributes.append(f"{path.stem} attributes: {', '.join(sorted(cloud.attrs))}.")
-    frames = _read_table(next(iter(sorted((products / "sensor_clouds").glob("*_frames.parquet"))), Path("-")))
     body = table_html(pd.DataFrame(rows), "modalities read (sensor_clouds)") + "".join(map(note_html, attributes))
-    if frames is not None:
-        body += note_html(f"{len(frames)} posed frames reconstructed by SfM (sensor_clouds/*_frames.parquet).")
+    for path in sorted((products / "sensor_clouds").glob("*_frames.parquet")):
+        frames = pd.read_parquet(path)
+        body += note_html(f"{path.stem.removesuffix('_frames')}: {len(frames)} frames reconstructed by SfM "
+                          f"(sensor_clouds/{path.name}).")
     return Section("inputs", "Inputs", body)
 
 

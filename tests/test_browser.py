@@ -11,6 +11,7 @@ import dagster as dg
 import numpy as np
 import pytest
 from PIL import Image
+from selenium.common.exceptions import WebDriverException
 
 from gaussianfusion_assets.engine import ASSET_GROUPS
 from gaussianfusion_assets.settings import store_environment
@@ -130,11 +131,21 @@ def test_a_materialization_launched_from_the_dagster_ui_materialize_button_succe
     before = {run.run_id for run in instance.get_runs()}
     with chromium(1400, 1200) as driver:
         driver.get(f"{dagster_ui}/assets/integration_metrics?partition=lund")
-        wait_for(lambda: driver.find_elements("xpath", "//button[contains(., 'Materialize')]"), 90, 1.0,
-                 "the Materialize button")
-        driver.find_element("xpath", "//button[contains(., 'Materialize')]").click()
-        dialog = wait_for(lambda: driver.find_elements("css selector", "[role='dialog'], .bp5-dialog"), 60, 0.5,
-                          "the launch dialog")[0]
+        def launch_dialog():
+            """The launch dialog once open; until then, click Materialize (again: a click before
+            the page has loaded the asset's definition does nothing)."""
+            dialogs = driver.find_elements("css selector", "[role='dialog'], .bp5-dialog")
+            if dialogs:
+                return dialogs[0]
+            buttons = driver.find_elements("xpath", "//button[contains(., 'Materialize')]")
+            if buttons:
+                try:
+                    buttons[0].click()
+                except WebDriverException:
+                    pass
+            return None
+
+        dialog = wait_for(launch_dialog, 120, 3.0, "the launch dialog")
         screenshot(driver, "dagster_launch_dialog")
         partition_box = dialog.find_elements("css selector", "input[placeholder*='artition'], textarea")
         if partition_box:
