@@ -700,7 +700,9 @@ class _progress_bar:
 
     def __enter__(self):
         if not self.enabled:
-            return lambda stage, done, total, loss: None
+            from gaussianfusion_core.progress import silent
+
+            return silent
         from rich.console import Console
         from rich.progress import Progress
 

@@ -10,6 +10,10 @@ from typing import Callable
 Progress = Callable[[str, int, int, "float | None"], None]
 
 
+def silent(stage: str, done: int, total: int, loss: "float | None") -> None:
+    """The progress callback that reports nothing (what ``progress=None`` means)."""
+
+
 def throttled(progress: Progress | None, seconds: float = 2.0) -> Progress | None:
     """``progress`` called at most every ``seconds`` (and always for a stage's last unit), for
     sinks that keep every call, such as a run's event log."""

@@ -28,7 +28,7 @@ from gaussianfusion_core.cloud import PointCloud, in_common_crs
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.fine_alignment import KERNELS, METHODS, StageSettings, align_stage
 from gaussianfusion_core.prep import check_cloud, local_shape, voxel_downsample
-from gaussianfusion_core.progress import Progress
+from gaussianfusion_core.progress import Progress, silent
 
 FINE_METHODS = ("auto", *METHODS, "colored")
 MOTION_NAMES = ("rotation about x", "rotation about y", "rotation about z",
@@ -148,7 +148,7 @@ def register(
 ) -> RegistrationResult:
     """Register ``source`` onto ``target``; see the module text for the stages. ``progress``
     hears each: ``coarse`` (0/1, 1/1) and ``fine`` (one unit per scale of the schedule)."""
-    report = progress or (lambda stage, done, total, loss: None)
+    report = progress or silent
     check_cloud(source, params.normal_k, "source cloud")
     check_cloud(target, params.normal_k, "target cloud")
     timings: dict[str, float] = {}

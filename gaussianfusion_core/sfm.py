@@ -38,7 +38,7 @@ import numpy as np
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.exif import ALTITUDE_MODES, FramePose, read_pose
-from gaussianfusion_core.progress import Progress
+from gaussianfusion_core.progress import Progress, silent
 from gaussianfusion_core.thermal import (
     TauScale,
     ThermalFrame,
@@ -104,7 +104,7 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
     ``progress`` hears each stage (decode, features, matching, mapping image by image, georeference)."""
     import pycolmap
 
-    report = progress or (lambda stage, done, total, loss: None)
+    report = progress or silent
 
     images_dir, work_dir = Path(images_dir), Path(work_dir)
     paths = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES) \

@@ -20,6 +20,7 @@ from gaussianfusion_assets.assets.common import (
     CODE_VERSIONS,
     FILES_ONLY,
     FLIGHTS,
+    log_progress,
     params_source_name,
     report,
     step_started,
@@ -148,9 +149,8 @@ def splats_optimised(context: dg.AssetExecutionContext, flights: FlightsResource
     for modality, model in models.items():
         training, _, values = _flight_frames(manifest, modality, model, made, params)
         fitted = optimise(made, training, params, values,
-                          progress=lambda step, steps, loss: context.log.info(f"{modality}: step {step}/{steps}, "
-                                                                              f"loss {loss:.4f}")
-                          if step % 100 == 0 else None)
+                          progress=lambda step, steps, loss, log=log_progress(context, modality): log(
+                              "steps", step, steps, loss))
         files[f"{modality}.ply"] = _splat_bytes(fitted.splats, "splats.ply")
         files[f"{modality}_history.json"] = json.dumps(
             {"steps": fitted.steps, "ended_by": fitted.ended_by, "training_frames": [frame.name for frame in training],

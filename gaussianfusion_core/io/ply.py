@@ -76,6 +76,7 @@ def read_ply(path: str | Path) -> PointCloud:
     if len(absolute) and not np.isfinite(absolute).all():
         raise InputError(path, "coordinates contain NaN or infinity")
     origin = np.floor(absolute.min(axis=0)) if len(absolute) else np.zeros(3)
+    fields = {name: field_name(name, set(names)) for name in names if name not in ("x", "y", "z")}
     attrs: dict[str, np.ndarray] = {}
     for name in names:
         if name in "xyz":
@@ -83,9 +84,8 @@ def read_ply(path: str | Path) -> PointCloud:
         values = np.ascontiguousarray(vertices[name]).astype(vertices.dtype[name].newbyteorder("="))
         if name in COLOUR_NAMES and values.dtype.kind == "u":
             values = (values / float(np.iinfo(values.dtype).max)).astype(np.float32)
-        attrs[field_name(name, set(names))] = values
-    property_types = {field_name(name, set(names)) if name not in "xyz" else name: vertices.dtype[name].base.str[1:]
-                      for name in names}
+        attrs[fields[name]] = values
+    property_types = {fields.get(name, name): vertices.dtype[name].base.str[1:] for name in names}
     return PointCloud(absolute - origin, origin, None, unknown_where_flagged(attrs),
                       {"ply": {"property_types": property_types}})
 
