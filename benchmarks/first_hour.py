@@ -1,16 +1,26 @@
-"""The first hour's costs outside the asset steps' own tables: how long each flight's report page
-takes to build and how much it weighs (from the products of a finished ``make demo``), and where a
-projection's time goes (UMAP and t-SNE, 2D and 3D, on the same 1,000 real points, the first call
-with numba's compilation and then once more).
+"""The first hour's costs: a clean demo's wall time and where it goes (``demo``: a clean
+``gaussianfusion materialize --report`` of every sample flight into fresh stores, once per
+``--jobs`` value, with each asset's seconds summed by kind and by flight), how long each flight's
+report page takes to build and how much it weighs (from the products of a finished ``make demo``),
+and where a projection's time goes (UMAP and t-SNE, 2D and 3D, on the same 1,000 real points, the
+first call with numba's compilation and then once more).
 
-Usage: ``make demo`` first, then ``python benchmarks/first_hour.py`` (the Makefile's stores).
+Usage: ``python benchmarks/first_hour.py demo [--jobs 1 2]`` (about 10 minutes per value on 2
+cores); ``make demo`` first, then ``python benchmarks/first_hour.py`` (pages and projections, from
+the Makefile's stores).
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
+import re
+import subprocess
 import sys
+import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -66,6 +76,56 @@ def bench_projection_parts() -> None:
           "one thread each", ["call", "dimensions", "UMAP s", "t-SNE s"], rows)
 
 
+def bench_clean_demo(jobs: int) -> None:
+    """A clean materialize of every sample flight, ``jobs`` at once, into fresh stores (the
+    Makefile's install and kernels done), timed from outside; each asset's seconds read back from
+    the instance (``engine``'s record of the latest materialization of each)."""
+    import dagster as dg
+
+    from gaussianfusion_assets.engine import _seconds_key
+    from gaussianfusion_assets.settings import store_environment
+
+    with tempfile.TemporaryDirectory() as folder:
+        environment = store_environment(folder)
+        environment["GAUSSIANFUSION_FLIGHTS"] = str(REPO / "fixtures" / "flights")
+        (Path(folder) / "dagster" / "dagster.yaml").write_text((REPO / "dagster.yaml").read_text())
+        command = [sys.executable, "-m", "gaussianfusion_assets.cli", "materialize", "--jobs", str(jobs),
+                   "--report", str(Path(folder) / "report")]
+        walls = []
+        for _ in ("clean", "rerun"):
+            started = time.perf_counter()
+            done = subprocess.run(command, cwd=REPO, env=environment, capture_output=True, text=True)
+            walls.append(time.perf_counter() - started)
+            if done.returncode:
+                sys.exit(f"materialize failed ({done.returncode}): {done.stderr.strip().splitlines()[-1]}")
+            if not walls[1:]:
+                total = re.search(r"^total ([\d.]+) s", done.stdout, re.MULTILINE)
+        wall, rerun = walls
+        by_kind, by_flight, steps = Counter(), Counter(), 0
+        with dg.DagsterInstance.from_config(str(Path(folder) / "dagster")) as instance:
+            flights = instance.get_dynamic_partitions("flights")
+            for flight in flights:
+                seconds = json.loads(instance.run_storage.get_cursor_values({_seconds_key(flight)})[_seconds_key(flight)])
+                for asset, value in seconds.items():
+                    by_kind[re.sub(r"^(clusters|embeddings|projections|encoder)_.*", r"\1_*", asset)] += value
+                    by_flight[flight] += value
+                    steps += 1
+    rows = [[kind, f"{value:.1f}"] for kind, value in by_kind.most_common()]
+    table(f"clean demo, --jobs {jobs}: {wall:.1f} s wall ({total.group(1) if total else '?'} s materialize), "
+          f"{steps} steps, {sum(by_kind.values()):.1f} s in steps; the rerun {rerun:.1f} s; seconds by asset kind",
+          ["asset kind", "s"], rows)
+    table(f"clean demo, --jobs {jobs}: seconds in steps by flight", ["flight", "s"],
+          [[flight, f"{value:.1f}"] for flight, value in by_flight.most_common()])
+
+
 if __name__ == "__main__":
-    bench_pages()
-    bench_projection_parts()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("part", nargs="?", choices=["demo", "pages"], default="pages")
+    parser.add_argument("--jobs", type=int, nargs="+", default=[1, 2])
+    args = parser.parse_args()
+    if args.part == "demo":
+        for jobs in args.jobs:
+            bench_clean_demo(jobs)
+    else:
+        bench_pages()
+        bench_projection_parts()

@@ -229,8 +229,12 @@ def _parser() -> argparse.ArgumentParser:
     materialize.add_argument("--group", action="append", dest="groups", metavar="GROUP",
                              help="only the assets of this group (repeatable): integration, change, encoders, "
                                   "clustering, splats, report")
+    materialize.add_argument("--jobs", type=int, default=len(os.sched_getaffinity(0)), metavar="N",
+                             help="flights materialized at once, each in its own process (default: this "
+                                  "machine's cores; 1: one after the other in this process)")
     materialize.add_argument("--report", type=Path, metavar="DIR",
-                             help="then write the flights' report pages and index into DIR (as `report -o DIR`)")
+                             help="then write DIR/index.html of the flights' pages: the report asset's own "
+                                  "page where it is current, else one written into DIR (as `report -o DIR`)")
     materialize.set_defaults(run=_materialize)
 
     report = commands.add_parser(
@@ -781,12 +785,13 @@ def _materialize(args) -> int:
 
     if args.flights_root is not None:
         os.environ["GAUSSIANFUSION_FLIGHTS"] = str(args.flights_root)
-    from gaussianfusion_assets.engine import materialize_flights
+    from gaussianfusion_assets.engine import materialize_flights, quiet_library_logs
+    from gaussianfusion_assets.locks import products_lock
     from gaussianfusion_assets.settings import settings_from_environment
 
-    from gaussianfusion_assets.locks import products_lock
-
-    _quiet_library_logs()
+    if args.jobs < 1:
+        raise GaussianFusionError(f"--jobs {args.jobs}: must be at least 1")
+    quiet_library_logs()
     settings = settings_from_environment()
     console = Console(stderr=False)
     started = time.perf_counter()
@@ -796,7 +801,8 @@ def _materialize(args) -> int:
             f"waiting: another materialize is writing into {settings.products_root}")):
         instance = _dagster_instance(settings.dagster_home)
         with _MaterializeProgress(started) as progress:
-            outcomes = materialize_flights(instance, settings, args.flights, args.groups, progress=progress)
+            outcomes = materialize_flights(instance, settings, args.flights, args.groups, progress=progress,
+                                           jobs=args.jobs)
     elapsed = time.perf_counter() - started
 
     table = Table(title="GaussianFusion flights")
@@ -820,14 +826,15 @@ def _materialize(args) -> int:
     failures = [outcome for outcome in outcomes if outcome.status == "failed"]
     for outcome in failures:
         print(f"gaussianfusion materialize: error: {outcome.flight_id}/{outcome.asset}: {outcome.error}", file=sys.stderr)
-    if args.report is not None:  # the pages say which products are missing
-        _report(argparse.Namespace(flights=args.flights or [], output_dir=args.report, force=False))
+    if args.report is not None:  # the index links the report asset's pages; other flights get pages that
+        # say which products are missing
+        _report(argparse.Namespace(flights=args.flights or [], output_dir=args.report, force=False, asset_pages=True))
     return EXIT_BAD_INPUT if failures else 0
 
 
 def _report(args) -> int:
     from gaussianfusion_assets.assets import PRODUCT_ASSETS
-    from gaussianfusion_assets.assets.report import flight_report_page
+    from gaussianfusion_assets.assets.report import REPORT_FILE, flight_report_page
     from gaussianfusion_assets.resources import MlflowTracker
     from gaussianfusion_assets.settings import settings_from_environment
     from gaussianfusion_core.flight import load_manifest
@@ -856,6 +863,12 @@ def _report(args) -> int:
             except GaussianFusionError:
                 title = flight_id
             target = args.output_dir / f"{flight_id}.html"
+            asset_page = root / flight_id / "report" / REPORT_FILE
+            if getattr(args, "asset_pages", False) and _page_is_current(asset_page, root / flight_id):
+                pages.append((page_summary(flight_id, title, root / flight_id),
+                              Path(os.path.relpath(asset_page, args.output_dir)).as_posix()))
+                print(f"{asset_page}: the report asset's page, current")
+                continue
             if not args.force and _page_is_current(target, root / flight_id):
                 pages.append((page_summary(flight_id, title, root / flight_id), target.name))
                 print(f"{target}: up to date")
@@ -903,16 +916,6 @@ class _status_line:
             self.status.__exit__(*exc)
 
 
-def _quiet_library_logs() -> None:
-    """Keep MLflow's and its database migrations' INFO lines (and Dagster's own) out of the terminal:
-    MLflow sets its loggers' level when imported, from ``MLFLOW_LOGGING_LEVEL``."""
-    import logging
-
-    os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")
-    for name in ("mlflow", "alembic", "dagster"):
-        logging.getLogger(name).setLevel(logging.WARNING)
-
-
 class _MaterializeProgress:
     """Live progress of a materialize: on a terminal, a rich bar per flight (assets done of those
     to run, elapsed time) with the running asset and its last logged line; piped, one line per
@@ -926,16 +929,15 @@ class _MaterializeProgress:
 
         self.started = started
         self.live = sys.stdout.isatty()
-        self.last_line, self.running = time.perf_counter(), None
+        self.last_line, self.running = time.perf_counter(), {}   # flight → (asset, its start)
         self.stop = threading.Event()
         self.watcher = threading.Thread(target=self._still_running, daemon=True)
 
     def _still_running(self) -> None:
         while not self.stop.wait(1.0):
-            quiet = time.perf_counter() - self.last_line
-            if self.running and quiet >= self.QUIET_SECONDS:
-                flight, asset, since = self.running
-                self._line(f"{flight} {asset}: still running ({time.perf_counter() - since:.0f} s)")
+            if time.perf_counter() - self.last_line >= self.QUIET_SECONDS:
+                for flight, (asset, since) in list(self.running.items()):
+                    self._line(f"{flight} {asset}: still running ({time.perf_counter() - since:.0f} s)")
 
     def _line(self, text: str) -> None:
         self.last_line = time.perf_counter()
@@ -955,9 +957,9 @@ class _MaterializeProgress:
 
     def __call__(self, event) -> None:
         if event.kind == "started":
-            self.running = (event.flight_id, event.asset, time.perf_counter())
+            self.running[event.flight_id] = (event.asset, time.perf_counter())
         elif event.kind in ("materialized", "failed"):
-            self.running = None
+            self.running.pop(event.flight_id, None)
         if not self.live:
             if event.kind in ("materialized", "failed"):
                 self._line(f"{event.flight_id} {event.done}/{event.total} {event.asset} {event.kind}")

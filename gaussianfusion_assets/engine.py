@@ -4,10 +4,20 @@ The same three steps serve the command line, the sensor and the schedule: regist
 folders as partitions, record an observation of every source asset (the data versions from
 ``observed_versions``), then ask Dagster's stale-status resolver which assets are missing or
 stale and run those and everything downstream of them.
+
+Flights are independent partitions: with ``jobs`` > 1 each flight's run goes to one of that many
+worker processes (``materialize_in_workers``), so that a machine's cores are busy with different
+flights at once; within a flight the steps run in order, in one process (the in-process executor:
+a step process per asset would pay the library's import, about 5 s, and numba's compilation
+each time).
 """
 
 from __future__ import annotations
 
+import json
+import logging
+import os
+import threading
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -148,11 +158,7 @@ def materialize_flight(
     telling ``progress`` each step's start and end and each line a step logs as it happens."""
     sources = record_observations(instance, settings.flights_root, flight_id)
     keys = flight_asset_keys(groups)
-    verified = _verified_key(flight_id, groups)
-    if instance.run_storage.get_cursor_values({verified}).get(verified) == _instance_state(instance, sources):
-        selection = []  # nothing was materialized or observed since every asset was last found up to date
-    else:
-        selection = assets_to_run(instance, flight_id, groups)
+    selection = [] if found_up_to_date(instance, flight_id, groups, sources) else assets_to_run(instance, flight_id, groups)
     outcomes = {key: AssetOutcome(flight_id, key.to_user_string(), "up to date", 0.0)
                 for key in keys if key not in selection}
     if progress:
@@ -186,7 +192,36 @@ def materialize_flight(
             outcomes[key] = AssetOutcome(flight_id, name, "not run", 0.0, reason)
     if all(outcome.status in ("up to date", "materialized") for outcome in outcomes.values()):
         _mark_up_to_date(instance, flight_id, groups, sources)
+    _record_seconds(instance, flight_id, outcomes.values())
     return [outcomes[key] for key in keys]
+
+
+def _seconds_key(flight_id: str) -> str:
+    return f"gaussianfusion/asset_seconds/{flight_id}"
+
+
+def _record_seconds(instance: dg.DagsterInstance, flight_id: str, outcomes: Iterable[AssetOutcome]) -> None:
+    """Keep each asset's seconds of its latest materialization (the order of the next parallel run)."""
+    made = {outcome.asset: outcome.seconds for outcome in outcomes if outcome.status == "materialized"}
+    if made:
+        known = json.loads(instance.run_storage.get_cursor_values({_seconds_key(flight_id)}).get(
+            _seconds_key(flight_id)) or "{}")
+        instance.run_storage.set_cursor_values({_seconds_key(flight_id): json.dumps({**known, **made})})
+
+
+def expected_seconds(instance: dg.DagsterInstance, flight_id: str) -> float | None:
+    """The seconds a full run of a flight took, from each asset's latest materialization; None when
+    the instance has never run it."""
+    known = instance.run_storage.get_cursor_values({_seconds_key(flight_id)}).get(_seconds_key(flight_id))
+    return sum(json.loads(known).values()) if known else None
+
+
+def found_up_to_date(instance: dg.DagsterInstance, flight_id: str, groups: Sequence[str] | None,
+                     sources: dict[str, str]) -> bool:
+    """Whether nothing was materialized or observed since every asset of the flight (in ``groups``)
+    was last found or made up to date (``sources``: its source versions just recorded)."""
+    verified = _verified_key(flight_id, groups)
+    return instance.run_storage.get_cursor_values({verified}).get(verified) == _instance_state(instance, sources)
 
 
 def _mark_up_to_date(instance: dg.DagsterInstance, flight_id: str, groups: Sequence[str] | None,
@@ -284,12 +319,15 @@ def _subclass_names(cls: type) -> set[str]:
 def materialize_flights(
     instance: dg.DagsterInstance, settings: Settings, flight_ids: Sequence[str] | None = None,
     groups: Sequence[str] | None = None, on_wait=None, progress: ProgressCallback | None = None,
+    jobs: int = 1,
 ) -> list[AssetOutcome]:
     """Register the flights under the flights root and materialize each requested one (only the
     assets of ``groups`` when given: ``integration``, ``change``, ``clustering``), holding the
     products root's lock (``on_wait()`` when another materialize holds it); first repair what a
     killed run left there (``recover_products``) and mark its runs failed. ``progress`` hears
-    every step as it runs (``StepProgress``)."""
+    every step as it runs (``StepProgress``). ``jobs`` > 1: up to that many flights at once, each
+    in a worker process (``materialize_in_workers``; a persistent instance only); 1: one after the
+    other in this process."""
     available = discover_flights(settings.flights_root)
     wanted: Iterable[str] = available if flight_ids is None else flight_ids
     unknown = [flight_id for flight_id in wanted if flight_id not in available]
@@ -301,8 +339,14 @@ def materialize_flights(
         recover_products(settings.products_root)
         fail_orphaned_runs(instance, settings.products_root)
         register_flights(instance, settings.flights_root)
+        # flights found up to date need no worker process (and its 5 s of imports); an ephemeral
+        # instance lives in this process only, so its flights run here
+        parallel = jobs > 1 and not instance.is_ephemeral
+        pending = [flight_id for flight_id in wanted if parallel and not found_up_to_date(
+            instance, flight_id, groups, record_observations(instance, settings.flights_root, flight_id))]
+        made = materialize_in_workers(instance, settings, pending, groups, progress, jobs) if len(pending) > 1 else {}
         for flight_id in wanted:
-            outcomes += materialize_flight(instance, settings, flight_id, groups, progress)
+            outcomes += made.get(flight_id) or materialize_flight(instance, settings, flight_id, groups, progress)
         # a later flight's run moved the asset records each earlier flight was marked with; flights
         # are independent partitions, so every flight found or made up to date still is
         for flight_id in wanted:
@@ -321,3 +365,101 @@ def fail_orphaned_runs(instance: dg.DagsterInstance, products_root: str | Path) 
     for run in orphaned:
         instance.report_run_failed(run, "the materialize process ended without finishing this run (killed?)")
     return [run.run_id for run in orphaned]
+
+
+def materialize_in_workers(instance: dg.DagsterInstance, settings: Settings, flight_ids: Sequence[str],
+                           groups: Sequence[str] | None, progress: ProgressCallback | None,
+                           jobs: int) -> dict[str, list[AssetOutcome]]:
+    """``materialize_flight`` of each flight in a pool of ``jobs`` spawned worker processes (each
+    imports the library and compiles numba's kernels once, then takes the next flight), the
+    longest first (``run_order``); returns each flight's outcomes. The caller holds
+    the products root's lock: the workers write under it (``locks.held_by_parent``). Each step's
+    progress comes back through a queue to ``progress``, called from one thread of this process.
+    A worker that dies (killed, out of memory) fails its flight with one line saying so."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    spawn = multiprocessing.get_context("spawn")
+    events = spawn.Queue() if progress else None
+    forwarder = threading.Thread(target=_forward_progress, args=(events, progress), daemon=True)
+    if events is not None:
+        forwarder.start()
+    results: dict[str, list[AssetOutcome]] = {}
+    try:
+        with ProcessPoolExecutor(max_workers=min(jobs, len(flight_ids)), mp_context=spawn,
+                                 initializer=_worker_started,
+                                 initargs=(instance.get_ref(), str(settings.products_root), events,
+                                           os.getpid())) as pool:
+            futures = {pool.submit(_worker_flight, settings, flight_id, groups): flight_id
+                       for flight_id in run_order(instance, settings, flight_ids)}
+            for future in as_completed(futures):
+                flight_id = futures[future]
+                try:
+                    results[flight_id] = future.result()
+                except Exception as error:  # the worker process died; a step's own error is an outcome
+                    cause = f"the worker process running flight {flight_id} ended ({type(error).__name__}: {error})"
+                    results[flight_id] = [AssetOutcome(flight_id, key.to_user_string(), "failed", 0.0, cause)
+                                          for key in flight_asset_keys(groups)]
+    finally:
+        if events is not None:
+            events.put(None)
+            forwarder.join()
+    return results
+
+
+def run_order(instance: dg.DagsterInstance, settings: Settings, flight_ids: Sequence[str]) -> list[str]:
+    """The flights longest first, so that the last to start is short and the workers end together:
+    flights never run, largest input files first, then the others by their last run's seconds."""
+    expected = {flight_id: expected_seconds(instance, flight_id) for flight_id in flight_ids}
+
+    def input_bytes(flight_id: str) -> int:
+        return sum(path.stat().st_size for path in (Path(settings.flights_root) / flight_id).rglob("*")
+                   if path.is_file())
+
+    never = sorted((f for f in flight_ids if expected[f] is None), key=input_bytes, reverse=True)
+    return never + sorted((f for f in flight_ids if expected[f] is not None), key=expected.get, reverse=True)
+
+
+def quiet_library_logs() -> None:
+    """Keep MLflow's and its database migrations' INFO lines (and Dagster's own) out of the terminal:
+    MLflow sets its loggers' level when imported, from ``MLFLOW_LOGGING_LEVEL``."""
+    os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")
+    for name in ("mlflow", "alembic", "dagster"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
+_WORKER: dict = {}   # a worker process's Dagster instance and progress queue
+
+
+def _worker_started(instance_ref, products_root: str, events, parent: int) -> None:
+    from gaussianfusion_assets.locks import held_by_parent
+
+    _die_with(parent)
+    quiet_library_logs()
+    held_by_parent(products_root)
+    _WORKER.update(instance=dg.DagsterInstance.from_ref(instance_ref), events=events)
+
+
+def _die_with(parent: int) -> None:
+    """A worker writes under its parent's lock, so it must not outlive it: on Linux the kernel kills
+    it (SIGKILL) when the parent ends, however it ends (``prctl(PR_SET_PDEATHSIG)``); a parent that
+    ended before this call is noticed by the worker's new parent id."""
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def _worker_flight(settings: Settings, flight_id: str, groups: Sequence[str] | None) -> list[AssetOutcome]:
+    events = _WORKER["events"]
+    return materialize_flight(_WORKER["instance"], settings, flight_id, groups,
+                              events.put if events is not None else None)
+
+
+def _forward_progress(events, progress: ProgressCallback) -> None:
+    for event in iter(events.get, None):
+        progress(event)

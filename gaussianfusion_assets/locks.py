@@ -11,6 +11,8 @@
   exclusive lock (the command line's in-process run) does not lock again (``held_here``): the
   lock is re-entrant, so the command line takes it before it creates the Dagster instance's
   storage, which two processes starting at once must not create together.
+- The worker processes of a ``materialize`` that runs flights in parallel write under their
+  parent's exclusive lock (``held_by_parent``).
 """
 
 from __future__ import annotations
@@ -22,6 +24,12 @@ from pathlib import Path
 #: The lock file in the products root.
 LOCK_NAME = ".materialize.lock"
 _HELD: set[Path] = set()   # products roots this process holds exclusively
+
+
+def held_by_parent(products_root: str | Path) -> None:
+    """In a worker process of a ``materialize`` (``engine.materialize_in_workers``): its parent
+    holds ``products_root``'s exclusive lock for it, so this process writes without taking it."""
+    _HELD.add(Path(products_root).resolve())
 
 
 def held_here(products_root: str | Path) -> bool:

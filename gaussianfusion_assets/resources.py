@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Mapping
 
@@ -36,7 +39,8 @@ class MlflowTracker(dg.ConfigurableResource):
         """The MLflow UI's page of a flight's experiment, or None when it has none yet."""
         from mlflow.tracking import MlflowClient
 
-        experiment = MlflowClient(tracking_uri=self.tracking_uri).get_experiment_by_name(f"gaussianfusion/{flight_id}")
+        with self.store_written():  # a store that does not exist yet is made whole first
+            experiment = MlflowClient(tracking_uri=self.tracking_uri).get_experiment_by_name(f"gaussianfusion/{flight_id}")
         return f"{self.ui_url.rstrip('/')}/#/experiments/{experiment.experiment_id}/runs" if experiment else None
 
     def log_run(
@@ -56,38 +60,75 @@ class MlflowTracker(dg.ConfigurableResource):
         from mlflow.entities import Metric, Param, RunTag
         from mlflow.tracking import MlflowClient
 
-        if self.tracking_uri.startswith("sqlite:///"):
-            Path(self.tracking_uri.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
-        client = MlflowClient(tracking_uri=self.tracking_uri)
-        experiment_name = f"gaussianfusion/{flight_id}"
-        experiment = client.get_experiment_by_name(experiment_name)
-        experiment_id = experiment.experiment_id if experiment else client.create_experiment(
-            experiment_name, artifact_location=(Path(self.artifact_root) / flight_id).as_uri())
-        run = client.create_run(experiment_id, run_name=asset,
-                                tags={"flight": flight_id, "asset": asset, **tags})
-        run_id = run.info.run_id
-        logged = [Metric(key, float(value), 0, 0) for key, value in metrics.items()] + [
-            Metric(key, float(value), 0, step) for key, values in (curves or {}).items()
-            for step, value in enumerate(values)]
-        client.log_batch(
-            run_id,
-            metrics=logged[:METRICS_PER_BATCH],
-            params=[Param(key, str(value)[:6000]) for key, value in params.items()],
-            tags=[RunTag("mlflow.source.name", "gaussianfusion")],
-        )
-        for start in range(METRICS_PER_BATCH, len(logged), METRICS_PER_BATCH):
-            client.log_batch(run_id, metrics=logged[start:start + METRICS_PER_BATCH])
-        with tempfile.TemporaryDirectory() as folder:
-            for name, content in (artifacts or {}).items():
-                (Path(folder) / name).write_bytes(content)
-                client.log_artifact(run_id, str(Path(folder) / name))
-        return run_id
+        with self.store_written():
+            client = MlflowClient(tracking_uri=self.tracking_uri)
+            experiment_name = f"gaussianfusion/{flight_id}"
+            experiment = client.get_experiment_by_name(experiment_name)
+            experiment_id = experiment.experiment_id if experiment else client.create_experiment(
+                experiment_name, artifact_location=(Path(self.artifact_root) / flight_id).as_uri())
+            run = client.create_run(experiment_id, run_name=asset,
+                                    tags={"flight": flight_id, "asset": asset, **tags})
+            run_id = run.info.run_id
+            logged = [Metric(key, float(value), 0, 0) for key, value in metrics.items()] + [
+                Metric(key, float(value), 0, step) for key, values in (curves or {}).items()
+                for step, value in enumerate(values)]
+            client.log_batch(
+                run_id,
+                metrics=logged[:METRICS_PER_BATCH],
+                params=[Param(key, str(value)[:6000]) for key, value in params.items()],
+                tags=[RunTag("mlflow.source.name", "gaussianfusion")],
+            )
+            for start in range(METRICS_PER_BATCH, len(logged), METRICS_PER_BATCH):
+                client.log_batch(run_id, metrics=logged[start:start + METRICS_PER_BATCH])
+            with tempfile.TemporaryDirectory() as folder:
+                for name, content in (artifacts or {}).items():
+                    (Path(folder) / name).write_bytes(content)
+                    client.log_artifact(run_id, str(Path(folder) / name))
+            return run_id
 
     def end_run(self, run_id: str, status: str) -> None:
         """End a run ``log_run`` made: ``FINISHED`` (its product is in place) or ``FAILED``."""
         from mlflow.tracking import MlflowClient
 
-        MlflowClient(tracking_uri=self.tracking_uri).set_terminated(run_id, status)
+        with self.store_written():
+            MlflowClient(tracking_uri=self.tracking_uri).set_terminated(run_id, status)
+
+    @contextmanager
+    def store_written(self):
+        """Writers of one SQLite store take turns (an exclusive ``flock`` on ``<db>.lock``): SQLite
+        has one writer at a time and MLflow neither waits long for it nor creates a new store's
+        tables safely from two processes at once (``materialize --jobs`` runs flights in several);
+        the first writer makes a new store whole (``_create_store``).
+        Other backends (PostgreSQL) take concurrent writers themselves."""
+        if not self.tracking_uri.startswith("sqlite:///"):
+            yield
+            return
+        database = Path(self.tracking_uri.removeprefix("sqlite:///"))
+        database.parent.mkdir(parents=True, exist_ok=True)
+        with database.with_name(database.name + ".lock").open("a") as handle:
+            fcntl.flock(handle, fcntl.LOCK_EX)
+            try:
+                if not database.exists():
+                    _create_store(database)
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _create_store(database: Path) -> None:
+    """A new SQLite MLflow store, its tables made in a temporary file and then renamed into place:
+    a process killed while MLflow migrates a new store's tables (about a second) leaves no half-made
+    store behind (which MLflow would refuse ever after: "table _alembic_tmp_experiments already
+    exists")."""
+    from mlflow.tracking import MlflowClient
+
+    making = database.with_name(f".{database.name}.{os.getpid()}.making")
+    making.unlink(missing_ok=True)
+    try:
+        MlflowClient(tracking_uri=f"sqlite:///{making}").search_experiments(max_results=1)
+        os.replace(making, database)
+    finally:
+        making.unlink(missing_ok=True)
 
 
 def params_json(settings: dict) -> bytes:

@@ -7,8 +7,9 @@ on the first ``reduce_dims`` principal components when the embedding is wider, a
 every point: k-means by nearest centroid, DBSCAN by the nearest core sample within eps, HDBSCAN by
 the label of the nearest fitted point (``hdbscan.approximate_predict`` took about 40 × longer on
 the IGN tiles); noise is −1. K for k-means, when not given, is the larger of the elbow of the
-inertia curve and the K of best silhouette (silhouette alone favours the coarsest split, ground
-against everything else); eps for DBSCAN, when not given, is the knee of the sorted k-distance
+inertia curve and the K of best silhouette on a 2,000-point sample (silhouette alone favours the
+coarsest split, ground against everything else; 8 K × 3 seeds of silhouettes on 5,000 points were
+three quarters of a k-means step on autzen); eps for DBSCAN, when not given, is the knee of the sorted k-distance
 curve below its ``knee_quantile`` (the top of the curve is the noise tail, whose steep rise would
 otherwise pull the knee up to an eps that merges everything). An optional majority vote over each
 point's spatial neighbours removes salt-and-pepper fragments.
@@ -29,6 +30,7 @@ import numpy as np
 
 from gaussianfusion_core.constraints import AscendingPair, Between, Constrained, from_values
 from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.threads import kmeans_threads
 
 IGNORED_CLASSES = (1, 7, 18)
 FIRST_USER_CLASS = 64
@@ -64,15 +66,16 @@ def clusterer(name: str, params: type, summary: str):
 
 @dataclass(frozen=True)
 class KMeansParams(Constrained):
-    """``k`` (0 = the larger of the inertia elbow and the best silhouette within ``k_range``),
-    ``n_init`` restarts per K."""
+    """``k`` (0 = the larger of the inertia elbow and the best silhouette within ``k_range``, each
+    K's silhouette on ``selection_sample`` seeded fitted points), ``n_init`` restarts per K."""
 
     k: int = 0
     k_range: tuple[int, int] = (3, 10)
     n_init: int = 3
+    selection_sample: int = 2_000
 
     constraints: ClassVar[dict] = {"k": Between(int, 0), "k_range": AscendingPair(Between(int, 2)),
-                                   "n_init": Between(int, 1, 100)}
+                                   "n_init": Between(int, 1, 100), "selection_sample": Between(int, 2)}
 
 
 @dataclass(frozen=True)
@@ -222,7 +225,8 @@ def _kmeans(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.nd
     settings: KMeansParams = params.settings
 
     def fit(k: int):
-        return KMeans(k, n_init=settings.n_init, random_state=params.seed).fit(fitted)
+        with kmeans_threads():
+            return KMeans(k, n_init=settings.n_init, random_state=params.seed).fit(fitted)
 
     if settings.k:
         model = fit(min(settings.k, len(fitted)))
@@ -231,7 +235,7 @@ def _kmeans(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.nd
         if high < low:
             model = fit(max(1, min(low, len(fitted))))
         else:
-            scored = rng.choice(len(fitted), min(params.silhouette_sample, len(fitted)), replace=False)
+            scored = rng.choice(len(fitted), min(settings.selection_sample, len(fitted)), replace=False)
             models = {k: fit(k) for k in range(low, high + 1)}
             silhouettes = {k: _silhouette(fitted[scored], m.labels_[scored]) for k, m in models.items()}
             inertias = {k: float(m.inertia_) for k, m in models.items()}
@@ -273,8 +277,10 @@ def _hdbscan(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.n
 
     settings: HDBSCANParams = params.settings
     size = max(2, min(settings.min_cluster_size, len(fitted) // 2))
+    # core distances in this process: with more jobs HDBSCAN starts joblib worker processes, which
+    # a spawned process (materialize's workers) waits for at exit until their 300 s idle timeout
     model = hdbscan.HDBSCAN(min_cluster_size=size, min_samples=min(settings.min_samples, len(fitted) - 1),
-                            prediction_data=True, core_dist_n_jobs=-1).fit(fitted)
+                            prediction_data=True, core_dist_n_jobs=1).fit(fitted)
     chosen.update(min_cluster_size=size, min_samples=settings.min_samples)
     return model.labels_.astype(np.int32)[_nearest(fitted, features)]
 

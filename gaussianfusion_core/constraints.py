@@ -2,7 +2,7 @@
 command line, a call), as scikit-learn's ``_parameter_constraints`` are.
 
 A parameters dataclass derives from ``Constrained`` and declares ``constraints: ClassVar[dict]``
-(field name → ``Between``, ``OneOf`` or ``AscendingPair``); the constraints of every class in its
+(field name → ``Between``, ``OneOf``, ``SubsetOf`` or ``AscendingPair``); the constraints of every class in its
 MRO are merged, so a subclass adds its own fields' checks to its parent's. A value that breaks one
 is an ``InputError`` naming the field, the rule and the value; ``from_values`` builds one from a
 table, refusing keys it does not have.
@@ -40,6 +40,19 @@ class OneOf:
     def check(self, name: str, value) -> None:
         if value not in self.options:
             raise InputError(None, f"{name} must be one of {', '.join(map(str, self.options))}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class SubsetOf:
+    """A non-empty tuple of distinct values, each one of ``options``."""
+
+    options: tuple
+
+    def check(self, name: str, value) -> None:
+        if not isinstance(value, tuple) or not value or len(set(value)) != len(value) or \
+                not set(value) <= set(self.options):
+            raise InputError(None, f"{name} must be distinct values among {', '.join(map(str, self.options))}, "
+                                   f"got {value!r}")
 
 
 @dataclass(frozen=True)

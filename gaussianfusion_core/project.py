@@ -1,31 +1,44 @@
 """Low-dimensional views of embeddings: UMAP and t-SNE of a seeded sample, and their figures.
 
 UMAP with n_neighbors 15 and min_dist 0.1; t-SNE (openTSNE, Barnes–Hut: faster than FFT at these
-sample sizes) with perplexity 30 and PCA initialisation; both in 2D and 3D, both seeded, one thread
-each so that a seed gives the same views. Figures colour the 2D views by cluster, height,
-RGB and temperature when the cloud has them.
+sample sizes) with perplexity 30 and PCA initialisation; by default UMAP in 2D and 3D and t-SNE in
+2D (``tsne_3d`` on request: on 1,000 points it takes about 3.9 s, UMAP 3D 1.1 s and t-SNE 2D 2.5 s),
+all seeded, one thread each so that a seed gives the same views on any machine (openTSNE's
+Barnes–Hut gives other coordinates with two threads than with one). Figures colour each view by
+cluster, height, RGB and temperature when the cloud has them.
 """
 
 from __future__ import annotations
 
 import io
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
+from gaussianfusion_core.constraints import Between, Constrained, SubsetOf
 from gaussianfusion_core.errors import InputError
 
 
+#: Every view a projection can make: method and dimensions.
+VIEWS = ("umap_2d", "umap_3d", "tsne_2d", "tsne_3d")
+
+
 @dataclass(frozen=True)
-class ProjectionParams:
-    """``sample_size`` points projected (seeded by ``seed``); UMAP ``n_neighbors``, ``min_dist``;
-    t-SNE ``perplexity``."""
+class ProjectionParams(Constrained):
+    """``sample_size`` points projected (seeded by ``seed``) into each of ``views`` (of ``VIEWS``);
+    UMAP ``n_neighbors``, ``min_dist``; t-SNE ``perplexity``."""
 
     sample_size: int = 1_000
     n_neighbors: int = 15
     min_dist: float = 0.1
     perplexity: float = 30.0
     seed: int = 42
+    views: tuple[str, ...] = ("umap_2d", "umap_3d", "tsne_2d")
+
+    constraints: ClassVar[dict] = {"sample_size": Between(int, 5), "n_neighbors": Between(int, 2),
+                                   "min_dist": Between(float, 0.0), "perplexity": Between(float, 1.0),
+                                   "seed": Between(int, 0), "views": SubsetOf(VIEWS)}
 
 
 @dataclass(frozen=True)
@@ -37,7 +50,8 @@ class Projections:
 
 
 def project(features: np.ndarray, params: ProjectionParams = ProjectionParams()) -> Projections:
-    """UMAP and t-SNE, 2D and 3D, of a seeded sample of the rows of ``features`` (N, F)."""
+    """The ``params.views`` (UMAP and t-SNE, 2D or 3D) of a seeded sample of the rows of
+    ``features`` (N, F)."""
     import umap
     from openTSNE import TSNE
 
@@ -49,13 +63,15 @@ def project(features: np.ndarray, params: ProjectionParams = ProjectionParams())
     neighbours = min(params.n_neighbors, len(sample) - 1)
     perplexity = min(params.perplexity, (len(sample) - 1) / 3)
     views = {}
-    for dimensions in (2, 3):
-        views[f"umap_{dimensions}d"] = umap.UMAP(n_components=dimensions, n_neighbors=neighbours,
-                                                 min_dist=params.min_dist, random_state=params.seed,
-                                                 n_jobs=1, compatibility_layout=True).fit_transform(data)
-        views[f"tsne_{dimensions}d"] = np.asarray(TSNE(n_components=dimensions, perplexity=perplexity,
-                                                       initialization="pca", random_state=params.seed,
-                                                       n_jobs=1, negative_gradient_method="bh").fit(data))
+    for view in (view for view in VIEWS if view in params.views):   # always in VIEWS' order
+        method, dimensions = view.split("_")[0], int(view[-2])
+        if method == "umap":
+            views[view] = umap.UMAP(n_components=dimensions, n_neighbors=neighbours, min_dist=params.min_dist,
+                                    random_state=params.seed, n_jobs=1, compatibility_layout=True).fit_transform(data)
+        else:
+            views[view] = np.asarray(TSNE(n_components=dimensions, perplexity=perplexity, initialization="pca",
+                                          random_state=params.seed, n_jobs=1,
+                                          negative_gradient_method="bh").fit(data))
     return Projections(sample, views)
 
 

@@ -95,6 +95,54 @@ def test_an_unchanged_flight_skips_the_stale_check_until_the_instance_changes(in
     assert statuses(instance, settings) == {**dict.fromkeys(ALL, "up to date"), "integration_metrics": "materialized"}
 
 
+def test_flights_in_worker_processes_overlap_and_make_the_same_products_as_one_after_the_other(settings, tmp_path):
+    """Two flights with ``jobs=2``, each in its own worker process: both runs succeed, their time
+    spans overlap, every step is heard by the progress callback, the products are byte-identical
+    to one-after-the-other in this process, and the second run finds both up to date."""
+    from gaussianfusion_assets.io_manager import product_hashes
+
+    flights = [IGN, "autzen-bmx"]
+    heard = []
+    with dg.instance_for_test() as parallel:
+        outcomes = materialize_flights(parallel, settings, flights, GROUPS, progress=heard.append, jobs=2)
+        assert [(o.flight_id, o.status) for o in outcomes] == [(f, "materialized") for f in flights for _ in ALL]
+        runs = parallel.get_run_records()
+        assert len(runs) == 2 and {r.dagster_run.status for r in runs} == {dg.DagsterRunStatus.SUCCESS}
+        (a_start, a_end), (b_start, b_end) = [(r.start_time, r.end_time) for r in runs]
+        assert a_start < b_end and b_start < a_end, "the two flights' runs did not overlap"
+        assert {(e.flight_id, e.asset) for e in heard if e.kind == "materialized"} == {
+            (f, a) for f in flights for a in ALL}
+        again = materialize_flights(parallel, settings, flights, GROUPS, jobs=2)
+        assert {o.status for o in again} == {"up to date"} and len(parallel.get_run_records()) == 2
+    sequential = Settings(settings.flights_root, tmp_path / "sequential", tmp_path / "dagster-seq",
+                          settings.mlflow_tracking_uri, settings.mlflow_artifacts)
+    with dg.DagsterInstance.ephemeral() as one_process:
+        materialize_flights(one_process, sequential, flights, GROUPS)
+    assert product_hashes(settings.products_root) == product_hashes(sequential.products_root)
+
+
+def test_a_killed_worker_fails_its_flight_with_one_line_and_the_next_run_completes_it(settings, tmp_path):
+    import multiprocessing
+    import os
+    import signal
+
+    flights = [IGN, "autzen-bmx"]
+
+    def kill_the_workers(event):
+        if event.kind == "started" and event.asset == "aligned_clouds":
+            for worker in multiprocessing.active_children():
+                os.kill(worker.pid, signal.SIGKILL)
+
+    with dg.instance_for_test() as instance:
+        outcomes = materialize_flights(instance, settings, flights, GROUPS, progress=kill_the_workers, jobs=2)
+        failed = [o for o in outcomes if o.status == "failed"]
+        assert failed and all("worker process running flight" in o.error and "\n" not in o.error for o in failed)
+        after = materialize_flights(instance, settings, flights, GROUPS, jobs=2)
+        assert {o.status for o in after} <= {"materialized", "up to date"}
+        assert {r.dagster_run.status for r in instance.get_run_records()} == {
+            dg.DagsterRunStatus.SUCCESS, dg.DagsterRunStatus.FAILURE}  # the killed runs marked failed
+
+
 def test_changing_a_stage_parameter_recomputes_that_stage_and_downstream_only(instance, settings):
     statuses(instance, settings)
     edit_manifest(settings, IGN, 'sampling = "bilinear"', 'sampling = "nearest"')
@@ -533,7 +581,8 @@ def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(in
 
     from safetensors.torch import load_file
 
-    edit_manifest(settings, IGN, "sample_size = 20000", "sample_size = 6000\nseeds = [42, 123]\n[projections]\nsample_size = 400")
+    edit_manifest(settings, IGN, "sample_size = 20000", "sample_size = 6000")
+    edit_manifest(settings, IGN, "\n[encoders]\n", "\n[projections]\nsample_size = 400\n\n[encoders]\n")
     edit_manifest(settings, IGN, 'enabled = ["hybrid_geometric"]', 'enabled = ["pointnet"]')
     edit_manifest(settings, IGN, "steps = 60", "steps = 6\nwidth = 8")  # 32 dims: quick to cluster
     groups = ("integration", "encoders", "clustering")
@@ -565,7 +614,7 @@ def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(in
     assert len(laspy.read(product / "clusters_dgcnn_kmeans" / "labelled.laz").points) == 0
     assert (product / "projections_geometric" / "projections.png").stat().st_size > 10_000
     views = pd.read_parquet(product / "projections_geometric" / "views.parquet")
-    assert len(views) == 400 and {"umap_2d_0", "tsne_3d_2"} <= set(views.columns)
+    assert len(views) == 400 and {"umap_2d_0", "umap_3d_2", "tsne_2d_1"} <= set(views.columns)
 
     from mlflow.tracking import MlflowClient
 
@@ -608,7 +657,8 @@ def test_splats_and_renders_are_products_scored_against_the_orthophoto(instance,
     from gaussianfusion_core.splat.files import read_splats
 
     edit_manifest(settings, IGN, 'enabled = ["hybrid_geometric"]', "enabled = []")
-    edit_manifest(settings, IGN, "sample_size = 20000", "sample_size = 5000\n[projections]\nsample_size = 300")
+    edit_manifest(settings, IGN, "sample_size = 20000", "sample_size = 5000")
+    edit_manifest(settings, IGN, "\n[encoders]\n", "\n[projections]\nsample_size = 300\n\n[encoders]\n")
     groups = ("integration", "encoders", "clustering", "splats")
     assert set(statuses(instance, settings, IGN, groups).values()) == {"materialized"}
     product = settings.products_root / IGN

@@ -76,6 +76,62 @@ def test_materialize_killed_at_random_moments_leaves_whole_products_and_no_start
     assert statuses.count(dg.DagsterRunStatus.SUCCESS) >= 2
 
 
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    from pathlib import Path
+
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    from pathlib import Path
+
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.slow
+def test_a_killed_parallel_materialize_takes_its_workers_with_it_and_the_next_run_completes(tmp_path, flights_root):
+    """``--jobs 2`` over two flights, killed (SIGKILL) at three seeded moments while its worker
+    processes run: none of them outlives it (they write under its lock), and the next
+    materialize repairs, marks the killed runs failed and completes both flights."""
+    products = tmp_path / "products"
+    environment = store_environment(tmp_path, products)
+    command = [sys.executable, "-m", "gaussianfusion_assets.cli", "materialize", "--flights-root", str(flights_root),
+               "--flight", FLIGHT, "--flight", "ign-77055-627760", "--jobs", "2", *GROUPS]
+    rng = np.random.default_rng(1)
+    for trial in range(3):
+        _set_parameters(flights_root, [0.5, 0.25][trial % 2])
+        run = subprocess.Popen(command, env=environment, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline, workers = time.monotonic() + 60, []
+        while len(workers) < 2 and time.monotonic() < deadline and run.poll() is None:
+            workers = [pid for pid in _children(run.pid) if "spawn_main" in open(f"/proc/{pid}/cmdline").read()]
+            time.sleep(0.2)
+        assert len(workers) == 2, "the two worker processes did not start"
+        time.sleep(float(rng.uniform(1.0, 6.0)))
+        run.send_signal(signal.SIGKILL)
+        run.wait(timeout=60)
+        deadline = time.monotonic() + 10
+        while any(map(_alive, workers)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(map(_alive, workers)), "a worker outlived its killed materialize"
+    final = subprocess.run(command, env=environment, capture_output=True, text=True, timeout=900)
+    assert final.returncode == 0, final.stderr
+    assert {"aligned_clouds", "change_distances", "integration_metrics"} <= _products_are_whole(products)
+    statuses = [run.status for run in _runs(tmp_path, products)]
+    assert dg.DagsterRunStatus.STARTED not in statuses and dg.DagsterRunStatus.SUCCESS in statuses
+
+
 @pytest.mark.slow
 def test_two_materialize_at_once_take_turns_on_the_products_root(tmp_path, flights_root):
     """The second waits for the first's lock: both succeed, the second finds everything up to

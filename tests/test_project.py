@@ -10,13 +10,16 @@ from gaussianfusion_core.project import ProjectionParams, project, projection_fi
 from tests.conftest import IGN_LAZ
 
 
-def test_projections_are_2d_and_3d_seeded_and_drawn():
+def test_projections_are_the_views_asked_2d_and_3d_seeded_and_drawn():
     tile = read_cloud(IGN_LAZ)
     features = embed(tile, "geometric").values
-    params = ProjectionParams(sample_size=300)
+    params = ProjectionParams(sample_size=300, views=("tsne_3d", "umap_2d", "tsne_2d", "umap_3d"))
     first, second = project(features, params), project(features, params)
     assert {name: view.shape for name, view in first.views.items()} == {
         "umap_2d": (300, 2), "tsne_2d": (300, 2), "umap_3d": (300, 3), "tsne_3d": (300, 3)}
+    default = project(features, ProjectionParams(sample_size=300))
+    assert list(default.views) == ["umap_2d", "umap_3d", "tsne_2d"]   # t-SNE in 3D only when asked
+    np.testing.assert_array_equal(default.views["tsne_2d"], first.views["tsne_2d"])
     for name in first.views:
         np.testing.assert_array_equal(first.views[name], second.views[name], err_msg=name)
     png = projection_figure(first, {"class": tile.attrs["classification"].astype(np.int32),
@@ -24,3 +27,5 @@ def test_projections_are_2d_and_3d_seeded_and_drawn():
     assert png.startswith(b"\x89PNG") and len(png) > 20_000
     with pytest.raises(InputError, match="at least 5 points"):
         project(features[:3])
+    with pytest.raises(InputError, match="views must be distinct values among umap_2d"):
+        ProjectionParams(views=("umap_4d",))

@@ -125,9 +125,10 @@ def test_the_report_command_names_a_flight_without_products_in_one_line(tmp_path
     assert not (tmp_path / "site").exists()
 
 
-def test_the_report_of_a_registered_flight_shows_the_verdict_residual_figures_and_a_residual_colouring(tmp_path,
-                                                                                                  flights_root):
-    """The RGB cloud is half of the real IGN tile moved by a known motion (derived data)."""
+def test_the_report_of_a_registered_flight_shows_the_verdict_residual_figures_and_a_residual_colouring(
+        tmp_path, flights_root, monkeypatch):
+    """The RGB cloud is half of the real IGN tile moved by a known motion (derived data). Then
+    ``materialize --report DIR``'s index links that page where the asset wrote it, building none."""
     from gaussianfusion_assets.engine import materialize_flights
     from gaussianfusion_assets.settings import Settings
     from gaussianfusion_core.io import read_cloud
@@ -149,3 +150,15 @@ def test_the_report_of_a_registered_flight_shows_the_verdict_residual_figures_an
     assert '"label": "residual (' in text or '"label":"residual (' in text
     clustering = text[text.index("id='clustering'"):text.index("id='projections'")]
     assert "clustering_metrics was not made" in clustering  # the clustering group was not run: said, not hidden
+
+    import argparse
+
+    from gaussianfusion_assets.cli import _report
+
+    for variable, value in (("GAUSSIANFUSION_PRODUCTS", settings.products_root), ("GAUSSIANFUSION_FLIGHTS", flights_root),
+                            ("DAGSTER_HOME", tmp_path / "dagster")):
+        monkeypatch.setenv(variable, str(value))
+    site = tmp_path / "site"
+    assert _report(argparse.Namespace(flights=[flight], output_dir=site, force=False, asset_pages=True)) == 0
+    assert f"href='../products/{flight}/report/report.html'" in (site / "index.html").read_text(encoding="utf-8")
+    assert not (site / f"{flight}.html").exists()

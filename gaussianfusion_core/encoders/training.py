@@ -37,6 +37,7 @@ from gaussianfusion_core.encoders.tokenise import Tokens, tokenise
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.features import _attribute_columns, standardised
 from gaussianfusion_core.progress import Progress
+from gaussianfusion_core.threads import torch_threads
 
 EMBED_CHUNK = 64  # patches per forward pass when embedding
 METADATA_KEY = "gaussianfusion"  # the safetensors metadata entry describing the weights
@@ -89,6 +90,7 @@ def build(spec: EncoderSpec, params: EncoderParams, channels: int) -> PatchEncod
     return spec.model(params, channels)
 
 
+@torch_threads
 def train(spec: EncoderSpec, params: EncoderParams, cloud: PointCloud, tokens: Tokens | None = None,
           progress: Progress | None = None, steps: int | None = None) -> TrainedEncoder:
     """Train ``spec``'s model on ``cloud`` (see the module); ``steps=0`` keeps the initial weights
@@ -131,6 +133,7 @@ def train(spec: EncoderSpec, params: EncoderParams, cloud: PointCloud, tokens: T
     return TrainedEncoder(spec, params, model, card)
 
 
+@torch_threads
 def embed_points(trained: TrainedEncoder, cloud: PointCloud, tokens: Tokens | None = None,
                  progress: Progress | None = None) -> np.ndarray:
     """(N, dims) float32 per-point features, averaged over the patches holding each point

@@ -53,6 +53,7 @@ from gaussianfusion_core.splat.frames import PosedFrame
 from gaussianfusion_core.splat.gaussians import SH_C0, SH_REST, Splats, logit, quaternion_to_rotation, small_matmul
 from gaussianfusion_core.splat.initialise import recoloured
 from gaussianfusion_core.splat.rasterise import Gaussians, render
+from gaussianfusion_core.threads import torch_threads
 
 SPLIT_SHRINK = 1.6
 
@@ -149,6 +150,7 @@ def split_frames(frames: list[PosedFrame], holdout_every: int) -> tuple[list[Pos
     return training, held_out
 
 
+@torch_threads
 def optimise(splats: Splats, frames: list[PosedFrame], params: OptimiseParams = OptimiseParams(),
              values: FrameValues | None = None,
              progress: Callable[[int, int, float], None] | None = None) -> Optimised:

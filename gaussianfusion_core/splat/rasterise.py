@@ -30,6 +30,7 @@ from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.splat.camera import Camera
 from gaussianfusion_core.splat.composite import MIN_ALPHA, TRUNCATION, composite
 from gaussianfusion_core.splat.gaussians import RENDER_MODES, Splats, covariance, small_matmul
+from gaussianfusion_core.threads import torch_threads
 
 LOW_PASS = 0.3          # px², 3DGS's dilation of every projected covariance (alpha mode)
 SIGMA_P = 1.8           # px, the method's footprint floor (normalised mode)
@@ -170,6 +171,7 @@ def spherical_harmonics(coefficients: torch.Tensor, directions: torch.Tensor) ->
     return result
 
 
+@torch_threads
 def render(gaussians: Gaussians, camera: Camera, mode: str = "alpha", background=None,
            max_splats: int = 12, progress: Callable[[int, int], None] | None = None,
            keep_projection: bool = False) -> Render:
