@@ -346,7 +346,8 @@ def materialize_flights(
             instance, flight_id, groups, record_observations(instance, settings.flights_root, flight_id))]
         made = materialize_in_workers(instance, settings, pending, groups, progress, jobs) if len(pending) > 1 else {}
         for flight_id in wanted:
-            outcomes += made.get(flight_id) or materialize_flight(instance, settings, flight_id, groups, progress)
+            outcomes += made[flight_id] if flight_id in made else \
+                materialize_flight(instance, settings, flight_id, groups, progress)
         # a later flight's run moved the asset records each earlier flight was marked with; flights
         # are independent partitions, so every flight found or made up to date still is
         for flight_id in wanted:
@@ -380,8 +381,12 @@ def materialize_in_workers(instance: dg.DagsterInstance, settings: Settings, fli
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     spawn = multiprocessing.get_context("spawn")
-    events = spawn.Queue() if progress else None
-    forwarder = threading.Thread(target=_forward_progress, args=(events, progress), daemon=True)
+    # a manager's queue: each process talks to it on a connection of its own, so a worker killed
+    # while it writes cannot hold a lock that the others' writes (and this process) would wait on
+    manager = spawn.Manager() if progress else None
+    events = manager.Queue() if manager else None
+    finished = threading.Event()
+    forwarder = threading.Thread(target=_forward_progress, args=(events, progress, finished), daemon=True)
     if events is not None:
         forwarder.start()
     results: dict[str, list[AssetOutcome]] = {}
@@ -401,9 +406,10 @@ def materialize_in_workers(instance: dg.DagsterInstance, settings: Settings, fli
                     results[flight_id] = [AssetOutcome(flight_id, key.to_user_string(), "failed", 0.0, cause)
                                           for key in flight_asset_keys(groups)]
     finally:
-        if events is not None:
-            events.put(None)
+        if manager is not None:
+            finished.set()
             forwarder.join()
+            manager.shutdown()
     return results
 
 
@@ -457,9 +463,33 @@ def _die_with(parent: int) -> None:
 def _worker_flight(settings: Settings, flight_id: str, groups: Sequence[str] | None) -> list[AssetOutcome]:
     events = _WORKER["events"]
     return materialize_flight(_WORKER["instance"], settings, flight_id, groups,
-                              events.put if events is not None else None)
+                              _sender(events) if events is not None else None)
 
 
-def _forward_progress(events, progress: ProgressCallback) -> None:
-    for event in iter(events.get, None):
+def _sender(events) -> ProgressCallback:
+    """``events.put``, which goes quiet if the queue's manager process is gone (progress is lost,
+    the run goes on)."""
+    def send(event: StepProgress) -> None:
+        try:
+            events.put(event)
+        except (EOFError, OSError):
+            pass
+
+    return send
+
+
+def _forward_progress(events, progress: ProgressCallback, finished: threading.Event) -> None:
+    """Hand each event of the workers' queue to ``progress`` until ``finished`` is set (the workers
+    have ended) and the queue is empty."""
+    import queue
+
+    while True:
+        try:
+            event = events.get(timeout=0.2)
+        except queue.Empty:
+            if finished.is_set():
+                return
+            continue
+        except (EOFError, OSError):   # the manager process is gone: no more progress
+            return
         progress(event)

@@ -27,7 +27,7 @@ def plan_view_png(cloud: PointCloud, title: str, seed: int = 0, attributes: Sequ
 
     At most ``MAX_PLOTTED_POINTS`` points, a seeded sample; each pixel of a panel shows its highest
     point (``top_points``: roofs cover ground), drawn as an image (matplotlib's scatter of 110,000
-    points took 1.4 s a figure, this 0.2 s).
+    points took 1.4 s a figure, this 0.3 s).
     """
     import matplotlib
 
@@ -49,7 +49,7 @@ def plan_view_png(cloud: PointCloud, title: str, seed: int = 0, attributes: Sequ
     dpi, inches = 110, 6
     legend_inches = 1.8 if any(name == "classification" for name, _ in panels) else 0.0
     figure, axes = plt.subplots(1, len(panels), figsize=(inches * len(panels) + legend_inches, inches), squeeze=False)
-    low, high = shown.xyz[:, :2].min(axis=0), shown.xyz[:, :2].max(axis=0)
+    low, high = (shown.xyz[:, :2].min(axis=0), shown.xyz[:, :2].max(axis=0)) if len(shown) else (np.zeros(2),) * 2
     top = top_points(x, y, z, low, high, PANEL_PIXELS)
     extent = (low[0], max(high[0], low[0] + 1e-9), low[1], max(high[1], low[1] + 1e-9))
     for axis, (name, values) in zip(axes[0], panels):
@@ -72,7 +72,8 @@ def plan_view_png(cloud: PointCloud, title: str, seed: int = 0, attributes: Sequ
             colours = plt.get_cmap("viridis")(norm(np.where(known, values, low_value)))
             colours[~known] = UNKNOWN
             figure.colorbar(matplotlib.cm.ScalarMappable(norm, "viridis"), ax=axis, shrink=0.8, label=name)
-        image = np.where((top >= 0)[..., None], colours[np.maximum(top, 0)], 1.0)  # white: no point there
+        image = np.ones((*top.shape, 4))  # white: no point there
+        image[top >= 0] = colours[top[top >= 0]]
         axis.imshow(image, extent=extent, origin="lower", interpolation="nearest", aspect="equal")
         axis.set_title(name)
         axis.set_xlabel(f"x − {shown.origin[0]:.0f}")
@@ -106,7 +107,9 @@ def top_points(x: np.ndarray, y: np.ndarray, z: np.ndarray, low: np.ndarray, hig
     reach = int(np.clip(np.ceil(np.sqrt(rows * cols / max(len(z), 1))), 1, 9))
     if reach > 1:
         raster = ndimage.maximum_filter(raster, size=reach, mode="constant", cval=-1)
-    return np.where(raster >= 0, by_height[np.maximum(raster, 0)], -1)
+    top = np.full(raster.shape, -1, dtype=np.int64)
+    top[raster >= 0] = by_height[raster[raster >= 0]]
+    return top
 
 
 def _asprs_legend(axis, codes: np.ndarray, colour_map) -> None:

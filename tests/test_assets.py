@@ -130,8 +130,9 @@ def test_a_killed_worker_fails_its_flight_with_one_line_and_the_next_run_complet
 
     def kill_the_workers(event):
         if event.kind == "started" and event.asset == "aligned_clouds":
-            for worker in multiprocessing.active_children():
-                os.kill(worker.pid, signal.SIGKILL)
+            for worker in multiprocessing.active_children():   # the pool's, not the progress queue's manager
+                if not worker.name.startswith("SyncManager"):
+                    os.kill(worker.pid, signal.SIGKILL)
 
     with dg.instance_for_test() as instance:
         outcomes = materialize_flights(instance, settings, flights, GROUPS, progress=kill_the_workers, jobs=2)
