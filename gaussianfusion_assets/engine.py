@@ -379,11 +379,14 @@ def materialize_in_workers(instance: dg.DagsterInstance, settings: Settings, fli
     A worker that dies (killed, out of memory) fails its flight with one line saying so."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
+    from multiprocessing.managers import SyncManager
 
     spawn = multiprocessing.get_context("spawn")
     # a manager's queue: each process talks to it on a connection of its own, so a worker killed
     # while it writes cannot hold a lock that the others' writes (and this process) would wait on
-    manager = spawn.Manager() if progress else None
+    manager = SyncManager(ctx=spawn) if progress else None
+    if manager is not None:
+        manager.start(_die_with, (os.getpid(),))
     events = manager.Queue() if manager else None
     finished = threading.Event()
     forwarder = threading.Thread(target=_forward_progress, args=(events, progress, finished), daemon=True)
@@ -447,7 +450,8 @@ def _worker_started(instance_ref, products_root: str, events, parent: int) -> No
 
 
 def _die_with(parent: int) -> None:
-    """A worker writes under its parent's lock, so it must not outlive it: on Linux the kernel kills
+    """A worker writes under its parent's lock, so it must not outlive it (nor the progress queue's
+    manager, which would wait for connections forever): on Linux the kernel kills
     it (SIGKILL) when the parent ends, however it ends (``prctl(PR_SET_PDEATHSIG)``); a parent that
     ended before this call is noticed by the worker's new parent id."""
     import ctypes

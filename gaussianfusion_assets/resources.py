@@ -95,11 +95,10 @@ class MlflowTracker(dg.ConfigurableResource):
 
     @contextmanager
     def store_written(self):
-        """Writers of one SQLite store take turns (an exclusive ``flock`` on ``<db>.lock``): SQLite
-        has one writer at a time and MLflow neither waits long for it nor creates a new store's
-        tables safely from two processes at once (``materialize --jobs`` runs flights in several);
-        the first writer makes a new store whole (``_create_store``).
-        Other backends (PostgreSQL) take concurrent writers themselves."""
+        """Writers of one SQLite store take turns (an exclusive ``flock`` on ``<db>.lock``; ``materialize
+        --jobs`` writes from several processes): SQLite has one writer at a time, and here none
+        depends on how long SQLite's own lock waits. The first writer makes a new store whole
+        (``_create_store``). Other backends (PostgreSQL) take concurrent writers themselves."""
         if not self.tracking_uri.startswith("sqlite:///"):
             yield
             return

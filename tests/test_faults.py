@@ -103,8 +103,9 @@ def _alive(pid: int) -> bool:
 @pytest.mark.slow
 def test_a_killed_parallel_materialize_takes_its_workers_with_it_and_the_next_run_completes(tmp_path, flights_root):
     """``--jobs 2`` over two flights, killed (SIGKILL) at three seeded moments while its worker
-    processes run: none of them outlives it (they write under its lock), and the next
-    materialize repairs, marks the killed runs failed and completes both flights."""
+    processes run: none of its spawned processes (the two workers, which write under its lock, and
+    the progress queue's manager) outlives it, and the next materialize repairs, marks the killed
+    runs failed and completes both flights."""
     products = tmp_path / "products"
     environment = store_environment(tmp_path, products)
     command = [sys.executable, "-m", "gaussianfusion_assets.cli", "materialize", "--flights-root", str(flights_root),
@@ -114,17 +115,17 @@ def test_a_killed_parallel_materialize_takes_its_workers_with_it_and_the_next_ru
         _set_parameters(flights_root, [0.5, 0.25][trial % 2])
         run = subprocess.Popen(command, env=environment, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline, workers = time.monotonic() + 60, []
-        while len(workers) < 2 and time.monotonic() < deadline and run.poll() is None:
+        while len(workers) < 3 and time.monotonic() < deadline and run.poll() is None:
             workers = [pid for pid in _children(run.pid) if "spawn_main" in open(f"/proc/{pid}/cmdline").read()]
             time.sleep(0.2)
-        assert len(workers) == 2, "the two worker processes did not start"
+        assert len(workers) == 3, "the two workers and the manager did not start"
         time.sleep(float(rng.uniform(1.0, 6.0)))
         run.send_signal(signal.SIGKILL)
         run.wait(timeout=60)
         deadline = time.monotonic() + 10
         while any(map(_alive, workers)) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not any(map(_alive, workers)), "a worker outlived its killed materialize"
+        assert not any(map(_alive, workers)), "a spawned process outlived its killed materialize"
     final = subprocess.run(command, env=environment, capture_output=True, text=True, timeout=900)
     assert final.returncode == 0, final.stderr
     assert {"aligned_clouds", "change_distances", "integration_metrics"} <= _products_are_whole(products)
