@@ -13,7 +13,6 @@ the Makefile's stores).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import subprocess
@@ -82,7 +81,7 @@ def bench_clean_demo(jobs: int) -> None:
     the instance (``engine``'s record of the latest materialization of each)."""
     import dagster as dg
 
-    from gaussianfusion_assets.engine import _seconds_key
+    from gaussianfusion_assets.engine import asset_seconds
     from gaussianfusion_assets.settings import store_environment
 
     with tempfile.TemporaryDirectory() as folder:
@@ -105,8 +104,7 @@ def bench_clean_demo(jobs: int) -> None:
         with dg.DagsterInstance.from_config(str(Path(folder) / "dagster")) as instance:
             flights = instance.get_dynamic_partitions("flights")
             for flight in flights:
-                seconds = json.loads(instance.run_storage.get_cursor_values({_seconds_key(flight)})[_seconds_key(flight)])
-                for asset, value in seconds.items():
+                for asset, value in asset_seconds(instance, flight).items():
                     by_kind[re.sub(r"^(clusters|embeddings|projections|encoder)_.*", r"\1_*", asset)] += value
                     by_flight[flight] += value
                     steps += 1

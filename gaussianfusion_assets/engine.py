@@ -204,16 +204,21 @@ def _record_seconds(instance: dg.DagsterInstance, flight_id: str, outcomes: Iter
     """Keep each asset's seconds of its latest materialization (the order of the next parallel run)."""
     made = {outcome.asset: outcome.seconds for outcome in outcomes if outcome.status == "materialized"}
     if made:
-        known = json.loads(instance.run_storage.get_cursor_values({_seconds_key(flight_id)}).get(
-            _seconds_key(flight_id)) or "{}")
-        instance.run_storage.set_cursor_values({_seconds_key(flight_id): json.dumps({**known, **made})})
+        instance.run_storage.set_cursor_values(
+            {_seconds_key(flight_id): json.dumps({**asset_seconds(instance, flight_id), **made})})
+
+
+def asset_seconds(instance: dg.DagsterInstance, flight_id: str) -> dict[str, float]:
+    """Each asset's seconds in its latest materialization for the flight (none when never run)."""
+    known = instance.run_storage.get_cursor_values({_seconds_key(flight_id)}).get(_seconds_key(flight_id))
+    return json.loads(known) if known else {}
 
 
 def expected_seconds(instance: dg.DagsterInstance, flight_id: str) -> float | None:
     """The seconds a full run of a flight took, from each asset's latest materialization; None when
     the instance has never run it."""
-    known = instance.run_storage.get_cursor_values({_seconds_key(flight_id)}).get(_seconds_key(flight_id))
-    return sum(json.loads(known).values()) if known else None
+    seconds = asset_seconds(instance, flight_id)
+    return sum(seconds.values()) if seconds else None
 
 
 def found_up_to_date(instance: dg.DagsterInstance, flight_id: str, groups: Sequence[str] | None,
