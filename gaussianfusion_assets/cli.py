@@ -229,7 +229,8 @@ def _parser() -> argparse.ArgumentParser:
     materialize.add_argument("--group", action="append", dest="groups", metavar="GROUP",
                              help="only the assets of this group (repeatable): integration, change, encoders, "
                                   "clustering, splats, report")
-    materialize.add_argument("--jobs", type=int, default=len(os.sched_getaffinity(0)), metavar="N",
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    materialize.add_argument("--jobs", type=int, default=cores, metavar="N",
                              help="flights materialized at once, each in its own process (default: this "
                                   "machine's cores; 1: one after the other in this process)")
     materialize.add_argument("--report", type=Path, metavar="DIR",
