@@ -245,7 +245,7 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("-o", "--output-dir", type=Path, required=True, help="gets <flight>.html and index.html")
     report.add_argument("--force", action="store_true",
                         help="rebuild every page (default: a page newer than all its flight's products is kept)")
-    report.set_defaults(run=_report)
+    report.set_defaults(run=_report, asset_pages=False)
     return parser
 
 
@@ -865,7 +865,7 @@ def _report(args) -> int:
                 title = flight_id
             target = args.output_dir / f"{flight_id}.html"
             asset_page = root / flight_id / "report" / REPORT_FILE
-            if getattr(args, "asset_pages", False) and _page_is_current(asset_page, root / flight_id):
+            if args.asset_pages and _page_is_current(asset_page, root / flight_id):
                 pages.append((page_summary(flight_id, title, root / flight_id),
                               Path(os.path.relpath(asset_page, args.output_dir)).as_posix()))
                 print(f"{asset_page}: the report asset's page, current")

@@ -219,14 +219,14 @@ def reduced(features: np.ndarray, sample: np.ndarray, dims: int, seed: int, chos
 
 
 @clusterer("kmeans", KMeansParams, "k-means, K by inertia elbow and silhouette; every point to its nearest centroid")
+@kmeans_threads()  # every fit of the K sweep
 def _kmeans(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.ndarray:
     from sklearn.cluster import KMeans
 
     settings: KMeansParams = params.settings
 
     def fit(k: int):
-        with kmeans_threads():
-            return KMeans(k, n_init=settings.n_init, random_state=params.seed).fit(fitted)
+        return KMeans(k, n_init=settings.n_init, random_state=params.seed).fit(fitted)
 
     if settings.k:
         model = fit(min(settings.k, len(fitted)))

@@ -34,6 +34,8 @@ def torch_threads(function):
         import torch
 
         before = torch.get_num_threads()
+        if before == TORCH_THREADS:  # already (a render inside an optimisation step)
+            return function(*args, **kwargs)
         torch.set_num_threads(TORCH_THREADS)
         try:
             return function(*args, **kwargs)
@@ -45,7 +47,8 @@ def torch_threads(function):
 
 @contextmanager
 def kmeans_threads():
-    """The ``with`` block's OpenMP work (scikit-learn's k-means) on ``KMEANS_THREADS`` threads."""
+    """The ``with`` block's (or the decorated function's) OpenMP work (scikit-learn's k-means) on
+    ``KMEANS_THREADS`` threads."""
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=KMEANS_THREADS, user_api="openmp"):
