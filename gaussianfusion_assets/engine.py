@@ -377,7 +377,8 @@ def materialize_in_workers(instance: dg.DagsterInstance, settings: Settings, fli
                            groups: Sequence[str] | None, progress: ProgressCallback | None,
                            jobs: int) -> dict[str, list[AssetOutcome]]:
     """``materialize_flight`` of each flight in a pool of ``jobs`` spawned worker processes (each
-    imports the library and compiles numba's kernels once, then takes the next flight), the
+    imports the library and compiles numba's kernels once, then takes the next flight; each
+    runs numba on its share of the cores, ``threads.share_cores``), the
     longest first (``run_order``); returns each flight's outcomes. The caller holds
     the products root's lock: the workers write under it (``locks.held_by_parent``). Each step's
     progress comes back through a queue to ``progress``, called from one thread of this process.
@@ -398,11 +399,11 @@ def materialize_in_workers(instance: dg.DagsterInstance, settings: Settings, fli
     if events is not None:
         forwarder.start()
     results: dict[str, list[AssetOutcome]] = {}
+    workers = min(jobs, len(flight_ids))
     try:
-        with ProcessPoolExecutor(max_workers=min(jobs, len(flight_ids)), mp_context=spawn,
-                                 initializer=_worker_started,
+        with ProcessPoolExecutor(max_workers=workers, mp_context=spawn, initializer=_worker_started,
                                  initargs=(instance.get_ref(), str(settings.products_root), events,
-                                           os.getpid())) as pool:
+                                           os.getpid(), workers)) as pool:
             futures = {pool.submit(_worker_flight, settings, flight_id, groups): flight_id
                        for flight_id in run_order(instance, settings, flight_ids)}
             for future in as_completed(futures):
@@ -445,11 +446,13 @@ def quiet_library_logs() -> None:
 _WORKER: dict = {}   # a worker process's Dagster instance and progress queue
 
 
-def _worker_started(instance_ref, products_root: str, events, parent: int) -> None:
+def _worker_started(instance_ref, products_root: str, events, parent: int, workers: int) -> None:
     from gaussianfusion_assets.locks import held_by_parent
+    from gaussianfusion_core.threads import share_cores
 
     _die_with(parent)
     quiet_library_logs()
+    share_cores(workers)
     held_by_parent(products_root)
     _WORKER.update(instance=dg.DagsterInstance.from_ref(instance_ref), events=events)
 

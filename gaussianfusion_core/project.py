@@ -4,13 +4,17 @@ UMAP with n_neighbors 15 and min_dist 0.1; t-SNE (openTSNE, Barnes–Hut: faster
 sample sizes) with perplexity 30 and PCA initialisation; by default UMAP in 2D and 3D and t-SNE in
 2D (``tsne_3d`` on request: on 1,000 points it takes about 3.9 s, UMAP 3D 1.1 s and t-SNE 2D 2.5 s),
 all seeded, one thread each so that a seed gives the same views on any machine (openTSNE's
-Barnes–Hut gives other coordinates with two threads than with one). Figures colour each view by
+Barnes–Hut gives other coordinates with two threads than with one). Both UMAP views start from one
+exact k-nearest-neighbour graph of the sample (a KD-tree's), computed once and handed to UMAP as
+its ``precomputed_knn``: UMAP would otherwise build it twice, and compile its own numba search
+for it in every process (about 6 s of a first projection's 20). Figures colour each view by
 cluster, height, RGB and temperature when the cloud has them.
 """
 
 from __future__ import annotations
 
 import io
+import warnings
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -63,16 +67,30 @@ def project(features: np.ndarray, params: ProjectionParams = ProjectionParams())
     neighbours = min(params.n_neighbors, len(sample) - 1)
     perplexity = min(params.perplexity, (len(sample) - 1) / 3)
     views = {}
+    graph = None
     for view in (view for view in VIEWS if view in params.views):   # always in VIEWS' order
         method, dimensions = view.split("_")[0], int(view[-2])
         if method == "umap":
-            views[view] = umap.UMAP(n_components=dimensions, n_neighbors=neighbours, min_dist=params.min_dist,
-                                    random_state=params.seed, n_jobs=1, compatibility_layout=True).fit_transform(data)
+            graph = graph or nearest_neighbour_graph(data, neighbours)
+            with warnings.catch_warnings():   # no search index with the graph: UMAP's transform() is not used
+                warnings.filterwarnings("ignore", message=r"precomputed_knn\[2\]")
+                views[view] = umap.UMAP(n_components=dimensions, n_neighbors=neighbours, min_dist=params.min_dist,
+                                        random_state=params.seed, n_jobs=1, compatibility_layout=True,
+                                        precomputed_knn=(*graph, None)).fit_transform(data)
         else:
             views[view] = np.asarray(TSNE(n_components=dimensions, perplexity=perplexity, initialization="pca",
                                           random_state=params.seed, n_jobs=1,
                                           negative_gradient_method="bh").fit(data))
     return Projections(sample, views)
+
+
+def nearest_neighbour_graph(data: np.ndarray, neighbours: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's ``neighbours`` nearest rows of ``data`` (S, F), itself first: indices (S, k) int32
+    and Euclidean distances (S, k) float32, exact (a KD-tree), as UMAP takes them."""
+    from scipy.spatial import cKDTree
+
+    distances, indices = cKDTree(data).query(data, k=neighbours, workers=-1)
+    return indices.astype(np.int32), distances.astype(np.float32)
 
 
 def projection_figure(projections: Projections, colourings: dict[str, np.ndarray], title: str) -> bytes:

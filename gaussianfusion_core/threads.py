@@ -12,11 +12,18 @@ scikit-learn's k-means sums its centres per OpenMP thread: 1 and 2 threads gave 
 in the last bits on the same sample (autzen's geometric embedding, 20,000 points, K = 7), so
 k-means runs on ``KMEANS_THREADS`` (``kmeans_threads``); two flights in parallel, each with k-means
 on both cores, made those steps 3× slower.
+
+numba's compiled loops (the rasteriser's tiles, UMAP's layout) give the same bytes on any thread
+count, but OpenMP threads that wait at a barrier spin: a process beside another busy one, each
+with a team of every core, lost most of its time to them (100 steps of lund's splat optimisation:
+9.7 s alone, 116 s beside a UMAP and t-SNE loop; 13.2 s with numba on one thread). A process
+that shares the machine with ``workers − 1`` others takes its share of the cores (``share_cores``).
 """
 
 from __future__ import annotations
 
 import functools
+import os
 from contextlib import contextmanager
 
 #: torch's intra-op threads in the library's torch work.
@@ -53,3 +60,15 @@ def kmeans_threads():
 
     with threadpool_limits(limits=KMEANS_THREADS, user_api="openmp"):
         yield
+
+
+def share_cores(workers: int) -> int:
+    """Run this process's numba loops on its share of the cores when ``workers`` processes (this
+    one among them) run beside each other: ``cores // workers`` threads, at least one. Returns
+    that count."""
+    import numba
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    threads = max(1, min(cores // max(workers, 1), numba.config.NUMBA_NUM_THREADS))
+    numba.set_num_threads(threads)
+    return threads

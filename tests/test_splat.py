@@ -405,6 +405,26 @@ def test_same_inputs_render_identical_bytes_and_gradients_and_a_camera_seeing_no
     assert np.isfinite(render(gaussians_from_splats(ign_splats), away).image.numpy()).all()
 
 
+def test_a_worker_beside_others_renders_the_same_bytes_on_its_share_of_the_cores(ign_splats):
+    """``share_cores`` (a ``materialize --jobs`` worker's numba threads): cores // workers threads,
+    and the render and its gradient are the same bytes on one numba thread as on every core."""
+    import os
+
+    import numba
+
+    from gaussianfusion_core.threads import share_cores
+
+    camera = _cameras(ign_splats)[0]
+    before = numba.get_num_threads()
+    try:
+        every_core = _image_and_gradient(ign_splats, camera)
+        assert share_cores(len(os.sched_getaffinity(0))) == numba.get_num_threads() == 1
+        assert _image_and_gradient(ign_splats, camera) == every_core
+        assert share_cores(1) == min(len(os.sched_getaffinity(0)), numba.config.NUMBA_NUM_THREADS)
+    finally:
+        numba.set_num_threads(before)
+
+
 def test_cli_splats_and_render_write_files_and_refuse_bad_input(ign_cloud, tmp_path, capsys):
     from gaussianfusion_assets.cli import main
     from gaussianfusion_core.io import write_cloud

@@ -47,13 +47,14 @@ INPUTS_SOURCE = "flight_inputs"
 #: with fixed-order sums (aligned_clouds 5). Issue 13: the plan views name the ASPRS classes (clusters 6);
 #: t-SNE in 3D only when [projections] views asks for it (projections 4); torch on one thread on any
 #: machine (encoder_* 4, learned embeddings 6, renders 4, splats_optimised 4); k-means on one OpenMP
-#: thread, K chosen by silhouettes on 2,000 points, plan views drawn as rasters (clusters 7).
+#: thread, K chosen by silhouettes on 2,000 points, plan views drawn as rasters (clusters 7); both UMAP
+#: views from one exact neighbour graph (projections 5).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
                  **{f"embeddings_{encoder}": "6" if encoder in LEARNED else "3" for encoder in ENCODERS},
                  **{f"clusters_{encoder}_{method}": "7" for encoder in ENCODERS for method in CLUSTERERS},
-                 "clustering_metrics": "5", **{f"projections_{encoder}": "4" for encoder in ENCODERS},
+                 "clustering_metrics": "5", **{f"projections_{encoder}": "5" for encoder in ENCODERS},
                  "splats": "2", "renders": "4", "splats_optimised": "4", "render_metrics": "2", "report": "1"}
 #: The metadata key of what a user should know about a product that is not an error (one line each):
 #: the command line prints them after its summary.
