@@ -61,8 +61,10 @@ report: install $(DAGSTER_HOME)/dagster.yaml
 	@echo "open file://$(CURDIR)/report/index.html"
 
 # Debian tools the tests drive: chromium + its WebDriver (the report page and the Dagster and MLflow
-# UIs in a real browser) and CloudCompare (our PLY fields as its scalar fields, offscreen).
-SYSTEM_TOOLS := chromium:chromium chromedriver:chromium-driver CloudCompare:cloudcompare
+# UIs in a real browser), CloudCompare (our PLY fields as its scalar fields, offscreen) and
+# PostgreSQL (a server the tests start in a temporary folder: Dagster and MLflow on it; its
+# initdb is off the PATH, so the package is known by its pg_ctlcluster).
+SYSTEM_TOOLS := chromium:chromium chromedriver:chromium-driver CloudCompare:cloudcompare pg_ctlcluster:postgresql
 system-tools:
 	@missing=$$(for tool in $(SYSTEM_TOOLS); do command -v $${tool%%:*} >/dev/null || echo $${tool#*:}; done); \
 	if [ -n "$$missing" ]; then \

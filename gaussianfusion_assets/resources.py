@@ -98,8 +98,11 @@ class MlflowTracker(dg.ConfigurableResource):
         """Writers of one SQLite store take turns (an exclusive ``flock`` on ``<db>.lock``; ``materialize
         --jobs`` writes from several processes): SQLite has one writer at a time, and here none
         depends on how long SQLite's own lock waits. The first writer makes a new store whole
-        (``_create_store``). Other backends (PostgreSQL) take concurrent writers themselves."""
+        (``_create_store``). A database server (PostgreSQL) takes concurrent writers itself; its
+        store's tables are made once, by the first process, while the others wait
+        (``_server_store_made``)."""
         if not self.tracking_uri.startswith("sqlite:///"):
+            _server_store_made(self.tracking_uri)
             yield
             return
         database = Path(self.tracking_uri.removeprefix("sqlite:///"))
@@ -128,6 +131,35 @@ def _create_store(database: Path) -> None:
         os.replace(making, database)
     finally:
         making.unlink(missing_ok=True)
+
+
+_SERVER_STORES_MADE: set[str] = set()   # tracking URIs whose tables this process has seen made
+#: The PostgreSQL advisory lock under which a new MLflow store's tables are made (any 64-bit key
+#: that nothing else on the server takes).
+STORE_LOCK_KEY = 0x6761757373_01
+
+
+def _server_store_made(uri: str) -> None:
+    """A new MLflow store on PostgreSQL made by one process at a time: MLflow migrates an empty
+    database's tables on its first connection, and two workers doing so at once collide (one fails
+    on tables the other made). The first call per process and URI takes a server-wide advisory lock
+    around that first connection; other database servers are left to MLflow."""
+    if uri in _SERVER_STORES_MADE or not uri.startswith(("postgresql", "postgres:")):
+        return
+    import sqlalchemy
+    from mlflow.tracking import MlflowClient
+
+    engine = sqlalchemy.create_engine(uri.replace("postgres://", "postgresql://", 1), poolclass=sqlalchemy.pool.NullPool)
+    try:
+        with engine.connect() as connection:
+            connection.execute(sqlalchemy.text("SELECT pg_advisory_lock(:key)"), {"key": STORE_LOCK_KEY})
+            try:
+                MlflowClient(tracking_uri=uri).search_experiments(max_results=1)
+            finally:
+                connection.execute(sqlalchemy.text("SELECT pg_advisory_unlock(:key)"), {"key": STORE_LOCK_KEY})
+    finally:
+        engine.dispose()
+    _SERVER_STORES_MADE.add(uri)
 
 
 def params_json(settings: dict) -> bytes:

@@ -1,0 +1,73 @@
+"""Real servers that tests start themselves on 127.0.0.1 and stop after: PostgreSQL (Debian's
+``postgresql``: ``initdb`` in a temporary folder, run as the ``postgres`` system user when the
+tests run as root, since PostgreSQL refuses to run as root).
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import shutil
+import socket
+import subprocess
+import tempfile
+from pathlib import Path
+
+#: The superuser role ``initdb`` makes; trusted on 127.0.0.1 only (the server listens nowhere else).
+ROLE = "gaussianfusion"
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def postgres_binary(name: str) -> str:
+    """``initdb`` / ``pg_ctl`` on the PATH, or Debian's ``/usr/lib/postgresql/<version>/bin``."""
+    found = shutil.which(name) or next(iter(sorted(glob.glob(f"/usr/lib/postgresql/*/bin/{name}"), reverse=True)), None)
+    if found is None:
+        raise RuntimeError(f"{name} not found: install Debian's postgresql (make system-tools does)")
+    return found
+
+
+class PostgresServer:
+    """One PostgreSQL cluster in a temporary folder, listening on 127.0.0.1:``port`` (and a Unix
+    socket in that folder), until ``stop``. ``url(database)`` is SQLAlchemy's address of a
+    database on it, made by ``create_database``."""
+
+    def __init__(self) -> None:
+        self.folder = Path(tempfile.mkdtemp(prefix="gaussianfusion-postgres-"))
+        self.port = free_port()
+        self._user = "postgres" if os.geteuid() == 0 else None   # PostgreSQL will not run as root
+        if self._user:
+            shutil.chown(self.folder, self._user)
+        self.data = self.folder / "data"
+        self._run(postgres_binary("initdb"), "-D", self.data, "-U", ROLE, "--auth=trust", "-E", "UTF8",
+                  "--no-sync")
+        self._run(postgres_binary("pg_ctl"), "-D", self.data, "-l", self.folder / "server.log", "-w", "-t", "60",
+                  "-o", f"-h 127.0.0.1 -p {self.port} -k {self.folder} -c fsync=off", "start")
+
+    def _run(self, *command) -> None:
+        done = subprocess.run([str(part) for part in command], user=self._user, capture_output=True, text=True,
+                              cwd=self.folder)
+        if done.returncode:
+            log = self.folder / "server.log"
+            raise RuntimeError(f"{Path(str(command[0])).name} failed: {done.stderr.strip() or done.stdout.strip()}"
+                               + (f"\n{log.read_text()}" if log.exists() else ""))
+
+    def url(self, database: str, driver: str = "postgresql") -> str:
+        return f"{driver}://{ROLE}@127.0.0.1:{self.port}/{database}"
+
+    def create_database(self, name: str) -> str:
+        import psycopg
+
+        with psycopg.connect(self.url("postgres"), autocommit=True) as connection:
+            connection.execute(f'CREATE DATABASE "{name}"')
+        return self.url(name)
+
+    def stop(self) -> None:
+        try:
+            self._run(postgres_binary("pg_ctl"), "-D", self.data, "-m", "fast", "-w", "stop")
+        finally:
+            shutil.rmtree(self.folder, ignore_errors=True)
