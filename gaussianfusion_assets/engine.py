@@ -37,7 +37,7 @@ from gaussianfusion_assets.assets import ALL_ASSETS, FLIGHT_ASSETS, FLIGHTS, obs
 from gaussianfusion_assets.assets.common import WARNINGS
 from gaussianfusion_assets.io_manager import ProductsIOManager, recover_products
 from gaussianfusion_assets.locks import products_lock
-from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
+from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, TileWorkers
 from gaussianfusion_assets.settings import Settings
 from gaussianfusion_core.errors import GaussianFusionError
 from gaussianfusion_core.flight import discover_flights
@@ -92,6 +92,7 @@ def resources_for(settings: Settings) -> dict[str, object]:
         "flights": FlightsResource(flights_root=str(settings.flights_root)),
         "mlflow": mlflow,
         "io_manager": ProductsIOManager(products_root=str(settings.products_root), mlflow=mlflow),
+        "tiles": TileWorkers(scheduler_address=settings.dask_scheduler),
     }
 
 

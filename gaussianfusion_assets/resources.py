@@ -1,4 +1,5 @@
-"""Dagster resources: the flights on disk, and the MLflow tracker every asset reports to."""
+"""Dagster resources: the flights on disk, the MLflow tracker every asset reports to, and the tile
+workers (Dask distributed) that tiled stages run on."""
 
 from __future__ import annotations
 
@@ -25,6 +26,30 @@ class FlightsResource(dg.ConfigurableResource):
 
     def manifest(self, flight_id: str) -> FlightManifest:
         return load_manifest(Path(self.flights_root) / flight_id)
+
+
+class TileWorkers(dg.ConfigurableResource):
+    """Where a tiled stage's tiles run: Dask distributed, on the scheduler at ``scheduler_address``
+    (a cluster's: dask-kubernetes, dask-jobqueue, or ``dask scheduler`` and ``dask worker`` by
+    hand), or, when that is empty, on a LocalCluster of ``workers`` processes (one thread each)
+    started for the step and closed after it. A tile whose worker dies is run again (``retries``)."""
+
+    scheduler_address: str = ""
+    workers: int = 2
+    retries: int = 2
+
+    @contextmanager
+    def executor(self):
+        """A ``concurrent.futures.Executor`` on the Dask cluster, for the ``with`` block."""
+        from distributed import Client, LocalCluster
+
+        if self.scheduler_address:
+            with Client(self.scheduler_address) as client:
+                yield client.get_executor(retries=self.retries, pure=False)
+            return
+        with LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                          host="127.0.0.1") as cluster, Client(cluster) as client:
+            yield client.get_executor(retries=self.retries, pure=False)
 
 
 class MlflowTracker(dg.ConfigurableResource):

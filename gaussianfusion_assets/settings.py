@@ -10,6 +10,7 @@ directory (the Makefile runs from the repository root):
 | ``DAGSTER_HOME`` | ``.dagster`` | Dagster's SQLite instance storage |
 | ``MLFLOW_TRACKING_URI`` | ``sqlite:///.mlflow/mlflow.db`` | MLflow backend store |
 | ``GAUSSIANFUSION_MLFLOW_ARTIFACTS`` | ``.mlflow/artifacts`` | MLflow artifact root |
+| ``DASK_SCHEDULER_ADDRESS`` | (none) | tile work on that Dask scheduler; none: a LocalCluster per step |
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ class Settings:
     dagster_home: Path
     mlflow_tracking_uri: str
     mlflow_artifacts: Path
+    #: The Dask scheduler that tile work goes to (``tcp://host:8786``); "": a LocalCluster per step.
+    dask_scheduler: str = ""
 
 
 def settings_from_environment() -> Settings:
@@ -38,6 +41,7 @@ def settings_from_environment() -> Settings:
         dagster_home=Path(os.environ.get("DAGSTER_HOME", base / ".dagster")).resolve(),
         mlflow_tracking_uri=os.environ.get("MLFLOW_TRACKING_URI", f"sqlite:///{mlflow_dir / 'mlflow.db'}"),
         mlflow_artifacts=Path(os.environ.get("GAUSSIANFUSION_MLFLOW_ARTIFACTS", mlflow_dir / "artifacts")).resolve(),
+        dask_scheduler=os.environ.get("DASK_SCHEDULER_ADDRESS", ""),
     )
 
 

@@ -225,6 +225,56 @@ def m3c2(
     )
 
 
+#: The fields ``m3c2`` adds to the core points.
+M3C2_FIELDS = ("distance", "uncertainty", "significant", "std_dev1", "std_dev2", "count1", "count2",
+               "normal_x", "normal_y", "normal_z")
+
+
+def m3c2_halo(params: M3C2Params) -> float:
+    """How far from a core point M3C2 looks (CRS units): its normal ball or the far rim of its
+    cylinder, whichever reaches further."""
+    return float(max(params.normal_radius, np.hypot(params.cylinder_radius, params.cylinder_halflength)))
+
+
+def tiled_m3c2(reference: PointCloud, compared: PointCloud, core: PointCloud, params: M3C2Params,
+               tile_size: float, executor=None, progress=None) -> PointCloud:
+    """``m3c2`` tile by tile (``tiles.TileGrid`` of edge ``tile_size`` over the core points, each
+    tile with the reference and compared points within ``m3c2_halo`` of it), here or on
+    ``executor``: the same fields at every core point as ``m3c2`` on the whole clouds (a
+    core point's result depends only on points within the halo); floats may differ in their last
+    bits, the neighbours being summed in another order. ``progress`` hears the tiles done."""
+    from gaussianfusion_core.tiles import TileGrid, map_tiles
+
+    for cloud, what in ((reference, "reference"), (compared, "compared"), (core, "core")):
+        if not len(cloud):
+            raise InputError(None, f"the {what} cloud is empty")
+    compared, core = in_common_crs(reference, compared), in_common_crs(reference, core)
+    core_xyz = core.xyz_relative_to(reference.origin)
+    compared_xyz = compared.xyz_relative_to(reference.origin)
+    grid = TileGrid.covering(core_xyz[:, :2], tile_size, m3c2_halo(params))
+    plan, jobs = [], []
+    for tile, own in grid.partition(core_xyz[:, :2]):
+        near_reference, near_compared = grid.around(tile, reference.xyz[:, :2]), grid.around(tile, compared_xyz[:, :2])
+        plan.append(own)
+        jobs.append((reference.select(near_reference), compared.select(near_compared), core.select(own), params))
+    results = map_tiles(_m3c2_of_tile, jobs, executor, progress)
+    fields = {name: np.empty(len(core), dtype=results[0].attrs[name].dtype) for name in M3C2_FIELDS}
+    for own, result in zip(plan, results):
+        for name, values in fields.items():
+            values[own] = result.attrs[name]
+    return core.with_attrs(**fields)
+
+
+def _m3c2_of_tile(reference: PointCloud, compared: PointCloud, core: PointCloud, params: M3C2Params) -> PointCloud:
+    """One tile's M3C2; a tile with no reference or no compared point near it is undefined
+    throughout, as ``m3c2`` makes a core point whose cylinder is empty on a side."""
+    if len(reference) and len(compared):
+        return m3c2(reference, compared, core, params)
+    undefined = {"significant": np.full(len(core), SIGNIFICANT_UNDEFINED, np.uint8),
+                 "count1": np.zeros(len(core), np.int32), "count2": np.zeros(len(core), np.int32)}
+    return core.with_attrs(**{name: undefined.get(name, np.full(len(core), np.nan)) for name in M3C2_FIELDS})
+
+
 def _pairs(block_tree: cKDTree, tree: cKDTree, radius: float) -> tuple[np.ndarray, np.ndarray]:
     pairs = block_tree.sparse_distance_matrix(tree, radius, output_type="ndarray")
     return pairs["i"].astype(np.intp), pairs["j"].astype(np.intp)

@@ -11,9 +11,10 @@ import json
 import tomllib
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from gaussianfusion_core.cluster import IGNORED_CLASSES, SHARED_FIELDS, ClusterParams, SharedClusterSettings
+from gaussianfusion_core.constraints import Between, Constrained
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.features import DescriptorParams
 from gaussianfusion_core.io.raster import raster_sidecars
@@ -112,13 +113,19 @@ class AlignedCloudsParams:
 
 
 @dataclass(frozen=True)
-class ChangeDistancesParams:
-    """M3C2 of the LiDAR against its ``previous_epoch`` (lengths in CRS units; 0 = from spacing)."""
+class ChangeDistancesParams(Constrained):
+    """M3C2 of the LiDAR against its ``previous_epoch`` (lengths in CRS units; 0 = from spacing);
+    ``tile_size`` > 0: worked in tiles of that edge (each with a halo as wide as M3C2 looks), on
+    the flight's tile workers (Dask distributed); 0: the whole clouds at once, here."""
 
     normal_radius: float = 0.0
     cylinder_radius: float = 0.0
     cylinder_halflength: float = 0.0
     registration_error: float = 0.0
+    tile_size: float = 0.0
+
+    constraints: ClassVar[dict] = {name: Between(float, 0.0) for name in (
+        "normal_radius", "cylinder_radius", "cylinder_halflength", "registration_error", "tile_size")}
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from typing import Sequence
 import numpy as np
 
 from gaussianfusion_core.cloud import PointCloud, in_common_crs
-from gaussianfusion_core.compare import M3C2Params, default_core_points, m3c2
+from gaussianfusion_core.compare import M3C2Params, default_core_points, m3c2, tiled_m3c2
 from gaussianfusion_core.errors import GaussianFusionError, InputError
 from gaussianfusion_core.flight import (
     AlignedCloudsParams,
@@ -126,10 +126,13 @@ def align_sensor_clouds(
 
 
 def change_against_previous_epoch(
-    manifest: FlightManifest, clouds: dict[str, PointCloud], params: ChangeDistancesParams
+    manifest: FlightManifest, clouds: dict[str, PointCloud], params: ChangeDistancesParams,
+    tile_executor=None, progress: Progress | None = None,
 ) -> PointCloud | None:
     """M3C2 of the LiDAR against its previous epoch, at a voxel subsample of the previous epoch
-    (voxel = the cylinder radius) as core points; None when the flight has no previous epoch."""
+    (voxel = the cylinder radius) as core points; None when the flight has no previous epoch.
+    With ``params.tile_size`` > 0, tile by tile (``tiled_m3c2``) on ``tile_executor`` (a
+    ``concurrent.futures.Executor``; None: here)."""
     spec = manifest.inputs.get("lidar")
     if spec is None or spec.previous_epoch is None:
         return None
@@ -138,7 +141,10 @@ def change_against_previous_epoch(
     scales = M3C2Params(params.normal_radius or None, params.cylinder_radius or None,
                         params.cylinder_halflength or None, params.registration_error)
     resolved = scales.resolved(estimate_spacing(previous))
-    return m3c2(previous, current, default_core_points(previous, resolved), resolved)
+    core = default_core_points(previous, resolved)
+    if params.tile_size > 0:
+        return tiled_m3c2(previous, current, core, resolved, params.tile_size, tile_executor, progress)
+    return m3c2(previous, current, core, resolved)
 
 
 def reconstruct_images(spec: ModalityInput, params: SensorCloudsParams, seed: int = 0,

@@ -1,0 +1,106 @@
+"""Tiles with halos: a cloud's plan cut into a square grid, each tile worked on with the points of
+a halo around it, and only the tile's own points kept.
+
+A point-local stage — one whose result at a point depends only on the points within a distance h
+of it (M3C2's normal ball and cylinder, a radius search) — gives at every point of a tile the
+same result on the tile plus a halo of width ≥ h as on the whole cloud; so a flight of any size
+runs tile by tile, each tile in memory on its own, and the tiles can go to other processes or
+machines. ``TileGrid`` cuts the plan (x, y relative to the cloud's origin, CRS units); a point on
+a shared edge belongs to the tile above / to the right. ``map_tiles`` runs one function per tile,
+here or on any ``concurrent.futures.Executor`` (a process pool, or Dask distributed's
+``Client.get_executor()``), and gives the results in tile order.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.progress import Progress
+
+
+@dataclass(frozen=True)
+class TileGrid:
+    """Square tiles of edge ``size`` from the lower-left corner ``corner`` (2,), ``shape`` (tiles
+    along x, tiles along y), each worked on with a halo of width ``halo`` (CRS units)."""
+
+    size: float
+    halo: float
+    corner: tuple[float, float]
+    shape: tuple[int, int]
+
+    @classmethod
+    def covering(cls, xy: np.ndarray, size: float, halo: float) -> "TileGrid":
+        """The grid whose tiles cover every point of ``xy`` (N, 2)."""
+        if not size > 0 or not halo >= 0:
+            raise InputError(None, f"tiles need a size > 0 and a halo ≥ 0, got size {size} and halo {halo}")
+        if not len(xy):
+            raise InputError(None, "no points to tile")
+        low, high = xy.min(axis=0), xy.max(axis=0)
+        shape = np.floor((high - low) / size).astype(np.int64) + 1
+        return cls(float(size), float(halo), (float(low[0]), float(low[1])), (int(shape[0]), int(shape[1])))
+
+    @property
+    def count(self) -> int:
+        return self.shape[0] * self.shape[1]
+
+    def tile_of(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) int64: the tile of each point (column + row × tiles along x), −1 outside the grid."""
+        cell = np.floor((xy - np.asarray(self.corner)) / self.size).astype(np.int64)
+        inside = (cell >= 0).all(axis=1) & (cell[:, 0] < self.shape[0]) & (cell[:, 1] < self.shape[1])
+        return np.where(inside, cell[:, 0] + cell[:, 1] * self.shape[0], -1)
+
+    def bounds(self, tile: int) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax) of a tile, without its halo."""
+        column, row = tile % self.shape[0], tile // self.shape[0]
+        xmin, ymin = self.corner[0] + column * self.size, self.corner[1] + row * self.size
+        return xmin, ymin, xmin + self.size, ymin + self.size
+
+    def around(self, tile: int, xy: np.ndarray) -> np.ndarray:
+        """Indices of the points of ``xy`` (N, 2) in the tile or its halo."""
+        xmin, ymin, xmax, ymax = self.bounds(tile)
+        halo = self.halo
+        inside = ((xy[:, 0] >= xmin - halo) & (xy[:, 0] <= xmax + halo)
+                  & (xy[:, 1] >= ymin - halo) & (xy[:, 1] <= ymax + halo))
+        return np.flatnonzero(inside)
+
+    def partition(self, xy: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
+        """Each non-empty tile and the indices of its own points of ``xy``, in tile order (one
+        sort, so every point is in exactly one tile)."""
+        tiles = self.tile_of(xy)
+        if (tiles < 0).any():
+            raise InputError(None, f"{int((tiles < 0).sum())} points lie outside the tile grid")
+        order = np.argsort(tiles, kind="stable")
+        ids, starts = np.unique(tiles[order], return_index=True)
+        for tile, indices in zip(ids, np.split(order, starts[1:])):
+            yield int(tile), indices
+
+    def distance_to_edge(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) how far each point lies inside its own tile, to the nearest of its edges."""
+        local = (xy - np.asarray(self.corner)) % self.size
+        return np.minimum(local, self.size - local).min(axis=1)
+
+
+def map_tiles(function: Callable, arguments: Sequence[tuple], executor: Executor | None = None,
+              progress: Progress | None = None) -> list:
+    """``function(*arguments[i])`` for each tile i, in this process or on ``executor`` (every
+    tile submitted at once, the executor spreads them); the results in tile order. ``progress``
+    hears stage ``tiles`` (done, total) as they finish."""
+    if executor is None:
+        results = []
+        for done, args in enumerate(arguments, 1):
+            results.append(function(*args))
+            if progress:
+                progress("tiles", done, len(arguments), None)
+        return results
+    from concurrent.futures import as_completed
+
+    futures = [executor.submit(function, *args) for args in arguments]
+    for done, _ in enumerate(as_completed(futures), 1):
+        if progress:
+            progress("tiles", done, len(futures), None)
+    return [future.result() for future in futures]

@@ -1,0 +1,126 @@
+"""Tiles with halos: the grid puts every point in one tile, and M3C2 worked tile by tile — here,
+on a Dask LocalCluster, and in the change_distances asset — gives the whole clouds' result,
+the points within one halo of a tile edge (the seams) included.
+
+The two epochs are derived from one real tile: the IGN LiDAR HD tile's points split at random
+(seeded) into halves, every point a real measurement; the halves differ as two scans of one
+surface do, point for point.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gaussianfusion_core.compare import M3C2_FIELDS, M3C2Params, default_core_points, m3c2, m3c2_halo, tiled_m3c2
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.io import read_cloud
+from gaussianfusion_core.register import estimate_spacing
+from gaussianfusion_core.tiles import TileGrid, map_tiles
+from tests.conftest import IGN_LAZ
+
+TILE = 12.5   # m: 4 × 4 tiles over the 50 m IGN tile (and a row and column for its far edges)
+
+
+@pytest.fixture(scope="module")
+def epochs():
+    tile = read_cloud(IGN_LAZ)
+    half = np.random.default_rng(0).random(len(tile)) < 0.5
+    reference, compared = tile.select(half), tile.select(~half)
+    params = M3C2Params(cylinder_halflength=2.0).resolved(estimate_spacing(reference))
+    return reference, compared, default_core_points(reference, params), params
+
+
+def test_every_point_lies_in_exactly_one_tile_inside_its_bounds_and_its_halo_holds_the_rest():
+    xy = read_cloud(IGN_LAZ).xyz[:, :2]
+    grid = TileGrid.covering(xy, TILE, 1.5)
+    seen = np.zeros(len(xy), dtype=int)
+    for tile, own in grid.partition(xy):
+        xmin, ymin, xmax, ymax = grid.bounds(tile)
+        assert ((xy[own, 0] >= xmin) & (xy[own, 0] < xmax) & (xy[own, 1] >= ymin) & (xy[own, 1] < ymax)).all()
+        seen[own] += 1
+        around = grid.around(tile, xy)
+        assert np.isin(own, around).all()
+        gap = np.maximum(np.maximum(xmin - xy[:, 0], xy[:, 0] - xmax), np.maximum(ymin - xy[:, 1], xy[:, 1] - ymax))
+        np.testing.assert_array_equal(np.sort(around), np.flatnonzero(gap <= 1.5))   # the halo's definition
+    assert (seen == 1).all()
+    with pytest.raises(InputError, match="size > 0"):
+        TileGrid.covering(xy, 0.0, 1.0)
+
+
+def _assert_same_m3c2(whole, tiled):
+    for name in M3C2_FIELDS:
+        if whole.attrs[name].dtype.kind == "f":
+            np.testing.assert_allclose(tiled.attrs[name], whole.attrs[name], rtol=1e-9, atol=1e-12, err_msg=name)
+        else:
+            np.testing.assert_array_equal(tiled.attrs[name], whole.attrs[name], err_msg=name)
+
+
+def test_tiled_m3c2_is_the_whole_clouds_m3c2_at_every_core_point_and_along_the_seams(epochs):
+    reference, compared, core, params = epochs
+    whole = m3c2(reference, compared, core, params)
+    tiled = tiled_m3c2(reference, compared, core, params, TILE)
+    _assert_same_m3c2(whole, tiled)
+    grid = TileGrid.covering(core.xyz_relative_to(reference.origin)[:, :2], TILE, m3c2_halo(params))
+    seam = grid.distance_to_edge(core.xyz_relative_to(reference.origin)[:, :2]) < grid.halo
+    assert grid.count >= 16 and seam.sum() > 1000
+    _assert_same_m3c2(whole.select(seam), tiled.select(seam))
+    assert np.isfinite(whole.attrs["distance"][seam]).mean() > 0.8   # the seams are measured, not undefined
+    np.testing.assert_array_equal(tiled.xyz, core.xyz)
+
+
+def test_tiles_on_a_dask_local_cluster_give_the_bytes_they_give_here(epochs):
+    from distributed import Client, LocalCluster
+
+    reference, compared, core, params = epochs
+    here = tiled_m3c2(reference, compared, core, params, TILE)
+    heard = []
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                      host="127.0.0.1") as cluster, Client(cluster) as client:
+        on_dask = tiled_m3c2(reference, compared, core, params, TILE, client.get_executor(retries=1),
+                             lambda *event: heard.append(event))
+        workers = {worker["id"] for worker in client.scheduler_info()["workers"].values()}
+    for name in M3C2_FIELDS:
+        assert here.attrs[name].tobytes() == on_dask.attrs[name].tobytes(), name
+    assert len(workers) == 2 and heard[-1][1] == heard[-1][2] == len(heard)
+
+
+def test_map_tiles_keeps_tile_order_whatever_order_the_tiles_finish_in():
+    from concurrent.futures import ThreadPoolExecutor
+    import time
+
+    def slow_for_the_first(index, delay):
+        time.sleep(delay)
+        return index
+
+    jobs = [(index, 0.2 if index == 0 else 0.0) for index in range(6)]
+    with ThreadPoolExecutor(3) as pool:
+        assert map_tiles(slow_for_the_first, jobs, pool) == list(range(6))
+    assert map_tiles(slow_for_the_first, jobs) == list(range(6))
+
+
+def test_change_distances_in_tiles_on_the_tile_workers_is_the_untiled_product(flights_root, tmp_path):
+    """autzen-bmx (two real LiDAR epochs) with ``[change_distances] tile_size = 10`` (20 tiles of
+    10 m, each with its 16 m halo) on the default tile workers (a LocalCluster of two processes):
+    the same core points and fields as the untiled product."""
+    import dagster as dg
+
+    from gaussianfusion_assets.engine import materialize_flights
+    from gaussianfusion_assets.settings import Settings
+
+    def change_product(name):
+        settings = Settings(flights_root, tmp_path / name, tmp_path / f"dagster-{name}",
+                            f"sqlite:///{tmp_path / 'mlflow.db'}", tmp_path / "artifacts")
+        with dg.DagsterInstance.ephemeral() as instance:
+            outcomes = materialize_flights(instance, settings, ["autzen-bmx"], ("integration", "change"))
+        assert {o.status for o in outcomes} == {"materialized"}
+        return read_cloud(settings.products_root / "autzen-bmx" / "change_distances" / "change_distances.laz")
+
+    whole = change_product("whole")
+    manifest = flights_root / "autzen-bmx" / "flight.toml"
+    manifest.write_text(manifest.read_text().replace("registration_error = 0.0", "registration_error = 0.0\ntile_size = 10.0"))
+    tiled = change_product("tiled")
+    np.testing.assert_array_equal(tiled.xyz + tiled.origin, whole.xyz + whole.origin)
+    assert len(whole) > 300 and np.isfinite(whole.attrs["distance"]).sum() > 100
+    for name in ("distance", "uncertainty", "significant", "count1", "count2"):
+        np.testing.assert_allclose(tiled.attrs[name], whole.attrs[name], rtol=1e-6, err_msg=name)
