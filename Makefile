@@ -106,6 +106,7 @@ benchmark: install-dji kernels
 	$(BIN)/python benchmarks/orchestration.py
 	$(BIN)/python benchmarks/first_hour.py
 	$(BIN)/python benchmarks/reproducibility.py
+	$(BIN)/python benchmarks/tiles.py
 
 clean:
 	rm -rf products .dagster .mlflow report test-artifacts

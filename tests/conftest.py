@@ -117,3 +117,21 @@ def lund_flight(tmp_path_factory):
         failed = [outcome for outcome in outcomes if outcome.status != "materialized"]
         assert not failed, failed
         yield settings, instance
+
+
+@pytest.fixture(scope="session")
+def ign_epochs():
+    """Two LiDAR epochs derived from one real tile, for M3C2: the IGN tile's points split at random
+    (seeded) into halves, every point a real measurement; the halves differ as two scans of one
+    surface do. (reference, compared, core points, resolved ``M3C2Params``: half-length 2 m)."""
+    import numpy as np
+
+    from gaussianfusion_core.compare import M3C2Params, default_core_points
+    from gaussianfusion_core.io import read_cloud
+    from gaussianfusion_core.register import estimate_spacing
+
+    tile = read_cloud(IGN_LAZ)
+    half = np.random.default_rng(0).random(len(tile)) < 0.5
+    reference, compared = tile.select(half), tile.select(~half)
+    params = M3C2Params(cylinder_halflength=2.0).resolved(estimate_spacing(reference))
+    return reference, compared, default_core_points(reference, params), params

@@ -1,6 +1,7 @@
 """Real servers that tests start themselves on 127.0.0.1 and stop after: PostgreSQL (Debian's
 ``postgresql``: ``initdb`` in a temporary folder, run as the ``postgres`` system user when the
-tests run as root, since PostgreSQL refuses to run as root).
+tests run as root, since PostgreSQL refuses to run as root), and a Dask scheduler with worker
+processes (``dask scheduler``, ``dask worker``), as a cluster's would be started by hand.
 """
 
 from __future__ import annotations
@@ -10,7 +11,9 @@ import os
 import shutil
 import socket
 import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 #: The superuser role ``initdb`` makes; trusted on 127.0.0.1 only (the server listens nowhere else).
@@ -71,3 +74,51 @@ class PostgresServer:
             self._run(postgres_binary("pg_ctl"), "-D", self.data, "-m", "fast", "-w", "stop")
         finally:
             shutil.rmtree(self.folder, ignore_errors=True)
+
+
+class DaskServers:
+    """``dask scheduler`` on 127.0.0.1:``port`` and ``workers`` ``dask worker`` processes (one
+    thread each, no nanny: a killed worker stays dead) until ``stop``; ``address`` is what
+    ``DASK_SCHEDULER_ADDRESS`` takes."""
+
+    def __init__(self, workers: int = 2, timeout: float = 60.0) -> None:
+        self.folder = Path(tempfile.mkdtemp(prefix="gaussianfusion-dask-"))
+        self.port = free_port()
+        self.address = f"tcp://127.0.0.1:{self.port}"
+        dask = [sys.executable, "-m", "dask"]
+        self.processes = [self._start(dask + ["scheduler", "--host", "127.0.0.1", "--port", str(self.port),
+                                              "--no-dashboard"], "scheduler")]
+        self.processes += [self._start(dask + ["worker", self.address, "--nthreads", "1", "--no-nanny",
+                                               "--no-dashboard", "--host", "127.0.0.1",
+                                               "--local-directory", str(self.folder)], f"worker-{i}")
+                           for i in range(workers)]
+        from distributed import Client
+
+        with Client(self.address, timeout=timeout) as client:
+            client.wait_for_workers(workers, timeout=timeout)
+
+    def _start(self, command: list[str], name: str) -> subprocess.Popen:
+        process = subprocess.Popen(command, stdout=(self.folder / f"{name}.log").open("w"), stderr=subprocess.STDOUT,
+                                   cwd=self.folder)
+        time.sleep(0.2)
+        if process.poll() is not None:
+            raise RuntimeError(f"dask {name} ended at once: {(self.folder / f'{name}.log').read_text()}")
+        return process
+
+    def worker_pids(self) -> dict[str, int]:
+        """Each live worker's address → its process id, as the scheduler knows them."""
+        from distributed import Client
+
+        with Client(self.address) as client:
+            return client.run(os.getpid)
+
+    def stop(self) -> None:
+        for process in reversed(self.processes):
+            if process.poll() is None:
+                process.terminate()
+        for process in self.processes:
+            try:
+                process.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                process.kill()
+        shutil.rmtree(self.folder, ignore_errors=True)

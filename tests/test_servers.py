@@ -1,6 +1,7 @@
 """The sample flights through real servers the tests start on 127.0.0.1 (``tests/servers.py``):
-Dagster's instance and MLflow's store on PostgreSQL give the products of the embedded default
-(SQLite, one process), byte for byte, and the same caching."""
+Dagster's instance and MLflow's store on PostgreSQL, and tiles on a Dask scheduler's workers, give
+the products of the embedded default (SQLite, one process, a LocalCluster per tiled step), byte
+for byte, and the same caching; tiles whose worker is killed mid-run are run on the other."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from gaussianfusion_assets.engine import materialize_flights
 from gaussianfusion_assets.io_manager import product_hashes
 from gaussianfusion_assets.settings import Settings
 from tests.conftest import REPO
-from tests.servers import PostgresServer
+from tests.servers import DaskServers, PostgresServer
 
 IGN = "ign-77055-627760"
 FLIGHTS = [IGN, "autzen-bmx"]
@@ -25,13 +26,21 @@ def postgres():
     server.stop()
 
 
+@pytest.fixture
+def dask_servers():
+    servers = DaskServers(workers=2)
+    yield servers
+    servers.stop()
+
+
 @pytest.mark.slow  # ≈ 70 s (the flights twice: PostgreSQL and the embedded default); CI runs it with test-slow
-def test_flights_through_postgresql_make_the_embedded_products_and_a_rerun_recomputes_nothing(
-        postgres, flights_root, tmp_path, monkeypatch):
+def test_flights_through_postgresql_and_dask_make_the_embedded_products_and_a_rerun_recomputes_nothing(
+        postgres, dask_servers, flights_root, tmp_path, monkeypatch):
     """Two flights in two worker processes (``jobs=2``), with the Dagster instance of
-    ``docs/dagster-postgres.yaml`` and MLflow on PostgreSQL: every asset materialized, runs and
-    MLflow runs in the databases, a second run finds everything up to date without a run, and the
-    products are the bytes that SQLite and one process make."""
+    ``docs/dagster-postgres.yaml``, MLflow on PostgreSQL and autzen-bmx's M3C2 in 20 tiles on the
+    Dask scheduler's two workers: every asset materialized, runs and MLflow runs in the databases,
+    a second run finds everything up to date without a run, and the products are the bytes that
+    SQLite, one process and a LocalCluster make."""
     from dagster_postgres import PostgresEventLogStorage, PostgresRunStorage
     from mlflow.tracking import MlflowClient
 
@@ -41,7 +50,10 @@ def test_flights_through_postgresql_make_the_embedded_products_and_a_rerun_recom
     home = tmp_path / "dagster"
     home.mkdir()
     (home / "dagster.yaml").write_text((REPO / "docs" / "dagster-postgres.yaml").read_text())
-    settings = Settings(flights_root, tmp_path / "products", home, mlflow_url, tmp_path / "artifacts")
+    manifest = flights_root / "autzen-bmx" / "flight.toml"
+    manifest.write_text(manifest.read_text().replace("registration_error = 0.0", "registration_error = 0.0\ntile_size = 10.0"))
+    settings = Settings(flights_root, tmp_path / "products", home, mlflow_url, tmp_path / "artifacts",
+                        dask_scheduler=dask_servers.address)
     with dg.DagsterInstance.from_config(str(home)) as instance:
         assert isinstance(instance.run_storage, PostgresRunStorage)
         assert isinstance(instance.event_log_storage, PostgresEventLogStorage)
@@ -63,3 +75,34 @@ def test_flights_through_postgresql_make_the_embedded_products_and_a_rerun_recom
         materialize_flights(one_process, embedded, FLIGHTS, GROUPS)
     made = product_hashes(settings.products_root)
     assert made and made == product_hashes(embedded.products_root)
+
+
+def test_tiles_whose_worker_is_killed_mid_run_are_run_on_the_other_worker(dask_servers, ign_epochs):
+    """M3C2 of the IGN epochs in 25 tiles on the scheduler's two workers; one worker killed
+    (SIGKILL) as soon as the first tile is back: Dask runs the rest, and the lost worker's, on
+    the survivor, and the result is the bytes of the tiles run in one process."""
+    import os
+    import signal
+
+    from distributed import Client
+
+    from gaussianfusion_core.compare import M3C2_FIELDS, tiled_m3c2
+
+    reference, compared, core, params = ign_epochs
+    here = tiled_m3c2(reference, compared, core, params, 12.5)
+    workers = dask_servers.worker_pids()
+    victim = sorted(workers)[0]
+    killed = []
+
+    def kill_after_the_first_tile(stage, done, total, loss):
+        if not killed:
+            os.kill(workers[victim], signal.SIGKILL)
+            killed.append((done, total))
+
+    with Client(dask_servers.address) as client:
+        on_dask = tiled_m3c2(reference, compared, core, params, 12.5, client.get_executor(retries=2, pure=False),
+                             kill_after_the_first_tile)
+    assert killed == [(1, 25)]
+    assert set(dask_servers.worker_pids()) == set(workers) - {victim}
+    for name in M3C2_FIELDS:
+        assert here.attrs[name].tobytes() == on_dask.attrs[name].tobytes(), name

@@ -2,9 +2,8 @@
 on a Dask LocalCluster, and in the change_distances asset — gives the whole clouds' result,
 the points within one halo of a tile edge (the seams) included.
 
-The two epochs are derived from one real tile: the IGN LiDAR HD tile's points split at random
-(seeded) into halves, every point a real measurement; the halves differ as two scans of one
-surface do, point for point.
+The two epochs of ``ign_epochs`` are derived from one real tile: the IGN LiDAR HD tile's points
+split at random (seeded) into halves, every point a real measurement.
 """
 
 from __future__ import annotations
@@ -12,23 +11,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gaussianfusion_core.compare import M3C2_FIELDS, M3C2Params, default_core_points, m3c2, m3c2_halo, tiled_m3c2
+from gaussianfusion_core.compare import M3C2_FIELDS, m3c2, m3c2_halo, tiled_m3c2
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io import read_cloud
-from gaussianfusion_core.register import estimate_spacing
 from gaussianfusion_core.tiles import TileGrid, map_tiles
 from tests.conftest import IGN_LAZ
 
 TILE = 12.5   # m: 4 × 4 tiles over the 50 m IGN tile (and a row and column for its far edges)
-
-
-@pytest.fixture(scope="module")
-def epochs():
-    tile = read_cloud(IGN_LAZ)
-    half = np.random.default_rng(0).random(len(tile)) < 0.5
-    reference, compared = tile.select(half), tile.select(~half)
-    params = M3C2Params(cylinder_halflength=2.0).resolved(estimate_spacing(reference))
-    return reference, compared, default_core_points(reference, params), params
 
 
 def test_every_point_lies_in_exactly_one_tile_inside_its_bounds_and_its_halo_holds_the_rest():
@@ -56,8 +45,8 @@ def _assert_same_m3c2(whole, tiled):
             np.testing.assert_array_equal(tiled.attrs[name], whole.attrs[name], err_msg=name)
 
 
-def test_tiled_m3c2_is_the_whole_clouds_m3c2_at_every_core_point_and_along_the_seams(epochs):
-    reference, compared, core, params = epochs
+def test_tiled_m3c2_is_the_whole_clouds_m3c2_at_every_core_point_and_along_the_seams(ign_epochs):
+    reference, compared, core, params = ign_epochs
     whole = m3c2(reference, compared, core, params)
     tiled = tiled_m3c2(reference, compared, core, params, TILE)
     _assert_same_m3c2(whole, tiled)
@@ -69,10 +58,10 @@ def test_tiled_m3c2_is_the_whole_clouds_m3c2_at_every_core_point_and_along_the_s
     np.testing.assert_array_equal(tiled.xyz, core.xyz)
 
 
-def test_tiles_on_a_dask_local_cluster_give_the_bytes_they_give_here(epochs):
+def test_tiles_on_a_dask_local_cluster_give_the_bytes_they_give_here(ign_epochs):
     from distributed import Client, LocalCluster
 
-    reference, compared, core, params = epochs
+    reference, compared, core, params = ign_epochs
     here = tiled_m3c2(reference, compared, core, params, TILE)
     heard = []
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
