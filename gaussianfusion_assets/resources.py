@@ -161,7 +161,7 @@ def _create_store(database: Path) -> None:
 _SERVER_STORES_MADE: set[str] = set()   # tracking URIs whose tables this process has seen made
 #: The PostgreSQL advisory lock under which a new MLflow store's tables are made (any 64-bit key
 #: that nothing else on the server takes).
-STORE_LOCK_KEY = 0x6761757373_01
+STORE_LOCK_KEY = 0x47464D4C   # "GFML"
 
 
 def _server_store_made(uri: str) -> None:

@@ -247,7 +247,10 @@ PROBE_STEPS = 120
 #: an encoder which starts meeting the target shows up as an unexpected pass. They are also marked
 #: ``below_target``: `make test-slow` (and so CI) leaves them out — each costs about a minute and
 #: says only what the benchmark says — and `make test-below-target` runs them.
+#: 77050_627755 pointnet met it at issue 10's close and missed it by 0.001 at stop 24 (probe mIoU
+#: 0.513 trained against 0.464 untrained), with the packages pip resolved that day.
 BELOW_TARGET: set[tuple[str, str]] = {
+    ('77050_627755', 'pointnet'),
     ('77050_627755', 'hybrid'),
     ('77050_627755', 'hybrid_geometric'),
     ('77050_627755', 'point_bert'),

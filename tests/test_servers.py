@@ -78,7 +78,7 @@ def test_flights_through_postgresql_and_dask_make_the_embedded_products_and_a_re
 
 
 def test_tiles_whose_worker_is_killed_mid_run_are_run_on_the_other_worker(dask_servers, ign_epochs):
-    """M3C2 of the IGN epochs in 25 tiles on the scheduler's two workers; one worker killed
+    """M3C2 of the IGN epochs in tiles of 12.5 m (21 hold core points) on the scheduler's two workers; one worker killed
     (SIGKILL) as soon as the first tile is back: Dask runs the rest, and the lost worker's, on
     the survivor, and the result is the bytes of the tiles run in one process."""
     import os
@@ -102,7 +102,7 @@ def test_tiles_whose_worker_is_killed_mid_run_are_run_on_the_other_worker(dask_s
     with Client(dask_servers.address) as client:
         on_dask = tiled_m3c2(reference, compared, core, params, 12.5, client.get_executor(retries=2, pure=False),
                              kill_after_the_first_tile)
-    assert killed == [(1, 25)]
+    assert killed == [(1, 21)]   # killed while 20 tiles were still out
     assert set(dask_servers.worker_pids()) == set(workers) - {victim}
     for name in M3C2_FIELDS:
         assert here.attrs[name].tobytes() == on_dask.attrs[name].tobytes(), name
