@@ -252,11 +252,10 @@ def tiled_m3c2(reference: PointCloud, compared: PointCloud, core: PointCloud, pa
     core_xyz = core.xyz_relative_to(reference.origin)
     compared_xyz = compared.xyz_relative_to(reference.origin)
     grid = TileGrid.covering(core_xyz[:, :2], tile_size, m3c2_halo(params))
-    plan, jobs = [], []
-    for tile, own in grid.partition(core_xyz[:, :2]):
-        near_reference, near_compared = grid.around(tile, reference.xyz[:, :2]), grid.around(tile, compared_xyz[:, :2])
-        plan.append(own)
-        jobs.append((reference.select(near_reference), compared.select(near_compared), core.select(own), params))
+    tiles, plan = zip(*grid.partition(core_xyz[:, :2]))
+    jobs = [(reference.select(near_reference), compared.select(near_compared), core.select(own), params)
+            for own, near_reference, near_compared in zip(plan, grid.around_each(tiles, reference.xyz[:, :2]),
+                                                           grid.around_each(tiles, compared_xyz[:, :2]))]
     results = map_tiles(_m3c2_of_tile, jobs, executor, progress)
     fields = {name: np.empty(len(core), dtype=results[0].attrs[name].dtype) for name in M3C2_FIELDS}
     for own, result in zip(plan, results):

@@ -68,6 +68,35 @@ class TileGrid:
                   & (xy[:, 1] >= ymin - halo) & (xy[:, 1] <= ymax + halo))
         return np.flatnonzero(inside)
 
+    def around_each(self, tiles: Sequence[int], xy: np.ndarray) -> list[np.ndarray]:
+        """``around`` of each of ``tiles``, in one pass over ``xy`` (N, 2): the points binned by
+        grid cell once (cells past the grid too), each tile's halo gathered from the cells within
+        its reach, so the work is proportional to the points, not to points × tiles."""
+        if not len(xy):
+            return [np.empty(0, dtype=np.intp) for _ in tiles]
+        cell = np.floor((xy - np.asarray(self.corner)) / self.size).astype(np.int64)
+        low = cell.min(axis=0)
+        rows = int(cell[:, 1].max() - low[1]) + 1
+        keys = (cell[:, 0] - low[0]) * rows + (cell[:, 1] - low[1])
+        order = np.argsort(keys, kind="stable")
+        present, starts, counts = np.unique(keys[order], return_index=True, return_counts=True)
+        where = dict(zip(present.tolist(), zip(starts.tolist(), counts.tolist())))
+        reach = int(np.ceil(self.halo / self.size))
+        found = []
+        for tile in tiles:
+            column, row = tile % self.shape[0] - low[0], tile // self.shape[0] - low[1]
+            slices = [where[key] for c in range(column - reach, column + reach + 1)
+                      for r in range(max(row - reach, 0), min(row + reach, rows - 1) + 1)
+                      if (key := c * rows + r) in where and 0 <= c]
+            candidates = np.sort(np.concatenate([order[start:start + count] for start, count in slices])) \
+                if slices else np.empty(0, dtype=np.intp)
+            xmin, ymin, xmax, ymax = self.bounds(tile)
+            near = xy[candidates]
+            inside = ((near[:, 0] >= xmin - self.halo) & (near[:, 0] <= xmax + self.halo)
+                      & (near[:, 1] >= ymin - self.halo) & (near[:, 1] <= ymax + self.halo))
+            found.append(candidates[inside])
+        return found
+
     def partition(self, xy: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
         """Each non-empty tile and the indices of its own points of ``xy``, in tile order (one
         sort, so every point is in exactly one tile)."""
