@@ -28,6 +28,7 @@ from gaussianfusion_assets.measure import peak_rss_mb, reset_peak  # noqa: E402
 from gaussianfusion_core.compare import M3C2Params, default_core_points, m3c2, m3c2_halo, tiled_m3c2  # noqa: E402
 from gaussianfusion_core.io import read_cloud  # noqa: E402
 from gaussianfusion_core.register import estimate_spacing  # noqa: E402
+from gaussianfusion_core.tiles import TileGrid  # noqa: E402
 
 KILOMETRE = SHARED / "ign-lidarhd" / "test_semis_2023_0292_6833_LA93_IGN69.laz"
 
@@ -74,9 +75,10 @@ def main() -> None:
         difference = np.nanmax(np.abs(on_dask.attrs["distance"] - whole.attrs["distance"]))
         rows.append([f"tiles, LocalCluster of {workers}", str(workers), f"{seconds:.2f}", f"{len(core) / seconds:,.0f}",
                      f"{peak:.0f}", ", ".join(f"{value:.0f}" for value in worker_peaks.values()), f"{difference:.1e}"])
-    tiles = int(np.ceil(np.ptp(core.xyz[:, 0]) / args.tile + 1e-9)) * int(np.ceil(np.ptp(core.xyz[:, 1]) / args.tile + 1e-9))
+    core_xy = core.xyz_relative_to(reference.origin)[:, :2]
+    tiles = sum(1 for _ in TileGrid.covering(core_xy, args.tile, m3c2_halo(params)).partition(core_xy))
     table(f"M3C2 of the 1 km IGN tile's two random halves (derived epochs: {len(reference):,} and {len(compared):,} "
-          f"real points, {len(core):,} core points), about {tiles} tiles of {args.tile:g} m with a {m3c2_halo(params):.1f} m "
+          f"real points, {len(core):,} core points), {tiles} tiles of {args.tile:g} m with a {m3c2_halo(params):.1f} m "
           f"halo; best of {args.repeat}",
           ["run", "processes", "s", "core points/s", "peak RSS here MB", "peak RSS per worker MB",
            "max |Δ distance| m"], rows)

@@ -60,18 +60,11 @@ class TileGrid:
         xmin, ymin = self.corner[0] + column * self.size, self.corner[1] + row * self.size
         return xmin, ymin, xmin + self.size, ymin + self.size
 
-    def around(self, tile: int, xy: np.ndarray) -> np.ndarray:
-        """Indices of the points of ``xy`` (N, 2) in the tile or its halo."""
-        xmin, ymin, xmax, ymax = self.bounds(tile)
-        halo = self.halo
-        inside = ((xy[:, 0] >= xmin - halo) & (xy[:, 0] <= xmax + halo)
-                  & (xy[:, 1] >= ymin - halo) & (xy[:, 1] <= ymax + halo))
-        return np.flatnonzero(inside)
-
     def around_each(self, tiles: Sequence[int], xy: np.ndarray) -> list[np.ndarray]:
-        """``around`` of each of ``tiles``, in one pass over ``xy`` (N, 2): the points binned by
-        grid cell once (cells past the grid too), each tile's halo gathered from the cells within
-        its reach, so the work is proportional to the points, not to points × tiles."""
+        """Indices (ascending) of the points of ``xy`` (N, 2) in each of ``tiles`` or its halo, in
+        one pass: the points binned by grid cell once (cells past the grid too), each tile's halo
+        gathered from the cells within its reach, so the work is proportional to the points, not
+        to points × tiles."""
         if not len(xy):
             return [np.empty(0, dtype=np.intp) for _ in tiles]
         cell = np.floor((xy - np.asarray(self.corner)) / self.size).astype(np.int64)

@@ -24,21 +24,19 @@ def test_every_point_lies_in_exactly_one_tile_inside_its_bounds_and_its_halo_hol
     xy = read_cloud(IGN_LAZ).xyz[:, :2]
     grid = TileGrid.covering(xy, TILE, 1.5)
     seen = np.zeros(len(xy), dtype=int)
+    tiles = []
     for tile, own in grid.partition(xy):
         xmin, ymin, xmax, ymax = grid.bounds(tile)
         assert ((xy[own, 0] >= xmin) & (xy[own, 0] < xmax) & (xy[own, 1] >= ymin) & (xy[own, 1] < ymax)).all()
         seen[own] += 1
-        around = grid.around(tile, xy)
-        assert np.isin(own, around).all()
-        gap = np.maximum(np.maximum(xmin - xy[:, 0], xy[:, 0] - xmax), np.maximum(ymin - xy[:, 1], xy[:, 1] - ymax))
-        np.testing.assert_array_equal(np.sort(around), np.flatnonzero(gap <= 1.5))   # the halo's definition
+        tiles.append(tile)
     assert (seen == 1).all()
-    tiles = [tile for tile, _ in grid.partition(xy)]
-    for tile, around in zip(tiles, grid.around_each(tiles, xy)):   # binned once: the same halos
-        np.testing.assert_array_equal(around, grid.around(tile, xy))
     wide = TileGrid.covering(xy, TILE, 20.0)   # a halo wider than a tile reaches two cells out
-    for tile, around in zip(tiles, wide.around_each(tiles, xy)):
-        np.testing.assert_array_equal(around, wide.around(tile, xy))
+    for halo_grid in (grid, wide):
+        for tile, around in zip(tiles, halo_grid.around_each(tiles, xy)):
+            xmin, ymin, xmax, ymax = halo_grid.bounds(tile)
+            gap = np.maximum(np.maximum(xmin - xy[:, 0], xy[:, 0] - xmax), np.maximum(ymin - xy[:, 1], xy[:, 1] - ymax))
+            np.testing.assert_array_equal(around, np.flatnonzero(gap <= halo_grid.halo))   # the halo's definition
     with pytest.raises(InputError, match="size > 0"):
         TileGrid.covering(xy, 0.0, 1.0)
 
