@@ -73,15 +73,21 @@ system-tools:
 	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq $$missing >/dev/null; fi
 
 # The suite without the tests marked slow (under 10 minutes on 2 cores); CI also runs test-slow.
+# Both run on TEST_WORKERS worker processes (pytest-xdist): most tests keep one core busy (a
+# flight's steps run one after the other), so two of them fill a 2-core machine. Tests that share
+# a fixture costing minutes stay on one worker (tests/conftest.py: SHARED_FIXTURES).
+TEST_WORKERS ?= 2
+PYTEST_PARALLEL = -n $(TEST_WORKERS) --dist loadgroup
+
 test: install-dji kernels system-tools
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest $(PYTEST_PARALLEL) -m "not slow"
 
 test-slow: install-dji kernels system-tools
-	$(BIN)/python -m pytest -m "slow and not below_target"
+	$(BIN)/python -m pytest $(PYTEST_PARALLEL) -m "slow and not below_target"
 
 # The probe cases measured below their +0.05 mIoU target (strict expected failures; about 20 min).
 test-below-target: install-dji kernels
-	$(BIN)/python -m pytest -m below_target
+	$(BIN)/python -m pytest $(PYTEST_PARALLEL) -m below_target
 
 ui: install-dji kernels $(DAGSTER_HOME)/dagster.yaml
 	$(BIN)/dagster dev -w workspace.yaml --host 127.0.0.1 --port 3000
@@ -107,6 +113,7 @@ benchmark: install-dji kernels
 	$(BIN)/python benchmarks/first_hour.py
 	$(BIN)/python benchmarks/reproducibility.py
 	$(BIN)/python benchmarks/tiles.py
+	$(BIN)/python benchmarks/mosaic.py
 
 clean:
 	rm -rf products .dagster .mlflow report test-artifacts

@@ -97,6 +97,15 @@ def _parser() -> argparse.ArgumentParser:
     m3c2.add_argument("--json", action="store_true", help="print one JSON object per core point")
     m3c2.set_defaults(run=_m3c2)
 
+    tile = commands.add_parser("tile", help="cut a LAS/LAZ file of any size into tiles with halos as it streams: "
+                                            "one LAZ per tile and tiles.json")
+    tile.add_argument("cloud", type=Path)
+    tile.add_argument("-o", "--output", type=Path, required=True, help="the folder of tiles (replaced whole)")
+    tile.add_argument("--size", type=float, default=250.0, help="tile edge, CRS units (default 250)")
+    tile.add_argument("--halo", type=float, default=5.0, help="halo width, CRS units (default 5)")
+    tile.add_argument("--json", action="store_true", help="print the index as JSON")
+    tile.set_defaults(run=_tile)
+
     thermal = commands.add_parser(
         "thermal", help="decode radiometric thermal frames to °C TIFFs",
         description="DJI R-JPEGs go through DJI's Thermal SDK (DJI_THERMAL_SDK / --dji-sdk) or "
@@ -427,6 +436,21 @@ def _m3c2(args) -> int:
               f"median distance {np.nanmedian(distance):.4g}, {int(np.isnan(distance).sum())} undefined; "
               f"normal radius {params.normal_radius:.4g}, cylinder radius {params.cylinder_radius:.4g}, "
               f"half-length {params.cylinder_halflength:.4g}")
+    return 0
+
+
+def _tile(args) -> int:
+    from gaussianfusion_core.io.las_tiles import tile_las
+
+    with _progress_bar("tile", enabled=not args.json) as progress:
+        tiled = tile_las(args.cloud, args.output, args.size, args.halo, progress=progress)
+    if args.json:
+        print(tiled.to_json())
+    else:
+        biggest = max((entry.points for entry in tiled.tiles), default=0)
+        print(f"{tiled.points} points in {len(tiled.tiles)} tiles of {args.size:g} with {args.halo:g} halos "
+              f"(grid {tiled.grid.shape[0]} × {tiled.grid.shape[1]}; at most {biggest} points in a tile with its "
+              f"halo) → {args.output}")
     return 0
 
 
@@ -810,9 +834,15 @@ def _materialize(args) -> int:
     for column in ("flight", "asset", "status", "seconds"):
         table.add_column(column, justify="right" if column == "seconds" else "left")
     for outcome in outcomes:
-        table.add_row(outcome.flight_id, outcome.asset, outcome.status,
-                      f"{outcome.seconds:.2f}" if outcome.status == "materialized" else "—")
+        if outcome.status != "not made":
+            table.add_row(outcome.flight_id, outcome.asset, outcome.status,
+                          f"{outcome.seconds:.2f}" if outcome.status == "materialized" else "—")
     console.print(table)
+    for flight_id in dict.fromkeys(outcome.flight_id for outcome in outcomes):
+        reasons = sorted({o.error for o in outcomes if o.flight_id == flight_id and o.status == "not made"})
+        if reasons:
+            count = sum(o.flight_id == flight_id and o.status == "not made" for o in outcomes)
+            console.print(f"{flight_id}: {count} assets not made ({'; '.join(reasons)})")
     console.print(f"total {elapsed:.1f} s")
     console.print(f"products:         {settings.products_root}", soft_wrap=True)
     console.print(f"Dagster instance: {settings.dagster_home}", soft_wrap=True)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import pickle
 import threading
 import uuid
 from dataclasses import dataclass
@@ -34,8 +35,9 @@ from dagster._core.definitions.data_version import (
 from dagster._time import get_current_datetime
 
 from gaussianfusion_assets.assets import ALL_ASSETS, FLIGHT_ASSETS, FLIGHTS, observed_versions
-from gaussianfusion_assets.assets.common import WARNINGS
-from gaussianfusion_assets.io_manager import ProductsIOManager, recover_products
+from gaussianfusion_assets.assets.common import NOT_MADE_VERSION, WARNINGS, flight_assets_not_made
+from gaussianfusion_assets.io_manager import ProductsIOManager, product_folder, recover_products, withdraw_product
+from gaussianfusion_assets.lifeline import die_with, start_worker
 from gaussianfusion_assets.locks import products_lock
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, TileWorkers
 from gaussianfusion_assets.settings import Settings
@@ -58,7 +60,8 @@ ASSET_GROUPS = {key: asset.group_names_by_key[key] for asset in FLIGHT_ASSETS fo
 @dataclass(frozen=True)
 class AssetOutcome:
     """What happened to one asset of one flight: ``materialized``, ``up to date``, ``failed``
-    (``error``: its own error) or ``not run`` (``error``: the upstream asset that failed)."""
+    (``error``: its own error), ``not run`` (``error``: the upstream asset that failed) or ``not
+    made`` (``error``: why the flight does not make it, e.g. an encoder it does not enable)."""
 
     flight_id: str
     asset: str
@@ -137,13 +140,16 @@ def flight_asset_keys(groups: Sequence[str] | None = None) -> list[dg.AssetKey]:
     return [key for key in FLIGHT_ASSET_KEYS if ASSET_GROUPS[key] in groups]
 
 
-def assets_to_run(instance: dg.DagsterInstance, flight_id: str,
-                  groups: Sequence[str] | None = None) -> list[dg.AssetKey]:
+def assets_to_run(instance: dg.DagsterInstance, flight_id: str, groups: Sequence[str] | None = None,
+                  not_made: Iterable[dg.AssetKey] = ()) -> list[dg.AssetKey]:
     """Missing or stale assets of a flight and everything downstream of them, in graph order
-    (within ``groups`` when given)."""
+    (within ``groups`` when given), less those the flight does not make (``not_made``)."""
     resolver = stale_status_resolver(instance)
     selected: list[dg.AssetKey] = []
+    left_out = set(not_made)
     for key in flight_asset_keys(groups):  # in topological order
+        if key in left_out:
+            continue
         upstream_selected = any(parent in selected for parent in resolver.asset_graph.get(key).parent_keys)
         status = resolver.get_status(key, flight_id)
         if upstream_selected or status in (StaleStatus.MISSING, StaleStatus.STALE):
@@ -159,9 +165,15 @@ def materialize_flight(
     telling ``progress`` each step's start and end and each line a step logs as it happens."""
     sources = record_observations(instance, settings.flights_root, flight_id)
     keys = flight_asset_keys(groups)
-    selection = [] if found_up_to_date(instance, flight_id, groups, sources) else assets_to_run(instance, flight_id, groups)
-    outcomes = {key: AssetOutcome(flight_id, key.to_user_string(), "up to date", 0.0)
-                for key in keys if key not in selection}
+    not_made = assets_not_made(settings.flights_root, flight_id, keys)
+    selection = []
+    if not found_up_to_date(instance, flight_id, groups, sources):
+        record_not_made(instance, settings.products_root, flight_id, not_made)
+        selection = assets_to_run(instance, flight_id, groups, not_made)
+    outcomes = {key: AssetOutcome(flight_id, key.to_user_string(), "not made", 0.0, why)
+                for key, why in not_made.items()}
+    outcomes.update({key: AssetOutcome(flight_id, key.to_user_string(), "up to date", 0.0)
+                     for key in keys if key not in selection and key not in not_made})
     if progress:
         progress(StepProgress(flight_id, "planned", "", 0, len(selection)))
     if selection:
@@ -191,10 +203,41 @@ def materialize_flight(
             failed_upstream[key] = causes
             reason = f"upstream {', '.join(causes)} failed" if causes else "the run ended before this step"
             outcomes[key] = AssetOutcome(flight_id, name, "not run", 0.0, reason)
-    if all(outcome.status in ("up to date", "materialized") for outcome in outcomes.values()):
+    if all(outcome.status in DONE for outcome in outcomes.values()):
         _mark_up_to_date(instance, flight_id, groups, sources)
     _record_seconds(instance, flight_id, outcomes.values())
     return [outcomes[key] for key in keys]
+
+
+#: The outcomes of a flight whose every asset is as its inputs make it.
+DONE = ("up to date", "materialized", "not made")
+
+
+def assets_not_made(flights_root: str | Path, flight_id: str,
+                    keys: Iterable[dg.AssetKey] = FLIGHT_ASSET_KEYS) -> dict[dg.AssetKey, str]:
+    """Those of ``keys`` the flight does not make, each with why (``assets.common.assets_not_made``)."""
+    why = flight_assets_not_made(flights_root, flight_id)
+    return {key: why[key.to_user_string()] for key in keys if key.to_user_string() in why}
+
+
+def record_not_made(instance: dg.DagsterInstance, products_root: str | Path, flight_id: str,
+                    not_made: dict[dg.AssetKey, str]) -> list[dg.AssetKey]:
+    """Mark each asset of ``not_made`` as not made by the flight, once: its product (left by a run
+    from when the flight made it) is withdrawn, then a materialization with the data version
+    ``NOT_MADE_VERSION`` and the reason as its note is recorded, so the assets that read it are
+    stale once, and rerun without it. Returns the assets marked now. Call with the products
+    root's lock held."""
+    resolver = stale_status_resolver(instance)
+    marked = []
+    for key, why in not_made.items():
+        if resolver.get_current_data_version(key, flight_id).value == NOT_MADE_VERSION:
+            continue
+        withdraw_product(product_folder(products_root, flight_id, key.path[-1]))
+        instance.report_runless_asset_event(dg.AssetMaterialization(
+            asset_key=key, partition=flight_id, tags={DATA_VERSION_TAG: NOT_MADE_VERSION},
+            metadata={"note": f"not made: {why}"}))
+        marked.append(key)
+    return marked
 
 
 def _seconds_key(flight_id: str) -> str:
@@ -357,7 +400,7 @@ def materialize_flights(
         # a later flight's run moved the asset records each earlier flight was marked with; flights
         # are independent partitions, so every flight found or made up to date still is
         for flight_id in wanted:
-            if all(o.status in ("up to date", "materialized") for o in outcomes if o.flight_id == flight_id):
+            if all(o.status in DONE for o in outcomes if o.flight_id == flight_id):
                 _mark_up_to_date(instance, flight_id, groups, observed_versions(settings.flights_root, flight_id))
     return outcomes
 
@@ -393,7 +436,7 @@ def materialize_in_workers(instance: dg.DagsterInstance, settings: Settings, fli
     # while it writes cannot hold a lock that the others' writes (and this process) would wait on
     manager = SyncManager(ctx=spawn) if progress else None
     if manager is not None:
-        manager.start(_die_with, (os.getpid(),))
+        manager.start(die_with, (os.getpid(),))
     events = manager.Queue() if manager else None
     finished = threading.Event()
     forwarder = threading.Thread(target=_forward_progress, args=(events, progress, finished), daemon=True)
@@ -402,9 +445,10 @@ def materialize_in_workers(instance: dg.DagsterInstance, settings: Settings, fli
     results: dict[str, list[AssetOutcome]] = {}
     workers = min(jobs, len(flight_ids))
     try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=spawn, initializer=_worker_started,
-                                 initargs=(instance.get_ref(), str(settings.products_root), events,
-                                           os.getpid(), workers)) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=spawn, initializer=start_worker,
+                                 initargs=(os.getpid(), f"{__name__}:_worker_started",
+                                           pickle.dumps((instance.get_ref(), str(settings.products_root), workers)),
+                                           events)) as pool:
             futures = {pool.submit(_worker_flight, settings, flight_id, groups): flight_id
                        for flight_id in run_order(instance, settings, flight_ids)}
             for future in as_completed(futures):
@@ -447,30 +491,15 @@ def quiet_library_logs() -> None:
 _WORKER: dict = {}   # a worker process's Dagster instance and progress queue
 
 
-def _worker_started(instance_ref, products_root: str, events, parent: int, workers: int) -> None:
+def _worker_started(instance_ref, products_root: str, workers: int, events) -> None:
+    """A worker's start (after ``lifeline.start_worker`` tied it to its parent)."""
     from gaussianfusion_assets.locks import held_by_parent
     from gaussianfusion_core.threads import share_cores
 
-    _die_with(parent)
     quiet_library_logs()
     share_cores(workers)
     held_by_parent(products_root)
     _WORKER.update(instance=dg.DagsterInstance.from_ref(instance_ref), events=events)
-
-
-def _die_with(parent: int) -> None:
-    """A worker writes under its parent's lock, so it must not outlive it (nor the progress queue's
-    manager, which would wait for connections forever): on Linux the kernel kills
-    it (SIGKILL) when the parent ends, however it ends (``prctl(PR_SET_PDEATHSIG)``); a parent that
-    ended before this call is noticed by the worker's new parent id."""
-    import ctypes
-    import signal
-    import sys
-
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
-    if os.getppid() != parent:
-        os._exit(1)
 
 
 def _worker_flight(settings: Settings, flight_id: str, groups: Sequence[str] | None) -> list[AssetOutcome]:

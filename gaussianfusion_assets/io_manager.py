@@ -28,11 +28,9 @@ from gaussianfusion_assets.resources import MlflowTracker
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import GaussianFusionError
 from gaussianfusion_core.io import read_las, write_las
-from gaussianfusion_core.io.atomic import FOLDER_MODE
+from gaussianfusion_core.io.atomic import FOLDER_MODE, RETIRED, replace_folder
 
 
-#: A product set aside while its successor is swapped in: ``.<asset>.retired`` beside it.
-RETIRED = ".retired"
 #: The output metadata key under which ``report`` leaves the asset's MLflow run id.
 MLFLOW_RUN_ID = "mlflow_run_id"
 #: Byte products kept under their own name; read back as bytes. A name with a folder in it
@@ -95,12 +93,19 @@ def _write_parts(staging: Path, folder: Path, asset: str, value: object) -> None
             target.write_bytes(part)
         else:
             raise TypeError(f"asset {asset!r} returned {type(part).__name__}, which has no product format")
-    retired = folder.with_name(f".{folder.name}{RETIRED}")
-    shutil.rmtree(retired, ignore_errors=True)
-    if folder.exists():
-        os.replace(folder, retired)
-    os.replace(staging, folder)
-    shutil.rmtree(retired, ignore_errors=True)
+    replace_folder(staging, folder)
+
+
+def withdraw_product(folder: Path) -> bool:
+    """Remove a product folder whole: renamed out of sight first (``.<asset>.withdrawn``, which
+    ``recover_products`` removes if a crash leaves it). Returns whether there was one."""
+    if not folder.is_dir():
+        return False
+    hidden = folder.with_name(f".{folder.name}.withdrawn")
+    shutil.rmtree(hidden, ignore_errors=True)
+    os.replace(folder, hidden)
+    shutil.rmtree(hidden, ignore_errors=True)
+    return True
 
 
 def recover_products(products_root: str | Path) -> list[str]:
@@ -202,7 +207,10 @@ class ProductsIOManager(dg.ConfigurableIOManager):
 
     def load_input(self, context: dg.InputContext) -> object:
         """The upstream product; an input whose metadata names a ``part`` gets only that file, one
-        whose metadata says ``kind: cloud`` only the clouds."""
+        whose metadata says ``kind: cloud`` only the clouds; one that says ``if_made`` an empty
+        dict when there is no product (an asset the flight does not make)."""
         folder, asset = self._folder(context)
         metadata = context.definition_metadata or {}
+        if metadata.get("if_made") and not folder.is_dir():
+            return {}
         return read_product(folder, asset, metadata.get("part"), metadata.get("kind"))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -21,6 +22,32 @@ BMX_FLIGHT = FLIGHTS / "autzen-bmx"
 BMX_2010 = BMX_FLIGHT / "autzen-bmx-2010.las"
 BMX_2023 = BMX_FLIGHT / "autzen-bmx-2023.las"
 IGN_TILES = sorted([IGN_LAZ, *(FIXTURES / "ign-lidarhd").glob("test_data_*_LA93_IGN69.laz")])
+
+
+def pytest_configure(config):
+    """Under pytest-xdist (``make test`` runs the suite on two worker processes), OpenMP threads
+    that wait sleep instead of spinning: numba's teams in one worker, spinning at their barriers,
+    would take the cores the other worker is computing on (``gaussianfusion_core.threads`` measured
+    what that costs). It changes no thread count, hence no bytes; processes the tests start
+    inherit it."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+#: Fixtures that cost a minute or more to make (a flight materialized, 33 frames reconstructed, a
+#: PostgreSQL server): the tests that use one run on one xdist worker (``--dist loadgroup``), which
+#: makes it once.
+SHARED_FIXTURES = ("lund_flight", "all_frames", "postgres")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Group the tests of each shared fixture, and run those groups first: the workers then end
+    together rather than one running a group alone at the end."""
+    for item in items:
+        shared = [name for name in SHARED_FIXTURES if name in item.fixturenames]
+        if shared:
+            item.add_marker(pytest.mark.xdist_group(shared[0]))
+    items.sort(key=lambda item: not any(name in item.fixturenames for name in SHARED_FIXTURES))
 
 
 def shared_data() -> Path:
@@ -114,9 +141,26 @@ def lund_flight(tmp_path_factory):
     shutil.copyfile(FIXTURES.parent / "dagster.yaml", settings.dagster_home / "dagster.yaml")
     with dg.DagsterInstance.from_config(str(settings.dagster_home)) as instance:
         outcomes = materialize_flights(instance, settings, ["lund"])
-        failed = [outcome for outcome in outcomes if outcome.status != "materialized"]
+        failed = [outcome for outcome in outcomes if outcome.status not in ("materialized", "not made")]
         assert not failed, failed
         yield settings, instance
+
+
+@pytest.fixture
+def lund_copy(lund_flight, tmp_path):
+    """A private copy of ``lund_flight``'s stores (flights, products, the Dagster instance, MLflow)
+    that a test may change: ``(settings, instance)``."""
+    import dagster as dg
+
+    from gaussianfusion_assets.settings import Settings
+
+    settings, _ = lund_flight
+    folder = tmp_path / "lund-copy"
+    shutil.copytree(settings.flights_root.parent, folder)
+    copy = Settings(folder / "flights", folder / "products", folder / "dagster", f"sqlite:///{folder / 'mlflow.db'}",
+                    folder / "artifacts")
+    with dg.DagsterInstance.from_config(str(copy.dagster_home)) as instance:
+        yield copy, instance
 
 
 @pytest.fixture(scope="session")

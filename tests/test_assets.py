@@ -15,6 +15,7 @@ from gaussianfusion_assets.automation import flight_job, new_flights_sensor, nig
 from gaussianfusion_assets.engine import materialize_flights, resources_for
 from gaussianfusion_assets.resources import FlightsResource
 from gaussianfusion_assets.settings import Settings
+from gaussianfusion_core.encoders import LEARNED
 from gaussianfusion_core.io import read_cloud
 from tests.conftest import FIXTURES
 
@@ -588,7 +589,11 @@ def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(in
     edit_manifest(settings, IGN, "steps = 60", "steps = 6\nwidth = 8")  # 32 dims: quick to cluster
     groups = ("integration", "encoders", "clustering")
     result = statuses(instance, settings, IGN, groups=groups)
-    assert set(result.values()) == {"materialized"}
+    assert set(result.values()) == {"materialized", "not made"}
+    assert {asset for asset, status in result.items() if status == "not made"} == {
+        asset for encoder in set(LEARNED) - {"pointnet"} for asset in (
+            f"encoder_{encoder}", f"embeddings_{encoder}", f"projections_{encoder}",
+            *(f"clusters_{encoder}_{method}" for method in ("kmeans", "dbscan", "hdbscan")))}
     product = settings.products_root / IGN
     fused = read_cloud(product / "fused_cloud" / "fused_cloud.laz")
     labelled = laspy.read(product / "clusters_geometric_kmeans" / "labelled.laz")
@@ -610,9 +615,9 @@ def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(in
     assert pointnet["ari_seed_42_123"].notna().all()  # different seeds: the seed-ARI columns filled in
     assert (costs[costs.encoder == "pointnet"]["training s"] > 0).all()
     assert (costs[costs.encoder == "geometric"]["training s"] == 0).all()
-    # an encoder the flight does not enable: empty products that say so, all the way down
-    assert pd.read_parquet(product / "embeddings_dgcnn" / "embedding.parquet").empty
-    assert len(laspy.read(product / "clusters_dgcnn_kmeans" / "labelled.laz").points) == 0
+    # an encoder the flight does not enable: no products, all the way down
+    assert not any((product / name).exists() for name in ("encoder_dgcnn", "embeddings_dgcnn", "clusters_dgcnn_kmeans",
+                                                           "projections_dgcnn"))
     assert (product / "projections_geometric" / "projections.png").stat().st_size > 10_000
     views = pd.read_parquet(product / "projections_geometric" / "views.parquet")
     assert len(views) == 400 and {"umap_2d_0", "umap_3d_2", "tsne_2d_1"} <= set(views.columns)
@@ -632,7 +637,6 @@ def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(in
     assert card["architecture"] == "PointNetAutoencoder" and card["device"] == "cpu" and card["seed"] == 0
     state = load_file(product / "encoder_pointnet" / "weights.safetensors")
     assert sum(value.numel() for value in state.values()) == card["parameters"]
-    assert not json.loads((product / "encoder_dgcnn" / "model.json").read_text())["enabled"]
     run = client.search_runs([experiment.experiment_id], filter_string="tags.asset = 'encoder_pointnet'")[0]
     history = client.get_metric_history(run.info.run_id, "loss")
     assert [m.step for m in history] == list(range(6)) and [m.value for m in history] == pytest.approx(card["loss"])
@@ -643,6 +647,16 @@ def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(in
     rerun = {asset for asset, status in statuses(instance, settings, IGN, groups).items() if status == "materialized"}
     assert rerun == {"encoder_pointnet", "embeddings_pointnet", "projections_pointnet", "clustering_metrics",
                      *{f"clusters_pointnet_{method}" for method in ("kmeans", "dbscan", "hdbscan")}}
+
+    # no longer enabled: its products are withdrawn and the metrics table loses its rows, once
+    edit_manifest(settings, IGN, 'enabled = ["pointnet"]', "enabled = []")
+    after = statuses(instance, settings, IGN, groups)
+    assert {asset for asset, status in after.items() if status == "materialized"} == {"clustering_metrics"}
+    assert after["encoder_pointnet"] == after["clusters_pointnet_hdbscan"] == "not made"
+    assert not any(path.name.endswith("pointnet") or "pointnet_" in path.name for path in product.iterdir())
+    table = pd.read_parquet(product / "clustering_metrics" / "clustering_metrics.parquet")
+    assert set(table.encoder) == {"raw", "geometric"} and len(table) == 6
+    assert "materialized" not in statuses(instance, settings, IGN, groups).values()
 
 
 
@@ -661,7 +675,7 @@ def test_splats_and_renders_are_products_scored_against_the_orthophoto(instance,
     edit_manifest(settings, IGN, "sample_size = 20000", "sample_size = 5000")
     edit_manifest(settings, IGN, "\n[encoders]\n", "\n[projections]\nsample_size = 300\n\n[encoders]\n")
     groups = ("integration", "encoders", "clustering", "splats")
-    assert set(statuses(instance, settings, IGN, groups).values()) == {"materialized"}
+    assert set(statuses(instance, settings, IGN, groups).values()) == {"materialized", "not made"}
     product = settings.products_root / IGN
     fused = read_cloud(product / "fused_cloud" / "fused_cloud.laz")
     splats = read_splats(product / "splats" / "splats.ply")
@@ -684,21 +698,21 @@ def test_splats_and_renders_are_products_scored_against_the_orthophoto(instance,
 
 
 @pytest.mark.slow
-def test_a_posed_flight_fits_splats_to_its_photos_and_scores_the_held_out_ones(instance, settings, mlflow_store):
-    """The lund flight (29 real photos through SfM): sensor_clouds keeps the georeferenced COLMAP
-    model, renders show the real frames' viewpoints, splats_optimised fits the splats to the
-    training photos and render_metrics scores every 8th photo (init-only and optimised, one row
-    each, PNG strips, MLflow); a [splats_optimised] change reruns only those two."""
+def test_a_posed_flight_fits_splats_to_its_photos_and_scores_the_held_out_ones(lund_copy):
+    """The lund flight (29 real photos through SfM; every asset made once per session, here a copy
+    of its stores): sensor_clouds keeps the georeferenced COLMAP model, renders show the real
+    frames' viewpoints, splats_optimised fits the splats to the training photos and render_metrics
+    scores every 8th photo (init-only and optimised, one row each, PNG strips, MLflow); a
+    [splats_optimised] change reruns only those two."""
     from mlflow.tracking import MlflowClient
 
     from gaussianfusion_core.splat.files import read_splats
     from gaussianfusion_core.splat.frames import read_colmap_model
 
+    settings, instance = lund_copy
     flight = "lund"
-    edit_manifest(settings, flight, "steps = 300", "steps = 20")
-    edit_manifest(settings, flight, "max_width = 256", "max_width = 96\n[projections]\nsample_size = 300")
     groups = ("integration", "encoders", "clustering", "splats")
-    assert set(statuses(instance, settings, flight, groups).values()) == {"materialized"}
+    assert set(statuses(instance, settings, flight, groups).values()) == {"up to date", "not made"}
     product = settings.products_root / flight
     model = read_colmap_model(product / "sensor_clouds" / "rgb_colmap")
     rgb = read_cloud(product / "sensor_clouds" / "rgb.laz")
@@ -711,11 +725,11 @@ def test_a_posed_flight_fits_splats_to_its_photos_and_scores_the_held_out_ones(i
     assert list(table["frame"]) == ["01.jpg", "09.jpg", "17.jpg", "25.jpg"]
     assert np.isfinite(table[["init_psnr_db", "optimised_psnr_db", "init_ssim", "optimised_ssim"]].to_numpy()).all()
     assert {f"heldout_rgb_{stem}" for stem in ("01", "09", "17", "25")} <= {p.stem for p in (product / "render_metrics").iterdir()}
-    client = MlflowClient(tracking_uri=mlflow_store[0])
+    client = MlflowClient(tracking_uri=settings.mlflow_tracking_uri)
     experiment = client.get_experiment_by_name(f"gaussianfusion/{flight}")
     run = client.search_runs([experiment.experiment_id], filter_string="tags.asset = 'render_metrics'")[0]
     assert run.data.metrics["rgb_optimised_psnr_db"] == pytest.approx(table["optimised_psnr_db"].mean())
-    edit_manifest(settings, flight, "steps = 20", "steps = 25")
+    edit_manifest(settings, flight, "steps = 100", "steps = 25")
     rerun = {asset for asset, status in statuses(instance, settings, flight, groups).items() if status == "materialized"}
     assert rerun == {"splats_optimised", "render_metrics"}
 
@@ -750,7 +764,7 @@ def test_photos_registered_onto_lidar_lend_their_moved_cameras_to_renders_and_sc
         "[sensor_clouds]\nmax_image_size = 640\n[splats_optimised]\nsteps = 40\nmax_width = 96\n"
         f"[projections]\nsample_size = 300\n[aligned_clouds.pinned]\nrgb = [{rows}]\n")
     groups = ("integration", "encoders", "clustering", "splats")
-    assert set(statuses(instance, settings, "lund-on-lidar", groups).values()) == {"materialized"}
+    assert set(statuses(instance, settings, "lund-on-lidar", groups).values()) == {"materialized", "not made"}
     product = settings.products_root / "lund-on-lidar"
     registration = json.loads((product / "aligned_clouds" / "registration.json").read_text())
     assert registration["rgb"]["verdict"] == "converged"

@@ -98,11 +98,12 @@ def test_the_report_command_writes_a_page_per_flight_and_an_index_linking_them(l
     assert page.sections == SECTIONS
     product_links = [link for link in page.links if link.startswith("file://")]
     assert product_links and all((settings.products_root / "lund").as_uri() in link for link in product_links)
-    # the costs table has a row per asset the flight materialized, with its seconds
+    # the costs table has a row per asset the flight materialized (not those it does not make), with its seconds
     text = (tmp_path / "site" / "lund.html").read_text(encoding="utf-8")
     costs = text[text.index("id='costs'"):text.index("id='view'")]
-    assert costs.count("<tr>") - 1 == len([key for key in instance.get_asset_keys()
-                                          if instance.get_latest_materialization_event(key) and key.path[-1] != "report"])
+    made = [key for key in instance.get_asset_keys() if (event := instance.get_latest_materialization_event(key))
+            and event.asset_materialization.tags.get("dagster/data_version") != "not-made" and key.path[-1] != "report"]
+    assert costs.count("<tr>") - 1 == len(made) == 67 - 42 - 1   # 42 assets of seven encoders not made
     assert "lund.html" in capsys.readouterr().out
     # run again: the page is newer than every product, so it is kept; a changed product rebuilds it
     written = (tmp_path / "site" / "lund.html").stat().st_mtime_ns

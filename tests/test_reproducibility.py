@@ -28,7 +28,7 @@ def _materialize(store):
 def test_two_materializes_from_clean_write_byte_identical_products(tmp_path):
     first, second = _materialize(tmp_path / "first"), _materialize(tmp_path / "second")
     hashes, again = product_hashes(first), product_hashes(second)
-    assert len(hashes) > 50 and any(path.endswith("change_distances/change_distances.laz") for path in hashes)
+    assert len(hashes) > 40 and any(path.endswith("change_distances/change_distances.laz") for path in hashes)
     assert hashes.keys() == again.keys()
     assert [path for path in hashes if hashes[path] != again[path]] == []
     assert any(path.stem == TIMING_PART for path in first.rglob("*"))    # what was left out exists

@@ -1,8 +1,10 @@
 """The clustering group: ``embeddings_<encoder>`` for every encoder of the registry (a descriptor
 computed, or a learned encoder's weights run over every point), ``clusters_<encoder>_<clusterer>``
 for every clusterer of its registry, ``clustering_metrics`` (one row per pair, with the method's
-per-stage timings) and ``projections_<encoder>``. A learned encoder the flight does not enable
-gives empty products that say so, all the way down.
+per-stage timings) and ``projections_<encoder>``. The chain of a learned encoder the flight does
+not enable is not made (``common.assets_not_made``: the materialize leaves it out); a run that
+asks for it anyway (the Dagster UI's "materialize all") gets empty products that say so, all the
+way down.
 """
 
 import json
@@ -14,7 +16,7 @@ import pandas as pd
 from gaussianfusion_assets.assets.common import (
     CODE_VERSIONS,
     FLIGHTS,
-    TABLES_ONLY,
+    TABLES_IF_MADE,
     encoder_source_name,
     laz_bytes,
     params_source_name,
@@ -121,7 +123,7 @@ CLUSTERS = [clusters_asset(encoder, method) for encoder in ENCODERS for method i
 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["clustering_metrics"],
-    ins={asset.key.path[-1]: dg.AssetIn(asset.key, metadata=TABLES_ONLY) for asset in CLUSTERS},
+    ins={asset.key.path[-1]: dg.AssetIn(asset.key, metadata=TABLES_IF_MADE) for asset in CLUSTERS},
     description="One row per encoder × clusterer the flight made. clustering_metrics.parquet: points, clusters, "
                 "noise %, silhouette, Davies–Bouldin, Calinski–Harabasz, ARI, NMI, mIoU (Hungarian; OA and the "
                 "majority mapping too), the ARI between seeds; timing.parquet: seconds, peak RAM MB, points/s "
@@ -131,7 +133,8 @@ def clustering_metrics(context: dg.AssetExecutionContext, flights: FlightsResour
                        **clusters: dict[str, pd.DataFrame]) -> dict[str, pd.DataFrame]:
     started = step_started()
     manifest = flights.manifest(context.partition_key)
-    made = [clusters[asset.key.path[-1]] for asset in CLUSTERS if not clusters[asset.key.path[-1]]["metrics"].empty]
+    made = [parts for parts in (clusters[asset.key.path[-1]] for asset in CLUSTERS)
+            if parts and not parts["metrics"].empty]
     tables = {part: pd.concat([parts[part] for parts in made], ignore_index=True) if made else pd.DataFrame()
               for part in ("metrics", TIMING)}
     shown = tables["metrics"].merge(tables[TIMING], on=["encoder", "clusterer"]) if made else pd.DataFrame()

@@ -64,8 +64,17 @@ CLOUDS_ONLY = {"kind": "cloud"}
 #: An input that takes only the byte files of a product (sensor_clouds' COLMAP models, aligned_clouds'
 #: registration.json).
 FILES_ONLY = {"kind": "files"}
-#: An input that takes only the tables of a product (clusters' metrics and timing, not its cloud).
-TABLES_ONLY = {"kind": "tables"}
+#: An input that takes only the tables of a product (clusters' metrics and timing, not its cloud),
+#: or an empty dict from an asset the flight does not make (``assets_not_made``).
+TABLES_IF_MADE = {"kind": "tables", "if_made": True}
+#: The data version of an asset a flight does not make (recorded as its materialization, so that
+#: what reads it reruns once when it stops being made).
+NOT_MADE_VERSION = "not-made"
+#: The learned encoder each asset of an encoder's chain belongs to: ``encoder_<name>``,
+#: ``embeddings_<name>``, ``clusters_<name>_<clusterer>`` and ``projections_<name>``.
+ENCODER_CHAINS = {asset: name for name in LEARNED for asset in (
+    f"encoder_{name}", f"embeddings_{name}", *(f"clusters_{name}_{method}" for method in CLUSTERERS),
+    f"projections_{name}")}
 
 
 def params_source_name(stage: str) -> str:
@@ -97,6 +106,25 @@ def observed_versions(flights_root: str | Path, flight_id: str) -> dict[str, str
     versions.update({params_source_name(stage): stage_fingerprint(manifest, stage) for stage in STAGE_PARAMS})
     versions.update({encoder_source_name(name): encoder_fingerprint(manifest, name) for name in LEARNED})
     return versions
+
+
+def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
+    """The assets a flight does not make, each with why (one line): the chains of the learned
+    encoders its ``[encoders] enabled`` does not name. The materialize leaves them out of its runs
+    (six encoders' chains are 36 steps of a flight's 67)."""
+    enabled = manifest.params("encoders").enabled
+    return {asset: f"[encoders] enabled does not name {name}"
+            for asset, name in ENCODER_CHAINS.items() if name not in enabled}
+
+
+def flight_assets_not_made(flights_root: str | Path, flight_id: str) -> dict[str, str]:
+    """``assets_not_made`` of a flight folder's manifest; none when the manifest cannot be read
+    (every asset then runs, and fails with the manifest's error)."""
+    try:
+        manifest = load_manifest(Path(flights_root) / flight_id)
+    except InputError:
+        return {}
+    return assets_not_made(manifest)
 
 
 def _observe(source: str):

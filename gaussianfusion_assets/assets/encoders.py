@@ -2,7 +2,8 @@
 flight's fused cloud when ``[encoders] enabled`` names it — ``weights.safetensors`` and
 ``model.json`` (architecture, every hyper-parameter, seed, loss per step, seconds, device) — and
 an MLflow run per training with the loss as a step metric and both files as artifacts. An encoder
-not enabled is a ``model.json`` that says so.
+not enabled is not made (``common.assets_not_made``); a run that asks for it anyway writes a
+``model.json`` that says so.
 """
 
 import json

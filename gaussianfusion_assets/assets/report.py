@@ -10,7 +10,9 @@ from typing import Callable, Sequence
 import dagster as dg
 import pandas as pd
 
-from gaussianfusion_assets.assets.common import CODE_VERSIONS, FLIGHTS, report, step_started
+from dagster._core.definitions.data_version import DATA_VERSION_TAG
+
+from gaussianfusion_assets.assets.common import CODE_VERSIONS, FLIGHTS, NOT_MADE_VERSION, report, step_started
 from gaussianfusion_assets.io_manager import ProductsIOManager
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker
 from gaussianfusion_core.report import FlightPage, flight_page, page_html
@@ -19,13 +21,14 @@ REPORT_FILE = "report.html"
 
 
 def stage_costs(instance: dg.DagsterInstance, flight_id: str, keys: Sequence[dg.AssetKey]) -> pd.DataFrame:
-    """One row per asset of ``keys`` with a materialization of the flight: seconds, peak RAM (MB)
-    and points/s of its last one (undefined where the asset reported no point count)."""
+    """One row per asset of ``keys`` the flight made: seconds, peak RAM (MB) and points/s of its
+    last materialization (undefined where the asset reported no point count); none for an asset
+    never made or marked not made (``NOT_MADE_VERSION``)."""
     rows = []
     for key in keys:
         records = instance.fetch_materializations(
             dg.AssetRecordsFilter(asset_key=key, asset_partitions=[flight_id]), limit=1).records
-        if not records:
+        if not records or records[0].asset_materialization.tags.get(DATA_VERSION_TAG) == NOT_MADE_VERSION:
             continue
         metadata = records[0].asset_materialization.metadata
         value = {name: getattr(entry, "value", entry) for name, entry in metadata.items()}

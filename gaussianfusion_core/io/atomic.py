@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Iterator
@@ -40,3 +41,19 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
         os.replace(temporary_path, target)
     finally:
         temporary_path.unlink(missing_ok=True)
+
+
+#: A folder set aside while its successor is swapped in: ``.<name>.retired`` beside it.
+RETIRED = ".retired"
+
+
+def replace_folder(staging: Path, folder: Path) -> None:
+    """Put the folder ``staging`` in ``folder``'s place: the previous one is set aside first
+    (``.<name>.retired``) and removed after, so a crash leaves the old folder or the new one,
+    whole, and at worst the set-aside one beside it."""
+    retired = folder.with_name(f".{folder.name}{RETIRED}")
+    shutil.rmtree(retired, ignore_errors=True)
+    if folder.exists():
+        os.replace(folder, retired)
+    os.replace(staging, folder)
+    shutil.rmtree(retired, ignore_errors=True)

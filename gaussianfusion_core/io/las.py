@@ -35,10 +35,14 @@ DEFAULT_SCALE = 0.001
 #: A LAZ file's declared points × record size may be at most this many times its byte size (LAZ
 #: compresses LiDAR 5–15×): a header claiming more is corrupt, and is refused before allocation.
 MAX_LAZ_RATIO = 100
+#: What laspy and lazrs raise on a file that is not LAS/LAZ, truncated or corrupt.
+LAS_READ_ERRORS = (laspy.errors.LaspyException, lazrs.LazrsError, ValueError, OSError, EOFError)
 
 
-def read_las(path: str | Path) -> PointCloud:
-    """Read a LAS or LAZ file into a cloud (origin = the floor of the file's minimum corner)."""
+def read_las(path: str | Path, origin: np.ndarray | None = None, colour_depth: int | None = None) -> PointCloud:
+    """Read a LAS or LAZ file into a cloud (``origin`` (3,) default: the floor of the file's
+    minimum corner; ``colour_depth``, 8 or 16 bits, default: found from its colours). A part of a
+    larger file (a tile) reads into the whole's frame and colour scale with the whole's."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "file not found")
@@ -59,13 +63,15 @@ def read_las(path: str | Path) -> PointCloud:
                                f"of its {size} bytes could hold (a corrupt header)")
     try:
         las = laspy.read(path, laz_backend=laspy.LazBackend.LazrsParallel)
-    except (laspy.errors.LaspyException, lazrs.LazrsError, ValueError, OSError, EOFError) as error:
+    except LAS_READ_ERRORS as error:
         problem = "truncated or corrupt compressed points" if header.are_points_compressed else "unreadable points"
         raise InputError(path, f"{problem} ({error})") from None
     header = las.header
     if len(las.points) != declared:
         raise InputError(path, f"truncated: the header declares {declared} points, the file holds {len(las.points)}")
-    origin = np.floor(header.mins) if declared else np.zeros(3)
+    if origin is None:
+        origin = np.floor(header.mins) if declared else np.zeros(3)
+    origin = np.asarray(origin, dtype=np.float64)
     xyz = np.empty((declared, 3), dtype=np.float64)
     if not (np.isfinite(header.scales).all() and np.isfinite(header.offsets).all() and np.isfinite(origin).all()):
         raise InputError(path, f"the header's scales {header.scales.tolist()} or offsets {header.offsets.tolist()} "
@@ -78,7 +84,8 @@ def read_las(path: str | Path) -> PointCloud:
         raise InputError(path, "coordinates overflow: the header's scales and offsets give no finite position")
 
     extra_names = list(header.point_format.extra_dimension_names)
-    colour_depth = _colour_depth(las, header.point_format.dimension_names)
+    if colour_depth is None:
+        colour_depth = _colour_depth(las, header.point_format.dimension_names)
     attrs: dict[str, np.ndarray] = {}
     for name in header.point_format.dimension_names:
         if name in COORDINATE_DIMENSIONS:
@@ -193,12 +200,20 @@ def _check_declared_sizes(path: Path) -> None:
 
 
 def _colour_depth(las: laspy.LasData, dimension_names) -> int:
-    """8 when every colour value fits a byte (8-bit colour stored in 16-bit fields), else 16."""
-    maxima = [int(np.asarray(las[name]).max(initial=0)) for name in COLOUR_DIMENSIONS
-              if name in dimension_names]
-    if maxima and 0 < max(maxima) <= 255:
-        return 8
-    return 16
+    return colour_depth_of(colour_maximum(las, dimension_names))
+
+
+def colour_maximum(points, dimension_names) -> int:
+    """The largest colour or NIR value of ``points`` (laspy points or a chunk of them); 0 without
+    colour fields."""
+    return max((int(np.asarray(points[name]).max(initial=0)) for name in COLOUR_DIMENSIONS
+                if name in dimension_names), default=0)
+
+
+def colour_depth_of(maximum: int) -> int:
+    """8 when every colour value fits a byte (``maximum`` ≤ 255: 8-bit colour stored in 16-bit
+    fields), else 16."""
+    return 8 if 0 < maximum <= 255 else 16
 
 
 def _parse_crs(header: laspy.LasHeader, path: Path) -> str | None:

@@ -1,0 +1,37 @@
+"""Child processes that end with their parent: a materialize's worker processes write under its
+lock and its progress queue's manager waits on its connections, so none may outlive it.
+
+This module imports nothing of the library's, so a spawned child arms itself (``die_with``)
+before it imports Dagster (seconds, longer on a busy machine, during which a parent killed would
+otherwise leave it running): a pool's initializer is ``start_worker``, whose real initializer's
+arguments come pickled and are unpickled (which imports their classes' modules) only after.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import pickle
+
+
+def die_with(parent: int) -> None:
+    """End this process when ``parent`` ends, however it ends: on Linux the kernel kills it
+    (SIGKILL, ``prctl(PR_SET_PDEATHSIG)``); a parent that ended before this call is noticed by this
+    process's new parent id."""
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def start_worker(parent: int, initializer: str, pickled: bytes, *plain) -> None:
+    """A process pool's initializer: ``die_with(parent)``, then ``initializer`` (``module:function``)
+    called with the arguments in ``pickled`` and then ``plain`` (those that multiprocessing alone
+    may pickle, such as a manager's queue)."""
+    die_with(parent)
+    module, _, name = initializer.partition(":")
+    getattr(importlib.import_module(module), name)(*pickle.loads(pickled), *plain)

@@ -1,0 +1,219 @@
+"""LAS / LAZ in chunks, never whole in memory: a file cut into the tiles of a ``TileGrid``, each
+tile with its halo, one LAZ file per tile and an index of them.
+
+``tile_las`` streams the file's points once (laspy's chunk iterator; lazrs decompresses),
+appending each chunk's points of every tile it touches (and of their halos) to that tile's bucket
+of raw records, then compresses each bucket into the tile's LAZ: one chunk and one tile in memory,
+one file open at a time, however many tiles. Point records
+are copied as they are — the source's point format, scales, offsets and VLRs — so integer
+coordinates and every attribute read back identical, and a point of a halo is the same record in
+each tile that holds it. Each tile file carries a VLR (``TILE_VLR_USER_ID``) naming its tile, its
+bounds and its halo; the index (``tiles.json``) records the grid, the source and every non-empty
+tile with its file and point counts.
+
+The grid is in the frame ``read_las`` gives the whole file (CRS units relative to the floor of its
+header's minimum corner), its corner one coordinate step below the header's minimum; points are placed with the same arithmetic
+as ``read_las``, so a tile's points are those ``TileGrid.around_each`` picks from the whole, and
+``read_tile`` gives them with the coordinates and colours the whole's reading gives.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import laspy
+import numpy as np
+
+from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.io.atomic import FOLDER_MODE, replace_folder
+from gaussianfusion_core.io.las import LAS_READ_ERRORS, colour_depth_of, colour_maximum, read_las
+from gaussianfusion_core.progress import Progress
+from gaussianfusion_core.tiles import TileGrid
+
+#: The index of a tiled file, in its folder.
+INDEX_NAME = "tiles.json"
+#: The VLR each tile file carries: ``{"tile", "bounds", "halo"}`` as JSON.
+TILE_VLR_USER_ID, TILE_VLR_RECORD_ID = "GaussianFusion", 1
+#: Points read at a time.
+CHUNK_POINTS = 1_000_000
+
+
+@dataclass(frozen=True)
+class TileFile:
+    """One non-empty tile: its number, its file (relative to the index), the points of the tile
+    and its halo (``points``) and the tile's own (``interior``)."""
+
+    tile: int
+    path: str
+    points: int
+    interior: int
+
+
+@dataclass(frozen=True)
+class TiledFile:
+    """A LAS/LAZ file cut into tiles: the source, its point count, the frame ``read_las`` gives
+    the whole (``origin``, 3 floats) and its colour depth (bits), the grid (in that frame) and the
+    non-empty tiles in tile order."""
+
+    source: str
+    points: int
+    origin: tuple[float, float, float]
+    colour_depth: int
+    grid: TileGrid
+    tiles: tuple[TileFile, ...]
+
+    def to_json(self) -> str:
+        return json.dumps({**asdict(self), "tiles": [asdict(tile) for tile in self.tiles]}, indent=1)
+
+    @classmethod
+    def from_json(cls, text: str) -> "TiledFile":
+        data = json.loads(text)
+        grid = data.pop("grid")
+        return cls(**{**data, "origin": tuple(data["origin"]),
+                      "grid": TileGrid(grid["size"], grid["halo"], tuple(grid["corner"]), tuple(grid["shape"])),
+                      "tiles": tuple(TileFile(**tile) for tile in data["tiles"])})
+
+
+def tile_las(path: str | Path, folder: str | Path, size: float, halo: float, chunk_points: int = CHUNK_POINTS,
+             progress: Progress | None = None) -> TiledFile:
+    """Cut the LAS/LAZ file ``path`` into tiles of edge ``size`` with halos of width ``halo`` (CRS
+    units): ``folder`` gets ``tile_<n>.laz`` per non-empty tile and ``tiles.json``, written whole
+    (under a temporary name, then renamed; an earlier ``folder`` stays until then). ``progress``
+    hears stage ``tiling`` (points read, of all)."""
+    path, folder = Path(path), Path(folder)
+    _opened_header(path)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    os.chmod(staging, FOLDER_MODE)
+    try:
+        tiled = _write_tiles(path, staging, size, halo, chunk_points, progress)
+        (staging / INDEX_NAME).write_text(tiled.to_json())
+        replace_folder(staging, folder)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return tiled
+
+
+def _opened_header(path: Path) -> laspy.LasHeader:
+    if not path.is_file():
+        raise InputError(path, "file not found")
+    try:
+        with laspy.open(path) as reader:
+            return reader.header
+    except LAS_READ_ERRORS as error:
+        raise InputError(path, f"not a readable LAS/LAZ file ({error})") from None
+
+
+def _write_tiles(path: Path, staging: Path, size: float, halo: float, chunk_points: int,
+                 progress: Progress | None) -> TiledFile:
+    """Two passes, memory bounded by a chunk and a tile: each chunk's records of every tile it
+    touches are appended, raw, to that tile's bucket file; then each bucket becomes the tile's LAZ."""
+    buckets = staging / ".buckets"
+    buckets.mkdir()
+    with laspy.open(path) as reader:
+        header = reader.header
+        origin = np.floor(header.mins) if header.point_count else np.zeros(3)
+        count = header.scales[:2].max()   # a point may lie a rounding past its header's bounds
+        grid = TileGrid.covering(np.array([header.mins[:2] - origin[:2] - count, header.maxs[:2] - origin[:2] + count]),
+                                 size, halo)
+        shift = header.offsets - origin
+        points, interior = np.zeros(grid.count, np.int64), np.zeros(grid.count, np.int64)
+        read, colours, dtype = 0, 0, None
+        for chunk in _chunks(reader, path, chunk_points):
+            xy = np.empty((len(chunk), 2))
+            for axis, name in enumerate(("X", "Y")):   # as read_las places them
+                np.multiply(chunk.array[name], header.scales[axis], out=xy[:, axis])
+                xy[:, axis] += shift[axis]
+            own = grid.tile_of(xy)
+            if (own < 0).any():
+                raise InputError(path, f"{int((own < 0).sum())} points lie outside the bounds its header "
+                                       "declares (a corrupt header)")
+            touched = _tiles_within_reach(grid, np.unique(own))
+            for tile, indices in zip(touched, grid.around_each(touched, xy)):
+                if len(indices):
+                    with open(buckets / f"{tile}.records", "ab") as bucket:
+                        bucket.write(chunk.array[indices].tobytes())
+                    points[tile] += len(indices)
+                    interior[tile] += int(np.count_nonzero(own[indices] == tile))
+            read += len(chunk)
+            dtype = chunk.array.dtype
+            colours = max(colours, colour_maximum(chunk, header.point_format.dimension_names))
+            if progress:
+                progress("tiling", read, header.point_count, None)
+    if read != header.point_count:
+        raise InputError(path, f"truncated: the header declares {header.point_count} points, the file holds {read}")
+    made = np.flatnonzero(points)
+    for done, tile in enumerate(made.tolist(), 1):
+        bucket = buckets / f"{tile}.records"
+        records = laspy.ScaleAwarePointRecord(np.fromfile(bucket, dtype=dtype), header.point_format,
+                                              header.scales, header.offsets)
+        with laspy.open(staging / f"tile_{tile}.laz", mode="w", header=_tile_header(header, grid, tile),
+                        do_compress=True) as writer:
+            writer.write_points(records)
+        bucket.unlink()
+        if progress:
+            progress("writing tiles", done, len(made), None)
+    buckets.rmdir()
+    entries = tuple(TileFile(tile, f"tile_{tile}.laz", int(points[tile]), int(interior[tile])) for tile in made.tolist())
+    return TiledFile(str(path), int(header.point_count), tuple(float(v) for v in origin), colour_depth_of(colours),
+                     grid, entries)
+
+
+def _tiles_within_reach(grid: TileGrid, tiles: np.ndarray) -> list[int]:
+    """``tiles`` and every tile whose halo can reach into one of them, in tile order."""
+    reach = int(np.ceil(grid.halo / grid.size))
+    offsets = np.arange(-reach, reach + 1)
+    columns = (tiles % grid.shape[0])[:, None, None] + offsets[None, :, None]
+    rows = (tiles // grid.shape[0])[:, None, None] + offsets[None, None, :]
+    columns, rows = np.broadcast_arrays(columns, rows)
+    inside = (columns >= 0) & (columns < grid.shape[0]) & (rows >= 0) & (rows < grid.shape[1])
+    return np.unique(columns[inside] + rows[inside] * grid.shape[0]).tolist()
+
+
+def _chunks(reader: laspy.LasReader, path: Path, chunk_points: int):
+    """The file's points, ``chunk_points`` at a time; a read that fails is the file's error."""
+    chunks = reader.chunk_iterator(chunk_points)
+    while True:
+        try:
+            chunk = next(chunks)
+        except StopIteration:
+            return
+        except LAS_READ_ERRORS as error:
+            raise InputError(path, f"truncated or corrupt points ({error})") from None
+        yield chunk
+
+
+def _tile_header(source: laspy.LasHeader, grid: TileGrid, tile: int) -> laspy.LasHeader:
+    """The source's header (point format, scales, offsets, VLRs) with the tile's VLR added."""
+    header = copy.deepcopy(source)
+    header.point_count = 0
+    metadata = json.dumps({"tile": tile, "bounds": grid.bounds(tile), "halo": grid.halo}).encode()
+    header.vlrs.append(laspy.VLR(TILE_VLR_USER_ID, TILE_VLR_RECORD_ID, "tile and halo", metadata))
+    return header
+
+
+def load_tiled(folder: str | Path) -> TiledFile:
+    """The index ``tile_las`` wrote into ``folder``."""
+    index = Path(folder) / INDEX_NAME
+    if not index.is_file():
+        raise InputError(index, "no tile index (cut the file with tile_las first)")
+    return TiledFile.from_json(index.read_text())
+
+
+def read_tile(folder: str | Path, tiled: TiledFile, tile: int) -> tuple[PointCloud, np.ndarray]:
+    """One tile with its halo as a cloud, in the whole file's frame (the same coordinates and
+    colours as ``read_las`` of the whole gives its points), and (N,) bool: which of its points
+    are the tile's own."""
+    entry = next((entry for entry in tiled.tiles if entry.tile == tile), None)
+    if entry is None:
+        raise InputError(Path(folder) / INDEX_NAME, f"tile {tile} holds no points")
+    cloud = read_las(Path(folder) / entry.path, origin=np.array(tiled.origin), colour_depth=tiled.colour_depth)
+    interior = tiled.grid.tile_of(cloud.xyz[:, :2]) == tile
+    return cloud, interior
