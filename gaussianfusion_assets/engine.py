@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import pickle
 import threading
 import uuid
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from dagster._core.definitions.data_version import (
     CachingStaleStatusResolver,
     StaleStatus,
 )
+from dagster._serdes import serialize_value
 from dagster._time import get_current_datetime
 
 from gaussianfusion_assets.assets import ALL_ASSETS, FLIGHT_ASSETS, FLIGHTS, observed_versions
@@ -447,8 +447,8 @@ def materialize_in_workers(instance: dg.DagsterInstance, settings: Settings, fli
     try:
         with ProcessPoolExecutor(max_workers=workers, mp_context=spawn, initializer=start_worker,
                                  initargs=(os.getpid(), f"{__name__}:_worker_started",
-                                           pickle.dumps((instance.get_ref(), str(settings.products_root), workers)),
-                                           events)) as pool:
+                                           serialize_value(instance.get_ref()), str(settings.products_root),
+                                           workers, events)) as pool:
             futures = {pool.submit(_worker_flight, settings, flight_id, groups): flight_id
                        for flight_id in run_order(instance, settings, flight_ids)}
             for future in as_completed(futures):
@@ -491,15 +491,19 @@ def quiet_library_logs() -> None:
 _WORKER: dict = {}   # a worker process's Dagster instance and progress queue
 
 
-def _worker_started(instance_ref, products_root: str, workers: int, events) -> None:
-    """A worker's start (after ``lifeline.start_worker`` tied it to its parent)."""
+def _worker_started(instance_ref: str, products_root: str, workers: int, events) -> None:
+    """A worker's start (after ``lifeline.start_worker`` tied it to its parent); ``instance_ref``:
+    the Dagster instance's ref as JSON (Dagster's serdes)."""
+    from dagster._core.instance.ref import InstanceRef
+    from dagster._serdes import deserialize_value
+
     from gaussianfusion_assets.locks import held_by_parent
     from gaussianfusion_core.threads import share_cores
 
     quiet_library_logs()
     share_cores(workers)
     held_by_parent(products_root)
-    _WORKER.update(instance=dg.DagsterInstance.from_ref(instance_ref), events=events)
+    _WORKER.update(instance=dg.DagsterInstance.from_ref(deserialize_value(instance_ref, InstanceRef)), events=events)
 
 
 def _worker_flight(settings: Settings, flight_id: str, groups: Sequence[str] | None) -> list[AssetOutcome]:

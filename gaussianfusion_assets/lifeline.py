@@ -3,15 +3,14 @@ lock and its progress queue's manager waits on its connections, so none may outl
 
 This module imports nothing of the library's, so a spawned child arms itself (``die_with``)
 before it imports Dagster (seconds, longer on a busy machine, during which a parent killed would
-otherwise leave it running): a pool's initializer is ``start_worker``, whose real initializer's
-arguments come pickled and are unpickled (which imports their classes' modules) only after.
+otherwise leave it running): a pool's initializer is ``start_worker``, given only plain arguments
+(a Dagster instance ref as its JSON text), which imports the real initializer's module after.
 """
 
 from __future__ import annotations
 
 import importlib
 import os
-import pickle
 
 
 def die_with(parent: int) -> None:
@@ -28,10 +27,9 @@ def die_with(parent: int) -> None:
         os._exit(1)
 
 
-def start_worker(parent: int, initializer: str, pickled: bytes, *plain) -> None:
-    """A process pool's initializer: ``die_with(parent)``, then ``initializer`` (``module:function``)
-    called with the arguments in ``pickled`` and then ``plain`` (those that multiprocessing alone
-    may pickle, such as a manager's queue)."""
+def start_worker(parent: int, initializer: str, *arguments) -> None:
+    """A process pool's initializer: ``die_with(parent)``, then ``initializer``
+    (``module:function``) called with ``arguments``."""
     die_with(parent)
     module, _, name = initializer.partition(":")
-    getattr(importlib.import_module(module), name)(*pickle.loads(pickled), *plain)
+    getattr(importlib.import_module(module), name)(*arguments)

@@ -70,7 +70,7 @@ class TiledFile:
     tiles: tuple[TileFile, ...]
 
     def to_json(self) -> str:
-        return json.dumps({**asdict(self), "tiles": [asdict(tile) for tile in self.tiles]}, indent=1)
+        return json.dumps(asdict(self), indent=1)
 
     @classmethod
     def from_json(cls, text: str) -> "TiledFile":
