@@ -6,8 +6,8 @@ import dagster as dg
 from gaussianfusion_assets.assets import FLIGHT_ASSETS, FLIGHTS
 from gaussianfusion_assets.engine import (
     FLIGHT_ASSET_KEYS,
-    assets_not_made,
     assets_to_run,
+    keys_not_made,
     record_observations,
     register_flights,
 )
@@ -30,7 +30,7 @@ def new_flights_sensor(context: dg.SensorEvaluationContext, flights: FlightsReso
         return dg.SkipReason("no new flight folders")
     return [dg.RunRequest(partition_key=flight_id, run_key=f"new-flight-{flight_id}",
                           asset_selection=[key for key in FLIGHT_ASSET_KEYS
-                                           if key not in assets_not_made(flights.flights_root, flight_id)])
+                                           if key not in keys_not_made(flights.flights_root, flight_id)])
             for flight_id in new]
 
 
@@ -43,7 +43,7 @@ def nightly_refresh(context: dg.ScheduleEvaluationContext, flights: FlightsResou
     for flight_id in context.instance.get_dynamic_partitions(FLIGHTS.name):
         record_observations(context.instance, flights.flights_root, flight_id)
         stale = assets_to_run(context.instance, flight_id,
-                              not_made=assets_not_made(flights.flights_root, flight_id))
+                              not_made=keys_not_made(flights.flights_root, flight_id))
         if stale:
             requests.append(dg.RunRequest(partition_key=flight_id, asset_selection=stale,
                                           run_key=f"nightly-{flight_id}-{context.scheduled_execution_time:%Y%m%d}"))

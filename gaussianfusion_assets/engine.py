@@ -165,7 +165,7 @@ def materialize_flight(
     telling ``progress`` each step's start and end and each line a step logs as it happens."""
     sources = record_observations(instance, settings.flights_root, flight_id)
     keys = flight_asset_keys(groups)
-    not_made = assets_not_made(settings.flights_root, flight_id, keys)
+    not_made = keys_not_made(settings.flights_root, flight_id, keys)
     selection = []
     if not found_up_to_date(instance, flight_id, groups, sources):
         record_not_made(instance, settings.products_root, flight_id, not_made)
@@ -213,8 +213,8 @@ def materialize_flight(
 DONE = ("up to date", "materialized", "not made")
 
 
-def assets_not_made(flights_root: str | Path, flight_id: str,
-                    keys: Iterable[dg.AssetKey] = FLIGHT_ASSET_KEYS) -> dict[dg.AssetKey, str]:
+def keys_not_made(flights_root: str | Path, flight_id: str,
+                  keys: Iterable[dg.AssetKey] = FLIGHT_ASSET_KEYS) -> dict[dg.AssetKey, str]:
     """Those of ``keys`` the flight does not make, each with why (``assets.common.assets_not_made``)."""
     why = flight_assets_not_made(flights_root, flight_id)
     return {key: why[key.to_user_string()] for key in keys if key.to_user_string() in why}

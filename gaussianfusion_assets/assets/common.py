@@ -111,7 +111,7 @@ def observed_versions(flights_root: str | Path, flight_id: str) -> dict[str, str
 def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
     """The assets a flight does not make, each with why (one line): the chains of the learned
     encoders its ``[encoders] enabled`` does not name. The materialize leaves them out of its runs
-    (six encoders' chains are 36 steps of a flight's 67)."""
+    (seven encoders' chains are 42 steps of a flight's 67)."""
     enabled = manifest.params("encoders").enabled
     return {asset: f"[encoders] enabled does not name {name}"
             for asset, name in ENCODER_CHAINS.items() if name not in enabled}

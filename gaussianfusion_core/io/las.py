@@ -44,23 +44,8 @@ def read_las(path: str | Path, origin: np.ndarray | None = None, colour_depth: i
     minimum corner; ``colour_depth``, 8 or 16 bits, default: found from its colours). A part of a
     larger file (a tile) reads into the whole's frame and colour scale with the whole's."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "file not found")
-    _check_declared_sizes(path)
-    try:
-        with laspy.open(path) as reader:
-            header = reader.header
-    except (laspy.errors.LaspyException, ValueError, OSError, EOFError) as error:
-        raise InputError(path, f"not a readable LAS/LAZ file ({error})") from None
+    header = checked_header(path)
     declared = header.point_count
-    expected_bytes = header.offset_to_point_data + declared * header.point_format.size
-    size = path.stat().st_size
-    if not header.are_points_compressed and size < expected_bytes:
-        raise InputError(path, f"truncated: the header declares {declared} points ({expected_bytes} bytes), "
-                               f"the file has {size} bytes")
-    if header.are_points_compressed and declared * header.point_format.size > MAX_LAZ_RATIO * size:
-        raise InputError(path, f"the header declares {declared} points, more than {MAX_LAZ_RATIO}× compression "
-                               f"of its {size} bytes could hold (a corrupt header)")
     try:
         las = laspy.read(path, laz_backend=laspy.LazBackend.LazrsParallel)
     except LAS_READ_ERRORS as error:
@@ -174,6 +159,29 @@ def write_las(
         las.write(temporary, do_compress=path.suffix.lower() == ".laz",
                   laz_backend=laspy.LazBackend.LazrsParallel)
     return path
+
+
+def checked_header(path: Path) -> laspy.LasHeader:
+    """A LAS/LAZ file's header, once the file is known to exist, to be readable and to hold what
+    its header declares (as far as its size can tell, before anything is allocated)."""
+    if not path.is_file():
+        raise InputError(path, "file not found")
+    _check_declared_sizes(path)
+    try:
+        with laspy.open(path) as reader:
+            header = reader.header
+    except LAS_READ_ERRORS as error:
+        raise InputError(path, f"not a readable LAS/LAZ file ({error})") from None
+    declared = header.point_count
+    expected_bytes = header.offset_to_point_data + declared * header.point_format.size
+    size = path.stat().st_size
+    if not header.are_points_compressed and size < expected_bytes:
+        raise InputError(path, f"truncated: the header declares {declared} points ({expected_bytes} bytes), "
+                               f"the file has {size} bytes")
+    if header.are_points_compressed and declared * header.point_format.size > MAX_LAZ_RATIO * size:
+        raise InputError(path, f"the header declares {declared} points, more than {MAX_LAZ_RATIO}× compression "
+                               f"of its {size} bytes could hold (a corrupt header)")
+    return header
 
 
 def _check_declared_sizes(path: Path) -> None:

@@ -33,7 +33,7 @@ import numpy as np
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.atomic import FOLDER_MODE, replace_folder
-from gaussianfusion_core.io.las import LAS_READ_ERRORS, colour_depth_of, colour_maximum, read_las
+from gaussianfusion_core.io.las import LAS_READ_ERRORS, checked_header, colour_depth_of, colour_maximum, read_las
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.tiles import TileGrid
 
@@ -88,7 +88,7 @@ def tile_las(path: str | Path, folder: str | Path, size: float, halo: float, chu
     (under a temporary name, then renamed; an earlier ``folder`` stays until then). ``progress``
     hears stage ``tiling`` (points read, of all)."""
     path, folder = Path(path), Path(folder)
-    _opened_header(path)
+    checked_header(path)
     folder.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
     os.chmod(staging, FOLDER_MODE)
@@ -99,16 +99,6 @@ def tile_las(path: str | Path, folder: str | Path, size: float, halo: float, chu
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return tiled
-
-
-def _opened_header(path: Path) -> laspy.LasHeader:
-    if not path.is_file():
-        raise InputError(path, "file not found")
-    try:
-        with laspy.open(path) as reader:
-            return reader.header
-    except LAS_READ_ERRORS as error:
-        raise InputError(path, f"not a readable LAS/LAZ file ({error})") from None
 
 
 def _write_tiles(path: Path, staging: Path, size: float, halo: float, chunk_points: int,
