@@ -17,12 +17,13 @@ export DO_NOT_TRACK := 1
 
 install: $(VENV)/.installed kernels
 
-# The rasteriser's compiled loops (numba), compiled once and cached beside their module (about 25 s;
-# again only when the module changes), so no demo step or test pays for it.
+# The rasteriser's compiled loops and UMAP's uncached ones (numba), compiled once and cached beside
+# their modules (about 30 s; again only when a module changes), so no demo step or test pays for it.
 kernels: $(VENV)/.kernels
 
-$(VENV)/.kernels: $(VENV)/.installed gaussianfusion_core/splat/composite.py
+$(VENV)/.kernels: $(VENV)/.installed gaussianfusion_core/splat/composite.py gaussianfusion_core/project.py
 	$(BIN)/python -c 'from gaussianfusion_core.splat.composite import compile_kernels; compile_kernels()'
+	$(BIN)/python -c 'from gaussianfusion_core.project import compile_kernels; compile_kernels()'
 	@touch $@
 
 # DJI radiometry: dji-thermal-cli (a pure-Python port of DJI Thermal SDK v1.8) is AGPL-3.0, so it

@@ -100,13 +100,14 @@ def bench_clean_demo(jobs: int) -> None:
             if not walls[1:]:
                 total = re.search(r"^total ([\d.]+) s", done.stdout, re.MULTILINE)
         wall, rerun = walls
-        by_kind, by_flight, steps = Counter(), Counter(), 0
+        by_kind, by_flight, by_step, steps = Counter(), Counter(), Counter(), 0
         with dg.DagsterInstance.from_config(str(Path(folder) / "dagster")) as instance:
             flights = instance.get_dynamic_partitions("flights")
             for flight in flights:
                 for asset, value in asset_seconds(instance, flight).items():
                     by_kind[re.sub(r"^(clusters|embeddings|projections|encoder)_.*", r"\1_*", asset)] += value
                     by_flight[flight] += value
+                    by_step[f"{flight} / {asset}"] = value
                     steps += 1
     rows = [[kind, f"{value:.1f}"] for kind, value in by_kind.most_common()]
     table(f"clean demo, --jobs {jobs}: {wall:.1f} s wall ({total.group(1) if total else '?'} s materialize), "
@@ -114,6 +115,8 @@ def bench_clean_demo(jobs: int) -> None:
           ["asset kind", "s"], rows)
     table(f"clean demo, --jobs {jobs}: seconds in steps by flight", ["flight", "s"],
           [[flight, f"{value:.1f}"] for flight, value in by_flight.most_common()])
+    table(f"clean demo, --jobs {jobs}: the 30 longest steps", ["flight / asset", "s"],
+          [[step, f"{value:.1f}"] for step, value in by_step.most_common(30)])
 
 
 if __name__ == "__main__":

@@ -1,7 +1,11 @@
 """Flights larger than memory, streamed: a LAZ mosaic of real tiles at 1M, 5M, 20M and 50M points
-cut into tiles with halos (``io.las_tiles.tile_las``), then every tile read back (``read_tile``),
-each stage in a fresh process: seconds, points/s and that process's peak RSS; and, for contrast,
-the whole mosaic read at once (``read_las``) up to ``--whole-up-to`` million points.
+cut into tiles with halos (``io.las_tiles.tile_las``), every tile read back (``read_tile``), and
+the geometric descriptors of every point computed tile by tile (``tiled_stages.embed_tiles``:
+pgeof's features at k = 10/30/60 and the height above ground, standardised over the mosaic),
+each stage in a fresh process: seconds, points/s and the peak RSS of every process it ran (the
+stage's own and, for the descriptors on a Dask LocalCluster of 1 or 2 single-threaded workers
+(``--dask-at``), its workers'); and, for contrast, the whole mosaic read at once (``read_las``) up
+to ``--whole-up-to`` million points.
 
 Data, derived and disclosed as such: a mosaic of real measurements. One unit is the shared 1 × 1 km
 IGN LiDAR HD tile (289,055 points, decimated by IGN) with the four 50 m IGN fixture tiles
@@ -9,7 +13,9 @@ IGN LiDAR HD tile (289,055 points, decimated by IGN) with the four 50 m IGN fixt
 1.1 × 1 km cells (shifted by whole centimetres, so every coordinate stays a real one), as many as
 the size needs, the last one cut short. Point format 6 (the 50 m tiles' RGB and NIR are left out:
 the 1 km tile has none). The mosaic is built outside the timed stages and is not committed.
-Usage: ``python benchmarks/mosaic.py [--sizes 1 5 20 50] [--tile 250] [--halo 5] [--folder DIR]``.
+The halo (32 m by default) is as wide as the descriptors' ground reaches (a 30 m window on 1 m
+cells, plus a cell).
+Usage: ``python benchmarks/mosaic.py [--sizes 1 5 20 50] [--tile 250] [--halo 32] [--dask-at 5] [--folder DIR]``.
 """
 
 from __future__ import annotations
@@ -90,20 +96,55 @@ def _peak_mb() -> float:
 
 
 def stage(name: str, mosaic: Path, folder: Path, tile: float, halo: float) -> dict:
-    """One stage, in this process (a fresh one): seconds and peak RSS (MB)."""
+    """One stage, in this process (a fresh one): seconds and peak RSS (MB) of this process and of
+    its largest child (Dask's workers)."""
     from gaussianfusion_core.io import read_cloud
     from gaussianfusion_core.io.las_tiles import load_tiled, read_tile, tile_las
 
+    if name.startswith("descriptors"):
+        return _descriptors(folder, int(name.split(" ")[-1]) if "dask" in name else 0)
     started = time.perf_counter()
     if name == "tile":
         tiled = tile_las(mosaic, folder, tile, halo)
         extra = {"tiles": len(tiled.tiles), "points_in_tiles": sum(entry.points for entry in tiled.tiles)}
     elif name == "read tiles":
         tiled = load_tiled(folder)
-        extra = {"points_in_tiles": sum(len(read_tile(folder, tiled, entry.tile)[0]) for entry in tiled.tiles)}
+        extra = {"points_in_tiles": sum(len(read_tile(folder, tiled, entry.tile).cloud) for entry in tiled.tiles)}
     else:
         extra = {"points_in_tiles": len(read_cloud(mosaic))}
     return {"seconds": time.perf_counter() - started, "peak_rss_mb": _peak_mb(), **extra}
+
+
+def _descriptors(folder: Path, dask_workers: int) -> dict:
+    """The geometric embedding of every tile, here or on a LocalCluster of ``dask_workers``
+    single-threaded worker processes (started before the timer)."""
+    import shutil
+    from contextlib import nullcontext
+
+    from gaussianfusion_core.tiled_stages import embed_tiles
+
+    out = folder.parent / f"{folder.name}_embedding"
+    if dask_workers:
+        from distributed import Client, LocalCluster
+
+        cluster = LocalCluster(n_workers=dask_workers, threads_per_worker=1, processes=True,
+                               dashboard_address=None, host="127.0.0.1")
+        client = Client(cluster)
+        context = client.get_executor(pure=False)
+    else:
+        cluster = client = None
+        context = nullcontext(None)
+    started = time.perf_counter()
+    with context as executor:
+        embedding = embed_tiles(folder, out, "geometric", executor=executor)
+    seconds = time.perf_counter() - started
+    if client is not None:
+        client.close()
+        cluster.close()
+    shutil.rmtree(out)
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "children_peak_rss_mb": children,
+            "points_in_tiles": embedding.points, "columns": len(embedding.names)}
 
 
 def _in_fresh_process(name: str, mosaic: Path, folder: Path, tile: float, halo: float) -> dict:
@@ -116,10 +157,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=float, nargs="+", default=[1, 5, 20, 50], help="million points")
     parser.add_argument("--tile", type=float, default=250.0, help="tile edge, m")
-    parser.add_argument("--halo", type=float, default=5.0, help="halo width, m")
+    parser.add_argument("--halo", type=float, default=32.0, help="halo width, m")
+    parser.add_argument("--dask-at", type=float, nargs="*", default=[5], help="sizes (M) whose descriptors also "
+                        "run on a LocalCluster of 1 and of 2 workers")
     parser.add_argument("--whole-up-to", type=float, default=20, help="read the whole mosaic up to this size (M)")
     parser.add_argument("--folder", type=Path, default=None, help="where the mosaics go (default: a temporary one)")
-    parser.add_argument("--stage", choices=["tile", "read tiles", "whole"], help=argparse.SUPPRESS)
+    parser.add_argument("--stage", choices=["tile", "read tiles", "whole", "descriptors", "descriptors dask 1",
+                                            "descriptors dask 2"], help=argparse.SUPPRESS)
     parser.add_argument("--mosaic", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--tiles", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -135,14 +179,18 @@ def main() -> None:
         points = build_mosaic(mosaic, int(size * 1_000_000))
         built = time.perf_counter() - started
         print(f"{points:,} points: mosaic built in {built:.1f} s ({mosaic.stat().st_size / 2**20:.0f} MB)", flush=True)
-        stages = ["tile", "read tiles"] + (["whole"] if size <= args.whole_up_to else [])
+        stages = ["tile", "read tiles", "descriptors"] + (["descriptors dask 1", "descriptors dask 2"]
+                                                          if size in args.dask_at else []) \
+            + (["whole"] if size <= args.whole_up_to else [])
         for name in stages:
             result = _in_fresh_process(name, mosaic, folder / f"tiles_{size:g}M", args.tile, args.halo)
             first.setdefault(name, (points, result["seconds"]))
             n0, t0 = first[name]
             growth = math.log(result["seconds"] / t0) / math.log(points / n0) if points != n0 else float("nan")
+            workers = f" / {result['children_peak_rss_mb']:.0f}" if "dask" in name else ""
             rows.append({"points": f"{points:,}", "stage": name, "seconds": f"{result['seconds']:.1f}",
-                         "points/s": f"{points / result['seconds']:,.0f}", "peak RSS MB": f"{result['peak_rss_mb']:.0f}",
+                         "points/s": f"{points / result['seconds']:,.0f}",
+                         "peak RSS MB (stage / a worker)": f"{result['peak_rss_mb']:.0f}{workers}",
                          "tiles": result.get("tiles", ""), "time exponent vs first": f"{growth:.2f}"})
             print(rows[-1], flush=True)
         if not args.folder:

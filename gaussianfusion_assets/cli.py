@@ -174,12 +174,14 @@ def _parser() -> argparse.ArgumentParser:
     cluster.set_defaults(run=_cluster)
 
     embed = commands.add_parser("embed", help="per-point embedding of a cloud by any encoder → Parquet "
-                                               "(a learned encoder is trained on the cloud, or loaded)")
-    embed.add_argument("cloud", type=Path)
+                                               "(a learned encoder is trained on the cloud, or loaded); of a "
+                                               "folder of tiles (`tile`) by raw or geometric → a Parquet per tile")
+    embed.add_argument("cloud", type=Path, help="a cloud, or a folder `gaussianfusion tile` wrote")
     embed.add_argument("--encoder", required=True, metavar="NAME", help="see `gaussianfusion encoders`")
     embed.add_argument("-o", "--output", type=Path, required=True,
                        help="OUT.parquet, one row per point; a trained encoder also writes OUT.safetensors "
-                            "and OUT.model.json beside it")
+                            "and OUT.model.json beside it; of tiles, a FOLDER of one Parquet per tile and "
+                            "embedding.json")
     embed.add_argument("--seed", type=int, help="training seed (default 0)")
     embed.add_argument("--steps", type=int, help="training steps (default: the encoder's)")
     embed.add_argument("--device", help="cpu (default), cuda or auto")
@@ -544,6 +546,8 @@ def _embed(args) -> int:
     from gaussianfusion_core.io.atomic import atomic_path
 
     spec = get_encoder(args.encoder)
+    if args.cloud.is_dir():
+        return _embed_tiles(args)
     if args.output.suffix.lower() != ".parquet":
         raise GaussianFusionError(f"{args.output}: the embedding is written as Parquet; name it .parquet")
     options = {"seed": args.seed, "steps": args.steps, "device": args.device}
@@ -572,6 +576,23 @@ def _embed(args) -> int:
     trained = f", {summary['steps']} steps, loss {losses[0]:.4f} → {losses[-1]:.4f}" if losses[0] is not None else ""
     return _summarised(args, summary, f"{args.output}: {len(cloud)} points × {summary['dims']} dims by "
                                       f"{args.encoder}{trained} in {seconds:.1f} s on {summary['device']}")
+
+
+def _embed_tiles(args) -> int:
+    """``embed`` of a folder of tiles: the descriptors tile by tile, in this process."""
+    from gaussianfusion_core.tiled_stages import embed_tiles
+
+    if any(getattr(args, name) is not None for name in ("seed", "steps", "device", "weights")):
+        raise GaussianFusionError(f"{args.cloud}: tiles are embedded by the descriptors (raw, geometric), which "
+                                  "are not trained: --seed, --steps, --device and --weights do not apply")
+    started = time.perf_counter()
+    with _progress_bar(f"{args.encoder} (tiles)", enabled=not args.json) as progress:
+        embedding = embed_tiles(args.cloud, args.output, args.encoder, progress=progress)
+    seconds = time.perf_counter() - started
+    summary = {"encoder": args.encoder, "points": embedding.points, "dims": len(embedding.names),
+               "tiles": len(embedding.tiles), "seconds": seconds}
+    return _summarised(args, summary, f"{args.output}: {embedding.points} points × {summary['dims']} dims by "
+                                      f"{args.encoder} in {len(embedding.tiles)} tiles in {seconds:.1f} s")
 
 
 def _splats(args) -> int:
@@ -771,14 +792,11 @@ def _transfer(args) -> int:
 
 
 def _sfm(args) -> int:
-    import tempfile
-
     from gaussianfusion_core.io import write_las
+    from gaussianfusion_core.io.atomic import atomic_folder
     from gaussianfusion_core.sfm import reconstruct
 
-    args.output_dir.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{args.output_dir.name}.", dir=args.output_dir.parent))
-    try:
+    with atomic_folder(args.output_dir) as staging:
         with _progress_bar("sfm", enabled=not getattr(args, "json", False)) as progress:
             result = reconstruct(args.images_dir, staging / "work", args.seed, progress=progress)
         shutil.move(str(staging / "work" / "sparse"), staging / "sparse")
@@ -794,11 +812,6 @@ def _sfm(args) -> int:
                   "models": result.models}
         report = {key: _finite_or_none(value) if isinstance(value, float) else value for key, value in report.items()}
         (staging / "report.json").write_text(json.dumps(report, indent=2))
-        if args.output_dir.exists():
-            shutil.rmtree(args.output_dir)
-        staging.rename(args.output_dir)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
     print(f"{args.output_dir}: {result.registered}/{result.images} images registered, {len(result.cloud)} points, "
           f"mean reprojection error {result.mean_reprojection_error:.2f} px; {result.message}")
     return 0
@@ -842,7 +855,7 @@ def _materialize(args) -> int:
         reasons = sorted({o.error for o in outcomes if o.flight_id == flight_id and o.status == "not made"})
         if reasons:
             count = sum(o.flight_id == flight_id and o.status == "not made" for o in outcomes)
-            console.print(f"{flight_id}: {count} assets not made ({'; '.join(reasons)})")
+            console.print(f"{flight_id}: {count} assets not made ({'; '.join(reasons)})", markup=False)
     console.print(f"total {elapsed:.1f} s")
     console.print(f"products:         {settings.products_root}", soft_wrap=True)
     console.print(f"Dagster instance: {settings.dagster_home}", soft_wrap=True)

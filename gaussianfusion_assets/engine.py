@@ -43,6 +43,7 @@ from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, Tile
 from gaussianfusion_assets.settings import Settings
 from gaussianfusion_core.errors import GaussianFusionError
 from gaussianfusion_core.flight import discover_flights
+from gaussianfusion_core.threads import side_by_side_environment
 
 #: Dagster's console logger silenced: the command line prints its own summary and error line;
 #: every event, failures included, is still in the instance's event log.
@@ -431,6 +432,7 @@ def materialize_in_workers(instance: dg.DagsterInstance, settings: Settings, fli
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from multiprocessing.managers import SyncManager
 
+    side_by_side_environment()   # the workers' waiting threads sleep: they share the cores
     spawn = multiprocessing.get_context("spawn")
     # a manager's queue: each process talks to it on a connection of its own, so a worker killed
     # while it writes cannot hold a lock that the others' writes (and this process) would wait on

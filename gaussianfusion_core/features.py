@@ -10,7 +10,11 @@ NDVI, LiDAR intensity, τ) join when the cloud has them.
 Every column is standardised (zero mean, unit standard deviation), then each modality group is
 scaled by 1/√(its column count), so a group of many columns or a large unit never dominates the
 distances. Constant columns carry no information and become 0; missing values (NaN) become 0, the
-column's mean.
+column's mean. The columns before standardising (``descriptor_columns``) are point-local, given
+the flight-level frame they are computed in (``DescriptorFrame``: the mean the coordinates are
+taken from, the ground's grid), so a tile with a halo as wide as ``DescriptorParams.ground_reach``
+gives its points the whole flight's columns; the standardisation's moments
+(``ColumnMoments``) merge over tiles (``tiled_stages``).
 """
 
 from __future__ import annotations
@@ -49,6 +53,44 @@ class DescriptorParams:
         if not self.scales or min(self.scales) < 3:
             raise InputError(None, f"descriptor scales need at least 3 neighbours each, got {self.scales}")
 
+    @property
+    def ground_window_cells(self) -> int:
+        return max(1, int(round(self.ground_window / self.ground_cell)))
+
+    @property
+    def ground_reach(self) -> float:
+        """How far from a point the ground under it is looked for (CRS units): the lowest points
+        of the cells within one window (erosion, then smoothing, each half a window), plus the
+        point's own cell."""
+        return (self.ground_window_cells + 1) * self.ground_cell
+
+
+@dataclass(frozen=True)
+class DescriptorFrame:
+    """Where a cloud's descriptors are computed from, flight-wide: ``centre`` (3,) the coordinates
+    are taken relative to before they become float32 (the mean of the flight's points),
+    ``ground_corner`` (2,) the lower-left corner of ground cell (0, 0), ``ground_cells`` (2,) the
+    flight's cells along x and y, ``ground_floor`` the height of a cell with no point within reach
+    (the flight's lowest z); all in the cloud's frame, CRS units."""
+
+    centre: tuple[float, float, float]
+    ground_corner: tuple[float, float]
+    ground_cells: tuple[int, int]
+    ground_floor: float
+
+    @classmethod
+    def of_flight(cls, low, high, mean, params: "DescriptorParams") -> "DescriptorFrame":
+        """The frame of a flight whose points lie between ``low`` and ``high`` (3,) — exactly its
+        minimum and maximum — with ``mean`` (3,)."""
+        low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+        cells = np.floor((high[:2] - low[:2]) / params.ground_cell).astype(np.int64) + 1
+        return cls(tuple(float(v) for v in mean), (float(low[0]), float(low[1])), (int(cells[0]), int(cells[1])),
+                   float(low[2]))
+
+    @classmethod
+    def of(cls, cloud: PointCloud, params: "DescriptorParams") -> "DescriptorFrame":
+        return cls.of_flight(cloud.xyz.min(axis=0), cloud.xyz.max(axis=0), cloud.xyz.mean(axis=0), params)
+
 
 @dataclass(frozen=True)
 class Embedding:
@@ -68,6 +110,22 @@ def embed(cloud: PointCloud, encoder: str, params: DescriptorParams = Descriptor
     copies of these: anisotropy = 1 − scattering, omnivariance, eigenentropy and curvature grow with
     scattering; density follows the scan pattern more than the structure); NDVI and τ when present.
     """
+    return standardised(descriptor_columns(cloud, encoder, params).columns)
+
+
+class DescriptorColumns(NamedTuple):
+    """``columns``: (group, name) → (N,) ``embed``'s columns before standardising; ``reach``: (N,)
+    float32 each point's distance to the farthest neighbour its descriptors use (CRS units; None
+    for ``raw``, which has no neighbourhoods)."""
+
+    columns: dict[tuple[str, str], np.ndarray]
+    reach: np.ndarray | None
+
+
+def descriptor_columns(cloud: PointCloud, encoder: str, params: DescriptorParams = DescriptorParams(),
+                       frame: DescriptorFrame | None = None) -> DescriptorColumns:
+    """``embed``'s columns before standardising, in ``frame`` (default: the cloud's own,
+    ``DescriptorFrame.of``)."""
     if encoder not in DESCRIPTORS:
         raise InputError(None, f"unknown encoder {encoder!r} (use {', '.join(DESCRIPTORS)})")
     if len(cloud) < 2:
@@ -75,23 +133,26 @@ def embed(cloud: PointCloud, encoder: str, params: DescriptorParams = Descriptor
     if encoder == "raw":
         columns = {("position", axis): cloud.xyz[:, index] for index, axis in enumerate("xyz")}
         columns.update({key: value for key, value in _attribute_columns(cloud).items() if key[1] != "ndvi"})
-        return standardised(columns)
-    descriptors = geometric_descriptors(cloud, params)
+        return DescriptorColumns(columns, None)
+    descriptors = geometric_descriptors(cloud, params, frame)
     height = descriptors["geometry", "height_above_ground"]
     columns = {("height", "height_above_ground_capped"): np.clip(height, 0, params.height_cap)}
     columns.update({("shape", name): values for (_, name), values in descriptors.items()
                     if name.rsplit("_k", 1)[0] in GEOMETRIC_SHAPE})
     columns.update({key: value for key, value in _attribute_columns(cloud).items()
                     if key[1] in ("ndvi", "tau")})
-    return standardised(columns)
+    return DescriptorColumns(columns, descriptors["geometry", "neighbour_reach"])
 
 
-def geometric_descriptors(cloud: PointCloud, params: DescriptorParams = DescriptorParams()) -> dict:
+def geometric_descriptors(cloud: PointCloud, params: DescriptorParams = DescriptorParams(),
+                          frame: DescriptorFrame | None = None) -> dict:
     """(group, name) → (N,) float32 geometry columns: per scale k the eigen features, log density;
-    normal (middle scale); height above ground; relative height."""
+    normal (middle scale); height above ground; relative height; the distance to the k-th
+    neighbour of the largest scale (``neighbour_reach``) — in ``frame`` (default: the cloud's own)."""
     import pgeof
 
-    xyz = (cloud.xyz - cloud.xyz.mean(axis=0)).astype(np.float32)
+    frame = DescriptorFrame.of(cloud, params) if frame is None else frame
+    xyz = (cloud.xyz - np.asarray(frame.centre)).astype(np.float32)
     scales = sorted({min(k, len(cloud)) for k in params.scales})
     largest = scales[-1]
     neighbours, squared_distances = _knn(xyz, largest)
@@ -104,11 +165,12 @@ def geometric_descriptors(cloud: PointCloud, params: DescriptorParams = Descript
             columns["geometry", f"{name}_k{k}"] = values
         radius = np.maximum(np.sqrt(squared_distances[:, k - 1]), 1e-6)
         columns["geometry", f"log_density_k{k}"] = np.log(k / (4 / 3 * np.pi * radius ** 3)).astype(np.float32)
+    columns["geometry", "neighbour_reach"] = np.sqrt(squared_distances[:, largest - 1])
     middle = dict(zip(PGEOF_COLUMNS, features[:, len(scales) // 2].T))
     for axis in "xyz":
         columns["geometry", f"normal_{axis}"] = np.abs(middle[f"normal_{axis}"]) if axis != "z" \
             else middle["normal_z"]
-    above, relative = local_heights(cloud, params)
+    above, relative = local_heights(cloud, params, frame)
     columns["geometry", "height_above_ground"] = above.astype(np.float32)
     columns["geometry", "relative_height"] = relative.astype(np.float32)
     return columns
@@ -175,23 +237,32 @@ def gaussian_descriptor(cloud: PointCloud, k: int = GAUSSIAN_K) -> dict[str, np.
     return columns
 
 
-def local_heights(cloud: PointCloud, params: DescriptorParams = DescriptorParams()) -> tuple[np.ndarray, np.ndarray]:
+def local_heights(cloud: PointCloud, params: DescriptorParams = DescriptorParams(),
+                  frame: DescriptorFrame | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(N,) height above the local ground, and (N,) relative height 0–1 between that ground and the
     local top. Ground: the lowest point of each ``ground_cell`` grid cell, eroded by a minimum filter
     over ``ground_window`` so that roofs and canopy do not count as ground, then smoothed over the
-    same window; top: the highest point within the window."""
+    same window; top: the highest point within the window. The grid is ``frame``'s (default: the
+    cloud's own), worked on over the cells the cloud's points span grown by
+    ``params.ground_reach`` (clipped to the flight's), so a tile with such a halo gives its own
+    points the whole flight's heights."""
     from scipy import ndimage
 
+    frame = DescriptorFrame.of(cloud, params) if frame is None else frame
     xy, z = cloud.xyz[:, :2], cloud.xyz[:, 2]
-    cells = np.floor((xy - xy.min(axis=0)) / params.ground_cell).astype(np.int64)
-    shape = tuple(cells.max(axis=0) + 1)
+    cells = np.floor((xy - np.asarray(frame.ground_corner)) / params.ground_cell).astype(np.int64)
+    reach = params.ground_window_cells + 1
+    first = np.maximum(cells.min(axis=0) - reach, 0)
+    last = np.minimum(cells.max(axis=0) + reach, np.asarray(frame.ground_cells) - 1)
+    cells -= first
+    shape = tuple(last - first + 1)
     index = (cells[:, 0], cells[:, 1])
     lowest, highest = np.full(shape, np.inf), np.full(shape, -np.inf)
     np.minimum.at(lowest, index, z)
     np.maximum.at(highest, index, z)
-    window = max(1, int(round(params.ground_window / params.ground_cell)))
+    window = params.ground_window_cells
     ground = ndimage.minimum_filter(lowest, size=window, mode="nearest")
-    ground[~np.isfinite(ground)] = z.min()
+    ground[~np.isfinite(ground)] = frame.ground_floor
     ground = ndimage.uniform_filter(ground, size=window, mode="nearest")
     top = ndimage.maximum_filter(highest, size=window, mode="nearest")
     above = z - ground[index]
@@ -200,16 +271,49 @@ def local_heights(cloud: PointCloud, params: DescriptorParams = DescriptorParams
     return above, relative
 
 
-def standardised(columns: dict[tuple[str, str], np.ndarray]) -> Embedding:
-    """Z-scores per column, each modality group scaled to unit total weight (see module)."""
+@dataclass(frozen=True)
+class ColumnMoments:
+    """Per column (F,) float64: how many finite values, their mean and their sum of squared
+    deviations from it; merged over parts of a cloud (Chan et al.'s pairwise update) they are the
+    whole's, up to rounding."""
+
+    count: np.ndarray
+    mean: np.ndarray
+    squares: np.ndarray
+
+    @classmethod
+    def of(cls, columns: dict) -> "ColumnMoments":
+        count, mean, squares = [], [], []
+        for data in columns.values():
+            data = np.asarray(data, dtype=np.float64)
+            finite = data[np.isfinite(data)]
+            count.append(len(finite))
+            mean.append(finite.mean() if len(finite) else 0.0)
+            squares.append(np.sum((finite - mean[-1]) ** 2) if len(finite) else 0.0)
+        return cls(np.array(count, dtype=np.float64), np.array(mean), np.array(squares))
+
+    def merged(self, other: "ColumnMoments") -> "ColumnMoments":
+        count = self.count + other.count
+        share = np.divide(other.count, count, out=np.zeros_like(count), where=count > 0)
+        delta = other.mean - self.mean
+        return ColumnMoments(count, self.mean + delta * share, self.squares + other.squares + delta ** 2 * self.count * share)
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(np.divide(self.squares, self.count, out=np.zeros_like(self.squares), where=self.count > 0))
+
+
+def standardised(columns: dict[tuple[str, str], np.ndarray], moments: ColumnMoments | None = None) -> Embedding:
+    """Z-scores per column with ``moments`` (default: the columns' own), each modality group scaled
+    to unit total weight (see module)."""
     keys = list(columns)
     groups = [group for group, _ in keys]
+    moments = ColumnMoments.of(columns) if moments is None else moments
+    spreads = moments.std
     values = np.empty((len(next(iter(columns.values()))), len(keys)), dtype=np.float32)
     for column, key in enumerate(keys):
         data = np.asarray(columns[key], dtype=np.float64)
-        finite = data[np.isfinite(data)]
-        centre = float(finite.mean()) if len(finite) else 0.0
-        spread = float(finite.std()) if len(finite) else 0.0
+        centre, spread = moments.mean[column], spreads[column]
         scaled = (data - centre) / spread if spread > 0 else np.zeros_like(data)
         values[:, column] = np.nan_to_num(scaled, nan=0.0, posinf=0.0, neginf=0.0) / np.sqrt(groups.count(key[0]))
     return Embedding(values, tuple(name for _, name in keys), tuple(groups))

@@ -23,6 +23,7 @@ from gaussianfusion_core.splat.initialise import SplatParams
 from gaussianfusion_core.splat.optimise import OptimiseParams
 from gaussianfusion_core.splat.renders import RenderParams
 from gaussianfusion_core.io.exif import ALTITUDE_MODES
+from gaussianfusion_core.sfm import EXHAUSTIVE_UP_TO, SPATIAL_NEIGHBOURS
 from gaussianfusion_core.thermal import TauScale, ThermalParams
 from gaussianfusion_core.transfer import SAMPLING_METHODS
 
@@ -74,7 +75,11 @@ class SensorCloudsParams:
     map to 0–1) or ``minmax`` (as in the method). ``altitude``: which altitude georeferences an
     image folder, ``absolute`` (each frame's GNSS altitude) or ``relative`` (above take-off) +
     ``takeoff_altitude`` (m). ``max_image_size``: px, SfM features found on images scaled down to
-    at most this size (0: full size). ``thermal`` (the ``[sensor_clouds.thermal]`` table): how
+    at most this size (0: full size). ``sift_first_octave``: COLMAP's first SIFT octave, −1 (its
+    default: the image doubled first, for small features) or 0 (from the image as it is: about 3 ×
+    faster extraction and matching, fewer points). ``exhaustive_up_to``: SfM matches every pair of
+    up to this many images, more each with its ``spatial_neighbours`` nearest by GPS (``sfm.matching_plan``).
+    ``thermal`` (the ``[sensor_clouds.thermal]`` table): how
     radiometric frames become °C — backend and measurement parameters (``ThermalParams``)."""
 
     lidar_classes: tuple[int, ...] = ()
@@ -83,6 +88,9 @@ class SensorCloudsParams:
     altitude: str = "absolute"
     takeoff_altitude: float = 0.0
     max_image_size: int = 0
+    sift_first_octave: int = -1
+    exhaustive_up_to: int = EXHAUSTIVE_UP_TO
+    spatial_neighbours: int = SPATIAL_NEIGHBOURS
     thermal: ThermalParams = field(default_factory=ThermalParams)
 
     def __post_init__(self):
@@ -90,6 +98,11 @@ class SensorCloudsParams:
             raise InputError(None, f"altitude must be one of {', '.join(ALTITUDE_MODES)}, got {self.altitude!r}")
         if not isinstance(self.max_image_size, int) or self.max_image_size < 0:
             raise InputError(None, f"max_image_size must be a whole number of pixels ≥ 0, got {self.max_image_size!r}")
+        if self.sift_first_octave not in (-1, 0):
+            raise InputError(None, f"sift_first_octave must be -1 or 0, got {self.sift_first_octave!r}")
+        for name in ("exhaustive_up_to", "spatial_neighbours"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise InputError(None, f"{name} must be a whole number of images ≥ 1, got {getattr(self, name)!r}")
 
     @property
     def tau_scale(self) -> TauScale:

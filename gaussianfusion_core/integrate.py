@@ -159,7 +159,8 @@ def reconstruct_images(spec: ModalityInput, params: SensorCloudsParams, seed: in
     with tempfile.TemporaryDirectory(prefix="gaussianfusion-sfm-") as work:
         return reconstruct(spec.images, Path(work), seed, params.tau_scale, spec.scale, spec.offset,
                            params.thermal, params.altitude, params.takeoff_altitude, params.max_image_size,
-                           progress)
+                           params.sift_first_octave, progress, params.exhaustive_up_to,
+                           params.spatial_neighbours)
 
 
 def reference_modality(clouds: dict[str, PointCloud]) -> str:

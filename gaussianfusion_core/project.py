@@ -7,8 +7,11 @@ all seeded, one thread each so that a seed gives the same views on any machine (
 Barnes–Hut gives other coordinates with two threads than with one). Both UMAP views start from one
 exact k-nearest-neighbour graph of the sample (a KD-tree's), computed once and handed to UMAP as
 its ``precomputed_knn``: UMAP would otherwise build it twice, and compile its own numba search
-for it in every process (about 6 s of a first projection's 20). Figures colour each view by
-cluster, height, RGB and temperature when the cloud has them.
+for it in every process (about 6 s of a first projection's 20). UMAP compiles three more numba
+kernels without numba's cache (``UNCACHED_UMAP_KERNELS``, about 6.5 s in every new process):
+their cache is switched on (``cached_umap``), so they compile once, beside UMAP's module, and
+later processes load them (``make kernels`` compiles them at install). Figures colour each view
+by cluster, height, RGB and temperature when the cloud has them.
 """
 
 from __future__ import annotations
@@ -23,6 +26,11 @@ import numpy as np
 from gaussianfusion_core.constraints import Between, Constrained, SubsetOf
 from gaussianfusion_core.errors import InputError
 
+
+#: UMAP's numba kernels that it compiles without numba's cache (module, name): the fuzzy simplicial
+#: set's and the single-threaded layout epoch (``n_jobs=1``).
+UNCACHED_UMAP_KERNELS = (("umap.umap_", "smooth_knn_dist"), ("umap.umap_", "compute_membership_strengths"),
+                         ("umap.layouts", "_nb_optimize_layout_euclidean_single_epoch"))
 
 #: Every view a projection can make: method and dimensions.
 VIEWS = ("umap_2d", "umap_3d", "tsne_2d", "tsne_3d")
@@ -56,9 +64,9 @@ class Projections:
 def project(features: np.ndarray, params: ProjectionParams = ProjectionParams()) -> Projections:
     """The ``params.views`` (UMAP and t-SNE, 2D or 3D) of a seeded sample of the rows of
     ``features`` (N, F)."""
-    import umap
     from openTSNE import TSNE
 
+    umap = cached_umap()
     if len(features) < 5:
         raise InputError(None, f"projections need at least 5 points, got {len(features)}")
     rng = np.random.default_rng(params.seed)
@@ -82,6 +90,28 @@ def project(features: np.ndarray, params: ProjectionParams = ProjectionParams())
                                           random_state=params.seed, n_jobs=1,
                                           negative_gradient_method="bh").fit(data))
     return Projections(sample, views)
+
+
+def cached_umap():
+    """The ``umap`` module, its ``UNCACHED_UMAP_KERNELS`` cached by numba like its other kernels
+    (numba's ``Dispatcher.enable_caching``, what ``@njit(cache=True)`` does; the same compiled
+    code, kept on disk)."""
+    import importlib
+
+    import umap
+    from numba.core.caching import NullCache
+
+    for module, name in UNCACHED_UMAP_KERNELS:
+        kernel = getattr(importlib.import_module(module), name)
+        if isinstance(kernel._cache, NullCache):
+            kernel.enable_caching()
+    return umap
+
+
+def compile_kernels() -> None:
+    """Compile UMAP's ``UNCACHED_UMAP_KERNELS`` into numba's cache (a projection of 50 points;
+    ``make kernels`` calls this once)."""
+    project(np.random.default_rng(0).normal(size=(50, 4)), ProjectionParams(views=("umap_2d",)))
 
 
 def nearest_neighbour_graph(data: np.ndarray, neighbours: int) -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,7 @@ the geometry — and every reconstructed point takes the median temperature of t
 observed at (bilinear), with the spread across views.
 
 Matching suits the set (``matching_plan``): every pair for up to ``EXHAUSTIVE_UP_TO`` images; for
-more, the ``SPATIAL_NEIGHBOURS`` nearest by GPS when every photo has a position (pycolmap reads it
+more, the ``SPATIAL_NEIGHBOURS`` nearest by GPS (both settable per flight) when every photo has a position (pycolmap reads it
 from the EXIF; thermal frames are re-encoded for features and lose it), else sequential neighbours
 in file order (loop closure would need a vocabulary tree, which nothing may download).
 Mapping starts from pycolmap's incremental defaults relaxed for the short baselines and weak
@@ -91,7 +91,8 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
                 tau_scale: TauScale = TauScale(), tiff_scale: float | None = None,
                 tiff_offset: float = 0.0, thermal: ThermalParams = ThermalParams(),
                 altitude: str = "absolute", takeoff_altitude: float = 0.0, max_image_size: int = 0,
-                progress: Progress | None = None) -> SfmResult:
+                sift_first_octave: int = -1, progress: Progress | None = None,
+                exhaustive_up_to: int = EXHAUSTIVE_UP_TO, spatial_neighbours: int = SPATIAL_NEIGHBOURS) -> SfmResult:
     """Reconstruct ``images_dir`` into ``work_dir`` (COLMAP database, every model under
     ``models/``, the used one georeferenced in ``sparse/``).
 
@@ -99,7 +100,9 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
     over every pixel of the flight's frames by ``tau_scale``. Integer temperature TIFF frames need
     ``tiff_scale``: °C = value × tiff_scale + tiff_offset. ``altitude``/``takeoff_altitude``: which
     altitude georeferencing uses (see the module). ``max_image_size`` (px, 0: full size): features
-    are found on the images scaled down to at most this size (faster, fewer points). ``frames`` of
+    are found on the images scaled down to at most this size (faster, fewer points);
+    ``sift_first_octave`` 0 finds them from the image as it is rather than doubled (COLMAP's −1):
+    faster, fewer points. ``exhaustive_up_to``, ``spatial_neighbours``: see ``matching_plan``. ``frames`` of
     the result: one row per image (camera, radiometry, measurement parameters, pose, GPS residual).
     ``progress`` hears each stage (decode, features, matching, mapping image by image, georeference)."""
     import pycolmap
@@ -132,13 +135,14 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
     extraction.num_threads = SFM_THREADS
     if max_image_size:
         extraction.max_image_size = max_image_size
+    extraction.sift.first_octave = sift_first_octave
     pycolmap.extract_features(database, prepared, camera_mode=pycolmap.CameraMode.SINGLE,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
     timings["features"] = time.perf_counter() - step
     poses = {path: frame.pose for path, frame in zip(paths, frames)} if frames else \
         {path: read_pose(path.read_bytes()) for path in paths}
     step = time.perf_counter()
-    plan = matching_plan([poses[path] for path in paths], positions_reach_colmap=not frames)
+    plan = matching_plan([poses[path] for path in paths], not frames, exhaustive_up_to, spatial_neighbours)
     report(f"matching ({plan['method']})", 0, len(paths), None)
     _match(pycolmap, database, plan)
     timings["matching"] = time.perf_counter() - step
@@ -203,17 +207,19 @@ def reconstruct(images_dir: str | Path, work_dir: str | Path, seed: int = 0,
                      gps_residual, spread, timings, message, posed, rows, radiometry, plan, models, model_files)
 
 
-def matching_plan(poses: list[FramePose], positions_reach_colmap: bool = True) -> dict:
-    """Which pairs of images to match, and why: ``method`` exhaustive | spatial | sequential,
-    ``reason`` in words, and the method's setting (see the module). ``positions_reach_colmap``:
-    whether pycolmap reads the GPS from the images it is given (photos keep their EXIF; thermal
-    frames are re-encoded for features without it, so they are matched sequentially)."""
+def matching_plan(poses: list[FramePose], positions_reach_colmap: bool = True,
+                  exhaustive_up_to: int = EXHAUSTIVE_UP_TO, spatial_neighbours: int = SPATIAL_NEIGHBOURS) -> dict:
+    """Which pairs of images to match, and why: ``method`` exhaustive (up to ``exhaustive_up_to``
+    images) | spatial (each with its ``spatial_neighbours`` nearest by GPS) | sequential, ``reason``
+    in words, and the method's setting (see the module). ``positions_reach_colmap``: whether
+    pycolmap reads the GPS from the images it is given (photos keep their EXIF; thermal frames are
+    re-encoded for features without it, so they are matched sequentially)."""
     count = len(poses)
-    if count <= EXHAUSTIVE_UP_TO:
-        return {"method": "exhaustive", "reason": f"{count} images ≤ {EXHAUSTIVE_UP_TO}: every pair is matched"}
+    if count <= exhaustive_up_to:
+        return {"method": "exhaustive", "reason": f"{count} images ≤ {exhaustive_up_to}: every pair is matched"}
     if positions_reach_colmap and all(pose.has_position for pose in poses):
-        return {"method": "spatial", "neighbours": SPATIAL_NEIGHBOURS,
-                "reason": f"{count} images with GPS: each is matched with its {SPATIAL_NEIGHBOURS} nearest"}
+        return {"method": "spatial", "neighbours": spatial_neighbours,
+                "reason": f"{count} images with GPS: each is matched with its {spatial_neighbours} nearest"}
     why = "not all with GPS" if positions_reach_colmap else "feature images without their GPS"
     return {"method": "sequential", "overlap": SEQUENTIAL_OVERLAP,
             "reason": f"{count} images, {why}: each is matched with the {SEQUENTIAL_OVERLAP} next "

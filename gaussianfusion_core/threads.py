@@ -18,6 +18,13 @@ count, but OpenMP threads that wait at a barrier spin: a process beside another 
 with a team of every core, lost most of its time to them (100 steps of lund's splat optimisation:
 9.7 s alone, 116 s beside a UMAP and t-SNE loop; 13.2 s with numba on one thread). A process
 that shares the machine with ``workers − 1`` others takes its share of the cores (``share_cores``).
+
+Threads that wait spin too: OpenMP's (scikit-learn, pgeof, COLMAP, torch's runtime) and
+OpenBLAS's, each for a while after its work, on cores another process needs. Processes that run
+beside each other get ``SIDE_BY_SIDE_ENVIRONMENT`` before they load those libraries: waiting
+threads sleep at once. It changes no thread count, so no bytes. A clean ``make demo`` on 2 cores
+(two flights at once), one run each: 210.7 s without it, 194.0 s with ``OMP_WAIT_POLICY`` alone,
+182.5 s with both (runs vary by about 10 % on that machine).
 """
 
 from __future__ import annotations
@@ -30,6 +37,17 @@ from contextlib import contextmanager
 TORCH_THREADS = 1
 #: scikit-learn k-means' OpenMP threads.
 KMEANS_THREADS = 1
+#: The environment of processes that run beside each other (``materialize --jobs`` workers, the
+#: test workers): OpenMP's waiting threads sleep rather than spin (``OMP_WAIT_POLICY``), and
+#: OpenBLAS's spin 2⁴ cycles rather than 2²⁸ before they sleep (``OPENBLAS_THREAD_TIMEOUT``).
+SIDE_BY_SIDE_ENVIRONMENT = {"OMP_WAIT_POLICY": "PASSIVE", "OPENBLAS_THREAD_TIMEOUT": "4"}
+
+
+def side_by_side_environment() -> None:
+    """Set ``SIDE_BY_SIDE_ENVIRONMENT`` in this process's environment, where not set already, so
+    that child processes started after (and libraries this process loads after) take it."""
+    for name, value in SIDE_BY_SIDE_ENVIRONMENT.items():
+        os.environ.setdefault(name, value)
 
 
 def torch_threads(function):

@@ -25,13 +25,15 @@ IGN_TILES = sorted([IGN_LAZ, *(FIXTURES / "ign-lidarhd").glob("test_data_*_LA93_
 
 
 def pytest_configure(config):
-    """Under pytest-xdist (``make test`` runs the suite on two worker processes), OpenMP threads
-    that wait sleep instead of spinning: numba's teams in one worker, spinning at their barriers,
-    would take the cores the other worker is computing on (``gaussianfusion_core.threads`` measured
-    what that costs). It changes no thread count, hence no bytes; processes the tests start
-    inherit it."""
+    """Under pytest-xdist (``make test`` runs the suite on two worker processes), OpenMP's and
+    OpenBLAS's threads that wait sleep instead of spinning (``threads.side_by_side_environment``):
+    numba's teams in one worker, spinning at their barriers, would take the cores the other worker
+    is computing on (``gaussianfusion_core.threads`` measured what that costs). It changes no
+    thread count, hence no bytes; processes the tests start inherit it."""
     if os.environ.get("PYTEST_XDIST_WORKER"):
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+        from gaussianfusion_core.threads import side_by_side_environment
+
+        side_by_side_environment()
 
 
 #: Fixtures that cost a minute or more to make (a flight materialized, 33 frames reconstructed, a
@@ -132,9 +134,9 @@ def lund_flight(tmp_path_factory):
     shutil.copytree(FLIGHTS / "lund", folder / "flights" / "lund")
     manifest = folder / "flights" / "lund" / "flight.toml"
     text = manifest.read_text()
-    assert "steps = 300" in text
-    manifest.write_text(text.replace("steps = 300", "steps = 100", 1)
-                        + "\n[clusters]\nseeds = [42]\n[projections]\nsample_size = 300\n")
+    assert "steps = 150" in text and "sample_size = 500 " in text
+    manifest.write_text(text.replace("steps = 150", "steps = 100", 1).replace("sample_size = 500 ", "sample_size = 300 ")
+                        + "\n[clusters]\nseeds = [42]\n")
     settings = Settings(folder / "flights", folder / "products", folder / "dagster", f"sqlite:///{folder / 'mlflow.db'}",
                         folder / "artifacts")
     settings.dagster_home.mkdir()

@@ -312,7 +312,8 @@ def test_nightly_schedule_requests_only_the_stale_assets(persistent_instance, se
             shutil.rmtree(folder)
     resources = {"flights": FlightsResource(flights_root=str(settings.flights_root))}
     edit_manifest(settings, "autzen-bmx", "fscore_threshold = 0.5", "fscore_threshold = 0.5\n[clusters]\n"
-                  "sample_size = 4000\nseeds = [42]\n[projections]\nsample_size = 300")  # quick clusters
+                  "sample_size = 4000\nseeds = [42]")  # quick clusters
+    edit_manifest(settings, "autzen-bmx", "sample_size = 500 ", "sample_size = 300 ")
     materialize_flights(instance, settings)  # every flight under the root, every asset
     tonight = datetime(2026, 12, 15, 2, tzinfo=timezone.utc)
 
@@ -583,8 +584,7 @@ def test_clustering_assets_label_every_fused_point_and_fill_the_metrics_table(in
 
     from safetensors.torch import load_file
 
-    edit_manifest(settings, IGN, "sample_size = 20000", "sample_size = 6000")
-    edit_manifest(settings, IGN, "\n[encoders]\n", "\n[projections]\nsample_size = 400\n\n[encoders]\n")
+    edit_manifest(settings, IGN, "sample_size = 500 ", "sample_size = 400 ")
     edit_manifest(settings, IGN, 'enabled = ["hybrid_geometric"]', 'enabled = ["pointnet"]')
     edit_manifest(settings, IGN, "steps = 60", "steps = 6\nwidth = 8")  # 32 dims: quick to cluster
     groups = ("integration", "encoders", "clustering")
@@ -672,8 +672,8 @@ def test_splats_and_renders_are_products_scored_against_the_orthophoto(instance,
     from gaussianfusion_core.splat.files import read_splats
 
     edit_manifest(settings, IGN, 'enabled = ["hybrid_geometric"]', "enabled = []")
-    edit_manifest(settings, IGN, "sample_size = 20000", "sample_size = 5000")
-    edit_manifest(settings, IGN, "\n[encoders]\n", "\n[projections]\nsample_size = 300\n\n[encoders]\n")
+    edit_manifest(settings, IGN, "sample_size = 6000 ", "sample_size = 5000 ")
+    edit_manifest(settings, IGN, "sample_size = 500 ", "sample_size = 300 ")
     groups = ("integration", "encoders", "clustering", "splats")
     assert set(statuses(instance, settings, IGN, groups).values()) == {"materialized", "not made"}
     product = settings.products_root / IGN

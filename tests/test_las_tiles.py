@@ -36,11 +36,14 @@ def test_each_tile_file_holds_the_source_points_of_its_tile_and_halo_with_identi
     folder, index = tiled
     whole = read_cloud(IGN_LAZ)
     assert index.points == len(whole) and index == load_tiled(folder)
+    assert index.low == tuple(whole.xyz.min(axis=0)) and index.high == tuple(whole.xyz.max(axis=0))
+    np.testing.assert_allclose(index.mean, whole.xyz.mean(axis=0), rtol=1e-12)   # summed chunk by chunk
     assert sum(entry.interior for entry in index.tiles) == len(whole)   # every point in exactly one tile
     for entry in index.tiles:
-        cloud, interior = read_tile(folder, index, entry.tile)
+        cloud, interior, numbers = read_tile(folder, index, entry.tile)
         expected = np.flatnonzero(in_grown_bounds(whole.xyz, index.grid.bounds(entry.tile), HALO))
         assert len(cloud) == entry.points == len(expected)
+        np.testing.assert_array_equal(numbers, expected)   # each point's number in the source
         np.testing.assert_array_equal(cloud.origin, whole.origin)
         np.testing.assert_array_equal(cloud.xyz, whole.xyz[expected])
         assert set(cloud.attrs) == set(whole.attrs)
@@ -101,7 +104,8 @@ def test_the_tile_command_writes_the_tiles_and_their_index_and_refuses_a_bad_siz
     index = json.loads(capsys.readouterr().out)
     assert index["points"] == len(read_cloud(IGN_LAZ)) and index["grid"]["size"] == 25 and index["grid"]["halo"] == 2
     assert sorted(path.name for path in (tmp_path / "tiles").iterdir()) == sorted(
-        ["tiles.json", *(tile["path"] for tile in index["tiles"])])
+        ["tiles.json", *(tile["path"] for tile in index["tiles"]),
+         *(tile["path"].replace(".laz", ".points.npy") for tile in index["tiles"])])
     assert main(["tile", str(IGN_LAZ), "-o", str(tmp_path / "bad"), "--size", "0"]) == 2
     error = capsys.readouterr().err.strip()
     assert "size > 0" in error and "\n" not in error and not (tmp_path / "bad").exists()

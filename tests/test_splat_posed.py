@@ -184,6 +184,10 @@ def test_matching_plan_is_exhaustive_for_small_sets_then_by_gps_then_sequential(
     assert matching_plan([with_gps] * (EXHAUSTIVE_UP_TO + 1))["method"] == "spatial"
     assert matching_plan([with_gps] * EXHAUSTIVE_UP_TO + [without])["method"] == "sequential"
     assert matching_plan([with_gps] * (EXHAUSTIVE_UP_TO + 1), positions_reach_colmap=False)["method"] == "sequential"
+    # a flight's own thresholds (lund's: every pair up to 20 photos, else the 15 nearest)
+    assert matching_plan([with_gps] * 20, True, 20, 15)["method"] == "exhaustive"
+    assert matching_plan([with_gps] * 29, True, 20, 15) == {
+        "method": "spatial", "neighbours": 15, "reason": "29 images with GPS: each is matched with its 15 nearest"}
 
 
 def test_render_colmap_image_and_optimise_splats_from_the_command_line(tmp_path, lund_splats, capsys):

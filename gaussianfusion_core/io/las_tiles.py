@@ -8,8 +8,11 @@ one file open at a time, however many tiles. Point records
 are copied as they are — the source's point format, scales, offsets and VLRs — so integer
 coordinates and every attribute read back identical, and a point of a halo is the same record in
 each tile that holds it. Each tile file carries a VLR (``TILE_VLR_USER_ID``) naming its tile, its
-bounds and its halo; the index (``tiles.json``) records the grid, the source and every non-empty
-tile with its file and point counts.
+bounds and its halo, and beside it the number of each of its points in the source file
+(``tile_<n>.points.npy``, int64, ascending), so that a point of a halo is found in the tile that
+owns it and products per tile line up with the source's points; the index (``tiles.json``)
+records the grid, the source, the exact bounds of its points and every non-empty tile with its
+file and point counts.
 
 The grid is in the frame ``read_las`` gives the whole file (CRS units relative to the floor of its
 header's minimum corner), its corner one coordinate step below the header's minimum; points are placed with the same arithmetic
@@ -21,18 +24,16 @@ from __future__ import annotations
 
 import copy
 import json
-import os
-import shutil
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import laspy
 import numpy as np
 
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
-from gaussianfusion_core.io.atomic import FOLDER_MODE, replace_folder
+from gaussianfusion_core.io.atomic import atomic_folder
 from gaussianfusion_core.io.las import LAS_READ_ERRORS, checked_header, colour_depth_of, colour_maximum, read_las
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.tiles import TileGrid
@@ -55,17 +56,28 @@ class TileFile:
     points: int
     interior: int
 
+    @property
+    def numbers_path(self) -> str:
+        """The file (relative to the index) of its points' numbers in the source."""
+        return self.path.removesuffix(".laz") + ".points.npy"
+
 
 @dataclass(frozen=True)
 class TiledFile:
     """A LAS/LAZ file cut into tiles: the source, its point count, the frame ``read_las`` gives
-    the whole (``origin``, 3 floats) and its colour depth (bits), the grid (in that frame) and the
-    non-empty tiles in tile order."""
+    the whole (``origin``, 3 floats) and its colour depth (bits), the lowest and highest x, y, z
+    of its points in that frame (``low``, ``high``: exactly ``xyz.min(axis=0)`` and ``max`` of the
+    whole read at once) and their mean (``mean``, summed chunk by chunk: the whole's
+    ``xyz.mean(axis=0)`` up to rounding), the grid (in that frame) and the non-empty tiles in
+    tile order."""
 
     source: str
     points: int
     origin: tuple[float, float, float]
     colour_depth: int
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+    mean: tuple[float, float, float]
     grid: TileGrid
     tiles: tuple[TileFile, ...]
 
@@ -76,7 +88,8 @@ class TiledFile:
     def from_json(cls, text: str) -> "TiledFile":
         data = json.loads(text)
         grid = data.pop("grid")
-        return cls(**{**data, "origin": tuple(data["origin"]),
+        return cls(**{**data, "origin": tuple(data["origin"]), "low": tuple(data["low"]), "high": tuple(data["high"]),
+                      "mean": tuple(data["mean"]),
                       "grid": TileGrid(grid["size"], grid["halo"], tuple(grid["corner"]), tuple(grid["shape"])),
                       "tiles": tuple(TileFile(**tile) for tile in data["tiles"])})
 
@@ -87,24 +100,19 @@ def tile_las(path: str | Path, folder: str | Path, size: float, halo: float, chu
     units): ``folder`` gets ``tile_<n>.laz`` per non-empty tile and ``tiles.json``, written whole
     (under a temporary name, then renamed; an earlier ``folder`` stays until then). ``progress``
     hears stage ``tiling`` (points read, of all)."""
-    path, folder = Path(path), Path(folder)
+    path = Path(path)
     checked_header(path)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-    os.chmod(staging, FOLDER_MODE)
-    try:
+    with atomic_folder(folder) as staging:
         tiled = _write_tiles(path, staging, size, halo, chunk_points, progress)
         (staging / INDEX_NAME).write_text(tiled.to_json())
-        replace_folder(staging, folder)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
     return tiled
 
 
 def _write_tiles(path: Path, staging: Path, size: float, halo: float, chunk_points: int,
                  progress: Progress | None) -> TiledFile:
     """Two passes, memory bounded by a chunk and a tile: each chunk's records of every tile it
-    touches are appended, raw, to that tile's bucket file; then each bucket becomes the tile's LAZ."""
+    touches are appended, raw, to that tile's bucket file (and their numbers in the source to
+    another); then each bucket becomes the tile's LAZ (and its numbers, an NPY)."""
     buckets = staging / ".buckets"
     buckets.mkdir()
     with laspy.open(path) as reader:
@@ -115,12 +123,17 @@ def _write_tiles(path: Path, staging: Path, size: float, halo: float, chunk_poin
                                  size, halo)
         shift = header.offsets - origin
         points, interior = np.zeros(grid.count, np.int64), np.zeros(grid.count, np.int64)
+        low, high, total = np.full(3, np.inf), np.full(3, -np.inf), np.zeros(3)
         read, colours, dtype = 0, 0, None
         for chunk in _chunks(reader, path, chunk_points):
-            xy = np.empty((len(chunk), 2))
-            for axis, name in enumerate(("X", "Y")):   # as read_las places them
-                np.multiply(chunk.array[name], header.scales[axis], out=xy[:, axis])
-                xy[:, axis] += shift[axis]
+            xyz = np.empty((len(chunk), 3))
+            for axis, name in enumerate(("X", "Y", "Z")):   # as read_las places them
+                np.multiply(chunk.array[name], header.scales[axis], out=xyz[:, axis])
+                xyz[:, axis] += shift[axis]
+            if len(chunk):
+                low, high = np.minimum(low, xyz.min(axis=0)), np.maximum(high, xyz.max(axis=0))
+                total += xyz.sum(axis=0)
+            xy = xyz[:, :2]
             own = grid.tile_of(xy)
             if (own < 0).any():
                 raise InputError(path, f"{int((own < 0).sum())} points lie outside the bounds its header "
@@ -130,6 +143,8 @@ def _write_tiles(path: Path, staging: Path, size: float, halo: float, chunk_poin
                 if len(indices):
                     with open(buckets / f"{tile}.records", "ab") as bucket:
                         bucket.write(chunk.array[indices].tobytes())
+                    with open(buckets / f"{tile}.numbers", "ab") as numbers:
+                        numbers.write((indices + read).astype(np.int64).tobytes())
                     points[tile] += len(indices)
                     interior[tile] += int(np.count_nonzero(own[indices] == tile))
             read += len(chunk)
@@ -148,12 +163,18 @@ def _write_tiles(path: Path, staging: Path, size: float, halo: float, chunk_poin
                         do_compress=True) as writer:
             writer.write_points(records)
         bucket.unlink()
+        numbers = buckets / f"{tile}.numbers"
+        np.save(staging / f"tile_{tile}.points.npy", np.fromfile(numbers, dtype=np.int64))
+        numbers.unlink()
         if progress:
             progress("writing tiles", done, len(made), None)
     buckets.rmdir()
     entries = tuple(TileFile(tile, f"tile_{tile}.laz", int(points[tile]), int(interior[tile])) for tile in made.tolist())
+    if not read:
+        low, high = np.zeros(3), np.zeros(3)
+    mean = total / max(read, 1)
     return TiledFile(str(path), int(header.point_count), tuple(float(v) for v in origin), colour_depth_of(colours),
-                     grid, entries)
+                     *(tuple(float(v) for v in values) for values in (low, high, mean)), grid, entries)
 
 
 def _tiles_within_reach(grid: TileGrid, tiles: np.ndarray) -> list[int]:
@@ -197,13 +218,23 @@ def load_tiled(folder: str | Path) -> TiledFile:
     return TiledFile.from_json(index.read_text())
 
 
-def read_tile(folder: str | Path, tiled: TiledFile, tile: int) -> tuple[PointCloud, np.ndarray]:
-    """One tile with its halo as a cloud, in the whole file's frame (the same coordinates and
-    colours as ``read_las`` of the whole gives its points), and (N,) bool: which of its points
-    are the tile's own."""
+class Tile(NamedTuple):
+    """A tile with its halo: ``cloud`` in the whole file's frame, ``interior`` (N,) bool: which of
+    its points are the tile's own, ``numbers`` (N,) int64: each point's number in the source."""
+
+    cloud: PointCloud
+    interior: np.ndarray
+    numbers: np.ndarray
+
+
+def read_tile(folder: str | Path, tiled: TiledFile, tile: int) -> Tile:
+    """One tile with its halo (the same coordinates and colours as ``read_las`` of the whole
+    gives its points), which of them are its own, and their numbers in the source."""
     entry = next((entry for entry in tiled.tiles if entry.tile == tile), None)
     if entry is None:
         raise InputError(Path(folder) / INDEX_NAME, f"tile {tile} holds no points")
     cloud = read_las(Path(folder) / entry.path, origin=np.array(tiled.origin), colour_depth=tiled.colour_depth)
-    interior = tiled.grid.tile_of(cloud.xyz[:, :2]) == tile
-    return cloud, interior
+    numbers = np.load(Path(folder) / entry.numbers_path)
+    if len(numbers) != len(cloud):
+        raise InputError(Path(folder) / entry.numbers_path, f"{len(numbers)} point numbers for {len(cloud)} points")
+    return Tile(cloud, tiled.grid.tile_of(cloud.xyz[:, :2]) == tile, numbers)
