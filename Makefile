@@ -18,7 +18,7 @@ export DO_NOT_TRACK := 1
 install: $(VENV)/.installed kernels
 
 # The rasteriser's compiled loops and UMAP's uncached ones (numba), compiled once and cached beside
-# their modules (about 30 s; again only when a module changes), so no demo step or test pays for it.
+# their modules (about 35 s; again only when a module changes), so no demo step or test pays for it.
 kernels: $(VENV)/.kernels
 
 $(VENV)/.kernels: $(VENV)/.installed gaussianfusion_core/splat/composite.py gaussianfusion_core/project.py

@@ -40,7 +40,7 @@ def ambiguous_neighbourhoods(cloud) -> np.ndarray:
 @pytest.mark.parametrize("encoder", ["raw", "geometric"])
 def test_tiled_descriptors_equal_the_whole_files_point_for_point_and_along_tile_borders(tmp_path, tiles, encoder):
     """Equal within float32 rounding (1e-4 in standardised units), except at the few points whose
-    neighbourhoods are ambiguous (a tie at a scale's k-th distance: about 70 of 60,653 here)."""
+    neighbourhoods are ambiguous (a tie at a scale's k-th distance: 64 of 60,653 here)."""
     folder, tiled = tiles
     whole = read_cloud(IGN_LAZ)
     expected = embed(whole, encoder, PARAMS)
