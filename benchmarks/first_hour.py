@@ -1,6 +1,6 @@
 """The first hour's costs: a clean demo's wall time and where it goes (``demo``: a clean
 ``gaussianfusion materialize --report`` of every sample flight into fresh stores, once per
-``--jobs`` value, with each asset's seconds summed by kind and by flight), how long each flight's
+``--jobs`` value, with each asset's seconds summed by kind and by flight, and the 30 longest steps), how long each flight's
 report page takes to build and how much it weighs (from the products of a finished ``make demo``),
 and where a projection's time goes (UMAP and t-SNE, 2D and 3D, on the same 1,000 real points, the
 first call with numba's compilation and then once more).
