@@ -546,14 +546,14 @@ def _embed(args) -> int:
     from gaussianfusion_core.io.atomic import atomic_path
 
     spec = get_encoder(args.encoder)
-    if args.cloud.is_dir():
-        return _embed_tiles(args)
-    if args.output.suffix.lower() != ".parquet":
-        raise GaussianFusionError(f"{args.output}: the embedding is written as Parquet; name it .parquet")
     options = {"seed": args.seed, "steps": args.steps, "device": args.device}
     if not spec.learned and (any(v is not None for v in options.values()) or args.weights):
         raise GaussianFusionError(f"encoder {args.encoder!r} is not trained: --seed, --steps, --device and "
                                   "--weights do not apply")
+    if args.cloud.is_dir():
+        return _embed_tiles(args)
+    if args.output.suffix.lower() != ".parquet":
+        raise GaussianFusionError(f"{args.output}: the embedding is written as Parquet; name it .parquet")
     params = encoder_params(args.encoder, **options) if spec.learned and args.weights is None else None
     cloud = read_cloud(args.cloud)
     started = time.perf_counter()
@@ -579,12 +579,10 @@ def _embed(args) -> int:
 
 
 def _embed_tiles(args) -> int:
-    """``embed`` of a folder of tiles: the descriptors tile by tile, in this process."""
+    """``embed`` of a folder of tiles: the descriptors tile by tile, in this process (a learned
+    encoder is refused by ``embed_tiles``)."""
     from gaussianfusion_core.tiled_stages import embed_tiles
 
-    if any(getattr(args, name) is not None for name in ("seed", "steps", "device", "weights")):
-        raise GaussianFusionError(f"{args.cloud}: tiles are embedded by the descriptors (raw, geometric), which "
-                                  "are not trained: --seed, --steps, --device and --weights do not apply")
     started = time.perf_counter()
     with _progress_bar(f"{args.encoder} (tiles)", enabled=not args.json) as progress:
         embedding = embed_tiles(args.cloud, args.output, args.encoder, progress=progress)

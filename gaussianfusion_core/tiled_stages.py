@@ -20,6 +20,7 @@ must then be on a filesystem every worker reads.
 
 from __future__ import annotations
 
+import functools
 import json
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass
@@ -84,12 +85,10 @@ def embed_tiles(tiles_folder: str | Path, folder: str | Path, encoder: str,
         parts = map_tiles(tile_columns, [(tiles_folder, tiled, tile, encoder, params, frame, staging) for tile in tiles],
                           executor, progress)
         names = parts[0][0] if parts else ()
-        moments = parts[0][1] if parts else None
-        for _, part in parts[1:]:
-            moments = moments.merged(part)
+        moments = functools.reduce(ColumnMoments.merged, (part for _, part in parts)) if parts else None
         map_tiles(standardise_tile, [(staging, tile, names, moments) for tile in tiles], executor, progress)
         embedding = TiledEmbedding(encoder, tuple(name for _, name in names), tuple(group for group, _ in names),
-                                   tuple(tiles), sum(entry.interior for entry in tiled.tiles))
+                                   tuple(tiles), tiled.points)
         (staging / EMBEDDING_INDEX).write_text(json.dumps(asdict(embedding), indent=1))
     return embedding
 
