@@ -19,6 +19,7 @@ import logging
 import os
 import threading
 import uuid
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -37,7 +38,7 @@ from dagster._time import get_current_datetime
 from gaussianfusion_assets.assets import ALL_ASSETS, FLIGHT_ASSETS, FLIGHTS, observed_versions
 from gaussianfusion_assets.assets.common import NOT_MADE_VERSION, WARNINGS, flight_assets_not_made
 from gaussianfusion_assets.io_manager import ProductsIOManager, product_folder, recover_products, withdraw_product
-from gaussianfusion_assets.lifeline import die_with, start_worker
+from gaussianfusion_assets.lifeline import start_worker
 from gaussianfusion_assets.locks import products_lock
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, TileWorkers
 from gaussianfusion_assets.settings import Settings
@@ -109,18 +110,27 @@ def register_flights(instance: dg.DagsterInstance, flights_root: str | Path) -> 
     return new
 
 
-def record_observations(instance: dg.DagsterInstance, flights_root: str | Path, flight_id: str) -> dict[str, str]:
+def record_observations(instance: dg.DagsterInstance, flights_root: str | Path, flight_id: str,
+                        versions: dict[str, str] | None = None) -> dict[str, str]:
     """Record the current data version of each source asset of a flight (when it changed);
-    returns them."""
-    resolver = stale_status_resolver(instance)
-    versions = observed_versions(flights_root, flight_id)
+    returns them. ``versions``: the flight's ``observed_versions`` when already read."""
+    versions = observed_versions(flights_root, flight_id) if versions is None else versions
     for source, version in versions.items():
         key = dg.AssetKey(source)
-        if resolver.get_current_data_version(key, flight_id).value == version:
+        if latest_data_version(instance, key, flight_id, dg.DagsterEventType.ASSET_OBSERVATION) == version:
             continue
         instance.report_runless_asset_event(
             dg.AssetObservation(asset_key=key, partition=flight_id, tags={DATA_VERSION_TAG: version}))
     return versions
+
+
+def latest_data_version(instance: dg.DagsterInstance, key: dg.AssetKey, flight_id: str,
+                        event_type: dg.DagsterEventType) -> str | None:
+    """The data version that the latest ``event_type`` event (materialization or observation) of
+    ``key`` for the flight was recorded with, or None: one query (the stale-status resolver's
+    current data version costs about twice as much)."""
+    tags = instance.event_log_storage.get_latest_tags_by_partition(key, event_type, [DATA_VERSION_TAG], [flight_id])
+    return tags.get(flight_id, {}).get(DATA_VERSION_TAG)
 
 
 def stale_status_resolver(instance: dg.DagsterInstance) -> CachingStaleStatusResolver:
@@ -152,8 +162,7 @@ def assets_to_run(instance: dg.DagsterInstance, flight_id: str, groups: Sequence
         if key in left_out:
             continue
         upstream_selected = any(parent in selected for parent in resolver.asset_graph.get(key).parent_keys)
-        status = resolver.get_status(key, flight_id)
-        if upstream_selected or status in (StaleStatus.MISSING, StaleStatus.STALE):
+        if upstream_selected or resolver.get_status(key, flight_id) in (StaleStatus.MISSING, StaleStatus.STALE):
             selected.append(key)
     return selected
 
@@ -164,11 +173,13 @@ def materialize_flight(
 ) -> list[AssetOutcome]:
     """Observe a flight's sources and materialize what is missing or stale (in ``groups``),
     telling ``progress`` each step's start and end and each line a step logs as it happens."""
-    sources = record_observations(instance, settings.flights_root, flight_id)
+    sources = observed_versions(settings.flights_root, flight_id)
     keys = flight_asset_keys(groups)
     not_made = keys_not_made(settings.flights_root, flight_id, keys)
     selection = []
+    # found up to date: its sources are as they were recorded then, so there is nothing to record
     if not found_up_to_date(instance, flight_id, groups, sources):
+        record_observations(instance, settings.flights_root, flight_id, sources)
         record_not_made(instance, settings.products_root, flight_id, not_made)
         selection = assets_to_run(instance, flight_id, groups, not_made)
     outcomes = {key: AssetOutcome(flight_id, key.to_user_string(), "not made", 0.0, why)
@@ -228,10 +239,9 @@ def record_not_made(instance: dg.DagsterInstance, products_root: str | Path, fli
     ``NOT_MADE_VERSION`` and the reason as its note is recorded, so the assets that read it are
     stale once, and rerun without it. Returns the assets marked now. Call with the products
     root's lock held."""
-    resolver = stale_status_resolver(instance)
     marked = []
     for key, why in not_made.items():
-        if resolver.get_current_data_version(key, flight_id).value == NOT_MADE_VERSION:
+        if latest_data_version(instance, key, flight_id, dg.DagsterEventType.ASSET_MATERIALIZATION) == NOT_MADE_VERSION:
             continue
         withdraw_product(product_folder(products_root, flight_id, key.path[-1]))
         instance.report_runless_asset_event(dg.AssetMaterialization(
@@ -322,9 +332,32 @@ def _materialize_run(instance: dg.DagsterInstance, settings: Settings, flight_id
     run_id = str(uuid.uuid4())
     if progress:
         instance.add_event_listener(run_id, _progress_listener(flight_id, len(selection), progress))
-    return defs.resolve_job_def(MATERIALIZE_JOB).execute_in_process(
-        run_config=QUIET_RUN, instance=instance, partition_key=flight_id, raise_on_error=False, run_id=run_id,
-        tags={"gaussianfusion/flight": flight_id, PRODUCTS_TAG: str(Path(settings.products_root).resolve())})
+    with partitions_known_for_run(instance):
+        return defs.resolve_job_def(MATERIALIZE_JOB).execute_in_process(
+            run_config=QUIET_RUN, instance=instance, partition_key=flight_id, raise_on_error=False, run_id=run_id,
+            tags={"gaussianfusion/flight": flight_id, PRODUCTS_TAG: str(Path(settings.products_root).resolve())})
+
+
+@contextmanager
+def partitions_known_for_run(instance: dg.DagsterInstance):
+    """For the block, ``instance.has_dynamic_partition`` answers each (partitions, key) it has
+    answered once from memory. Dagster asks it about a dozen times a step (each input's and output's
+    partition range, each time a new SQLite connection: about 0.1 s a step of the 0.4 s a step spent
+    outside the asset bodies); a flight's partition does not come or go during its own run. The
+    instance's own method is back after the block."""
+    known: dict[tuple[str, str], bool] = {}
+    asked = instance.has_dynamic_partition
+
+    def has_dynamic_partition(partitions_def_name: str, partition_key: str) -> bool:
+        if (partitions_def_name, partition_key) not in known:
+            known[partitions_def_name, partition_key] = asked(partitions_def_name, partition_key)
+        return known[partitions_def_name, partition_key]
+
+    instance.has_dynamic_partition = has_dynamic_partition
+    try:
+        yield
+    finally:
+        del instance.has_dynamic_partition
 
 
 #: The in-process job a materialize runs (the runs' job name in the Dagster UI).
@@ -393,7 +426,7 @@ def materialize_flights(
         # instance lives in this process only, so its flights run here
         parallel = jobs > 1 and not instance.is_ephemeral
         pending = [flight_id for flight_id in wanted if parallel and not found_up_to_date(
-            instance, flight_id, groups, record_observations(instance, settings.flights_root, flight_id))]
+            instance, flight_id, groups, observed_versions(settings.flights_root, flight_id))]
         made = materialize_in_workers(instance, settings, pending, groups, progress, jobs) if len(pending) > 1 else {}
         for flight_id in wanted:
             outcomes += made[flight_id] if flight_id in made else \
@@ -438,7 +471,7 @@ def materialize_in_workers(instance: dg.DagsterInstance, settings: Settings, fli
     # while it writes cannot hold a lock that the others' writes (and this process) would wait on
     manager = SyncManager(ctx=spawn) if progress else None
     if manager is not None:
-        manager.start(die_with, (os.getpid(),))
+        manager.start(start_worker, (os.getpid(),))
     events = manager.Queue() if manager else None
     finished = threading.Event()
     forwarder = threading.Thread(target=_forward_progress, args=(events, progress, finished), daemon=True)
@@ -471,14 +504,17 @@ def materialize_in_workers(instance: dg.DagsterInstance, settings: Settings, fli
 
 def run_order(instance: dg.DagsterInstance, settings: Settings, flight_ids: Sequence[str]) -> list[str]:
     """The flights longest first, so that the last to start is short and the workers end together:
-    flights never run, largest input files first, then the others by their last run's seconds."""
+    flights never run, those that make the most assets first (a step takes seconds whatever its
+    input: an enabled encoder's six steps weigh more than a larger cloud), then those with the
+    largest input files (photos for SfM); then the others by their last run's seconds."""
     expected = {flight_id: expected_seconds(instance, flight_id) for flight_id in flight_ids}
 
-    def input_bytes(flight_id: str) -> int:
-        return sum(path.stat().st_size for path in (Path(settings.flights_root) / flight_id).rglob("*")
-                   if path.is_file())
+    def first_run_size(flight_id: str) -> tuple[int, int]:
+        made = len(FLIGHT_ASSET_KEYS) - len(keys_not_made(settings.flights_root, flight_id))
+        return made, sum(path.stat().st_size for path in (Path(settings.flights_root) / flight_id).rglob("*")
+                         if path.is_file())
 
-    never = sorted((f for f in flight_ids if expected[f] is None), key=input_bytes, reverse=True)
+    never = sorted((f for f in flight_ids if expected[f] is None), key=first_run_size, reverse=True)
     return never + sorted((f for f in flight_ids if expected[f] is not None), key=expected.get, reverse=True)
 
 

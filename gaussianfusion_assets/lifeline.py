@@ -27,9 +27,28 @@ def die_with(parent: int) -> None:
         os._exit(1)
 
 
-def start_worker(parent: int, initializer: str, *arguments) -> None:
-    """A process pool's initializer: ``die_with(parent)``, then ``initializer``
-    (``module:function``) called with ``arguments``."""
+def start_worker(parent: int, initializer: str = "", *arguments) -> None:
+    """A child process's initializer (a process pool's worker, a manager's server): ``die_with(parent)``,
+    then ``initializer`` (``module:function``, when given) called with ``arguments``. The child
+    ends without the interpreter's teardown (``end_without_teardown``)."""
+    import atexit
+
     die_with(parent)
-    module, _, name = initializer.partition(":")
-    getattr(importlib.import_module(module), name)(*arguments)
+    atexit.register(end_without_teardown)  # registered first, so it runs after every other exit handler
+    if initializer:
+        module, _, name = initializer.partition(":")
+        getattr(importlib.import_module(module), name)(*arguments)
+
+
+def end_without_teardown() -> None:
+    """The last exit handler of a child: its output flushed, the process ends at once (``os._exit``)
+    rather than free its modules and objects one by one, which the system does anyway (1.2–2.4 s
+    for a worker after a flight's run; a materialize waits for its children at its end)."""
+    import sys
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(0)

@@ -1,5 +1,6 @@
 """The flight assets through Dagster: caching, products, MLflow runs, sensor and schedule, bad input."""
 
+import os
 import shutil
 from datetime import datetime, timezone
 
@@ -12,7 +13,8 @@ import rasterio
 
 from gaussianfusion_assets.assets import ALL_ASSETS
 from gaussianfusion_assets.automation import flight_job, new_flights_sensor, nightly_refresh
-from gaussianfusion_assets.engine import materialize_flights, resources_for
+from gaussianfusion_assets.assets.common import flight_assets_not_made
+from gaussianfusion_assets.engine import FLIGHT_ASSET_KEYS, materialize_flights, resources_for
 from gaussianfusion_assets.resources import FlightsResource
 from gaussianfusion_assets.settings import Settings
 from gaussianfusion_core.encoders import LEARNED
@@ -120,6 +122,23 @@ def test_flights_in_worker_processes_overlap_and_make_the_same_products_as_one_a
     with dg.DagsterInstance.ephemeral() as one_process:
         materialize_flights(one_process, sequential, flights, GROUPS)
     assert product_hashes(settings.products_root) == product_hashes(sequential.products_root)
+
+
+def test_flights_never_run_go_to_the_workers_by_the_assets_they_make_then_by_their_input_bytes(instance, settings):
+    """A first run's order: the flight making the most assets (ign enables a learned encoder:
+    its six assets) first, the others by the bytes under their folders, counted here with ``du``'s
+    definition (every regular file's size)."""
+    from gaussianfusion_assets.engine import run_order
+
+    flights = sorted(path.name for path in settings.flights_root.iterdir() if (path / "flight.toml").is_file())
+    made = {flight: len(FLIGHT_ASSET_KEYS) - len(flight_assets_not_made(settings.flights_root, flight)) for flight in flights}
+    sizes = {flight: sum(os.path.getsize(os.path.join(folder, name))
+                         for folder, _, names in os.walk(settings.flights_root / flight) for name in names)
+             for flight in flights}
+    assert max(made.values()) > min(made.values())  # otherwise this test would only test the byte order
+    expected = sorted(flights, key=lambda flight: (-made[flight], -sizes[flight]))
+    assert run_order(instance, settings, flights) == expected
+    assert expected[0] == IGN
 
 
 def test_a_killed_worker_fails_its_flight_with_one_line_and_the_next_run_completes_it(settings, tmp_path):
