@@ -1,8 +1,10 @@
 """Flights larger than memory, streamed: a LAZ mosaic of real tiles at 1M, 5M, 20M and 50M points
 cut into tiles with halos (``io.las_tiles.tile_las``), every tile read back (``read_tile``), and
 the geometric descriptors of every point computed tile by tile (``tiled_stages.embed_tiles``:
-pgeof's features at k = 10/30/60 and the height above ground, standardised over the mosaic),
-each stage in a fresh process: seconds, points/s and the peak RSS of every process it ran (the
+pgeof's features at k = 10/30/60 and the height above ground, standardised over the mosaic), and
+those descriptors clustered tile by tile (``tiled_stages.cluster_tiles``: k-means at the
+clusterer's defaults, fitted on a 50,000-point sample, K chosen over 3–10, every point labelled and
+voted over its 15 nearest), each stage in a fresh process: seconds, points/s and the peak RSS of every process it ran (the
 stage's own and, for the descriptors on a Dask LocalCluster of 1 or 2 single-threaded workers
 (``--dask-at``), its workers'); and, for contrast, the whole mosaic read at once (``read_las``) up
 to ``--whole-up-to`` million points.
@@ -103,6 +105,8 @@ def stage(name: str, mosaic: Path, folder: Path, tile: float, halo: float) -> di
 
     if name.startswith("descriptors"):
         return _descriptors(folder, int(name.split(" ")[-1]) if "dask" in name else 0)
+    if name == "clusters":
+        return _clusters(folder)
     started = time.perf_counter()
     if name == "tile":
         tiled = tile_las(mosaic, folder, tile, halo)
@@ -141,10 +145,27 @@ def _descriptors(folder: Path, dask_workers: int) -> dict:
     if client is not None:
         client.close()
         cluster.close()
-    shutil.rmtree(out)
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "children_peak_rss_mb": children,
             "points_in_tiles": embedding.points, "columns": len(embedding.names)}
+
+
+def _clusters(folder: Path) -> dict:
+    """k-means (the clusterer's defaults) of the embedding the descriptors stage left beside the
+    tiles, tile by tile in this process; the embedding and the clusters are removed after."""
+    import shutil
+
+    from gaussianfusion_core.cluster import cluster_params
+    from gaussianfusion_core.tiled_stages import cluster_tiles
+
+    embedding, out = folder.parent / f"{folder.name}_embedding", folder.parent / f"{folder.name}_clusters"
+    started = time.perf_counter()
+    clustering = cluster_tiles(folder, embedding, out, cluster_params("kmeans"))
+    seconds = time.perf_counter() - started
+    shutil.rmtree(embedding)
+    shutil.rmtree(out)
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": clustering.points,
+            "clusters": clustering.clusters}
 
 
 def _in_fresh_process(name: str, mosaic: Path, folder: Path, tile: float, halo: float) -> dict:
@@ -163,7 +184,7 @@ def main() -> None:
     parser.add_argument("--whole-up-to", type=float, default=20, help="read the whole mosaic up to this size (M)")
     parser.add_argument("--folder", type=Path, default=None, help="where the mosaics go (default: a temporary one)")
     parser.add_argument("--stage", choices=["tile", "read tiles", "whole", "descriptors", "descriptors dask 1",
-                                            "descriptors dask 2"], help=argparse.SUPPRESS)
+                                            "descriptors dask 2", "clusters"], help=argparse.SUPPRESS)
     parser.add_argument("--mosaic", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--tiles", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -181,7 +202,7 @@ def main() -> None:
         print(f"{points:,} points: mosaic built in {built:.1f} s ({mosaic.stat().st_size / 2**20:.0f} MB)", flush=True)
         stages = ["tile", "read tiles", "descriptors"] + (["descriptors dask 1", "descriptors dask 2"]
                                                           if size in args.dask_at else []) \
-            + (["whole"] if size <= args.whole_up_to else [])
+            + ["clusters"] + (["whole"] if size <= args.whole_up_to else [])
         for name in stages:
             result = _in_fresh_process(name, mosaic, folder / f"tiles_{size:g}M", args.tile, args.halo)
             first.setdefault(name, (points, result["seconds"]))

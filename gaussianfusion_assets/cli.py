@@ -152,8 +152,12 @@ def _parser() -> argparse.ArgumentParser:
     sfm.add_argument("--seed", type=int, default=0)
     sfm.set_defaults(run=_sfm)
 
-    cluster = commands.add_parser("cluster", help="unsupervised clusters of a cloud's points, written as 'cluster'")
-    cluster.add_argument("cloud", type=Path)
+    cluster = commands.add_parser("cluster", help="unsupervised clusters of a cloud's points, written as 'cluster'; "
+                                                   "of a folder of tiles (`tile`), tile by tile over its embedding "
+                                                   "(`embed TILES`)")
+    cluster.add_argument("cloud", type=Path, help="a cloud, or a folder `gaussianfusion tile` wrote")
+    cluster.add_argument("--embedding", type=Path, metavar="FOLDER",
+                         help="of tiles: the folder `gaussianfusion embed TILES` wrote (required for tiles)")
     cluster.add_argument("--encoder", default="geometric", metavar="NAME",
                          help="any encoder of `gaussianfusion encoders` (a learned one is trained on CLOUD first)")
     cluster.add_argument("--weights", type=Path, help="a learned encoder's weights (.safetensors) instead of training")
@@ -169,7 +173,8 @@ def _parser() -> argparse.ArgumentParser:
     cluster.add_argument("--ignore-classes", default="1,7,18",
                          help="ASPRS classes left out of ARI/NMI/mIoU (comma-separated; 64+ always are)")
     cluster.add_argument("-o", "--output", type=Path, required=True,
-                         help="CLOUD with every dimension and 'cluster' (−1 noise), .laz/.las/.ply")
+                         help="CLOUD with every dimension and 'cluster' (−1 noise), .laz/.las/.ply; of tiles, "
+                              "a FOLDER of one Parquet per tile (point, cluster) and clustering.json")
     cluster.add_argument("--json", action="store_true", help="print the metrics row as JSON")
     cluster.set_defaults(run=_cluster)
 
@@ -513,6 +518,11 @@ def _cluster(args) -> int:
         options["k"] = args.k
     params = cluster_params(args.clusterer, seed=args.seed, sample_size=args.sample_size,
                             reduce_dims=args.reduce_dims, **options)
+    if args.cloud.is_dir():
+        return _cluster_tiles(args, params)
+    if args.embedding is not None:
+        raise GaussianFusionError(f"{args.cloud}: --embedding is for a folder of tiles; a cloud is embedded "
+                                  "with --encoder")
     cloud = read_cloud(args.cloud)
     with _progress_bar(args.encoder, enabled=not getattr(args, "json", False)) as progress:
         run = embed_cloud(cloud, args.encoder, weights=args.weights, progress=progress)
@@ -525,6 +535,27 @@ def _cluster(args) -> int:
     scores = f", ARI {row['ari']:.3f}, mIoU {row['miou']:.3f}" if "ari" in row else ""
     return _summarised(args, row, f"{args.output}: {len(cloud)} points in {row['clusters']} clusters "
                                   f"({row['noise %']:.1f} % noise){scores}")
+
+
+def _cluster_tiles(args, params) -> int:
+    """``cluster`` of a folder of tiles over its tiled embedding, in this process."""
+    from gaussianfusion_core.tiled_stages import cluster_tiles
+
+    if args.embedding is None:
+        raise GaussianFusionError(f"{args.cloud}: a folder of tiles is clustered over its embedding: give "
+                                  "--embedding FOLDER (from `gaussianfusion embed TILES`)")
+    if args.weights is not None:
+        raise GaussianFusionError(f"{args.cloud}: --weights does not apply to tiles (their embedding is given)")
+    started = time.perf_counter()
+    with _progress_bar(f"{args.clusterer} (tiles)", enabled=not args.json) as progress:
+        clustering = cluster_tiles(args.cloud, args.embedding, args.output, params, progress=progress)
+    seconds = time.perf_counter() - started
+    summary = {"clusterer": args.clusterer, "points": clustering.points, "tiles": len(clustering.tiles),
+               "clusters": clustering.clusters, "noise %": clustering.noise_percent, "seconds": seconds,
+               **{key: clustering.chosen[key] for key in ("k", "eps", "min_cluster_size") if key in clustering.chosen}}
+    return _summarised(args, summary, f"{args.output}: {clustering.points} points in {clustering.clusters} clusters "
+                                      f"({clustering.noise_percent:.1f} % noise) by {args.clusterer} in "
+                                      f"{len(clustering.tiles)} tiles in {seconds:.1f} s")
 
 
 def _name_value(text: str, option: str) -> tuple[str, object]:

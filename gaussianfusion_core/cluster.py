@@ -39,10 +39,11 @@ FIRST_USER_CLASS = 64
 @dataclass(frozen=True)
 class ClustererSpec:
     """A registry entry: ``name``, a one-line ``summary``, ``params`` (its parameters dataclass, with
-    constraints) and ``fit(features, fitted, params, rng, chosen) → (N,) labels`` — ``features``
-    (N, F) every point, ``fitted`` the sample it is fitted on, ``params`` the ``ClusterParams`` of
-    the run (``params.settings`` an instance of ``params``), ``chosen`` a dict it records its
-    choices in."""
+    constraints) and ``fit(fitted, params, rng, chosen) → assign`` — ``fitted`` (S, F) the sample
+    it is fitted on, ``params`` the ``ClusterParams`` of the run (``params.settings`` an instance
+    of ``params``), ``chosen`` a dict it records its choices in; ``assign(features (N, F)) → (N,)
+    int32 labels`` labels any points, each on its own (picklable, e.g. ``NearestReference``: a
+    whole cloud at once, or tile by tile)."""
 
     name: str
     summary: str
@@ -191,16 +192,23 @@ def cluster(features: np.ndarray, xyz: np.ndarray, params: ClusterParams | None 
     if not np.isfinite(features).all():
         raise InputError(None, "features hold NaN or infinite values (standardise them first)")
     rng = np.random.default_rng(params.seed)
-    sample = np.sort(rng.choice(len(features), min(params.sample_size, len(features)), replace=False))
+    sample = fitting_sample(len(features), params, rng)
     chosen: dict = {"sample_points": int(len(sample))}
     if np.ptp(features[sample], axis=0).max() == 0:  # constant features: one cluster, said so
         chosen["note"] = "constant features: every point in one cluster"
         return Clustering(np.zeros(len(features), dtype=np.int32), chosen)
     features = reduced(features, sample, params.reduce_dims, params.seed, chosen)
-    labels = CLUSTERERS[params.method].fit(features, features[sample], params, rng, chosen)
+    labels = CLUSTERERS[params.method].fit(features[sample], params, rng, chosen)(features)
     if params.regularise_k > 1:
         labels = spatial_vote(xyz, labels, params.regularise_k, neighbours)
     return Clustering(relabelled(labels), chosen)
+
+
+def fitting_sample(points: int, params: ClusterParams, rng: np.random.Generator) -> np.ndarray:
+    """The sorted numbers of the ``params.sample_size`` points (of ``points``) a clusterer is fitted
+    on, drawn from ``rng`` (seeded by ``params.seed``): a point's number is its row in the cloud,
+    or in the source file for a tiled one, so both draw the same sample."""
+    return np.sort(rng.choice(points, min(params.sample_size, points), replace=False))
 
 
 def reduced(features: np.ndarray, sample: np.ndarray, dims: int, seed: int, chosen: dict) -> np.ndarray:
@@ -209,18 +217,25 @@ def reduced(features: np.ndarray, sample: np.ndarray, dims: int, seed: int, chos
     neighbour searches stop working in hundreds of dimensions (HDBSCAN's documentation advises
     reducing first): on the IGN tile, HDBSCAN on a 256-column embedding took 220 s, on its first 32
     components 11 s with the same ARI."""
-    if not 0 < dims < features.shape[1]:
-        return features
+    pca = reduction(features[sample], dims, seed, chosen)
+    return features if pca is None else pca.transform(features).astype(np.float32)
+
+
+def reduction(fitted: np.ndarray, dims: int, seed: int, chosen: dict):
+    """The PCA (scikit-learn's, seeded) of ``reduced`` fitted on ``fitted`` (S, F), or None when
+    F ≤ ``dims`` or ``dims`` is 0; ``chosen`` records the dimensions and variance kept."""
+    if not 0 < dims < fitted.shape[1]:
+        return None
     from sklearn.decomposition import PCA
 
-    pca = PCA(dims, random_state=seed).fit(features[sample])
+    pca = PCA(dims, random_state=seed).fit(fitted)
     chosen.update(reduced_dims=dims, reduced_variance=float(pca.explained_variance_ratio_.sum()))
-    return pca.transform(features).astype(np.float32)
+    return pca
 
 
 @clusterer("kmeans", KMeansParams, "k-means, K by inertia elbow and silhouette; every point to its nearest centroid")
 @kmeans_threads()  # every fit of the K sweep
-def _kmeans(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.ndarray:
+def _kmeans(fitted, params: ClusterParams, rng, chosen: dict) -> "NearestReference":
     from sklearn.cluster import KMeans
 
     settings: KMeansParams = params.settings
@@ -245,11 +260,11 @@ def _kmeans(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.nd
             chosen.update(k_elbow=low + elbow, k_silhouette=best, silhouette_by_k=silhouettes, inertia_by_k=inertias)
             model = models[k]
     chosen["k"] = int(model.n_clusters)
-    return _nearest_centroid(features, model.cluster_centers_)
+    return NearestReference(model.cluster_centers_, np.arange(model.n_clusters, dtype=np.int32))
 
 
 @clusterer("dbscan", DBSCANParams, "DBSCAN, eps at the knee of the k-distance curve; others to the nearest core point")
-def _dbscan(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.ndarray:
+def _dbscan(fitted, params: ClusterParams, rng, chosen: dict) -> "NearestReference":
     from scipy.spatial import cKDTree
     from sklearn.cluster import DBSCAN
 
@@ -264,15 +279,11 @@ def _dbscan(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.nd
     model = DBSCAN(eps=eps, min_samples=settings.min_samples, n_jobs=-1).fit(fitted)
     chosen.update(eps=eps, min_samples=settings.min_samples)
     core = model.core_sample_indices_
-    labels = np.full(len(features), -1, dtype=np.int32)
-    if len(core):
-        nearest, distance = _nearest(fitted[core], features, with_distance=True)
-        labels = np.where(distance <= eps, model.labels_[core][nearest], -1).astype(np.int32)
-    return labels
+    return NearestReference(fitted[core], model.labels_[core].astype(np.int32), within=eps)
 
 
 @clusterer("hdbscan", HDBSCANParams, "HDBSCAN; every point takes the label of its nearest fitted point")
-def _hdbscan(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.ndarray:
+def _hdbscan(fitted, params: ClusterParams, rng, chosen: dict) -> "NearestReference":
     import hdbscan
 
     settings: HDBSCANParams = params.settings
@@ -282,7 +293,7 @@ def _hdbscan(features, fitted, params: ClusterParams, rng, chosen: dict) -> np.n
     model = hdbscan.HDBSCAN(min_cluster_size=size, min_samples=min(settings.min_samples, len(fitted) - 1),
                             prediction_data=True, core_dist_n_jobs=1).fit(fitted)
     chosen.update(min_cluster_size=size, min_samples=settings.min_samples)
-    return model.labels_.astype(np.int32)[_nearest(fitted, features)]
+    return NearestReference(fitted, model.labels_.astype(np.int32))
 
 
 def knee(curve: np.ndarray, decreasing: bool) -> int:
@@ -327,22 +338,39 @@ def relabelled(labels: np.ndarray) -> np.ndarray:
     kept = labels >= 0
     if kept.any():
         codes, inverse, counts = np.unique(labels[kept], return_inverse=True, return_counts=True)
-        rank = np.empty(len(codes), dtype=np.int32)
-        rank[np.lexsort((codes, -counts))] = np.arange(len(codes))
-        out[kept] = rank[inverse]
+        out[kept] = size_ranks(codes, counts)[inverse]
     return out
 
 
-def _nearest_centroid(features: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    return _nearest(centres, features).astype(np.int32)
+def size_ranks(codes: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(C,) int32: each label of ``codes`` (C,) renumbered by decreasing ``counts`` (C,), ties by
+    code (``relabelled``'s numbering, from counts however they were gathered)."""
+    rank = np.empty(len(codes), dtype=np.int32)
+    rank[np.lexsort((codes, -counts))] = np.arange(len(codes))
+    return rank
 
 
-def _nearest(reference: np.ndarray, query: np.ndarray, with_distance: bool = False):
-    """Index (and distance) of each query row's nearest reference row; multi-threaded KD-tree."""
-    from scipy.spatial import cKDTree
+@dataclass(frozen=True)
+class NearestReference:
+    """A fitted clusterer's ``assign``: each point takes the label of its nearest ``reference`` row (R, F) —
+    ``labels`` (R,) int32 — or noise (−1) when that row lies farther than ``within`` (feature
+    units; None: no limit) or there is none. k-means' centroids, DBSCAN's core samples within eps,
+    HDBSCAN's fitted points."""
 
-    distance, index = cKDTree(reference).query(query, k=1, workers=-1)
-    return (index, distance) if with_distance else index
+    reference: np.ndarray
+    labels: np.ndarray
+    within: float | None = None
+
+    def __call__(self, features: np.ndarray) -> np.ndarray:
+        """(N,) int32 labels of ``features`` (N, F); a multi-threaded KD-tree query."""
+        from scipy.spatial import cKDTree
+
+        if not len(self.reference):
+            return np.full(len(features), -1, dtype=np.int32)
+        distance, index = cKDTree(self.reference).query(features, k=1, workers=-1)
+        labels = self.labels[index]
+        return labels if self.within is None else np.where(distance <= self.within, labels, -1).astype(np.int32)
+
 
 
 def _silhouette(features: np.ndarray, labels: np.ndarray) -> float:
@@ -373,40 +401,103 @@ def scored_classes(classes: np.ndarray, ignore: tuple[int, ...] = IGNORED_CLASSE
     return ~np.isin(classes, ignore) & (classes < FIRST_USER_CLASS)
 
 
+@dataclass(frozen=True)
+class Contingency:
+    """Points counted by (cluster, class): ``clusters`` (C,) and ``classes`` (K,) their codes,
+    ascending (noise −1 among the clusters), ``counts`` (C, K) int64. Tables of disjoint sets of
+    points add up (``merged``), so scores against classes are exact tile by tile too."""
+
+    clusters: np.ndarray
+    classes: np.ndarray
+    counts: np.ndarray
+
+    @classmethod
+    def of(cls, labels: np.ndarray, classes: np.ndarray, ignore: tuple[int, ...] = IGNORED_CLASSES) -> "Contingency":
+        """The table of the points of scored classes (``scored_classes``): ``labels`` (N,), ``classes`` (N,)."""
+        scored = scored_classes(classes, ignore)
+        cluster_codes, cluster_index = np.unique(np.asarray(labels)[scored], return_inverse=True)
+        class_codes, class_index = np.unique(np.asarray(classes)[scored], return_inverse=True)
+        counts = np.zeros((len(cluster_codes), len(class_codes)), dtype=np.int64)
+        np.add.at(counts, (cluster_index, class_index), 1)
+        return cls(cluster_codes, class_codes, counts)
+
+    def merged(self, other: "Contingency") -> "Contingency":
+        clusters, classes = np.union1d(self.clusters, other.clusters), np.union1d(self.classes, other.classes)
+        counts = np.zeros((len(clusters), len(classes)), dtype=np.int64)
+        for table in (self, other):
+            counts[np.ix_(np.searchsorted(clusters, table.clusters), np.searchsorted(classes, table.classes))] += table.counts
+        return Contingency(clusters, classes, counts)
+
+
 def external_metrics(labels: np.ndarray, classes: np.ndarray, ignore: tuple[int, ...] = IGNORED_CLASSES) -> dict:
     """ARI, NMI, and OA / mIoU after Hungarian (one-to-one) and majority (many-to-one) matching,
     over the points of scored classes; noise points are never matched (they count as wrong)."""
-    from scipy.optimize import linear_sum_assignment
-    from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
+    return contingency_metrics(Contingency.of(labels, classes, ignore))
 
-    scored = scored_classes(classes, ignore)
-    labels, classes = np.asarray(labels)[scored], np.asarray(classes)[scored]
-    if not len(labels):
+
+def contingency_metrics(table: Contingency) -> dict:
+    """``external_metrics`` from the (cluster, class) counts alone: ARI (Hubert and Arabie's, from
+    pair counts), NMI (scikit-learn's, arithmetic mean of the entropies), OA and mIoU (a class's
+    IoU: its points matched to it over its points plus those matched to it)."""
+    from scipy.optimize import linear_sum_assignment
+    from sklearn.metrics import mutual_info_score
+
+    counts = table.counts
+    total = int(counts.sum())
+    if not total:
         raise InputError(None, "no point of a scored class: nothing to compare the clusters with")
-    class_codes, class_index = np.unique(classes, return_inverse=True)
-    cluster_codes, cluster_index = np.unique(labels, return_inverse=True)
-    contingency = np.zeros((len(cluster_codes), len(class_codes)), dtype=np.int64)
-    np.add.at(contingency, (cluster_index, class_index), 1)
-    matchable = contingency.copy()
-    matchable[cluster_codes < 0] = 0  # noise matches no class
+    result = {"ari": _adjusted_rand(counts), "nmi": _normalised_mutual_information(counts, mutual_info_score),
+              "scored_points": total, "scored_classes": [int(c) for c in table.classes]}
+    matchable = counts.copy()
+    matchable[table.clusters < 0] = 0  # noise matches no class
     rows, cols = linear_sum_assignment(-matchable)
-    hungarian = np.full(len(cluster_codes), -1)
+    hungarian = np.full(len(table.clusters), -1)
     hungarian[rows] = cols
-    majority = np.where(cluster_codes >= 0, matchable.argmax(axis=1), -1)
-    result = {"ari": float(adjusted_rand_score(classes, labels)),
-              "nmi": float(normalized_mutual_info_score(classes, labels)),
-              "scored_points": int(len(labels)), "scored_classes": [int(c) for c in class_codes]}
+    majority = np.where(table.clusters >= 0, matchable.argmax(axis=1), -1)
+    truth = counts.sum(axis=0)
     for name, mapping in (("hungarian", hungarian), ("majority", majority)):
-        predicted = mapping[cluster_index]
-        result[f"oa_{name}"] = float(np.mean(predicted == class_index))
-        result[f"miou_{name}"] = float(np.mean([_iou(predicted, class_index, c) for c in range(len(class_codes))]))
+        matched = np.zeros(len(table.classes), dtype=np.int64)       # points matched to each class …
+        hits = np.zeros(len(table.classes), dtype=np.int64)          # … and of it
+        mapped = mapping >= 0
+        np.add.at(matched, mapping[mapped], counts[mapped].sum(axis=1))
+        np.add.at(hits, mapping[mapped], counts[mapped, mapping[mapped]])
+        union = matched + truth - hits
+        result[f"oa_{name}"] = float(hits.sum() / total)
+        result[f"miou_{name}"] = float(np.mean(np.where(union > 0, hits / np.maximum(union, 1), 0.0)))
     result["miou"] = result["miou_hungarian"]
     return result
 
 
-def _iou(predicted: np.ndarray, truth: np.ndarray, code: int) -> float:
-    union = np.sum((predicted == code) | (truth == code))
-    return float(np.sum((predicted == code) & (truth == code)) / union) if union else 0.0
+def _adjusted_rand(counts: np.ndarray) -> float:
+    """ARI of a contingency table (as scikit-learn's ``adjusted_rand_score``: 1.0 when both
+    partitions are one cluster each, or every point its own)."""
+    def pairs(values):
+        values = values.astype(np.float64)
+        return float(np.sum(values * (values - 1) / 2))
+
+    n = counts.sum()
+    if counts.shape[0] == counts.shape[1] == 1 or (counts.shape[0] == counts.shape[1] == n):
+        return 1.0
+    index, rows, columns = pairs(counts), pairs(counts.sum(axis=1)), pairs(counts.sum(axis=0))
+    expected = rows * columns / (n * (n - 1) / 2)
+    maximum = (rows + columns) / 2
+    return float((index - expected) / (maximum - expected)) if maximum != expected else 1.0
+
+
+def _normalised_mutual_information(counts: np.ndarray, mutual_info_score) -> float:
+    """NMI of a contingency table (as scikit-learn's ``normalized_mutual_info_score``, arithmetic)."""
+    if counts.shape[0] == counts.shape[1] == 1:
+        return 1.0
+
+    def entropy(values):
+        p = values[values > 0] / values.sum()
+        return float(-np.sum(p * np.log(p)))
+
+    classes, clusters = entropy(counts.sum(axis=0)), entropy(counts.sum(axis=1))
+    mutual = float(mutual_info_score(None, None, contingency=counts))
+    if classes == 0 or clusters == 0:
+        return 1.0 if classes == clusters else 0.0
+    return mutual / max((classes + clusters) / 2, np.finfo(np.float64).eps)
 
 
 def seed_agreement(labelings: dict[int, np.ndarray]) -> dict[str, float]:

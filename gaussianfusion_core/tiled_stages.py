@@ -13,6 +13,18 @@ use: the ground's reach (``DescriptorParams.ground_reach``, checked before any w
 point's k nearest neighbours (checked per tile: a point whose k-th neighbour lies farther than
 the halo's edge fails the stage, naming the tile and the halo it needs).
 
+Clusters (``cluster_tiles``, over a tiled embedding): the clusterer is fitted once, on the same
+seeded sample of point numbers as a whole cloud's (``cluster.fitting_sample``, gathered from the
+tiles); every tile's points are then labelled on their own (``NearestReference``), the spatial
+vote of each tile's points reads its halo's labels from the tiles they belong to (checked like the
+descriptors: a point whose k-th spatial neighbour lies past the halo's edge fails the stage), and
+the labels are renumbered by the flight's cluster sizes (``cluster.size_ranks``); the scores
+against the tiles' classes add up each tile's (cluster, class) counts (``cluster.Contingency``),
+so they are the whole flight's exactly. Without PCA
+(embeddings no wider than ``reduce_dims``) every point gets the whole cloud's label but where its
+k nearest spatial neighbours tie; with it, the fitted sample is projected on its own, which can
+move float32 rounding.
+
 Tiles run here or on any ``concurrent.futures.Executor`` (``tiles.map_tiles``: Dask distributed's
 ``Client.get_executor()`` from ``gaussianfusion_assets.resources.TileWorkers``); their files
 must then be on a filesystem every worker reads.
@@ -28,6 +40,18 @@ from pathlib import Path
 
 import numpy as np
 
+from gaussianfusion_core.cluster import (
+    CLUSTERERS,
+    IGNORED_CLASSES,
+    ClusterParams,
+    Contingency,
+    NearestReference,
+    contingency_metrics,
+    fitting_sample,
+    reduction,
+    size_ranks,
+    spatial_vote,
+)
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.features import (
     DESCRIPTORS,
@@ -46,6 +70,8 @@ from gaussianfusion_core.tiles import map_tiles
 EMBEDDING_INDEX = "embedding.json"
 #: The column of each tile's Parquet that numbers its points in the source file.
 POINT_COLUMN = "point"
+#: The index of a tiled clustering, in its folder; each tile's labels' column.
+CLUSTERING_INDEX, CLUSTER_COLUMN = "clustering.json", "cluster"
 
 
 @dataclass(frozen=True)
@@ -126,11 +152,7 @@ def load_tiled_embedding(folder: str | Path):
     import pandas as pd
 
     folder = Path(folder)
-    index = folder / EMBEDDING_INDEX
-    if not index.is_file():
-        raise InputError(index, "no tiled embedding index (run embed_tiles first)")
-    data = json.loads(index.read_text())
-    embedding = TiledEmbedding(**{key: tuple(value) if isinstance(value, list) else value for key, value in data.items()})
+    embedding = _tiled_embedding_index(folder)
     table = pd.concat([pd.read_parquet(folder / embedding.file_name(tile)) for tile in embedding.tiles])
     return embedding, table.sort_values(POINT_COLUMN, kind="stable").reset_index(drop=True)
 
@@ -155,3 +177,190 @@ def _check_neighbourhoods(own: np.ndarray, reach: np.ndarray, tiled: TiledFile, 
         raise InputError(None, f"tile {tile}: {int(short.sum())} points have their {k} nearest neighbours "
                                f"farther than the halo reaches (up to {float(reach[short].max()):.2f} away; "
                                f"halo {halo:g}): cut the file again with a wider halo")
+
+
+@dataclass(frozen=True)
+class TiledClustering:
+    """A per-tile clustering: ``method``, its ``params`` (the ``ClusterParams`` as a dict), what the
+    clusterer ``chosen`` (K, eps, …), the tiles (``clusters_<tile>.parquet``: ``POINT_COLUMN`` and
+    ``CLUSTER_COLUMN``, int32, −1 noise, one row per point of the tile's own), the points in all,
+    the ``clusters``, the ``noise_percent`` and ``scores`` against the tiles' ASPRS classes
+    (``cluster.external_metrics``' ARI, NMI, OA, mIoU; None without a classification)."""
+
+    method: str
+    params: dict
+    chosen: dict
+    tiles: tuple[int, ...]
+    points: int
+    clusters: int
+    noise_percent: float
+    scores: dict | None = None
+
+    @staticmethod
+    def file_name(tile: int) -> str:
+        return f"clusters_{tile}.parquet"
+
+
+def cluster_tiles(tiles_folder: str | Path, embedding_folder: str | Path, folder: str | Path,
+                  params: ClusterParams = ClusterParams(), executor: Executor | None = None,
+                  progress: Progress | None = None, ignore: tuple[int, ...] = IGNORED_CLASSES) -> TiledClustering:
+    """Cluster every point of a tiled embedding (``embed_tiles``' ``embedding_folder`` of the tiled
+    file in ``tiles_folder``) with ``params``, written per tile into ``folder`` with
+    ``clustering.json`` (an earlier ``folder`` stays until the new one is whole), scored against
+    the tiles' classes but those of ``ignore`` (each tile's (cluster, class) counts, added up).
+    ``progress`` hears stage ``tiles`` per pass."""
+    tiles_folder, embedding_folder, folder = Path(tiles_folder), Path(embedding_folder), Path(folder)
+    tiled = load_tiled(tiles_folder)
+    embedding = _tiled_embedding_index(embedding_folder)
+    if embedding.points != tiled.points:
+        raise InputError(embedding_folder / EMBEDDING_INDEX, f"an embedding of {embedding.points} points for a "
+                                                             f"tiled file of {tiled.points}")
+    rng = np.random.default_rng(params.seed)
+    sample = fitting_sample(embedding.points, params, rng)
+    parts = map_tiles(sample_rows, [(embedding_folder, tile, embedding.names, sample) for tile in embedding.tiles],
+                      executor, progress)
+    numbers = np.concatenate([part[0] for part in parts])
+    fitted = np.concatenate([part[1] for part in parts])[np.argsort(numbers, kind="stable")]
+    chosen: dict = {"sample_points": int(len(sample))}
+    if np.ptp(fitted, axis=0).max() == 0:
+        chosen["note"] = "constant features: every point in one cluster"
+        assign, pca = NearestReference(fitted[:1], np.zeros(1, dtype=np.int32)), None
+    else:
+        pca = reduction(fitted, params.reduce_dims, params.seed, chosen)
+        fitted = fitted if pca is None else pca.transform(fitted).astype(np.float32)
+        assign = CLUSTERERS[params.method].fit(fitted, params, rng, chosen)
+    with atomic_folder(folder) as staging:
+        map_tiles(assign_tile, [(embedding_folder, tile, embedding.names, pca, assign, staging)
+                                for tile in embedding.tiles], executor, progress)
+        vote = params.regularise_k if params.regularise_k > 1 and "note" not in chosen else 0
+        tables = map_tiles(vote_tile, [(tiles_folder, tiled, tile, vote, staging, ignore)
+                                       for tile in embedding.tiles], executor, progress)
+        counted = [np.unique(np.load(_labels_path(staging, tile)), return_counts=True) for tile in embedding.tiles]
+        codes = np.unique(np.concatenate([codes for codes, _ in counted]))
+        counts = np.zeros(len(codes), dtype=np.int64)
+        for tile_codes, tile_counts in counted:
+            np.add.at(counts, np.searchsorted(codes, tile_codes), tile_counts)
+        clustered = codes >= 0
+        ranks = size_ranks(codes[clustered], counts[clustered])
+        map_tiles(write_tile_labels, [(staging, tile, codes[clustered], ranks) for tile in embedding.tiles],
+                  executor, progress)
+        scored = [table for table in tables if table is not None and table.counts.sum()]
+        scores = contingency_metrics(functools.reduce(Contingency.merged, scored)) if scored else None
+        result = TiledClustering(params.method, _as_json(asdict(params)), _as_json(chosen), embedding.tiles,
+                                 embedding.points, int(clustered.sum()),
+                                 float(100 * counts[~clustered].sum() / max(embedding.points, 1)), _as_json(scores))
+        (staging / CLUSTERING_INDEX).write_text(json.dumps(asdict(result), indent=1))
+    return result
+
+
+def sample_rows(embedding_folder: Path, tile: int, names: tuple[str, ...],
+                sample: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of one tile's embedding whose point numbers are in ``sample`` (sorted): their
+    numbers (n,) and float32 values (n, F)."""
+    import pandas as pd
+
+    table = pd.read_parquet(embedding_folder / TiledEmbedding.file_name(tile))
+    points = table[POINT_COLUMN].to_numpy()
+    position = np.minimum(np.searchsorted(sample, points), len(sample) - 1)
+    chosen = sample[position] == points
+    return points[chosen], table[list(names)].to_numpy(np.float32)[chosen]
+
+
+def assign_tile(embedding_folder: Path, tile: int, names: tuple[str, ...], pca, assign: NearestReference,
+                staging: Path) -> None:
+    """One tile's points labelled by the fitted clusterer (on ``pca``'s components when given),
+    saved under ``staging`` with their point numbers, in the embedding's row order."""
+    import pandas as pd
+
+    table = pd.read_parquet(embedding_folder / TiledEmbedding.file_name(tile))
+    features = table[list(names)].to_numpy(np.float32)
+    features = features if pca is None else pca.transform(features).astype(np.float32)
+    np.save(staging / f"labels_{tile}.npy", assign(features))
+    np.save(staging / f"points_{tile}.npy", table[POINT_COLUMN].to_numpy())
+
+
+def vote_tile(tiles_folder: Path, tiled: TiledFile, tile: int, k: int, staging: Path,
+              ignore: tuple[int, ...] = IGNORED_CLASSES) -> Contingency | None:
+    """One tile's spatial vote (``cluster.spatial_vote`` over its k nearest neighbours in tile +
+    halo, the halo's labels read from the tiles that own them; k = 0: none), its labels replaced by
+    the voted; returns its own points' (cluster, class) counts (None without a classification).
+    The counts are of the labels before the flight-wide renumbering, which no score depends on."""
+    from scipy.spatial import cKDTree
+
+    cloud, interior, numbers = read_tile(tiles_folder, tiled, tile)
+    labels = np.full(len(cloud), -1, dtype=np.int32)
+    labels[interior] = _labels_of(staging, tile, numbers[interior])
+    classes = cloud.attrs.get("classification")
+    if not k:
+        return None if classes is None else Contingency.of(labels[interior], np.asarray(classes)[interior], ignore)
+    owners = tiled.grid.tile_of(cloud.xyz[:, :2])
+    for owner in np.unique(owners[~interior]):
+        held = owners == owner
+        labels[held] = _labels_of(staging, int(owner), numbers[held])
+    k = min(k, len(cloud))
+    distance, neighbours = cKDTree(cloud.xyz).query(cloud.xyz, k=k, workers=-1)
+    neighbours, distance = neighbours.reshape(len(cloud), k), distance.reshape(len(cloud), k)
+    _check_neighbourhoods(cloud.xyz[interior], distance[interior, -1], tiled, tile, k)
+    voted = spatial_vote(cloud.xyz, labels, k, neighbours.astype(np.int32))[interior]
+    np.save(staging / f"voted_{tile}.npy", voted)
+    return None if classes is None else Contingency.of(voted, np.asarray(classes)[interior], ignore)
+
+
+def write_tile_labels(staging: Path, tile: int, codes: np.ndarray, ranks: np.ndarray) -> None:
+    """One tile's final labels (renumbered: ``codes`` → ``ranks``, noise −1) as Parquet with its
+    point numbers; its working files removed."""
+    import pandas as pd
+
+    labels = np.load(_labels_path(staging, tile))
+    final = np.full(len(labels), -1, dtype=np.int32)
+    kept = labels >= 0
+    final[kept] = ranks[np.searchsorted(codes, labels[kept])]
+    pd.DataFrame({POINT_COLUMN: np.load(staging / f"points_{tile}.npy"), CLUSTER_COLUMN: final}).to_parquet(
+        staging / TiledClustering.file_name(tile), index=False)
+    for name in (f"labels_{tile}.npy", f"points_{tile}.npy", f"voted_{tile}.npy"):
+        (staging / name).unlink(missing_ok=True)
+
+
+def load_tiled_clustering(folder: str | Path):
+    """A tiled clustering read whole (for files that fit in memory, and tests): its index and the
+    (N, 2) DataFrame of every point's number and cluster, in source order."""
+    import pandas as pd
+
+    folder = Path(folder)
+    index = folder / CLUSTERING_INDEX
+    if not index.is_file():
+        raise InputError(index, "no tiled clustering index (run cluster_tiles first)")
+    data = json.loads(index.read_text())
+    clustering = TiledClustering(**{**data, "tiles": tuple(data["tiles"])})
+    table = pd.concat([pd.read_parquet(folder / clustering.file_name(tile)) for tile in clustering.tiles])
+    return clustering, table.sort_values(POINT_COLUMN, kind="stable").reset_index(drop=True)
+
+
+def _labels_path(staging: Path, tile: int) -> Path:
+    """A tile's labels as they stand: voted when the vote ran, else as assigned."""
+    voted = staging / f"voted_{tile}.npy"
+    return voted if voted.is_file() else staging / f"labels_{tile}.npy"
+
+
+def _labels_of(staging: Path, tile: int, numbers: np.ndarray) -> np.ndarray:
+    """The labels ``assign_tile`` saved for tile ``tile``, of the points numbered ``numbers``."""
+    points, labels = np.load(staging / f"points_{tile}.npy"), np.load(staging / f"labels_{tile}.npy")
+    order = np.argsort(points)
+    return labels[order[np.searchsorted(points, numbers, sorter=order)]]
+
+
+def _tiled_embedding_index(folder: Path) -> TiledEmbedding:
+    index = folder / EMBEDDING_INDEX
+    if not index.is_file():
+        raise InputError(index, "no tiled embedding index (run embed_tiles first)")
+    data = json.loads(index.read_text())
+    return TiledEmbedding(**{key: tuple(value) if isinstance(value, list) else value for key, value in data.items()})
+
+
+def _as_json(value):
+    """``value`` with what JSON cannot hold made plain: NumPy scalars and arrays, tuples, keys."""
+    if isinstance(value, dict):
+        return {str(key): _as_json(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_as_json(item) for item in value]
+    return value.item() if isinstance(value, np.generic) else value

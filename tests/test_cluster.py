@@ -92,3 +92,26 @@ def test_knee_of_a_sorted_k_distance_curve_and_relabelling_by_size():
     curve = np.concatenate([np.linspace(0.1, 0.2, 90), np.linspace(0.3, 3.0, 10)])
     assert 88 <= knee(curve, decreasing=False) <= 91
     np.testing.assert_array_equal(relabelled(np.array([5, 5, 9, 9, 9, -1])), [1, 1, 0, 0, 0, -1])
+
+
+def test_scores_from_counts_equal_scikit_learns_and_add_up_over_disjoint_parts():
+    """ARI and NMI from the (cluster, class) table against scikit-learn's on the labels, on a real
+    clustering of the IGN tile; the tables of two halves of the points merged give the same scores
+    as the whole (what tiles rely on)."""
+    from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
+
+    from gaussianfusion_core.cluster import Contingency, contingency_metrics, scored_classes
+
+    tile = read_cloud(IGN_LAZ)
+    classes = tile.attrs["classification"]
+    labels = cluster(embed(tile, "raw").values, tile.xyz, ClusterParams(method="kmeans", sample_size=5_000)).labels
+    scores = external_metrics(labels, classes)
+    scored = scored_classes(classes)
+    assert scores["ari"] == pytest.approx(adjusted_rand_score(classes[scored], labels[scored]), abs=1e-12)
+    assert scores["nmi"] == pytest.approx(normalized_mutual_info_score(classes[scored], labels[scored]), abs=1e-12)
+    half = tile.xyz[:, 0] < np.median(tile.xyz[:, 0])
+    merged = Contingency.of(labels[half], classes[half]).merged(Contingency.of(labels[~half], classes[~half]))
+    again = contingency_metrics(merged)
+    assert again.keys() == scores.keys()
+    for key, value in scores.items():
+        assert again[key] == (pytest.approx(value, abs=1e-12) if isinstance(value, float) else value), key

@@ -95,3 +95,111 @@ def test_the_embed_command_embeds_a_folder_of_tiles_and_refuses_a_learned_encode
     error = capsys.readouterr().err.strip().splitlines()
     assert len(error) == 1 and "unknown encoder 'pointnet' for tiles (use raw, geometric)" in error[0]
     assert not (tmp_path / "other").exists()
+
+
+@pytest.fixture(scope="module")
+def tiled_embedding(tiles, tmp_path_factory):
+    folder, _ = tiles
+    out = tmp_path_factory.mktemp("tiled-embedding") / "embedding"
+    embed_tiles(folder, out, "geometric", PARAMS)
+    return out
+
+
+def ambiguous_spatial_neighbourhoods(xyz: np.ndarray, k: int) -> np.ndarray:
+    """(N,) bool: points whose k-th and (k+1)-th nearest neighbours lie at the same distance, so
+    that which k vote depends on the KD-tree (the whole cloud's, or a tile's)."""
+    from scipy.spatial import cKDTree
+
+    distance = cKDTree(xyz).query(xyz, k=k + 1)[0]
+    return distance[:, k - 1] == distance[:, k]
+
+
+@pytest.mark.parametrize("method", ["kmeans", "dbscan", "hdbscan"])
+def test_tiled_clusters_equal_the_whole_clouds_clustering_of_the_same_embedding(tmp_path, tiles, tiled_embedding, method):
+    """The tiled clustering of a tiled embedding against ``cluster`` of that embedding read whole
+    (the same features, so the stage alone is compared): the same sample, fit, K or eps, and
+    every point's label after the spatial vote, renumbered alike, but where a point's 15 nearest
+    spatial neighbours tie (and the points whose votes read theirs); the scores added up over the
+    tiles equal those of the labels whole (ARI and NMI: scikit-learn's)."""
+    from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
+
+    from gaussianfusion_core.cluster import cluster, cluster_params, external_metrics
+    from gaussianfusion_core.tiled_stages import CLUSTER_COLUMN, cluster_tiles, load_tiled_clustering
+
+    folder, tiled = tiles
+    index, table = load_tiled_embedding(tiled_embedding)
+    whole = read_cloud(IGN_LAZ)
+    params = cluster_params(method, sample_size=5000, seed=3)
+    expected = cluster(table[list(index.names)].to_numpy(np.float32), whole.xyz, params)
+    written = cluster_tiles(folder, tiled_embedding, tmp_path / "clusters", params)
+    result, labels = load_tiled_clustering(tmp_path / "clusters")
+    assert result == written and result.points == len(whole) and result.tiles == index.tiles
+    np.testing.assert_array_equal(labels["point"].to_numpy(), np.arange(len(whole)))
+    assert result.clusters == expected.clusters >= 2
+    for key in ("k", "eps", "min_cluster_size", "sample_points"):
+        assert result.chosen.get(key) == expected.chosen.get(key)
+    tied = ambiguous_spatial_neighbourhoods(whole.xyz, params.regularise_k)
+    near_tie = tied | np.isin(np.arange(len(whole)),
+                              cKDTree_neighbours(whole.xyz, params.regularise_k)[tied].ravel())
+    got = labels[CLUSTER_COLUMN].to_numpy()
+    assert near_tie.mean() < 0.02
+    np.testing.assert_array_equal(got[~near_tie], expected.labels[~near_tie])
+    assert (got == expected.labels).mean() > 0.995
+    assert result.noise_percent == pytest.approx(expected.noise_percent)
+    # the scores added up from each tile's (cluster, class) counts against the whole cloud's labels'
+    truth = external_metrics(got, whole.attrs["classification"])
+    assert result.scores.keys() == truth.keys()
+    for key, value in truth.items():
+        assert result.scores[key] == (pytest.approx(value, abs=1e-12) if isinstance(value, float) else value), key
+    scored = ~np.isin(whole.attrs["classification"], (1, 7, 18)) & (whole.attrs["classification"] < 64)
+    assert result.scores["ari"] == pytest.approx(adjusted_rand_score(whole.attrs["classification"][scored],
+                                                                     got[scored]), abs=1e-12)
+    assert result.scores["nmi"] == pytest.approx(normalized_mutual_info_score(whole.attrs["classification"][scored],
+                                                                              got[scored]), abs=1e-12)
+
+
+def cKDTree_neighbours(xyz: np.ndarray, k: int) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    return cKDTree(xyz).query(xyz, k=k)[1]
+
+
+def test_a_halo_narrower_than_the_votes_neighbourhoods_is_refused_naming_the_tile_and_leaves_no_folder(tmp_path):
+    """Tiles with 0.05 m halos (the raw embedding needs none): the 15 nearest spatial neighbours of
+    the points along a border reach past it."""
+    from gaussianfusion_core.cluster import cluster_params
+    from gaussianfusion_core.tiled_stages import cluster_tiles
+
+    tile_las(IGN_LAZ, tmp_path / "tiles", SIZE, 0.05)
+    embed_tiles(tmp_path / "tiles", tmp_path / "embedding", "raw")
+    with pytest.raises(InputError, match=r"tile \d+: \d+ points have their 15 nearest neighbours farther than the "
+                                         r"halo reaches .* away; halo 0.05\)"):
+        cluster_tiles(tmp_path / "tiles", tmp_path / "embedding", tmp_path / "clusters",
+                      cluster_params("kmeans", k=4, sample_size=2000))
+    assert not (tmp_path / "clusters").exists()
+    assert not [path for path in tmp_path.iterdir() if path.name.startswith(".clusters")]
+
+
+def test_the_cluster_command_clusters_a_folder_of_tiles_over_its_embedding_and_needs_that_embedding(
+        tmp_path, tiles, tiled_embedding, capsys):
+    import json
+
+    from gaussianfusion_assets.cli import main
+    from gaussianfusion_core.cluster import cluster, cluster_params
+    from gaussianfusion_core.tiled_stages import CLUSTER_COLUMN, load_tiled_clustering
+
+    folder, _ = tiles
+    assert main(["cluster", str(folder), "--embedding", str(tiled_embedding), "--clusterer", "kmeans", "--k", "4",
+                 "--sample-size", "3000", "--seed", "5", "-o", str(tmp_path / "clusters"), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    index, table = load_tiled_embedding(tiled_embedding)
+    result, labels = load_tiled_clustering(tmp_path / "clusters")
+    whole = read_cloud(IGN_LAZ)
+    expected = cluster(table[list(index.names)].to_numpy(np.float32), whole.xyz,
+                       cluster_params("kmeans", k=4, sample_size=3000, seed=5))
+    assert summary["points"] == len(whole) and summary["clusters"] == result.clusters == 4 and summary["k"] == 4
+    assert (labels[CLUSTER_COLUMN].to_numpy() == expected.labels).mean() > 0.995
+    assert main(["cluster", str(folder), "-o", str(tmp_path / "other")]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "give --embedding FOLDER" in error[0]
+    assert not (tmp_path / "other").exists()
