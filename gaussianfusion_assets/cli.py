@@ -552,9 +552,11 @@ def _cluster_tiles(args, params) -> int:
     seconds = time.perf_counter() - started
     summary = {"clusterer": args.clusterer, "points": clustering.points, "tiles": len(clustering.tiles),
                "clusters": clustering.clusters, "noise %": clustering.noise_percent, "seconds": seconds,
-               **{key: clustering.chosen[key] for key in ("k", "eps", "min_cluster_size") if key in clustering.chosen}}
+               **{key: clustering.chosen[key] for key in ("k", "eps", "min_cluster_size") if key in clustering.chosen},
+               **{key: clustering.scores[key] for key in ("ari", "nmi", "miou") if clustering.scores}}
+    scores = f", ARI {summary['ari']:.3f}, mIoU {summary['miou']:.3f}" if clustering.scores else ""
     return _summarised(args, summary, f"{args.output}: {clustering.points} points in {clustering.clusters} clusters "
-                                      f"({clustering.noise_percent:.1f} % noise) by {args.clusterer} in "
+                                      f"({clustering.noise_percent:.1f} % noise){scores} by {args.clusterer} in "
                                       f"{len(clustering.tiles)} tiles in {seconds:.1f} s")
 
 

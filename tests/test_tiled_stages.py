@@ -198,6 +198,7 @@ def test_the_cluster_command_clusters_a_folder_of_tiles_over_its_embedding_and_n
     expected = cluster(table[list(index.names)].to_numpy(np.float32), whole.xyz,
                        cluster_params("kmeans", k=4, sample_size=3000, seed=5))
     assert summary["points"] == len(whole) and summary["clusters"] == result.clusters == 4 and summary["k"] == 4
+    assert summary["ari"] == result.scores["ari"] and summary["miou"] == result.scores["miou"]
     assert (labels[CLUSTER_COLUMN].to_numpy() == expected.labels).mean() > 0.995
     assert main(["cluster", str(folder), "-o", str(tmp_path / "other")]) == 2
     error = capsys.readouterr().err.strip().splitlines()
