@@ -25,6 +25,12 @@ so they are the whole flight's exactly. Without PCA
 k nearest spatial neighbours tie; with it, the fitted sample is projected on its own, which can
 move float32 rounding.
 
+Preparation (``prepare_tiles``): each point's statistical-outlier distance (the mean distance to
+its k nearest neighbours) and its PCA normal (``prep.local_shape``) on tile + halo, with the
+neighbourhoods checked against the halo as above; the outlier threshold (μ + multiplier·σ of
+those distances over the flight, ``prep.statistical_outliers``' rule) from moments merged over
+the tiles.
+
 Tiles run here or on any ``concurrent.futures.Executor`` (``tiles.map_tiles``: Dask distributed's
 ``Client.get_executor()`` from ``gaussianfusion_assets.resources.TileWorkers``); their files
 must then be on a filesystem every worker reads.
@@ -62,6 +68,7 @@ from gaussianfusion_core.features import (
     standardised,
 )
 from gaussianfusion_core.io.atomic import atomic_folder
+from gaussianfusion_core.prep import check_cloud, local_shape
 from gaussianfusion_core.io.las_tiles import INDEX_NAME, TiledFile, load_tiled, read_tile
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.tiles import map_tiles
@@ -72,6 +79,8 @@ EMBEDDING_INDEX = "embedding.json"
 POINT_COLUMN = "point"
 #: The index of a tiled clustering, in its folder; each tile's labels' column.
 CLUSTERING_INDEX, CLUSTER_COLUMN = "clustering.json", "cluster"
+#: The index of a tiled preparation, in its folder.
+PREPARATION_INDEX = "preparation.json"
 
 
 @dataclass(frozen=True)
@@ -364,3 +373,101 @@ def _as_json(value):
     if isinstance(value, (list, tuple, np.ndarray)):
         return [_as_json(item) for item in value]
     return value.item() if isinstance(value, np.generic) else value
+
+
+@dataclass(frozen=True)
+class TiledPreparation:
+    """A per-tile preparation: its settings (``normals_k``, ``outlier_k``, ``multiplier``,
+    ``towards``), the flight's outlier ``threshold`` (mean neighbour distance, CRS units), the
+    tiles (``prepared_<tile>.parquet``: ``POINT_COLUMN``, ``outlier`` bool, ``normal_x/y/z``
+    float32, one row per point of the tile's own), the points and the ``outliers`` in all."""
+
+    normals_k: int
+    outlier_k: int
+    multiplier: float
+    towards: tuple[float, float, float] | None
+    threshold: float
+    tiles: tuple[int, ...]
+    points: int
+    outliers: int
+
+    @staticmethod
+    def file_name(tile: int) -> str:
+        return f"prepared_{tile}.parquet"
+
+
+def prepare_tiles(tiles_folder: str | Path, folder: str | Path, normals_k: int = 20, outlier_k: int = 8,
+                  multiplier: float = 3.0, towards: np.ndarray | None = None, executor: Executor | None = None,
+                  progress: Progress | None = None) -> TiledPreparation:
+    """The statistical outliers (``prep.statistical_outliers`` with ``outlier_k``, ``multiplier``)
+    and PCA normals (``prep.estimate_normals`` with ``normals_k``, towards the absolute position
+    ``towards`` (3,) or +Z) of every point of the tiled file in ``tiles_folder``, written per tile
+    into ``folder`` with ``preparation.json`` (an earlier ``folder`` stays until the new one is
+    whole). ``progress`` hears stage ``tiles`` per pass."""
+    tiles_folder, folder = Path(tiles_folder), Path(folder)
+    tiled = load_tiled(tiles_folder)
+    tiles = [entry.tile for entry in tiled.tiles if entry.interior]
+    towards = None if towards is None else tuple(float(value) for value in towards)
+    with atomic_folder(folder) as staging:
+        moments = map_tiles(tile_shape, [(tiles_folder, tiled, tile, normals_k, outlier_k, towards, staging)
+                                         for tile in tiles], executor, progress)
+        merged = functools.reduce(ColumnMoments.merged, moments)
+        threshold = float(merged.mean[0] + multiplier * merged.std[0])
+        outliers = map_tiles(write_prepared_tile, [(staging, tile, threshold) for tile in tiles], executor, progress)
+        result = TiledPreparation(normals_k, outlier_k, float(multiplier), towards, threshold, tuple(tiles),
+                                  tiled.points, int(sum(outliers)))
+        (staging / PREPARATION_INDEX).write_text(json.dumps(asdict(result), indent=1))
+    return result
+
+
+def tile_shape(tiles_folder: Path, tiled: TiledFile, tile: int, normals_k: int, outlier_k: int,
+               towards: tuple[float, float, float] | None, staging: Path) -> ColumnMoments:
+    """Pass one for one tile: its own points' mean distance to their ``outlier_k`` neighbours and
+    their normals, on tile + halo, saved under ``staging`` with their numbers; returns the
+    distances' moments."""
+    from scipy.spatial import cKDTree
+
+    cloud, interior, numbers = read_tile(tiles_folder, tiled, tile)
+    reach_k = max(normals_k, outlier_k + 1)
+    check_cloud(cloud, reach_k, f"tile {tile} with its halo")
+    own = np.flatnonzero(interior)
+    tree = cKDTree(cloud.xyz)
+    distance = tree.query(cloud.xyz[own], k=reach_k, workers=-1)[0].reshape(len(own), reach_k)
+    _check_neighbourhoods(cloud.xyz[own], distance[:, -1], tiled, tile, reach_k)
+    mean_distance = distance[:, 1:outlier_k + 1].mean(axis=1)
+    normals = local_shape(cloud, normals_k, None if towards is None else np.asarray(towards), tree, own).normals
+    np.save(staging / f"points_{tile}.npy", numbers[own])
+    np.save(staging / f"distance_{tile}.npy", mean_distance)
+    np.save(staging / f"normals_{tile}.npy", normals.astype(np.float32))
+    return ColumnMoments.of({"mean_distance": mean_distance})
+
+
+def write_prepared_tile(staging: Path, tile: int, threshold: float) -> int:
+    """Pass two for one tile: its points flagged against the flight's threshold, as Parquet with
+    their normals; returns its outliers."""
+    import pandas as pd
+
+    outlier = np.load(staging / f"distance_{tile}.npy") > threshold
+    normals = np.load(staging / f"normals_{tile}.npy")
+    pd.DataFrame({POINT_COLUMN: np.load(staging / f"points_{tile}.npy"), "outlier": outlier,
+                  "normal_x": normals[:, 0], "normal_y": normals[:, 1], "normal_z": normals[:, 2]}).to_parquet(
+        staging / TiledPreparation.file_name(tile), index=False)
+    for name in (f"points_{tile}.npy", f"distance_{tile}.npy", f"normals_{tile}.npy"):
+        (staging / name).unlink()
+    return int(outlier.sum())
+
+
+def load_tiled_preparation(folder: str | Path):
+    """A tiled preparation read whole (for files that fit in memory, and tests): its index and the
+    DataFrame of every point's number, outlier flag and normal, in source order."""
+    import pandas as pd
+
+    folder = Path(folder)
+    index = folder / PREPARATION_INDEX
+    if not index.is_file():
+        raise InputError(index, "no tiled preparation index (run prepare_tiles first)")
+    data = json.loads(index.read_text())
+    towards = None if data["towards"] is None else tuple(data["towards"])
+    preparation = TiledPreparation(**{**data, "towards": towards, "tiles": tuple(data["tiles"])})
+    table = pd.concat([pd.read_parquet(folder / preparation.file_name(tile)) for tile in preparation.tiles])
+    return preparation, table.sort_values(POINT_COLUMN, kind="stable").reset_index(drop=True)

@@ -204,3 +204,36 @@ def test_the_cluster_command_clusters_a_folder_of_tiles_over_its_embedding_and_n
     error = capsys.readouterr().err.strip().splitlines()
     assert len(error) == 1 and "give --embedding FOLDER" in error[0]
     assert not (tmp_path / "other").exists()
+
+
+def test_tiled_outliers_and_normals_equal_the_whole_files(tmp_path, tiles):
+    """``prepare_tiles`` against ``prep.statistical_outliers`` and ``prep.estimate_normals`` of the
+    whole file: the same outliers but where a point's distance lies within 1e-9 of the threshold
+    (the tiles merge moments, the whole takes NumPy's mean and std), and the same normals within
+    1e-5 but where a point's 20 nearest neighbours tie; towards a sensor position too."""
+    from gaussianfusion_core.prep import estimate_normals, statistical_outliers
+    from gaussianfusion_core.tiled_stages import load_tiled_preparation, prepare_tiles
+
+    folder, _ = tiles
+    whole = read_cloud(IGN_LAZ)
+    tied = ambiguous_spatial_neighbourhoods(whole.xyz, 20)
+    assert tied.mean() < 0.02
+    for towards in (None, whole.origin + whole.xyz.mean(axis=0) + np.array([0.0, 0.0, 500.0])):
+        written = prepare_tiles(folder, tmp_path / "prepared", towards=towards)
+        index, table = load_tiled_preparation(tmp_path / "prepared")
+        assert index == written and index.points == len(whole)
+        np.testing.assert_array_equal(table["point"].to_numpy(), np.arange(len(whole)))
+        from scipy.spatial import cKDTree
+
+        distance = cKDTree(whole.xyz).query(whole.xyz, k=9)[0][:, 1:].mean(axis=1)
+        threshold = distance.mean() + 3.0 * distance.std()
+        assert index.threshold == pytest.approx(threshold, abs=1e-9)
+        expected = statistical_outliers(whole)
+        clear = np.abs(distance - threshold) > 1e-9
+        assert expected.sum() > 10
+        np.testing.assert_array_equal(table["outlier"].to_numpy()[clear], expected[clear])
+        assert index.outliers == int(table["outlier"].sum())
+        normals = estimate_normals(whole, towards=towards)
+        got = table[["normal_x", "normal_y", "normal_z"]].to_numpy()
+        want = np.column_stack([normals.attrs[f"normal_{axis}"] for axis in "xyz"])
+        np.testing.assert_allclose(got[~tied], want[~tied], rtol=0, atol=1e-5)
