@@ -1,7 +1,8 @@
 """Flights larger than memory, streamed: a LAZ mosaic of real tiles at 1M, 5M, 20M and 50M points
 cut into tiles with halos (``io.las_tiles.tile_las``), every tile read back (``read_tile``), and
 the geometric descriptors of every point computed tile by tile (``tiled_stages.embed_tiles``:
-pgeof's features at k = 10/30/60 and the height above ground, standardised over the mosaic), and
+pgeof's features at k = 10/30/60 and the height above ground, standardised over the mosaic), the
+outliers and normals tile by tile (``tiled_stages.prepare_tiles``: 8 and 20 neighbours), and
 those descriptors clustered tile by tile (``tiled_stages.cluster_tiles``: k-means at the
 clusterer's defaults, fitted on a 50,000-point sample, K chosen over 3–10, every point labelled and
 voted over its 15 nearest), each stage in a fresh process: seconds, points/s and the peak RSS of every process it ran (the
@@ -107,6 +108,8 @@ def stage(name: str, mosaic: Path, folder: Path, tile: float, halo: float) -> di
         return _descriptors(folder, int(name.split(" ")[-1]) if "dask" in name else 0)
     if name == "clusters":
         return _clusters(folder)
+    if name == "prepare":
+        return _prepare(folder)
     started = time.perf_counter()
     if name == "tile":
         tiled = tile_las(mosaic, folder, tile, halo)
@@ -150,6 +153,21 @@ def _descriptors(folder: Path, dask_workers: int) -> dict:
             "points_in_tiles": embedding.points, "columns": len(embedding.names)}
 
 
+def _prepare(folder: Path) -> dict:
+    """The outliers and normals of every tile, in this process; the product is removed after."""
+    import shutil
+
+    from gaussianfusion_core.tiled_stages import prepare_tiles
+
+    out = folder.parent / f"{folder.name}_prepared"
+    started = time.perf_counter()
+    prepared = prepare_tiles(folder, out)
+    seconds = time.perf_counter() - started
+    shutil.rmtree(out)
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": prepared.points,
+            "outliers": prepared.outliers}
+
+
 def _clusters(folder: Path) -> dict:
     """k-means (the clusterer's defaults) of the embedding the descriptors stage left beside the
     tiles, tile by tile in this process; the embedding and the clusters are removed after."""
@@ -184,7 +202,7 @@ def main() -> None:
     parser.add_argument("--whole-up-to", type=float, default=20, help="read the whole mosaic up to this size (M)")
     parser.add_argument("--folder", type=Path, default=None, help="where the mosaics go (default: a temporary one)")
     parser.add_argument("--stage", choices=["tile", "read tiles", "whole", "descriptors", "descriptors dask 1",
-                                            "descriptors dask 2", "clusters"], help=argparse.SUPPRESS)
+                                            "descriptors dask 2", "clusters", "prepare"], help=argparse.SUPPRESS)
     parser.add_argument("--mosaic", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--tiles", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -200,7 +218,7 @@ def main() -> None:
         points = build_mosaic(mosaic, int(size * 1_000_000))
         built = time.perf_counter() - started
         print(f"{points:,} points: mosaic built in {built:.1f} s ({mosaic.stat().st_size / 2**20:.0f} MB)", flush=True)
-        stages = ["tile", "read tiles", "descriptors"] + (["descriptors dask 1", "descriptors dask 2"]
+        stages = ["tile", "read tiles", "prepare", "descriptors"] + (["descriptors dask 1", "descriptors dask 2"]
                                                           if size in args.dask_at else []) \
             + ["clusters"] + (["whole"] if size <= args.whole_up_to else [])
         for name in stages:

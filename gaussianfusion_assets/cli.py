@@ -106,6 +106,20 @@ def _parser() -> argparse.ArgumentParser:
     tile.add_argument("--json", action="store_true", help="print the index as JSON")
     tile.set_defaults(run=_tile)
 
+    prepare = commands.add_parser("prepare", help="statistical outliers and PCA normals of a folder of tiles "
+                                                   "(`tile`), tile by tile: a Parquet per tile")
+    prepare.add_argument("tiles", type=Path, help="a folder `gaussianfusion tile` wrote")
+    prepare.add_argument("-o", "--output", type=Path, required=True,
+                         help="a FOLDER of one Parquet per tile (point, outlier, normal_x/y/z) and preparation.json")
+    prepare.add_argument("--normals-k", type=int, default=20, help="neighbours of a normal (default 20)")
+    prepare.add_argument("--outlier-k", type=int, default=8, help="neighbours of the outlier distance (default 8)")
+    prepare.add_argument("--multiplier", type=float, default=3.0,
+                         help="outliers lie farther than mean + this × std of the distances (default 3)")
+    prepare.add_argument("--towards", type=_triple, metavar="X,Y,Z",
+                         help="orient normals towards this absolute position (default: +Z)")
+    prepare.add_argument("--json", action="store_true", help="print the index as JSON")
+    prepare.set_defaults(run=_prepare)
+
     thermal = commands.add_parser(
         "thermal", help="decode radiometric thermal frames to °C TIFFs",
         description="DJI R-JPEGs go through DJI's Thermal SDK (DJI_THERMAL_SDK / --dji-sdk) or "
@@ -461,6 +475,37 @@ def _tile(args) -> int:
     return 0
 
 
+def _prepare(args) -> int:
+    import dataclasses
+
+    from gaussianfusion_core.tiled_stages import prepare_tiles
+
+    if args.normals_k < 3 or args.outlier_k < 1 or not args.multiplier > 0:
+        raise GaussianFusionError(f"--normals-k must be ≥ 3, --outlier-k ≥ 1 and --multiplier > 0, got "
+                                  f"{args.normals_k}, {args.outlier_k} and {args.multiplier}")
+    started = time.perf_counter()
+    with _progress_bar("prepare (tiles)", enabled=not args.json) as progress:
+        prepared = prepare_tiles(args.tiles, args.output, args.normals_k, args.outlier_k, args.multiplier,
+                                 args.towards, progress=progress)
+    seconds = time.perf_counter() - started
+    summary = {**dataclasses.asdict(prepared), "seconds": seconds}
+    return _summarised(args, summary, f"{args.output}: {prepared.points} points in {len(prepared.tiles)} tiles, "
+                                      f"{prepared.outliers} outliers (mean distance to {prepared.outlier_k} "
+                                      f"neighbours > {prepared.threshold:.3g}), normals of {prepared.normals_k} "
+                                      f"in {seconds:.1f} s")
+
+
+def _triple(text: str) -> tuple[float, float, float]:
+    """``X,Y,Z`` → three floats (an argparse type: a bad value is argparse's one-line error)."""
+    values = text.split(",")
+    if len(values) != 3:
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z, got {text!r}")
+    try:
+        return tuple(float(value) for value in values)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three numbers X,Y,Z, got {text!r}") from None
+
+
 def _distance(text: str) -> float | str:
     from gaussianfusion_core.thermal import RANGEFINDER
 
@@ -519,7 +564,7 @@ def _cluster(args) -> int:
     params = cluster_params(args.clusterer, seed=args.seed, sample_size=args.sample_size,
                             reduce_dims=args.reduce_dims, **options)
     if args.cloud.is_dir():
-        return _cluster_tiles(args, params)
+        return _cluster_tiles(args, params, ignore)
     if args.embedding is not None:
         raise GaussianFusionError(f"{args.cloud}: --embedding is for a folder of tiles; a cloud is embedded "
                                   "with --encoder")
@@ -537,7 +582,7 @@ def _cluster(args) -> int:
                                   f"({row['noise %']:.1f} % noise){scores}")
 
 
-def _cluster_tiles(args, params) -> int:
+def _cluster_tiles(args, params, ignore: tuple[int, ...]) -> int:
     """``cluster`` of a folder of tiles over its tiled embedding, in this process."""
     from gaussianfusion_core.tiled_stages import cluster_tiles
 
@@ -548,7 +593,7 @@ def _cluster_tiles(args, params) -> int:
         raise GaussianFusionError(f"{args.cloud}: --weights does not apply to tiles (their embedding is given)")
     started = time.perf_counter()
     with _progress_bar(f"{args.clusterer} (tiles)", enabled=not args.json) as progress:
-        clustering = cluster_tiles(args.cloud, args.embedding, args.output, params, progress=progress)
+        clustering = cluster_tiles(args.cloud, args.embedding, args.output, params, progress=progress, ignore=ignore)
     seconds = time.perf_counter() - started
     summary = {"clusterer": args.clusterer, "points": clustering.points, "tiles": len(clustering.tiles),
                "clusters": clustering.clusters, "noise %": clustering.noise_percent, "seconds": seconds,

@@ -237,3 +237,26 @@ def test_tiled_outliers_and_normals_equal_the_whole_files(tmp_path, tiles):
         got = table[["normal_x", "normal_y", "normal_z"]].to_numpy()
         want = np.column_stack([normals.attrs[f"normal_{axis}"] for axis in "xyz"])
         np.testing.assert_allclose(got[~tied], want[~tied], rtol=0, atol=1e-5)
+
+
+def test_the_prepare_command_writes_a_folder_of_tiles_outliers_and_normals_and_refuses_bad_settings(tmp_path, tiles,
+                                                                                                      capsys):
+    import json
+
+    from gaussianfusion_assets.cli import main
+    from gaussianfusion_core.prep import statistical_outliers
+    from gaussianfusion_core.tiled_stages import load_tiled_preparation
+
+    folder, _ = tiles
+    assert main(["prepare", str(folder), "-o", str(tmp_path / "prepared"), "--outlier-k", "6", "--multiplier", "2.5",
+                 "--towards", "0,0,10000", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    index, table = load_tiled_preparation(tmp_path / "prepared")
+    whole = read_cloud(IGN_LAZ)
+    expected = statistical_outliers(whole, 6, 2.5)
+    assert summary["points"] == len(whole) and summary["outliers"] == index.outliers and summary["towards"] == [0, 0, 10000]
+    assert abs(int(table["outlier"].sum()) - int(expected.sum())) <= 1
+    assert main(["prepare", str(folder), "-o", str(tmp_path / "other"), "--normals-k", "2"]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "--normals-k must be ≥ 3" in error[0]
+    assert not (tmp_path / "other").exists()
