@@ -235,7 +235,7 @@ def reduction(fitted: np.ndarray, dims: int, seed: int, chosen: dict):
 
 @clusterer("kmeans", KMeansParams, "k-means, K by inertia elbow and silhouette; every point to its nearest centroid")
 @kmeans_threads()  # every fit of the K sweep
-def _kmeans(fitted, params: ClusterParams, rng, chosen: dict) -> "NearestReference":
+def _kmeans(fitted, params: ClusterParams, rng, chosen: dict) -> NearestReference:
     from sklearn.cluster import KMeans
 
     settings: KMeansParams = params.settings
@@ -264,7 +264,7 @@ def _kmeans(fitted, params: ClusterParams, rng, chosen: dict) -> "NearestReferen
 
 
 @clusterer("dbscan", DBSCANParams, "DBSCAN, eps at the knee of the k-distance curve; others to the nearest core point")
-def _dbscan(fitted, params: ClusterParams, rng, chosen: dict) -> "NearestReference":
+def _dbscan(fitted, params: ClusterParams, rng, chosen: dict) -> NearestReference:
     from scipy.spatial import cKDTree
     from sklearn.cluster import DBSCAN
 
@@ -283,7 +283,7 @@ def _dbscan(fitted, params: ClusterParams, rng, chosen: dict) -> "NearestReferen
 
 
 @clusterer("hdbscan", HDBSCANParams, "HDBSCAN; every point takes the label of its nearest fitted point")
-def _hdbscan(fitted, params: ClusterParams, rng, chosen: dict) -> "NearestReference":
+def _hdbscan(fitted, params: ClusterParams, rng, chosen: dict) -> NearestReference:
     import hdbscan
 
     settings: HDBSCANParams = params.settings
@@ -372,7 +372,6 @@ class NearestReference:
         return labels if self.within is None else np.where(distance <= self.within, labels, -1).astype(np.int32)
 
 
-
 def _silhouette(features: np.ndarray, labels: np.ndarray) -> float:
     from sklearn.metrics import silhouette_score
 
@@ -440,13 +439,12 @@ def contingency_metrics(table: Contingency) -> dict:
     pair counts), NMI (scikit-learn's, arithmetic mean of the entropies), OA and mIoU (a class's
     IoU: its points matched to it over its points plus those matched to it)."""
     from scipy.optimize import linear_sum_assignment
-    from sklearn.metrics import mutual_info_score
 
     counts = table.counts
     total = int(counts.sum())
     if not total:
         raise InputError(None, "no point of a scored class: nothing to compare the clusters with")
-    result = {"ari": _adjusted_rand(counts), "nmi": _normalised_mutual_information(counts, mutual_info_score),
+    result = {"ari": _adjusted_rand(counts), "nmi": _normalised_mutual_information(counts),
               "scored_points": total, "scored_classes": [int(c) for c in table.classes]}
     matchable = counts.copy()
     matchable[table.clusters < 0] = 0  # noise matches no class
@@ -484,8 +482,10 @@ def _adjusted_rand(counts: np.ndarray) -> float:
     return float((index - expected) / (maximum - expected)) if maximum != expected else 1.0
 
 
-def _normalised_mutual_information(counts: np.ndarray, mutual_info_score) -> float:
+def _normalised_mutual_information(counts: np.ndarray) -> float:
     """NMI of a contingency table (as scikit-learn's ``normalized_mutual_info_score``, arithmetic)."""
+    from sklearn.metrics import mutual_info_score
+
     if counts.shape[0] == counts.shape[1] == 1:
         return 1.0
 
