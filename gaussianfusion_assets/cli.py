@@ -111,9 +111,9 @@ def _parser() -> argparse.ArgumentParser:
     prepare.add_argument("tiles", type=Path, help="a folder `gaussianfusion tile` wrote")
     prepare.add_argument("-o", "--output", type=Path, required=True,
                          help="a FOLDER of one Parquet per tile (point, outlier, normal_x/y/z) and preparation.json")
-    prepare.add_argument("--normals-k", type=int, default=20, help="neighbours of a normal (default 20)")
-    prepare.add_argument("--outlier-k", type=int, default=8, help="neighbours of the outlier distance (default 8)")
-    prepare.add_argument("--multiplier", type=float, default=3.0,
+    prepare.add_argument("--normals-k", type=int, help="neighbours of a normal (default 20)")
+    prepare.add_argument("--outlier-k", type=int, help="neighbours of the outlier distance (default 8)")
+    prepare.add_argument("--multiplier", type=float,
                          help="outliers lie farther than mean + this × std of the distances (default 3)")
     prepare.add_argument("--towards", type=_triple, metavar="X,Y,Z",
                          help="orient normals towards this absolute position (default: +Z)")
@@ -478,15 +478,14 @@ def _tile(args) -> int:
 def _prepare(args) -> int:
     import dataclasses
 
+    from gaussianfusion_core.prep import PreparationParams
     from gaussianfusion_core.tiled_stages import prepare_tiles
 
-    if args.normals_k < 3 or args.outlier_k < 1 or not args.multiplier > 0:
-        raise GaussianFusionError(f"--normals-k must be ≥ 3, --outlier-k ≥ 1 and --multiplier > 0, got "
-                                  f"{args.normals_k}, {args.outlier_k} and {args.multiplier}")
+    given = {"normals_k": args.normals_k, "outlier_k": args.outlier_k, "multiplier": args.multiplier}
+    params = PreparationParams(**{name: value for name, value in given.items() if value is not None})
     started = time.perf_counter()
     with _progress_bar("prepare (tiles)", enabled=not args.json) as progress:
-        prepared = prepare_tiles(args.tiles, args.output, args.normals_k, args.outlier_k, args.multiplier,
-                                 args.towards, progress=progress)
+        prepared = prepare_tiles(args.tiles, args.output, params, args.towards, progress=progress)
     seconds = time.perf_counter() - started
     summary = {**dataclasses.asdict(prepared), "seconds": seconds}
     return _summarised(args, summary, f"{args.output}: {prepared.points} points in {len(prepared.tiles)} tiles, "

@@ -6,14 +6,29 @@ multi-threaded KD-tree queries processed in blocks so memory stays linear in the
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.constraints import Between, Constrained
 from gaussianfusion_core.errors import InputError
 
 NEIGHBOUR_BLOCK = 200_000
+
+
+@dataclass(frozen=True)
+class PreparationParams(Constrained):
+    """Outliers and normals: ``outlier_k`` neighbours of the outlier distance and its
+    ``multiplier`` (``statistical_outliers``), ``normals_k`` neighbours of a normal (``local_shape``)."""
+
+    normals_k: int = 20
+    outlier_k: int = 8
+    multiplier: float = 3.0
+
+    constraints: ClassVar[dict] = {"normals_k": Between(int, 3), "outlier_k": Between(int, 1),
+                                   "multiplier": Between(float, 0.01)}
 
 
 def check_cloud(cloud: PointCloud, minimum_points: int = 1, what: str = "cloud", path=None) -> None:

@@ -68,7 +68,7 @@ from gaussianfusion_core.features import (
     standardised,
 )
 from gaussianfusion_core.io.atomic import atomic_folder
-from gaussianfusion_core.prep import check_cloud, local_shape
+from gaussianfusion_core.prep import PreparationParams, check_cloud, local_shape
 from gaussianfusion_core.io.las_tiles import INDEX_NAME, TiledFile, load_tiled, read_tile
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.tiles import map_tiles
@@ -377,8 +377,8 @@ def _as_json(value):
 
 @dataclass(frozen=True)
 class TiledPreparation:
-    """A per-tile preparation: its settings (``normals_k``, ``outlier_k``, ``multiplier``,
-    ``towards``), the flight's outlier ``threshold`` (mean neighbour distance, CRS units), the
+    """A per-tile preparation: its settings (``PreparationParams``' ``normals_k``, ``outlier_k``,
+    ``multiplier``, and ``towards``), the flight's outlier ``threshold`` (mean neighbour distance, CRS units), the
     tiles (``prepared_<tile>.parquet``: ``POINT_COLUMN``, ``outlier`` bool, ``normal_x/y/z``
     float32, one row per point of the tile's own), the points and the ``outliers`` in all."""
 
@@ -396,12 +396,12 @@ class TiledPreparation:
         return f"prepared_{tile}.parquet"
 
 
-def prepare_tiles(tiles_folder: str | Path, folder: str | Path, normals_k: int = 20, outlier_k: int = 8,
-                  multiplier: float = 3.0, towards: np.ndarray | None = None, executor: Executor | None = None,
+def prepare_tiles(tiles_folder: str | Path, folder: str | Path, params: PreparationParams = PreparationParams(),
+                  towards: np.ndarray | None = None, executor: Executor | None = None,
                   progress: Progress | None = None) -> TiledPreparation:
-    """The statistical outliers (``prep.statistical_outliers`` with ``outlier_k``, ``multiplier``)
-    and PCA normals (``prep.estimate_normals`` with ``normals_k``, towards the absolute position
-    ``towards`` (3,) or +Z) of every point of the tiled file in ``tiles_folder``, written per tile
+    """The statistical outliers (``prep.statistical_outliers`` with ``params.outlier_k``,
+    ``params.multiplier``) and PCA normals (``prep.estimate_normals`` with ``params.normals_k``,
+    towards the absolute position ``towards`` (3,) or +Z) of every point of the tiled file in ``tiles_folder``, written per tile
     into ``folder`` with ``preparation.json`` (an earlier ``folder`` stays until the new one is
     whole). ``progress`` hears stage ``tiles`` per pass."""
     tiles_folder, folder = Path(tiles_folder), Path(folder)
@@ -409,13 +409,13 @@ def prepare_tiles(tiles_folder: str | Path, folder: str | Path, normals_k: int =
     tiles = [entry.tile for entry in tiled.tiles if entry.interior]
     towards = None if towards is None else tuple(float(value) for value in towards)
     with atomic_folder(folder) as staging:
-        moments = map_tiles(tile_shape, [(tiles_folder, tiled, tile, normals_k, outlier_k, towards, staging)
-                                         for tile in tiles], executor, progress)
+        moments = map_tiles(tile_shape, [(tiles_folder, tiled, tile, params.normals_k, params.outlier_k, towards,
+                                          staging) for tile in tiles], executor, progress)
         merged = functools.reduce(ColumnMoments.merged, moments)
-        threshold = float(merged.mean[0] + multiplier * merged.std[0])
+        threshold = float(merged.mean[0] + params.multiplier * merged.std[0])
         outliers = map_tiles(write_prepared_tile, [(staging, tile, threshold) for tile in tiles], executor, progress)
-        result = TiledPreparation(normals_k, outlier_k, float(multiplier), towards, threshold, tuple(tiles),
-                                  tiled.points, int(sum(outliers)))
+        result = TiledPreparation(params.normals_k, params.outlier_k, float(params.multiplier), towards, threshold,
+                                  tuple(tiles), tiled.points, int(sum(outliers)))
         (staging / PREPARATION_INDEX).write_text(json.dumps(asdict(result), indent=1))
     return result
 

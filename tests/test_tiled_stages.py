@@ -258,5 +258,5 @@ def test_the_prepare_command_writes_a_folder_of_tiles_outliers_and_normals_and_r
     assert abs(int(table["outlier"].sum()) - int(expected.sum())) <= 1
     assert main(["prepare", str(folder), "-o", str(tmp_path / "other"), "--normals-k", "2"]) == 2
     error = capsys.readouterr().err.strip().splitlines()
-    assert len(error) == 1 and "--normals-k must be ≥ 3" in error[0]
+    assert len(error) == 1 and "normals_k must be a int in [3 … ], got 2" in error[0]
     assert not (tmp_path / "other").exists()
