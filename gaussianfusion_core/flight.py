@@ -18,6 +18,7 @@ from gaussianfusion_core.constraints import Between, Constrained
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.features import DescriptorParams
 from gaussianfusion_core.io.raster import raster_sidecars
+from gaussianfusion_core.io.records import jsonable
 from gaussianfusion_core.project import ProjectionParams
 from gaussianfusion_core.splat.initialise import SplatParams
 from gaussianfusion_core.splat.optimise import OptimiseParams
@@ -347,17 +348,7 @@ def file_sha256(path: Path, chunk_bytes: int = 1 << 22) -> str:
 
 
 def _canonical(value: Any) -> bytes:
-    return json.dumps(_jsonable(value), sort_keys=True, separators=(",", ":")).encode()
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, Path):
-        return str(value)
-    return value
+    return json.dumps(jsonable(value), sort_keys=True, separators=(",", ":")).encode()
 
 
 def _check_keys(path: Path, table: dict, allowed: tuple[str, ...], what: str) -> None:

@@ -92,23 +92,27 @@ def local_shape(
     towards: np.ndarray | None = None,
     tree: cKDTree | None = None,
     at: np.ndarray | None = None,
+    neighbours: np.ndarray | None = None,
 ) -> LocalShape:
     """PCA normals from the k nearest neighbours, oriented consistently.
 
     Normals point towards ``towards`` (an absolute sensor position (3,)) when given, else to +Z,
     the convention for aerial data. ``tree`` may be a KD-tree already built on ``cloud.xyz``;
-    ``at`` (M,) restricts the result to those point indices (neighbours still from every point).
+    ``at`` (M,) restricts the result to those point indices (neighbours still from every point);
+    ``neighbours`` (M, ≥ k): their neighbours' indices when already found, nearest first (no query).
     """
     check_cloud(cloud, k)
-    tree = tree or cKDTree(cloud.xyz)
+    if neighbours is None:
+        tree = tree or cKDTree(cloud.xyz)
     points = cloud.xyz if at is None else cloud.xyz[at]
     normals = np.empty((len(points), 3))
     eigenvalues = np.empty((len(points), 3))
     for start in range(0, len(points), NEIGHBOUR_BLOCK):  # blocks of points, not a loop over points
         block = points[start:start + NEIGHBOUR_BLOCK]
-        _, index = tree.query(block, k=k, workers=-1)
-        neighbours = cloud.xyz[index]
-        centred = neighbours - neighbours.mean(axis=1, keepdims=True)
+        index = neighbours[start:start + len(block), :k] if neighbours is not None else \
+            tree.query(block, k=k, workers=-1)[1]
+        around = cloud.xyz[index]
+        centred = around - around.mean(axis=1, keepdims=True)
         covariance = np.einsum("nki,nkj->nij", centred, centred) / k
         values, vectors = np.linalg.eigh(covariance)
         normals[start:start + len(block)] = vectors[:, :, 0]

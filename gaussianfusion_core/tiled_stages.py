@@ -70,6 +70,7 @@ from gaussianfusion_core.features import (
 from gaussianfusion_core.io.atomic import atomic_folder
 from gaussianfusion_core.prep import PreparationParams, check_cloud, local_shape
 from gaussianfusion_core.io.las_tiles import INDEX_NAME, TiledFile, load_tiled, read_tile
+from gaussianfusion_core.io.records import jsonable, read_record
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.tiles import map_tiles
 
@@ -158,12 +159,9 @@ def standardise_tile(staging: Path, tile: int, names: tuple[tuple[str, str], ...
 def load_tiled_embedding(folder: str | Path):
     """A tiled embedding read whole (for files that fit in memory, and tests): its index and
     (N, 1 + F) DataFrame of every tile's rows in source order."""
-    import pandas as pd
-
     folder = Path(folder)
     embedding = _tiled_embedding_index(folder)
-    table = pd.concat([pd.read_parquet(folder / embedding.file_name(tile)) for tile in embedding.tiles])
-    return embedding, table.sort_values(POINT_COLUMN, kind="stable").reset_index(drop=True)
+    return embedding, _tiles_table(folder, embedding)
 
 
 def _check_neighbourhoods(own: np.ndarray, reach: np.ndarray, tiled: TiledFile, tile: int, k: int) -> None:
@@ -255,9 +253,9 @@ def cluster_tiles(tiles_folder: str | Path, embedding_folder: str | Path, folder
                   executor, progress)
         scored = [table for table in tables if table is not None and table.counts.sum()]
         scores = contingency_metrics(functools.reduce(Contingency.merged, scored)) if scored else None
-        result = TiledClustering(params.method, _as_json(asdict(params)), _as_json(chosen), embedding.tiles,
+        result = TiledClustering(params.method, jsonable(asdict(params)), jsonable(chosen), embedding.tiles,
                                  embedding.points, int(clustered.sum()),
-                                 float(100 * counts[~clustered].sum() / max(embedding.points, 1)), _as_json(scores))
+                                 float(100 * counts[~clustered].sum() / max(embedding.points, 1)), jsonable(scores))
         (staging / CLUSTERING_INDEX).write_text(json.dumps(asdict(result), indent=1))
     return result
 
@@ -333,16 +331,10 @@ def write_tile_labels(staging: Path, tile: int, codes: np.ndarray, ranks: np.nda
 def load_tiled_clustering(folder: str | Path):
     """A tiled clustering read whole (for files that fit in memory, and tests): its index and the
     (N, 2) DataFrame of every point's number and cluster, in source order."""
-    import pandas as pd
-
     folder = Path(folder)
-    index = folder / CLUSTERING_INDEX
-    if not index.is_file():
-        raise InputError(index, "no tiled clustering index (run cluster_tiles first)")
-    data = json.loads(index.read_text())
-    clustering = TiledClustering(**{**data, "tiles": tuple(data["tiles"])})
-    table = pd.concat([pd.read_parquet(folder / clustering.file_name(tile)) for tile in clustering.tiles])
-    return clustering, table.sort_values(POINT_COLUMN, kind="stable").reset_index(drop=True)
+    clustering = read_record(folder / CLUSTERING_INDEX, TiledClustering,
+                             "no tiled clustering index (run cluster_tiles first)")
+    return clustering, _tiles_table(folder, clustering)
 
 
 def _labels_path(staging: Path, tile: int) -> Path:
@@ -359,20 +351,16 @@ def _labels_of(staging: Path, tile: int, numbers: np.ndarray) -> np.ndarray:
 
 
 def _tiled_embedding_index(folder: Path) -> TiledEmbedding:
-    index = folder / EMBEDDING_INDEX
-    if not index.is_file():
-        raise InputError(index, "no tiled embedding index (run embed_tiles first)")
-    data = json.loads(index.read_text())
-    return TiledEmbedding(**{key: tuple(value) if isinstance(value, list) else value for key, value in data.items()})
+    return read_record(folder / EMBEDDING_INDEX, TiledEmbedding, "no tiled embedding index (run embed_tiles first)")
 
 
-def _as_json(value):
-    """``value`` with what JSON cannot hold made plain: NumPy scalars and arrays, tuples, keys."""
-    if isinstance(value, dict):
-        return {str(key): _as_json(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple, np.ndarray)):
-        return [_as_json(item) for item in value]
-    return value.item() if isinstance(value, np.generic) else value
+def _tiles_table(folder: Path, index):
+    """Every tile's Parquet of a tiled product (``index``: its record, with ``tiles`` and
+    ``file_name``) in one DataFrame, in source order."""
+    import pandas as pd
+
+    table = pd.concat([pd.read_parquet(folder / index.file_name(tile)) for tile in index.tiles])
+    return table.sort_values(POINT_COLUMN, kind="stable").reset_index(drop=True)
 
 
 @dataclass(frozen=True)
@@ -431,11 +419,12 @@ def tile_shape(tiles_folder: Path, tiled: TiledFile, tile: int, normals_k: int, 
     reach_k = max(normals_k, outlier_k + 1)
     check_cloud(cloud, reach_k, f"tile {tile} with its halo")
     own = np.flatnonzero(interior)
-    tree = cKDTree(cloud.xyz)
-    distance = tree.query(cloud.xyz[own], k=reach_k, workers=-1)[0].reshape(len(own), reach_k)
+    distance, neighbours = cKDTree(cloud.xyz).query(cloud.xyz[own], k=reach_k, workers=-1)
+    distance, neighbours = distance.reshape(len(own), reach_k), neighbours.reshape(len(own), reach_k)
     _check_neighbourhoods(cloud.xyz[own], distance[:, -1], tiled, tile, reach_k)
     mean_distance = distance[:, 1:outlier_k + 1].mean(axis=1)
-    normals = local_shape(cloud, normals_k, None if towards is None else np.asarray(towards), tree, own).normals
+    normals = local_shape(cloud, normals_k, None if towards is None else np.asarray(towards), at=own,
+                          neighbours=neighbours).normals
     np.save(staging / f"points_{tile}.npy", numbers[own])
     np.save(staging / f"distance_{tile}.npy", mean_distance)
     np.save(staging / f"normals_{tile}.npy", normals.astype(np.float32))
@@ -460,14 +449,7 @@ def write_prepared_tile(staging: Path, tile: int, threshold: float) -> int:
 def load_tiled_preparation(folder: str | Path):
     """A tiled preparation read whole (for files that fit in memory, and tests): its index and the
     DataFrame of every point's number, outlier flag and normal, in source order."""
-    import pandas as pd
-
     folder = Path(folder)
-    index = folder / PREPARATION_INDEX
-    if not index.is_file():
-        raise InputError(index, "no tiled preparation index (run prepare_tiles first)")
-    data = json.loads(index.read_text())
-    towards = None if data["towards"] is None else tuple(data["towards"])
-    preparation = TiledPreparation(**{**data, "towards": towards, "tiles": tuple(data["tiles"])})
-    table = pd.concat([pd.read_parquet(folder / preparation.file_name(tile)) for tile in preparation.tiles])
-    return preparation, table.sort_values(POINT_COLUMN, kind="stable").reset_index(drop=True)
+    preparation = read_record(folder / PREPARATION_INDEX, TiledPreparation,
+                              "no tiled preparation index (run prepare_tiles first)")
+    return preparation, _tiles_table(folder, preparation)

@@ -76,3 +76,19 @@ def test_spherical_coordinates_become_cartesian():
 def test_non_positive_voxel_is_refused(tile):
     with pytest.raises(InputError, match="voxel size must be positive"):
         voxel_downsample(tile, 0)
+
+
+def test_normals_from_neighbours_already_found_equal_those_it_finds_itself_block_after_block(tile, monkeypatch):
+    """``local_shape`` given each point's neighbours (a KD-tree query of more than k, nearest
+    first) against its own queries, in blocks of 7,000 points (the IGN tile: nine blocks), but
+    where the 20th and 21st neighbours tie."""
+    import gaussianfusion_core.prep as prep
+    from scipy.spatial import cKDTree
+
+    monkeypatch.setattr(prep, "NEIGHBOUR_BLOCK", 7_000)
+    distance, found = cKDTree(tile.xyz).query(tile.xyz, k=25, workers=-1)
+    itself = local_shape(tile, 20)
+    given = local_shape(tile, 20, at=np.arange(len(tile)), neighbours=found)
+    untied = distance[:, 19] != distance[:, 20]
+    np.testing.assert_allclose(given.normals[untied], itself.normals[untied], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(given.eigenvalues[untied], itself.eigenvalues[untied], rtol=0, atol=1e-12)
