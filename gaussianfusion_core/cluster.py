@@ -291,7 +291,7 @@ def _hdbscan(fitted, params: ClusterParams, rng, chosen: dict) -> NearestReferen
     # core distances in this process: with more jobs HDBSCAN starts joblib worker processes, which
     # a spawned process (materialize's workers) waits for at exit until their 300 s idle timeout
     model = hdbscan.HDBSCAN(min_cluster_size=size, min_samples=min(settings.min_samples, len(fitted) - 1),
-                            prediction_data=True, core_dist_n_jobs=1).fit(fitted)
+                            core_dist_n_jobs=1).fit(fitted)
     chosen.update(min_cluster_size=size, min_samples=settings.min_samples)
     return NearestReference(fitted, model.labels_.astype(np.int32))
 
