@@ -258,7 +258,7 @@ def _parser() -> argparse.ArgumentParser:
     materialize.add_argument("--flights-root", type=Path, help="default $GAUSSIANFUSION_FLIGHTS or fixtures/flights")
     materialize.add_argument("--group", action="append", dest="groups", metavar="GROUP",
                              help="only the assets of this group (repeatable): integration, change, encoders, "
-                                  "clustering, splats, report")
+                                  "clustering, splats, tiled, report")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     materialize.add_argument("--jobs", type=int, default=cores, metavar="N",
                              help="flights materialized at once, each in its own process (default: this "
@@ -943,8 +943,11 @@ def _materialize(args) -> int:
         for line in outcome.warnings:
             print(f"gaussianfusion materialize: warning: {outcome.flight_id}/{outcome.asset}: {line}", file=sys.stderr)
     failures = [outcome for outcome in outcomes if outcome.status == "failed"]
+    failed_with: dict[str, list[str]] = {}   # one line per error (a broken manifest fails every root asset alike)
     for outcome in failures:
-        print(f"gaussianfusion materialize: error: {outcome.flight_id}/{outcome.asset}: {outcome.error}", file=sys.stderr)
+        failed_with.setdefault(outcome.error, []).append(f"{outcome.flight_id}/{outcome.asset}")
+    for error, assets in failed_with.items():
+        print(f"gaussianfusion materialize: error: {', '.join(assets)}: {error}", file=sys.stderr)
     if args.report is not None:  # the index links the report asset's pages; other flights get pages that
         # say which products are missing
         _report(argparse.Namespace(flights=args.flights or [], output_dir=args.report, force=False, asset_pages=True))

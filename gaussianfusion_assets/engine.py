@@ -97,7 +97,7 @@ def resources_for(settings: Settings) -> dict[str, object]:
         "flights": FlightsResource(flights_root=str(settings.flights_root)),
         "mlflow": mlflow,
         "io_manager": ProductsIOManager(products_root=str(settings.products_root), mlflow=mlflow),
-        "tiles": TileWorkers(scheduler_address=settings.dask_scheduler),
+        "tiles": TileWorkers(scheduler_address=settings.dask_scheduler, workers=settings.tile_workers),
     }
 
 

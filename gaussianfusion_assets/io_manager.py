@@ -3,7 +3,10 @@
 A cloud is ``<asset>.laz`` (LAZ 1.4, attributes as extra bytes), a table ``<asset>.parquet``; a
 dict of named products is one file each — ``<name>.laz`` (cloud), ``<name>.parquet`` (table),
 ``<name>.png`` (figure, bytes), and bytes under a name with its own suffix (``weights.safetensors``,
-``model.json``, ``splats.ply``, ``splats.spz``) as that file. Read back, each part is keyed as the
+``model.json``, ``splats.ply``, ``splats.spz``) as that file. A product too large for memory (the
+tiled group's: a file per tile and an index) is a ``ProductFolder`` the asset wrote itself at
+``staging_folder``'s path, swapped in whole; an input declared with ``metadata={"kind": "folder"}``
+gets that product's folder (a ``Path``), not its contents. Read back, each part is keyed as the
 asset named it (``weights.safetensors``; ``plan_view`` for a figure); an input declared with ``metadata={"part": name}`` reads only that one,
 with ``metadata={"kind": "cloud"}`` only the clouds. Each product folder is first written under a
 temporary name and swapped in by rename, so a failed write leaves the previous product intact.
@@ -18,6 +21,7 @@ import shutil
 import tempfile
 from contextlib import ExitStack
 from pathlib import Path
+from typing import NamedTuple
 
 import dagster as dg
 import pandas as pd
@@ -59,6 +63,13 @@ def product_folder(products_root: str | Path, flight_id: str, asset: str) -> Pat
     return Path(products_root) / flight_id / asset
 
 
+class ProductFolder(NamedTuple):
+    """A product an asset wrote as a folder of its own (at ``ProductsIOManager.staging_folder``'s
+    path), which the IO manager puts in the product's place whole."""
+
+    path: Path
+
+
 def write_product(folder: Path, asset: str, value: object) -> list[Path]:
     """Write an asset's value into ``folder`` atomically; returns the files written."""
     folder.parent.mkdir(parents=True, exist_ok=True)
@@ -73,6 +84,14 @@ def write_product(folder: Path, asset: str, value: object) -> list[Path]:
         raise
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+    return sorted(path for path in folder.rglob("*") if path.is_file())
+
+
+def _put_folder(made: Path, folder: Path) -> list[Path]:
+    """The folder an asset made (``ProductFolder``) in the product's place; returns its files."""
+    if made.parent != folder.parent or not made.is_dir():
+        raise ProductWriteError(f"{made}: not a product folder made beside {folder}")
+    replace_folder(made, folder)
     return sorted(path for path in folder.rglob("*") if path.is_file())
 
 
@@ -183,6 +202,14 @@ class ProductsIOManager(dg.ConfigurableIOManager):
             self._lock.close()
             self._lock = None
 
+    def staging_folder(self, flight_id: str, asset: str) -> Path:
+        """Where an asset writes a ``ProductFolder`` (not made yet): hidden in the flight's products
+        (``.<asset>.<random>.made``; ``recover_products`` removes one a crash leaves), on the product's
+        filesystem so that it is renamed into place."""
+        flight = Path(self.products_root) / flight_id
+        flight.mkdir(parents=True, exist_ok=True)
+        return flight / f".{asset}.{os.urandom(6).hex()}.made"
+
     def _folder(self, context) -> tuple[Path, str]:
         asset = context.asset_key.path[-1]
         return product_folder(self.products_root, context.partition_key, asset), asset
@@ -192,7 +219,7 @@ class ProductsIOManager(dg.ConfigurableIOManager):
         run_id = context.output_metadata.get(MLFLOW_RUN_ID)
         run_id = getattr(run_id, "value", run_id)
         try:
-            files = write_product(folder, asset, obj)
+            files = _put_folder(obj.path, folder) if isinstance(obj, ProductFolder) else write_product(folder, asset, obj)
         except BaseException:
             if run_id:
                 self.mlflow.end_run(run_id, "FAILED")
@@ -213,4 +240,8 @@ class ProductsIOManager(dg.ConfigurableIOManager):
         metadata = context.definition_metadata or {}
         if metadata.get("if_made") and not folder.is_dir():
             return {}
+        if metadata.get("kind") == "folder":
+            if not folder.is_dir():
+                raise FileNotFoundError(f"{folder}: no product found; materialize {asset!r} first")
+            return folder
         return read_product(folder, asset, metadata.get("part"), metadata.get("kind"))

@@ -32,7 +32,8 @@ class TileWorkers(dg.ConfigurableResource):
     """Where a tiled stage's tiles run: Dask distributed, on the scheduler at ``scheduler_address``
     (a cluster's: dask-kubernetes, dask-jobqueue, or ``dask scheduler`` and ``dask worker`` by
     hand), or, when that is empty, on a LocalCluster of ``workers`` processes (one thread each)
-    started for the step and closed after it. A tile whose worker dies is run again (``retries``)."""
+    started for the step and closed after it; ``workers`` 0: in the step's own process. A tile whose
+    worker dies is run again (``retries``)."""
 
     scheduler_address: str = ""
     workers: int = 2
@@ -40,9 +41,12 @@ class TileWorkers(dg.ConfigurableResource):
 
     @contextmanager
     def executor(self):
-        """A ``concurrent.futures.Executor`` on the Dask cluster, for the ``with`` block."""
+        """A ``concurrent.futures.Executor`` on the Dask cluster for the ``with`` block (None: here)."""
         from distributed import Client, LocalCluster
 
+        if not self.scheduler_address and self.workers == 0:
+            yield None
+            return
         if self.scheduler_address:
             with Client(self.scheduler_address) as client:
                 yield client.get_executor(retries=self.retries, pure=False)

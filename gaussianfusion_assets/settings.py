@@ -29,6 +29,8 @@ class Settings:
     mlflow_artifacts: Path
     #: The Dask scheduler that tile work goes to (``tcp://host:8786``); "": a LocalCluster per step.
     dask_scheduler: str = ""
+    #: Without a scheduler: the processes of the LocalCluster a tiled step starts; 0: its tiles in the step's process.
+    tile_workers: int = 2
 
 
 def settings_from_environment() -> Settings:
@@ -42,6 +44,7 @@ def settings_from_environment() -> Settings:
         mlflow_tracking_uri=os.environ.get("MLFLOW_TRACKING_URI", f"sqlite:///{mlflow_dir / 'mlflow.db'}"),
         mlflow_artifacts=Path(os.environ.get("GAUSSIANFUSION_MLFLOW_ARTIFACTS", mlflow_dir / "artifacts")).resolve(),
         dask_scheduler=os.environ.get("DASK_SCHEDULER_ADDRESS", ""),
+        tile_workers=int(os.environ.get("GAUSSIANFUSION_TILE_WORKERS", "2")),
     )
 
 

@@ -13,12 +13,13 @@ from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
-from gaussianfusion_core.cluster import IGNORED_CLASSES, SHARED_FIELDS, ClusterParams, SharedClusterSettings
-from gaussianfusion_core.constraints import Between, Constrained
+from gaussianfusion_core.cluster import CLUSTERERS, IGNORED_CLASSES, SHARED_FIELDS, ClusterParams, SharedClusterSettings
+from gaussianfusion_core.constraints import Between, Constrained, SubsetOf
 from gaussianfusion_core.errors import InputError
-from gaussianfusion_core.features import DescriptorParams
+from gaussianfusion_core.features import DESCRIPTORS, DescriptorParams
 from gaussianfusion_core.io.raster import raster_sidecars
 from gaussianfusion_core.io.records import jsonable
+from gaussianfusion_core.prep import PreparationParams
 from gaussianfusion_core.project import ProjectionParams
 from gaussianfusion_core.splat.initialise import SplatParams
 from gaussianfusion_core.splat.optimise import OptimiseParams
@@ -143,6 +144,24 @@ class ChangeDistancesParams(Constrained):
 
 
 @dataclass(frozen=True)
+class TilesParams(Constrained):
+    """The LiDAR cut into tiles (``io.las_tiles``) for the tiled group's stages: ``size`` > 0, the
+    tiles' edge (CRS units; 0: the flight is not tiled, and the tiled group's assets are not made);
+    ``halo``, each tile's halo (CRS units; 0: the ``[embeddings]`` ground's reach, the widest
+    neighbourhood known before the points are read; the stages check each point's own against it);
+    ``encoders`` (descriptor encoders) and ``clusterers`` (registry names): the tiled embeddings and
+    clusters the flight makes."""
+
+    size: float = 0.0
+    halo: float = 0.0
+    encoders: tuple[str, ...] = DESCRIPTORS
+    clusterers: tuple[str, ...] = tuple(CLUSTERERS)
+
+    constraints: ClassVar[dict] = {"size": Between(float, 0.0), "halo": Between(float, 0.0),
+                                   "encoders": SubsetOf(DESCRIPTORS), "clusterers": SubsetOf(tuple(CLUSTERERS))}
+
+
+@dataclass(frozen=True)
 class FusedCloudParams:
     """``sampling``: how raster bands are sampled onto points, ``bilinear`` or ``nearest``."""
 
@@ -214,6 +233,8 @@ STAGE_PARAMS: dict[str, type] = {
     "sensor_clouds": SensorCloudsParams,
     "aligned_clouds": AlignedCloudsParams,
     "change_distances": ChangeDistancesParams,
+    "tiles": TilesParams,
+    "prepared_tiles": PreparationParams,
     "fused_cloud": FusedCloudParams,
     "integration_metrics": IntegrationMetricsParams,
     "embeddings": DescriptorParams,

@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gaussianfusion_core.cloud import PointCloud, concat
 from gaussianfusion_core.cluster import (
     CLUSTERERS,
     IGNORED_CLASSES,
@@ -453,3 +454,34 @@ def load_tiled_preparation(folder: str | Path):
     preparation = read_record(folder / PREPARATION_INDEX, TiledPreparation,
                               "no tiled preparation index (run prepare_tiles first)")
     return preparation, _tiles_table(folder, preparation)
+
+
+def tiled_sample(tiles_folder: str | Path, points: int, seed: int = 0, labels_folder: str | Path | None = None,
+                 executor: Executor | None = None) -> PointCloud:
+    """A seeded sample of ``points`` of a tiled file's points (their numbers drawn over the whole
+    file, so any tiling gives the same sample), in the whole file's frame with its attributes and,
+    given a tiled clustering's folder (``cluster_tiles``), each one's ``cluster``: a plan view of a
+    flight that does not fit in memory. Each tile gives its own points of the sample."""
+    tiles_folder = Path(tiles_folder)
+    tiled = load_tiled(tiles_folder)
+    chosen = np.sort(np.random.default_rng(seed).choice(tiled.points, min(points, tiled.points), replace=False))
+    parts = map_tiles(sample_tile, [(tiles_folder, tiled, entry.tile, chosen, labels_folder)
+                                    for entry in tiled.tiles if entry.interior], executor)
+    return concat(parts)
+
+
+def sample_tile(tiles_folder: Path, tiled: TiledFile, tile: int, chosen: np.ndarray,
+                labels_folder: Path | None) -> PointCloud:
+    """The points of tile ``tile``'s own whose numbers are in ``chosen`` (sorted), with their cluster."""
+    cloud, interior, numbers = read_tile(tiles_folder, tiled, tile)
+    mine = np.flatnonzero(interior)
+    position = np.minimum(np.searchsorted(chosen, numbers[mine]), len(chosen) - 1)
+    taken = mine[chosen[position] == numbers[mine]]
+    shown = cloud.select(taken)
+    if labels_folder is None:
+        return shown
+    import pandas as pd
+
+    table = pd.read_parquet(Path(labels_folder) / TiledClustering.file_name(tile))
+    points, labels = table[POINT_COLUMN].to_numpy(), table[CLUSTER_COLUMN].to_numpy()
+    return shown.with_attrs(cluster=labels[np.searchsorted(points, numbers[taken])])

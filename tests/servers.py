@@ -9,10 +9,12 @@ from __future__ import annotations
 import glob
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -122,3 +124,33 @@ class DaskServers:
             except subprocess.TimeoutExpired:
                 process.kill()
         shutil.rmtree(self.folder, ignore_errors=True)
+
+
+class WorkerKiller(threading.Thread):
+    """Watches the scheduler of ``servers`` (every 50 ms) and kills (SIGKILL) the first worker seen
+    with a task whose key starts with ``prefix`` (a tile function's name: Dask's executor keys a task
+    by its function), once; ``killed`` is then (that worker's address, its tasks' keys)."""
+
+    def __init__(self, servers: DaskServers, prefix: str) -> None:
+        super().__init__(daemon=True)
+        self.servers, self.prefix = servers, prefix
+        self.killed: tuple[str, list[str]] | None = None
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        from distributed import Client
+
+        pids = self.servers.worker_pids()
+        with Client(self.servers.address) as client:
+            while not self.done.is_set():
+                for address, keys in client.processing().items():
+                    mine = [str(key) for key in keys if str(key).startswith(self.prefix)]
+                    if mine:
+                        os.kill(pids[address], signal.SIGKILL)
+                        self.killed = (address, mine)
+                        return
+                time.sleep(0.05)
+
+    def stop(self) -> None:
+        self.done.set()
+        self.join(timeout=10)

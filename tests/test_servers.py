@@ -8,15 +8,16 @@ from __future__ import annotations
 import dagster as dg
 import pytest
 
+from gaussianfusion_assets.assets.common import TILED_CHAIN
 from gaussianfusion_assets.engine import materialize_flights
 from gaussianfusion_assets.io_manager import product_hashes
 from gaussianfusion_assets.settings import Settings
 from tests.conftest import REPO
-from tests.servers import DaskServers, PostgresServer
+from tests.servers import DaskServers, PostgresServer, WorkerKiller
 
 IGN = "ign-77055-627760"
 FLIGHTS = [IGN, "autzen-bmx"]
-GROUPS = ("integration", "change")
+GROUPS = ("integration", "change", "tiled")
 
 
 @pytest.fixture(scope="module")
@@ -33,14 +34,16 @@ def dask_servers():
     servers.stop()
 
 
-@pytest.mark.slow  # ≈ 70 s (the flights twice: PostgreSQL and the embedded default); CI runs it with test-slow
+@pytest.mark.slow  # ≈ 80 s (the flights twice: PostgreSQL and the embedded default); CI runs it with test-slow
 def test_flights_through_postgresql_and_dask_make_the_embedded_products_and_a_rerun_recomputes_nothing(
         postgres, dask_servers, flights_root, tmp_path, monkeypatch):
     """Two flights in two worker processes (``jobs=2``), with the Dagster instance of
-    ``docs/dagster-postgres.yaml``, MLflow on PostgreSQL and autzen-bmx's M3C2 in 20 tiles on the
-    Dask scheduler's two workers: every asset materialized, runs and MLflow runs in the databases,
-    a second run finds everything up to date without a run, and the products are the bytes that
-    SQLite, one process and a LocalCluster make."""
+    ``docs/dagster-postgres.yaml``, MLflow on PostgreSQL, autzen-bmx's M3C2 in 20 tiles and IGN's
+    tiled group (25 m tiles, the geometric encoder) on the Dask scheduler's two workers, one of
+    which is killed (SIGKILL) as soon as it holds a tile of the tiled embedding: every asset
+    materialized, runs and MLflow runs in the databases, a second run finds everything up to date
+    without a run, and the products are the bytes that SQLite, one process and a LocalCluster per
+    tiled step make."""
     from dagster_postgres import PostgresEventLogStorage, PostgresRunStorage
     from mlflow.tracking import MlflowClient
 
@@ -52,17 +55,27 @@ def test_flights_through_postgresql_and_dask_make_the_embedded_products_and_a_re
     (home / "dagster.yaml").write_text((REPO / "docs" / "dagster-postgres.yaml").read_text())
     manifest = flights_root / "autzen-bmx" / "flight.toml"
     manifest.write_text(manifest.read_text().replace("registration_error = 0.0", "registration_error = 0.0\ntile_size = 10.0"))
+    (flights_root / IGN / "flight.toml").write_text((flights_root / IGN / "flight.toml").read_text()
+                                               + '\n[tiles]\nsize = 25.0\nencoders = ["geometric"]\n')
     settings = Settings(flights_root, tmp_path / "products", home, mlflow_url, tmp_path / "artifacts",
                         dask_scheduler=dask_servers.address)
     with dg.DagsterInstance.from_config(str(home)) as instance:
         assert isinstance(instance.run_storage, PostgresRunStorage)
         assert isinstance(instance.event_log_storage, PostgresEventLogStorage)
-        outcomes = materialize_flights(instance, settings, FLIGHTS, GROUPS, jobs=2)
-        assert {o.status for o in outcomes} == {"materialized"}, [o for o in outcomes if o.status != "materialized"]
+        killer = WorkerKiller(dask_servers, "tile_columns")
+        killer.start()
+        try:
+            outcomes = materialize_flights(instance, settings, FLIGHTS, GROUPS, jobs=2)
+        finally:
+            killer.stop()
+        assert {(o.flight_id, o.asset) for o in outcomes if o.status != "materialized"} \
+            == {("autzen-bmx", asset) for asset in TILED_CHAIN} | {(IGN, asset) for asset in TILED_CHAIN if "raw" in asset}, \
+            [o for o in outcomes if o.error]
+        assert killer.killed and len(dask_servers.worker_pids()) == 1   # killed holding a tile, mid-run
         runs = instance.get_run_records()
         assert len(runs) == 2 and {r.dagster_run.status for r in runs} == {dg.DagsterRunStatus.SUCCESS}
         again = materialize_flights(instance, settings, FLIGHTS, GROUPS, jobs=2)
-        assert {o.status for o in again} == {"up to date"} and len(instance.get_run_records()) == 2
+        assert {o.status for o in again} - {"not made"} == {"up to date"} and len(instance.get_run_records()) == 2
     client = MlflowClient(tracking_uri=mlflow_url)
     for flight in FLIGHTS:
         experiment = client.get_experiment_by_name(f"gaussianfusion/{flight}")

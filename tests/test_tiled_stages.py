@@ -260,3 +260,29 @@ def test_the_prepare_command_writes_a_folder_of_tiles_outliers_and_normals_and_r
     error = capsys.readouterr().err.strip().splitlines()
     assert len(error) == 1 and "normals_k must be a int in [3 … ], got 2" in error[0]
     assert not (tmp_path / "other").exists()
+
+
+def test_a_tiled_sample_is_the_whole_files_points_at_seeded_numbers_with_their_clusters(tmp_path, tiles, tiled_embedding):
+    """``tiled_sample``: 3,000 points drawn by number over the whole file (NumPy's seeded choice,
+    drawn here again), each with the coordinates and class the whole file gives it and the label
+    the tiled clustering gave it; the same sample whatever the tiling."""
+    from gaussianfusion_core.cluster import cluster_params
+    from gaussianfusion_core.tiled_stages import CLUSTER_COLUMN, cluster_tiles, load_tiled_clustering, tiled_sample
+
+    folder, tiled = tiles
+    cluster_tiles(folder, tiled_embedding, tmp_path / "clusters", cluster_params("kmeans", k=4, sample_size=2000, seed=1))
+    _, labels = load_tiled_clustering(tmp_path / "clusters")
+    whole = read_cloud(IGN_LAZ)
+    shown = tiled_sample(folder, 3000, seed=7, labels_folder=tmp_path / "clusters")
+    chosen = np.sort(np.random.default_rng(7).choice(len(whole), 3000, replace=False))
+    order = np.lexsort(shown.absolute_xyz.T)
+    expected = whole.select(chosen)
+    expected_order = np.lexsort(expected.absolute_xyz.T)
+    np.testing.assert_array_equal(shown.absolute_xyz[order], expected.absolute_xyz[expected_order])
+    np.testing.assert_array_equal(shown.attrs["classification"][order], expected.attrs["classification"][expected_order])
+    np.testing.assert_array_equal(shown.attrs["cluster"][order],
+                                  labels[CLUSTER_COLUMN].to_numpy()[chosen][expected_order])
+    coarse = tile_las(IGN_LAZ, tmp_path / "coarse", 30.0, 1.0)
+    assert len(coarse.tiles) != len(tiled.tiles)
+    again = tiled_sample(tmp_path / "coarse", 3000, seed=7)
+    np.testing.assert_array_equal(again.absolute_xyz[np.lexsort(again.absolute_xyz.T)], shown.absolute_xyz[order])

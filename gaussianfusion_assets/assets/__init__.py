@@ -5,13 +5,14 @@
 hash of those parameters) feed the groups: ``integration`` (sensor_clouds → aligned_clouds →
 fused_cloud, the fused combinations, integration_metrics), ``change`` (change_distances),
 ``encoders`` (encoder_<name>), ``clustering`` (embeddings, clusters, clustering_metrics,
-projections), ``splats`` (splats, renders) and ``report`` (one HTML page per flight, after all the others). Because each asset depends only on its own parameter sources, changing one stage's
+projections), ``splats`` (splats, renders), ``tiled`` (the LiDAR in tiles and the point-local stages
+tile by tile, for flights larger than memory) and ``report`` (one HTML page per flight, after all the others). Because each asset depends only on its own parameter sources, changing one stage's
 parameters (or one encoder's) makes that asset and what is downstream of it stale, and nothing upstream.
 """
 
 import dagster as dg
 
-from gaussianfusion_assets.assets import change, clustering, encoders, integration, splats
+from gaussianfusion_assets.assets import change, clustering, encoders, integration, splats, tiled
 from gaussianfusion_assets.assets.report import report_asset
 from gaussianfusion_assets.assets.common import (
     CODE_VERSIONS,
@@ -22,7 +23,7 @@ from gaussianfusion_assets.assets.common import (
 )
 
 GROUPS = {"integration": integration, "change": change, "encoders": encoders, "clustering": clustering,
-          "splats": splats}
+          "splats": splats, "tiled": tiled}
 PRODUCT_ASSETS = [asset for group, module in GROUPS.items()
                   for asset in dg.load_assets_from_modules([module], group_name=group)]
 FLIGHT_ASSETS = [*PRODUCT_ASSETS, report_asset([key for asset in PRODUCT_ASSETS for key in asset.keys])]

@@ -18,6 +18,7 @@ from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.cluster import CLUSTERERS
 from gaussianfusion_core.encoders import ENCODERS, LEARNED
 from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.features import DESCRIPTORS
 from gaussianfusion_core.flight import (
     MANIFEST_NAME,
     STAGE_PARAMS,
@@ -49,13 +50,17 @@ INPUTS_SOURCE = "flight_inputs"
 #: machine (encoder_* 4, learned embeddings 6, renders 4, splats_optimised 4); k-means on one OpenMP
 #: thread, K chosen by silhouettes on 2,000 points, plan views drawn as rasters (clusters 7); both UMAP
 #: views from one exact neighbour graph (projections 5).
+#: The tiled group's assets (``assets.tiled``), which a flight makes only with ``[tiles] size`` > 0.
+TILED_CHAIN = ("lidar_tiles", "prepared_tiles", *(f"tiled_embeddings_{encoder}" for encoder in DESCRIPTORS),
+               *(f"tiled_clusters_{encoder}_{method}" for encoder in DESCRIPTORS for method in CLUSTERERS))
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
                  **{f"embeddings_{encoder}": "6" if encoder in LEARNED else "3" for encoder in ENCODERS},
                  **{f"clusters_{encoder}_{method}": "7" for encoder in ENCODERS for method in CLUSTERERS},
                  "clustering_metrics": "5", **{f"projections_{encoder}": "5" for encoder in ENCODERS},
-                 "splats": "2", "renders": "4", "splats_optimised": "4", "render_metrics": "2", "report": "1"}
+                 "splats": "2", "renders": "4", "splats_optimised": "4", "render_metrics": "2", "report": "1",
+                 **{asset: "1" for asset in TILED_CHAIN}}
 #: The metadata key of what a user should know about a product that is not an error (one line each):
 #: the command line prints them after its summary.
 WARNINGS = "warnings"
@@ -110,11 +115,24 @@ def observed_versions(flights_root: str | Path, flight_id: str) -> dict[str, str
 
 def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
     """The assets a flight does not make, each with why (one line): the chains of the learned
-    encoders its ``[encoders] enabled`` does not name. The materialize leaves them out of its runs
-    (seven encoders' chains are 42 steps of a flight's 67)."""
+    encoders its ``[encoders] enabled`` does not name (seven encoders' chains are 42 steps of a
+    flight's 67), and the tiled group when its ``[tiles] size`` is 0. The materialize leaves them
+    out of its runs."""
     enabled = manifest.params("encoders").enabled
-    return {asset: f"[encoders] enabled does not name {name}"
-            for asset, name in ENCODER_CHAINS.items() if name not in enabled}
+    not_made = {asset: f"[encoders] enabled does not name {name}"
+                for asset, name in ENCODER_CHAINS.items() if name not in enabled}
+    tiles = manifest.params("tiles")
+    if not tiles.size:
+        not_made.update({asset: "[tiles] size is 0: the flight is not tiled" for asset in TILED_CHAIN})
+        return not_made
+    for encoder in DESCRIPTORS:
+        for method in CLUSTERERS:
+            if encoder not in tiles.encoders or method not in tiles.clusterers:
+                not_made[f"tiled_clusters_{encoder}_{method}"] = \
+                    f"[tiles] encoders and clusterers do not name {encoder} and {method}"
+        if encoder not in tiles.encoders:
+            not_made[f"tiled_embeddings_{encoder}"] = f"[tiles] encoders does not name {encoder}"
+    return not_made
 
 
 def flight_assets_not_made(flights_root: str | Path, flight_id: str) -> dict[str, str]:

@@ -1,0 +1,155 @@
+"""The tiled group, for flights larger than memory: the LiDAR file cut into tiles with halos
+(``lidar_tiles``), then the point-local stages tile by tile on the tile workers (Dask distributed,
+``TileWorkers``): outliers and normals (``prepared_tiles``), the descriptor embeddings
+(``tiled_embeddings_<raw|geometric>``) and their clusters (``tiled_clusters_<encoder>_<clusterer>``,
+fitted once on the flight-level seeded sample a whole cloud's clustering draws). Each product is
+a folder of one file per tile and an index (``ProductFolder``), written whole and never held in
+memory whole. A flight makes them when its ``[tiles] size`` > 0 (``common.assets_not_made``).
+"""
+
+from pathlib import Path
+
+import dagster as dg
+
+from gaussianfusion_assets.assets.common import (
+    CODE_VERSIONS,
+    FLIGHTS,
+    INPUTS_SOURCE,
+    log_progress,
+    params_source_name,
+    report,
+    step_started,
+)
+from gaussianfusion_assets.io_manager import ProductFolder, ProductsIOManager
+from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, TileWorkers
+from gaussianfusion_core.cluster import CLUSTERERS, metric_names
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.features import DESCRIPTORS
+from gaussianfusion_core.figures import MAX_PLOTTED_POINTS, plan_view_png
+from gaussianfusion_core.io.las_tiles import tile_las
+from gaussianfusion_core.tiled_stages import cluster_tiles, embed_tiles, prepare_tiles, tiled_sample
+
+#: An input that takes an upstream tiled product's folder.
+FOLDER = {"kind": "folder"}
+#: The figure in a tiled product's folder: a plan view of a seeded sample of its points.
+PLAN_VIEW = "plan_view.png"
+TILES_IN = {"lidar_tiles": dg.AssetIn(metadata=FOLDER)}
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["lidar_tiles"],
+    deps=[INPUTS_SOURCE, params_source_name("tiles"), params_source_name("embeddings")],
+    description="The flight's LiDAR file as it is (every point, every attribute) cut into [tiles] size tiles with "
+                "halos ([tiles] halo, or the embeddings' ground reach): tile_<n>.laz with tile_<n>.points.npy "
+                "(each point's number in the file), tiles.json and plan_view.png (a seeded sample), streamed chunk by chunk.",
+)
+def lidar_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                io_manager: dg.ResourceParam[ProductsIOManager]) -> ProductFolder:
+    started = step_started()
+    manifest = flights.manifest(context.partition_key)
+    params = manifest.params("tiles")
+    lidar = manifest.inputs.get("lidar")
+    if lidar is None or lidar.cloud is None:
+        raise InputError(manifest.path, "[tiles] size > 0 tiles the LiDAR cloud, and [inputs.lidar] has no cloud")
+    halo = params.halo or manifest.params("embeddings").ground_reach
+    made = io_manager.staging_folder(manifest.flight_id, "lidar_tiles")
+    tiled = tile_las(lidar.cloud, made, params.size, halo, progress=log_progress(context, "lidar_tiles"))
+    shown = tiled_sample(made, MAX_PLOTTED_POINTS)
+    figure = plan_view_png(shown, f"{manifest.name}: {len(tiled.tiles)} tiles of {params.size:g} (a sample of "
+                                  f"{len(shown):,} points)")
+    (made / PLAN_VIEW).write_bytes(figure)
+    report(context, mlflow, manifest, "tiles", started,
+           {"points": tiled.points, "tiles": len(tiled.tiles), "halo": halo,
+            "halo_points": sum(entry.points - entry.interior for entry in tiled.tiles)},
+           artifacts={"lidar_tiles_plan_view.png": figure})
+    return ProductFolder(made)
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["prepared_tiles"],
+    deps=[params_source_name("prepared_tiles")], ins=TILES_IN,
+    description="Each LiDAR point's statistical outlier flag and PCA normal ([prepared_tiles]), tile by tile on "
+                "tile + halo: prepared_<tile>.parquet (point, outlier, normal_x/y/z) and preparation.json "
+                "(the flight's threshold, from moments merged over the tiles).",
+)
+def prepared_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                   tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager],
+                   lidar_tiles: Path) -> ProductFolder:
+    started = step_started()
+    manifest = flights.manifest(context.partition_key)
+    made = io_manager.staging_folder(manifest.flight_id, "prepared_tiles")
+    with tiles.executor() as executor:
+        prepared = prepare_tiles(lidar_tiles, made, manifest.params("prepared_tiles"), executor=executor,
+                                 progress=log_progress(context, "prepared_tiles"))
+    report(context, mlflow, manifest, "prepared_tiles", started,
+           {"points": prepared.points, "outliers": prepared.outliers, "outlier_threshold": prepared.threshold})
+    return ProductFolder(made)
+
+
+def tiled_embeddings_asset(encoder: str) -> dg.AssetsDefinition:
+    """``tiled_embeddings_<encoder>``: ``embed_tiles`` over ``lidar_tiles``."""
+    name = f"tiled_embeddings_{encoder}"
+
+    @dg.asset(
+        name=name, partitions_def=FLIGHTS, code_version=CODE_VERSIONS[name],
+        deps=[params_source_name("embeddings")], ins=TILES_IN,
+        description=f"The {encoder} embedding ([embeddings]) of every LiDAR point, tile by tile on tile + halo in "
+                    "the flight's frame, standardised with moments merged over the tiles: embedding_<tile>.parquet "
+                    "(point, then the columns) and embedding.json.",
+    )
+    def tiled_embeddings(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                         tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager],
+                         lidar_tiles: Path) -> ProductFolder:
+        started = step_started()
+        manifest = flights.manifest(context.partition_key)
+        made = io_manager.staging_folder(manifest.flight_id, name)
+        with tiles.executor() as executor:
+            embedding = embed_tiles(lidar_tiles, made, encoder, manifest.params("embeddings"), executor,
+                                    log_progress(context, name))
+        report(context, mlflow, manifest, "embeddings", started,
+               {"points": embedding.points, "dimensions": len(embedding.names), "tiles": len(embedding.tiles)},
+               extra_params={"encoder": encoder})
+        return ProductFolder(made)
+
+    return tiled_embeddings
+
+
+def tiled_clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
+    """``tiled_clusters_<encoder>_<method>``: ``cluster_tiles`` over ``tiled_embeddings_<encoder>``."""
+    name = f"tiled_clusters_{encoder}_{method}"
+
+    @dg.asset(
+        name=name, partitions_def=FLIGHTS, code_version=CODE_VERSIONS[name],
+        deps=[params_source_name("clusters")],
+        ins={**TILES_IN, "embedding": dg.AssetIn(f"tiled_embeddings_{encoder}", metadata=FOLDER)},
+        description=f"{CLUSTERERS[method].summary}, over tiled_embeddings_{encoder} ([clusters], its first seed): "
+                    "fitted once on the flight's seeded sample, every tile labelled and spatially voted on its own "
+                    "with its halo's labels, numbered by the flight's cluster sizes: clusters_<tile>.parquet "
+                    "(point, cluster; −1 noise), clustering.json (what was chosen, and the scores against the "
+                    "LiDAR's classes from counts added over the tiles) and plan_view.png (a seeded sample).",
+    )
+    def tiled_clusters(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                       tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager],
+                       lidar_tiles: Path, embedding: Path) -> ProductFolder:
+        started = step_started()
+        manifest = flights.manifest(context.partition_key)
+        params = manifest.params("clusters")
+        made = io_manager.staging_folder(manifest.flight_id, name)
+        with tiles.executor() as executor:
+            clustering = cluster_tiles(lidar_tiles, embedding, made, params.for_run(method, params.seeds[0]),
+                                       executor, log_progress(context, name), tuple(params.ignore_classes))
+            shown = tiled_sample(lidar_tiles, MAX_PLOTTED_POINTS, params.seeds[0], made, executor)
+        figure = plan_view_png(shown, f"{manifest.name}: tiled {encoder} + {method} (a sample of {len(shown):,} points)",
+                               attributes=["cluster", "classification"])
+        (made / PLAN_VIEW).write_bytes(figure)
+        report(context, mlflow, manifest, "clusters", started, metric_names({
+                   "points": clustering.points, "clusters": clustering.clusters, "noise %": clustering.noise_percent,
+                   **{f"chosen.{key}": value for key, value in clustering.chosen.items()}, **(clustering.scores or {})}),
+               artifacts={f"{name}_plan_view.png": figure}, extra_params={"encoder": encoder, "clusterer": method})
+        return ProductFolder(made)
+
+    return tiled_clusters
+
+
+TILED_EMBEDDINGS = [tiled_embeddings_asset(encoder) for encoder in DESCRIPTORS]
+TILED_CLUSTERS = [tiled_clusters_asset(encoder, method) for encoder in DESCRIPTORS for method in CLUSTERERS]

@@ -1,0 +1,100 @@
+"""The tiled group's assets (``assets.tiled``) on the IGN flight cut into tiles: each product a folder
+of one file per tile and an index, the clusters those of the whole file's clustering, a rerun
+recomputing nothing, a flight without ``[tiles]`` not making them, and a stage that fails leaving
+no product and the earlier ones in place."""
+
+from __future__ import annotations
+
+import dagster as dg
+import numpy as np
+import pytest
+
+from gaussianfusion_assets.assets.common import TILED_CHAIN
+from gaussianfusion_assets.engine import materialize_flights
+from gaussianfusion_assets.settings import Settings
+from gaussianfusion_core.cluster import cluster
+from gaussianfusion_core.features import embed
+from gaussianfusion_core.flight import load_manifest
+from gaussianfusion_core.io import read_cloud
+from gaussianfusion_core.io.las_tiles import load_tiled
+from gaussianfusion_core.tiled_stages import CLUSTER_COLUMN, load_tiled_clustering, load_tiled_preparation
+from tests.test_tiled_stages import ambiguous_spatial_neighbourhoods, cKDTree_neighbours
+
+IGN = "ign-77055-627760"
+LAZ = "test_data_77055_627760_LA93_IGN69.laz"
+
+
+def tiled_flights(flights_root, tiles: str):
+    manifest = flights_root / IGN / "flight.toml"
+    manifest.write_text(manifest.read_text() + f"\n[tiles]\n{tiles}\n")
+    return flights_root
+
+
+def settings_for(tmp_path, flights_root) -> Settings:
+    """The tiles in the step's process (``tile_workers`` 0): the Dask paths have tests of their own."""
+    return Settings(flights_root, tmp_path / "products", tmp_path / "dagster", f"sqlite:///{tmp_path / 'mlflow.db'}",
+                    tmp_path / "artifacts", tile_workers=0)
+
+
+def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_a_rerun_recomputes_nothing(
+        tmp_path, flights_root):
+    """IGN's LiDAR in 25 m tiles with the default halo (the embeddings' ground reach, 31 m), the
+    geometric encoder and k-means only: the clusters of the tiled embedding are those of ``cluster``
+    over ``embed`` of the file read whole with the manifest's settings (its first seed), but where
+    15 nearest spatial neighbours tie; the chains ``[tiles]`` does not name are not made, and
+    autzen-bmx, without ``[tiles]``, makes none of the group."""
+    chosen = ["lidar_tiles", "prepared_tiles", "tiled_embeddings_geometric", "tiled_clusters_geometric_kmeans"]
+    settings = settings_for(tmp_path, tiled_flights(flights_root, 'size = 25.0\nencoders = ["geometric"]\n'
+                                                                  'clusterers = ["kmeans"]'))
+    with dg.DagsterInstance.ephemeral() as instance:
+        first = materialize_flights(instance, settings, [IGN, "autzen-bmx"], ["tiled"])
+        made = {o.asset: o.status for o in first if o.flight_id == IGN}
+        assert made == {asset: "materialized" if asset in chosen else "not made" for asset in TILED_CHAIN}, \
+            [o.error for o in first if o.error]
+        assert {o.status for o in first if o.flight_id == "autzen-bmx"} == {"not made"}
+        again = materialize_flights(instance, settings, [IGN], ["tiled"])
+        assert {o.status for o in again} == {"up to date", "not made"}
+
+    products = settings.products_root / IGN
+    assert sorted(path.name for path in products.iterdir()) == sorted(chosen)   # nothing staged left
+    tiled = load_tiled(products / "lidar_tiles")
+    whole = read_cloud(flights_root / IGN / LAZ)
+    assert tiled.grid.size == 25.0 and tiled.grid.halo == 31.0
+    assert tiled.points == sum(entry.interior for entry in tiled.tiles) == len(whole)
+    manifest = load_manifest(flights_root / IGN)
+    params = manifest.params("clusters").for_run("kmeans", manifest.params("clusters").seeds[0])
+    expected = cluster(embed(whole, "geometric", manifest.params("embeddings")).values, whole.xyz, params)
+    result, labels = load_tiled_clustering(products / "tiled_clusters_geometric_kmeans")
+    assert result.clusters == expected.clusters and result.chosen["k"] == expected.chosen["k"]
+    tied = ambiguous_spatial_neighbourhoods(whole.xyz, params.regularise_k)
+    near_tie = tied | np.isin(np.arange(len(whole)), cKDTree_neighbours(whole.xyz, params.regularise_k)[tied].ravel())
+    np.testing.assert_array_equal(labels["point"].to_numpy(), np.arange(len(whole)))
+    np.testing.assert_array_equal(labels[CLUSTER_COLUMN].to_numpy()[~near_tie], expected.labels[~near_tie])
+    for product in ("lidar_tiles", "tiled_clusters_geometric_kmeans"):   # a plan view of a sample beside the tiles
+        assert (products / product / "plan_view.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    preparation, _ = load_tiled_preparation(products / "prepared_tiles")
+    assert preparation.points == len(whole) and preparation.normals_k == manifest.params("prepared_tiles").normals_k
+
+
+def test_a_tiled_stage_that_fails_names_the_tile_leaves_no_product_and_keeps_the_earlier_ones(tmp_path, flights_root):
+    """A 2 m halo cannot hold the ground's reach: ``lidar_tiles`` is made, every stage over it fails
+    with one line naming the tiles' index, and no product or staging folder of theirs is left."""
+    settings = settings_for(tmp_path, tiled_flights(flights_root, 'size = 25.0\nhalo = 2.0\nencoders = ["geometric"]'))
+    with dg.DagsterInstance.ephemeral() as instance:
+        outcomes = {o.asset: o for o in materialize_flights(instance, settings, [IGN], ["tiled"])}
+    assert outcomes["lidar_tiles"].status == "materialized"
+    failed = outcomes["tiled_embeddings_geometric"]
+    assert failed.status == "failed" and "tiles.json" in failed.error and "halo (2)" in failed.error
+    assert "\n" not in failed.error
+    assert {outcomes[f"tiled_clusters_geometric_{method}"].status for method in ("kmeans", "dbscan", "hdbscan")} \
+        == {"not run"}
+    left = sorted(path.name for path in (settings.products_root / IGN).iterdir())
+    assert "tiled_embeddings_geometric" not in left and not [name for name in left if name.startswith(".")]
+    assert "lidar_tiles" in left
+
+
+def test_the_tiled_group_holds_exactly_the_chain_that_flights_make_or_not():
+    """``TILED_CHAIN`` (what ``assets_not_made`` leaves out) names the tiled group's assets, no more, no fewer."""
+    from gaussianfusion_assets.engine import ASSET_GROUPS
+
+    assert sorted(key.path[-1] for key, group in ASSET_GROUPS.items() if group == "tiled") == sorted(TILED_CHAIN)
