@@ -7,11 +7,12 @@ import fcntl
 import json
 import os
 import tempfile
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Mapping
 
 import dagster as dg
+from pydantic import PrivateAttr
 
 from gaussianfusion_core.flight import FlightManifest, load_manifest
 
@@ -31,29 +32,52 @@ class FlightsResource(dg.ConfigurableResource):
 class TileWorkers(dg.ConfigurableResource):
     """Where a tiled stage's tiles run: Dask distributed, on the scheduler at ``scheduler_address``
     (a cluster's: dask-kubernetes, dask-jobqueue, or ``dask scheduler`` and ``dask worker`` by
-    hand), or, when that is empty, on a LocalCluster of ``workers`` processes (one thread each)
-    started for the step and closed after it; ``workers`` 0: in the step's own process. A tile whose
-    worker dies is run again (``retries``)."""
+    hand), or, when that is empty, on a LocalCluster of ``workers`` processes (one thread each),
+    started by a run's first tiled step and closed when the run ends (per call outside a Dagster
+    run); ``workers`` 0: in the step's own process. A tile whose worker dies is run again
+    (``retries``); a step's tiles still out when it ends (it failed) are cancelled."""
 
     scheduler_address: str = ""
     workers: int = 2
     retries: int = 2
+    _run: ExitStack | None = PrivateAttr(default=None)
+    _client: object = PrivateAttr(default=None)
+
+    def setup_for_execution(self, context: dg.InitResourceContext) -> None:
+        self._run = ExitStack()
+
+    def teardown_after_execution(self, context: dg.InitResourceContext) -> None:
+        if self._run is not None:
+            self._run.close()
+            self._run, self._client = None, None
 
     @contextmanager
     def executor(self):
         """A ``concurrent.futures.Executor`` on the Dask cluster for the ``with`` block (None: here)."""
-        from distributed import Client, LocalCluster
-
         if not self.scheduler_address and self.workers == 0:
             yield None
             return
+        with ExitStack() as call:
+            client = self._client or self._connect(self._run if self._run is not None else call)
+            executor = client.get_executor(retries=self.retries, pure=False)
+            try:
+                yield executor
+            finally:
+                executor.shutdown(wait=False)
+
+    def _connect(self, stack: ExitStack):
+        """A client of the scheduler, or of a new LocalCluster, closed with ``stack``."""
+        from distributed import Client, LocalCluster
+
         if self.scheduler_address:
-            with Client(self.scheduler_address) as client:
-                yield client.get_executor(retries=self.retries, pure=False)
-            return
-        with LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                          host="127.0.0.1") as cluster, Client(cluster) as client:
-            yield client.get_executor(retries=self.retries, pure=False)
+            client = stack.enter_context(Client(self.scheduler_address))
+        else:
+            cluster = stack.enter_context(LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
+                                                       dashboard_address=None, host="127.0.0.1"))
+            client = stack.enter_context(Client(cluster))
+        if stack is self._run:
+            self._client = client
+        return client
 
 
 class MlflowTracker(dg.ConfigurableResource):

@@ -117,3 +117,29 @@ def test_change_distances_in_tiles_on_the_tile_workers_is_the_untiled_product(fl
     assert len(whole) > 300 and np.isfinite(whole.attrs["distance"]).sum() > 100
     for name in ("distance", "uncertainty", "significant", "count1", "count2"):
         np.testing.assert_allclose(tiled.attrs[name], whole.attrs[name], rtol=1e-6, err_msg=name)
+
+
+def test_a_runs_tiled_steps_share_one_local_cluster_closed_when_the_run_ends():
+    """``TileWorkers`` in a Dagster run (``setup_for_execution`` … ``teardown_after_execution``): the
+    second step's tiles run in the worker processes the first step started, and the run's end
+    closes them; outside a run each call has a cluster of its own."""
+    import os
+
+    import dagster as dg
+
+    from gaussianfusion_assets.resources import TileWorkers
+
+    workers = TileWorkers(workers=2)
+    workers.setup_for_execution(dg.build_init_resource_context())
+    pids, clients = set(), []
+    for _ in range(2):
+        with workers.executor() as executor:
+            pids |= {future.result() for future in [executor.submit(os.getpid) for _ in range(8)]}
+        clients.append(workers._client)
+    started = set(clients[0].run(os.getpid).values())
+    workers.teardown_after_execution(dg.build_init_resource_context())
+    assert clients[0] is clients[1] and pids <= started and len(started) == 2 and os.getpid() not in started
+    assert clients[0].status == "closed" and workers._client is None
+    with workers.executor() as executor:
+        alone = executor.submit(os.getpid).result()
+    assert alone not in started and workers._client is None
