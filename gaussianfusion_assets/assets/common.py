@@ -34,6 +34,9 @@ warnings.filterwarnings("ignore", message="Function `observable_source_asset` is
 
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
+#: The tiled group's assets (``assets.tiled``), which a flight makes only with ``[tiles] size`` > 0.
+TILED_CHAIN = ("lidar_tiles", "prepared_tiles", *(f"tiled_embeddings_{encoder}" for encoder in DESCRIPTORS),
+               *(f"tiled_clusters_{encoder}_{method}" for encoder in DESCRIPTORS for method in CLUSTERERS))
 #: Bumped with issue 9 (DJI radiometry through DJI's SDK) from sensor_clouds down; with issue 10
 #: (learned encoders) the clustering products gained the stage timings and the encoder registry;
 #: then the encoders' faster layers (encoder 2) and the clusterers' own parameter tables and PCA
@@ -49,10 +52,7 @@ INPUTS_SOURCE = "flight_inputs"
 #: t-SNE in 3D only when [projections] views asks for it (projections 4); torch on one thread on any
 #: machine (encoder_* 4, learned embeddings 6, renders 4, splats_optimised 4); k-means on one OpenMP
 #: thread, K chosen by silhouettes on 2,000 points, plan views drawn as rasters (clusters 7); both UMAP
-#: views from one exact neighbour graph (projections 5).
-#: The tiled group's assets (``assets.tiled``), which a flight makes only with ``[tiles] size`` > 0.
-TILED_CHAIN = ("lidar_tiles", "prepared_tiles", *(f"tiled_embeddings_{encoder}" for encoder in DESCRIPTORS),
-               *(f"tiled_clusters_{encoder}_{method}" for encoder in DESCRIPTORS for method in CLUSTERERS))
+#: views from one exact neighbour graph (projections 5). Issue 14: the tiled group's assets (1).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
