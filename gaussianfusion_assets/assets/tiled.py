@@ -7,7 +7,10 @@ a folder of one file per tile and an index (``ProductFolder``), written whole an
 memory whole. A flight makes them when its ``[tiles] size`` > 0 (``common.assets_not_made``).
 """
 
+from concurrent.futures import Executor
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
+from typing import Iterator, NamedTuple
 
 import dagster as dg
 
@@ -22,9 +25,11 @@ from gaussianfusion_assets.assets.common import (
 )
 from gaussianfusion_assets.io_manager import ProductFolder, ProductsIOManager
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, TileWorkers
+from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.cluster import CLUSTERERS, metric_names
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.features import DESCRIPTORS
+from gaussianfusion_core.flight import FlightManifest
 from gaussianfusion_core.figures import MAX_PLOTTED_POINTS, plan_view_png
 from gaussianfusion_core.io.las_tiles import tile_las
 from gaussianfusion_core.tiled_stages import cluster_tiles, embed_tiles, prepare_tiles, tiled_sample
@@ -36,6 +41,35 @@ PLAN_VIEW = "plan_view.png"
 TILES_IN = {"lidar_tiles": dg.AssetIn(metadata=FOLDER)}
 
 
+class TiledStep(NamedTuple):
+    """What a tiled step works with: its start (``step_started``), the flight's manifest, where it
+    writes its product (``made``, a ``ProductFolder`` once written) and the tile workers' executor."""
+
+    started: float
+    manifest: FlightManifest
+    made: Path
+    executor: Executor | None
+
+
+def sample_plan_view(step: TiledStep, shown: PointCloud, what: str, attributes: list[str] | None = None) -> bytes:
+    """``figures.plan_view_png`` of a sample of the product's points (``tiled_sample``), written into
+    the product as ``PLAN_VIEW``; returns its bytes."""
+    figure = plan_view_png(shown, f"{step.manifest.name}: {what} (a sample of {len(shown):,} points)", attributes=attributes)
+    (step.made / PLAN_VIEW).write_bytes(figure)
+    return figure
+
+
+@contextmanager
+def tiled_step(context: dg.AssetExecutionContext, flights: FlightsResource, io_manager: ProductsIOManager,
+               tiles: TileWorkers | None = None) -> Iterator[TiledStep]:
+    """A tiled step's start, its product's staging path and, given ``tiles``, the executor on them."""
+    started = step_started()
+    manifest = flights.manifest(context.partition_key)
+    made = io_manager.staging_folder(manifest.flight_id, context.asset_key.path[-1])
+    with tiles.executor() if tiles is not None else nullcontext() as executor:
+        yield TiledStep(started, manifest, made, executor)
+
+
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["lidar_tiles"],
     deps=[INPUTS_SOURCE, params_source_name("tiles"), params_source_name("embeddings")],
@@ -45,24 +79,20 @@ TILES_IN = {"lidar_tiles": dg.AssetIn(metadata=FOLDER)}
 )
 def lidar_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                 io_manager: dg.ResourceParam[ProductsIOManager]) -> ProductFolder:
-    started = step_started()
-    manifest = flights.manifest(context.partition_key)
-    params = manifest.params("tiles")
-    lidar = manifest.inputs.get("lidar")
-    if lidar is None or lidar.cloud is None:
-        raise InputError(manifest.path, "[tiles] size > 0 tiles the LiDAR cloud, and [inputs.lidar] has no cloud")
-    halo = params.halo or manifest.params("embeddings").ground_reach
-    made = io_manager.staging_folder(manifest.flight_id, "lidar_tiles")
-    tiled = tile_las(lidar.cloud, made, params.size, halo, progress=log_progress(context, "lidar_tiles"))
-    shown = tiled_sample(made, MAX_PLOTTED_POINTS)
-    figure = plan_view_png(shown, f"{manifest.name}: {len(tiled.tiles)} tiles of {params.size:g} (a sample of "
-                                  f"{len(shown):,} points)")
-    (made / PLAN_VIEW).write_bytes(figure)
-    report(context, mlflow, manifest, "tiles", started,
+    with tiled_step(context, flights, io_manager) as step:
+        params = step.manifest.params("tiles")
+        lidar = step.manifest.inputs.get("lidar")
+        if lidar is None or lidar.cloud is None:
+            raise InputError(step.manifest.path, "[tiles] size > 0 tiles the LiDAR cloud, and [inputs.lidar] has no cloud")
+        halo = params.halo or step.manifest.params("embeddings").ground_reach
+        tiled = tile_las(lidar.cloud, step.made, params.size, halo, progress=log_progress(context, "lidar_tiles"))
+        shown = tiled_sample(step.made, MAX_PLOTTED_POINTS)
+    figure = sample_plan_view(step, shown, f"{len(tiled.tiles)} tiles of {params.size:g}")
+    report(context, mlflow, step.manifest, "tiles", step.started,
            {"points": tiled.points, "tiles": len(tiled.tiles), "halo": halo,
             "halo_points": sum(entry.points - entry.interior for entry in tiled.tiles)},
            artifacts={"lidar_tiles_plan_view.png": figure})
-    return ProductFolder(made)
+    return ProductFolder(step.made)
 
 
 @dg.asset(
@@ -75,15 +105,12 @@ def lidar_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlf
 def prepared_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                    tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager],
                    lidar_tiles: Path) -> ProductFolder:
-    started = step_started()
-    manifest = flights.manifest(context.partition_key)
-    made = io_manager.staging_folder(manifest.flight_id, "prepared_tiles")
-    with tiles.executor() as executor:
-        prepared = prepare_tiles(lidar_tiles, made, manifest.params("prepared_tiles"), executor=executor,
+    with tiled_step(context, flights, io_manager, tiles) as step:
+        prepared = prepare_tiles(lidar_tiles, step.made, step.manifest.params("prepared_tiles"), executor=step.executor,
                                  progress=log_progress(context, "prepared_tiles"))
-    report(context, mlflow, manifest, "prepared_tiles", started,
+    report(context, mlflow, step.manifest, "prepared_tiles", step.started,
            {"points": prepared.points, "outliers": prepared.outliers, "outlier_threshold": prepared.threshold})
-    return ProductFolder(made)
+    return ProductFolder(step.made)
 
 
 def tiled_embeddings_asset(encoder: str) -> dg.AssetsDefinition:
@@ -100,16 +127,13 @@ def tiled_embeddings_asset(encoder: str) -> dg.AssetsDefinition:
     def tiled_embeddings(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                          tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager],
                          lidar_tiles: Path) -> ProductFolder:
-        started = step_started()
-        manifest = flights.manifest(context.partition_key)
-        made = io_manager.staging_folder(manifest.flight_id, name)
-        with tiles.executor() as executor:
-            embedding = embed_tiles(lidar_tiles, made, encoder, manifest.params("embeddings"), executor,
+        with tiled_step(context, flights, io_manager, tiles) as step:
+            embedding = embed_tiles(lidar_tiles, step.made, encoder, step.manifest.params("embeddings"), step.executor,
                                     log_progress(context, name))
-        report(context, mlflow, manifest, "embeddings", started,
+        report(context, mlflow, step.manifest, "embeddings", step.started,
                {"points": embedding.points, "dimensions": len(embedding.names), "tiles": len(embedding.tiles)},
                extra_params={"encoder": encoder})
-        return ProductFolder(made)
+        return ProductFolder(step.made)
 
     return tiled_embeddings
 
@@ -131,22 +155,17 @@ def tiled_clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
     def tiled_clusters(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                        tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager],
                        lidar_tiles: Path, embedding: Path) -> ProductFolder:
-        started = step_started()
-        manifest = flights.manifest(context.partition_key)
-        params = manifest.params("clusters")
-        made = io_manager.staging_folder(manifest.flight_id, name)
-        with tiles.executor() as executor:
-            clustering = cluster_tiles(lidar_tiles, embedding, made, params.for_run(method, params.seeds[0]),
-                                       executor, log_progress(context, name), tuple(params.ignore_classes))
-            shown = tiled_sample(lidar_tiles, MAX_PLOTTED_POINTS, params.seeds[0], made, executor)
-        figure = plan_view_png(shown, f"{manifest.name}: tiled {encoder} + {method} (a sample of {len(shown):,} points)",
-                               attributes=["cluster", "classification"])
-        (made / PLAN_VIEW).write_bytes(figure)
-        report(context, mlflow, manifest, "clusters", started, metric_names({
+        with tiled_step(context, flights, io_manager, tiles) as step:
+            params = step.manifest.params("clusters")
+            clustering = cluster_tiles(lidar_tiles, embedding, step.made, params.for_run(method, params.seeds[0]),
+                                       step.executor, log_progress(context, name), tuple(params.ignore_classes))
+            shown = tiled_sample(lidar_tiles, MAX_PLOTTED_POINTS, params.seeds[0], step.made, step.executor)
+        figure = sample_plan_view(step, shown, f"tiled {encoder} + {method}", ["cluster", "classification"])
+        report(context, mlflow, step.manifest, "clusters", step.started, metric_names({
                    "points": clustering.points, "clusters": clustering.clusters, "noise %": clustering.noise_percent,
                    **{f"chosen.{key}": value for key, value in clustering.chosen.items()}, **(clustering.scores or {})}),
                artifacts={f"{name}_plan_view.png": figure}, extra_params={"encoder": encoder, "clusterer": method})
-        return ProductFolder(made)
+        return ProductFolder(step.made)
 
     return tiled_clusters
 
