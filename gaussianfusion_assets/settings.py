@@ -27,9 +27,10 @@ class Settings:
     dagster_home: Path
     mlflow_tracking_uri: str
     mlflow_artifacts: Path
-    #: The Dask scheduler that tile work goes to (``tcp://host:8786``); "": a LocalCluster per step.
+    #: The Dask scheduler that tile work goes to (``tcp://host:8786``); "": a LocalCluster per run.
     dask_scheduler: str = ""
-    #: Without a scheduler: the processes of the LocalCluster a tiled step starts; 0: its tiles in the step's process.
+    #: Without a scheduler: the processes of the LocalCluster a run's tiled steps share; 0: each
+    #: step's tiles in its own process.
     tile_workers: int = 2
 
 

@@ -31,6 +31,10 @@ neighbourhoods checked against the halo as above; the outlier threshold (μ + mu
 those distances over the flight, ``prep.statistical_outliers``' rule) from moments merged over
 the tiles.
 
+A seeded sample of a tiled file's points, with their clusters (``tiled_sample``: point numbers
+drawn over the whole file, so every tiling gives the same sample), is what a plan view of a flight
+too large for memory shows.
+
 Tiles run here or on any ``concurrent.futures.Executor`` (``tiles.map_tiles``: Dask distributed's
 ``Client.get_executor()`` from ``gaussianfusion_assets.resources.TileWorkers``); their files
 must then be on a filesystem every worker reads.
