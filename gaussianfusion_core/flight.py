@@ -22,7 +22,7 @@ from gaussianfusion_core.io.records import jsonable
 from gaussianfusion_core.prep import PreparationParams
 from gaussianfusion_core.project import ProjectionParams
 from gaussianfusion_core.splat.initialise import SplatParams
-from gaussianfusion_core.splat.optimise import OptimiseParams
+from gaussianfusion_core.splat.schedule import OptimiseParams
 from gaussianfusion_core.splat.renders import RenderParams
 from gaussianfusion_core.io.exif import ALTITUDE_MODES
 from gaussianfusion_core.sfm import EXHAUSTIVE_UP_TO, SPATIAL_NEIGHBOURS
