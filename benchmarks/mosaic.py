@@ -2,13 +2,16 @@
 cut into tiles with halos (``io.las_tiles.tile_las``), every tile read back (``read_tile``), and
 the geometric descriptors of every point computed tile by tile (``tiled_stages.embed_tiles``:
 pgeof's features at k = 10/30/60 and the height above ground, standardised over the mosaic), the
-outliers and normals tile by tile (``tiled_stages.prepare_tiles``: 8 and 20 neighbours), and
+outliers and normals tile by tile (``tiled_stages.prepare_tiles``: 8 and 20 neighbours), the
+fused cloud tile by tile (``tiled_stages.fuse_tiles``: the mosaic's RGB and infrared orthophotos
+sampled bilinearly from each tile's window of them, PCA normals on 20 neighbours, a LAZ 1.4 per
+tile and a virtual point cloud), and
 those descriptors clustered tile by tile (``tiled_stages.cluster_tiles``: k-means at the
 clusterer's defaults, fitted on a 50,000-point sample, K chosen over 3–10, every point labelled and
 voted over its 15 nearest), each stage in a fresh process: seconds, points/s and the peak RSS of every process it ran (the
-stage's own and, for the descriptors on a Dask LocalCluster of 1 or 2 single-threaded workers
-(``--dask-at``), its workers'); and, for contrast, the whole mosaic read at once (``read_las``) up
-to ``--whole-up-to`` million points.
+stage's own and, for a tiled stage also run on a Dask LocalCluster of 1 or 2 single-threaded
+workers (``--dask-at`` sizes), its workers'); and, for contrast, the whole mosaic read at once
+(``read_las``) up to ``--whole-up-to`` million points.
 
 Data, derived and disclosed as such: a mosaic of real measurements. One unit is the shared 1 × 1 km
 IGN LiDAR HD tile (289,055 points, decimated by IGN) with the four 50 m IGN fixture tiles
@@ -16,9 +19,14 @@ IGN LiDAR HD tile (289,055 points, decimated by IGN) with the four 50 m IGN fixt
 1.1 × 1 km cells (shifted by whole centimetres, so every coordinate stays a real one), as many as
 the size needs, the last one cut short. Point format 6 (the 50 m tiles' RGB and NIR are left out:
 the 1 km tile has none). The mosaic is built outside the timed stages and is not committed.
+The orthophotos are the IGN fixture's RGB and IRC GeoTIFFs (0.2 m pixels over the 50 m tile
+77055_627760) placed with that tile in every unit, as two GDAL VRTs (``<mosaic>_rgb.vrt``,
+``<mosaic>_irc.vrt``, 255 no-data elsewhere): 11 % of the points lie under them (6 % at 1M).
 The halo (32 m by default) is as wide as the descriptors' ground reaches (a 30 m window on 1 m
-cells, plus a cell).
-Usage: ``python benchmarks/mosaic.py [--sizes 1 5 20 50] [--tile 250] [--halo 32] [--dask-at 5] [--folder DIR]``.
+cells, plus a cell); the mosaic's sparsest points need 64 m for their 20 and 60 nearest
+neighbours (``--halo 64``), or the stages over them stop in one line.
+Usage: ``python benchmarks/mosaic.py [--sizes 1 5 20 50] [--tile 250] [--halo 32] [--dask-at 5] [--folder DIR]
+[--stages tile fuse ...]``.
 """
 
 from __future__ import annotations
@@ -27,10 +35,12 @@ import argparse
 import json
 import math
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +52,10 @@ from benchmarks.run import SHARED, table  # noqa: E402
 
 KILOMETRE = SHARED / "ign-lidarhd" / "test_semis_2023_0292_6833_LA93_IGN69.laz"
 BLOCK = sorted((SHARED / "ign-lidarhd").glob("test_data_*_LA93_IGN69.laz"))
+#: The orthophotos of one 50 m tile of the block (its file, its bands), and that tile.
+ORTHOPHOTOS = {"rgb": ("test_data_rgb.tif", ("red", "green", "blue")), "irc": ("test_data_irc.tif", ("nir", "", ""))}
+ORTHOPHOTO_TILE = SHARED / "ign-lidarhd" / "test_data_77055_627760_LA93_IGN69.laz"
+STAGES = ("tile", "read tiles", "prepare", "fuse", "descriptors", "clusters", "whole")
 UNIT_STEP = (1100.0, 1000.0)   # m between units
 SCALE = 0.01
 
@@ -73,6 +87,9 @@ def build_mosaic(path: Path, points: int) -> int:
     unit_points = sum(len(las.points) for las, _ in parts)
     units = math.ceil(points / unit_points)
     columns = math.ceil(math.sqrt(units))
+    block_shift = dict(zip(BLOCK, (shift for _, shift in parts[1:])))[ORTHOPHOTO_TILE]
+    for name in ORTHOPHOTOS:
+        _orthophoto_vrt(orthophoto_path(path, name), ORTHOPHOTOS[name][0], block_shift, units, columns)
     written = 0
     with laspy.open(path, mode="w", header=header, do_compress=True,
                     laz_backend=laspy.LazBackend.LazrsParallel) as writer:
@@ -94,22 +111,53 @@ def build_mosaic(path: Path, points: int) -> int:
     return written
 
 
+def orthophoto_path(mosaic: Path, name: str) -> Path:
+    """The mosaic's orthophoto ``name`` (``ORTHOPHOTOS``), a VRT beside it."""
+    return mosaic.with_name(f"{mosaic.stem}_{name}.vrt")
+
+
+def _orthophoto_vrt(path: Path, file_name: str, shift: tuple[float, float], units: int, columns: int) -> None:
+    """A GDAL VRT placing the fixture orthophoto ``file_name`` under its tile in each of ``units``
+    units (``columns`` to a row of the mosaic's grid), 255 (its no-data) elsewhere."""
+    import rasterio
+
+    source = SHARED / "ign-lidarhd" / file_name
+    with rasterio.open(source) as dataset:
+        width, height, pixel = dataset.width, dataset.height, dataset.res[0]
+        left, top, count, dtype = dataset.bounds.left, dataset.bounds.top, dataset.count, dataset.dtypes[0]
+    step = [round(metres / 0.2) for metres in UNIT_STEP]   # whole pixels between units
+    rows = math.ceil(units / columns)
+    origin = (float(left + shift[0]), float(top + shift[1] + (rows - 1) * UNIT_STEP[1]))
+    placed = [(unit % columns * step[0], (rows - 1 - unit // columns) * step[1]) for unit in range(units)]
+    bands = "".join(
+        f'<VRTRasterBand dataType="{"Byte" if dtype == "uint8" else dtype}" band="{band}"><NoDataValue>255</NoDataValue>'
+        + "".join(f'<SimpleSource><SourceFilename relativeToVRT="0">{source}</SourceFilename>'
+                  f'<SourceBand>{band}</SourceBand><SrcRect xOff="0" yOff="0" xSize="{width}" ySize="{height}"/>'
+                  f'<DstRect xOff="{x}" yOff="{y}" xSize="{width}" ySize="{height}"/></SimpleSource>'
+                  for x, y in placed) + "</VRTRasterBand>" for band in range(1, count + 1))
+    path.write_text(f'<VRTDataset rasterXSize="{columns * step[0]}" rasterYSize="{rows * step[1]}">'
+                    f"<GeoTransform>{origin[0]!r}, {pixel!r}, 0.0, {origin[1]!r}, 0.0, {-pixel!r}</GeoTransform>"
+                    f"{bands}</VRTDataset>")
+
+
 def _peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def stage(name: str, mosaic: Path, folder: Path, tile: float, halo: float) -> dict:
     """One stage, in this process (a fresh one): seconds and peak RSS (MB) of this process and of
-    its largest child (Dask's workers)."""
+    its largest child (Dask's workers). ``<stage> dask <n>``: a tiled stage on a Dask LocalCluster
+    of n single-threaded worker processes, started before the timer."""
     from gaussianfusion_core.io import read_cloud
     from gaussianfusion_core.io.las_tiles import load_tiled, read_tile, tile_las
 
-    if name.startswith("descriptors"):
-        return _descriptors(folder, int(name.split(" ")[-1]) if "dask" in name else 0)
-    if name == "clusters":
-        return _clusters(folder)
-    if name == "prepare":
-        return _prepare(folder)
+    base, _, workers = name.partition(" dask ")
+    if base in TILED_STAGES:
+        with _executor(int(workers or 0)) as executor:
+            result = TILED_STAGES[base](mosaic, folder, executor)
+        if workers:
+            result["children_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        return result
     started = time.perf_counter()
     if name == "tile":
         tiled = tile_las(mosaic, folder, tile, halo)
@@ -122,68 +170,85 @@ def stage(name: str, mosaic: Path, folder: Path, tile: float, halo: float) -> di
     return {"seconds": time.perf_counter() - started, "peak_rss_mb": _peak_mb(), **extra}
 
 
-def _descriptors(folder: Path, dask_workers: int) -> dict:
-    """The geometric embedding of every tile, here or on a LocalCluster of ``dask_workers``
-    single-threaded worker processes (started before the timer)."""
-    import shutil
-    from contextlib import nullcontext
+@contextmanager
+def _executor(dask_workers: int):
+    """An executor on a new Dask LocalCluster of ``dask_workers`` single-threaded worker
+    processes, closed after; None (this process) for 0."""
+    if not dask_workers:
+        yield None
+        return
+    from distributed import Client, LocalCluster
 
+    with LocalCluster(n_workers=dask_workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                      host="127.0.0.1") as cluster, Client(cluster) as client:
+        executor = client.get_executor(pure=False)
+        yield executor
+        executor.shutdown(wait=True)
+
+
+def _descriptors(mosaic: Path, folder: Path, executor) -> dict:
+    """The geometric embedding of every tile, kept beside the tiles for the clusters stage."""
     from gaussianfusion_core.tiled_stages import embed_tiles
 
-    out = folder.parent / f"{folder.name}_embedding"
-    if dask_workers:
-        from distributed import Client, LocalCluster
-
-        cluster = LocalCluster(n_workers=dask_workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, host="127.0.0.1")
-        client = Client(cluster)
-        context = client.get_executor(pure=False)
-    else:
-        cluster = client = None
-        context = nullcontext(None)
     started = time.perf_counter()
-    with context as executor:
-        embedding = embed_tiles(folder, out, "geometric", executor=executor)
-    seconds = time.perf_counter() - started
-    if client is not None:
-        client.close()
-        cluster.close()
-    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "children_peak_rss_mb": children,
-            "points_in_tiles": embedding.points, "columns": len(embedding.names)}
+    embedding = embed_tiles(folder, _product(folder, "embedding"), "geometric", executor=executor)
+    return {"seconds": time.perf_counter() - started, "peak_rss_mb": _peak_mb(), "points_in_tiles": embedding.points,
+            "columns": len(embedding.names)}
 
 
-def _prepare(folder: Path) -> dict:
-    """The outliers and normals of every tile, in this process; the product is removed after."""
-    import shutil
-
+def _prepare(mosaic: Path, folder: Path, executor) -> dict:
+    """The outliers and normals of every tile; the product is removed after."""
     from gaussianfusion_core.tiled_stages import prepare_tiles
 
-    out = folder.parent / f"{folder.name}_prepared"
+    out = _product(folder, "prepared")
     started = time.perf_counter()
-    prepared = prepare_tiles(folder, out)
+    prepared = prepare_tiles(folder, out, executor=executor)
     seconds = time.perf_counter() - started
     shutil.rmtree(out)
     return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": prepared.points,
             "outliers": prepared.outliers}
 
 
-def _clusters(folder: Path) -> dict:
-    """k-means (the clusterer's defaults) of the embedding the descriptors stage left beside the
-    tiles, tile by tile in this process; the embedding and the clusters are removed after."""
-    import shutil
+def _fuse(mosaic: Path, folder: Path, executor) -> dict:
+    """The fused cloud of every tile with the mosaic's two orthophotos; the product is removed after."""
+    from gaussianfusion_core.flight import RasterInput
+    from gaussianfusion_core.integrate import RasterSource
+    from gaussianfusion_core.tiled_stages import fuse_tiles
 
+    out = _product(folder, "fused")
+    sources = [RasterSource("rgb", RasterInput(orthophoto_path(mosaic, name), bands), None, None)
+               for name, (_, bands) in ORTHOPHOTOS.items()]
+    started = time.perf_counter()
+    fusion = fuse_tiles(folder, out, sources, executor=executor)
+    seconds = time.perf_counter() - started
+    megabytes = sum(path.stat().st_size for path in out.iterdir()) / 2**20
+    shutil.rmtree(out)
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": fusion.points,
+            "coloured_points": fusion.known[0], "product_mb": megabytes}
+
+
+def _clusters(mosaic: Path, folder: Path, executor) -> dict:
+    """k-means (the clusterer's defaults) of the embedding the descriptors stage left beside the
+    tiles; the clusters are removed after."""
     from gaussianfusion_core.cluster import cluster_params
     from gaussianfusion_core.tiled_stages import cluster_tiles
 
-    embedding, out = folder.parent / f"{folder.name}_embedding", folder.parent / f"{folder.name}_clusters"
+    out = _product(folder, "clusters")
     started = time.perf_counter()
-    clustering = cluster_tiles(folder, embedding, out, cluster_params("kmeans"))
+    clustering = cluster_tiles(folder, _product(folder, "embedding"), out, cluster_params("kmeans"), executor)
     seconds = time.perf_counter() - started
-    shutil.rmtree(embedding)
     shutil.rmtree(out)
     return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": clustering.points,
             "clusters": clustering.clusters}
+
+
+def _product(folder: Path, name: str) -> Path:
+    """Where a stage over the tiles in ``folder`` writes its product ``name``: beside them."""
+    return folder.parent / f"{folder.name}_{name}"
+
+
+#: The stages over the tiles that run here or on a LocalCluster.
+TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "descriptors": _descriptors, "clusters": _clusters}
 
 
 def _in_fresh_process(name: str, mosaic: Path, folder: Path, tile: float, halo: float) -> dict:
@@ -197,12 +262,13 @@ def main() -> None:
     parser.add_argument("--sizes", type=float, nargs="+", default=[1, 5, 20, 50], help="million points")
     parser.add_argument("--tile", type=float, default=250.0, help="tile edge, m")
     parser.add_argument("--halo", type=float, default=32.0, help="halo width, m")
-    parser.add_argument("--dask-at", type=float, nargs="*", default=[5], help="sizes (M) whose descriptors also "
+    parser.add_argument("--dask-at", type=float, nargs="*", default=[5], help="sizes (M) whose tiled stages also "
                         "run on a LocalCluster of 1 and of 2 workers")
     parser.add_argument("--whole-up-to", type=float, default=20, help="read the whole mosaic up to this size (M)")
     parser.add_argument("--folder", type=Path, default=None, help="where the mosaics go (default: a temporary one)")
-    parser.add_argument("--stage", choices=["tile", "read tiles", "whole", "descriptors", "descriptors dask 1",
-                                            "descriptors dask 2", "clusters", "prepare"], help=argparse.SUPPRESS)
+    parser.add_argument("--stages", nargs="+", choices=STAGES, default=STAGES,
+                        help="the stages to run, in their order (default: all; each needs those it reads)")
+    parser.add_argument("--stage", help=argparse.SUPPRESS)
     parser.add_argument("--mosaic", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--tiles", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -218,9 +284,9 @@ def main() -> None:
         points = build_mosaic(mosaic, int(size * 1_000_000))
         built = time.perf_counter() - started
         print(f"{points:,} points: mosaic built in {built:.1f} s ({mosaic.stat().st_size / 2**20:.0f} MB)", flush=True)
-        stages = ["tile", "read tiles", "prepare", "descriptors"] + (["descriptors dask 1", "descriptors dask 2"]
-                                                          if size in args.dask_at else []) \
-            + ["clusters"] + (["whole"] if size <= args.whole_up_to else [])
+        stages = [variant for name in args.stages if not (name == "whole" and size > args.whole_up_to)
+                  for variant in (name, *((f"{name} dask 1", f"{name} dask 2")
+                                          if name in TILED_STAGES and size in args.dask_at else ()))]
         for name in stages:
             result = _in_fresh_process(name, mosaic, folder / f"tiles_{size:g}M", args.tile, args.halo)
             first.setdefault(name, (points, result["seconds"]))
@@ -230,8 +296,11 @@ def main() -> None:
             rows.append({"points": f"{points:,}", "stage": name, "seconds": f"{result['seconds']:.1f}",
                          "points/s": f"{points / result['seconds']:,.0f}",
                          "peak RSS MB (stage / a worker)": f"{result['peak_rss_mb']:.0f}{workers}",
-                         "tiles": result.get("tiles", ""), "time exponent vs first": f"{growth:.2f}"})
+                         "tiles": result.get("tiles", ""), "time exponent vs first": f"{growth:.2f}",
+                         "coloured": f"{result['coloured_points']:,}" if "coloured_points" in result else ""})
             print(rows[-1], flush=True)
+        if _product(folder / f"tiles_{size:g}M", "embedding").exists():
+            shutil.rmtree(_product(folder / f"tiles_{size:g}M", "embedding"))
         if not args.folder:
             mosaic.unlink()
     header = list(rows[0])

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from gaussianfusion_core.errors import GaussianFusionError
+from gaussianfusion_core.transfer import SAMPLING_METHODS
 
 EXIT_BAD_INPUT = 2
 EXIT_DEGENERATE = 3
@@ -65,7 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     colorize.add_argument("-o", "--output", type=Path, required=True, help="output .laz, .las or .ply")
     colorize.add_argument("--bands", default="red,green,blue",
                           help="attribute name of each band, comma-separated; empty skips a band")
-    colorize.add_argument("--sampling", choices=("bilinear", "nearest"), default="bilinear")
+    colorize.add_argument("--sampling", choices=SAMPLING_METHODS, default="bilinear")
     colorize.set_defaults(run=_colorize)
 
     register = commands.add_parser(
@@ -119,6 +120,17 @@ def _parser() -> argparse.ArgumentParser:
                          help="orient normals towards this absolute position (default: +Z)")
     prepare.add_argument("--json", action="store_true", help="print the index as JSON")
     prepare.set_defaults(run=_prepare)
+
+    fuse = commands.add_parser("fuse", help="the fused cloud of a folder of tiles (`tile`), tile by tile: a flight's "
+                                            "raster inputs sampled onto each tile's points, a LAZ per tile and a .vpc")
+    fuse.add_argument("tiles", type=Path, help="a folder `gaussianfusion tile` wrote from the flight's LiDAR")
+    fuse.add_argument("--flight", type=Path, required=True,
+                      help="the flight folder (its flight.toml) whose raster inputs are sampled")
+    fuse.add_argument("-o", "--output", type=Path, required=True,
+                      help="a FOLDER of fused_<tile>.laz, tiles.json, fusion.json and fused.vpc (QGIS, PDAL)")
+    fuse.add_argument("--sampling", choices=SAMPLING_METHODS, help="default: the flight's [fused_cloud] sampling")
+    fuse.add_argument("--json", action="store_true", help="print the fusion's record as JSON")
+    fuse.set_defaults(run=_fuse)
 
     thermal = commands.add_parser(
         "thermal", help="decode radiometric thermal frames to °C TIFFs",
@@ -492,6 +504,27 @@ def _prepare(args) -> int:
                                       f"{prepared.outliers} outliers (mean distance to {prepared.outlier_k} "
                                       f"neighbours > {prepared.threshold:.3g}), normals of {prepared.normals_k} "
                                       f"in {seconds:.1f} s")
+
+
+def _fuse(args) -> int:
+    import dataclasses
+
+    from gaussianfusion_core.flight import load_manifest
+    from gaussianfusion_core.integrate import raster_sources
+    from gaussianfusion_core.tiled_stages import fuse_tiles
+
+    manifest = load_manifest(args.flight)
+    sampling = args.sampling or manifest.params("fused_cloud").sampling
+    started = time.perf_counter()
+    with _progress_bar("fuse (tiles)", enabled=not args.json) as progress:
+        fusion = fuse_tiles(args.tiles, args.output, raster_sources(manifest), sampling, manifest.crs,
+                            progress=progress)
+    seconds = time.perf_counter() - started
+    sources = "; ".join(f"{source}: {count} points" for source, count in zip(fusion.sources, fusion.known))
+    return _summarised(args, {**dataclasses.asdict(fusion), "seconds": seconds},
+                       f"{args.output}: {fusion.points} points in {len(fusion.tiles)} tiles, "
+                       f"{sources or 'no raster input'} ({sampling}) in {seconds:.1f} s; "
+                       f"open {args.output / 'fused.vpc'} in QGIS")
 
 
 def _triple(text: str) -> tuple[float, float, float]:

@@ -35,7 +35,7 @@ from gaussianfusion_core.register import RegistrationParams, RegistrationResult,
 from gaussianfusion_core.io import Raster, raster_crs, read_cloud, read_raster
 from gaussianfusion_core.prep import local_shape
 from gaussianfusion_core.progress import Progress
-from gaussianfusion_core.thermal import normalised_temperature
+from gaussianfusion_core.thermal import TauScale, normalised_temperature, tau_between
 from gaussianfusion_core.transfer import InterpolationParams, RasterSample, interpolate, sample_raster
 
 #: Bit of each modality in the per-point ``source_modality`` mask.
@@ -225,17 +225,68 @@ def fuse(manifest: FlightManifest, clouds: dict[str, PointCloud], params: FusedC
         confidence = np.minimum(confidence, moved.confidence)
         modality_mask[moved.confidence > 0] |= MODALITY_BITS[modality]
     tau_scale = manifest.params("sensor_clouds").tau_scale
-    for modality in (m for m in modalities if m in manifest.inputs):
-        for raster_input in manifest.inputs[modality].rasters:
-            raster = with_manifest_crs(scaled_raster(read_raster(raster_input.path), raster_input), manifest)
-            fused, sample = colorize(fused, raster, raster_input.bands, params.sampling)
-            if modality == "thermal" and "temperature" in sample.values:
-                band = raster.data[raster_input.bands.index("temperature")]
-                tau = normalised_temperature(sample.values["temperature"], tau_scale, over=band[raster.valid])
-                fused = merged(fused, {"tau": tau}, sample.confidence > 0)
-            confidence = np.minimum(confidence, sample.confidence)
-            modality_mask[sample.confidence > 0] |= MODALITY_BITS[modality]
+    for modality, entry in raster_inputs(manifest, modalities):
+        raster = flight_raster(entry, manifest.crs)
+        source = RasterSource(modality, entry, manifest.crs, tau_bounds(raster, entry, tau_scale, modality))
+        fused, sample = sampled_onto(fused, raster, source, params.sampling)
+        confidence = np.minimum(confidence, sample.confidence)
+        modality_mask[sample.confidence > 0] |= MODALITY_BITS[modality]
     return with_normals(fused).with_attrs(confidence=confidence, source_modality=modality_mask)
+
+
+@dataclass(frozen=True)
+class RasterSource:
+    """A raster input as the fusion samples it: its ``modality``, its manifest ``entry``, the
+    flight's CRS (``crs``, WKT or a name; for a raster that names none) and, for a thermal
+    raster's temperature, the °C that τ maps to 0 and 1 over its valid pixels (``tau_bounds``)."""
+
+    modality: str
+    entry: RasterInput
+    crs: str | None
+    tau_bounds: tuple[float, float] | None
+
+
+def raster_sources(manifest: FlightManifest, modalities: Sequence[str] | None = None) -> list[RasterSource]:
+    """The flight's raster inputs of ``modalities`` (default: all) as ``fuse`` samples them, for
+    sampling one part of the cloud at a time (``tiled_stages.fuse_tiles``): each thermal raster
+    with a temperature band is read whole once here, for τ's bounds over it."""
+    tau_scale = manifest.params("sensor_clouds").tau_scale
+    return [RasterSource(modality, entry, manifest.crs,
+                         tau_bounds(flight_raster(entry, manifest.crs), entry, tau_scale, modality)
+                         if modality == "thermal" and "temperature" in entry.bands else None)
+            for modality, entry in raster_inputs(manifest, tuple(manifest.inputs) if modalities is None else modalities)]
+
+
+def raster_inputs(manifest: FlightManifest, modalities: Sequence[str]) -> list[tuple[str, RasterInput]]:
+    """The flight's raster inputs of ``modalities``, each with its modality, in the manifest's order."""
+    return [(modality, entry) for modality in modalities if modality in manifest.inputs
+            for entry in manifest.inputs[modality].rasters]
+
+
+def flight_raster(entry: RasterInput, crs: str | None,
+                  window: tuple[tuple[int, int], tuple[int, int]] | None = None) -> Raster:
+    """A raster input read (whole, or its ``window``) in its units (``scaled_raster``), with the
+    flight's ``crs`` when the file names none."""
+    return with_crs(scaled_raster(read_raster(entry.path, window), entry), crs)
+
+
+def tau_bounds(raster: Raster, entry: RasterInput, scale: TauScale, modality: str) -> tuple[float, float] | None:
+    """°C that τ maps to 0 and 1 over a thermal raster's valid temperature pixels (the whole
+    raster), or None for a raster with no temperature band."""
+    if modality != "thermal" or "temperature" not in entry.bands:
+        return None
+    return scale.bounds(raster.data[entry.bands.index("temperature")][raster.valid])
+
+
+def sampled_onto(cloud: PointCloud, raster: Raster, source: RasterSource, sampling: str,
+                 must_overlap: bool = True) -> tuple[PointCloud, RasterSample]:
+    """The cloud with the raster's bands sampled onto it (``colorize``), and τ from its
+    temperature with the source's bounds; and the sample."""
+    fused, sample = colorize(cloud, raster, source.entry.bands, sampling, must_overlap)
+    if source.tau_bounds is not None and "temperature" in sample.values:
+        fused = merged(fused, {"tau": tau_between(sample.values["temperature"], source.tau_bounds)},
+                       sample.confidence > 0)
+    return fused, sample
 
 
 def with_normals(cloud: PointCloud) -> PointCloud:
@@ -248,11 +299,16 @@ def with_normals(cloud: PointCloud) -> PointCloud:
 
 def with_manifest_crs(data: PointCloud | Raster, manifest: FlightManifest) -> PointCloud | Raster:
     """A cloud or raster without a CRS given the manifest's ``[flight] crs`` (when it has one)."""
-    if data.crs is not None or manifest.crs is None:
+    return with_crs(data, manifest.crs)
+
+
+def with_crs(data: PointCloud | Raster, crs: str | None) -> PointCloud | Raster:
+    """A cloud or raster without a CRS given ``crs`` (WKT or a name such as ``EPSG:2154``), if any."""
+    if data.crs is not None or crs is None:
         return data
     from pyproj import CRS
 
-    return replace(data, crs=CRS.from_user_input(manifest.crs).to_wkt())
+    return replace(data, crs=CRS.from_user_input(crs).to_wkt())
 
 
 def unknown_crs_warnings(manifest: FlightManifest, clouds: dict[str, PointCloud]) -> list[str]:
@@ -320,12 +376,13 @@ def merged(cloud: PointCloud, values: dict[str, np.ndarray], known: np.ndarray) 
 
 
 def colorize(
-    cloud: PointCloud, raster: Raster, band_names: Sequence[str], method: str = "bilinear"
+    cloud: PointCloud, raster: Raster, band_names: Sequence[str], method: str = "bilinear",
+    must_overlap: bool = True,
 ) -> tuple[PointCloud, RasterSample]:
     """The cloud with the raster's bands sampled onto it, and the sample (with its confidence).
 
     Where the raster has no valid pixel, a point keeps its own value of the attribute if it had
-    one, else NaN.
+    one, else NaN (``must_overlap``: ``transfer.sample_raster``'s).
     """
-    sample = sample_raster(cloud, raster, band_names, method)
+    sample = sample_raster(cloud, raster, band_names, method, must_overlap)
     return merged(cloud, sample.values, sample.confidence > 0), sample

@@ -31,6 +31,12 @@ neighbourhoods checked against the halo as above; the outlier threshold (μ + mu
 those distances over the flight, ``prep.statistical_outliers``' rule) from moments merged over
 the tiles.
 
+Fusion (``fuse_tiles``): ``integrate.fuse`` of the LiDAR with the flight's raster inputs, each
+tile's own points sampled from the window of each raster around them (the values the whole raster
+gives) and their normals found on tile + halo; the product is itself a tiled file without halos,
+a LAZ per tile, with a virtual point cloud over them (``io.vpc``) for QGIS and PDAL. The
+clusterings' labels join it tile by tile (``label_tiles``): one LAZ per tile with every label.
+
 A seeded sample of a tiled file's points, with their clusters (``tiled_sample``: point numbers
 drawn over the whole file, so every tiling gives the same sample), is what a plan view of a flight
 too large for memory shows.
@@ -47,6 +53,7 @@ import json
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
@@ -73,11 +80,17 @@ from gaussianfusion_core.features import (
     standardised,
 )
 from gaussianfusion_core.io.atomic import atomic_folder
-from gaussianfusion_core.prep import PreparationParams, check_cloud, local_shape
-from gaussianfusion_core.io.las_tiles import INDEX_NAME, TiledFile, load_tiled, read_tile
+from gaussianfusion_core.io.las import write_las
+from gaussianfusion_core.io.las_tiles import INDEX_NAME, TileFile, TiledFile, load_tiled, read_tile
 from gaussianfusion_core.io.records import jsonable, read_record
+from gaussianfusion_core.io.vpc import write_vpc
+from gaussianfusion_core.prep import PreparationParams, check_cloud, local_shape
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.tiles import map_tiles
+from gaussianfusion_core.transfer import raster_window
+
+if TYPE_CHECKING:   # integrate's imports (registration, comparison, splats: torch) are for the fusion's tiles only
+    from gaussianfusion_core.integrate import RasterSource
 
 #: The index of a tiled embedding, in its folder.
 EMBEDDING_INDEX = "embedding.json"
@@ -489,3 +502,178 @@ def sample_tile(tiles_folder: Path, tiled: TiledFile, tile: int, chosen: np.ndar
     table = pd.read_parquet(Path(labels_folder) / TiledClustering.file_name(tile))
     points, labels = table[POINT_COLUMN].to_numpy(), table[CLUSTER_COLUMN].to_numpy()
     return shown.with_attrs(cluster=labels[np.searchsorted(points, numbers[taken])])
+
+
+@dataclass(frozen=True)
+class TiledFusion:
+    """A per-tile fused cloud: the raster ``sources`` sampled (each ``path [band, …]``), how many
+    points each gave a value (``known``), the ``sampling`` method, the tiles and the points in
+    all. Its folder is itself a tiled file (``tiles.json``: the LiDAR's grid without a halo,
+    ``fused_<tile>.laz`` with the tile's own points only and ``fused_<tile>.points.npy``), with
+    ``fused.vpc`` over the tiles' files (``io.vpc``: one layer in QGIS, one dataset in PDAL)."""
+
+    sources: tuple[str, ...]
+    known: tuple[int, ...]
+    sampling: str
+    tiles: tuple[int, ...]
+    points: int
+
+    @staticmethod
+    def file_name(tile: int) -> str:
+        return f"fused_{tile}.laz"
+
+
+#: The record of a tiled fusion and its virtual point cloud, in its folder.
+FUSION_INDEX, FUSION_VPC = "fusion.json", "fused.vpc"
+
+
+def fuse_tiles(tiles_folder: str | Path, folder: str | Path, sources: Sequence[RasterSource],
+               sampling: str = "bilinear", crs: str | None = None, executor: Executor | None = None,
+               progress: Progress | None = None) -> TiledFusion:
+    """``integrate.fuse`` of the LiDAR with raster ``sources`` (``integrate.raster_sources``)
+    tile by tile over the tiled file in ``tiles_folder``: each tile's own points get every source's
+    bands (from the window of the raster around them: the values the whole raster gives), τ from
+    a temperature band, ``confidence``, ``source_modality`` and, when the file has none, PCA
+    normals (k = ``integrate.NORMAL_K``, +Z) on tile + halo, the neighbourhoods checked against
+    the halo. ``crs``: the flight's, for a file that names none. Written into ``folder`` (an
+    earlier one stays until the new one is whole); a source that gives no point a value fails
+    the stage, as the whole cloud's fusion does. ``progress`` hears stage ``tiles``."""
+    from dataclasses import replace
+
+    tiles_folder, folder = Path(tiles_folder), Path(folder)
+    tiled = load_tiled(tiles_folder)
+    tiles = [entry.tile for entry in tiled.tiles if entry.interior]
+    with atomic_folder(folder) as staging:
+        parts = map_tiles(fuse_tile, [(tiles_folder, tiled, tile, tuple(sources), sampling, crs, staging)
+                                      for tile in tiles], executor, progress)
+        known = tuple(int(sum(part[source] for part in parts)) for source in range(len(sources)))
+        for source, count in zip(sources, known):
+            if not count:
+                raise InputError(source.entry.path, "raster does not overlap the cloud (no point of any tile "
+                                                    "falls on its valid pixels)")
+        entries = {entry.tile: entry for entry in tiled.tiles}
+        index = replace(tiled, grid=replace(tiled.grid, halo=0.0), tiles=tuple(
+            TileFile(tile, TiledFusion.file_name(tile), entries[tile].interior, entries[tile].interior)
+            for tile in tiles))
+        (staging / INDEX_NAME).write_text(index.to_json())
+        fusion = TiledFusion(tuple(f"{source.entry.path} [{', '.join(source.entry.bands)}]" for source in sources),
+                             known, sampling, tuple(tiles), int(sum(entries[tile].interior for tile in tiles)))
+        (staging / FUSION_INDEX).write_text(json.dumps(asdict(fusion), indent=1))
+        tile_crs = read_tile(staging, index, tiles[0]).cloud.crs if tiles else crs
+        write_vpc([staging / TiledFusion.file_name(tile) for tile in tiles], staging / FUSION_VPC, tile_crs)
+    return fusion
+
+
+def fuse_tile(tiles_folder: Path, tiled: TiledFile, tile: int, sources: tuple[RasterSource, ...], sampling: str,
+              crs: str | None, staging: Path) -> list[int]:
+    """One tile's own points fused (``fuse_tiles``), written as LAZ under ``staging`` with their
+    numbers; returns how many of them each source gave a value."""
+    from scipy.spatial import cKDTree
+
+    from gaussianfusion_core.integrate import MODALITY_BITS, NORMAL_K, flight_raster, sampled_onto, with_crs
+
+    cloud, interior, numbers = read_tile(tiles_folder, tiled, tile)
+    cloud = with_crs(cloud, crs)
+    own = np.flatnonzero(interior)
+    fused = cloud.select(own)
+    confidence = np.ones(len(own), dtype=np.float32)
+    modality_mask = np.full(len(own), MODALITY_BITS["lidar"], dtype=np.uint8)
+    known = []
+    for source in sources:
+        frame = flight_raster(source.entry, source.crs, ((0, 0), (0, 0)))
+        raster = flight_raster(source.entry, source.crs, raster_window(fused, frame))
+        fused, sample = sampled_onto(fused, raster, source, sampling, must_overlap=False)
+        confidence = np.minimum(confidence, sample.confidence)
+        modality_mask[sample.confidence > 0] |= MODALITY_BITS[source.modality]
+        known.append(int((sample.confidence > 0).sum()))
+    if not all(f"normal_{axis}" in fused.attrs for axis in "xyz"):
+        check_cloud(cloud, NORMAL_K, f"tile {tile} with its halo")
+        distance, neighbours = cKDTree(cloud.xyz).query(cloud.xyz[own], k=NORMAL_K, workers=-1)
+        distance, neighbours = distance.reshape(len(own), NORMAL_K), neighbours.reshape(len(own), NORMAL_K)
+        _check_neighbourhoods(cloud.xyz[own], distance[:, -1], tiled, tile, NORMAL_K)
+        normals = local_shape(cloud, NORMAL_K, at=own, neighbours=neighbours).normals.astype(np.float32)
+        fused = fused.with_attrs(normal_x=normals[:, 0], normal_y=normals[:, 1], normal_z=normals[:, 2])
+    write_las(fused.with_attrs(confidence=confidence, source_modality=modality_mask),
+              staging / TiledFusion.file_name(tile), las14=True)
+    np.save(staging / TileFile(tile, TiledFusion.file_name(tile), 0, 0).numbers_path, numbers[own])
+    return known
+
+
+def load_tiled_fusion(folder: str | Path) -> tuple[TiledFusion, PointCloud, np.ndarray]:
+    """A tiled fusion read whole (for files that fit in memory, and tests): its record, every
+    tile's points in one cloud (the LiDAR file's frame) and their numbers in the file, in the
+    file's order."""
+    folder = Path(folder)
+    fusion = read_record(folder / FUSION_INDEX, TiledFusion, "no tiled fusion record (run fuse_tiles first)")
+    index = load_tiled(folder)
+    parts = [read_tile(folder, index, tile) for tile in fusion.tiles]
+    numbers = np.concatenate([part.numbers for part in parts]) if parts else np.zeros(0, dtype=np.int64)
+    order = np.argsort(numbers, kind="stable")
+    return fusion, concat([part.cloud for part in parts]).select(order), numbers[order]
+
+
+@dataclass(frozen=True)
+class TiledLabels:
+    """A fused cloud per tile with the labels of tiled clusterings: ``names`` (N,) the extra
+    fields (``cluster_<encoder>_<clusterer>``, int32, −1 noise), the tiles and the points. Its
+    folder is a tiled file without halos like the fusion's (``labelled_<tile>.laz``, their
+    numbers, ``tiles.json``) with ``labels.json`` and ``labelled.vpc``."""
+
+    names: tuple[str, ...]
+    tiles: tuple[int, ...]
+    points: int
+
+    @staticmethod
+    def file_name(tile: int) -> str:
+        return f"labelled_{tile}.laz"
+
+
+#: The record of a labelled tiled cloud and its virtual point cloud, in its folder.
+LABELS_INDEX, LABELS_VPC = "labels.json", "labelled.vpc"
+
+
+def label_tiles(fused_folder: str | Path, clusterings: dict[str, str | Path], folder: str | Path,
+                executor: Executor | None = None, progress: Progress | None = None) -> TiledLabels:
+    """The tiled fused cloud in ``fused_folder`` (``fuse_tiles``) with each tiled clustering of
+    ``clusterings`` (field name → a ``cluster_tiles`` folder over the same LiDAR tiles) as an
+    int32 field of every point, tile by tile: one LAZ per tile (what QGIS and CloudCompare show)
+    and a virtual point cloud, in ``folder`` (an earlier one stays until the new one is whole)."""
+    from dataclasses import replace
+
+    fused_folder, folder = Path(fused_folder), Path(folder)
+    index = load_tiled(fused_folder)
+    fusion = read_record(fused_folder / FUSION_INDEX, TiledFusion, "no tiled fusion record (run fuse_tiles first)")
+    folders = {name: Path(path) for name, path in clusterings.items()}
+    for name, path in folders.items():
+        clustering = read_record(path / CLUSTERING_INDEX, TiledClustering,
+                                 "no tiled clustering index (run cluster_tiles first)")
+        if clustering.points != fusion.points or set(clustering.tiles) != set(fusion.tiles):
+            raise InputError(path / CLUSTERING_INDEX, f"{name}: {clustering.points} points in {len(clustering.tiles)} "
+                                                      f"tiles, the fused cloud {fusion.points} in {len(fusion.tiles)}: "
+                                                      "not the same tiles")
+    with atomic_folder(folder) as staging:
+        map_tiles(label_tile, [(fused_folder, index, tile, folders, staging) for tile in fusion.tiles], executor, progress)
+        labelled = replace(index, tiles=tuple(replace(entry, path=TiledLabels.file_name(entry.tile))
+                                              for entry in index.tiles))
+        (staging / INDEX_NAME).write_text(labelled.to_json())
+        labels = TiledLabels(tuple(folders), fusion.tiles, fusion.points)
+        (staging / LABELS_INDEX).write_text(json.dumps(asdict(labels), indent=1))
+        tile_crs = read_tile(staging, labelled, fusion.tiles[0]).cloud.crs if fusion.tiles else None
+        write_vpc([staging / TiledLabels.file_name(tile) for tile in fusion.tiles], staging / LABELS_VPC, tile_crs)
+    return labels
+
+
+def label_tile(fused_folder: Path, index: TiledFile, tile: int, folders: dict[str, Path], staging: Path) -> None:
+    """One fused tile with each clustering's labels of its points, written under ``staging``."""
+    import pandas as pd
+
+    cloud, _, numbers = read_tile(fused_folder, index, tile)
+    labels = {}
+    for name, path in folders.items():
+        table = pd.read_parquet(path / TiledClustering.file_name(tile))
+        points = table[POINT_COLUMN].to_numpy()
+        if not np.array_equal(points, numbers):
+            raise InputError(path / TiledClustering.file_name(tile), f"{name}: its points are not the fused tile's")
+        labels[name] = table[CLUSTER_COLUMN].to_numpy().astype(np.int32)
+    write_las(cloud.with_attrs(**labels), staging / TiledLabels.file_name(tile), las14=True)
+    np.save(staging / TileFile(tile, TiledLabels.file_name(tile), 0, 0).numbers_path, numbers)

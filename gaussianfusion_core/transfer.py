@@ -42,24 +42,25 @@ def sample_raster(
     raster: Raster,
     band_names: Sequence[str],
     method: str = "bilinear",
+    must_overlap: bool = True,
 ) -> RasterSample:
-    """Sample the raster's bands at the cloud's points.
+    """Sample the raster's bands at the cloud's points (a window of the file: the same values at
+    the points it covers, with its margin of one pixel, as the whole file gives).
 
     ``band_names`` names each band in order; an empty name skips that band. Pixel values are
     scaled to 0–1 by the type's full scale (255 for 8-bit). A pixel is no-data when every band
     equals the raster's no-data value (GDAL's dataset mask). When both CRSs are known and differ,
     the points' positions are reprojected into the raster's CRS for sampling (the cloud is not
-    moved). Raises ``InputError`` when no point falls on valid pixels.
+    moved). Raises ``InputError`` when no point falls on valid pixels (``must_overlap``; else
+    every point is unknown).
     """
     if method not in SAMPLING_METHODS:
         raise InputError(raster.path, f"unknown sampling method {method!r} (use {SAMPLING_METHODS})")
     if len(band_names) != raster.band_count:
         raise InputError(raster.path, f"{len(band_names)} band names given for {raster.band_count} bands")
     columns, rows = _pixel_coordinates(cloud, raster)
-    height, width = raster.data.shape[1:]
+    height, width = raster.shape
     inside = (columns >= 0) & (columns <= width) & (rows >= 0) & (rows <= height)
-
-    valid_pixel = raster.valid
 
     if method == "nearest":
         col = np.clip(np.floor(columns), 0, width - 1).astype(np.intp)
@@ -67,9 +68,17 @@ def sample_raster(
         taps = [(row, col, np.ones(len(col)))]
     else:
         taps = _bilinear_taps(columns - 0.5, rows - 0.5, width, height)
-    weights = [weight * inside * valid_pixel[row, col] for row, col, weight in taps]
+    # taps in the file's pixels (the same arithmetic for a window as for the whole), read from the
+    # window's data: a tap the window does not hold counts as invalid
+    valid_pixel = raster.valid
+    window_taps = [_in_window(row, col, raster.offset, valid_pixel.shape) for row, col, _ in taps]
+    weights = [weight * inside * held * valid_pixel[row, col] if valid_pixel.size else np.zeros(len(cloud))
+               for (_, _, weight), (row, col, held) in zip(taps, window_taps)]
     confidence = np.sum(weights, axis=0)
     known = confidence > 1e-9
+    if not known.any() and not must_overlap:
+        return RasterSample({name: np.full(len(cloud), np.nan, dtype=np.float32) for name in band_names if name},
+                            np.zeros(len(cloud), dtype=np.float32))
     if not known.any():
         cloud_min, cloud_max = cloud.bounds()
         raise InputError(
@@ -83,15 +92,28 @@ def sample_raster(
         if not name:
             continue
         pixels = raster.data[band]
-        total = np.sum([weight * pixels[row, col] for (row, col, _), weight in zip(taps, weights)], axis=0)
+        total = np.sum([weight * pixels[row, col] for (row, col, _), weight in zip(window_taps, weights)], axis=0)
         sampled = np.full(len(cloud), np.nan, dtype=np.float32)
         sampled[known] = total[known] / confidence[known] / scale
         values[name] = sampled
     return RasterSample(values, np.where(known, confidence, 0.0).astype(np.float32))
 
 
+def raster_window(cloud: PointCloud, raster: Raster, margin: int = 2) -> tuple[tuple[int, int], tuple[int, int]]:
+    """The pixels ((row start, stop), (col start, stop)) of the file of ``raster`` (its
+    georeferencing: a window of no pixels will do) that sampling the cloud's points reads, with
+    ``margin`` pixels more on each side; ``read_raster`` clips it to the file."""
+    columns, rows = _pixel_coordinates(cloud, raster)
+    finite = np.isfinite(columns) & np.isfinite(rows)
+    if not finite.any():
+        return (0, 0), (0, 0)
+    return ((int(np.floor(rows[finite].min())) - margin, int(np.ceil(rows[finite].max())) + margin),
+            (int(np.floor(columns[finite].min())) - margin, int(np.ceil(columns[finite].max())) + margin))
+
+
 def _pixel_coordinates(cloud: PointCloud, raster: Raster) -> tuple[np.ndarray, np.ndarray]:
-    """Continuous (column, row) pixel coordinates (N,) of each point, corner convention."""
+    """Continuous (column, row) pixel coordinates (N,) of each point in the raster's file,
+    corner convention."""
     a, b, c, d, e, f = raster.transform
     if raster.crs is not None and cloud.crs is not None and not same_crs(cloud.crs, raster.crs):
         from pyproj import Transformer
@@ -108,6 +130,14 @@ def _pixel_coordinates(cloud: PointCloud, raster: Raster) -> tuple[np.ndarray, n
     columns = (e * dx - b * dy) / determinant
     rows = (-d * dx + a * dy) / determinant
     return columns, rows
+
+
+def _in_window(row: np.ndarray, col: np.ndarray, offset: tuple[int, int], shape: tuple[int, int]):
+    """File pixel (row, col) (N,) as indices into a window's data starting at ``offset`` of
+    ``shape`` (clipped), and (N,) bool: whether the window holds the pixel."""
+    row, col = row - offset[0], col - offset[1]
+    held = (row >= 0) & (row < shape[0]) & (col >= 0) & (col < shape[1])
+    return np.clip(row, 0, max(shape[0] - 1, 0)), np.clip(col, 0, max(shape[1] - 1, 0)), held
 
 
 def _bilinear_taps(u: np.ndarray, v: np.ndarray, width: int, height: int):

@@ -6,8 +6,8 @@ no product and the earlier ones in place."""
 from __future__ import annotations
 
 import dagster as dg
+import laspy
 import numpy as np
-import pytest
 
 from gaussianfusion_assets.assets.common import TILED_CHAIN
 from gaussianfusion_assets.engine import materialize_flights
@@ -17,7 +17,14 @@ from gaussianfusion_core.features import embed
 from gaussianfusion_core.flight import load_manifest
 from gaussianfusion_core.io import read_cloud
 from gaussianfusion_core.io.las_tiles import load_tiled
-from gaussianfusion_core.tiled_stages import CLUSTER_COLUMN, load_tiled_clustering, load_tiled_preparation
+from gaussianfusion_core.integrate import fuse
+from gaussianfusion_core.tiled_stages import (
+    CLUSTER_COLUMN,
+    FUSION_VPC,
+    load_tiled_clustering,
+    load_tiled_fusion,
+    load_tiled_preparation,
+)
 from tests.test_tiled_stages import ambiguous_spatial_neighbourhoods, cKDTree_neighbours
 
 IGN = "ign-77055-627760"
@@ -43,7 +50,8 @@ def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_
     over ``embed`` of the file read whole with the manifest's settings (its first seed), but where
     15 nearest spatial neighbours tie; the chains ``[tiles]`` does not name are not made, and
     autzen-bmx, without ``[tiles]``, makes none of the group."""
-    chosen = ["lidar_tiles", "prepared_tiles", "tiled_embeddings_geometric", "tiled_clusters_geometric_kmeans"]
+    chosen = ["lidar_tiles", "fused_tiles", "prepared_tiles", "tiled_embeddings_geometric",
+              "tiled_clusters_geometric_kmeans", "labelled_tiles"]
     settings = settings_for(tmp_path, tiled_flights(flights_root, 'size = 25.0\nencoders = ["geometric"]\n'
                                                                   'clusterers = ["kmeans"]'))
     with dg.DagsterInstance.ephemeral() as instance:
@@ -70,10 +78,38 @@ def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_
     near_tie = tied | np.isin(np.arange(len(whole)), cKDTree_neighbours(whole.xyz, params.regularise_k)[tied].ravel())
     np.testing.assert_array_equal(labels["point"].to_numpy(), np.arange(len(whole)))
     np.testing.assert_array_equal(labels[CLUSTER_COLUMN].to_numpy()[~near_tie], expected.labels[~near_tie])
-    for product in ("lidar_tiles", "tiled_clusters_geometric_kmeans"):   # a plan view of a sample beside the tiles
+    for product in ("lidar_tiles", "fused_tiles", "tiled_clusters_geometric_kmeans"):   # a plan view of a sample
         assert (products / product / "plan_view.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     preparation, _ = load_tiled_preparation(products / "prepared_tiles")
     assert preparation.points == len(whole) and preparation.normals_k == manifest.params("prepared_tiles").normals_k
+    fusion, fused, numbers = load_tiled_fusion(products / "fused_tiles")
+    whole_fused = fuse(manifest, {"lidar": whole}, manifest.params("fused_cloud"))
+    assert fusion.points == len(whole) and len(fusion.sources) == 2 and (products / "fused_tiles" / FUSION_VPC).is_file()
+    np.testing.assert_array_equal(numbers, np.arange(len(whole)))
+    np.testing.assert_allclose(fused.attrs["nir"], whole_fused.attrs["nir"], rtol=0, atol=1 / 65535)   # 16-bit LAZ
+    labels_index = load_tiled(products / "labelled_tiles")   # the fused cloud with the one clustering made
+    labelled = np.concatenate([laspy.read(products / "labelled_tiles" / entry.path)["cluster_geometric_kmeans"]
+                               for entry in labels_index.tiles])
+    numbers = np.concatenate([np.load(products / "labelled_tiles" / entry.numbers_path) for entry in labels_index.tiles])
+    np.testing.assert_array_equal(labelled[np.argsort(numbers)], labels[CLUSTER_COLUMN].to_numpy())
+    assert (products / "labelled_tiles" / "labelled.vpc").is_file()
+
+
+def test_a_tiled_flight_with_a_second_cloud_does_not_make_the_tiled_fusion_and_says_why(flights_root):
+    """The transfer of a second cloud onto the LiDAR is not built tile by tile: ``fused_tiles`` is
+    not made (the rest of the tiled group is), with the line the materialize reports."""
+    from dataclasses import replace
+
+    from gaussianfusion_assets.assets.common import assets_not_made
+
+    manifest = load_manifest(tiled_flights(flights_root, "size = 25.0") / IGN)
+    assert "fused_tiles" not in assets_not_made(manifest)
+    with_cloud = replace(manifest, inputs={**manifest.inputs, "rgb": replace(manifest.inputs["rgb"], cloud="rgb.las")})
+    not_made = assets_not_made(with_cloud)
+    assert not_made["fused_tiles"] == ("the rgb cloud's transfer onto the LiDAR tile by tile is not built: "
+                                       "fused_cloud fuses it whole")
+    assert "lidar_tiles" not in not_made and "prepared_tiles" not in not_made
+    assert not_made["labelled_tiles"] == "no tiled fused cloud to label (fused_tiles is not made)"
 
 
 def test_a_tiled_stage_that_fails_names_the_tile_leaves_no_product_and_keeps_the_earlier_ones(tmp_path, flights_root):

@@ -35,8 +35,9 @@ warnings.filterwarnings("ignore", message="Function `observable_source_asset` is
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
 #: The tiled group's assets (``assets.tiled``), which a flight makes only with ``[tiles] size`` > 0.
-TILED_CHAIN = ("lidar_tiles", "prepared_tiles", *(f"tiled_embeddings_{encoder}" for encoder in DESCRIPTORS),
-               *(f"tiled_clusters_{encoder}_{method}" for encoder in DESCRIPTORS for method in CLUSTERERS))
+TILED_CHAIN = ("lidar_tiles", "fused_tiles", "prepared_tiles", *(f"tiled_embeddings_{encoder}" for encoder in DESCRIPTORS),
+               *(f"tiled_clusters_{encoder}_{method}" for encoder in DESCRIPTORS for method in CLUSTERERS),
+               "labelled_tiles")
 #: Bumped with issue 9 (DJI radiometry through DJI's SDK) from sensor_clouds down; with issue 10
 #: (learned encoders) the clustering products gained the stage timings and the encoder registry;
 #: then the encoders' faster layers (encoder 2) and the clusterers' own parameter tables and PCA
@@ -52,7 +53,7 @@ TILED_CHAIN = ("lidar_tiles", "prepared_tiles", *(f"tiled_embeddings_{encoder}" 
 #: t-SNE in 3D only when [projections] views asks for it (projections 4); torch on one thread on any
 #: machine (encoder_* 4, learned embeddings 6, renders 4, splats_optimised 4); k-means on one OpenMP
 #: thread, K chosen by silhouettes on 2,000 points, plan views drawn as rasters (clusters 7); both UMAP
-#: views from one exact neighbour graph (projections 5). Issue 14: the tiled group's assets (1).
+#: views from one exact neighbour graph (projections 5). Issue 14: the tiled group's assets (1), fused_tiles among them.
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
@@ -116,7 +117,8 @@ def observed_versions(flights_root: str | Path, flight_id: str) -> dict[str, str
 def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
     """The assets a flight does not make, each with why (one line): the chains of the learned
     encoders its ``[encoders] enabled`` does not name (seven encoders' chains are 42 steps of a
-    flight's 67), and the tiled group when its ``[tiles] size`` is 0. The materialize leaves them
+    flight's 67), the tiled group when its ``[tiles] size`` is 0 (and its fusion when the flight has a
+    cloud besides the LiDAR's, or images, whose transfer per tile is not built). The materialize leaves them
     out of its runs."""
     enabled = manifest.params("encoders").enabled
     not_made = {asset: f"[encoders] enabled does not name {name}"
@@ -125,6 +127,11 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
     if not tiles.size:
         not_made.update({asset: "[tiles] size is 0: the flight is not tiled" for asset in TILED_CHAIN})
         return not_made
+    second_clouds = [modality for modality, spec in manifest.inputs.items()
+                     if modality != "lidar" and (spec.cloud is not None or spec.images is not None)]
+    if second_clouds:
+        not_made["fused_tiles"] = (f"the {' and '.join(second_clouds)} cloud's transfer onto the LiDAR tile by tile "
+                                   "is not built: fused_cloud fuses it whole")
     for encoder in DESCRIPTORS:
         for method in CLUSTERERS:
             if encoder not in tiles.encoders or method not in tiles.clusterers:
@@ -132,6 +139,10 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
                     f"[tiles] encoders and clusterers do not name {encoder} and {method}"
         if encoder not in tiles.encoders:
             not_made[f"tiled_embeddings_{encoder}"] = f"[tiles] encoders does not name {encoder}"
+    if "fused_tiles" in not_made:
+        not_made["labelled_tiles"] = "no tiled fused cloud to label (fused_tiles is not made)"
+    elif not (set(tiles.encoders) & set(DESCRIPTORS) and tiles.clusterers):
+        not_made["labelled_tiles"] = "no tiled clustering to label the fused cloud with ([tiles] encoders, clusterers)"
     return not_made
 
 

@@ -1,8 +1,10 @@
 """The tiled group, for flights larger than memory: the LiDAR file cut into tiles with halos
 (``lidar_tiles``), then the point-local stages tile by tile on the tile workers (Dask distributed,
-``TileWorkers``): outliers and normals (``prepared_tiles``), the descriptor embeddings
+``TileWorkers``): the fused cloud (``fused_tiles``: the raster inputs sampled onto the LiDAR,
+LAZ per tile with a virtual point cloud), outliers and normals (``prepared_tiles``), the descriptor embeddings
 (``tiled_embeddings_<raw|geometric>``) and their clusters (``tiled_clusters_<encoder>_<clusterer>``,
-fitted once on the flight-level seeded sample a whole cloud's clustering draws). Each product is
+fitted once on the flight-level seeded sample a whole cloud's clustering draws), and the fused
+cloud with every clustering's labels (``labelled_tiles``). Each product is
 a folder of one file per tile and an index (``ProductFolder``), written whole and never held in
 memory whole. A flight makes them when its ``[tiles] size`` > 0 (``common.assets_not_made``).
 """
@@ -32,10 +34,20 @@ from gaussianfusion_core.features import DESCRIPTORS
 from gaussianfusion_core.flight import FlightManifest
 from gaussianfusion_core.figures import MAX_PLOTTED_POINTS, plan_view_png
 from gaussianfusion_core.io.las_tiles import tile_las
-from gaussianfusion_core.tiled_stages import cluster_tiles, embed_tiles, prepare_tiles, tiled_sample
+from gaussianfusion_core.integrate import raster_sources
+from gaussianfusion_core.tiled_stages import (
+    cluster_tiles,
+    embed_tiles,
+    fuse_tiles,
+    label_tiles,
+    prepare_tiles,
+    tiled_sample,
+)
 
 #: An input that takes an upstream tiled product's folder.
 FOLDER = {"kind": "folder"}
+#: An input that takes an upstream tiled product's folder, or nothing (``{}``) when the flight does not make it.
+FOLDER_IF_MADE = {"kind": "folder", "if_made": True}
 #: The figure in a tiled product's folder: a plan view of a seeded sample of its points.
 PLAN_VIEW = "plan_view.png"
 TILES_IN = {"lidar_tiles": dg.AssetIn(metadata=FOLDER)}
@@ -113,6 +125,33 @@ def prepared_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, 
     return ProductFolder(step.made)
 
 
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["fused_tiles"],
+    deps=[INPUTS_SOURCE, params_source_name("fused_cloud")], ins=TILES_IN,
+    description="The fused cloud tile by tile: each tile's own LiDAR points with every raster input's bands sampled "
+                "from the raster's window around them ([fused_cloud] sampling), τ, confidence, source_modality and "
+                "PCA normals on tile + halo: fused_<tile>.laz (LAZ 1.4, as fused_cloud's), tiles.json (a tiled file "
+                "without halos), fusion.json, fused.vpc (one layer in QGIS, one dataset in PDAL) and plan_view.png "
+                "(a seeded sample). Every LiDAR point, as the other tiled stages take them; not made for a flight "
+                "with a second cloud (its transfer per tile is not built).",
+)
+def fused_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path) -> ProductFolder:
+    with tiled_step(context, flights, io_manager, tiles) as step:
+        fusion = fuse_tiles(lidar_tiles, step.made, raster_sources(step.manifest),
+                            step.manifest.params("fused_cloud").sampling, step.manifest.crs, step.executor,
+                            log_progress(context, "fused_tiles"))
+        shown = tiled_sample(step.made, MAX_PLOTTED_POINTS, executor=step.executor)
+    figure = sample_plan_view(step, shown, "tiled fused cloud")
+    report(context, mlflow, step.manifest, "fused_cloud", step.started,
+           {"points": fusion.points, "tiles": len(fusion.tiles),
+            **{f"known_{number}": count for number, count in enumerate(fusion.known)}},
+           artifacts={"fused_tiles_plan_view.png": figure},
+           extra_metadata={"sources": dg.MetadataValue.md("\n".join(
+               f"- {source}: {count:,} points" for source, count in zip(fusion.sources, fusion.known)) or "none")})
+    return ProductFolder(step.made)
+
+
 def tiled_embeddings_asset(encoder: str) -> dg.AssetsDefinition:
     """``tiled_embeddings_<encoder>``: ``embed_tiles`` over ``lidar_tiles``."""
     name = f"tiled_embeddings_{encoder}"
@@ -172,3 +211,23 @@ def tiled_clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
 
 TILED_EMBEDDINGS = [tiled_embeddings_asset(encoder) for encoder in DESCRIPTORS]
 TILED_CLUSTERS = [tiled_clusters_asset(encoder, method) for encoder in DESCRIPTORS for method in CLUSTERERS]
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["labelled_tiles"],
+    ins={"fused_tiles": dg.AssetIn(metadata=FOLDER),
+         **{asset.key.path[-1]: dg.AssetIn(asset.key, metadata=FOLDER_IF_MADE) for asset in TILED_CLUSTERS}},
+    description="The tiled fused cloud with every tiled clustering the flight made, one int32 field each "
+                "(cluster_<encoder>_<clusterer>, −1 noise): labelled_<tile>.laz (LAZ 1.4), tiles.json, labels.json "
+                "and labelled.vpc, the flight's one product to open in QGIS; not made without a tiled clustering.",
+)
+def labelled_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                   tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], fused_tiles: Path,
+                   **clusterings: Path) -> ProductFolder:
+    with tiled_step(context, flights, io_manager, tiles) as step:
+        made = {name.replace("tiled_clusters_", "cluster_", 1): folder for name, folder in clusterings.items() if folder}
+        labels = label_tiles(fused_tiles, made, step.made, step.executor, log_progress(context, "labelled_tiles"))
+    report(context, mlflow, step.manifest, "clusters", step.started,
+           {"points": labels.points, "tiles": len(labels.tiles), "labellings": len(labels.names)},
+           extra_metadata={"fields": ", ".join(labels.names)})
+    return ProductFolder(step.made)

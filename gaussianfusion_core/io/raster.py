@@ -18,6 +18,10 @@ class Raster:
 
     A pixel (col, row) corner maps to x = a·col + b·row + c, y = d·col + e·row + f (GDAL's
     convention); ``nodata`` is the file's no-data value or None; ``crs`` is WKT or None.
+
+    A window of the file (``read_raster(path, window)``) keeps the file's ``transform``: its
+    ``data`` are the file's pixels from (row, col) ``offset`` on, and ``shape`` is the file's
+    (H, W); the whole file has offset (0, 0) and its data's shape.
     """
 
     data: np.ndarray
@@ -25,6 +29,13 @@ class Raster:
     crs: str | None
     nodata: float | None
     path: Path
+    offset: tuple[int, int] = (0, 0)
+    file_shape: tuple[int, int] | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) of the file (of ``data`` itself when it is the whole file)."""
+        return self.file_shape if self.file_shape is not None else self.data.shape[1:]
 
     @property
     def band_count(self) -> int:
@@ -45,8 +56,8 @@ class Raster:
         return ~np.all(self.data == self.nodata, axis=0)
 
     def bounds(self) -> tuple[float, float, float, float]:
-        """(xmin, ymin, xmax, ymax) of the raster's footprint in its CRS."""
-        height, width = self.data.shape[1:]
+        """(xmin, ymin, xmax, ymax) of the file's footprint in its CRS."""
+        height, width = self.shape
         a, b, c, d, e, f = self.transform
         cols, rows = np.array([0, width, 0, width]), np.array([0, 0, height, height])
         xs, ys = a * cols + b * rows + c, d * cols + e * rows + f
@@ -75,16 +86,26 @@ def _opened(path: Path):
             yield dataset
 
 
-def read_raster(path: str | Path) -> Raster:
-    """Read every band of a georeferenced raster with rasterio."""
+def read_raster(path: str | Path, window: tuple[tuple[int, int], tuple[int, int]] | None = None) -> Raster:
+    """Read every band of a georeferenced raster with rasterio: the whole file, or the pixels of
+    ``window`` ((row start, row stop), (col start, col stop)), clipped to the file."""
     from rasterio.errors import CRSError, RasterioIOError
+    from rasterio.windows import Window
 
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "file not found")
     try:
         with _opened(path) as dataset:
-            data = dataset.read()
+            shape = (dataset.height, dataset.width)
+            if window is None:
+                offset, data = (0, 0), dataset.read()
+            else:
+                (row_start, row_stop), (col_start, col_stop) = (
+                    (min(max(start, 0), size), min(max(stop, 0), size)) for (start, stop), size in zip(window, shape))
+                offset = (row_start, col_start)
+                data = dataset.read(window=Window(col_start, row_start, max(col_stop - col_start, 0),
+                                                  max(row_stop - row_start, 0)))
             transform = tuple(dataset.transform)[:6]
             crs = None if dataset.crs is None else dataset.crs.to_wkt()
             nodata = dataset.nodata
@@ -94,7 +115,7 @@ def read_raster(path: str | Path) -> Raster:
         raise InputError(path, f"its CRS cannot be read ({error})") from None
     if transform == (1.0, 0.0, 0.0, 0.0, 1.0, 0.0):
         raise InputError(path, "raster has no georeferencing (no GeoTIFF tags and no world file)")
-    return Raster(data, transform, crs, nodata, path)
+    return Raster(data, transform, crs, nodata, path, offset, shape)
 
 
 def raster_crs(path: str | Path) -> str | None:

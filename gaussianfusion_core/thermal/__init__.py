@@ -25,12 +25,12 @@ from gaussianfusion_core.thermal.frame import (
     radiometry_vlr,
 )
 from gaussianfusion_core.thermal.jpeg import jpeg_segments
-from gaussianfusion_core.thermal.tau import TAU_METHODS, TauScale, normalised_temperature
+from gaussianfusion_core.thermal.tau import TAU_METHODS, TauScale, normalised_temperature, tau_between
 from gaussianfusion_core.thermal.tiff import read_temperature_tiff
 
 __all__ = ["read_thermal", "read_thermal_frames", "is_radiometric", "ThermalFrame", "ThermalParams",
            "MEASUREMENT_PARAMETERS", "DJI_BACKEND_CHOICES", "RANGEFINDER", "FlirRadiometry", "TauScale",
-           "TAU_METHODS", "normalised_temperature", "dji_backend", "frame_row", "flight_radiometry",
+           "TAU_METHODS", "normalised_temperature", "tau_between", "dji_backend", "frame_row", "flight_radiometry",
            "radiometry_vlr"]
 
 

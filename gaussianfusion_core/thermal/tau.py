@@ -43,6 +43,12 @@ def normalised_temperature(celsius: np.ndarray, scale: TauScale = TauScale(),
                            over: np.ndarray | None = None) -> np.ndarray:
     """τ (float32, shape of ``celsius``) in 0–1, the bounds taken over ``over`` (the flight's
     temperatures; default ``celsius`` itself). NaN stays NaN."""
-    bottom, top = scale.bounds(celsius if over is None else over)
+    return tau_between(celsius, scale.bounds(celsius if over is None else over))
+
+
+def tau_between(celsius: np.ndarray, bounds: tuple[float, float]) -> np.ndarray:
+    """τ (float32, shape of ``celsius``) in 0–1 with ``bounds`` (°C that maps to 0, to 1:
+    ``TauScale.bounds`` of the flight's temperatures), clipped beyond them. NaN stays NaN."""
+    bottom, top = bounds
     span = top - bottom if top > bottom else 1.0
     return np.clip((np.asarray(celsius, dtype=np.float64) - bottom) / span, 0, 1).astype(np.float32)
