@@ -551,17 +551,30 @@ def fuse_tiles(tiles_folder: str | Path, folder: str | Path, sources: Sequence[R
             if not count:
                 raise InputError(source.entry.path, "raster does not overlap the cloud (no point of any tile "
                                                     "falls on its valid pixels)")
-        entries = {entry.tile: entry for entry in tiled.tiles}
+        own = {entry.tile: entry.interior for entry in tiled.tiles}
         index = replace(tiled, grid=replace(tiled.grid, halo=0.0), tiles=tuple(
-            TileFile(tile, TiledFusion.file_name(tile), entries[tile].interior, entries[tile].interior)
-            for tile in tiles))
-        (staging / INDEX_NAME).write_text(index.to_json())
+            TileFile(tile, TiledFusion.file_name(tile), own[tile], own[tile]) for tile in tiles))
         fusion = TiledFusion(tuple(f"{source.entry.path} [{', '.join(source.entry.bands)}]" for source in sources),
-                             known, sampling, tuple(tiles), int(sum(entries[tile].interior for tile in tiles)))
-        (staging / FUSION_INDEX).write_text(json.dumps(asdict(fusion), indent=1))
-        tile_crs = read_tile(staging, index, tiles[0]).cloud.crs if tiles else crs
-        write_vpc([staging / TiledFusion.file_name(tile) for tile in tiles], staging / FUSION_VPC, tile_crs)
+                             known, sampling, tuple(tiles), int(sum(own[tile] for tile in tiles)))
+        _index_laz_tiles(staging, index, (FUSION_INDEX, fusion), FUSION_VPC)
     return fusion
+
+
+def _index_laz_tiles(staging: Path, index: TiledFile, record: tuple[str, object], vpc: str) -> None:
+    """The index of a product of LAZ tiles without halos under ``staging``: ``tiles.json``
+    (``index``), its record (file name, dataclass) as JSON and the virtual point cloud ``vpc`` over
+    the tiles' files, in the tiles' CRS."""
+    (staging / INDEX_NAME).write_text(index.to_json())
+    (staging / record[0]).write_text(json.dumps(asdict(record[1]), indent=1))
+    crs = read_tile(staging, index, index.tiles[0].tile).cloud.crs if index.tiles else None
+    write_vpc([staging / entry.path for entry in index.tiles], staging / vpc, crs)
+
+
+def _write_laz_tile(cloud: PointCloud, numbers: np.ndarray, staging: Path, tile: int, name: str) -> None:
+    """One tile's points (their own only) as LAZ 1.4 ``name`` under ``staging``, with their numbers
+    in the source beside it (``TileFile.numbers_path``)."""
+    write_las(cloud, staging / name, las14=True)
+    np.save(staging / TileFile(tile, name, 0, 0).numbers_path, numbers)
 
 
 def fuse_tile(tiles_folder: Path, tiled: TiledFile, tile: int, sources: tuple[RasterSource, ...], sampling: str,
@@ -593,9 +606,8 @@ def fuse_tile(tiles_folder: Path, tiled: TiledFile, tile: int, sources: tuple[Ra
         _check_neighbourhoods(cloud.xyz[own], distance[:, -1], tiled, tile, NORMAL_K)
         normals = local_shape(cloud, NORMAL_K, at=own, neighbours=neighbours).normals.astype(np.float32)
         fused = fused.with_attrs(normal_x=normals[:, 0], normal_y=normals[:, 1], normal_z=normals[:, 2])
-    write_las(fused.with_attrs(confidence=confidence, source_modality=modality_mask),
-              staging / TiledFusion.file_name(tile), las14=True)
-    np.save(staging / TileFile(tile, TiledFusion.file_name(tile), 0, 0).numbers_path, numbers[own])
+    _write_laz_tile(fused.with_attrs(confidence=confidence, source_modality=modality_mask), numbers[own], staging,
+                    tile, TiledFusion.file_name(tile))
     return known
 
 
@@ -655,11 +667,8 @@ def label_tiles(fused_folder: str | Path, clusterings: dict[str, str | Path], fo
         map_tiles(label_tile, [(fused_folder, index, tile, folders, staging) for tile in fusion.tiles], executor, progress)
         labelled = replace(index, tiles=tuple(replace(entry, path=TiledLabels.file_name(entry.tile))
                                               for entry in index.tiles))
-        (staging / INDEX_NAME).write_text(labelled.to_json())
         labels = TiledLabels(tuple(folders), fusion.tiles, fusion.points)
-        (staging / LABELS_INDEX).write_text(json.dumps(asdict(labels), indent=1))
-        tile_crs = read_tile(staging, labelled, fusion.tiles[0]).cloud.crs if fusion.tiles else None
-        write_vpc([staging / TiledLabels.file_name(tile) for tile in fusion.tiles], staging / LABELS_VPC, tile_crs)
+        _index_laz_tiles(staging, labelled, (LABELS_INDEX, labels), LABELS_VPC)
     return labels
 
 
@@ -675,5 +684,4 @@ def label_tile(fused_folder: Path, index: TiledFile, tile: int, folders: dict[st
         if not np.array_equal(points, numbers):
             raise InputError(path / TiledClustering.file_name(tile), f"{name}: its points are not the fused tile's")
         labels[name] = table[CLUSTER_COLUMN].to_numpy().astype(np.int32)
-    write_las(cloud.with_attrs(**labels), staging / TiledLabels.file_name(tile), las14=True)
-    np.save(staging / TileFile(tile, TiledLabels.file_name(tile), 0, 0).numbers_path, numbers)
+    _write_laz_tile(cloud.with_attrs(**labels), numbers, staging, tile, TiledLabels.file_name(tile))
