@@ -253,7 +253,7 @@ def raster_sources(manifest: FlightManifest, modalities: Sequence[str] | None = 
     tau_scale = manifest.params("sensor_clouds").tau_scale
     return [RasterSource(modality, entry, manifest.crs,
                          tau_bounds(flight_raster(entry, manifest.crs), entry, tau_scale, modality)
-                         if modality == "thermal" and "temperature" in entry.bands else None)
+                         if gives_tau(modality, entry) else None)
             for modality, entry in raster_inputs(manifest, tuple(manifest.inputs) if modalities is None else modalities)]
 
 
@@ -273,9 +273,14 @@ def flight_raster(entry: RasterInput, crs: str | None,
 def tau_bounds(raster: Raster, entry: RasterInput, scale: TauScale, modality: str) -> tuple[float, float] | None:
     """°C that τ maps to 0 and 1 over a thermal raster's valid temperature pixels (the whole
     raster), or None for a raster with no temperature band."""
-    if modality != "thermal" or "temperature" not in entry.bands:
+    if not gives_tau(modality, entry):
         return None
     return scale.bounds(raster.data[entry.bands.index("temperature")][raster.valid])
+
+
+def gives_tau(modality: str, entry: RasterInput) -> bool:
+    """Whether a raster input gives τ: a thermal raster with a temperature band."""
+    return modality == "thermal" and "temperature" in entry.bands
 
 
 def sampled_onto(cloud: PointCloud, raster: Raster, source: RasterSource, sampling: str,

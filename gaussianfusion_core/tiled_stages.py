@@ -51,7 +51,7 @@ from __future__ import annotations
 import functools
 import json
 from concurrent.futures import Executor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
 
@@ -538,8 +538,6 @@ def fuse_tiles(tiles_folder: str | Path, folder: str | Path, sources: Sequence[R
     the halo. ``crs``: the flight's, for a file that names none. Written into ``folder`` (an
     earlier one stays until the new one is whole); a source that gives no point a value fails
     the stage, as the whole cloud's fusion does. ``progress`` hears stage ``tiles``."""
-    from dataclasses import replace
-
     tiles_folder, folder = Path(tiles_folder), Path(folder)
     tiled = load_tiled(tiles_folder)
     tiles = [entry.tile for entry in tiled.tiles if entry.interior]
@@ -650,8 +648,6 @@ def label_tiles(fused_folder: str | Path, clusterings: dict[str, str | Path], fo
     ``clusterings`` (field name → a ``cluster_tiles`` folder over the same LiDAR tiles) as an
     int32 field of every point, tile by tile: one LAZ per tile (what QGIS and CloudCompare show)
     and a virtual point cloud, in ``folder`` (an earlier one stays until the new one is whole)."""
-    from dataclasses import replace
-
     fused_folder, folder = Path(fused_folder), Path(folder)
     index = load_tiled(fused_folder)
     fusion = read_record(fused_folder / FUSION_INDEX, TiledFusion, "no tiled fusion record (run fuse_tiles first)")

@@ -44,8 +44,8 @@ def sample_raster(
     method: str = "bilinear",
     must_overlap: bool = True,
 ) -> RasterSample:
-    """Sample the raster's bands at the cloud's points (a window of the file: the same values at
-    the points it covers, with its margin of one pixel, as the whole file gives).
+    """Sample the raster's bands at the cloud's points. A window of the file gives the whole
+    file's values at every point whose pixels it holds (``raster_window``'s, around the points).
 
     ``band_names`` names each band in order; an empty name skips that band. Pixel values are
     scaled to 0–1 by the type's full scale (255 for 8-bit). A pixel is no-data when every band

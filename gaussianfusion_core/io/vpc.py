@@ -84,12 +84,3 @@ def _schema_type(kind) -> str:
     return {"FloatingPoint": "floating", "SignedInteger": "signed", "UnsignedInteger": "unsigned"}.get(
         kind.name, "unsigned")
 
-
-def read_vpc(path: str | Path) -> list[dict]:
-    """The Items of a virtual point cloud, each asset's ``href`` resolved against the index's folder."""
-    path = Path(path)
-    items = json.loads(path.read_text())["features"]
-    for item in items:
-        for asset in item["assets"].values():
-            asset["href"] = str((path.parent / asset["href"]).resolve())
-    return items
