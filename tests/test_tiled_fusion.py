@@ -206,3 +206,32 @@ def test_labelled_tiles_carry_each_tiled_clusterings_labels_and_refuse_a_cluster
                                          r"60653 in 16: not the same tiles"):
         label_tiles(tmp_path / "fused", {"cluster_other": other}, tmp_path / "labelled-again")
     assert not (tmp_path / "labelled-again").exists()
+
+
+def test_a_thermal_orthomosaics_celsius_and_tau_tile_by_tile_equal_the_whole_clouds(tmp_path, tiles):
+    """Derived data: real °C draped over the IGN tile (``conftest.draped_thermal_raster``) as a
+    centi-kelvin orthomosaic with the manifest's scale. The tiles' temperature, τ (its bounds over
+    the whole raster, read once) and modality mask equal the whole cloud's fused product's."""
+    import shutil
+
+    from tests.conftest import draped_thermal_raster
+
+    folder = tmp_path / "lidar-thermal-ortho"
+    folder.mkdir()
+    draped_thermal_raster(folder / "thermal_centikelvin.tif", "uint16")
+    shutil.copy(IGN_LAZ, folder / "tile.laz")
+    (folder / "flight.toml").write_text(
+        '[inputs.lidar]\ncloud = "tile.laz"\n[inputs.thermal]\nraster = "thermal_centikelvin.tif"\n'
+        'bands = ["temperature"]\nscale = 0.01\noffset = -273.15\n')
+    manifest = load_manifest(folder)
+    whole = read_las(write_las(fuse(manifest, {"lidar": read_cloud(IGN_LAZ)}, manifest.params("fused_cloud")),
+                               tmp_path / "whole.laz", las14=True))
+    sources = raster_sources(manifest)
+    assert [source.modality for source in sources] == ["thermal"] and sources[0].tau_bounds is not None
+    fusion = fuse_tiles(tiles[0], tmp_path / "fused", sources, crs=manifest.crs)
+    _, fused, numbers = load_tiled_fusion(tmp_path / "fused")
+    np.testing.assert_array_equal(numbers, np.arange(len(whole)))
+    for name in ("temperature", "tau", "source_modality"):
+        np.testing.assert_array_equal(fused.attrs[name], whole.attrs[name], err_msg=name)
+    assert (whole.attrs["source_modality"] == 0b101).all() and whole.attrs["tau"].std() > 0.1
+    assert fusion.known == (len(whole),)
