@@ -121,6 +121,15 @@ def _parser() -> argparse.ArgumentParser:
     prepare.add_argument("--json", action="store_true", help="print the index as JSON")
     prepare.set_defaults(run=_prepare)
 
+    downsample = commands.add_parser("downsample", help="one point per occupied voxel of a folder of tiles (`tile`), "
+                                                         "tile by tile: a LAZ per tile and a .vpc")
+    downsample.add_argument("tiles", type=Path, help="a folder `gaussianfusion tile` wrote (halo ≥ the voxel)")
+    downsample.add_argument("--voxel", type=float, required=True, help="voxel edge, CRS units")
+    downsample.add_argument("-o", "--output", type=Path, required=True,
+                            help="a FOLDER of voxels_<tile>.laz, tiles.json, downsample.json and voxels.vpc")
+    downsample.add_argument("--json", action="store_true", help="print the record as JSON")
+    downsample.set_defaults(run=_downsample)
+
     fuse = commands.add_parser("fuse", help="the fused cloud of a folder of tiles (`tile`), tile by tile: a flight's "
                                             "raster inputs sampled onto each tile's points, a LAZ per tile and a .vpc")
     fuse.add_argument("tiles", type=Path, help="a folder `gaussianfusion tile` wrote from the flight's LiDAR")
@@ -504,6 +513,20 @@ def _prepare(args) -> int:
                                       f"{prepared.outliers} outliers (mean distance to {prepared.outlier_k} "
                                       f"neighbours > {prepared.threshold:.3g}), normals of {prepared.normals_k} "
                                       f"in {seconds:.1f} s")
+
+
+def _downsample(args) -> int:
+    import dataclasses
+
+    from gaussianfusion_core.tiled_stages import downsample_tiles
+
+    started = time.perf_counter()
+    with _progress_bar("downsample (tiles)", enabled=not args.json) as progress:
+        result = downsample_tiles(args.tiles, args.output, args.voxel, progress=progress)
+    seconds = time.perf_counter() - started
+    return _summarised(args, {**dataclasses.asdict(result), "seconds": seconds},
+                       f"{args.output}: {result.points} voxels of {args.voxel:g} in {len(result.tiles)} tiles "
+                       f"in {seconds:.1f} s")
 
 
 def _fuse(args) -> int:

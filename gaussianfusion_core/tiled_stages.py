@@ -37,6 +37,10 @@ gives) and their normals found on tile + halo; the product is itself a tiled fil
 a LAZ per tile, with a virtual point cloud over them (``io.vpc``) for QGIS and PDAL. The
 clusterings' labels join it tile by tile (``label_tiles``): one LAZ per tile with every label.
 
+Voxel downsampling (``downsample_tiles``): ``prep.voxel_downsample`` tile by tile, each voxel
+made by the tile that owns its first point, from tile + halo (a halo of one voxel holds all of
+its points).
+
 A seeded sample of a tiled file's points, with their clusters (``tiled_sample``: point numbers
 drawn over the whole file, so every tiling gives the same sample), is what a plan view of a flight
 too large for memory shows.
@@ -681,3 +685,74 @@ def label_tile(fused_folder: Path, index: TiledFile, tile: int, folders: dict[st
             raise InputError(path / TiledClustering.file_name(tile), f"{name}: its points are not the fused tile's")
         labels[name] = table[CLUSTER_COLUMN].to_numpy().astype(np.int32)
     _write_laz_tile(cloud.with_attrs(**labels), numbers, staging, tile, TiledLabels.file_name(tile))
+
+
+@dataclass(frozen=True)
+class TiledDownsample:
+    """A per-tile voxel downsampling: the ``voxel`` edge (CRS units), the tiles and the points
+    kept (one per occupied voxel). Its folder is a tiled file without halos (``voxels_<tile>.laz``,
+    each point numbered by its voxel's first point in the source, ``tiles.json``) with
+    ``downsample.json`` and ``voxels.vpc``."""
+
+    voxel: float
+    tiles: tuple[int, ...]
+    points: int
+
+    @staticmethod
+    def file_name(tile: int) -> str:
+        return f"voxels_{tile}.laz"
+
+
+#: The record of a tiled voxel downsampling and its virtual point cloud, in its folder.
+DOWNSAMPLE_INDEX, DOWNSAMPLE_VPC = "downsample.json", "voxels.vpc"
+
+
+def downsample_tiles(tiles_folder: str | Path, folder: str | Path, voxel: float, executor: Executor | None = None,
+                     progress: Progress | None = None) -> TiledDownsample:
+    """``prep.voxel_downsample`` of the tiled file in ``tiles_folder``, tile by tile: one point per
+    occupied voxel of edge ``voxel`` (aligned on the file's frame), the centroid of its points with
+    the attributes of its first point in the source. A voxel belongs to the tile that owns its
+    first point, which sees all of the voxel's points when the halo is at least one voxel wide
+    (checked first). Written into ``folder`` (an earlier one stays until the new one is whole)."""
+    if not voxel > 0:
+        raise InputError(None, f"the voxel size must be positive, got {voxel}")
+    tiles_folder, folder = Path(tiles_folder), Path(folder)
+    tiled = load_tiled(tiles_folder)
+    if tiled.grid.halo < voxel:
+        raise InputError(tiles_folder / INDEX_NAME, f"the tiles' halo ({tiled.grid.halo:g}) is narrower than the voxel "
+                                                    f"({voxel:g}): cut the file again with a wider halo")
+    tiles = [entry.tile for entry in tiled.tiles if entry.interior]
+    with atomic_folder(folder) as staging:
+        parts = map_tiles(downsample_tile, [(tiles_folder, tiled, tile, voxel, staging) for tile in tiles], executor,
+                          progress)
+        kept = [(tile, part) for tile, part in zip(tiles, parts) if part[0]]
+        points = int(sum(part[0] for _, part in kept))
+        index = replace(tiled, points=points, grid=replace(tiled.grid, halo=0.0),
+                        low=tuple(np.min([part[1] for _, part in kept], axis=0).tolist()) if kept else tiled.low,
+                        high=tuple(np.max([part[2] for _, part in kept], axis=0).tolist()) if kept else tiled.high,
+                        mean=tuple((np.sum([part[3] for _, part in kept], axis=0) / max(points, 1)).tolist()),
+                        tiles=tuple(TileFile(tile, TiledDownsample.file_name(tile), part[0], part[0])
+                                    for tile, part in kept))
+        downsample = TiledDownsample(float(voxel), tuple(tile for tile, _ in kept), points)
+        _index_laz_tiles(staging, index, (DOWNSAMPLE_INDEX, downsample), DOWNSAMPLE_VPC)
+    return downsample
+
+
+def downsample_tile(tiles_folder: Path, tiled: TiledFile, tile: int, voxel: float, staging: Path):
+    """The voxels whose first point is one of tile ``tile``'s own, from tile + halo, written as
+    LAZ under ``staging`` with their first points' numbers; returns their count and their lowest,
+    highest and summed x, y, z."""
+    cloud, interior, numbers = read_tile(tiles_folder, tiled, tile)
+    keys = np.floor(cloud.xyz / voxel).astype(np.int64)
+    _, first, inverse, counts = np.unique(keys, axis=0, return_index=True, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    centroids = np.column_stack([np.bincount(inverse, weights=cloud.xyz[:, axis]) for axis in range(3)])
+    centroids /= counts[:, None]
+    mine = np.flatnonzero(interior[first])   # the tile's points come in source order: first is the lowest number
+    order = mine[np.argsort(numbers[first[mine]], kind="stable")]
+    kept = PointCloud(centroids[order], cloud.origin, cloud.crs,
+                      {name: values[first[order]] for name, values in cloud.attrs.items()}, cloud.meta)
+    if not len(kept):
+        return 0, np.zeros(3), np.zeros(3), np.zeros(3)
+    _write_laz_tile(kept, numbers[first[order]], staging, tile, TiledDownsample.file_name(tile))
+    return len(kept), kept.xyz.min(axis=0), kept.xyz.max(axis=0), kept.xyz.sum(axis=0)

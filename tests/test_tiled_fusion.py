@@ -235,3 +235,52 @@ def test_a_thermal_orthomosaics_celsius_and_tau_tile_by_tile_equal_the_whole_clo
         np.testing.assert_array_equal(fused.attrs[name], whole.attrs[name], err_msg=name)
     assert (whole.attrs["source_modality"] == 0b101).all() and whole.attrs["tau"].std() > 0.1
     assert fusion.known == (len(whole),)
+
+
+def test_tiled_voxel_downsampling_equals_the_whole_files_and_refuses_a_voxel_wider_than_the_halo(tmp_path, tiles):
+    """``downsample_tiles`` against ``prep.voxel_downsample`` of the file read whole, both written
+    as LAZ: the same voxels (numbered by their first point), the same attributes, the same
+    centroids but where summing in another order moves one across a rounding step of the file's
+    scale (1 cm); a 10 m voxel over 8 m halos is refused before any work."""
+    from gaussianfusion_core.io.las_tiles import load_tiled, read_tile
+    from gaussianfusion_core.prep import voxel_downsample
+    from gaussianfusion_core.tiled_stages import DOWNSAMPLE_VPC, downsample_tiles
+
+    folder, _ = tiles
+    whole = read_cloud(IGN_LAZ)
+    keys = np.floor(whole.xyz / 0.5).astype(np.int64)
+    first = np.unique(keys, axis=0, return_index=True)[1]   # each voxel's first point, in np.unique's order
+    expected = read_las(write_las(voxel_downsample(whole, 0.5), tmp_path / "whole.laz", las14=True))
+    result = downsample_tiles(folder, tmp_path / "voxels", 0.5)
+    index = load_tiled(tmp_path / "voxels")
+    parts = [read_tile(tmp_path / "voxels", index, entry.tile) for entry in index.tiles]
+    numbers = np.concatenate([part.numbers for part in parts])
+    got = np.concatenate([part.cloud.xyz for part in parts])[np.argsort(numbers)]
+    assert result.points == len(expected) == len(first) and 0.2 * len(whole) < result.points < len(whole)
+    np.testing.assert_array_equal(np.sort(numbers), np.sort(first))
+    by_first = np.argsort(first)
+    np.testing.assert_allclose(got, expected.xyz[by_first], rtol=0, atol=0.0100001)
+    assert (np.abs(got - expected.xyz[by_first]) > 1e-9).mean() < 0.001
+    for name in ("classification", "intensity", "red"):
+        values = np.concatenate([part.cloud.attrs[name] for part in parts])[np.argsort(numbers)]
+        np.testing.assert_array_equal(values, expected.attrs[name][by_first], err_msg=name)
+    assert (tmp_path / "voxels" / DOWNSAMPLE_VPC).is_file()
+    with pytest.raises(InputError, match=r"tiles\.json: the tiles' halo \(8\) is narrower than the voxel \(10\)"):
+        downsample_tiles(folder, tmp_path / "wide", 10.0)
+    assert not (tmp_path / "wide").exists()
+
+
+def test_the_downsample_command_writes_voxels_per_tile_and_refuses_a_voxel_that_is_not_positive(tmp_path, tiles, capsys):
+    import json
+
+    from gaussianfusion_assets.cli import main
+    from gaussianfusion_core.prep import voxel_downsample
+
+    folder, _ = tiles
+    assert main(["downsample", str(folder), "--voxel", "1.5", "-o", str(tmp_path / "voxels"), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["voxel"] == 1.5 and summary["points"] == len(voxel_downsample(read_cloud(IGN_LAZ), 1.5))
+    assert main(["downsample", str(folder), "--voxel", "0", "-o", str(tmp_path / "none")]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "the voxel size must be positive, got 0.0" in error[0]
+    assert not (tmp_path / "none").exists()
