@@ -99,6 +99,19 @@ def draped_thermal_raster(path: Path, dtype: str = "float32") -> Path:
     return path
 
 
+def thermal_raster_flight(tmp_path: Path, scale_lines: str) -> Path:
+    """A flight folder of the IGN tile's LiDAR and ``draped_thermal_raster`` in centi-kelvin as
+    its thermal orthomosaic (derived data), the manifest's ``scale_lines`` under ``[inputs.thermal]``."""
+    folder = tmp_path / "lidar-thermal-ortho"
+    folder.mkdir()
+    draped_thermal_raster(folder / "thermal_centikelvin.tif", "uint16")
+    shutil.copy(IGN_LAZ, folder / "tile.laz")
+    (folder / "flight.toml").write_text(
+        '[inputs.lidar]\ncloud = "tile.laz"\n'
+        f'[inputs.thermal]\nraster = "thermal_centikelvin.tif"\nbands = ["temperature"]\n{scale_lines}')
+    return folder
+
+
 def derived_thermal_cloud(path: Path, motion=None, seed: int = 4):
     """A thermal cloud derived from real data: a random half of the IGN tile's points carrying the
     draped real °C of ``draped_thermal_raster``, moved by ``motion`` (4 × 4) when given. Returns

@@ -11,7 +11,7 @@ from gaussianfusion_core.integrate import fuse, read_sensor_clouds
 from gaussianfusion_core.io import read_raster
 from gaussianfusion_core.transfer import sample_raster
 from gaussianfusion_core.errors import InputError
-from tests.conftest import AUTZEN_FLIGHT, IGN_FLIGHT, IGN_IRC, IGN_LAZ, IGN_RGB
+from tests.conftest import AUTZEN_FLIGHT, IGN_FLIGHT, IGN_IRC, IGN_LAZ, IGN_RGB, thermal_raster_flight
 
 
 def _fused(folder):
@@ -79,24 +79,11 @@ def test_fused_cloud_carries_the_attribute_vector_with_unit_normals_pointing_up(
     assert (normals[:, 2] >= 0).all()
 
 
-def _thermal_raster_flight(tmp_path, scale_lines):
-    from tests.conftest import draped_thermal_raster
-
-    folder = tmp_path / "lidar-thermal-ortho"
-    folder.mkdir()
-    draped_thermal_raster(folder / "thermal_centikelvin.tif", "uint16")
-    shutil.copy(IGN_LAZ, folder / "tile.laz")
-    (folder / "flight.toml").write_text(
-        '[inputs.lidar]\ncloud = "tile.laz"\n'
-        f'[inputs.thermal]\nraster = "thermal_centikelvin.tif"\nbands = ["temperature"]\n{scale_lines}')
-    return folder
-
-
 def test_thermal_orthomosaic_in_centikelvin_gives_celsius_and_tau_by_the_manifest_scale(tmp_path):
     """Derived data: real °C draped over the IGN tile (``draped_thermal_raster``)."""
     from tests.conftest import draped_thermal_raster
 
-    folder = _thermal_raster_flight(tmp_path, "scale = 0.01\noffset = -273.15\n")
+    folder = thermal_raster_flight(tmp_path, "scale = 0.01\noffset = -273.15\n")
     clouds, fused = _fused(folder)
     celsius = read_raster(draped_thermal_raster(tmp_path / "celsius.tif"))
     expected = sample_raster(clouds["lidar"], celsius, ["temperature"]).values["temperature"]
@@ -106,7 +93,7 @@ def test_thermal_orthomosaic_in_centikelvin_gives_celsius_and_tau_by_the_manifes
 
 
 def test_integer_thermal_raster_without_a_scale_is_refused(tmp_path):
-    folder = _thermal_raster_flight(tmp_path, "")
+    folder = thermal_raster_flight(tmp_path, "")
     with pytest.raises(InputError, match="thermal_centikelvin.tif: integer temperature raster needs 'scale'"):
         _fused(folder)
 
@@ -114,7 +101,7 @@ def test_integer_thermal_raster_without_a_scale_is_refused(tmp_path):
 def test_combination_uses_only_its_modalities(tmp_path):
     from gaussianfusion_core.integrate import unsupported_reason
 
-    folder = _thermal_raster_flight(tmp_path, "scale = 0.01\noffset = -273.15\n")
+    folder = thermal_raster_flight(tmp_path, "scale = 0.01\noffset = -273.15\n")
     manifest = load_manifest(folder)
     clouds = read_sensor_clouds(manifest, manifest.params("sensor_clouds")).clouds
     lidar_alone = fuse(manifest, clouds, manifest.params("fused_cloud"), ("lidar",))

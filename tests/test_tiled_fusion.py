@@ -212,18 +212,9 @@ def test_a_thermal_orthomosaics_celsius_and_tau_tile_by_tile_equal_the_whole_clo
     """Derived data: real °C draped over the IGN tile (``conftest.draped_thermal_raster``) as a
     centi-kelvin orthomosaic with the manifest's scale. The tiles' temperature, τ (its bounds over
     the whole raster, read once) and modality mask equal the whole cloud's fused product's."""
-    import shutil
+    from tests.conftest import thermal_raster_flight
 
-    from tests.conftest import draped_thermal_raster
-
-    folder = tmp_path / "lidar-thermal-ortho"
-    folder.mkdir()
-    draped_thermal_raster(folder / "thermal_centikelvin.tif", "uint16")
-    shutil.copy(IGN_LAZ, folder / "tile.laz")
-    (folder / "flight.toml").write_text(
-        '[inputs.lidar]\ncloud = "tile.laz"\n[inputs.thermal]\nraster = "thermal_centikelvin.tif"\n'
-        'bands = ["temperature"]\nscale = 0.01\noffset = -273.15\n')
-    manifest = load_manifest(folder)
+    manifest = load_manifest(thermal_raster_flight(tmp_path, "scale = 0.01\noffset = -273.15\n"))
     whole = read_las(write_las(fuse(manifest, {"lidar": read_cloud(IGN_LAZ)}, manifest.params("fused_cloud")),
                                tmp_path / "whole.laz", las14=True))
     sources = raster_sources(manifest)
