@@ -52,16 +52,27 @@ def crop(cloud: PointCloud, minimum: np.ndarray, maximum: np.ndarray) -> PointCl
 def voxel_downsample(cloud: PointCloud, voxel: float) -> PointCloud:
     """One point per occupied voxel of edge ``voxel``: the centroid of its points, with the
     attributes of the voxel's first point. Voxels are aligned on the cloud's origin."""
-    if not voxel > 0:
-        raise InputError(None, f"the voxel size must be positive, got {voxel}")
-    keys = np.floor(cloud.xyz / voxel).astype(np.int64)
+    first, centroids = voxel_centroids(cloud.xyz, voxel)
+    attrs = {name: values[first] for name, values in cloud.attrs.items()}
+    return PointCloud(centroids, cloud.origin, cloud.crs, attrs, cloud.meta)
+
+
+def voxel_centroids(xyz: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each occupied voxel of edge ``voxel`` (aligned on the frame of ``xyz`` (N, 3)), in the
+    order of their integer keys: the index of its first point (V,) and its points' centroid (V, 3)."""
+    check_voxel(voxel)
+    keys = np.floor(xyz / voxel).astype(np.int64)
     _, first, inverse, counts = np.unique(keys, axis=0, return_index=True, return_inverse=True,
                                           return_counts=True)
     inverse = inverse.reshape(-1)
-    centroids = np.column_stack([np.bincount(inverse, weights=cloud.xyz[:, axis]) for axis in range(3)])
-    centroids /= counts[:, None]
-    attrs = {name: values[first] for name, values in cloud.attrs.items()}
-    return PointCloud(centroids, cloud.origin, cloud.crs, attrs, cloud.meta)
+    centroids = np.column_stack([np.bincount(inverse, weights=xyz[:, axis]) for axis in range(3)])
+    return first, centroids / counts[:, None]
+
+
+def check_voxel(voxel: float) -> None:
+    """Raise a one-line ``InputError`` for a voxel edge that is not positive."""
+    if not voxel > 0:
+        raise InputError(None, f"the voxel size must be positive, got {voxel}")
 
 
 def statistical_outliers(cloud: PointCloud, k: int = 8, multiplier: float = 3.0) -> np.ndarray:

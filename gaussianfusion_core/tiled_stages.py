@@ -88,7 +88,7 @@ from gaussianfusion_core.io.las import write_las
 from gaussianfusion_core.io.las_tiles import INDEX_NAME, TileFile, TiledFile, load_tiled, read_tile
 from gaussianfusion_core.io.records import jsonable, read_record
 from gaussianfusion_core.io.vpc import write_vpc
-from gaussianfusion_core.prep import PreparationParams, check_cloud, local_shape
+from gaussianfusion_core.prep import PreparationParams, check_cloud, check_voxel, local_shape, voxel_centroids
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.tiles import map_tiles
 from gaussianfusion_core.transfer import raster_window
@@ -714,8 +714,7 @@ def downsample_tiles(tiles_folder: str | Path, folder: str | Path, voxel: float,
     the attributes of its first point in the source. A voxel belongs to the tile that owns its
     first point, which sees all of the voxel's points when the halo is at least one voxel wide
     (checked first). Written into ``folder`` (an earlier one stays until the new one is whole)."""
-    if not voxel > 0:
-        raise InputError(None, f"the voxel size must be positive, got {voxel}")
+    check_voxel(voxel)
     tiles_folder, folder = Path(tiles_folder), Path(folder)
     tiled = load_tiled(tiles_folder)
     if tiled.grid.halo < voxel:
@@ -743,11 +742,7 @@ def downsample_tile(tiles_folder: Path, tiled: TiledFile, tile: int, voxel: floa
     LAZ under ``staging`` with their first points' numbers; returns their count and their lowest,
     highest and summed x, y, z."""
     cloud, interior, numbers = read_tile(tiles_folder, tiled, tile)
-    keys = np.floor(cloud.xyz / voxel).astype(np.int64)
-    _, first, inverse, counts = np.unique(keys, axis=0, return_index=True, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    centroids = np.column_stack([np.bincount(inverse, weights=cloud.xyz[:, axis]) for axis in range(3)])
-    centroids /= counts[:, None]
+    first, centroids = voxel_centroids(cloud.xyz, voxel)
     mine = np.flatnonzero(interior[first])   # the tile's points come in source order: first is the lowest number
     order = mine[np.argsort(numbers[first[mine]], kind="stable")]
     kept = PointCloud(centroids[order], cloud.origin, cloud.crs,
