@@ -5,7 +5,9 @@ pgeof's features at k = 10/30/60 and the height above ground, standardised over 
 outliers and normals tile by tile (``tiled_stages.prepare_tiles``: 8 and 20 neighbours), the
 fused cloud tile by tile (``tiled_stages.fuse_tiles``: the mosaic's RGB and infrared orthophotos
 sampled bilinearly from each tile's window of them, PCA normals on 20 neighbours, a LAZ 1.4 per
-tile and a virtual point cloud), and
+tile and a virtual point cloud), its Gaussian splats tile by tile (``splat.tiled.splat_tiles``: a
+3DGS PLY per tile, RGB, the defaults),
+a second cloud registered onto the mosaic and fused tile by tile (``align`` then ``transfer``, below), and
 those descriptors clustered tile by tile (``tiled_stages.cluster_tiles``: k-means at the
 clusterer's defaults, fitted on a 50,000-point sample, K chosen over 3–10, every point labelled and
 voted over its 15 nearest), each stage in a fresh process: seconds, points/s and the peak RSS of every process it ran (the
@@ -25,6 +27,16 @@ The orthophotos are the IGN fixture's RGB and IRC GeoTIFFs (0.2 m pixels over th
 The halo (32 m by default) is as wide as the descriptors' ground reaches (a 30 m window on 1 m
 cells, plus a cell); the mosaic's sparsest points need 64 m for their 20 and 60 nearest
 neighbours (``--halo 64``), or the stages over them stop in one line.
+The second cloud, derived and disclosed as such (``build_second_cloud``): a seeded half of the
+mosaic's points (real positions) moved by a known rigid motion (0.5° about z around the mosaic's
+centre, then (2, −1.5, 0.5) m; re-quantised to the file's centimetre) and carrying the LiDAR's
+intensity in a ``temperature`` field — a stand-in for °C, since no real thermal data covers the
+mosaic: its values only feed the timing. ``align``: that cloud cut into tiles and registered
+onto the mosaic on 200,000-point seeded samples of each (``tiled_transfer.align_cloud_tiles``;
+coarse from two anchor pairs, since FPFH features match in every copied unit alike), with the
+registration's worst displacement from the known motion over the mosaic's corners;
+``transfer``: the fused cloud with that cloud's "temperature" and τ moved onto every LiDAR point
+(``tiled_transfer.placed_clouds`` + ``fuse_tiles``, with the two orthophotos as in ``fuse``).
 Usage: ``python benchmarks/mosaic.py [--sizes 1 5 20 50] [--tile 250] [--halo 32] [--dask-at 5] [--folder DIR]
 [--stages tile fuse ...]``.
 """
@@ -55,7 +67,7 @@ BLOCK = sorted((SHARED / "ign-lidarhd").glob("test_data_*_LA93_IGN69.laz"))
 #: The orthophotos of one 50 m tile of the block (its file, its bands), and that tile.
 ORTHOPHOTOS = {"rgb": ("test_data_rgb.tif", ("red", "green", "blue")), "irc": ("test_data_irc.tif", ("nir", "", ""))}
 ORTHOPHOTO_TILE = SHARED / "ign-lidarhd" / "test_data_77055_627760_LA93_IGN69.laz"
-STAGES = ("tile", "read tiles", "prepare", "fuse", "descriptors", "clusters", "whole")
+STAGES = ("tile", "read tiles", "prepare", "fuse", "splats", "align", "transfer", "descriptors", "clusters", "whole")
 UNIT_STEP = (1100.0, 1000.0)   # m between units
 SCALE = 0.01
 
@@ -210,21 +222,134 @@ def _prepare(mosaic: Path, folder: Path, executor) -> dict:
 
 
 def _fuse(mosaic: Path, folder: Path, executor) -> dict:
-    """The fused cloud of every tile with the mosaic's two orthophotos; the product is removed after."""
-    from gaussianfusion_core.flight import RasterInput
-    from gaussianfusion_core.integrate import RasterSource
+    """The fused cloud of every tile with the mosaic's two orthophotos, kept beside the tiles for the
+    splats stage."""
     from gaussianfusion_core.tiled_stages import fuse_tiles
 
     out = _product(folder, "fused")
-    sources = [RasterSource("rgb", RasterInput(orthophoto_path(mosaic, name), bands), None, None)
-               for name, (_, bands) in ORTHOPHOTOS.items()]
     started = time.perf_counter()
-    fusion = fuse_tiles(folder, out, sources, executor=executor)
+    fusion = fuse_tiles(folder, out, _orthophoto_sources(mosaic), executor=executor)
+    seconds = time.perf_counter() - started
+    megabytes = sum(path.stat().st_size for path in out.iterdir()) / 2**20
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": fusion.points,
+            "coloured_points": fusion.known[0], "product_mb": megabytes}
+
+
+def _splats(mosaic: Path, folder: Path, executor) -> dict:
+    """The splats of the fused cloud the fuse stage left beside the tiles (RGB, the defaults); removed after."""
+    from gaussianfusion_core.splat.tiled import splat_tiles
+
+    out = _product(folder, "splats")
+    started = time.perf_counter()
+    made = splat_tiles(folder, _product(folder, "fused"), out, executor=executor)
     seconds = time.perf_counter() - started
     megabytes = sum(path.stat().st_size for path in out.iterdir()) / 2**20
     shutil.rmtree(out)
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": made.splats, "product_mb": megabytes}
+
+
+def second_cloud_path(mosaic: Path) -> Path:
+    """The mosaic's derived second cloud (``build_second_cloud``), beside it."""
+    return mosaic.with_name(f"{mosaic.stem}_second.laz")
+
+
+def second_cloud_motion(mosaic: Path) -> np.ndarray:
+    """The known motion (4 × 4, absolute) the second cloud was moved by: 0.5° about z around the
+    mosaic's centre, then (2, −1.5, 0.5) m."""
+    import laspy
+
+    header = laspy.open(mosaic).header
+    centre = (header.mins + header.maxs) / 2
+    angle = np.radians(0.5)
+    rotation = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    motion = np.eye(4)
+    motion[:3, :3], motion[:3, 3] = rotation, centre - rotation @ centre + np.array([2.0, -1.5, 0.5])
+    return motion
+
+
+def build_second_cloud(mosaic: Path, seed: int = 0) -> int:
+    """Write the mosaic's derived second cloud (see the module's doc), chunk by chunk; its count."""
+    import laspy
+
+    motion = second_cloud_motion(mosaic)
+    rng = np.random.default_rng(seed)
+    written = 0
+    with laspy.open(mosaic) as reader:
+        header = laspy.LasHeader(version="1.4", point_format=6)
+        header.scales, header.offsets = reader.header.scales, reader.header.offsets
+        header.vlrs.extend(vlr for vlr in reader.header.vlrs)
+        header.add_extra_dim(laspy.ExtraBytesParams("temperature", np.float32))
+        with laspy.open(second_cloud_path(mosaic), mode="w", header=header, do_compress=True,
+                        laz_backend=laspy.LazBackend.LazrsParallel) as writer:
+            for chunk in reader.chunk_iterator(1_000_000):
+                kept = chunk[rng.random(len(chunk)) < 0.5]
+                xyz = np.column_stack([kept.x, kept.y, kept.z]) @ motion[:3, :3].T + motion[:3, 3]
+                points = laspy.ScaleAwarePointRecord.zeros(len(kept), header=header)
+                points.x, points.y, points.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+                points.intensity = kept.intensity
+                points.temperature = np.asarray(kept.intensity, dtype=np.float32)
+                writer.write_points(points)
+                written += len(kept)
+    return written
+
+
+def _align(mosaic: Path, folder: Path, executor) -> dict:
+    """The second cloud tiled and registered onto the mosaic's tiles on 200,000-point samples; kept
+    beside the tiles for the transfer stage. The coarse step is two anchor pairs (the mosaic's
+    lower-left and upper-right corners and where the known motion puts them, as a surveyor's
+    control points would give them): the mosaic's units are copies of one another, so FPFH
+    features match in every unit alike. Its error: the largest distance, over the mosaic's
+    eight corners, between where the registration and the known motion's inverse put them."""
+    import laspy
+
+    from gaussianfusion_core.flight import AlignedCloudsParams
+    from gaussianfusion_core.tiled_transfer import align_cloud_tiles
+
+    header = laspy.open(mosaic).header
+    corners = np.array([[x, y, z, 1.0] for x in (header.mins[0], header.maxs[0]) for y in (header.mins[1], header.maxs[1])
+                        for z in (header.mins[2], header.maxs[2])])
+    motion = second_cloud_motion(mosaic)
+    target = corners[[0, -1], :3]
+    anchors = {"thermal": {"source": (target @ motion[:3, :3].T + motion[:3, 3]).tolist(), "target": target.tolist()}}
+    started = time.perf_counter()
+    alignment = align_cloud_tiles(folder, {"thermal": second_cloud_path(mosaic)}, _product(folder, "aligned"), 200_000,
+                                  AlignedCloudsParams(anchors=anchors), executor=executor)["thermal"]
+    seconds = time.perf_counter() - started
+    truth = np.linalg.inv(motion)
+    error = np.linalg.norm((corners @ alignment.transform.T - corners @ truth.T)[:, :3], axis=1).max()
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": load_points(folder),
+            "verdict": alignment.registration["verdict"], "corner_error_m": float(error),
+            "second_points": int(laspy.open(second_cloud_path(mosaic)).header.point_count)}
+
+
+def load_points(folder: Path) -> int:
+    from gaussianfusion_core.io.las_tiles import load_tiled
+
+    return load_tiled(folder).points
+
+
+def _transfer(mosaic: Path, folder: Path, executor) -> dict:
+    """The fused cloud of every tile with the second cloud's "temperature" and τ and the two
+    orthophotos; the product is removed after."""
+    from gaussianfusion_core.tiled_stages import fuse_tiles
+    from gaussianfusion_core.tiled_transfer import placed_clouds
+
+    out = _product(folder, "transferred")
+    started = time.perf_counter()
+    fusion = fuse_tiles(folder, out, _orthophoto_sources(mosaic), executor=executor,
+                        clouds=placed_clouds(_product(folder, "aligned"), folder, executor=executor))
+    seconds = time.perf_counter() - started
+    shutil.rmtree(out)
     return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": fusion.points,
-            "coloured_points": fusion.known[0], "product_mb": megabytes}
+            "coloured_points": fusion.known[0], "transferred_points": fusion.transferred[0]}
+
+
+def _orthophoto_sources(mosaic: Path) -> list:
+    from gaussianfusion_core.flight import RasterInput
+    from gaussianfusion_core.integrate import RasterSource
+
+    return [RasterSource("rgb", RasterInput(orthophoto_path(mosaic, name), bands), None, None)
+            for name, (_, bands) in ORTHOPHOTOS.items()]
 
 
 def _clusters(mosaic: Path, folder: Path, executor) -> dict:
@@ -248,7 +373,8 @@ def _product(folder: Path, name: str) -> Path:
 
 
 #: The stages over the tiles that run here or on a LocalCluster.
-TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "descriptors": _descriptors, "clusters": _clusters}
+TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "splats": _splats, "align": _align, "transfer": _transfer, "descriptors": _descriptors,
+                "clusters": _clusters}
 
 
 def _in_fresh_process(name: str, mosaic: Path, folder: Path, tile: float, halo: float) -> dict:
@@ -284,6 +410,8 @@ def main() -> None:
         points = build_mosaic(mosaic, int(size * 1_000_000))
         built = time.perf_counter() - started
         print(f"{points:,} points: mosaic built in {built:.1f} s ({mosaic.stat().st_size / 2**20:.0f} MB)", flush=True)
+        if {"align", "transfer"} & set(args.stages):
+            print(f"the second cloud: {build_second_cloud(mosaic):,} points", flush=True)
         stages = [variant for name in args.stages if not (name == "whole" and size > args.whole_up_to)
                   for variant in (name, *((f"{name} dask 1", f"{name} dask 2")
                                           if name in TILED_STAGES and size in args.dask_at else ()))]
@@ -297,12 +425,17 @@ def main() -> None:
                          "points/s": f"{points / result['seconds']:,.0f}",
                          "peak RSS MB (stage / a worker)": f"{result['peak_rss_mb']:.0f}{workers}",
                          "tiles": result.get("tiles", ""), "time exponent vs first": f"{growth:.2f}",
-                         "coloured": f"{result['coloured_points']:,}" if "coloured_points" in result else ""})
+                         "coloured": f"{result['coloured_points']:,}" if "coloured_points" in result else "",
+                         "transferred": f"{result['transferred_points']:,}" if "transferred_points" in result else "",
+                         "registration": (f"{result['verdict']}, {100 * result['corner_error_m']:.1f} cm"
+                                          if "verdict" in result else "")})
             print(rows[-1], flush=True)
-        if _product(folder / f"tiles_{size:g}M", "embedding").exists():
-            shutil.rmtree(_product(folder / f"tiles_{size:g}M", "embedding"))
+        for kept in ("embedding", "aligned", "fused"):
+            if _product(folder / f"tiles_{size:g}M", kept).exists():
+                shutil.rmtree(_product(folder / f"tiles_{size:g}M", kept))
         if not args.folder:
             mosaic.unlink()
+            second_cloud_path(mosaic).unlink(missing_ok=True)
     header = list(rows[0])
     table(f"streamed tiling of a mosaic of real tiles (derived), {args.tile:g} m tiles, {args.halo:g} m halos",
           header, [[row[column] for column in header] for row in rows])

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gaussianfusion_core.errors import GaussianFusionError
+from gaussianfusion_core.errors import GaussianFusionError, InputError
 from gaussianfusion_core.transfer import SAMPLING_METHODS
 
 EXIT_BAD_INPUT = 2
@@ -131,12 +131,16 @@ def _parser() -> argparse.ArgumentParser:
     downsample.set_defaults(run=_downsample)
 
     fuse = commands.add_parser("fuse", help="the fused cloud of a folder of tiles (`tile`), tile by tile: a flight's "
-                                            "raster inputs sampled onto each tile's points, a LAZ per tile and a .vpc")
+                                            "RGB / thermal clouds (registered on samples) and raster inputs moved onto "
+                                            "each tile's points, a LAZ per tile and a .vpc")
     fuse.add_argument("tiles", type=Path, help="a folder `gaussianfusion tile` wrote from the flight's LiDAR")
     fuse.add_argument("--flight", type=Path, required=True,
-                      help="the flight folder (its flight.toml) whose raster inputs are sampled")
+                      help="the flight folder (its flight.toml) whose clouds and raster inputs are fused")
     fuse.add_argument("-o", "--output", type=Path, required=True,
                       help="a FOLDER of fused_<tile>.laz, tiles.json, fusion.json and fused.vpc (QGIS, PDAL)")
+    fuse.add_argument("--aligned", type=Path,
+                      help="a FOLDER for the flight's second clouds cut into tiles and registered onto the LiDAR "
+                           "(alignment.json; default: OUTPUT-aligned beside the output)")
     fuse.add_argument("--sampling", choices=SAMPLING_METHODS, help="default: the flight's [fused_cloud] sampling")
     fuse.add_argument("--json", action="store_true", help="print the fusion's record as JSON")
     fuse.set_defaults(run=_fuse)
@@ -430,7 +434,6 @@ def _finite_or_none(value: float):
 
 def _read_core_points(path: Path, crs: str | None):
     from gaussianfusion_core.cloud import PointCloud
-    from gaussianfusion_core.errors import InputError
     from gaussianfusion_core.io import CLOUD_SUFFIXES, read_cloud
 
     if path.suffix.lower() in CLOUD_SUFFIXES:
@@ -535,18 +538,34 @@ def _fuse(args) -> int:
     from gaussianfusion_core.flight import load_manifest
     from gaussianfusion_core.integrate import raster_sources
     from gaussianfusion_core.tiled_stages import fuse_tiles
+    from gaussianfusion_core.tiled_transfer import align_cloud_tiles, placed_clouds, second_clouds, untiled_clouds
 
     manifest = load_manifest(args.flight)
+    untiled = untiled_clouds(manifest)
+    if untiled:
+        raise InputError(manifest.path, f"{untiled}: materialize the flight's fused_cloud instead")
     sampling = args.sampling or manifest.params("fused_cloud").sampling
+    aligned = args.aligned or args.output.with_name(f"{args.output.name}-aligned")
     started = time.perf_counter()
+    alignments, clouds = {}, []
     with _progress_bar("fuse (tiles)", enabled=not args.json) as progress:
+        if second_clouds(manifest):
+            alignments = align_cloud_tiles(args.tiles, second_clouds(manifest), aligned,
+                                           manifest.params("tiles").registration_sample,
+                                           manifest.params("aligned_clouds"), manifest.crs, progress=progress)
+            clouds = placed_clouds(aligned, args.tiles, manifest.crs, manifest.params("sensor_clouds").tau_scale)
         fusion = fuse_tiles(args.tiles, args.output, raster_sources(manifest), sampling, manifest.crs,
-                            progress=progress)
+                            progress=progress, clouds=clouds)
     seconds = time.perf_counter() - started
-    sources = "; ".join(f"{source}: {count} points" for source, count in zip(fusion.sources, fusion.known))
-    return _summarised(args, {**dataclasses.asdict(fusion), "seconds": seconds},
+    given = "; ".join(f"{source}: {count} points" for source, count in zip(fusion.clouds + fusion.sources,
+                                                                           fusion.transferred + fusion.known))
+    registered = "".join(f"; {modality} registered on {a.sampled[0]:,} and {a.sampled[1]:,} sampled points, "
+                         f"{a.registration['verdict']} (fitness {a.registration['fitness']:.3f}, inlier RMSE "
+                         f"{a.registration['inlier_rmse']:.3g})" for modality, a in alignments.items())
+    return _summarised(args, {**dataclasses.asdict(fusion), "seconds": seconds,
+                              "registrations": {modality: a.registration for modality, a in alignments.items()}},
                        f"{args.output}: {fusion.points} points in {len(fusion.tiles)} tiles, "
-                       f"{sources or 'no raster input'} ({sampling}) in {seconds:.1f} s; "
+                       f"{given or 'no cloud or raster input'} ({sampling}){registered} in {seconds:.1f} s; "
                        f"open {args.output / 'fused.vpc'} in QGIS")
 
 

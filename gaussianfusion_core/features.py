@@ -187,33 +187,43 @@ GAUSSIAN_K, GAUSSIAN_BLOCK = 20, 100_000
 class LocalGaussians(NamedTuple):
     """Each point's k-neighbourhood as a Gaussian: ``offset`` (N, 3) its mean minus the point,
     ``eigenvalues`` (N, 3) of its covariance, ascending (CRS units²), ``eigenvectors`` (N, 3, 3)
-    the matching unit columns, ``opacity`` (N,) the local density k / (4/3 π r_k³) over its 95th
-    percentile, clipped to 1 (the method's splat opacity)."""
+    the matching unit columns, ``opacity`` (N,) the local density over its reference (the 95th
+    percentile over the points), clipped to 1 (the method's splat opacity), ``density`` (N,) the
+    local density k / (4/3 π r_k³) and ``reach`` (N,) r_k, the distance to the k-th nearest (CRS units)."""
 
     offset: np.ndarray
     eigenvalues: np.ndarray
     eigenvectors: np.ndarray
     opacity: np.ndarray
+    density: np.ndarray
+    reach: np.ndarray
 
 
-def local_gaussians(xyz: np.ndarray, k: int = GAUSSIAN_K) -> LocalGaussians:
-    """``LocalGaussians`` of ``xyz`` (N, 3), the point itself among its k nearest (a multi-threaded
-    KD-tree; covariances in blocks of ``GAUSSIAN_BLOCK`` points, float64)."""
+def local_gaussians(xyz: np.ndarray, k: int = GAUSSIAN_K, at: np.ndarray | None = None,
+                    centre: np.ndarray | None = None, density_reference: float | None = None) -> LocalGaussians:
+    """``LocalGaussians`` of the points ``at`` (indices; default all) of ``xyz`` (N, 3), the point
+    itself among its k nearest of ``xyz`` (a multi-threaded KD-tree on float32 coordinates about
+    ``centre``, default their mean; covariances in blocks of ``GAUSSIAN_BLOCK`` points, float64).
+    ``density_reference``: the density of opacity 1 (default the 95th percentile of theirs)."""
     xyz = np.asarray(xyz, dtype=np.float64)
     k = min(k, len(xyz))
-    neighbours, squared = _knn((xyz - xyz.mean(axis=0)).astype(np.float32), k)
-    offset = np.empty((len(xyz), 3))
-    eigenvalues, eigenvectors = np.empty((len(xyz), 3)), np.empty((len(xyz), 3, 3))
-    for start in range(0, len(xyz), GAUSSIAN_BLOCK):
+    frame = (xyz - (xyz.mean(axis=0) if centre is None else np.asarray(centre))).astype(np.float32)
+    at = np.arange(len(xyz)) if at is None else np.asarray(at)
+    neighbours, squared = _knn(frame, k, frame[at])
+    offset = np.empty((len(at), 3))
+    eigenvalues, eigenvectors = np.empty((len(at), 3)), np.empty((len(at), 3, 3))
+    for start in range(0, len(at), GAUSSIAN_BLOCK):
         block = slice(start, start + GAUSSIAN_BLOCK)
         points = xyz[neighbours[block]]  # (n, k, 3)
         mean = points.mean(axis=1)
         centred = points - mean[:, None]
         eigenvalues[block], eigenvectors[block] = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred) / k)
-        offset[block] = mean - xyz[block]
-    density = k / (4 / 3 * np.pi * np.maximum(np.sqrt(squared[:, -1]), 1e-6) ** 3)
-    return LocalGaussians(offset, np.maximum(eigenvalues, 0.0), eigenvectors,
-                          np.clip(density / np.percentile(density, 95), 0, 1))
+        offset[block] = mean - xyz[at[block]]
+    reach = np.sqrt(squared[:, -1]).astype(np.float64)
+    density = k / (4 / 3 * np.pi * np.maximum(reach, 1e-6) ** 3)
+    reference = np.percentile(density, 95) if density_reference is None else density_reference
+    return LocalGaussians(offset, np.maximum(eigenvalues, 0.0), eigenvectors, np.clip(density / reference, 0, 1),
+                          density, reach)
 
 
 def gaussian_descriptor(cloud: PointCloud, k: int = GAUSSIAN_K) -> dict[str, np.ndarray]:
@@ -353,10 +363,10 @@ def _eigen_features(pgeof_columns: dict[str, np.ndarray]) -> dict[str, np.ndarra
     }
 
 
-def _knn(xyz: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """(N, k) uint32 neighbour indices (the point first) and float32 squared distances, nearest
-    first, from pgeof's multi-threaded KD-tree (nanoflann; 2.4× faster than scipy's on 1M points
-    at k = 60)."""
+def _knn(xyz: np.ndarray, k: int, query: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(Q, k) uint32 indices into ``xyz`` of each of ``query``'s points' (default ``xyz`` itself;
+    a point of ``xyz`` first) k nearest and float32 squared distances, nearest first, from pgeof's
+    multi-threaded KD-tree (nanoflann; 2.4× faster than scipy's on 1M points at k = 60)."""
     import pgeof
 
-    return pgeof.knn_search(xyz, xyz, k)
+    return pgeof.knn_search(xyz, xyz if query is None else query, k)

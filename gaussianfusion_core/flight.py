@@ -150,15 +150,19 @@ class TilesParams(Constrained):
     ``halo``, each tile's halo (CRS units; 0: the ``[embeddings]`` ground's reach, the widest
     neighbourhood known before the points are read; the stages check each point's own against it);
     ``encoders`` (descriptor encoders) and ``clusterers`` (registry names): the tiled embeddings and
-    clusters the flight makes."""
+    clusters the flight makes; ``registration_sample``: the points of the seeded sample of each
+    cloud a second cloud (RGB or thermal) is registered onto the LiDAR with (``tiled_transfer``;
+    every point of a cloud with fewer)."""
 
     size: float = 0.0
     halo: float = 0.0
     encoders: tuple[str, ...] = DESCRIPTORS
     clusterers: tuple[str, ...] = tuple(CLUSTERERS)
+    registration_sample: int = 200_000
 
     constraints: ClassVar[dict] = {"size": Between(float, 0.0), "halo": Between(float, 0.0),
-                                   "encoders": SubsetOf(DESCRIPTORS), "clusterers": SubsetOf(tuple(CLUSTERERS))}
+                                   "encoders": SubsetOf(DESCRIPTORS), "clusterers": SubsetOf(tuple(CLUSTERERS)),
+                                   "registration_sample": Between(int, 1000)}
 
 
 @dataclass(frozen=True)

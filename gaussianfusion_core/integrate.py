@@ -109,20 +109,24 @@ def align_sensor_clouds(
     reference = reference_modality(clouds)
     target = clouds[reference]
     aligned, results = {reference: target}, {}
-    settings = RegistrationParams(fine_method=params.fine_method, kernel=params.kernel, seed=params.seed)
     for modality, cloud in clouds.items():
         if modality == reference:
             continue
-        anchors = params.anchors.get(modality)
-        result = register(cloud, target, settings,
-                          anchors=None if anchors is None else (anchors["source"], anchors["target"]),
-                          pinned=params.pinned.get(modality))
+        result = register(cloud, target, *registration_settings(params, modality))
         if result.verdict == "failed":
             raise RegistrationFailed(f"registering {modality} onto {reference} failed: {result.reason}")
         moved = in_common_crs(target, cloud).transform(result.transform)
         aligned[modality] = moved.with_attrs(residual=result.residuals.astype(np.float32))
         results[modality] = result
     return {modality: with_normals(cloud) for modality, cloud in aligned.items()}, results
+
+
+def registration_settings(params: AlignedCloudsParams, modality: str) -> tuple:
+    """``register.register``'s settings, anchors (or None) and pinned transform (or None) for one
+    modality, from the flight's ``[aligned_clouds]``."""
+    anchors = params.anchors.get(modality)
+    return (RegistrationParams(fine_method=params.fine_method, kernel=params.kernel, seed=params.seed),
+            None if anchors is None else (anchors["source"], anchors["target"]), params.pinned.get(modality))
 
 
 def change_against_previous_epoch(

@@ -31,9 +31,10 @@ neighbourhoods checked against the halo as above; the outlier threshold (μ + mu
 those distances over the flight, ``prep.statistical_outliers``' rule) from moments merged over
 the tiles.
 
-Fusion (``fuse_tiles``): ``integrate.fuse`` of the LiDAR with the flight's raster inputs, each
-tile's own points sampled from the window of each raster around them (the values the whole raster
-gives) and their normals found on tile + halo; the product is itself a tiled file without halos,
+Fusion (``fuse_tiles``): ``integrate.fuse`` of the LiDAR with the flight's second clouds (placed
+on the tile by ``tiled_transfer``: their registration made once on flight-level samples) and its
+raster inputs, each tile's own points sampled from the window of each raster around them (the
+values the whole raster gives) and their normals found on tile + halo; the product is itself a tiled file without halos,
 a LAZ per tile, with a virtual point cloud over them (``io.vpc``) for QGIS and PDAL. The
 clusterings' labels join it tile by tile (``label_tiles``): one LAZ per tile with every label.
 
@@ -95,6 +96,7 @@ from gaussianfusion_core.transfer import raster_window
 
 if TYPE_CHECKING:   # integrate's imports (registration, comparison, splats: torch) are for the fusion's tiles only
     from gaussianfusion_core.integrate import RasterSource
+    from gaussianfusion_core.tiled_transfer import PlacedCloud
 
 #: The index of a tiled embedding, in its folder.
 EMBEDDING_INDEX = "embedding.json"
@@ -158,7 +160,7 @@ def tile_columns(tiles_folder: Path, tiled: TiledFile, tile: int, encoder: str, 
     cloud, interior, numbers = read_tile(tiles_folder, tiled, tile)
     columns, reach = descriptor_columns(cloud, encoder, params, frame)
     if reach is not None:
-        _check_neighbourhoods(cloud.xyz[interior], reach[interior], tiled, tile, max(params.scales))
+        check_neighbourhoods(cloud.xyz[interior], reach[interior], tiled, tile, max(params.scales))
     own = {key: np.asarray(values)[interior] for key, values in columns.items()}
     np.save(staging / f"columns_{tile}.npy", np.column_stack(list(own.values())).astype(np.float64))
     np.save(staging / f"points_{tile}.npy", numbers[interior])
@@ -186,24 +188,28 @@ def load_tiled_embedding(folder: str | Path):
     return embedding, _tiles_table(folder, embedding)
 
 
-def _check_neighbourhoods(own: np.ndarray, reach: np.ndarray, tiled: TiledFile, tile: int, k: int) -> None:
+def check_neighbourhoods(own: np.ndarray, reach: np.ndarray, tiled: TiledFile, tile: int, k: int,
+                         extent: tuple[Sequence[float], Sequence[float]] | None = None,
+                         what: str = "nearest neighbours") -> None:
     """Fail when a point of the tile's own (``own`` (n, 3)) has its k-th nearest neighbour of the
     tile + halo (at ``reach`` (n,), in 3D) farther than the edge of the halo where the flight
     goes on past it: a point beyond that edge could be nearer (it is at least its plan distance
-    away), so its neighbourhood may hold points the tile lacks."""
+    away), so its neighbourhood may hold points the tile lacks. ``extent`` (low, high): where the
+    searched points go (default: the tiled file's own, ``tiled.low`` and ``tiled.high``)."""
     xmin, ymin, xmax, ymax = tiled.grid.bounds(tile)
     halo = tiled.grid.halo
+    low, high = extent or (tiled.low, tiled.high)
     # the room to the halo's edge on each side where the flight's points go on past it
     room = np.full(len(own), np.inf)
-    for side, distance in ((tiled.low[0] < xmin - halo, own[:, 0] - (xmin - halo)),
-                           (tiled.high[0] > xmax + halo, (xmax + halo) - own[:, 0]),
-                           (tiled.low[1] < ymin - halo, own[:, 1] - (ymin - halo)),
-                           (tiled.high[1] > ymax + halo, (ymax + halo) - own[:, 1])):
+    for side, distance in ((low[0] < xmin - halo, own[:, 0] - (xmin - halo)),
+                           (high[0] > xmax + halo, (xmax + halo) - own[:, 0]),
+                           (low[1] < ymin - halo, own[:, 1] - (ymin - halo)),
+                           (high[1] > ymax + halo, (ymax + halo) - own[:, 1])):
         if side:
             room = np.minimum(room, distance)
     short = reach > room
     if short.any():
-        raise InputError(None, f"tile {tile}: {int(short.sum())} points have their {k} nearest neighbours "
+        raise InputError(None, f"tile {tile}: {int(short.sum())} points have their {k} {what} "
                                f"farther than the halo reaches (up to {float(reach[short].max()):.2f} away; "
                                f"halo {halo:g}): cut the file again with a wider halo")
 
@@ -329,7 +335,7 @@ def vote_tile(tiles_folder: Path, tiled: TiledFile, tile: int, k: int, staging: 
     k = min(k, len(cloud))
     distance, neighbours = cKDTree(cloud.xyz).query(cloud.xyz, k=k, workers=-1)
     neighbours, distance = neighbours.reshape(len(cloud), k), distance.reshape(len(cloud), k)
-    _check_neighbourhoods(cloud.xyz[interior], distance[interior, -1], tiled, tile, k)
+    check_neighbourhoods(cloud.xyz[interior], distance[interior, -1], tiled, tile, k)
     voted = spatial_vote(cloud.xyz, labels, k, neighbours.astype(np.int32))[interior]
     np.save(staging / f"voted_{tile}.npy", voted)
     return None if classes is None else Contingency.of(voted, np.asarray(classes)[interior], ignore)
@@ -443,7 +449,7 @@ def tile_shape(tiles_folder: Path, tiled: TiledFile, tile: int, normals_k: int, 
     own = np.flatnonzero(interior)
     distance, neighbours = cKDTree(cloud.xyz).query(cloud.xyz[own], k=reach_k, workers=-1)
     distance, neighbours = distance.reshape(len(own), reach_k), neighbours.reshape(len(own), reach_k)
-    _check_neighbourhoods(cloud.xyz[own], distance[:, -1], tiled, tile, reach_k)
+    check_neighbourhoods(cloud.xyz[own], distance[:, -1], tiled, tile, reach_k)
     mean_distance = distance[:, 1:outlier_k + 1].mean(axis=1)
     normals = local_shape(cloud, normals_k, None if towards is None else np.asarray(towards), at=own,
                           neighbours=neighbours).normals
@@ -480,7 +486,7 @@ def load_tiled_preparation(folder: str | Path):
 def tiled_sample(tiles_folder: str | Path, points: int, seed: int = 0, labels_folder: str | Path | None = None,
                  executor: Executor | None = None) -> PointCloud:
     """A seeded sample of ``points`` of a tiled file's points (their numbers drawn over the whole
-    file, so any tiling gives the same sample), in the whole file's frame with its attributes and,
+    file, so any tiling gives the same sample, in the file's order), in the whole file's frame with its attributes and,
     given a tiled clustering's folder (``cluster_tiles``), each one's ``cluster``: a plan view of a
     flight that does not fit in memory. Each tile gives its own points of the sample."""
     tiles_folder = Path(tiles_folder)
@@ -488,31 +494,34 @@ def tiled_sample(tiles_folder: str | Path, points: int, seed: int = 0, labels_fo
     chosen = np.sort(np.random.default_rng(seed).choice(tiled.points, min(points, tiled.points), replace=False))
     parts = map_tiles(sample_tile, [(tiles_folder, tiled, entry.tile, chosen, labels_folder)
                                     for entry in tiled.tiles if entry.interior], executor)
-    return concat(parts)
+    numbers = np.concatenate([part[1] for part in parts]) if parts else np.zeros(0, dtype=np.int64)
+    return concat([part[0] for part in parts]).select(np.argsort(numbers, kind="stable"))
 
 
 def sample_tile(tiles_folder: Path, tiled: TiledFile, tile: int, chosen: np.ndarray,
-                labels_folder: Path | None) -> PointCloud:
-    """The points of tile ``tile``'s own whose numbers are in ``chosen`` (sorted), with their cluster."""
+                labels_folder: Path | None) -> tuple[PointCloud, np.ndarray]:
+    """The points of tile ``tile``'s own whose numbers are in ``chosen`` (sorted), with their
+    cluster, and their numbers."""
     cloud, interior, numbers = read_tile(tiles_folder, tiled, tile)
     mine = np.flatnonzero(interior)
     position = np.minimum(np.searchsorted(chosen, numbers[mine]), len(chosen) - 1)
     taken = mine[chosen[position] == numbers[mine]]
     shown = cloud.select(taken)
     if labels_folder is None:
-        return shown
+        return shown, numbers[taken]
     import pandas as pd
 
     table = pd.read_parquet(Path(labels_folder) / TiledClustering.file_name(tile))
     points, labels = table[POINT_COLUMN].to_numpy(), table[CLUSTER_COLUMN].to_numpy()
-    return shown.with_attrs(cluster=labels[np.searchsorted(points, numbers[taken])])
+    return shown.with_attrs(cluster=labels[np.searchsorted(points, numbers[taken])]), numbers[taken]
 
 
 @dataclass(frozen=True)
 class TiledFusion:
     """A per-tile fused cloud: the raster ``sources`` sampled (each ``path [band, …]``), how many
     points each gave a value (``known``), the ``sampling`` method, the tiles and the points in
-    all. Its folder is itself a tiled file (``tiles.json``: the LiDAR's grid without a halo,
+    all, and the second ``clouds`` transferred (each ``modality [attribute, …]``, from
+    ``tiled_transfer``) with how many points each gave values (``transferred``). Its folder is itself a tiled file (``tiles.json``: the LiDAR's grid without a halo,
     ``fused_<tile>.laz`` with the tile's own points only and ``fused_<tile>.points.npy``), with
     ``fused.vpc`` over the tiles' files (``io.vpc``: one layer in QGIS, one dataset in PDAL)."""
 
@@ -521,6 +530,8 @@ class TiledFusion:
     sampling: str
     tiles: tuple[int, ...]
     points: int
+    clouds: tuple[str, ...] = ()
+    transferred: tuple[int, ...] = ()
 
     @staticmethod
     def file_name(tile: int) -> str:
@@ -533,10 +544,11 @@ FUSION_INDEX, FUSION_VPC = "fusion.json", "fused.vpc"
 
 def fuse_tiles(tiles_folder: str | Path, folder: str | Path, sources: Sequence[RasterSource],
                sampling: str = "bilinear", crs: str | None = None, executor: Executor | None = None,
-               progress: Progress | None = None) -> TiledFusion:
-    """``integrate.fuse`` of the LiDAR with raster ``sources`` (``integrate.raster_sources``)
-    tile by tile over the tiled file in ``tiles_folder``: each tile's own points get every source's
-    bands (from the window of the raster around them: the values the whole raster gives), τ from
+               progress: Progress | None = None, clouds: Sequence[PlacedCloud] = ()) -> TiledFusion:
+    """``integrate.fuse`` of the LiDAR with second ``clouds`` (``tiled_transfer.placed_clouds``)
+    and raster ``sources`` (``integrate.raster_sources``) tile by tile over the tiled file in
+    ``tiles_folder``: each tile's own points get the clouds' attributes (``tiled_transfer.transfer_tile``:
+    the whole aligned cloud's values), then every source's bands (from the window of the raster around them: the values the whole raster gives), τ from
     a temperature band, ``confidence``, ``source_modality`` and, when the file has none, PCA
     normals (k = ``integrate.NORMAL_K``, +Z) on tile + halo, the neighbourhoods checked against
     the halo. ``crs``: the flight's, for a file that names none. Written into ``folder`` (an
@@ -546,9 +558,14 @@ def fuse_tiles(tiles_folder: str | Path, folder: str | Path, sources: Sequence[R
     tiled = load_tiled(tiles_folder)
     tiles = [entry.tile for entry in tiled.tiles if entry.interior]
     with atomic_folder(folder) as staging:
-        parts = map_tiles(fuse_tile, [(tiles_folder, tiled, tile, tuple(sources), sampling, crs, staging)
+        parts = map_tiles(fuse_tile, [(tiles_folder, tiled, tile, tuple(sources), sampling, crs, staging, tuple(clouds))
                                       for tile in tiles], executor, progress)
-        known = tuple(int(sum(part[source] for part in parts)) for source in range(len(sources)))
+        transferred = tuple(int(sum(part[0][cloud] for part in parts)) for cloud in range(len(clouds)))
+        for cloud, count in zip(clouds, transferred):
+            if not count:
+                raise InputError(load_tiled(cloud.folder).source, f"the {cloud.modality} cloud gives no LiDAR point a "
+                                                                  "value (no LiDAR point near its registered points)")
+        known = tuple(int(sum(part[1][source] for part in parts)) for source in range(len(sources)))
         for source, count in zip(sources, known):
             if not count:
                 raise InputError(source.entry.path, "raster does not overlap the cloud (no point of any tile "
@@ -557,7 +574,8 @@ def fuse_tiles(tiles_folder: str | Path, folder: str | Path, sources: Sequence[R
         index = replace(tiled, grid=replace(tiled.grid, halo=0.0), tiles=tuple(
             TileFile(tile, TiledFusion.file_name(tile), own[tile], own[tile]) for tile in tiles))
         fusion = TiledFusion(tuple(f"{source.entry.path} [{', '.join(source.entry.bands)}]" for source in sources),
-                             known, sampling, tuple(tiles), int(sum(own[tile] for tile in tiles)))
+                             known, sampling, tuple(tiles), int(sum(own[tile] for tile in tiles)),
+                             tuple(f"{cloud.modality} [{', '.join(cloud.names)}]" for cloud in clouds), transferred)
         _index_laz_tiles(staging, index, (FUSION_INDEX, fusion), FUSION_VPC)
     return fusion
 
@@ -580,12 +598,13 @@ def _write_laz_tile(cloud: PointCloud, numbers: np.ndarray, staging: Path, tile:
 
 
 def fuse_tile(tiles_folder: Path, tiled: TiledFile, tile: int, sources: tuple[RasterSource, ...], sampling: str,
-              crs: str | None, staging: Path) -> list[int]:
+              crs: str | None, staging: Path, clouds: tuple[PlacedCloud, ...] = ()) -> tuple[list[int], list[int]]:
     """One tile's own points fused (``fuse_tiles``), written as LAZ under ``staging`` with their
-    numbers; returns how many of them each source gave a value."""
+    numbers; returns how many of them each cloud, and each source, gave a value."""
     from scipy.spatial import cKDTree
 
-    from gaussianfusion_core.integrate import MODALITY_BITS, NORMAL_K, flight_raster, sampled_onto, with_crs
+    from gaussianfusion_core.integrate import MODALITY_BITS, NORMAL_K, flight_raster, merged, sampled_onto, with_crs
+    from gaussianfusion_core.tiled_transfer import transfer_tile
 
     cloud, interior, numbers = read_tile(tiles_folder, tiled, tile)
     cloud = with_crs(cloud, crs)
@@ -593,7 +612,13 @@ def fuse_tile(tiles_folder: Path, tiled: TiledFile, tile: int, sources: tuple[Ra
     fused = cloud.select(own)
     confidence = np.ones(len(own), dtype=np.float32)
     modality_mask = np.full(len(own), MODALITY_BITS["lidar"], dtype=np.uint8)
-    known = []
+    transferred, known = [], []
+    for placed in clouds:
+        moved = transfer_tile(placed, fused, tiled, tile)
+        fused = merged(fused, moved.values, moved.confidence > 0)
+        confidence = np.minimum(confidence, moved.confidence)
+        modality_mask[moved.confidence > 0] |= MODALITY_BITS[placed.modality]
+        transferred.append(int((moved.confidence > 0).sum()))
     for source in sources:
         frame = flight_raster(source.entry, source.crs, ((0, 0), (0, 0)))
         raster = flight_raster(source.entry, source.crs, raster_window(fused, frame))
@@ -605,12 +630,12 @@ def fuse_tile(tiles_folder: Path, tiled: TiledFile, tile: int, sources: tuple[Ra
         check_cloud(cloud, NORMAL_K, f"tile {tile} with its halo")
         distance, neighbours = cKDTree(cloud.xyz).query(cloud.xyz[own], k=NORMAL_K, workers=-1)
         distance, neighbours = distance.reshape(len(own), NORMAL_K), neighbours.reshape(len(own), NORMAL_K)
-        _check_neighbourhoods(cloud.xyz[own], distance[:, -1], tiled, tile, NORMAL_K)
+        check_neighbourhoods(cloud.xyz[own], distance[:, -1], tiled, tile, NORMAL_K)
         normals = local_shape(cloud, NORMAL_K, at=own, neighbours=neighbours).normals.astype(np.float32)
         fused = fused.with_attrs(normal_x=normals[:, 0], normal_y=normals[:, 1], normal_z=normals[:, 2])
     _write_laz_tile(fused.with_attrs(confidence=confidence, source_modality=modality_mask), numbers[own], staging,
                     tile, TiledFusion.file_name(tile))
-    return known
+    return transferred, known
 
 
 def load_tiled_fusion(folder: str | Path) -> tuple[TiledFusion, PointCloud, np.ndarray]:

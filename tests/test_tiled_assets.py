@@ -5,6 +5,8 @@ no product and the earlier ones in place."""
 
 from __future__ import annotations
 
+import shutil
+
 import dagster as dg
 import laspy
 import numpy as np
@@ -50,7 +52,7 @@ def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_
     over ``embed`` of the file read whole with the manifest's settings (its first seed), but where
     15 nearest spatial neighbours tie; the chains ``[tiles]`` does not name are not made, and
     autzen-bmx, without ``[tiles]``, makes none of the group."""
-    chosen = ["lidar_tiles", "fused_tiles", "prepared_tiles", "tiled_embeddings_geometric",
+    chosen = ["lidar_tiles", "fused_tiles", "tiled_splats", "prepared_tiles", "tiled_embeddings_geometric",
               "tiled_clusters_geometric_kmeans", "labelled_tiles"]
     settings = settings_for(tmp_path, tiled_flights(flights_root, 'size = 25.0\nencoders = ["geometric"]\n'
                                                                   'clusterers = ["kmeans"]'))
@@ -95,21 +97,73 @@ def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_
     assert (products / "labelled_tiles" / "labelled.vpc").is_file()
 
 
-def test_a_tiled_flight_with_a_second_cloud_does_not_make_the_tiled_fusion_and_says_why(flights_root):
-    """The transfer of a second cloud onto the LiDAR is not built tile by tile: ``fused_tiles`` is
-    not made (the rest of the tiled group is), with the line the materialize reports."""
+def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_clouds_fusion_does(
+        tmp_path, flights_root):
+    """A flight of the IGN tile's LiDAR and a thermal cloud derived from it (half its points with
+    real draped °C, moved by a known motion; ``conftest.derived_thermal_cloud``), in 25 m tiles:
+    ``aligned_cloud_tiles`` registers the thermal cloud onto the LiDAR (the whole clouds' transform,
+    the samples holding every point) and ``fused_tiles`` carries its °C and τ, identical to
+    ``fuse`` of the whole aligned clouds, and ``labelled_tiles`` carries them with the clusters."""
+    from gaussianfusion_core.integrate import align_sensor_clouds, read_sensor_clouds
+    from gaussianfusion_core.io import read_las, write_las
+    from gaussianfusion_core.tiled_transfer import load_alignments
+    from tests.conftest import derived_thermal_cloud
+    from tests.test_tiled_transfer import known_motion
+
+    folder = flights_root / "lidar-thermal-cloud"
+    folder.mkdir()
+    shutil.copy(flights_root / IGN / LAZ, folder / LAZ)
+    derived_thermal_cloud(folder / "thermal.laz", known_motion(read_cloud(folder / LAZ)))
+    (folder / "flight.toml").write_text(f'[inputs.lidar]\ncloud = "{LAZ}"\n[inputs.thermal]\ncloud = "thermal.laz"\n'
+                                        '[sensor_clouds]\nlidar_classes = []\n'
+                                        '[tiles]\nsize = 25.0\nencoders = ["geometric"]\nclusterers = ["kmeans"]\n')
+    settings = settings_for(tmp_path, flights_root)
+    with dg.DagsterInstance.ephemeral() as instance:
+        outcomes = {o.asset: o for o in materialize_flights(instance, settings, [folder.name], ["tiled"])}
+    made = sorted(asset for asset, outcome in outcomes.items() if outcome.status == "materialized")
+    assert made == ["aligned_cloud_tiles", "fused_tiles", "labelled_tiles", "lidar_tiles", "prepared_tiles",
+                    "tiled_clusters_geometric_kmeans", "tiled_embeddings_geometric", "tiled_splats"], \
+        [o.error for o in outcomes.values() if o.error]
+    manifest = load_manifest(folder)
+    sensor = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
+    aligned, results = align_sensor_clouds(sensor.clouds, manifest.params("aligned_clouds"))
+    products = settings.products_root / folder.name
+    np.testing.assert_array_equal(load_alignments(products / "aligned_cloud_tiles")["thermal"].transform,
+                                  results["thermal"].transform)
+    whole = read_las(write_las(fuse(manifest, aligned, manifest.params("fused_cloud")), tmp_path / "whole.laz", las14=True))
+    fusion, fused, numbers = load_tiled_fusion(products / "fused_tiles")
+    np.testing.assert_array_equal(numbers, np.arange(len(whole)))
+    assert fusion.clouds == ("thermal [temperature, tau]",) and fusion.transferred[0] > len(whole) // 2
+    for name in ("temperature", "tau", "confidence", "source_modality"):
+        np.testing.assert_array_equal(fused.attrs[name], whole.attrs[name], err_msg=name)
+    labels_index = load_tiled(products / "labelled_tiles")
+    temperature = np.concatenate([laspy.read(products / "labelled_tiles" / entry.path)["temperature"]
+                                  for entry in labels_index.tiles])
+    numbers = np.concatenate([np.load(products / "labelled_tiles" / entry.numbers_path) for entry in labels_index.tiles])
+    np.testing.assert_array_equal(temperature[np.argsort(numbers)], whole.attrs["temperature"])
+
+
+def test_a_tiled_flight_whose_second_cloud_comes_as_images_or_ply_does_not_make_the_tiled_fusion_and_says_why(
+        flights_root):
+    """A cloud reconstructed from images is made whole, and a PLY cloud is not streamed: neither
+    ``aligned_cloud_tiles`` nor ``fused_tiles`` is made (the rest of the tiled group is), with the
+    lines the materialize reports; a flight with no second cloud makes no ``aligned_cloud_tiles``."""
     from dataclasses import replace
 
     from gaussianfusion_assets.assets.common import assets_not_made
 
     manifest = load_manifest(tiled_flights(flights_root, "size = 25.0") / IGN)
     assert "fused_tiles" not in assets_not_made(manifest)
-    with_cloud = replace(manifest, inputs={**manifest.inputs, "rgb": replace(manifest.inputs["rgb"], cloud="rgb.las")})
-    not_made = assets_not_made(with_cloud)
-    assert not_made["fused_tiles"] == ("the rgb cloud's transfer onto the LiDAR tile by tile is not built: "
-                                       "fused_cloud fuses it whole")
-    assert "lidar_tiles" not in not_made and "prepared_tiles" not in not_made
-    assert not_made["labelled_tiles"] == "no tiled fused cloud to label (fused_tiles is not made)"
+    assert assets_not_made(manifest)["aligned_cloud_tiles"] == "the flight has no cloud besides the LiDAR's"
+    photos = replace(manifest, inputs={**manifest.inputs, "rgb": replace(manifest.inputs["rgb"], images="photos")})
+    ply = replace(manifest, inputs={**manifest.inputs, "rgb": replace(manifest.inputs["rgb"], cloud="rgb.ply")})
+    for flight, line in ((photos, "the rgb cloud is reconstructed from images whole (sensor_clouds): fused_cloud fuses it"),
+                         (ply, "the rgb cloud is not LAS/LAZ, which the tiles stream: fused_cloud fuses it")):
+        not_made = assets_not_made(flight)
+        assert not_made["fused_tiles"] == not_made["aligned_cloud_tiles"] == line
+        assert "lidar_tiles" not in not_made and "prepared_tiles" not in not_made
+        assert not_made["labelled_tiles"] == "no tiled fused cloud to label (fused_tiles is not made)"
+        assert not_made["tiled_splats"] == "no tiled fused cloud to make splats of (fused_tiles is not made)"
 
 
 def test_a_tiled_stage_that_fails_names_the_tile_leaves_no_product_and_keeps_the_earlier_ones(tmp_path, flights_root):

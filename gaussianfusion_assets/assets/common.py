@@ -29,13 +29,14 @@ from gaussianfusion_core.flight import (
     stage_fingerprint,
 )
 from gaussianfusion_core.integrate import COMBINATIONS, reference_modality
+from gaussianfusion_core.tiled_transfer import second_clouds, untiled_clouds
 
 warnings.filterwarnings("ignore", message="Function `observable_source_asset` is currently in beta")
 
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
 #: The tiled group's assets (``assets.tiled``), which a flight makes only with ``[tiles] size`` > 0.
-TILED_CHAIN = ("lidar_tiles", "fused_tiles", "prepared_tiles", *(f"tiled_embeddings_{encoder}" for encoder in DESCRIPTORS),
+TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "fused_tiles", "tiled_splats", "prepared_tiles", *(f"tiled_embeddings_{encoder}" for encoder in DESCRIPTORS),
                *(f"tiled_clusters_{encoder}_{method}" for encoder in DESCRIPTORS for method in CLUSTERERS),
                "labelled_tiles")
 #: Bumped with issue 9 (DJI radiometry through DJI's SDK) from sensor_clouds down; with issue 10
@@ -53,7 +54,9 @@ TILED_CHAIN = ("lidar_tiles", "fused_tiles", "prepared_tiles", *(f"tiled_embeddi
 #: t-SNE in 3D only when [projections] views asks for it (projections 4); torch on one thread on any
 #: machine (encoder_* 4, learned embeddings 6, renders 4, splats_optimised 4); k-means on one OpenMP
 #: thread, K chosen by silhouettes on 2,000 points, plan views drawn as rasters (clusters 7); both UMAP
-#: views from one exact neighbour graph (projections 5). Issue 14: the tiled group's assets (1), fused_tiles among them.
+#: views from one exact neighbour graph (projections 5). Issue 14: the tiled group's assets (1), fused_tiles among them;
+#: then a second cloud's transfer tile by tile (fused_tiles 2), and the plan views' sample in the file's order
+#: (lidar_tiles 2, tiled_clusters 2).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
@@ -61,7 +64,8 @@ CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances"
                  **{f"clusters_{encoder}_{method}": "7" for encoder in ENCODERS for method in CLUSTERERS},
                  "clustering_metrics": "5", **{f"projections_{encoder}": "5" for encoder in ENCODERS},
                  "splats": "2", "renders": "4", "splats_optimised": "4", "render_metrics": "2", "report": "1",
-                 **{asset: "1" for asset in TILED_CHAIN}}
+                 **{asset: "1" for asset in TILED_CHAIN}, "lidar_tiles": "2", "fused_tiles": "2",
+                 **{f"tiled_clusters_{encoder}_{method}": "2" for encoder in DESCRIPTORS for method in CLUSTERERS}}
 #: The metadata key of what a user should know about a product that is not an error (one line each):
 #: the command line prints them after its summary.
 WARNINGS = "warnings"
@@ -127,11 +131,11 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
     if not tiles.size:
         not_made.update({asset: "[tiles] size is 0: the flight is not tiled" for asset in TILED_CHAIN})
         return not_made
-    second_clouds = [modality for modality, spec in manifest.inputs.items()
-                     if modality != "lidar" and (spec.cloud is not None or spec.images is not None)]
-    if second_clouds:
-        not_made["fused_tiles"] = (f"the {' and '.join(second_clouds)} cloud's transfer onto the LiDAR tile by tile "
-                                   "is not built: fused_cloud fuses it whole")
+    untiled = untiled_clouds(manifest)
+    if untiled:
+        not_made["fused_tiles"] = f"{untiled}: fused_cloud fuses it"
+    if not second_clouds(manifest) or "fused_tiles" in not_made:
+        not_made["aligned_cloud_tiles"] = not_made.get("fused_tiles", "the flight has no cloud besides the LiDAR's")
     for encoder in DESCRIPTORS:
         for method in CLUSTERERS:
             if encoder not in tiles.encoders or method not in tiles.clusterers:
@@ -141,9 +145,18 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
             not_made[f"tiled_embeddings_{encoder}"] = f"[tiles] encoders does not name {encoder}"
     if "fused_tiles" in not_made:
         not_made["labelled_tiles"] = "no tiled fused cloud to label (fused_tiles is not made)"
+        not_made["tiled_splats"] = "no tiled fused cloud to make splats of (fused_tiles is not made)"
     elif not (set(tiles.encoders) & set(DESCRIPTORS) and tiles.clusterers):
         not_made["labelled_tiles"] = "no tiled clustering to label the fused cloud with ([tiles] encoders, clusterers)"
     return not_made
+
+
+def registration_metrics(modality: str, registration: dict) -> dict[str, float]:
+    """A registration's metrics (``RegistrationResult.as_dict``), each named ``<modality>_<metric>``."""
+    return {f"{modality}_fitness": registration["fitness"], f"{modality}_inlier_rmse": registration["inlier_rmse"],
+            f"{modality}_rotation_degrees": registration["rotation_degrees"],
+            f"{modality}_conditioning": registration["conditioning"],
+            **{f"{modality}_residual_{k}": v for k, v in registration["residual_percentiles"].items()}}
 
 
 def flight_assets_not_made(flights_root: str | Path, flight_id: str) -> dict[str, str]:

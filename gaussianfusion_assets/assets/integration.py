@@ -18,6 +18,7 @@ from gaussianfusion_assets.assets.common import (
     empty_product,
     log_progress,
     params_source_name,
+    registration_metrics,
     report,
     step_started,
 )
@@ -100,11 +101,8 @@ def aligned_clouds(
     metrics: dict[str, float] = {"reference_points": len(aligned[reference_modality(sensor_clouds)])}
     diagnostics = {}
     for modality, result in results.items():
-        metrics.update({f"{modality}_fitness": result.fitness, f"{modality}_inlier_rmse": result.inlier_rmse,
-                        f"{modality}_rotation_degrees": result.rotation_degrees,
-                        f"{modality}_conditioning": result.conditioning,
-                        **{f"{modality}_residual_{k}": v for k, v in result.residual_percentiles.items()}})
         diagnostics[modality] = result.as_dict()
+        metrics.update(registration_metrics(modality, diagnostics[modality]))
         if result.verdict == "degenerate":
             context.log.warning(f"{modality}: {result.reason}")
     registration = json.dumps(diagnostics, indent=2).encode()

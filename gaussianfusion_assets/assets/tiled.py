@@ -1,12 +1,15 @@
 """The tiled group, for flights larger than memory: the LiDAR file cut into tiles with halos
-(``lidar_tiles``), then the point-local stages tile by tile on the tile workers (Dask distributed,
-``TileWorkers``): the fused cloud (``fused_tiles``: the raster inputs sampled onto the LiDAR,
-LAZ per tile with a virtual point cloud), outliers and normals (``prepared_tiles``), the descriptor embeddings
-(``tiled_embeddings_<raw|geometric>``) and their clusters (``tiled_clusters_<encoder>_<clusterer>``,
-fitted once on the flight-level seeded sample a whole cloud's clustering draws), and the fused
-cloud with every clustering's labels (``labelled_tiles``). Each product is
-a folder of one file per tile and an index (``ProductFolder``), written whole and never held in
-memory whole. A flight makes them when its ``[tiles] size`` > 0 (``common.assets_not_made``).
+(``lidar_tiles``), a second cloud's (RGB or thermal) cut into its own and registered onto the
+LiDAR on seeded flight-level samples (``aligned_cloud_tiles``), then the point-local stages tile
+by tile on the tile workers (Dask distributed, ``TileWorkers``): the fused cloud (``fused_tiles``:
+the second clouds' attributes and the raster inputs moved onto the LiDAR, LAZ per tile with a
+virtual point cloud), its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile), outliers and
+normals (``prepared_tiles``), the descriptor embeddings (``tiled_embeddings_<raw|geometric>``)
+and their clusters (``tiled_clusters_<encoder>_<clusterer>``, fitted once on the flight-level
+seeded sample a whole cloud's clustering draws), and the fused cloud with every clustering's
+labels (``labelled_tiles``). Each product is a folder of one file per tile and an index
+(``ProductFolder``), written whole and never held in memory whole. A flight makes them when its
+``[tiles] size`` > 0 (``common.assets_not_made``).
 """
 
 from concurrent.futures import Executor
@@ -22,6 +25,7 @@ from gaussianfusion_assets.assets.common import (
     INPUTS_SOURCE,
     log_progress,
     params_source_name,
+    registration_metrics,
     report,
     step_started,
 )
@@ -35,6 +39,8 @@ from gaussianfusion_core.flight import FlightManifest
 from gaussianfusion_core.figures import MAX_PLOTTED_POINTS, plan_view_png
 from gaussianfusion_core.io.las_tiles import tile_las
 from gaussianfusion_core.integrate import raster_sources
+from gaussianfusion_core.splat.tiled import splat_tiles
+from gaussianfusion_core.tiled_transfer import align_cloud_tiles, placed_clouds, second_clouds
 from gaussianfusion_core.tiled_stages import (
     cluster_tiles,
     embed_tiles,
@@ -126,29 +132,87 @@ def prepared_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, 
 
 
 @dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["aligned_cloud_tiles"],
+    deps=[INPUTS_SOURCE, params_source_name("aligned_clouds")], ins=TILES_IN,
+    description="Each second cloud of the flight (an RGB or thermal cloud, LAS/LAZ) cut into tiles of the LiDAR's "
+                "size and halo (<modality>/tile_<n>.laz, tiles.json) and registered onto the LiDAR ([aligned_clouds]) "
+                "on a seeded sample of each ([tiles] registration_sample points): alignment.json (each one's "
+                "verdict, 4 × 4 transform onto the LiDAR and diagnostics). A failed registration fails the asset; "
+                "not made for a flight without a second cloud.",
+)
+def aligned_cloud_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                        tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager],
+                        lidar_tiles: Path) -> ProductFolder:
+    with tiled_step(context, flights, io_manager, tiles) as step:
+        alignments = align_cloud_tiles(lidar_tiles, second_clouds(step.manifest), step.made,
+                                       step.manifest.params("tiles").registration_sample,
+                                       step.manifest.params("aligned_clouds"), step.manifest.crs, step.executor,
+                                       log_progress(context, "aligned_cloud_tiles"))
+    metrics = {}
+    for modality, alignment in alignments.items():
+        metrics.update(registration_metrics(modality, alignment.registration))
+        metrics.update({f"{modality}_sampled_points": alignment.sampled[0], "lidar_sampled_points": alignment.sampled[1]})
+    report(context, mlflow, step.manifest, "aligned_clouds", step.started, metrics,
+           extra_metadata={**{f"{m}_verdict": f"{a.registration['verdict']}: {a.registration['reason']}"
+                              for m, a in alignments.items()},
+                           **{f"{m}_transform": dg.MetadataValue.json(a.registration["transform"])
+                              for m, a in alignments.items()}})
+    return ProductFolder(step.made)
+
+
+@dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["fused_tiles"],
-    deps=[INPUTS_SOURCE, params_source_name("fused_cloud")], ins=TILES_IN,
-    description="The fused cloud tile by tile: each tile's own LiDAR points with every raster input's bands sampled "
+    deps=[INPUTS_SOURCE, params_source_name("fused_cloud")],
+    ins={**TILES_IN, "aligned_cloud_tiles": dg.AssetIn(metadata=FOLDER_IF_MADE)},
+    description="The fused cloud tile by tile: each tile's own LiDAR points with the second clouds' attributes "
+                "(aligned_cloud_tiles, placed onto the tile by their registration: Gaussian kNN as fused_cloud's) and "
+                "every raster input's bands sampled "
                 "from the raster's window around them ([fused_cloud] sampling), τ, confidence, source_modality and "
                 "PCA normals on tile + halo: fused_<tile>.laz (LAZ 1.4, as fused_cloud's), tiles.json (a tiled file "
                 "without halos), fusion.json, fused.vpc (one layer in QGIS, one dataset in PDAL) and plan_view.png "
                 "(a seeded sample). Every LiDAR point, as the other tiled stages take them; not made for a flight "
-                "with a second cloud (its transfer per tile is not built).",
+                "whose second modality comes as images.",
 )
 def fused_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
-                tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path) -> ProductFolder:
+                tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path,
+                aligned_cloud_tiles) -> ProductFolder:   # its folder, or {} where not made
     with tiled_step(context, flights, io_manager, tiles) as step:
+        clouds = placed_clouds(aligned_cloud_tiles, lidar_tiles, step.manifest.crs,
+                               step.manifest.params("sensor_clouds").tau_scale, step.executor) \
+            if aligned_cloud_tiles else []
         fusion = fuse_tiles(lidar_tiles, step.made, raster_sources(step.manifest),
                             step.manifest.params("fused_cloud").sampling, step.manifest.crs, step.executor,
-                            log_progress(context, "fused_tiles"))
+                            log_progress(context, "fused_tiles"), clouds)
         shown = tiled_sample(step.made, MAX_PLOTTED_POINTS, executor=step.executor)
     figure = sample_plan_view(step, shown, "tiled fused cloud")
     report(context, mlflow, step.manifest, "fused_cloud", step.started,
            {"points": fusion.points, "tiles": len(fusion.tiles),
-            **{f"known_{number}": count for number, count in enumerate(fusion.known)}},
+            **{f"known_{number}": count for number, count in enumerate(fusion.known)},
+            **{f"transferred_{cloud.split()[0]}": count for cloud, count in zip(fusion.clouds, fusion.transferred)}},
            artifacts={"fused_tiles_plan_view.png": figure},
            extra_metadata={"sources": dg.MetadataValue.md("\n".join(
-               f"- {source}: {count:,} points" for source, count in zip(fusion.sources, fusion.known)) or "none")})
+               f"- {source}: {count:,} points" for source, count in zip(fusion.clouds + fusion.sources,
+                                                                        fusion.transferred + fusion.known)) or "none")})
+    return ProductFolder(step.made)
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["tiled_splats"], deps=[params_source_name("splats")],
+    ins={**TILES_IN, "fused_tiles": dg.AssetIn(metadata=FOLDER)},
+    description="One Gaussian splat per point of fused_tiles, as the splats asset makes them from fused_cloud "
+                "([splats]: PCA covariance of k neighbours found on the LiDAR tile + halo, opacity from density "
+                "over the flight's 95th percentile × confidence, the colour map's span over the flight), tile by "
+                "tile: splats_<tile>.ply (3DGS layout, origin and CRS kept), tiles.json and splats.json.",
+)
+def tiled_splats(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                 tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path,
+                 fused_tiles: Path) -> ProductFolder:
+    with tiled_step(context, flights, io_manager, tiles) as step:
+        made = splat_tiles(lidar_tiles, fused_tiles, step.made, step.manifest.params("splats"), step.executor,
+                           log_progress(context, "tiled_splats"))
+    report(context, mlflow, step.manifest, "splats", step.started,
+           {"splats": made.splats, "tiles": len(made.tiles), "density_reference": made.density_reference},
+           extra_metadata={"colour": made.colour})
     return ProductFolder(step.made)
 
 

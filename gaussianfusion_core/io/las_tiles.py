@@ -59,7 +59,7 @@ class TileFile:
     @property
     def numbers_path(self) -> str:
         """The file (relative to the index) of its points' numbers in the source."""
-        return self.path.removesuffix(".laz") + ".points.npy"
+        return self.path.rsplit(".", 1)[0] + ".points.npy"
 
 
 @dataclass(frozen=True)

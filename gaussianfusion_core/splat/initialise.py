@@ -36,7 +36,7 @@ import numpy as np
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.constraints import Between, Constrained, OneOf
 from gaussianfusion_core.errors import InputError
-from gaussianfusion_core.features import local_gaussians
+from gaussianfusion_core.features import LocalGaussians, local_gaussians
 from gaussianfusion_core.splat.gaussians import Splats, logit, rgb_to_sh, rotation_to_quaternion
 
 UNKNOWN_COLOUR = (1.0, 0.0, 1.0)
@@ -46,9 +46,12 @@ ELEVATION_COLOUR_MAP = "viridis"
 CLUSTER_PALETTE = "tab20"
 OPACITY_RANGE = (1 / 255, 254 / 255)
 
-#: A colouring: cloud → (N, 3) RGB 0–1 with NaN rows where unknown, and the extras it keeps.
-Colouring = Callable[[PointCloud], "tuple[np.ndarray, dict[str, np.ndarray]]"]
+#: A colouring: cloud (and, for a colour map, the values its span is taken over: see ``colour_span``)
+#: → (N, 3) RGB 0–1 with NaN rows where unknown, and the extras it keeps.
+Colouring = Callable[..., "tuple[np.ndarray, dict[str, np.ndarray]]"]
 COLOURINGS: dict[str, Colouring] = {}
+#: The percentiles of the flight's values a colour map spans (thermal, elevation).
+SPAN_PERCENTILES = (2, 98)
 
 
 def colouring(name: str):
@@ -59,7 +62,7 @@ def colouring(name: str):
 
 
 @colouring("rgb")
-def rgb_colours(cloud: PointCloud) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def rgb_colours(cloud: PointCloud, span: tuple[float, float] | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     missing = [name for name in ("red", "green", "blue") if name not in cloud.attrs]
     if missing:
         raise InputError(None, f"the cloud has no {', '.join(missing)}: nothing to colour by rgb "
@@ -68,17 +71,12 @@ def rgb_colours(cloud: PointCloud) -> tuple[np.ndarray, dict[str, np.ndarray]]:
 
 
 @colouring("thermal")
-def thermal_colours(cloud: PointCloud) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def thermal_colours(cloud: PointCloud, span: tuple[float, float] | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     from matplotlib import colormaps
 
-    name = "temperature" if "temperature" in cloud.attrs else "tau" if "tau" in cloud.attrs else None
-    if name is None:
-        raise InputError(None, "the cloud has no temperature or tau: nothing to colour by thermal")
+    name = _thermal_name(cloud)
     values = np.asarray(cloud.attrs[name], dtype=float)
-    finite = values[np.isfinite(values)]
-    if not len(finite):
-        raise InputError(None, f"every {name} value is unknown (NaN): nothing to colour by thermal")
-    low, high = np.percentile(finite, [2, 98])
+    low, high = span or spanned("thermal", colour_span(cloud, "thermal"))
     scaled = np.clip((values - low) / (high - low if high > low else 1.0), 0, 1)
     rgb = colormaps[THERMAL_COLOUR_MAP](np.nan_to_num(scaled))[:, :3]
     rgb[~np.isfinite(values)] = np.nan
@@ -86,16 +84,16 @@ def thermal_colours(cloud: PointCloud) -> tuple[np.ndarray, dict[str, np.ndarray
 
 
 @colouring("elevation")
-def elevation_colours(cloud: PointCloud) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def elevation_colours(cloud: PointCloud, span: tuple[float, float] | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     from matplotlib import colormaps
 
     z = cloud.xyz[:, 2]
-    low, high = np.percentile(z, [2, 98])
+    low, high = span or spanned("elevation", z)
     return colormaps[ELEVATION_COLOUR_MAP](np.clip((z - low) / (high - low if high > low else 1.0), 0, 1))[:, :3], {}
 
 
 @colouring("cluster")
-def cluster_colours(cloud: PointCloud) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def cluster_colours(cloud: PointCloud, span: tuple[float, float] | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     from matplotlib import colormaps
 
     if "cluster" not in cloud.attrs:
@@ -104,6 +102,30 @@ def cluster_colours(cloud: PointCloud) -> tuple[np.ndarray, dict[str, np.ndarray
     palette = np.asarray(colormaps[CLUSTER_PALETTE].colors)[:, :3]
     rgb = np.where((labels < 0)[:, None], NOISE_COLOUR, palette[np.mod(labels, len(palette))])
     return rgb, {"cluster": labels.astype(np.int32)}
+
+
+def _thermal_name(cloud: PointCloud) -> str:
+    name = "temperature" if "temperature" in cloud.attrs else "tau" if "tau" in cloud.attrs else None
+    if name is None:
+        raise InputError(None, "the cloud has no temperature or tau: nothing to colour by thermal")
+    return name
+
+
+def colour_span(cloud: PointCloud, colour: str) -> np.ndarray | None:
+    """The values whose ``SPAN_PERCENTILES`` a colouring's colour map spans: the finite °C (or τ)
+    for ``thermal``, z for ``elevation``; None for the others (they need no span)."""
+    if colour == "thermal":
+        values = np.asarray(cloud.attrs[_thermal_name(cloud)], dtype=float)
+        return values[np.isfinite(values)]
+    return cloud.xyz[:, 2].copy() if colour == "elevation" else None
+
+
+def spanned(colour: str, values: np.ndarray) -> tuple[float, float]:
+    """(low, high): the ``SPAN_PERCENTILES`` of ``values`` (``colour_span`` of the whole flight)."""
+    if not len(values):
+        raise InputError(None, f"every {colour} value is unknown (NaN): nothing to colour by {colour}")
+    low, high = np.percentile(values, SPAN_PERCENTILES)
+    return float(low), float(high)
 
 
 @dataclass(frozen=True)
@@ -119,14 +141,17 @@ class SplatParams(Constrained):
                                    "colour": OneOf(("auto", *COLOURINGS))}
 
 
-def splats_from_cloud(cloud: PointCloud, params: SplatParams = SplatParams()) -> Splats:
-    """One splat per point of ``cloud`` (see the module); fewer than ``k`` points is refused."""
-    if len(cloud) < params.k:
+def splats_from_cloud(cloud: PointCloud, params: SplatParams = SplatParams(), local: LocalGaussians | None = None,
+                      span: tuple[float, float] | None = None) -> Splats:
+    """One splat per point of ``cloud`` (see the module); fewer than ``k`` points is refused.
+    ``local`` and ``span``: the points' ``LocalGaussians`` and the colour map's span when they come
+    from elsewhere (``splat.tiled``: a tile's, found on tile + halo, and the flight's)."""
+    if local is None and len(cloud) < params.k:
         raise InputError(None, f"a cloud of {len(cloud)} points has fewer than k = {params.k} for each splat's covariance")
     if not np.isfinite(cloud.xyz).all():
         raise InputError(None, f"{int((~np.isfinite(cloud.xyz)).any(axis=1).sum())} points have non-finite coordinates")
-    rgb, extras = COLOURINGS[automatic_colouring(cloud) if params.colour == "auto" else params.colour](cloud)
-    local = local_gaussians(cloud.xyz, params.k)
+    rgb, extras = COLOURINGS[automatic_colouring(cloud) if params.colour == "auto" else params.colour](cloud, span)
+    local = local_gaussians(cloud.xyz, params.k) if local is None else local
     axes = local.eigenvectors.copy()
     axes[:, :, 0] *= np.sign(np.linalg.det(axes))[:, None]                 # right-handed: a rotation
     opacity = local.opacity

@@ -1,0 +1,136 @@
+"""Splats tile by tile, for flights larger than memory: ``initialise.splats_from_cloud`` of a tiled
+fused cloud (``tiled_stages.fuse_tiles``), each tile's splats made on their own and written as one
+3DGS PLY per tile with an index (``splat_tiles``).
+
+A splat's covariance and density come from its k nearest LiDAR points, found on the LiDAR tile +
+halo (``features.local_gaussians`` at the tile's own points, in the flight's float32 frame about
+the points' mean, the neighbourhoods checked against the halo's edge as every tiled stage's
+are), so they are the whole cloud's. What the whole cloud's splats take over the scene — the
+density's 95th percentile that opacity divides by, and the 2nd–98th percentiles a thermal or
+elevation colouring spans — comes from a first pass over the tiles, each tile's densities and
+colour values gathered (8 bytes a point each); the splats come from a second pass.
+"""
+
+from __future__ import annotations
+
+import json
+from concurrent.futures import Executor
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.io.atomic import atomic_folder
+from gaussianfusion_core.io.las_tiles import INDEX_NAME, TileFile, TiledFile, load_tiled, read_tile
+from gaussianfusion_core.io.records import read_record
+from gaussianfusion_core.progress import Progress
+from gaussianfusion_core.splat.initialise import SplatParams, automatic_colouring, colour_span, spanned
+from gaussianfusion_core.tiled_stages import check_neighbourhoods
+from gaussianfusion_core.tiles import map_tiles
+
+#: The record of a tiled splat product, in its folder.
+SPLATS_INDEX = "splats.json"
+
+
+@dataclass(frozen=True)
+class TiledSplats:
+    """Splats per tile: the colouring used (``colour``), the neighbours of each covariance (``k``),
+    the density that opacity 1 stands for (``density_reference``: the 95th percentile over the
+    flight, points per CRS unit³), the span of the colour map (°C, τ or z; None for RGB and
+    clusters), the tiles and the splats in all."""
+
+    colour: str
+    k: int
+    density_reference: float
+    colour_span: tuple[float, float] | None
+    tiles: tuple[int, ...]
+    splats: int
+
+    @staticmethod
+    def file_name(tile: int) -> str:
+        return f"splats_{tile}.ply"
+
+
+def splat_tiles(lidar_tiles: str | Path, fused_folder: str | Path, folder: str | Path,
+                params: SplatParams = SplatParams(), executor: Executor | None = None,
+                progress: Progress | None = None) -> TiledSplats:
+    """``splats_from_cloud`` of the tiled fused cloud in ``fused_folder`` (made over the LiDAR
+    tiles in ``lidar_tiles``), tile by tile: ``folder`` gets ``splats_<tile>.ply`` (3DGS PLY, the
+    splats' origin the LiDAR file's frame) with ``splats_<tile>.points.npy`` (each splat's point
+    number in the LiDAR file), ``tiles.json`` (a tiled file without halos) and ``splats.json``,
+    written whole. ``progress`` hears stage ``tiles`` for the second pass."""
+    lidar_tiles, fused_folder = Path(lidar_tiles), Path(fused_folder)
+    lidar, fused = load_tiled(lidar_tiles), load_tiled(fused_folder)
+    grid = lidar.grid
+    if (fused.grid.size, fused.grid.corner, fused.grid.shape, fused.source) != (grid.size, grid.corner, grid.shape,
+                                                                                 lidar.source):
+        raise InputError(fused_folder / INDEX_NAME, f"the tiled fused cloud is not over the LiDAR tiles of "
+                                                    f"{lidar_tiles} (another file or grid)")
+    tiles = [entry.tile for entry in fused.tiles]
+    if not tiles:
+        raise InputError(fused_folder / INDEX_NAME, "the tiled fused cloud has no tiles")
+    first = read_tile(fused_folder, fused, tiles[0]).cloud
+    colour = automatic_colouring(first) if params.colour == "auto" else params.colour
+    measured = map_tiles(_measure_tile, [(lidar_tiles, lidar, fused_folder, fused, tile, params.k, colour)
+                                         for tile in tiles], executor)
+    density = np.concatenate([part[0] for part in measured])
+    if len(density) < params.k:
+        raise InputError(fused_folder / INDEX_NAME, f"{len(density)} points: fewer than k = {params.k} for each "
+                                                    "splat's covariance")
+    reference = float(np.percentile(density, 95))
+    values = [part[1] for part in measured if part[1] is not None]
+    span = spanned(colour, np.concatenate(values)) if values else None
+    with atomic_folder(folder) as staging:
+        map_tiles(_splat_tile, [(lidar_tiles, lidar, fused_folder, fused, tile, replace(params, colour=colour),
+                                 reference, span, staging) for tile in tiles], executor, progress)
+        index = replace(fused, tiles=tuple(TileFile(entry.tile, TiledSplats.file_name(entry.tile), entry.points,
+                                                    entry.interior) for entry in fused.tiles))
+        (staging / INDEX_NAME).write_text(index.to_json())
+        record = TiledSplats(colour, params.k, reference, span, tuple(tiles), int(len(density)))
+        (staging / SPLATS_INDEX).write_text(json.dumps(asdict(record), indent=1))
+    return record
+
+
+def load_tiled_splats(folder: str | Path) -> TiledSplats:
+    """The record ``splat_tiles`` wrote into ``folder``."""
+    record = read_record(Path(folder) / SPLATS_INDEX, TiledSplats, "no tiled splats record (run splat_tiles first)")
+    return replace(record, colour_span=None if record.colour_span is None else tuple(record.colour_span))
+
+
+def _tile_gaussians(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fused: TiledFile, tile: int, k: int,
+                    density_reference: float | None = None):
+    """The fused tile's own points, their ``LocalGaussians`` on the LiDAR tile + halo and their
+    numbers in the LiDAR file."""
+    from gaussianfusion_core.features import local_gaussians
+
+    cloud, interior, numbers = read_tile(lidar_tiles, lidar, tile)
+    own = np.flatnonzero(interior)
+    points = read_tile(fused_folder, fused, tile)
+    if not np.array_equal(points.numbers, numbers[own]):
+        raise InputError(fused_folder / INDEX_NAME, f"tile {tile} does not hold LiDAR tile {tile}'s own points "
+                                                    "(a fused cloud of other tiles)")
+    if len(cloud) < k:
+        raise InputError(lidar_tiles / INDEX_NAME, f"tile {tile} with its halo holds {len(cloud)} points, "
+                                                   f"fewer than k = {k}")
+    local = local_gaussians(cloud.xyz, k, at=own, centre=np.asarray(lidar.mean), density_reference=density_reference)
+    check_neighbourhoods(cloud.xyz[own], local.reach, lidar, tile, k)
+    return points.cloud, local, points.numbers
+
+
+def _measure_tile(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fused: TiledFile, tile: int, k: int,
+                  colour: str):
+    """A tile's own points' densities and the values its colouring spans (or None)."""
+    cloud, local, _ = _tile_gaussians(lidar_tiles, lidar, fused_folder, fused, tile, k)
+    return local.density, colour_span(cloud, colour)
+
+
+def _splat_tile(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fused: TiledFile, tile: int,
+                params: SplatParams, density_reference: float, span, staging: Path) -> None:
+    from gaussianfusion_core.splat.files import write_splats
+    from gaussianfusion_core.splat.initialise import splats_from_cloud
+
+    cloud, local, numbers = _tile_gaussians(lidar_tiles, lidar, fused_folder, fused, tile, params.k, density_reference)
+    name = TiledSplats.file_name(tile)
+    write_splats(splats_from_cloud(cloud, params, local=local, span=span), staging / name)
+    np.save(staging / TileFile(tile, name, 0, 0).numbers_path, numbers)

@@ -1,0 +1,320 @@
+"""A second cloud's attributes moved onto the LiDAR tile by tile, for flights larger than memory.
+
+A second cloud (an RGB or a thermal cloud, as a LAS/LAZ file) is cut into tiles of its own, on
+its own grid of the LiDAR's tile size and halo (``io.las_tiles.tile_las``), and registered onto
+the LiDAR once, on seeded flight-level samples of both tiled files (``register_tiles``:
+``register.register`` of ``tiled_stages.tiled_sample`` of each; ``align_cloud_tiles`` keeps the
+tiles and the registration in one folder). As each LiDAR tile is fused, the second cloud is
+placed onto the LiDAR's grid (``PlacedCloud.around``): its tiles whose moved box reaches the
+LiDAR tile's halo are read, their own points moved by the registration (``PointCloud.transform``,
+as ``integrate.align_sensor_clouds`` moves the whole cloud) and those within the halo kept.
+
+The transfer (``transfer_tile``) is ``integrate.fuse``'s: adaptive Gaussian kNN
+(``transfer.interpolate``, k = 8), unassigned beyond 3 × the second cloud's point spacing. A
+point's value is the whole aligned cloud's when its k nearest second-cloud points are in the halo
+(checked per tile, as the other tiled stages' neighbourhoods are: a point with its k-th nearest
+farther than the halo's edge fails the stage) and the halo is at least the 3 × spacing beyond
+which a point is unassigned. The spacing is ``register.estimate_spacing``'s — the median nearest-
+neighbour distance of a seeded sample of 20,000 points — each point's neighbour found on its tile
++ halo (``tiled_spacing``); a thermal cloud's τ scales its temperatures over the whole cloud
+(``tiled_tau_bounds``: every temperature gathered, 4 bytes a point), as ``read_sensor_clouds`` does.
+"""
+
+from __future__ import annotations
+
+import json
+from concurrent.futures import Executor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from gaussianfusion_core.cloud import PointCloud, concat, same_crs
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.io.atomic import atomic_folder
+from gaussianfusion_core.io.las_tiles import TiledFile, load_tiled, read_tile, tile_las
+from gaussianfusion_core.progress import Progress
+from gaussianfusion_core.thermal import TauScale, tau_between
+from gaussianfusion_core.tiled_stages import check_neighbourhoods, tiled_sample
+from gaussianfusion_core.tiles import map_tiles
+from gaussianfusion_core.transfer import InterpolationParams
+
+if TYPE_CHECKING:   # registration (open3d, small_gicp) is the driver's, not the tile workers'
+    from gaussianfusion_core.flight import AlignedCloudsParams, FlightManifest
+    from gaussianfusion_core.register import RegistrationParams, RegistrationResult
+
+#: The record of a folder of aligned cloud tiles (``align_cloud_tiles``).
+ALIGNMENT_INDEX = "alignment.json"
+#: Points of the seeded sample whose median nearest-neighbour distance is the spacing
+#: (``register.estimate_spacing``'s default), and the spacings beyond which a point is unassigned.
+SPACING_SAMPLE, UNASSIGNED_SPACINGS = 20_000, 3.0
+
+
+@dataclass(frozen=True)
+class CloudAlignment:
+    """One second cloud tiled and registered: its ``modality``, its file (``source``), its tiles'
+    folder (``tiles``, relative to the alignment's), the points of each sample the registration
+    ran on (``sampled``: second cloud, LiDAR) and the registration's record
+    (``RegistrationResult.as_dict``: its ``transform``, absolute, maps the cloud onto the LiDAR)."""
+
+    modality: str
+    source: str
+    tiles: str
+    sampled: tuple[int, int]
+    registration: dict
+
+    @property
+    def transform(self) -> np.ndarray:
+        return np.asarray(self.registration["transform"], dtype=np.float64)
+
+
+def second_clouds(manifest: FlightManifest) -> dict[str, Path]:
+    """The flight's clouds besides the LiDAR's, given as files: modality → path."""
+    return {modality: Path(spec.cloud) for modality, spec in manifest.inputs.items()
+            if modality != "lidar" and spec.cloud is not None}
+
+
+def untiled_clouds(manifest: FlightManifest) -> str | None:
+    """Why the flight's second modalities cannot be moved onto the LiDAR tile by tile (one line),
+    or None when they can: a cloud reconstructed from images is made whole, and only LAS/LAZ
+    files stream into tiles."""
+    reasons = [f"the {modality} cloud is reconstructed from images whole (sensor_clouds)"
+               for modality, spec in manifest.inputs.items() if modality != "lidar" and spec.images]
+    reasons += [f"the {modality} cloud is not LAS/LAZ, which the tiles stream"
+                for modality, path in second_clouds(manifest).items() if path.suffix.lower() not in (".las", ".laz")]
+    return "; ".join(reasons) or None
+
+
+def register_tiles(lidar_tiles: str | Path, cloud_tiles: str | Path, points: int, settings: RegistrationParams,
+                   anchors: tuple[np.ndarray, np.ndarray] | None = None, pinned: np.ndarray | None = None,
+                   crs: str | None = None, executor: Executor | None = None) -> tuple[RegistrationResult, tuple[int, int]]:
+    """``register.register`` of a seeded sample of ``points`` of the second cloud's tiles onto one
+    of the LiDAR's (``tiled_sample``, seed ``settings.seed``; every point of a file with fewer, in
+    the file's order, so a flight that fits is registered as its whole clouds are), and how many
+    points each sample held. ``crs``: the flight's, for a file that names none."""
+    from gaussianfusion_core.integrate import with_crs
+    from gaussianfusion_core.register import register
+
+    target = with_crs(tiled_sample(lidar_tiles, points, settings.seed, executor=executor), crs)
+    source = with_crs(tiled_sample(cloud_tiles, points, settings.seed, executor=executor), crs)
+    if not same_crs(target.crs, source.crs):
+        raise InputError(load_tiled(cloud_tiles).source, "the cloud's CRS differs from the LiDAR's: the tiled "
+                                                          "transfer places it on the LiDAR's grid as it is (reproject it first)")
+    result = register(source, target, settings, anchors=anchors, pinned=pinned)
+    return result, (len(source), len(target))
+
+
+def align_cloud_tiles(lidar_tiles: str | Path, clouds: dict[str, str | Path], folder: str | Path, points: int,
+                      params: AlignedCloudsParams, crs: str | None = None, executor: Executor | None = None,
+                      progress: Progress | None = None) -> dict[str, CloudAlignment]:
+    """Each of ``clouds`` (modality → LAS/LAZ file) cut into tiles of the LiDAR's size and halo
+    (``folder/<modality>/``) and registered onto the LiDAR's tiles (``register_tiles`` with the
+    flight's ``[aligned_clouds]``: its settings, and a modality's anchors or pinned transform); the records in
+    ``folder/alignment.json``, the folder written whole. A failed verdict raises
+    ``integrate.RegistrationFailed`` and leaves no folder. ``progress`` hears ``<modality> tiling``
+    and ``<modality> registration``."""
+    from gaussianfusion_core.integrate import RegistrationFailed, registration_settings
+
+    lidar = load_tiled(lidar_tiles)
+    alignments = {}
+    with atomic_folder(folder) as staging:
+        for modality, path in clouds.items():
+            tile_las(path, staging / modality, lidar.grid.size, lidar.grid.halo, progress=None if progress is None else (
+                lambda stage, done, total, loss, modality=modality: progress(f"{modality} {stage}", done, total, loss)))
+            if progress:
+                progress(f"{modality} registration", 0, 1, None)
+            result, sampled = register_tiles(lidar_tiles, staging / modality, points,
+                                             *registration_settings(params, modality), crs, executor)
+            if result.verdict == "failed":
+                raise RegistrationFailed(f"registering {modality} onto lidar (on samples of {sampled[0]:,} and "
+                                         f"{sampled[1]:,} points) failed: {result.reason}")
+            alignments[modality] = CloudAlignment(modality, str(path), modality, sampled, result.as_dict())
+            if progress:
+                progress(f"{modality} registration", 1, 1, None)
+        (staging / ALIGNMENT_INDEX).write_text(json.dumps({m: asdict(a) for m, a in alignments.items()}, indent=1))
+    return alignments
+
+
+def load_alignments(folder: str | Path) -> dict[str, CloudAlignment]:
+    """The records ``align_cloud_tiles`` wrote into ``folder``, modality → alignment."""
+    index = Path(folder) / ALIGNMENT_INDEX
+    if not index.is_file():
+        raise InputError(index, "no alignment record (run align_cloud_tiles first)")
+    return {modality: CloudAlignment(**{**record, "sampled": tuple(record["sampled"])})
+            for modality, record in json.loads(index.read_text()).items()}
+
+
+@dataclass(frozen=True)
+class PlacedCloud:
+    """A tiled second cloud as a fusion tile places it on the LiDAR's grid: its ``modality``, its
+    tiles' ``folder`` and index (``tiled``), the registration's ``transform`` (4 × 4, absolute),
+    the attributes it gives (``names``, with their ``dtypes``), the distance beyond which a point
+    is unassigned (``max_distance``, CRS units), τ's bounds for a thermal cloud's temperatures
+    (°C, or None), its CRS (or the flight's), each tile's moved plan box (``boxes``: tile →
+    (xmin, ymin, xmax, ymax) in the LiDAR grid's frame) and the moved cloud's box there
+    (``extent``: lowest and highest x, y, z)."""
+
+    modality: str
+    folder: str
+    tiled: TiledFile
+    transform: tuple[tuple[float, ...], ...]
+    names: tuple[str, ...]
+    dtypes: tuple[str, ...]
+    max_distance: float
+    tau_bounds: tuple[float, float] | None
+    crs: str | None
+    boxes: dict[int, tuple[float, float, float, float]]
+    extent: tuple[tuple[float, float, float], tuple[float, float, float]]
+
+    def around(self, lidar: TiledFile, tile: int) -> PointCloud:
+        """The moved cloud's points within LiDAR tile ``tile``'s halo, in the cloud's file frame
+        (moved), in the file's order, with τ for a thermal cloud; an empty cloud when none."""
+        xmin, ymin, xmax, ymax = lidar.grid.bounds(tile)
+        halo, origin = lidar.grid.halo, np.asarray(lidar.origin)
+        low, high = np.array([xmin - halo, ymin - halo]), np.array([xmax + halo, ymax + halo])
+        parts, numbers = [], []
+        for number, (bxmin, bymin, bxmax, bymax) in self.boxes.items():
+            if bxmax < low[0] or bxmin > high[0] or bymax < low[1] or bymin > high[1]:
+                continue
+            cloud, interior, points = read_tile(self.folder, self.tiled, number)
+            moved = cloud.select(interior).transform(np.asarray(self.transform))
+            xy = moved.xyz_relative_to(origin)[:, :2]
+            kept = np.flatnonzero(((xy >= low) & (xy <= high)).all(axis=1))
+            parts.append(moved.select(kept))
+            numbers.append(points[interior][kept])
+        if not parts:
+            return PointCloud(np.zeros((0, 3)), np.asarray(self.tiled.origin), self.crs,
+                              {name: np.zeros(0, dtype) for name, dtype in zip(self.names, self.dtypes)})
+        placed = concat(parts).select(np.argsort(np.concatenate(numbers), kind="stable"))
+        if self.tau_bounds is not None:
+            placed = placed.with_attrs(tau=tau_between(placed.attrs["temperature"], self.tau_bounds))
+        return placed
+
+
+def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: str | None = None,
+                  tau_scale: TauScale = TauScale(), executor: Executor | None = None) -> list[PlacedCloud]:
+    """Every aligned cloud of ``alignment_folder`` ready to be placed on the LiDAR's grid by the
+    fusion's tiles (``fuse_tiles``' ``clouds``): its spacing (``tiled_spacing``) and, for a
+    thermal cloud with temperatures, τ's bounds (``tiled_tau_bounds``), found over its tiles."""
+    from gaussianfusion_core.integrate import TRANSFERRED_ATTRIBUTES
+
+    alignment_folder, lidar = Path(alignment_folder), load_tiled(lidar_tiles)
+    placed = []
+    for modality, alignment in load_alignments(alignment_folder).items():
+        folder = alignment_folder / alignment.tiles
+        tiled = load_tiled(folder)
+        if not any(entry.interior for entry in tiled.tiles):
+            raise InputError(alignment.source, "cloud has no points")
+        attributes = read_tile(folder, tiled, tiled.tiles[0].tile).cloud.attrs
+        tau = None
+        if modality == "thermal" and "temperature" in attributes:
+            tau = tiled_tau_bounds(folder, tiled, tau_scale, executor)
+            attributes = {**attributes, "tau": np.zeros(0, np.float32)}
+        names = tuple(name for name in TRANSFERRED_ATTRIBUTES[modality] if name in attributes)
+        if not names:
+            continue
+        transform = alignment.transform
+        boxes, extent = _moved_boxes(tiled, transform, np.asarray(lidar.origin))
+        placed.append(PlacedCloud(
+            modality, str(folder), tiled, tuple(map(tuple, transform.tolist())), names,
+            tuple(str(np.asarray(attributes[name]).dtype) for name in names),
+            UNASSIGNED_SPACINGS * tiled_spacing(folder, tiled, executor=executor), tau,
+            crs if tiled_crs(folder, tiled) is None else tiled_crs(folder, tiled), boxes, extent))
+    return placed
+
+
+def tiled_crs(folder: str | Path, tiled: TiledFile) -> str | None:
+    """The CRS a tiled file's points name (its first tile's), or None."""
+    return read_tile(folder, tiled, tiled.tiles[0].tile).cloud.crs
+
+
+def _moved_boxes(tiled: TiledFile, transform: np.ndarray, origin: np.ndarray):
+    """Each tile's plan box moved by ``transform``, in the frame of ``origin``: the box of its
+    eight corners (the tile's bounds, the file's lowest and highest z) moved, which holds every
+    moved point of the tile; and the union of the moved corners' boxes (3D)."""
+    corners = []
+    for entry in tiled.tiles:
+        xmin, ymin, xmax, ymax = tiled.grid.bounds(entry.tile)
+        corners.append([[x, y, z] for x in (xmin, xmax) for y in (ymin, ymax) for z in (tiled.low[2], tiled.high[2])])
+    corners = np.asarray(corners, dtype=np.float64).reshape(-1, 3)
+    moved = PointCloud(corners, np.asarray(tiled.origin)).transform(transform).xyz_relative_to(origin)
+    moved = moved.reshape(len(tiled.tiles), 8, 3)
+    margin = 1e-6 * max(1.0, float(np.abs(moved).max()))
+    low, high = moved.min(axis=1) - margin, moved.max(axis=1) + margin
+    boxes = {entry.tile: (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+             for entry, lo, hi in zip(tiled.tiles, low, high)}
+    return boxes, (tuple(map(float, low.min(axis=0))), tuple(map(float, high.max(axis=0))))
+
+
+def tiled_spacing(folder: str | Path, tiled: TiledFile, sample: int = SPACING_SAMPLE, seed: int = 0,
+                  executor: Executor | None = None) -> float:
+    """``register.estimate_spacing`` of a tiled file: the median distance from each point of the
+    same seeded sample (``PointCloud.subsample``'s numbers) to its nearest other point, found on
+    its tile + halo (checked against the halo's edge)."""
+    chosen = None if sample >= tiled.points else \
+        np.sort(np.random.default_rng(seed).choice(tiled.points, size=sample, replace=False))
+    parts = map_tiles(_spacings_of_tile, [(Path(folder), tiled, entry.tile, chosen)
+                                          for entry in tiled.tiles if entry.interior], executor)
+    distances = np.concatenate(parts)
+    if len(distances) < 1:
+        raise InputError(tiled.source, "cloud has too few points to measure its spacing")
+    return float(np.median(distances))
+
+
+def _spacings_of_tile(folder: Path, tiled: TiledFile, tile: int, chosen: np.ndarray | None) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    cloud, interior, numbers = read_tile(folder, tiled, tile)
+    mine = np.flatnonzero(interior)
+    if chosen is not None:
+        position = np.minimum(np.searchsorted(chosen, numbers[mine]), len(chosen) - 1)
+        mine = mine[chosen[position] == numbers[mine]]
+    if not len(mine):
+        return np.zeros(0)
+    distance, _ = cKDTree(cloud.xyz).query(cloud.xyz[mine], k=2, workers=-1)
+    check_neighbourhoods(cloud.xyz[mine], distance[:, 1], tiled, tile, 1)
+    return distance[:, 1]
+
+
+def tiled_tau_bounds(folder: str | Path, tiled: TiledFile, scale: TauScale = TauScale(),
+                     executor: Executor | None = None) -> tuple[float, float]:
+    """``TauScale.bounds`` of every temperature of a tiled file's points (°C), each tile's own."""
+    parts = map_tiles(_temperatures_of_tile, [(Path(folder), tiled, entry.tile) for entry in tiled.tiles
+                                              if entry.interior], executor)
+    return scale.bounds(np.concatenate(parts))
+
+
+def _temperatures_of_tile(folder: Path, tiled: TiledFile, tile: int) -> np.ndarray:
+    cloud, interior, _ = read_tile(folder, tiled, tile)
+    return np.asarray(cloud.attrs["temperature"])[interior].astype(np.float32)
+
+
+def transfer_tile(placed: PlacedCloud, fused: PointCloud, lidar: TiledFile, tile: int):
+    """``integrate.fuse``'s transfer of ``placed``'s attributes onto LiDAR tile ``tile``'s own
+    points (``fused``, in the LiDAR file's frame): the moved values (NaN where unassigned) and
+    each point's confidence (0 where unassigned). Fails when the halo is narrower than the
+    distance beyond which points are unassigned, or a point's k nearest cloud points may reach
+    past the halo."""
+    from scipy.spatial import cKDTree
+
+    from gaussianfusion_core.integrate import with_crs
+    from gaussianfusion_core.transfer import PointTransfer, interpolate
+
+    params = InterpolationParams(max_distance=placed.max_distance)
+    if lidar.grid.halo < placed.max_distance:
+        raise InputError(None, f"tile {tile}: the halo ({lidar.grid.halo:g}) is narrower than the {placed.modality} "
+                               f"cloud's transfer reach ({placed.max_distance:.3g}, {UNASSIGNED_SPACINGS:g} × its "
+                               "spacing): cut the file again with a wider halo")
+    source = with_crs(placed.around(lidar, tile), placed.crs)
+    finite = np.all([np.isfinite(np.asarray(source.attrs[name], dtype=np.float64)) for name in placed.names], axis=0) \
+        if len(source) else np.zeros(0, bool)
+    if not finite.any():
+        return PointTransfer({name: np.full(len(fused), np.nan, dtype=np.result_type(dtype, np.float32))
+                              for name, dtype in zip(placed.names, placed.dtypes)},
+                             np.zeros(len(fused), dtype=np.float32))
+    distance, _ = cKDTree(source.xyz_relative_to(fused.origin)[finite]).query(fused.xyz, k=params.k, workers=-1)
+    distance = distance.reshape(len(fused), params.k)
+    reach = np.where(distance[:, 0] <= params.max_distance, distance[:, -1], 0.0)
+    check_neighbourhoods(fused.xyz, reach, lidar, tile, params.k, placed.extent, f"nearest {placed.modality} points")
+    return interpolate(source, fused, placed.names, "gaussian", params)

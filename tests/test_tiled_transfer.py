@@ -1,0 +1,167 @@
+"""A second cloud's transfer onto the LiDAR tile by tile (``tiled_transfer``) on derived data: the
+IGN tile's LiDAR (60,653 real points) and a thermal cloud made from it (``conftest.derived_thermal_cloud``:
+a random half of its points carrying real M2EA °C draped over the tile, moved by a known rigid
+motion), with the tile's RGB orthophoto. The tiled registration and fusion against the whole
+clouds' (``integrate.align_sensor_clouds`` and ``fuse``), the registration on samples against the
+known motion, and the failures a user can meet."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.flight import load_manifest
+from gaussianfusion_core.integrate import align_sensor_clouds, fuse, raster_sources, read_sensor_clouds
+from gaussianfusion_core.io import read_cloud, read_las, write_las
+from gaussianfusion_core.io.las_tiles import load_tiled, tile_las
+from gaussianfusion_core.tiled_stages import fuse_tiles, load_tiled_fusion
+from gaussianfusion_core.tiled_transfer import ALIGNMENT_INDEX, align_cloud_tiles, load_alignments, placed_clouds
+from tests.conftest import FLIGHTS, derived_thermal_cloud
+from tests.test_tiled_stages import HALO, IGN_LAZ, SIZE
+
+
+def known_motion(cloud: PointCloud) -> np.ndarray:
+    """A rigid motion (4 × 4, absolute) about the cloud's centre: 2° about z, 0.5° about x, then
+    (4, −3, 1.5) m."""
+    centre = cloud.origin + cloud.xyz.mean(axis=0)
+    yaw, roll = np.radians(2.0), np.radians(0.5)
+    rotation = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]) @ \
+        np.array([[1, 0, 0], [0, np.cos(roll), -np.sin(roll)], [0, np.sin(roll), np.cos(roll)]])
+    motion = np.eye(4)
+    motion[:3, :3], motion[:3, 3] = rotation, centre - rotation @ centre + np.array([4.0, -3.0, 1.5])
+    return motion
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    """The flight folder (LiDAR, the moved thermal cloud, the RGB orthophoto), the LiDAR's tiles and
+    the motion the thermal cloud was moved by."""
+    root = tmp_path_factory.mktemp("tiled-transfer")
+    folder = root / "lidar-thermal-cloud"
+    folder.mkdir()
+    shutil.copy(IGN_LAZ, folder / "tile.laz")
+    shutil.copy(FLIGHTS / "ign-77055-627760" / "test_data_rgb.tif", folder / "rgb.tif")
+    motion = known_motion(read_cloud(IGN_LAZ))
+    derived_thermal_cloud(folder / "thermal_cloud.laz", motion)
+    (folder / "flight.toml").write_text(
+        '[inputs.lidar]\ncloud = "tile.laz"\n[inputs.thermal]\ncloud = "thermal_cloud.laz"\n'
+        '[inputs.rgb]\nraster = "rgb.tif"\nbands = ["red", "green", "blue"]\n'
+        '[sensor_clouds]\nlidar_classes = []\n')
+    tile_las(folder / "tile.laz", root / "tiles", SIZE, HALO)
+    return folder, root / "tiles", motion
+
+
+def test_a_thermal_clouds_transfer_tile_by_tile_equals_the_whole_aligned_clouds_point_for_point_and_along_borders(
+        tmp_path, flight):
+    """With samples as large as the clouds, the tiled registration is the whole clouds' (the same
+    transform, exactly), and the tiled fused cloud is ``fuse`` of the whole aligned clouds: the
+    thermal cloud's °C and τ, the orthophoto's colours, the confidence and the modality mask
+    identical at every point, and on the points within 1 m of a tile border (both written as LAZ 1.4,
+    as the assets write them)."""
+    folder, tiles, _ = flight
+    manifest = load_manifest(folder)
+    sensor = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
+    aligned, results = align_sensor_clouds(sensor.clouds, manifest.params("aligned_clouds"))
+    whole = read_las(write_las(fuse(manifest, aligned, manifest.params("fused_cloud")), tmp_path / "whole.laz",
+                               las14=True))   # as the fused_cloud asset writes it
+
+    alignments = align_cloud_tiles(tiles, {"thermal": folder / "thermal_cloud.laz"}, tmp_path / "aligned", 200_000,
+                                   manifest.params("aligned_clouds"), manifest.crs)
+    assert alignments == load_alignments(tmp_path / "aligned")
+    assert alignments["thermal"].sampled == (len(sensor.clouds["thermal"]), len(sensor.clouds["lidar"]))
+    np.testing.assert_array_equal(alignments["thermal"].transform, results["thermal"].transform)
+    placed = placed_clouds(tmp_path / "aligned", tiles, manifest.crs, manifest.params("sensor_clouds").tau_scale)
+    assert [cloud.names for cloud in placed] == [("temperature", "tau")]
+    fusion = fuse_tiles(tiles, tmp_path / "fused", raster_sources(manifest), "bilinear", manifest.crs, clouds=placed)
+    _, tiled, numbers = load_tiled_fusion(tmp_path / "fused")
+    np.testing.assert_array_equal(numbers, np.arange(len(whole)))
+    assert fusion.clouds == ("thermal [temperature, tau]",)
+    assert fusion.transferred == (int((whole.attrs["source_modality"] & 4 > 0).sum()),)
+    assert 0 < fusion.transferred[0] < len(whole)   # the thermal cloud's edges leave some LiDAR points unassigned
+    near_border = load_tiled(tiles).grid.distance_to_edge(whole.xyz[:, :2]) < 1.0
+    assert near_border.sum() > 5000
+    for name in ("temperature", "tau", "red", "green", "blue", "confidence", "source_modality", "intensity"):
+        np.testing.assert_array_equal(tiled.attrs[name], whole.attrs[name], err_msg=name)
+        np.testing.assert_array_equal(tiled.attrs[name][near_border], whole.attrs[name][near_border], err_msg=name)
+
+
+def test_a_registration_on_seeded_samples_recovers_the_known_motion_within_a_centimetre(tmp_path, flight):
+    """15,000 points of each cloud (half the thermal cloud, a quarter of the LiDAR): the thermal
+    cloud moved by the registration lies within 1 cm RMS and 2 cm at worst of where the known
+    motion's inverse puts it; the record says converged and how many points each sample held."""
+    folder, tiles, motion = flight
+    manifest = load_manifest(folder)
+    alignment = align_cloud_tiles(tiles, {"thermal": folder / "thermal_cloud.laz"}, tmp_path / "aligned", 15_000,
+                                  manifest.params("aligned_clouds"), manifest.crs)["thermal"]
+    assert alignment.sampled == (15_000, 15_000) and alignment.registration["verdict"] == "converged"
+    thermal = read_cloud(folder / "thermal_cloud.laz")
+    error = np.linalg.norm(thermal.transform(alignment.transform).xyz - thermal.transform(np.linalg.inv(motion)).xyz,
+                           axis=1)
+    assert np.sqrt(np.mean(error**2)) < 0.01 and error.max() < 0.02
+    assert (tmp_path / "aligned" / ALIGNMENT_INDEX).is_file() and (tmp_path / "aligned" / "thermal" / "tiles.json").is_file()
+
+
+def test_a_halo_narrower_than_the_transfer_reach_fails_naming_the_tile_and_leaves_no_folder(tmp_path, flight):
+    """The thermal cloud as a sparser one would be (unassigned beyond 9 m, where its spacing gives
+    about 0.6 m) over LiDAR tiles with 8 m halos: a point 8–9 m past a tile's edge could still give
+    it a value, so the fusion fails in one line naming the tile and the halo, and no folder is left."""
+    from dataclasses import replace
+
+    folder, tiles, _ = flight
+    manifest = load_manifest(folder)
+    align_cloud_tiles(tiles, {"thermal": folder / "thermal_cloud.laz"}, tmp_path / "aligned", 200_000,
+                      manifest.params("aligned_clouds"), manifest.crs)
+    placed = placed_clouds(tmp_path / "aligned", tiles, manifest.crs)
+    assert 0.5 < placed[0].max_distance < 0.7
+    with pytest.raises(InputError, match=r"tile \d+: the halo \(8\) is narrower than the thermal cloud's transfer "
+                                         r"reach \(9, 3 × its spacing\): cut the file again with a wider halo"):
+        fuse_tiles(tiles, tmp_path / "fused", [], clouds=[replace(placed[0], max_distance=9.0)])
+    assert not (tmp_path / "fused").exists()
+
+
+def test_a_second_cloud_in_another_crs_is_refused_in_one_line(tmp_path, flight):
+    """A thermal cloud that names UTM 31N while the LiDAR names Lambert-93: the tiled transfer
+    places clouds on the LiDAR's grid as they are, so it refuses, naming the file, and leaves no folder."""
+    folder, tiles, _ = flight
+    thermal = read_cloud(folder / "thermal_cloud.laz")
+    other = write_las(PointCloud(thermal.xyz, thermal.origin, "EPSG:32631", thermal.attrs), tmp_path / "utm.laz")
+    manifest = load_manifest(folder)
+    with pytest.raises(InputError, match="utm.laz: the cloud's CRS differs from the LiDAR's") as error:
+        align_cloud_tiles(tiles, {"thermal": other}, tmp_path / "aligned", 200_000, manifest.params("aligned_clouds"))
+    assert "\n" not in str(error.value)
+    assert not (tmp_path / "aligned").exists()
+
+
+def test_the_fuse_command_registers_and_fuses_a_flights_thermal_cloud_and_refuses_one_made_from_images(
+        tmp_path, flight, capsys):
+    """``gaussianfusion fuse TILES --flight F -o OUT --json``: the thermal cloud cut into tiles and
+    registered into ``OUT-aligned`` (its verdict in the record), its °C on the fused tiles equal to
+    ``fuse_tiles``' with that alignment; a flight whose thermal modality comes as frames is one line
+    that says to materialize it whole, exit 2, and no folder."""
+    import json
+
+    from gaussianfusion_assets.cli import main
+
+    folder, tiles, _ = flight
+    assert main(["fuse", str(tiles), "--flight", str(folder), "-o", str(tmp_path / "fused"), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["registrations"]["thermal"]["verdict"] == "converged"
+    assert summary["clouds"] == ["thermal [temperature, tau]"] and (tmp_path / "fused-aligned" / ALIGNMENT_INDEX).is_file()
+    manifest = load_manifest(folder)
+    placed = placed_clouds(tmp_path / "fused-aligned", tiles, manifest.crs)
+    fuse_tiles(tiles, tmp_path / "again", raster_sources(manifest), "bilinear", manifest.crs, clouds=placed)
+    np.testing.assert_array_equal(load_tiled_fusion(tmp_path / "fused")[1].attrs["temperature"],
+                                  load_tiled_fusion(tmp_path / "again")[1].attrs["temperature"])
+    frames = tmp_path / "frames-flight"
+    frames.mkdir()
+    (frames / "flight.toml").write_text('[inputs.lidar]\ncloud = "tile.laz"\n[inputs.thermal]\nimages = "frames"\n')
+    shutil.copy(folder / "tile.laz", frames / "tile.laz")
+    (frames / "frames").mkdir()
+    assert main(["fuse", str(tiles), "--flight", str(frames), "-o", str(tmp_path / "other")]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "the thermal cloud is reconstructed from images whole" in error[0]
+    assert not (tmp_path / "other").exists() and not (tmp_path / "other-aligned").exists()
