@@ -317,12 +317,12 @@ def _align(mosaic: Path, folder: Path, executor) -> dict:
     seconds = time.perf_counter() - started
     truth = np.linalg.inv(motion)
     error = np.linalg.norm((corners @ alignment.transform.T - corners @ truth.T)[:, :3], axis=1).max()
-    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": load_points(folder),
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": _tiled_points(folder),
             "verdict": alignment.registration["verdict"], "corner_error_m": float(error),
             "second_points": int(laspy.open(second_cloud_path(mosaic)).header.point_count)}
 
 
-def load_points(folder: Path) -> int:
+def _tiled_points(folder: Path) -> int:
     from gaussianfusion_core.io.las_tiles import load_tiled
 
     return load_tiled(folder).points

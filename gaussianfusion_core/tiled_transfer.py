@@ -206,7 +206,8 @@ def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: st
         tiled = load_tiled(folder)
         if not any(entry.interior for entry in tiled.tiles):
             raise InputError(alignment.source, "cloud has no points")
-        attributes = read_tile(folder, tiled, tiled.tiles[0].tile).cloud.attrs
+        first = read_tile(folder, tiled, tiled.tiles[0].tile).cloud
+        attributes = first.attrs
         tau = None
         if modality == "thermal" and "temperature" in attributes:
             tau = tiled_tau_bounds(folder, tiled, tau_scale, executor)
@@ -219,14 +220,8 @@ def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: st
         placed.append(PlacedCloud(
             modality, str(folder), tiled, tuple(map(tuple, transform.tolist())), names,
             tuple(str(np.asarray(attributes[name]).dtype) for name in names),
-            UNASSIGNED_SPACINGS * tiled_spacing(folder, tiled, executor=executor), tau,
-            crs if tiled_crs(folder, tiled) is None else tiled_crs(folder, tiled), boxes, extent))
+            UNASSIGNED_SPACINGS * tiled_spacing(folder, tiled, executor=executor), tau, first.crs or crs, boxes, extent))
     return placed
-
-
-def tiled_crs(folder: str | Path, tiled: TiledFile) -> str | None:
-    """The CRS a tiled file's points name (its first tile's), or None."""
-    return read_tile(folder, tiled, tiled.tiles[0].tile).cloud.crs
 
 
 def _moved_boxes(tiled: TiledFile, transform: np.ndarray, origin: np.ndarray):

@@ -162,7 +162,7 @@ def aligned_cloud_tiles(context: dg.AssetExecutionContext, flights: FlightsResou
 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["fused_tiles"],
-    deps=[INPUTS_SOURCE, params_source_name("fused_cloud")],
+    deps=[INPUTS_SOURCE, params_source_name("fused_cloud"), params_source_name("sensor_clouds")],   # τ's scale
     ins={**TILES_IN, "aligned_cloud_tiles": dg.AssetIn(metadata=FOLDER_IF_MADE)},
     description="The fused cloud tile by tile: each tile's own LiDAR points with the second clouds' attributes "
                 "(aligned_cloud_tiles, placed onto the tile by their registration: Gaussian kNN as fused_cloud's) and "
