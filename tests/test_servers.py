@@ -69,7 +69,8 @@ def test_flights_through_postgresql_and_dask_make_the_embedded_products_and_a_re
         finally:
             killer.stop()
         assert {(o.flight_id, o.asset) for o in outcomes if o.status != "materialized"} \
-            == {("autzen-bmx", asset) for asset in TILED_CHAIN} | {(IGN, asset) for asset in TILED_CHAIN if "raw" in asset}, \
+            == {("autzen-bmx", asset) for asset in TILED_CHAIN} \
+            | {(IGN, asset) for asset in TILED_CHAIN if "raw" in asset or asset == "aligned_cloud_tiles"}, \
             [o for o in outcomes if o.error]
         assert killer.killed and len(dask_servers.worker_pids()) == 1   # killed holding a tile, mid-run
         runs = instance.get_run_records()

@@ -159,6 +159,13 @@ def registration_metrics(modality: str, registration: dict) -> dict[str, float]:
             **{f"{modality}_residual_{k}": v for k, v in registration["residual_percentiles"].items()}}
 
 
+def registration_metadata(registrations: dict[str, dict]) -> dict:
+    """Each registration's verdict (with its reason) and 4 × 4 transform as Dagster metadata, by
+    modality (``RegistrationResult.as_dict`` records)."""
+    return {**{f"{m}_verdict": f"{r['verdict']}: {r['reason']}" for m, r in registrations.items()},
+            **{f"{m}_transform": dg.MetadataValue.json(r["transform"]) for m, r in registrations.items()}}
+
+
 def flight_assets_not_made(flights_root: str | Path, flight_id: str) -> dict[str, str]:
     """``assets_not_made`` of a flight folder's manifest; none when the manifest cannot be read
     (every asset then runs, and fails with the manifest's error)."""

@@ -18,6 +18,7 @@ from gaussianfusion_assets.assets.common import (
     empty_product,
     log_progress,
     params_source_name,
+    registration_metadata,
     registration_metrics,
     report,
     step_started,
@@ -108,10 +109,7 @@ def aligned_clouds(
     registration = json.dumps(diagnostics, indent=2).encode()
     report(context, mlflow, manifest, "aligned_clouds", started, metrics,
             artifacts={"registration.json": registration},
-            extra_metadata={"reference": reference_modality(sensor_clouds),
-                            **{f"{m}_verdict": f"{r.verdict}: {r.reason}" for m, r in results.items()},
-                            **{f"{m}_transform": dg.MetadataValue.json(r.transform.tolist())
-                               for m, r in results.items()}})
+            extra_metadata={"reference": reference_modality(sensor_clouds), **registration_metadata(diagnostics)})
     return {**aligned, "registration.json": registration}
 
 

@@ -25,6 +25,7 @@ from gaussianfusion_assets.assets.common import (
     INPUTS_SOURCE,
     log_progress,
     params_source_name,
+    registration_metadata,
     registration_metrics,
     report,
     step_started,
@@ -153,10 +154,7 @@ def aligned_cloud_tiles(context: dg.AssetExecutionContext, flights: FlightsResou
         metrics.update(registration_metrics(modality, alignment.registration))
         metrics.update({f"{modality}_sampled_points": alignment.sampled[0], "lidar_sampled_points": alignment.sampled[1]})
     report(context, mlflow, step.manifest, "aligned_clouds", step.started, metrics,
-           extra_metadata={**{f"{m}_verdict": f"{a.registration['verdict']}: {a.registration['reason']}"
-                              for m, a in alignments.items()},
-                           **{f"{m}_transform": dg.MetadataValue.json(a.registration["transform"])
-                              for m, a in alignments.items()}})
+           extra_metadata=registration_metadata({m: a.registration for m, a in alignments.items()}))
     return ProductFolder(step.made)
 
 
