@@ -22,7 +22,9 @@ neighbour distance of a seeded sample of 20,000 points — each point's neighbou
 
 from __future__ import annotations
 
+import functools
 import json
+import os
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -177,12 +179,12 @@ class PlacedCloud:
         for number, (bxmin, bymin, bxmax, bymax) in self.boxes.items():
             if bxmax < low[0] or bxmin > high[0] or bymax < low[1] or bymin > high[1]:
                 continue
-            cloud, interior, points = read_tile(self.folder, self.tiled, number)
-            moved = cloud.select(interior).transform(np.asarray(self.transform))
+            moved, points = _moved_own_points(self.folder, self.tiled, number, self.transform,
+                                              _file_stamp(self.folder, self.tiled, number))
             xy = moved.xyz_relative_to(origin)[:, :2]
             kept = np.flatnonzero(((xy >= low) & (xy <= high)).all(axis=1))
             parts.append(moved.select(kept))
-            numbers.append(points[interior][kept])
+            numbers.append(points[kept])
         if not parts:
             return PointCloud(np.zeros((0, 3)), np.asarray(self.tiled.origin), self.crs,
                               {name: np.zeros(0, dtype) for name, dtype in zip(self.names, self.dtypes)})
@@ -190,6 +192,24 @@ class PlacedCloud:
         if self.tau_bounds is not None:
             placed = placed.with_attrs(tau=tau_between(placed.attrs["temperature"], self.tau_bounds))
         return placed
+
+
+@functools.lru_cache(maxsize=9)
+def _moved_own_points(folder: str, tiled: TiledFile, tile: int, transform: tuple[tuple[float, ...], ...],
+                      stamp: tuple[int, int, int]) -> tuple[PointCloud, np.ndarray]:
+    """A tile's own points moved by ``transform``, and their numbers. The last nine are kept in
+    each process (keyed by the tile file's ``stamp`` too, so a file written again is read
+    again): a LiDAR tile's halo reaches nine of them, six of which its neighbour in the same row
+    reads again."""
+    cloud, interior, numbers = read_tile(folder, tiled, tile)
+    return cloud.select(interior).transform(np.asarray(transform)), numbers[interior]
+
+
+def _file_stamp(folder: str, tiled: TiledFile, tile: int) -> tuple[int, int, int]:
+    """(inode, size, modification time in ns) of a tile's file."""
+    entry = next(entry for entry in tiled.tiles if entry.tile == tile)
+    status = os.stat(Path(folder) / entry.path)
+    return status.st_ino, status.st_size, status.st_mtime_ns
 
 
 def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: str | None = None,
