@@ -311,8 +311,6 @@ def transfer_tile(placed: PlacedCloud, fused: PointCloud, lidar: TiledFile, tile
     each point's confidence (0 where unassigned). Fails when the halo is narrower than the
     distance beyond which points are unassigned, or a point's k nearest cloud points may reach
     past the halo."""
-    from scipy.spatial import cKDTree
-
     from gaussianfusion_core.integrate import with_crs
     from gaussianfusion_core.transfer import PointTransfer, interpolate
 
@@ -328,8 +326,7 @@ def transfer_tile(placed: PlacedCloud, fused: PointCloud, lidar: TiledFile, tile
         return PointTransfer({name: np.full(len(fused), np.nan, dtype=np.result_type(dtype, np.float32))
                               for name, dtype in zip(placed.names, placed.dtypes)},
                              np.zeros(len(fused), dtype=np.float32))
-    distance, _ = cKDTree(source.xyz_relative_to(fused.origin)[finite]).query(fused.xyz, k=params.k, workers=-1)
-    distance = distance.reshape(len(fused), params.k)
-    reach = np.where(distance[:, 0] <= params.max_distance, distance[:, -1], 0.0)
-    check_neighbourhoods(fused.xyz, reach, lidar, tile, params.k, placed.extent, f"nearest {placed.modality} points")
-    return interpolate(source, fused, placed.names, "gaussian", params)
+    moved = interpolate(source, fused, placed.names, "gaussian", params)
+    check_neighbourhoods(fused.xyz, np.where(moved.confidence > 0, moved.reach, 0.0), lidar, tile, params.k,
+                         placed.extent, f"nearest {placed.modality} points")
+    return moved

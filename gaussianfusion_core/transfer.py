@@ -22,10 +22,13 @@ SAMPLING_METHODS = ("bilinear", "nearest")
 @dataclass(frozen=True)
 class PointTransfer:
     """Attributes moved onto target points: ``values`` name → (N,) (NaN where unassigned),
-    ``confidence`` (N,) float32 in 0–1 (0: unassigned; see each method for its meaning)."""
+    ``confidence`` (N,) float32 in 0–1 (0: unassigned; see each method for its meaning) and, from
+    ``interpolate``, ``reach`` (N,): each target's distance to the farthest of the source points it
+    drew on (its k-th nearest; inf with fewer than k; CRS units)."""
 
     values: dict[str, np.ndarray]
     confidence: np.ndarray
+    reach: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -237,11 +240,13 @@ def interpolate(
     k = 1 if method == "nearest" else min(params.k, len(source))
     out = np.full((len(target), len(names)), np.nan)
     confidence = np.zeros(len(target), dtype=np.float32)
+    reach = np.empty(len(target))
     attribute_sigma = params.attribute_sigma
     for start in range(0, len(target), TARGET_BLOCK):  # blocks of target points
         block = slice(start, start + TARGET_BLOCK)
         distances, index = tree.query(target.xyz[block], k=k, workers=-1)
         distances, index = distances.reshape(len(distances), k), index.reshape(len(index), k)
+        reach[block] = distances[:, -1]
         near = values[index]  # (n, k, c)
         result = near[:, 0].copy()
         weight_total = np.ones(len(result))
@@ -275,7 +280,8 @@ def interpolate(
             block_confidence[too_far] = 0
         out[block], confidence[block] = result, block_confidence
     dtype = {name: np.result_type(source.attrs[name].dtype, np.float32) for name in names}
-    return PointTransfer({name: out[:, i].astype(dtype[name]) for i, name in enumerate(names)}, confidence)
+    return PointTransfer({name: out[:, i].astype(dtype[name]) for i, name in enumerate(names)}, confidence,
+                         reach if k == params.k or method == "nearest" else np.full(len(target), np.inf))
 
 
 def _mahalanobis_distances(points: np.ndarray, neighbours: np.ndarray, regularisation: float) -> np.ndarray:
