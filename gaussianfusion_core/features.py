@@ -207,9 +207,8 @@ def local_gaussians(xyz: np.ndarray, k: int = GAUSSIAN_K, at: np.ndarray | None 
     ``density_reference``: the density of opacity 1 (default the 95th percentile of theirs)."""
     xyz = np.asarray(xyz, dtype=np.float64)
     k = min(k, len(xyz))
-    frame = (xyz - (xyz.mean(axis=0) if centre is None else np.asarray(centre))).astype(np.float32)
     at = np.arange(len(xyz)) if at is None else np.asarray(at)
-    neighbours, squared = _knn(frame, k, frame[at])
+    neighbours, reach = _nearest(xyz, k, at, centre)
     offset = np.empty((len(at), 3))
     eigenvalues, eigenvectors = np.empty((len(at), 3)), np.empty((len(at), 3, 3))
     for start in range(0, len(at), GAUSSIAN_BLOCK):
@@ -219,11 +218,33 @@ def local_gaussians(xyz: np.ndarray, k: int = GAUSSIAN_K, at: np.ndarray | None 
         centred = points - mean[:, None]
         eigenvalues[block], eigenvectors[block] = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred) / k)
         offset[block] = mean - xyz[at[block]]
-    reach = np.sqrt(squared[:, -1]).astype(np.float64)
-    density = k / (4 / 3 * np.pi * np.maximum(reach, 1e-6) ** 3)
+    density = _density(reach, k)
     reference = np.percentile(density, 95) if density_reference is None else density_reference
     return LocalGaussians(offset, np.maximum(eigenvalues, 0.0), eigenvectors, np.clip(density / reference, 0, 1),
                           density, reach)
+
+
+def local_densities(xyz: np.ndarray, k: int = GAUSSIAN_K, at: np.ndarray | None = None,
+                    centre: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``local_gaussians``' ``density`` and ``reach`` (N,) of the points ``at`` alone, without
+    their covariances (the same search, so the same values)."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    k = min(k, len(xyz))
+    _, reach = _nearest(xyz, k, np.arange(len(xyz)) if at is None else np.asarray(at), centre)
+    return _density(reach, k), reach
+
+
+def _nearest(xyz: np.ndarray, k: int, at: np.ndarray, centre: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest of each point ``at`` (indices into ``xyz``, the point itself first) and the
+    distance to the k-th (float64), searched on float32 coordinates about ``centre`` (default the mean)."""
+    frame = (xyz - (xyz.mean(axis=0) if centre is None else np.asarray(centre))).astype(np.float32)
+    neighbours, squared = _knn(frame, k, frame[at])
+    return neighbours, np.sqrt(squared[:, -1]).astype(np.float64)
+
+
+def _density(reach: np.ndarray, k: int) -> np.ndarray:
+    """k / (4/3 π r_k³): the density of a k-neighbourhood of radius ``reach`` (points per CRS unit³)."""
+    return k / (4 / 3 * np.pi * np.maximum(reach, 1e-6) ** 3)
 
 
 def gaussian_descriptor(cloud: PointCloud, k: int = GAUSSIAN_K) -> dict[str, np.ndarray]:

@@ -498,14 +498,19 @@ def tiled_sample(tiles_folder: str | Path, points: int, seed: int = 0, labels_fo
     return concat([part[0] for part in parts]).select(np.argsort(numbers, kind="stable"))
 
 
+def chosen_points(own: np.ndarray, numbers: np.ndarray, chosen: np.ndarray) -> np.ndarray:
+    """Those of a tile's points ``own`` (indices) whose numbers in the file (``numbers``, per
+    point of the tile) are in ``chosen`` (sorted, non-empty)."""
+    position = np.minimum(np.searchsorted(chosen, numbers[own]), len(chosen) - 1)
+    return own[chosen[position] == numbers[own]]
+
+
 def sample_tile(tiles_folder: Path, tiled: TiledFile, tile: int, chosen: np.ndarray,
                 labels_folder: Path | None) -> tuple[PointCloud, np.ndarray]:
     """The points of tile ``tile``'s own whose numbers are in ``chosen`` (sorted), with their
     cluster, and their numbers."""
     cloud, interior, numbers = read_tile(tiles_folder, tiled, tile)
-    mine = np.flatnonzero(interior)
-    position = np.minimum(np.searchsorted(chosen, numbers[mine]), len(chosen) - 1)
-    taken = mine[chosen[position] == numbers[mine]]
+    taken = chosen_points(np.flatnonzero(interior), numbers, chosen)
     shown = cloud.select(taken)
     if labels_folder is None:
         return shown, numbers[taken]

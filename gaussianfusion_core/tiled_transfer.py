@@ -16,8 +16,8 @@ point's value is the whole aligned cloud's when its k nearest second-cloud point
 farther than the halo's edge fails the stage) and the halo is at least the 3 × spacing beyond
 which a point is unassigned. The spacing is ``register.estimate_spacing``'s — the median nearest-
 neighbour distance of a seeded sample of 20,000 points — each point's neighbour found on its tile
-+ halo (``tiled_spacing``); a thermal cloud's τ scales its temperatures over the whole cloud
-(``tiled_tau_bounds``: every temperature gathered, 4 bytes a point), as ``read_sensor_clouds`` does.
++ halo; a thermal cloud's τ scales its temperatures over the whole cloud (every temperature
+gathered, 4 bytes a point), as ``read_sensor_clouds`` does; both in one pass (``measure_cloud_tiles``).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from gaussianfusion_core.io.atomic import atomic_folder
 from gaussianfusion_core.io.las_tiles import TiledFile, load_tiled, read_tile, tile_las
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.thermal import TauScale, tau_between
-from gaussianfusion_core.tiled_stages import check_neighbourhoods, tiled_sample
+from gaussianfusion_core.tiled_stages import check_neighbourhoods, chosen_points, tiled_sample
 from gaussianfusion_core.tiles import map_tiles
 from gaussianfusion_core.transfer import InterpolationParams
 
@@ -215,8 +215,8 @@ def _file_stamp(folder: str, tiled: TiledFile, tile: int) -> tuple[int, int, int
 def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: str | None = None,
                   tau_scale: TauScale = TauScale(), executor: Executor | None = None) -> list[PlacedCloud]:
     """Every aligned cloud of ``alignment_folder`` ready to be placed on the LiDAR's grid by the
-    fusion's tiles (``fuse_tiles``' ``clouds``): its spacing (``tiled_spacing``) and, for a
-    thermal cloud with temperatures, τ's bounds (``tiled_tau_bounds``), found over its tiles."""
+    fusion's tiles (``fuse_tiles``' ``clouds``): its spacing and, for a thermal cloud with
+    temperatures, τ's bounds, found in one pass over its tiles (``measure_cloud_tiles``)."""
     from gaussianfusion_core.integrate import TRANSFERRED_ATTRIBUTES
 
     alignment_folder, lidar = Path(alignment_folder), load_tiled(lidar_tiles)
@@ -228,9 +228,10 @@ def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: st
             raise InputError(alignment.source, "cloud has no points")
         first = read_tile(folder, tiled, tiled.tiles[0].tile).cloud
         attributes = first.attrs
-        tau = None
-        if modality == "thermal" and "temperature" in attributes:
-            tau = tiled_tau_bounds(folder, tiled, tau_scale, executor)
+        thermal = modality == "thermal" and "temperature" in attributes
+        spacing, celsius = measure_cloud_tiles(folder, tiled, thermal, executor=executor)
+        tau = tau_scale.bounds(celsius) if thermal else None
+        if thermal:
             attributes = {**attributes, "tau": np.zeros(0, np.float32)}
         names = tuple(name for name in TRANSFERRED_ATTRIBUTES[modality] if name in attributes)
         if not names:
@@ -240,7 +241,7 @@ def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: st
         placed.append(PlacedCloud(
             modality, str(folder), tiled, tuple(map(tuple, transform.tolist())), names,
             tuple(str(np.asarray(attributes[name]).dtype) for name in names),
-            UNASSIGNED_SPACINGS * tiled_spacing(folder, tiled, executor=executor), tau, first.crs or crs, boxes, extent))
+            UNASSIGNED_SPACINGS * spacing, tau, first.crs or crs, boxes, extent))
     return placed
 
 
@@ -262,47 +263,35 @@ def _moved_boxes(tiled: TiledFile, transform: np.ndarray, origin: np.ndarray):
     return boxes, (tuple(map(float, low.min(axis=0))), tuple(map(float, high.max(axis=0))))
 
 
-def tiled_spacing(folder: str | Path, tiled: TiledFile, sample: int = SPACING_SAMPLE, seed: int = 0,
-                  executor: Executor | None = None) -> float:
-    """``register.estimate_spacing`` of a tiled file: the median distance from each point of the
-    same seeded sample (``PointCloud.subsample``'s numbers) to its nearest other point, found on
-    its tile + halo (checked against the halo's edge)."""
+def measure_cloud_tiles(folder: str | Path, tiled: TiledFile, temperatures: bool = False,
+                        sample: int = SPACING_SAMPLE, seed: int = 0,
+                        executor: Executor | None = None) -> tuple[float, np.ndarray | None]:
+    """In one pass over a tiled file: its spacing, ``register.estimate_spacing``'s (the median
+    distance from each point of the same seeded sample, ``PointCloud.subsample``'s numbers, to
+    its nearest other point, found on its tile + halo and checked against the halo's edge), and,
+    with ``temperatures``, every point's temperature (°C, float32: what τ's bounds are taken over)."""
     chosen = None if sample >= tiled.points else \
         np.sort(np.random.default_rng(seed).choice(tiled.points, size=sample, replace=False))
-    parts = map_tiles(_spacings_of_tile, [(Path(folder), tiled, entry.tile, chosen)
-                                          for entry in tiled.tiles if entry.interior], executor)
-    distances = np.concatenate(parts)
+    parts = map_tiles(_measure_cloud_tile, [(Path(folder), tiled, entry.tile, chosen, temperatures)
+                                            for entry in tiled.tiles if entry.interior], executor)
+    distances = np.concatenate([part[0] for part in parts])
     if len(distances) < 1:
         raise InputError(tiled.source, "cloud has too few points to measure its spacing")
-    return float(np.median(distances))
+    return float(np.median(distances)), np.concatenate([part[1] for part in parts]) if temperatures else None
 
 
-def _spacings_of_tile(folder: Path, tiled: TiledFile, tile: int, chosen: np.ndarray | None) -> np.ndarray:
+def _measure_cloud_tile(folder: Path, tiled: TiledFile, tile: int, chosen: np.ndarray | None, temperatures: bool):
     from scipy.spatial import cKDTree
 
     cloud, interior, numbers = read_tile(folder, tiled, tile)
-    mine = np.flatnonzero(interior)
-    if chosen is not None:
-        position = np.minimum(np.searchsorted(chosen, numbers[mine]), len(chosen) - 1)
-        mine = mine[chosen[position] == numbers[mine]]
+    own = np.flatnonzero(interior)
+    celsius = np.asarray(cloud.attrs["temperature"])[own].astype(np.float32) if temperatures else None
+    mine = own if chosen is None else chosen_points(own, numbers, chosen)
     if not len(mine):
-        return np.zeros(0)
+        return np.zeros(0), celsius
     distance, _ = cKDTree(cloud.xyz).query(cloud.xyz[mine], k=2, workers=-1)
     check_neighbourhoods(cloud.xyz[mine], distance[:, 1], tiled, tile, 1)
-    return distance[:, 1]
-
-
-def tiled_tau_bounds(folder: str | Path, tiled: TiledFile, scale: TauScale = TauScale(),
-                     executor: Executor | None = None) -> tuple[float, float]:
-    """``TauScale.bounds`` of every temperature of a tiled file's points (°C), each tile's own."""
-    parts = map_tiles(_temperatures_of_tile, [(Path(folder), tiled, entry.tile) for entry in tiled.tiles
-                                              if entry.interior], executor)
-    return scale.bounds(np.concatenate(parts))
-
-
-def _temperatures_of_tile(folder: Path, tiled: TiledFile, tile: int) -> np.ndarray:
-    cloud, interior, _ = read_tile(folder, tiled, tile)
-    return np.asarray(cloud.attrs["temperature"])[interior].astype(np.float32)
+    return distance[:, 1], celsius
 
 
 def transfer_tile(placed: PlacedCloud, fused: PointCloud, lidar: TiledFile, tile: int):

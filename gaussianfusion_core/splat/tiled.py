@@ -98,12 +98,9 @@ def load_tiled_splats(folder: str | Path) -> TiledSplats:
     return replace(record, colour_span=None if record.colour_span is None else tuple(record.colour_span))
 
 
-def _tile_gaussians(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fused: TiledFile, tile: int, k: int,
-                    density_reference: float | None = None):
-    """The fused tile's own points, their ``LocalGaussians`` on the LiDAR tile + halo and their
-    numbers in the LiDAR file."""
-    from gaussianfusion_core.features import local_gaussians
-
+def _tile_points(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fused: TiledFile, tile: int, k: int):
+    """The LiDAR tile with its halo, the indices of its own points, and the fused tile (its own
+    points, checked to be the same)."""
     cloud, interior, numbers = read_tile(lidar_tiles, lidar, tile)
     own = np.flatnonzero(interior)
     points = read_tile(fused_folder, fused, tile)
@@ -113,24 +110,31 @@ def _tile_gaussians(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fus
     if len(cloud) < k:
         raise InputError(lidar_tiles / INDEX_NAME, f"tile {tile} with its halo holds {len(cloud)} points, "
                                                    f"fewer than k = {k}")
-    local = local_gaussians(cloud.xyz, k, at=own, centre=np.asarray(lidar.mean), density_reference=density_reference)
-    check_neighbourhoods(cloud.xyz[own], local.reach, lidar, tile, k)
-    return points.cloud, local, points.numbers
+    return cloud, own, points
 
 
 def _measure_tile(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fused: TiledFile, tile: int, k: int,
                   colour: str):
-    """A tile's own points' densities and the values its colouring spans (or None)."""
-    cloud, local, _ = _tile_gaussians(lidar_tiles, lidar, fused_folder, fused, tile, k)
-    return local.density, colour_span(cloud, colour)
+    """A tile's own points' densities (their neighbourhoods checked against the halo) and the
+    values its colouring spans (or None)."""
+    from gaussianfusion_core.features import local_densities
+
+    cloud, own, points = _tile_points(lidar_tiles, lidar, fused_folder, fused, tile, k)
+    density, reach = local_densities(cloud.xyz, k, at=own, centre=np.asarray(lidar.mean))
+    check_neighbourhoods(cloud.xyz[own], reach, lidar, tile, k)
+    return density, colour_span(points.cloud, colour)
 
 
 def _splat_tile(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fused: TiledFile, tile: int,
                 params: SplatParams, density_reference: float, span, staging: Path) -> None:
+    """One tile's splats (the neighbourhoods were checked by the first pass) and their numbers."""
+    from gaussianfusion_core.features import local_gaussians
     from gaussianfusion_core.splat.files import write_splats
     from gaussianfusion_core.splat.initialise import splats_from_cloud
 
-    cloud, local, numbers = _tile_gaussians(lidar_tiles, lidar, fused_folder, fused, tile, params.k, density_reference)
+    cloud, own, points = _tile_points(lidar_tiles, lidar, fused_folder, fused, tile, params.k)
+    local = local_gaussians(cloud.xyz, params.k, at=own, centre=np.asarray(lidar.mean),
+                            density_reference=density_reference)
     name = TiledSplats.file_name(tile)
-    write_splats(splats_from_cloud(cloud, params, local=local, span=span), staging / name)
-    np.save(staging / TileFile(tile, name, 0, 0).numbers_path, numbers)
+    write_splats(splats_from_cloud(points.cloud, params, local=local, span=span), staging / name)
+    np.save(staging / TileFile(tile, name, 0, 0).numbers_path, points.numbers)
