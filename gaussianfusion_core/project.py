@@ -7,10 +7,11 @@ all seeded, one thread each so that a seed gives the same views on any machine (
 Barnes–Hut gives other coordinates with two threads than with one). Both UMAP views start from one
 exact k-nearest-neighbour graph of the sample (a KD-tree's), computed once and handed to UMAP as
 its ``precomputed_knn``: UMAP would otherwise build it twice, and compile its own numba search
-for it in every process (about 6 s of a first projection's 20). UMAP compiles three more numba
-kernels without numba's cache (``UNCACHED_UMAP_KERNELS``, about 6.5 s in every new process):
-their cache is switched on (``cached_umap``), so they compile once, beside UMAP's module, and
-later processes load them (``make kernels`` compiles them at install). Figures colour each view
+for it in every process (about 6 s of a first projection's 20). UMAP compiles some of its numba
+kernels without numba's cache (UMAP 0.5's fuzzy simplicial set and layout epoch: about 6.5 s in
+every new process; which ones changes between releases): the cache of every kernel of
+``UMAP_KERNEL_MODULES`` without one is switched on (``cached_umap``), so they compile once, beside
+UMAP's module, and later processes load them (``make kernels`` compiles them at install). Figures colour each view
 by cluster, height, RGB and temperature when the cloud has them.
 """
 
@@ -27,10 +28,9 @@ from gaussianfusion_core.constraints import Between, Constrained, SubsetOf
 from gaussianfusion_core.errors import InputError
 
 
-#: UMAP's numba kernels that it compiles without numba's cache (module, name): the fuzzy simplicial
-#: set's and the single-threaded layout epoch (``n_jobs=1``).
-UNCACHED_UMAP_KERNELS = (("umap.umap_", "smooth_knn_dist"), ("umap.umap_", "compute_membership_strengths"),
-                         ("umap.layouts", "_nb_optimize_layout_euclidean_single_epoch"))
+#: The UMAP modules whose numba kernels a projection runs: the fuzzy simplicial set's and the
+#: single-threaded layout epoch's (``n_jobs=1``).
+UMAP_KERNEL_MODULES = ("umap.umap_", "umap.layouts")
 
 #: Every view a projection can make: method and dimensions.
 VIEWS = ("umap_2d", "umap_3d", "tsne_2d", "tsne_3d")
@@ -93,23 +93,24 @@ def project(features: np.ndarray, params: ProjectionParams = ProjectionParams())
 
 
 def cached_umap():
-    """The ``umap`` module, its ``UNCACHED_UMAP_KERNELS`` cached by numba like its other kernels
-    (numba's ``Dispatcher.enable_caching``, what ``@njit(cache=True)`` does; the same compiled
-    code, kept on disk)."""
+    """The ``umap`` module, every numba kernel of ``UMAP_KERNEL_MODULES`` that it compiles without
+    numba's cache cached like its others (numba's ``Dispatcher.enable_caching``, what
+    ``@njit(cache=True)`` does; the same compiled code, kept on disk)."""
     import importlib
 
     import umap
     from numba.core.caching import NullCache
+    from numba.core.dispatcher import Dispatcher
 
-    for module, name in UNCACHED_UMAP_KERNELS:
-        kernel = getattr(importlib.import_module(module), name)
-        if isinstance(kernel._cache, NullCache):
-            kernel.enable_caching()
+    for module in UMAP_KERNEL_MODULES:
+        for kernel in vars(importlib.import_module(module)).values():
+            if isinstance(kernel, Dispatcher) and isinstance(kernel._cache, NullCache):
+                kernel.enable_caching()
     return umap
 
 
 def compile_kernels() -> None:
-    """Compile UMAP's ``UNCACHED_UMAP_KERNELS`` into numba's cache (a projection of 50 points;
+    """Compile UMAP's kernels that ``cached_umap`` caches into numba's cache (a projection of 50 points;
     ``make kernels`` calls this once)."""
     project(np.random.default_rng(0).normal(size=(50, 4)), ProjectionParams(views=("umap_2d",)))
 
