@@ -7,7 +7,9 @@ fused cloud tile by tile (``tiled_stages.fuse_tiles``: the mosaic's RGB and infr
 sampled bilinearly from each tile's window of them, PCA normals on 20 neighbours, a LAZ 1.4 per
 tile and a virtual point cloud), its Gaussian splats tile by tile (``splat.tiled.splat_tiles``: a
 3DGS PLY per tile, RGB, the defaults),
-a second cloud registered onto the mosaic and fused tile by tile (``align`` then ``transfer``, below), and
+a learned encoder trained on a seeded sample of whole fused tiles and every point embedded on its
+tile + halo (``train`` then ``learned``: ``tiled_encoders``, pointnet with 128-point patches, see
+``ENCODER``), a second cloud registered onto the mosaic and fused tile by tile (``align`` then ``transfer``, below), and
 those descriptors clustered tile by tile (``tiled_stages.cluster_tiles``: k-means at the
 clusterer's defaults, fitted on a 50,000-point sample, K chosen over 3–10, every point labelled and
 voted over its 15 nearest), each stage in a fresh process: seconds, points/s and the peak RSS of every process it ran (the
@@ -67,7 +69,12 @@ BLOCK = sorted((SHARED / "ign-lidarhd").glob("test_data_*_LA93_IGN69.laz"))
 #: The orthophotos of one 50 m tile of the block (its file, its bands), and that tile.
 ORTHOPHOTOS = {"rgb": ("test_data_rgb.tif", ("red", "green", "blue")), "irc": ("test_data_irc.tif", ("nir", "", ""))}
 ORTHOPHOTO_TILE = SHARED / "ign-lidarhd" / "test_data_77055_627760_LA93_IGN69.laz"
-STAGES = ("tile", "read tiles", "prepare", "fuse", "splats", "align", "transfer", "descriptors", "clusters", "whole")
+STAGES = ("tile", "read tiles", "prepare", "fuse", "splats", "train", "learned", "align", "transfer", "descriptors",
+          "clusters", "whole")
+#: The learned encoder of the ``train`` and ``learned`` stages: patches of 128 points (the mosaic's
+#: decimated kilometre holds 0.29 points/m², so 512-point patches reach past any useful halo), the
+#: rest at its defaults, trained on the tiled groups' default sample.
+ENCODER, PATCH_POINTS, TRAINING_SAMPLE = "pointnet", 128, 500_000
 UNIT_STEP = (1100.0, 1000.0)   # m between units
 SCALE = 0.01
 
@@ -367,14 +374,48 @@ def _clusters(mosaic: Path, folder: Path, executor) -> dict:
             "clusters": clustering.clusters}
 
 
+def _train(mosaic: Path, folder: Path, executor) -> dict:
+    """``ENCODER`` trained on a seeded sample of whole tiles of the fused cloud the fuse stage left
+    (``tiled_encoders.train_on_tiles``: the inputs' moments over every tile first); its weights
+    and record kept beside the tiles for the learned stage."""
+    from gaussianfusion_core.encoders import encoder_params, training
+    from gaussianfusion_core.tiled_encoders import TRAINING_RECORD, train_on_tiles
+
+    started = time.perf_counter()
+    trained, record = train_on_tiles(_product(folder, "fused"), ENCODER,
+                                     encoder_params(ENCODER, patch_points=PATCH_POINTS), TRAINING_SAMPLE, executor)
+    seconds = time.perf_counter() - started
+    out = _product(folder, "model")
+    out.mkdir(exist_ok=True)
+    (out / "weights.safetensors").write_bytes(training.weights_bytes(trained))
+    (out / TRAINING_RECORD).write_bytes(record.to_json())
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": record.points,
+            "sample_tiles": len(record.tiles), "reach_m": record.reach, "training_seconds": trained.card["seconds"]}
+
+
+def _learned(mosaic: Path, folder: Path, executor) -> dict:
+    """Every point of the fused cloud embedded by the train stage's model on its tile + halo
+    (``tiled_encoders.embed_learned_tiles``); removed after."""
+    from gaussianfusion_core.tiled_encoders import TRAINING_RECORD, TiledTraining, embed_learned_tiles
+
+    model, out = _product(folder, "model"), _product(folder, "learned")
+    started = time.perf_counter()
+    embedding = embed_learned_tiles(folder, _product(folder, "fused"), out, (model / "weights.safetensors").read_bytes(),
+                                    TiledTraining.from_json((model / TRAINING_RECORD).read_bytes()), executor=executor)
+    seconds = time.perf_counter() - started
+    shutil.rmtree(out)
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": embedding.points,
+            "columns": len(embedding.names)}
+
+
 def _product(folder: Path, name: str) -> Path:
     """Where a stage over the tiles in ``folder`` writes its product ``name``: beside them."""
     return folder.parent / f"{folder.name}_{name}"
 
 
 #: The stages over the tiles that run here or on a LocalCluster.
-TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "splats": _splats, "align": _align, "transfer": _transfer, "descriptors": _descriptors,
-                "clusters": _clusters}
+TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "splats": _splats, "train": _train, "learned": _learned,
+                "align": _align, "transfer": _transfer, "descriptors": _descriptors, "clusters": _clusters}
 
 
 def _in_fresh_process(name: str, mosaic: Path, folder: Path, tile: float, halo: float) -> dict:
@@ -428,9 +469,11 @@ def main() -> None:
                          "coloured": f"{result['coloured_points']:,}" if "coloured_points" in result else "",
                          "transferred": f"{result['transferred_points']:,}" if "transferred_points" in result else "",
                          "registration": (f"{result['verdict']}, {100 * result['corner_error_m']:.1f} cm"
-                                          if "verdict" in result else "")})
+                                          if "verdict" in result else ""),
+                         "training": (f"{result['points_in_tiles']:,} points in {result['sample_tiles']} tiles, "
+                                      f"reach {result['reach_m']:.1f} m" if "reach_m" in result else "")})
             print(rows[-1], flush=True)
-        for kept in ("embedding", "aligned", "fused"):
+        for kept in ("embedding", "aligned", "fused", "model"):
             if _product(folder / f"tiles_{size:g}M", kept).exists():
                 shutil.rmtree(_product(folder / f"tiles_{size:g}M", kept))
         if not args.folder:

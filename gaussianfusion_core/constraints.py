@@ -11,7 +11,7 @@ table, refusing keys it does not have.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import ClassVar
+from typing import Callable, ClassVar
 
 from gaussianfusion_core.errors import InputError
 
@@ -44,15 +44,18 @@ class OneOf:
 
 @dataclass(frozen=True)
 class SubsetOf:
-    """A non-empty tuple of distinct values, each one of ``options``."""
+    """A non-empty tuple of distinct values, each one of ``options`` or of what ``more()`` gives
+    (a registry whose import is costly, asked only for a value outside ``options``)."""
 
     options: tuple
+    more: Callable[[], tuple] | None = None
 
     def check(self, name: str, value) -> None:
-        if not isinstance(value, tuple) or not value or len(set(value)) != len(value) or \
-                not set(value) <= set(self.options):
-            raise InputError(None, f"{name} must be distinct values among {', '.join(map(str, self.options))}, "
-                                   f"got {value!r}")
+        if isinstance(value, tuple) and value and len(set(value)) == len(value):
+            if set(value) <= set(self.options) or (self.more and set(value) <= {*self.options, *self.more()}):
+                return
+        options = (*self.options, *(self.more() if self.more else ()))
+        raise InputError(None, f"{name} must be distinct values among {', '.join(map(str, options))}, got {value!r}")
 
 
 @dataclass(frozen=True)

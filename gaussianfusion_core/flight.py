@@ -143,13 +143,22 @@ class ChangeDistancesParams(Constrained):
         "normal_radius", "cylinder_radius", "cylinder_halflength", "registration_error", "tile_size")}
 
 
+def _learned_encoders() -> tuple[str, ...]:
+    """The registry's learned encoders (its import loads torch: asked only when a manifest names one)."""
+    from gaussianfusion_core.encoders import LEARNED
+
+    return LEARNED
+
+
 @dataclass(frozen=True)
 class TilesParams(Constrained):
     """The LiDAR cut into tiles (``io.las_tiles``) for the tiled group's stages: ``size`` > 0, the
     tiles' edge (CRS units; 0: the flight is not tiled, and the tiled group's assets are not made);
     ``halo``, each tile's halo (CRS units; 0: the ``[embeddings]`` ground's reach, the widest
     neighbourhood known before the points are read; the stages check each point's own against it);
-    ``encoders`` (descriptor encoders) and ``clusterers`` (registry names): the tiled embeddings and
+    ``encoders`` (registry names: descriptors, and learned encoders, trained with their
+    ``[encoders.<name>]`` parameters on a seeded sample of ``training_sample`` points of the tiled
+    fused cloud, ``tiled_encoders``) and ``clusterers`` (registry names): the tiled embeddings and
     clusters the flight makes; ``registration_sample``: the points of the seeded sample of each
     cloud a second cloud (RGB or thermal) is registered onto the LiDAR with (``tiled_transfer``;
     every point of a cloud with fewer)."""
@@ -159,10 +168,12 @@ class TilesParams(Constrained):
     encoders: tuple[str, ...] = DESCRIPTORS
     clusterers: tuple[str, ...] = tuple(CLUSTERERS)
     registration_sample: int = 200_000
+    training_sample: int = 500_000
 
     constraints: ClassVar[dict] = {"size": Between(float, 0.0), "halo": Between(float, 0.0),
-                                   "encoders": SubsetOf(DESCRIPTORS), "clusterers": SubsetOf(tuple(CLUSTERERS)),
-                                   "registration_sample": Between(int, 1000)}
+                                   "encoders": SubsetOf(DESCRIPTORS, more=_learned_encoders),
+                                   "clusterers": SubsetOf(tuple(CLUSTERERS)),
+                                   "registration_sample": Between(int, 1000), "training_sample": Between(int, 1000)}
 
 
 @dataclass(frozen=True)

@@ -144,12 +144,22 @@ def embed_tiles(tiles_folder: str | Path, folder: str | Path, encoder: str,
         tiles = [entry.tile for entry in tiled.tiles if entry.interior]
         parts = map_tiles(tile_columns, [(tiles_folder, tiled, tile, encoder, params, frame, staging) for tile in tiles],
                           executor, progress)
-        names = parts[0][0] if parts else ()
-        moments = functools.reduce(ColumnMoments.merged, (part for _, part in parts)) if parts else None
-        map_tiles(standardise_tile, [(staging, tile, names, moments) for tile in tiles], executor, progress)
-        embedding = TiledEmbedding(encoder, tuple(name for _, name in names), tuple(group for group, _ in names),
-                                   tuple(tiles), tiled.points)
-        (staging / EMBEDDING_INDEX).write_text(json.dumps(asdict(embedding), indent=1))
+        return standardise_tiles(staging, encoder, tiles, parts, tiled.points, executor=executor, progress=progress)
+
+
+def standardise_tiles(staging: Path, encoder: str, tiles: Sequence[int], parts: Sequence[tuple], points: int,
+                      weights: dict[str, float] | None = None, executor: Executor | None = None,
+                      progress: Progress | None = None) -> TiledEmbedding:
+    """Pass two of a tiled embedding under ``staging``: every tile's columns (pass one's
+    ``columns_<tile>.npy`` and ``points_<tile>.npy``, and its part: the columns' (group, name) and
+    their moments) standardised with the moments merged over the tiles, each group of ``weights``
+    scaled by its weight, and the index written."""
+    names = parts[0][0] if parts else ()
+    moments = functools.reduce(ColumnMoments.merged, (part for _, part in parts)) if parts else None
+    map_tiles(standardise_tile, [(staging, tile, names, moments, weights) for tile in tiles], executor, progress)
+    embedding = TiledEmbedding(encoder, tuple(name for _, name in names), tuple(group for group, _ in names),
+                               tuple(tiles), points)
+    (staging / EMBEDDING_INDEX).write_text(json.dumps(asdict(embedding), indent=1))
     return embedding
 
 
@@ -161,19 +171,29 @@ def tile_columns(tiles_folder: Path, tiled: TiledFile, tile: int, encoder: str, 
     columns, reach = descriptor_columns(cloud, encoder, params, frame)
     if reach is not None:
         check_neighbourhoods(cloud.xyz[interior], reach[interior], tiled, tile, max(params.scales))
-    own = {key: np.asarray(values)[interior] for key, values in columns.items()}
+    return stage_columns(staging, tile, {key: np.asarray(values)[interior] for key, values in columns.items()},
+                         numbers[interior])
+
+
+def stage_columns(staging: Path, tile: int, own: dict[tuple[str, str], np.ndarray],
+                  numbers: np.ndarray) -> tuple[tuple[tuple[str, str], ...], ColumnMoments]:
+    """Pass one's product for one tile: its own points' columns ((group, name) → (n,)) and their
+    numbers saved under ``staging``; returns the columns' (group, name) and moments."""
     np.save(staging / f"columns_{tile}.npy", np.column_stack(list(own.values())).astype(np.float64))
-    np.save(staging / f"points_{tile}.npy", numbers[interior])
+    np.save(staging / f"points_{tile}.npy", numbers)
     return tuple(own), ColumnMoments.of(own)
 
 
-def standardise_tile(staging: Path, tile: int, names: tuple[tuple[str, str], ...], moments: ColumnMoments) -> None:
-    """Pass two for one tile: its columns standardised with the flight's moments, as Parquet."""
+def standardise_tile(staging: Path, tile: int, names: tuple[tuple[str, str], ...], moments: ColumnMoments,
+                     weights: dict[str, float] | None = None) -> None:
+    """Pass two for one tile: its columns standardised with the flight's moments (each group of
+    ``weights`` scaled by its weight), as Parquet."""
     import pandas as pd
 
     values = np.load(staging / f"columns_{tile}.npy")
     embedding = standardised({key: values[:, column] for column, key in enumerate(names)}, moments)
-    table = pd.DataFrame(embedding.values, columns=list(embedding.names))
+    scale = np.array([(weights or {}).get(group, 1.0) for group, _ in names], dtype=np.float32)
+    table = pd.DataFrame(embedding.values * scale, columns=list(embedding.names))
     table.insert(0, POINT_COLUMN, np.load(staging / f"points_{tile}.npy"))
     table.to_parquet(staging / TiledEmbedding.file_name(tile), index=False)
     (staging / f"columns_{tile}.npy").unlink()

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -35,7 +34,7 @@ import numpy as np
 from gaussianfusion_core.cloud import PointCloud, concat, same_crs
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.atomic import atomic_folder
-from gaussianfusion_core.io.las_tiles import TiledFile, load_tiled, read_tile, tile_las
+from gaussianfusion_core.io.las_tiles import TiledFile, load_tiled, read_tile, tile_las, tile_stamp
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.thermal import TauScale, tau_between
 from gaussianfusion_core.tiled_stages import check_neighbourhoods, chosen_points, tiled_sample
@@ -180,7 +179,7 @@ class PlacedCloud:
             if bxmax < low[0] or bxmin > high[0] or bymax < low[1] or bymin > high[1]:
                 continue
             moved, points = _moved_own_points(self.folder, self.tiled, number, self.transform,
-                                              _file_stamp(self.folder, self.tiled, number))
+                                              tile_stamp(self.folder, self.tiled, number))
             xy = moved.xyz_relative_to(origin)[:, :2]
             kept = np.flatnonzero(((xy >= low) & (xy <= high)).all(axis=1))
             parts.append(moved.select(kept))
@@ -203,13 +202,6 @@ def _moved_own_points(folder: str, tiled: TiledFile, tile: int, transform: tuple
     reads again."""
     cloud, interior, numbers = read_tile(folder, tiled, tile)
     return cloud.select(interior).transform(np.asarray(transform)), numbers[interior]
-
-
-def _file_stamp(folder: str, tiled: TiledFile, tile: int) -> tuple[int, int, int]:
-    """(inode, size, modification time in ns) of a tile's file."""
-    entry = next(entry for entry in tiled.tiles if entry.tile == tile)
-    status = os.stat(Path(folder) / entry.path)
-    return status.st_ino, status.st_size, status.st_mtime_ns
 
 
 def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: str | None = None,

@@ -12,11 +12,15 @@ from gaussianfusion_assets.assets.common import TILED_CHAIN
 from gaussianfusion_assets.engine import materialize_flights
 from gaussianfusion_assets.io_manager import product_hashes
 from gaussianfusion_assets.settings import Settings
+from gaussianfusion_core.cluster import CLUSTERERS
 from tests.conftest import REPO
 from tests.servers import DaskServers, PostgresServer, WorkerKiller
 
 IGN = "ign-77055-627760"
 FLIGHTS = [IGN, "autzen-bmx"]
+#: What IGN's tiled group makes with the geometric encoder (no second cloud: no aligned_cloud_tiles).
+IGN_TILED = ("lidar_tiles", "fused_tiles", "tiled_splats", "prepared_tiles", "tiled_embeddings_geometric",
+             *(f"tiled_clusters_geometric_{method}" for method in CLUSTERERS), "labelled_tiles")
 GROUPS = ("integration", "change", "tiled")
 
 
@@ -70,7 +74,7 @@ def test_flights_through_postgresql_and_dask_make_the_embedded_products_and_a_re
             killer.stop()
         assert {(o.flight_id, o.asset) for o in outcomes if o.status != "materialized"} \
             == {("autzen-bmx", asset) for asset in TILED_CHAIN} \
-            | {(IGN, asset) for asset in TILED_CHAIN if "raw" in asset or asset == "aligned_cloud_tiles"}, \
+            | {(IGN, asset) for asset in TILED_CHAIN if asset not in IGN_TILED}, \
             [o for o in outcomes if o.error]
         assert killer.killed and len(dask_servers.worker_pids()) == 1   # killed holding a tile, mid-run
         runs = instance.get_run_records()

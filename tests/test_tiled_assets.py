@@ -188,3 +188,52 @@ def test_the_tiled_group_holds_exactly_the_chain_that_flights_make_or_not():
     from gaussianfusion_assets.engine import ASSET_GROUPS
 
     assert sorted(key.path[-1] for key, group in ASSET_GROUPS.items() if group == "tiled") == sorted(TILED_CHAIN)
+
+
+def test_a_tiled_flight_trains_a_learned_encoder_on_its_tiles_and_clusters_its_embedding_as_the_whole_clouds(
+        tmp_path, flights_root):
+    """IGN in 25 m tiles with 14 m halos, pointnet (a short training on 64-point patches) and
+    k-means: ``tiled_encoder_pointnet`` trains on every tile (the sample holds the whole cloud),
+    ``tiled_embeddings_pointnet`` is the whole fused cloud embedded in one piece under the local
+    tokenisation, and its clusters agree with ``cluster`` over that embedding (ARI ≥ 0.99, by
+    scikit-learn); a rerun recomputes nothing, and a flight whose fusion is not tiled makes none of them."""
+    from dataclasses import replace
+
+    from sklearn.metrics import adjusted_rand_score
+
+    from gaussianfusion_assets.assets.common import assets_not_made
+    from gaussianfusion_core.encoders import get_encoder, training
+    from gaussianfusion_core.tiled_encoders import TRAINING_RECORD, TiledTraining
+    from gaussianfusion_core.tiled_stages import load_tiled_embedding
+    from tests.test_tiled_encoders import whole_embedding
+
+    path = flights_root / IGN / "flight.toml"
+    text = path.read_text().replace("[encoders.pointnet]\nsteps = 60",
+                                    "[encoders.pointnet]\nsteps = 5\npatch_points = 64\ngroups = 16\ngroup_points = 16")
+    path.write_text(text + '\n[tiles]\nsize = 25.0\nhalo = 14.0\nencoders = ["pointnet"]\nclusterers = ["kmeans"]\n')
+    chosen = ["lidar_tiles", "fused_tiles", "tiled_splats", "prepared_tiles", "tiled_encoder_pointnet",
+              "tiled_embeddings_pointnet", "tiled_clusters_pointnet_kmeans", "labelled_tiles"]
+    settings = settings_for(tmp_path, flights_root)
+    with dg.DagsterInstance.ephemeral() as instance:
+        first = materialize_flights(instance, settings, [IGN], ["tiled"])
+        assert {o.asset: o.status for o in first} == \
+            {asset: "materialized" if asset in chosen else "not made" for asset in TILED_CHAIN}, \
+            [o.error for o in first if o.error]
+        assert {o.status for o in materialize_flights(instance, settings, [IGN], ["tiled"])} == {"up to date", "not made"}
+    products = settings.products_root / IGN
+    model = products / "tiled_encoder_pointnet"
+    trained = training.load(get_encoder("pointnet"), (model / "weights.safetensors").read_bytes())
+    record = TiledTraining.from_json((model / TRAINING_RECORD).read_bytes())
+    expected, whole = whole_embedding(products / "fused_tiles", trained, record)
+    assert record.points == len(whole) and record.reach < 14.0
+    _, table = load_tiled_embedding(products / "tiled_embeddings_pointnet")
+    np.testing.assert_allclose(table.drop(columns="point").to_numpy(), expected, rtol=0, atol=1e-5)
+    manifest = load_manifest(flights_root / IGN)
+    params = manifest.params("clusters").for_run("kmeans", manifest.params("clusters").seeds[0])
+    _, labels = load_tiled_clustering(products / "tiled_clusters_pointnet_kmeans")
+    assert adjusted_rand_score(cluster(expected, whole.xyz, params).labels, labels[CLUSTER_COLUMN].to_numpy()) >= 0.99
+    photos = replace(manifest, inputs={**manifest.inputs, "rgb": replace(manifest.inputs["rgb"], images="photos")})
+    learned = ("tiled_encoder_pointnet", "tiled_embeddings_pointnet", "tiled_clusters_pointnet_kmeans")
+    not_made = assets_not_made(photos)
+    assert {asset: not_made.get(asset) for asset in learned} \
+        == {asset: "no tiled fused cloud to train pointnet on (fused_tiles is not made)" for asset in learned}

@@ -36,8 +36,9 @@ warnings.filterwarnings("ignore", message="Function `observable_source_asset` is
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
 #: The tiled group's assets (``assets.tiled``), which a flight makes only with ``[tiles] size`` > 0.
-TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "fused_tiles", "tiled_splats", "prepared_tiles", *(f"tiled_embeddings_{encoder}" for encoder in DESCRIPTORS),
-               *(f"tiled_clusters_{encoder}_{method}" for encoder in DESCRIPTORS for method in CLUSTERERS),
+TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "fused_tiles", "tiled_splats", "prepared_tiles",
+               *(f"tiled_encoder_{name}" for name in LEARNED), *(f"tiled_embeddings_{encoder}" for encoder in ENCODERS),
+               *(f"tiled_clusters_{encoder}_{method}" for encoder in ENCODERS for method in CLUSTERERS),
                "labelled_tiles")
 #: Bumped with issue 9 (DJI radiometry through DJI's SDK) from sensor_clouds down; with issue 10
 #: (learned encoders) the clustering products gained the stage timings and the encoder registry;
@@ -56,7 +57,8 @@ TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "fused_tiles", "tiled_splat
 #: thread, K chosen by silhouettes on 2,000 points, plan views drawn as rasters (clusters 7); both UMAP
 #: views from one exact neighbour graph (projections 5). Issue 14: the tiled group's assets (1), fused_tiles among them;
 #: then a second cloud's transfer tile by tile (fused_tiles 2), and the plan views' sample in the file's order
-#: (lidar_tiles 2, tiled_clusters 2).
+#: (lidar_tiles 2, tiled_clusters 2); the learned encoders tile by tile (tiled_encoder_*, their
+#: tiled_embeddings_* and tiled_clusters_*: 1).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
@@ -66,6 +68,8 @@ CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances"
                  "splats": "2", "renders": "4", "splats_optimised": "4", "render_metrics": "2", "report": "1",
                  **{asset: "1" for asset in TILED_CHAIN}, "lidar_tiles": "2", "fused_tiles": "2",
                  **{f"tiled_clusters_{encoder}_{method}": "2" for encoder in DESCRIPTORS for method in CLUSTERERS}}
+#: The tiled group's encoders: the descriptors, then the learned encoders (trained on the tiled fused cloud).
+TILED_ENCODERS = tuple(ENCODERS)
 #: The metadata key of what a user should know about a product that is not an error (one line each):
 #: the command line prints them after its summary.
 WARNINGS = "warnings"
@@ -136,17 +140,21 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
         not_made["fused_tiles"] = f"{untiled}: fused_cloud fuses it"
     if not second_clouds(manifest) or "fused_tiles" in not_made:
         not_made["aligned_cloud_tiles"] = not_made.get("fused_tiles", "the flight has no cloud besides the LiDAR's")
-    for encoder in DESCRIPTORS:
+    made = [encoder for encoder in tiles.encoders if encoder in DESCRIPTORS or "fused_tiles" not in not_made]
+    for encoder in TILED_ENCODERS:
+        why = f"[tiles] encoders does not name {encoder}" if encoder not in tiles.encoders else \
+            f"no tiled fused cloud to train {encoder} on (fused_tiles is not made)" if encoder not in made else None
         for method in CLUSTERERS:
-            if encoder not in tiles.encoders or method not in tiles.clusterers:
-                not_made[f"tiled_clusters_{encoder}_{method}"] = \
-                    f"[tiles] encoders and clusterers do not name {encoder} and {method}"
-        if encoder not in tiles.encoders:
-            not_made[f"tiled_embeddings_{encoder}"] = f"[tiles] encoders does not name {encoder}"
+            if why or method not in tiles.clusterers:
+                not_made[f"tiled_clusters_{encoder}_{method}"] = why or f"[tiles] clusterers does not name {method}"
+        if why:
+            not_made[f"tiled_embeddings_{encoder}"] = why
+            if encoder in LEARNED:
+                not_made[f"tiled_encoder_{encoder}"] = why
     if "fused_tiles" in not_made:
         not_made["labelled_tiles"] = "no tiled fused cloud to label (fused_tiles is not made)"
         not_made["tiled_splats"] = "no tiled fused cloud to make splats of (fused_tiles is not made)"
-    elif not (set(tiles.encoders) & set(DESCRIPTORS) and tiles.clusterers):
+    elif not (made and tiles.clusterers):
         not_made["labelled_tiles"] = "no tiled clustering to label the fused cloud with ([tiles] encoders, clusterers)"
     return not_made
 

@@ -50,18 +50,28 @@ def encoder_asset(name: str) -> dg.AssetsDefinition:
             return {"model.json": json.dumps(card).encode()}
         trained = training.train(spec, manifest.params("encoders").params(name), fused_cloud,
                                  progress=log_progress(context, name))
-        card = dict(trained.card, enabled=True)
-        trained.card = card
-        files = {"weights.safetensors": training.weights_bytes(trained), "model.json": training.card_bytes(trained),
-                 "timing.json": training.timing_bytes(trained)}
-        report(context, mlflow, manifest, f"encoders.{name}", started,
-               {"steps": card["steps"], "loss_first": card["loss"][0], "loss_last": card["loss"][-1],
-                "parameters": card["parameters"], "patches": card["patches"], "training_seconds": card["seconds"]},
-               artifacts=files, settings=encoder_settings(manifest, name), curves={"loss": card["loss"]},
-               extra_metadata={"device": card["device"], "stopped_by": card["stopped_by"]})
-        return files
+        return report_training(context, mlflow, manifest, name, started, trained)
 
     return encoder
+
+
+def report_training(context: dg.AssetExecutionContext, mlflow: MlflowTracker, manifest, name: str, started: float,
+                    trained: training.TrainedEncoder, metrics: dict | None = None,
+                    files: dict[str, bytes] | None = None) -> dict[str, bytes]:
+    """A training's files (weights.safetensors, model.json with ``enabled``, timing.json, and
+    ``files``) reported to Dagster and MLflow (loss per step as a curve, ``metrics`` beside the
+    card's); returns the files."""
+    card = dict(trained.card, enabled=True)
+    trained.card = card
+    files = {"weights.safetensors": training.weights_bytes(trained), "model.json": training.card_bytes(trained),
+             "timing.json": training.timing_bytes(trained), **(files or {})}
+    report(context, mlflow, manifest, f"encoders.{name}", started,
+           {"steps": card["steps"], "loss_first": card["loss"][0], "loss_last": card["loss"][-1],
+            "parameters": card["parameters"], "patches": card["patches"], "training_seconds": card["seconds"],
+            **(metrics or {})},
+           artifacts=files, settings=encoder_settings(manifest, name), curves={"loss": card["loss"]},
+           extra_metadata={"device": card["device"], "stopped_by": card["stopped_by"]})
+    return files
 
 
 ENCODER_ASSETS = [encoder_asset(name) for name in LEARNED]

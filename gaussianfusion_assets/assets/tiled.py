@@ -23,6 +23,8 @@ from gaussianfusion_assets.assets.common import (
     CODE_VERSIONS,
     FLIGHTS,
     INPUTS_SOURCE,
+    TILED_ENCODERS,
+    encoder_source_name,
     log_progress,
     params_source_name,
     registration_metadata,
@@ -30,17 +32,19 @@ from gaussianfusion_assets.assets.common import (
     report,
     step_started,
 )
+from gaussianfusion_assets.assets.encoders import report_training
 from gaussianfusion_assets.io_manager import ProductFolder, ProductsIOManager
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, TileWorkers
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.cluster import CLUSTERERS, metric_names
 from gaussianfusion_core.errors import InputError
-from gaussianfusion_core.features import DESCRIPTORS
+from gaussianfusion_core.encoders import ENCODERS, LEARNED
 from gaussianfusion_core.flight import FlightManifest
 from gaussianfusion_core.figures import MAX_PLOTTED_POINTS, plan_view_png
 from gaussianfusion_core.io.las_tiles import tile_las
 from gaussianfusion_core.integrate import raster_sources
 from gaussianfusion_core.splat.tiled import splat_tiles
+from gaussianfusion_core.tiled_encoders import TRAINING_RECORD, TiledTraining, embed_learned_tiles, train_on_tiles
 from gaussianfusion_core.tiled_transfer import align_cloud_tiles, placed_clouds, second_clouds
 from gaussianfusion_core.tiled_stages import (
     cluster_tiles,
@@ -214,23 +218,65 @@ def tiled_splats(context: dg.AssetExecutionContext, flights: FlightsResource, ml
     return ProductFolder(step.made)
 
 
+def tiled_encoder_asset(name: str) -> dg.AssetsDefinition:
+    """``tiled_encoder_<name>``: ``train_on_tiles`` over ``fused_tiles``."""
+    asset = f"tiled_encoder_{name}"
+
+    @dg.asset(
+        name=asset, partitions_def=FLIGHTS, code_version=CODE_VERSIONS[asset],
+        deps=[encoder_source_name(name), params_source_name("tiles")],
+        ins={"fused_tiles": dg.AssetIn(metadata=FOLDER)},
+        description=f"{ENCODERS[name].summary}, trained ([encoders.{name}]) on a seeded sample of whole tiles of "
+                    "fused_tiles ([tiles] training_sample points) with its inputs standardised over the flight: "
+                    "weights.safetensors, model.json, timing.json and tiled_training.json (the sample, the "
+                    "inputs' moments and the local tokenisation's scale and reach).",
+    )
+    def tiled_encoder(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                      tiles: TileWorkers, fused_tiles: Path) -> dict:
+        started = step_started()
+        manifest = flights.manifest(context.partition_key)
+        with tiles.executor() as executor:
+            trained, record = train_on_tiles(fused_tiles, name, manifest.params("encoders").params(name),
+                                             manifest.params("tiles").training_sample, executor,
+                                             log_progress(context, asset))
+        return report_training(context, mlflow, manifest, name, started, trained,
+                               {"sample_points": record.points, "sample_tiles": len(record.tiles),
+                                "patch_cell": record.cell, "patch_radius": record.radius, "reach": record.reach},
+                               {TRAINING_RECORD: record.to_json()})
+
+    return tiled_encoder
+
+
 def tiled_embeddings_asset(encoder: str) -> dg.AssetsDefinition:
-    """``tiled_embeddings_<encoder>``: ``embed_tiles`` over ``lidar_tiles``."""
+    """``tiled_embeddings_<encoder>``: ``embed_tiles`` over ``lidar_tiles`` for a descriptor,
+    ``embed_learned_tiles`` over ``fused_tiles`` with ``tiled_encoder_<encoder>`` for a learned encoder."""
     name = f"tiled_embeddings_{encoder}"
+    learned = ENCODERS[encoder].learned
+    ins = {**TILES_IN, **({"fused_tiles": dg.AssetIn(metadata=FOLDER), "model": dg.AssetIn(f"tiled_encoder_{encoder}")}
+                          if learned else {})}
+    what = (f"The {encoder} embedding of every point of fused_tiles, by tiled_encoder_{encoder} on each tile + halo "
+            "cut into patches locally (tokenise.local_tokens)") if learned else \
+        f"The {encoder} embedding ([embeddings]) of every LiDAR point, tile by tile on tile + halo in the flight's frame"
 
     @dg.asset(
         name=name, partitions_def=FLIGHTS, code_version=CODE_VERSIONS[name],
-        deps=[params_source_name("embeddings")], ins=TILES_IN,
-        description=f"The {encoder} embedding ([embeddings]) of every LiDAR point, tile by tile on tile + halo in "
-                    "the flight's frame, standardised with moments merged over the tiles: embedding_<tile>.parquet "
+        deps=[params_source_name("embeddings")], ins=ins,
+        description=f"{what}, standardised with moments merged over the tiles: embedding_<tile>.parquet "
                     "(point, then the columns) and embedding.json.",
     )
     def tiled_embeddings(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                          tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager],
-                         lidar_tiles: Path) -> ProductFolder:
+                         lidar_tiles: Path, **learning) -> ProductFolder:
         with tiled_step(context, flights, io_manager, tiles) as step:
-            embedding = embed_tiles(lidar_tiles, step.made, encoder, step.manifest.params("embeddings"), step.executor,
-                                    log_progress(context, name))
+            descriptors, progress = step.manifest.params("embeddings"), log_progress(context, name)
+            if learned:
+                model = learning["model"]
+                embedding = embed_learned_tiles(lidar_tiles, learning["fused_tiles"], step.made,
+                                                model["weights.safetensors"],
+                                                TiledTraining.from_json(model[TRAINING_RECORD]), descriptors,
+                                                step.executor, progress)
+            else:
+                embedding = embed_tiles(lidar_tiles, step.made, encoder, descriptors, step.executor, progress)
         report(context, mlflow, step.manifest, "embeddings", step.started,
                {"points": embedding.points, "dimensions": len(embedding.names), "tiles": len(embedding.tiles)},
                extra_params={"encoder": encoder})
@@ -271,8 +317,9 @@ def tiled_clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
     return tiled_clusters
 
 
-TILED_EMBEDDINGS = [tiled_embeddings_asset(encoder) for encoder in DESCRIPTORS]
-TILED_CLUSTERS = [tiled_clusters_asset(encoder, method) for encoder in DESCRIPTORS for method in CLUSTERERS]
+TILED_ENCODER_ASSETS = [tiled_encoder_asset(name) for name in LEARNED]
+TILED_EMBEDDINGS = [tiled_embeddings_asset(encoder) for encoder in TILED_ENCODERS]
+TILED_CLUSTERS = [tiled_clusters_asset(encoder, method) for encoder in TILED_ENCODERS for method in CLUSTERERS]
 
 
 @dg.asset(

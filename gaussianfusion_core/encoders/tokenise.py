@@ -14,6 +14,11 @@ centres × 32 neighbours). Here the same two steps run at two levels:
    nearest points of the patch. An FPS order's prefix is itself an FPS, so the first ``groups // 4``
    centres are the coarser level that PointNet++ needs.
 
+For a flight embedded in parts (``tiled_encoders``), ``local_tokens`` chooses patch centres from
+an octree of cubes rather than by farthest point sampling, which no part can repeat: each choice
+is made from the points near it, so a part with a wide enough halo (``local_reach``) gives its
+points the whole flight's patches.
+
 Memory is proportional to patches × patch points (and, while groups are found, to a chunk of
 patches × groups × patch points); nothing is quadratic in the number of points.
 """
@@ -30,6 +35,7 @@ FPS_BUCKET_HEIGHT = 7  # fpsample's kd-line height: its documented default for ~
 GROUP_CHUNK = 256      # patches whose group distances are held at once
 FPS_CHUNK = 2048       # patches sampled at once
 MIN_POINTS = 4
+TIE_SLACK = 8          # neighbours asked for beyond a local patch's size, to break ties by number
 
 
 @dataclass(frozen=True)
@@ -111,7 +117,18 @@ def _recentred(xyz: np.ndarray, covered: np.ndarray, balls: np.ndarray) -> np.nd
     return balls[np.arange(len(balls)), distance.argmin(axis=1)]
 
 
-def _patch_fps(xyz: np.ndarray, patches: np.ndarray, count: int) -> np.ndarray:
+def _patch_points(xyz: np.ndarray, patches: np.ndarray, centred: bool):
+    """(p, S, 3) float32 tensor of the patches' points; ``centred``: relative to each patch's
+    centre (taken in float64, so that the same patch gives the same values in any frame)."""
+    import torch
+
+    points = xyz[patches]
+    if centred:
+        points = points - points[:, :1]
+    return torch.from_numpy(points.astype(np.float32))
+
+
+def _patch_fps(xyz: np.ndarray, patches: np.ndarray, count: int, centred: bool = False) -> np.ndarray:
     """(P, count) FPS positions inside each patch, all patches at once (torch, float32, the
     machine's threads), starting from position 0 (the patch centre)."""
     import torch
@@ -120,7 +137,7 @@ def _patch_fps(xyz: np.ndarray, patches: np.ndarray, count: int) -> np.ndarray:
     rows = torch.arange(len(patches))
     for start in range(0, len(patches), FPS_CHUNK):
         block = slice(start, start + FPS_CHUNK)
-        points = torch.from_numpy(xyz[patches[block]].astype(np.float32))      # (p, S, 3)
+        points = _patch_points(xyz, patches[block], centred)                   # (p, S, 3)
         distance = torch.full(points.shape[:2], float("inf"))
         picked = chosen[block]
         for step in range(1, count):
@@ -130,7 +147,7 @@ def _patch_fps(xyz: np.ndarray, patches: np.ndarray, count: int) -> np.ndarray:
     return chosen.numpy()
 
 
-def _patch_knn(xyz: np.ndarray, patches: np.ndarray, centres: np.ndarray, k: int) -> np.ndarray:
+def _patch_knn(xyz: np.ndarray, patches: np.ndarray, centres: np.ndarray, k: int, centred: bool = False) -> np.ndarray:
     """(P, G, k) positions of each group centre's k nearest points inside its patch, nearest first
     (torch ``cdist`` + ``topk`` per chunk of patches)."""
     import torch
@@ -138,8 +155,125 @@ def _patch_knn(xyz: np.ndarray, patches: np.ndarray, centres: np.ndarray, k: int
     out = np.empty((*centres.shape, k), dtype=np.int64)
     for start in range(0, len(patches), GROUP_CHUNK):
         block = slice(start, start + GROUP_CHUNK)
-        points = torch.from_numpy(xyz[patches[block]].astype(np.float32))                    # (p, S, 3)
+        points = _patch_points(xyz, patches[block], centred)                                  # (p, S, 3)
         anchors = torch.gather(points, 1, torch.from_numpy(centres[block])[..., None].expand(-1, -1, 3))
         nearest = torch.cdist(anchors, points).topk(k, dim=2, largest=False, sorted=True).indices
         out[block] = nearest.numpy()
     return out
+
+
+def local_reach(cell: float, radius: float) -> float:
+    """How far (CRS units) from a point the points that its ``local_tokens`` embedding depends on
+    can lie, for cubes of edge ``cell`` and patches of ``radius`` R at most (see there):
+    3R + (½√3 + max(√3, R / cell)) × cell."""
+    diagonal = cell * np.sqrt(3.0)
+    return float(3 * radius + diagonal / 2 + max(diagonal, radius))
+
+
+def local_tokens(xyz: np.ndarray, numbers: np.ndarray, patch_points: int, groups: int, group_points: int,
+                 cell: float, radius: float) -> Tokens:
+    """Patches and groups of ``xyz`` (N, 3, CRS units, in a frame every part of the flight
+    shares) that give every point what the whole flight's would, when the part holds the points
+    within ``local_reach(cell, radius)`` of it: each choice is made from the points near it.
+    ``numbers`` (N,) int64, the points' numbers in the flight, break ties between equal distances
+    (the lower number first; quantised coordinates tie exactly).
+
+    Each patch is the ``patch_points`` nearest points of its centre within ``radius`` R (a patch
+    with fewer repeats them in order; ordered by distance, then number, the centre first), its
+    groups as ``tokenise`` makes them from its own points. The centres come in three rounds:
+
+    0. in each leaf cube of an octree over cubes of edge ``cell`` (from the frame's origin; a cube
+       split while it holds more than ``patch_points`` points, so that dense ground gets small
+       cubes and sparse ground large ones), its point nearest the cube's centre;
+    1. in each eighth of a leaf cube holding points no patch holds yet, the one of them nearest their mean;
+    2. each point no patch holds yet (there are seldom any).
+
+    Why that reach: a patch holding a point p has its centre within R of p and its points within
+    2R. Whether a point q is held after round 0 depends on the leaf cubes with points within R of
+    q (their points lie within R + cell·√3 of q: each split is decided by the cube's own points)
+    and on the patches' points (2R). A round-1 centre within R of p depends on its cube's points
+    (within cell·√3 / 2) and whether round 0 holds them; a round-2 centre within R of p on
+    whether rounds 0 and 1 hold it. Adding up: 3R + cell·√3 / 2 + max(cell·√3, R).
+    """
+    n = len(xyz)
+    if n < MIN_POINTS:
+        raise InputError(None, f"a cloud of {n} point(s) is too small to tokenise (at least {MIN_POINTS} are needed)")
+    if not (cell > 0 and radius > 0):
+        raise InputError(None, f"the local tokenisation needs a cell and a radius > 0, got {cell} and {radius}")
+    from scipy.spatial import cKDTree
+
+    xyz = np.asarray(xyz, dtype=np.float64)
+    numbers = np.asarray(numbers, dtype=np.int64)
+    size = min(patch_points, n)
+    tree = cKDTree(xyz)
+    cubes, edges = _leaf_cubes(xyz, cell, size)
+    centre = (cubes[:, 1:] + 0.5) * edges[:, None]
+    found = [_bounded_patches(tree, xyz, numbers, _nearest_in_cells(cubes, numbers, np.arange(n),
+                                                                    ((xyz - centre) ** 2).sum(axis=1)), size, radius)]
+    covered = np.zeros(n, dtype=bool)
+    covered[found[0].ravel()] = True
+    missing = np.flatnonzero(~covered)
+    if len(missing):
+        halves = np.column_stack([cubes[missing, :1] + 1, np.floor(xyz[missing] / (edges[missing, None] / 2))]).astype(np.int64)
+        _, cell_of = np.unique(halves, axis=0, return_inverse=True)
+        cell_of = cell_of.ravel()
+        mean = np.stack([np.bincount(cell_of, xyz[missing, axis]) for axis in range(3)], axis=1) \
+            / np.bincount(cell_of).astype(np.float64)[:, None]
+        distance = ((xyz[missing] - mean[cell_of]) ** 2).sum(axis=1)
+        keys = np.zeros((n, 4), dtype=np.int64)
+        keys[missing] = halves
+        found.append(_bounded_patches(tree, xyz, numbers, _nearest_in_cells(keys, numbers, missing, distance), size,
+                                      radius))
+        covered[found[-1].ravel()] = True
+        missing = np.flatnonzero(~covered)
+        if len(missing):
+            found.append(_bounded_patches(tree, xyz, numbers, missing, size, radius))
+    patches = np.concatenate(found)
+    group_centres = _patch_fps(xyz, patches, min(groups, size), centred=True)
+    return Tokens(patches, _patch_knn(xyz, patches, group_centres, min(group_points, size), centred=True), group_centres)
+
+
+def _leaf_cubes(xyz: np.ndarray, cell: float, most: int, depth: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's cube of an octree over cubes of edge ``cell`` from the frame's origin, a cube
+    split in eight while it holds more than ``most`` points (``depth`` times at most): (N, 4)
+    int64 (level, the cube's integer position at that level) and (N,) its edge. Each split is
+    decided by the cube's own points."""
+    level = np.zeros(len(xyz), dtype=np.int64)
+    cubes = np.column_stack([level, np.floor(xyz / cell)]).astype(np.int64)
+    splitting = np.arange(len(xyz))
+    for _ in range(depth):
+        _, cube_of, counts = np.unique(cubes[splitting], axis=0, return_inverse=True, return_counts=True)
+        splitting = splitting[counts[cube_of.ravel()] > most]
+        if not len(splitting):
+            break
+        level[splitting] += 1
+        cubes[splitting] = np.column_stack([level[splitting],
+                                            np.floor(xyz[splitting] / (cell / 2.0 ** level[splitting])[:, None])])
+    return cubes, cell / 2.0 ** level
+
+
+def _nearest_in_cells(keys: np.ndarray, numbers: np.ndarray, candidates: np.ndarray, distance: np.ndarray) -> np.ndarray:
+    """(C,) for each cell (``keys`` (N, K) of every point) holding some of ``candidates``, the
+    candidate at the smallest ``distance`` (one per candidate), the lower number on a tie."""
+    cells = keys[candidates]
+    order = np.lexsort((numbers[candidates], distance, *cells.T[::-1]))
+    cells = cells[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = (cells[1:] != cells[:-1]).any(axis=1)
+    return candidates[order[first]]
+
+
+def _bounded_patches(tree, xyz: np.ndarray, numbers: np.ndarray, centres: np.ndarray, size: int,
+                     radius: float) -> np.ndarray:
+    """(C, size) each centre's ``size`` nearest points within ``radius``, ordered by distance then
+    number with the centre first, those of a patch with fewer repeated in that order. The search
+    asks for ``TIE_SLACK`` more, so that points at the same distance as the last one (quantised
+    coordinates tie exactly) are chosen by number, not by the tree's order."""
+    k = min(size + TIE_SLACK, len(xyz))
+    distance, patches = tree.query(xyz[centres], k=k, distance_upper_bound=radius, workers=-1)
+    distance, patches = distance.reshape(len(centres), k), patches.reshape(len(centres), k).astype(np.int64)
+    ranked = np.append(numbers, np.iinfo(np.int64).max)[patches]          # a missing neighbour is index N
+    order = np.lexsort((ranked, patches != centres[:, None], distance), axis=-1)[:, :size]
+    patches = np.take_along_axis(patches, order, axis=1)
+    held = np.isfinite(np.take_along_axis(distance, order, axis=1)).sum(axis=1)   # ≥ 1: the centre itself
+    return np.take_along_axis(patches, np.arange(size)[None, :] % held[:, None], axis=1)

@@ -35,7 +35,7 @@ from gaussianfusion_core.encoders.base import EncoderParams, PatchBatch, PatchEn
 from gaussianfusion_core.encoders.registry import EncoderSpec
 from gaussianfusion_core.encoders.tokenise import Tokens, tokenise
 from gaussianfusion_core.errors import InputError
-from gaussianfusion_core.features import _attribute_columns, standardised
+from gaussianfusion_core.features import ColumnMoments, _attribute_columns, standardised
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.threads import torch_threads
 
@@ -54,15 +54,22 @@ class TrainedEncoder:
     card: dict = field(default_factory=dict)
 
 
-def point_inputs(cloud: PointCloud) -> tuple[np.ndarray, tuple[str, ...]]:
-    """(N, C) float32 standardised attribute columns (see the module) and their names; C may be 0."""
+def input_columns(cloud: PointCloud) -> dict[tuple[str, str], np.ndarray]:
+    """The cloud's attribute columns an encoder reads, (group, name) → (N,), before standardising."""
     columns = _attribute_columns(cloud)
     for axis in "xyz":
         if f"normal_{axis}" in cloud.attrs:
             columns["normal", f"normal_{axis}"] = cloud.attrs[f"normal_{axis}"]
+    return columns
+
+
+def point_inputs(cloud: PointCloud, moments: ColumnMoments | None = None) -> tuple[np.ndarray, tuple[str, ...]]:
+    """(N, C) float32 standardised attribute columns (see the module; with ``moments``, those of
+    ``input_columns`` over a whole flight, rather than the cloud's own) and their names; C may be 0."""
+    columns = input_columns(cloud)
     if not columns:
         return np.zeros((len(cloud), 0), dtype=np.float32), ()
-    embedding = standardised(columns)
+    embedding = standardised(columns, moments)
     return embedding.values, embedding.names
 
 
@@ -92,12 +99,13 @@ def build(spec: EncoderSpec, params: EncoderParams, channels: int) -> PatchEncod
 
 @torch_threads
 def train(spec: EncoderSpec, params: EncoderParams, cloud: PointCloud, tokens: Tokens | None = None,
-          progress: Progress | None = None, steps: int | None = None) -> TrainedEncoder:
+          progress: Progress | None = None, steps: int | None = None,
+          moments: ColumnMoments | None = None) -> TrainedEncoder:
     """Train ``spec``'s model on ``cloud`` (see the module); ``steps=0`` keeps the initial weights
-    (the random-initialisation baseline)."""
+    (the random-initialisation baseline); ``moments``: the inputs' (``point_inputs``)."""
     device = params.torch_device()
     tokens = tokens_for(cloud, params) if tokens is None else tokens
-    inputs, names = point_inputs(cloud)
+    inputs, names = point_inputs(cloud, moments)
     xyz = cloud.xyz - cloud.xyz.mean(axis=0)
     steps = params.steps if steps is None else steps
     with _deterministic():
@@ -135,13 +143,14 @@ def train(spec: EncoderSpec, params: EncoderParams, cloud: PointCloud, tokens: T
 
 @torch_threads
 def embed_points(trained: TrainedEncoder, cloud: PointCloud, tokens: Tokens | None = None,
-                 progress: Progress | None = None) -> np.ndarray:
+                 progress: Progress | None = None, moments: ColumnMoments | None = None) -> np.ndarray:
     """(N, dims) float32 per-point features, averaged over the patches holding each point
-    (accumulated in place in float32: memory N × dims × 4 bytes for the result)."""
+    (accumulated in place in float32: memory N × dims × 4 bytes for the result); ``moments``:
+    the inputs' (``point_inputs``)."""
     params, model = trained.params, trained.model
     device = next(model.parameters()).device
     tokens = tokens_for(cloud, params) if tokens is None else tokens
-    inputs, _ = point_inputs(cloud)
+    inputs, _ = point_inputs(cloud, moments)
     if 3 + inputs.shape[1] != trained.card["channels"]:
         raise InputError(None, f"{trained.spec.name}: the weights expect {trained.card['channels']} input "
                                f"columns ({', '.join(trained.card['input_columns'])}), the cloud gives "

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -138,7 +139,7 @@ def _write_tiles(path: Path, staging: Path, size: float, halo: float, chunk_poin
             if (own < 0).any():
                 raise InputError(path, f"{int((own < 0).sum())} points lie outside the bounds its header "
                                        "declares (a corrupt header)")
-            touched = _tiles_within_reach(grid, np.unique(own))
+            touched = tiles_within_reach(grid, np.unique(own))
             for tile, indices in zip(touched, grid.around_each(touched, xy)):
                 if len(indices):
                     with open(buckets / f"{tile}.records", "ab") as bucket:
@@ -177,7 +178,7 @@ def _write_tiles(path: Path, staging: Path, size: float, halo: float, chunk_poin
                      *(tuple(float(v) for v in values) for values in (low, high, mean)), grid, entries)
 
 
-def _tiles_within_reach(grid: TileGrid, tiles: np.ndarray) -> list[int]:
+def tiles_within_reach(grid: TileGrid, tiles: np.ndarray) -> list[int]:
     """``tiles`` and every tile whose halo can reach into one of them, in tile order."""
     reach = int(np.ceil(grid.halo / grid.size))
     offsets = np.arange(-reach, reach + 1)
@@ -208,6 +209,14 @@ def _tile_header(source: laspy.LasHeader, grid: TileGrid, tile: int) -> laspy.La
     metadata = json.dumps({"tile": tile, "bounds": grid.bounds(tile), "halo": grid.halo}).encode()
     header.vlrs.append(laspy.VLR(TILE_VLR_USER_ID, TILE_VLR_RECORD_ID, "tile and halo", metadata))
     return header
+
+
+def tile_stamp(folder: str | Path, tiled: TiledFile, tile: int) -> tuple[int, int, int]:
+    """(inode, size, modification time in ns) of a tile's file: what a cache of tiles read keys
+    them by, so that a file written again is read again."""
+    entry = next(entry for entry in tiled.tiles if entry.tile == tile)
+    status = os.stat(Path(folder) / entry.path)
+    return status.st_ino, status.st_size, status.st_mtime_ns
 
 
 def load_tiled(folder: str | Path) -> TiledFile:
