@@ -9,8 +9,10 @@ does. The sample is whole tiles, at the cloud's own density (as the model will s
 a seeded order until they hold ``sample_points``, their points in the file's order. A cloud with
 fewer points is its own sample, so a flight that fits in memory trains the model that
 ``training.train`` trains on the whole cloud with those moments. The local tokenisation's scale
-comes from the training's patches (farthest point sampling, ``tokenise``): its patches reach
-``PATCH_RADII`` × their median radius at most, its largest cubes are ``CUBE_RADII`` × it wide.
+comes from the training's patches (farthest point sampling, ``tokenise``): its patches reach as
+far as the ``PATCH_PERCENTILE``-th percentile of their radii, and its largest cubes are as wide,
+so that a patch holds as many points on sparse ground as the model was trained with (dense
+ground splits the cubes).
 
 Embedding. Each tile with its halo — the fused points of the LiDAR tile + halo, gathered from
 the fused tiles that hold them — is cut into patches by ``tokenise.local_tokens``, whose every
@@ -63,8 +65,9 @@ from gaussianfusion_core.tiles import map_tiles
 
 #: The record of a training on tiles, beside the weights.
 TRAINING_RECORD = "tiled_training.json"
-#: The local tokenisation's patch radius and largest cubes' edge, in median radii of the training's patches.
-PATCH_RADII, CUBE_RADII = 2.0, float(np.sqrt(2.0))
+#: The percentile of the training's patch radii that the local tokenisation's patches reach (and
+#: its largest cubes' edge).
+PATCH_PERCENTILE = 99.0
 
 
 @dataclass(frozen=True)
@@ -161,8 +164,9 @@ def train_on_tiles(fused_folder: str | Path, encoder: str, params: EncoderParams
     cloud = concat([part.cloud.select(part.interior) for part in parts]).select(np.argsort(numbers, kind="stable"))
     tokens = training.tokens_for(cloud, params)
     trained = training.train(spec, params, cloud, tokens, progress, moments=moments)
-    median = float(np.median(np.linalg.norm(cloud.xyz[tokens.patches[:, -1]] - cloud.xyz[tokens.patches[:, 0]], axis=1)))
-    record = TiledTraining(encoder, tiles, len(cloud), CUBE_RADII * median, PATCH_RADII * median, names,
+    radius = float(np.percentile(np.linalg.norm(cloud.xyz[tokens.patches[:, -1]] - cloud.xyz[tokens.patches[:, 0]],
+                                                axis=1), PATCH_PERCENTILE))
+    record = TiledTraining(encoder, tiles, len(cloud), radius, radius, names,
                            *(tuple(np.asarray(values, dtype=float).tolist()) for values in
                              ((moments.count, moments.mean, moments.squares) if moments else ((), (), ()))))
     return trained, record

@@ -192,7 +192,7 @@ def test_the_tiled_group_holds_exactly_the_chain_that_flights_make_or_not():
 
 def test_a_tiled_flight_trains_a_learned_encoder_on_its_tiles_and_clusters_its_embedding_as_the_whole_clouds(
         tmp_path, flights_root):
-    """IGN in 25 m tiles with 14 m halos, pointnet (a short training on 64-point patches) and
+    """IGN in 25 m tiles with 20 m halos, pointnet (a short training on 64-point patches) and
     k-means: ``tiled_encoder_pointnet`` trains on every tile (the sample holds the whole cloud),
     ``tiled_embeddings_pointnet`` is the whole fused cloud embedded in one piece under the local
     tokenisation, and its clusters agree with ``cluster`` over that embedding (ARI ≥ 0.99, by
@@ -210,7 +210,7 @@ def test_a_tiled_flight_trains_a_learned_encoder_on_its_tiles_and_clusters_its_e
     path = flights_root / IGN / "flight.toml"
     text = path.read_text().replace("[encoders.pointnet]\nsteps = 60",
                                     "[encoders.pointnet]\nsteps = 5\npatch_points = 64\ngroups = 16\ngroup_points = 16")
-    path.write_text(text + '\n[tiles]\nsize = 25.0\nhalo = 14.0\nencoders = ["pointnet"]\nclusterers = ["kmeans"]\n')
+    path.write_text(text + '\n[tiles]\nsize = 25.0\nhalo = 20.0\nencoders = ["pointnet"]\nclusterers = ["kmeans"]\n')
     chosen = ["lidar_tiles", "fused_tiles", "tiled_splats", "prepared_tiles", "tiled_encoder_pointnet",
               "tiled_embeddings_pointnet", "tiled_clusters_pointnet_kmeans", "labelled_tiles"]
     settings = settings_for(tmp_path, flights_root)
@@ -225,7 +225,7 @@ def test_a_tiled_flight_trains_a_learned_encoder_on_its_tiles_and_clusters_its_e
     trained = training.load(get_encoder("pointnet"), (model / "weights.safetensors").read_bytes())
     record = TiledTraining.from_json((model / TRAINING_RECORD).read_bytes())
     expected, whole = whole_embedding(products / "fused_tiles", trained, record)
-    assert record.points == len(whole) and record.reach < 14.0
+    assert record.points == len(whole) and record.reach < 20.0
     _, table = load_tiled_embedding(products / "tiled_embeddings_pointnet")
     np.testing.assert_allclose(table.drop(columns="point").to_numpy(), expected, rtol=0, atol=1e-5)
     manifest = load_manifest(flights_root / IGN)

@@ -1,5 +1,5 @@
 """Learned encoders tile by tile (``tiled_encoders``) on the IGN fixture flight: 60,653 real LiDAR
-points with its orthophotos' colours (``fuse_tiles``), in 9 tiles of 25 m with 14 m halos. The
+points with its orthophotos' colours (``fuse_tiles``), in 9 tiles of 25 m with 20 m halos. The
 training on every tile against ``training.train`` on the whole cloud; each tile's embedding on
 tile + halo against the whole cloud embedded in one piece under the same local tokenisation, at
 every point and at the points within one halo of a tile border; the seeded sample of tiles; a
@@ -25,7 +25,7 @@ from tests.conftest import FLIGHTS
 from tests.test_tiled_stages import IGN_LAZ
 
 IGN = FLIGHTS / "ign-77055-627760"
-SIZE, HALO = 25.0, 14.0
+SIZE, HALO = 25.0, 20.0
 #: A small model and patches of 64 points: a training of a few seconds, a tokenisation reach under the halo.
 SMALL = {"steps": 5, "patch_points": 64, "groups": 16, "group_points": 16}
 
@@ -125,13 +125,13 @@ def test_the_training_sample_is_whole_tiles_drawn_by_its_seed(fused):
 
 
 def test_a_halo_narrower_than_the_tokenisations_reach_is_refused_in_one_line(tmp_path, fused):
-    """Patches twice as wide as the training's reach past the 14 m halo: one line naming the tiles'
+    """Patches twice as wide as the training's reach past the 20 m halo: one line naming the tiles'
     index and the reach, and no folder."""
     lidar_tiles, fused_folder = fused
     trained, record = train_on_tiles(fused_folder, "pointnet", encoder_params("pointnet", **SMALL), 10 ** 6)
     wide = replace(record, radius=2 * record.radius)
     assert wide.reach > HALO
-    with pytest.raises(InputError, match=r"tiles\.json: the tiles' halo \(14\) is narrower than the reach of "
+    with pytest.raises(InputError, match=r"tiles\.json: the tiles' halo \(20\) is narrower than the reach of "
                                          r"pointnet's patches") as error:
         embed_learned_tiles(lidar_tiles, fused_folder, tmp_path / "embedding", training.weights_bytes(trained), wide)
     assert "\n" not in str(error.value) and not (tmp_path / "embedding").exists()
