@@ -215,14 +215,16 @@ def learned_tile_columns(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path
     params = trained.params
     tokens = local_tokens(cloud.xyz, numbers, params.patch_points, params.groups, params.group_points, training.cell,
                           training.radius)
-    values = encoder_training.embed_points(trained, cloud, tokens, moments=training.moments)
+    own_values = encoder_training.embed_points(trained, cloud, tokens, moments=training.moments)[own]  # float32
     name = training.encoder
-    columns = {(name, f"{name}_{i}"): values[own, i] for i in range(values.shape[1])}
+    names = tuple((name, f"{name}_{i}") for i in range(own_values.shape[1]))
     if trained.spec.with_geometric:
         geometric, reach = descriptor_columns(cloud, "geometric", descriptors, frame)
         check_neighbourhoods(cloud.xyz[own], reach[own], lidar, tile, max(descriptors.scales))
-        columns.update({key: np.asarray(column)[own] for key, column in geometric.items()})
-    return stage_columns(staging, tile, columns, numbers[own])
+        names += tuple(geometric)
+        own_values = np.column_stack([own_values, *(np.asarray(column, dtype=np.float64)[own]
+                                                    for column in geometric.values())])
+    return stage_columns(staging, tile, names, own_values, numbers[own])
 
 
 def fused_around(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fused: TiledFile, tile: int):

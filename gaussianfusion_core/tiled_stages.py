@@ -171,17 +171,18 @@ def tile_columns(tiles_folder: Path, tiled: TiledFile, tile: int, encoder: str, 
     columns, reach = descriptor_columns(cloud, encoder, params, frame)
     if reach is not None:
         check_neighbourhoods(cloud.xyz[interior], reach[interior], tiled, tile, max(params.scales))
-    return stage_columns(staging, tile, {key: np.asarray(values)[interior] for key, values in columns.items()},
-                         numbers[interior])
+    own = np.column_stack([np.asarray(values, dtype=np.float64)[interior] for values in columns.values()])
+    return stage_columns(staging, tile, tuple(columns), own, numbers[interior])
 
 
-def stage_columns(staging: Path, tile: int, own: dict[tuple[str, str], np.ndarray],
+def stage_columns(staging: Path, tile: int, names: tuple[tuple[str, str], ...], own: np.ndarray,
                   numbers: np.ndarray) -> tuple[tuple[tuple[str, str], ...], ColumnMoments]:
-    """Pass one's product for one tile: its own points' columns ((group, name) → (n,)) and their
-    numbers saved under ``staging``; returns the columns' (group, name) and moments."""
-    np.save(staging / f"columns_{tile}.npy", np.column_stack(list(own.values())).astype(np.float64))
+    """Pass one's product for one tile: its own points' columns (``names``: (group, name) of each
+    column of ``own`` (n, F), float64, or float32 where they come so) and their numbers saved
+    under ``staging``; returns the names and the columns' moments."""
+    np.save(staging / f"columns_{tile}.npy", own)
     np.save(staging / f"points_{tile}.npy", numbers)
-    return tuple(own), ColumnMoments.of(own)
+    return names, ColumnMoments.of({key: own[:, column] for column, key in enumerate(names)})
 
 
 def standardise_tile(staging: Path, tile: int, names: tuple[tuple[str, str], ...], moments: ColumnMoments,
