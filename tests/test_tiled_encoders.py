@@ -135,3 +135,15 @@ def test_a_halo_narrower_than_the_tokenisations_reach_is_refused_in_one_line(tmp
                                          r"pointnet's patches") as error:
         embed_learned_tiles(lidar_tiles, fused_folder, tmp_path / "embedding", training.weights_bytes(trained), wide)
     assert "\n" not in str(error.value) and not (tmp_path / "embedding").exists()
+
+
+def test_embedding_only_some_points_gives_their_rows_of_the_whole_embedding(fused):
+    """``embed_points(at=…)`` (what a tile asks for its own points) runs only the patches holding
+    them, and gives exactly their rows of the embedding of every point."""
+    _, fused_folder = fused
+    trained, record = train_on_tiles(fused_folder, "pointnet", encoder_params("pointnet", **SMALL), 10 ** 6)
+    _, cloud, numbers = load_tiled_fusion(fused_folder)
+    tokens = local_tokens(cloud.xyz, numbers, 64, 16, 16, record.cell, record.radius)
+    chosen = np.flatnonzero(cloud.xyz[:, 0] < np.median(cloud.xyz[:, 0]))
+    every = training.embed_points(trained, cloud, tokens)
+    np.testing.assert_allclose(training.embed_points(trained, cloud, tokens, at=chosen), every[chosen], rtol=0, atol=1e-6)

@@ -143,10 +143,12 @@ def train(spec: EncoderSpec, params: EncoderParams, cloud: PointCloud, tokens: T
 
 @torch_threads
 def embed_points(trained: TrainedEncoder, cloud: PointCloud, tokens: Tokens | None = None,
-                 progress: Progress | None = None, moments: ColumnMoments | None = None) -> np.ndarray:
+                 progress: Progress | None = None, moments: ColumnMoments | None = None,
+                 at: np.ndarray | None = None) -> np.ndarray:
     """(N, dims) float32 per-point features, averaged over the patches holding each point
     (accumulated in place in float32: memory N × dims × 4 bytes for the result); ``moments``:
-    the inputs' (``point_inputs``)."""
+    the inputs' (``point_inputs``); ``at`` (M,): only those points' features (M, dims), from only
+    the patches that hold one of them (the others' points are their context)."""
     params, model = trained.params, trained.model
     device = next(model.parameters()).device
     tokens = tokens_for(cloud, params) if tokens is None else tokens
@@ -156,15 +158,25 @@ def embed_points(trained: TrainedEncoder, cloud: PointCloud, tokens: Tokens | No
                                f"columns ({', '.join(trained.card['input_columns'])}), the cloud gives "
                                f"{3 + inputs.shape[1]}")
     xyz = cloud.xyz - cloud.xyz.mean(axis=0)
-    total = torch.zeros((len(cloud), model.dims), dtype=torch.float32)
-    counts = torch.zeros(len(cloud), dtype=torch.float32)
-    chunks = range(0, len(tokens.patches), EMBED_CHUNK)
+    patches, slot = np.arange(len(tokens.patches)), None
+    if at is not None:
+        slot = np.full(len(cloud), -1, dtype=np.int64)
+        slot[at] = np.arange(len(at))
+        patches = np.flatnonzero((slot[tokens.patches] >= 0).any(axis=1))
+    rows = len(cloud) if at is None else len(at)
+    total = torch.zeros((rows, model.dims), dtype=torch.float32)
+    counts = torch.zeros(rows, dtype=torch.float32)
+    chunks = range(0, len(patches), EMBED_CHUNK)
     with torch.no_grad(), _deterministic():
         for done, start in enumerate(chunks):
-            which = np.arange(start, min(start + EMBED_CHUNK, len(tokens.patches)))
+            which = patches[start:start + EMBED_CHUNK]
             features = model(patch_batch(xyz, inputs, tokens, which, device)).to("cpu", torch.float32)
-            index = torch.from_numpy(tokens.patches[which].ravel())
-            total.index_add_(0, index, features.reshape(-1, model.dims))
+            features, index = features.reshape(-1, model.dims), tokens.patches[which].ravel()
+            if slot is not None:
+                index = slot[index]
+                features, index = features[torch.from_numpy(index >= 0)], index[index >= 0]
+            index = torch.from_numpy(index)
+            total.index_add_(0, index, features)
             counts.index_add_(0, index, torch.ones(len(index), dtype=torch.float32))
             if progress:
                 progress("embedding", done + 1, len(chunks), None)
