@@ -214,7 +214,7 @@ def learned_tile_columns(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path
     own = np.flatnonzero(interior)
     params = trained.params
     tokens = local_tokens(cloud.xyz, numbers, params.patch_points, params.groups, params.group_points, training.cell,
-                          training.radius)
+                          training.radius, needed=own)
     own_values = encoder_training.embed_points(trained, cloud, tokens, moments=training.moments, at=own)   # float32
     name = training.encoder
     names = tuple((name, f"{name}_{i}") for i in range(own_values.shape[1]))

@@ -171,7 +171,7 @@ def local_reach(cell: float, radius: float) -> float:
 
 
 def local_tokens(xyz: np.ndarray, numbers: np.ndarray, patch_points: int, groups: int, group_points: int,
-                 cell: float, radius: float) -> Tokens:
+                 cell: float, radius: float, needed: np.ndarray | None = None) -> Tokens:
     """Patches and groups of ``xyz`` (N, 3, CRS units, in a frame every part of the flight
     shares) that give every point what the whole flight's would, when the part holds the points
     within ``local_reach(cell, radius)`` of it: each choice is made from the points near it.
@@ -194,6 +194,9 @@ def local_tokens(xyz: np.ndarray, numbers: np.ndarray, patch_points: int, groups
     and on the patches' points (2R). A round-1 centre within R of p depends on its cube's points
     (within cell·√3 / 2) and whether round 0 holds them; a round-2 centre within R of p on
     whether rounds 0 and 1 hold it. Adding up: 3R + cell·√3 / 2 + max(cell·√3, R).
+
+    ``needed`` (M,): keep only the patches that hold one of those points (a tile's own, its halo
+    the context), and find groups in those alone.
     """
     n = len(xyz)
     if n < MIN_POINTS:
@@ -215,8 +218,7 @@ def local_tokens(xyz: np.ndarray, numbers: np.ndarray, patch_points: int, groups
     missing = np.flatnonzero(~covered)
     if len(missing):
         halves = np.column_stack([cubes[missing, :1] + 1, np.floor(xyz[missing] / (edges[missing, None] / 2))]).astype(np.int64)
-        _, cell_of = np.unique(halves, axis=0, return_inverse=True)
-        cell_of = cell_of.ravel()
+        cell_of = _rows_numbered(halves)
         mean = np.stack([np.bincount(cell_of, xyz[missing, axis]) for axis in range(3)], axis=1) \
             / np.bincount(cell_of).astype(np.float64)[:, None]
         distance = ((xyz[missing] - mean[cell_of]) ** 2).sum(axis=1)
@@ -229,6 +231,10 @@ def local_tokens(xyz: np.ndarray, numbers: np.ndarray, patch_points: int, groups
         if len(missing):
             found.append(_bounded_patches(tree, xyz, numbers, missing, size, radius))
     patches = np.concatenate(found)
+    if needed is not None:
+        wanted = np.zeros(n, dtype=bool)
+        wanted[needed] = True
+        patches = patches[wanted[patches].any(axis=1)]
     group_centres = _patch_fps(xyz, patches, min(groups, size), centred=True)
     return Tokens(patches, _patch_knn(xyz, patches, group_centres, min(group_points, size), centred=True), group_centres)
 
@@ -242,14 +248,27 @@ def _leaf_cubes(xyz: np.ndarray, cell: float, most: int, depth: int = 12) -> tup
     cubes = np.column_stack([level, np.floor(xyz / cell)]).astype(np.int64)
     splitting = np.arange(len(xyz))
     for _ in range(depth):
-        _, cube_of, counts = np.unique(cubes[splitting], axis=0, return_inverse=True, return_counts=True)
-        splitting = splitting[counts[cube_of.ravel()] > most]
+        cube_of = _rows_numbered(cubes[splitting])
+        splitting = splitting[np.bincount(cube_of)[cube_of] > most]
         if not len(splitting):
             break
         level[splitting] += 1
         cubes[splitting] = np.column_stack([level[splitting],
                                             np.floor(xyz[splitting] / (cell / 2.0 ** level[splitting])[:, None])])
     return cubes, cell / 2.0 ** level
+
+
+def _rows_numbered(keys: np.ndarray) -> np.ndarray:
+    """(N,) int64: the same number for equal rows of ``keys`` (N, K) int64, 0 … distinct rows − 1
+    in their order (``np.unique(keys, axis=0, return_inverse=True)``'s, by one lexsort, several
+    times faster than its sort of rows as bytes)."""
+    order = np.lexsort(keys.T[::-1])
+    ordered = keys[order]
+    new = np.ones(len(order), dtype=bool)
+    new[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
+    numbered = np.empty(len(order), dtype=np.int64)
+    numbered[order] = np.cumsum(new) - 1
+    return numbered
 
 
 def _nearest_in_cells(keys: np.ndarray, numbers: np.ndarray, candidates: np.ndarray, distance: np.ndarray) -> np.ndarray:
