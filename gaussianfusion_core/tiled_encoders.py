@@ -11,8 +11,9 @@ fewer points is its own sample, so a flight that fits in memory trains the model
 ``training.train`` trains on the whole cloud with those moments. The local tokenisation's scale
 comes from the training's patches (farthest point sampling, ``tokenise``): its patches reach as
 far as the ``PATCH_PERCENTILE``-th percentile of their radii, and its largest cubes are as wide,
-so that a patch holds as many points on sparse ground as the model was trained with (dense
-ground splits the cubes).
+so that a patch on sparse ground holds about as many points as the model was trained with (dense
+ground splits the cubes), and the few widest — at the sample's tiles' edges, on a flight's
+thinnest ground — do not set the halo a flight needs.
 
 Embedding. Each tile with its halo — the fused points of the LiDAR tile + halo, gathered from
 the fused tiles that hold them — is cut into patches by ``tokenise.local_tokens``, whose every
@@ -67,7 +68,7 @@ from gaussianfusion_core.tiles import map_tiles
 TRAINING_RECORD = "tiled_training.json"
 #: The percentile of the training's patch radii that the local tokenisation's patches reach (and
 #: its largest cubes' edge).
-PATCH_PERCENTILE = 99.0
+PATCH_PERCENTILE = 90.0
 
 
 @dataclass(frozen=True)

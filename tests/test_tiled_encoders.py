@@ -125,11 +125,11 @@ def test_the_training_sample_is_whole_tiles_drawn_by_its_seed(fused):
 
 
 def test_a_halo_narrower_than_the_tokenisations_reach_is_refused_in_one_line(tmp_path, fused):
-    """Patches twice as wide as the training's reach past the 20 m halo: one line naming the tiles'
-    index and the reach, and no folder."""
+    """Patches reaching as far as the 20 m halo (their reach is three times that): one line naming
+    the tiles' index and the reach, and no folder."""
     lidar_tiles, fused_folder = fused
     trained, record = train_on_tiles(fused_folder, "pointnet", encoder_params("pointnet", **SMALL), 10 ** 6)
-    wide = replace(record, radius=2 * record.radius)
+    wide = replace(record, radius=HALO)
     assert wide.reach > HALO
     with pytest.raises(InputError, match=r"tiles\.json: the tiles' halo \(20\) is narrower than the reach of "
                                          r"pointnet's patches") as error:
