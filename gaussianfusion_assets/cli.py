@@ -219,17 +219,26 @@ def _parser() -> argparse.ArgumentParser:
 
     embed = commands.add_parser("embed", help="per-point embedding of a cloud by any encoder → Parquet "
                                                "(a learned encoder is trained on the cloud, or loaded); of a "
-                                               "folder of tiles (`tile`) by raw or geometric → a Parquet per tile")
+                                               "folder of tiles (`tile`) → a Parquet per tile (a learned encoder "
+                                               "trained on a seeded sample of whole tiles of --fused)")
     embed.add_argument("cloud", type=Path, help="a cloud, or a folder `gaussianfusion tile` wrote")
+    embed.add_argument("--fused", type=Path, help="of tiles, by a learned encoder: the folder `gaussianfusion fuse` "
+                                                  "wrote over them (the points' colour, intensity, τ, normals)")
+    embed.add_argument("--sample", type=int, default=500_000,
+                       help="of tiles, by a learned encoder: points (whole tiles) it trains on (default 500000)")
     embed.add_argument("--encoder", required=True, metavar="NAME", help="see `gaussianfusion encoders`")
     embed.add_argument("-o", "--output", type=Path, required=True,
                        help="OUT.parquet, one row per point; a trained encoder also writes OUT.safetensors "
                             "and OUT.model.json beside it; of tiles, a FOLDER of one Parquet per tile and "
-                            "embedding.json")
+                            "embedding.json (a trained encoder: FOLDER.safetensors, FOLDER.model.json and "
+                            "FOLDER.tiled_training.json beside it)")
     embed.add_argument("--seed", type=int, help="training seed (default 0)")
     embed.add_argument("--steps", type=int, help="training steps (default: the encoder's)")
+    embed.add_argument("--patch-points", type=int, help="points per patch (default: the encoder's, 512; fewer on "
+                                                        "sparse ground, where a patch reaches far)")
     embed.add_argument("--device", help="cpu (default), cuda or auto")
-    embed.add_argument("--weights", type=Path, help="weights (.safetensors) of an earlier training instead of training")
+    embed.add_argument("--weights", type=Path, help="weights (.safetensors) of an earlier training instead of training "
+                                                    "(of tiles, with its .tiled_training.json beside)")
     embed.add_argument("--json", action="store_true",
                        help="print one object: encoder, points, dims, steps, loss_first, loss_last, seconds, device")
     embed.set_defaults(run=_embed)
@@ -698,12 +707,14 @@ def _embed(args) -> int:
     from gaussianfusion_core.io.atomic import atomic_path
 
     spec = get_encoder(args.encoder)
-    options = {"seed": args.seed, "steps": args.steps, "device": args.device}
+    options = {"seed": args.seed, "steps": args.steps, "device": args.device, "patch_points": args.patch_points}
     if not spec.learned and (any(v is not None for v in options.values()) or args.weights):
-        raise GaussianFusionError(f"encoder {args.encoder!r} is not trained: --seed, --steps, --device and "
-                                  "--weights do not apply")
+        raise GaussianFusionError(f"encoder {args.encoder!r} is not trained: --seed, --steps, --device, "
+                                  "--patch-points and --weights do not apply")
     if args.cloud.is_dir():
         return _embed_tiles(args)
+    if args.fused is not None:
+        raise GaussianFusionError(f"{args.cloud}: --fused applies to a folder of tiles, not to a cloud")
     if args.output.suffix.lower() != ".parquet":
         raise GaussianFusionError(f"{args.output}: the embedding is written as Parquet; name it .parquet")
     params = encoder_params(args.encoder, **options) if spec.learned and args.weights is None else None
@@ -731,16 +742,49 @@ def _embed(args) -> int:
 
 
 def _embed_tiles(args) -> int:
-    """``embed`` of a folder of tiles: the descriptors tile by tile, in this process (a learned
-    encoder is refused by ``embed_tiles``)."""
+    """``embed`` of a folder of tiles, in this process: the descriptors tile by tile; a learned
+    encoder trained on a seeded sample of whole tiles of ``--fused`` (or loaded with its record),
+    then every tile embedded on tile + halo (``tiled_encoders``)."""
+    from gaussianfusion_core.encoders import encoder_params, get_encoder, training
+    from gaussianfusion_core.io.atomic import atomic_path
+    from gaussianfusion_core.tiled_encoders import TRAINING_RECORD, TiledTraining, embed_learned_tiles, train_on_tiles
     from gaussianfusion_core.tiled_stages import embed_tiles
 
     started = time.perf_counter()
+    summary = {}
     with _progress_bar(f"{args.encoder} (tiles)", enabled=not args.json) as progress:
-        embedding = embed_tiles(args.cloud, args.output, args.encoder, progress=progress)
+        if not get_encoder(args.encoder).learned:
+            if args.fused is not None:
+                raise GaussianFusionError(f"encoder {args.encoder!r} describes the LiDAR tiles themselves: "
+                                          "--fused applies to a learned encoder")
+            embedding = embed_tiles(args.cloud, args.output, args.encoder, progress=progress)
+        else:
+            if args.fused is None:
+                raise GaussianFusionError(f"{args.cloud}: a learned encoder embeds the tiled fused cloud over these "
+                                          "tiles: give --fused FOLDER (`gaussianfusion fuse` wrote it)")
+            if args.weights is None:
+                options = {"seed": args.seed, "steps": args.steps, "device": args.device,
+                           "patch_points": args.patch_points}
+                trained, record = train_on_tiles(args.fused, args.encoder, encoder_params(args.encoder, **options),
+                                                 args.sample, progress=progress)
+                weights = training.weights_bytes(trained)
+                card = trained.card
+            else:
+                record_path = args.weights.with_suffix(".tiled_training.json")
+                if not record_path.is_file():
+                    raise GaussianFusionError(f"{record_path}: no record of the training beside --weights "
+                                              f"(the {TRAINING_RECORD} that `embed` of tiles writes)")
+                weights, record, card = args.weights.read_bytes(), TiledTraining.from_json(record_path.read_bytes()), {}
+            embedding = embed_learned_tiles(args.cloud, args.fused, args.output, weights, record, progress=progress)
+            if args.weights is None:
+                for suffix, content in ((".safetensors", weights), (".model.json", training.card_bytes(trained)),
+                                        (".tiled_training.json", record.to_json())):
+                    with atomic_path(args.output.with_suffix(suffix)) as temporary:
+                        temporary.write_bytes(content)
+            summary = {"steps": card.get("steps", 0), "sample_points": record.points, "reach": record.reach}
     seconds = time.perf_counter() - started
     summary = {"encoder": args.encoder, "points": embedding.points, "dims": len(embedding.names),
-               "tiles": len(embedding.tiles), "seconds": seconds}
+               "tiles": len(embedding.tiles), "seconds": seconds, **summary}
     return _summarised(args, summary, f"{args.output}: {embedding.points} points × {summary['dims']} dims by "
                                       f"{args.encoder} in {len(embedding.tiles)} tiles in {seconds:.1f} s")
 

@@ -132,7 +132,8 @@ def embed_tiles(tiles_folder: str | Path, folder: str | Path, encoder: str,
     ``tiles_folder``, written per tile into ``folder`` with ``embedding.json`` (an earlier
     ``folder`` stays until the new one is whole). ``progress`` hears stage ``tiles`` per pass."""
     if encoder not in DESCRIPTORS:
-        raise InputError(None, f"unknown encoder {encoder!r} for tiles (use {', '.join(DESCRIPTORS)})")
+        raise InputError(None, f"encoder {encoder!r} is not a descriptor (use {', '.join(DESCRIPTORS)}; a learned "
+                               "encoder embeds a tiled fused cloud: tiled_encoders.embed_learned_tiles)")
     tiles_folder, folder = Path(tiles_folder), Path(folder)
     tiled = load_tiled(tiles_folder)
     if encoder == "geometric" and tiled.grid.halo < params.ground_reach:

@@ -147,3 +147,31 @@ def test_embedding_only_some_points_gives_their_rows_of_the_whole_embedding(fuse
     chosen = np.flatnonzero(cloud.xyz[:, 0] < np.median(cloud.xyz[:, 0]))
     every = training.embed_points(trained, cloud, tokens)
     np.testing.assert_allclose(training.embed_points(trained, cloud, tokens, at=chosen), every[chosen], rtol=0, atol=1e-6)
+
+
+def test_the_embed_command_trains_on_tiles_embeds_them_and_loads_its_weights_again(tmp_path, fused, capsys):
+    """``gaussianfusion embed TILES --encoder pointnet --fused FUSED --steps 5 --patch-points 64 -o
+    OUT --json``: the model trained on the sample (every tile here) is ``train_on_tiles``' byte for
+    byte, written beside OUT with its record; OUT is ``embed_learned_tiles``' embedding;
+    ``--weights`` embeds again with them; without ``--fused`` it is one line, exit 2, and no folder."""
+    import json
+
+    from gaussianfusion_assets.cli import main
+
+    lidar_tiles, fused_folder = fused
+    args = ["embed", str(lidar_tiles), "--encoder", "pointnet", "--fused", str(fused_folder), "--json"]
+    assert main([*args, "--steps", "5", "--patch-points", "64", "-o", str(tmp_path / "out")]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert main([*args, "--weights", str(tmp_path / "out.safetensors"), "-o", str(tmp_path / "again")]) == 0
+    capsys.readouterr()
+    trained, record = train_on_tiles(fused_folder, "pointnet", encoder_params("pointnet", steps=5, patch_points=64),
+                                     500_000)
+    assert (tmp_path / "out.safetensors").read_bytes() == training.weights_bytes(trained)
+    assert summary["sample_points"] == record.points and summary["dims"] == trained.model.dims
+    embed_learned_tiles(lidar_tiles, fused_folder, tmp_path / "expected", training.weights_bytes(trained), record)
+    expected = load_tiled_embedding(tmp_path / "expected")[1].to_numpy()
+    for made in ("out", "again"):
+        np.testing.assert_array_equal(load_tiled_embedding(tmp_path / made)[1].to_numpy(), expected)
+    assert main(["embed", str(lidar_tiles), "--encoder", "pointnet", "-o", str(tmp_path / "none")]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "give --fused FOLDER" in error[0] and not (tmp_path / "none").exists()

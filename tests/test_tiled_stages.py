@@ -76,7 +76,11 @@ def test_a_halo_narrower_than_the_neighbourhoods_is_refused_naming_the_tile(tmp_
     assert not (tmp_path / "embedding").exists()
 
 
-def test_the_embed_command_embeds_a_folder_of_tiles_and_refuses_a_learned_encoder_in_one_line(tmp_path, capsys):
+def test_the_embed_command_embeds_a_folder_of_tiles_and_refuses_a_fused_cloud_for_a_descriptor_in_one_line(
+        tmp_path, capsys):
+    """``embed TILES --encoder geometric``: the whole file's descriptors but where neighbourhoods
+    tie; ``--fused`` with a descriptor is one line, exit 2, no folder (a learned encoder over tiles
+    has tests of its own, ``test_tiled_encoders.py``)."""
     import json
 
     from gaussianfusion_assets.cli import main
@@ -91,9 +95,10 @@ def test_the_embed_command_embeds_a_folder_of_tiles_and_refuses_a_learned_encode
     kept = ~ambiguous_neighbourhoods(whole)
     np.testing.assert_allclose(table[list(index.names)].to_numpy()[kept], embed(whole, "geometric").values[kept],
                                rtol=0, atol=1e-4)
-    assert main(["embed", str(tmp_path / "tiles"), "--encoder", "pointnet", "-o", str(tmp_path / "other")]) == 2
+    assert main(["embed", str(tmp_path / "tiles"), "--encoder", "geometric", "--fused", str(tmp_path / "tiles"),
+                 "-o", str(tmp_path / "other")]) == 2
     error = capsys.readouterr().err.strip().splitlines()
-    assert len(error) == 1 and "unknown encoder 'pointnet' for tiles (use raw, geometric)" in error[0]
+    assert len(error) == 1 and "--fused applies to a learned encoder" in error[0]
     assert not (tmp_path / "other").exists()
 
 

@@ -4,8 +4,9 @@ LiDAR on seeded flight-level samples (``aligned_cloud_tiles``), then the point-l
 by tile on the tile workers (Dask distributed, ``TileWorkers``): the fused cloud (``fused_tiles``:
 the second clouds' attributes and the raster inputs moved onto the LiDAR, LAZ per tile with a
 virtual point cloud), its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile), outliers and
-normals (``prepared_tiles``), the descriptor embeddings (``tiled_embeddings_<raw|geometric>``)
-and their clusters (``tiled_clusters_<encoder>_<clusterer>``, fitted once on the flight-level
+normals (``prepared_tiles``), the embeddings (``tiled_embeddings_<encoder>``: the descriptors of
+the LiDAR tiles, or a learned encoder's of the fused tiles, trained once on a seeded sample of
+them by ``tiled_encoder_<encoder>``) and their clusters (``tiled_clusters_<encoder>_<clusterer>``, fitted once on the flight-level
 seeded sample a whole cloud's clustering draws), and the fused cloud with every clustering's
 labels (``labelled_tiles``). Each product is a folder of one file per tile and an index
 (``ProductFolder``), written whole and never held in memory whole. A flight makes them when its
