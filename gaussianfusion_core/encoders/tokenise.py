@@ -222,9 +222,7 @@ def local_tokens(xyz: np.ndarray, numbers: np.ndarray, patch_points: int, groups
         mean = np.stack([np.bincount(cell_of, xyz[missing, axis]) for axis in range(3)], axis=1) \
             / np.bincount(cell_of).astype(np.float64)[:, None]
         distance = ((xyz[missing] - mean[cell_of]) ** 2).sum(axis=1)
-        keys = np.zeros((n, 4), dtype=np.int64)
-        keys[missing] = halves
-        found.append(_bounded_patches(tree, xyz, numbers, _nearest_in_cells(keys, numbers, missing, distance), size,
+        found.append(_bounded_patches(tree, xyz, numbers, _nearest_in_cells(halves, numbers, missing, distance), size,
                                       radius))
         covered[found[-1].ravel()] = True
         missing = np.flatnonzero(~covered)
@@ -271,10 +269,10 @@ def _rows_numbered(keys: np.ndarray) -> np.ndarray:
     return numbered
 
 
-def _nearest_in_cells(keys: np.ndarray, numbers: np.ndarray, candidates: np.ndarray, distance: np.ndarray) -> np.ndarray:
-    """(C,) for each cell (``keys`` (N, K) of every point) holding some of ``candidates``, the
-    candidate at the smallest ``distance`` (one per candidate), the lower number on a tie."""
-    cells = keys[candidates]
+def _nearest_in_cells(cells: np.ndarray, numbers: np.ndarray, candidates: np.ndarray, distance: np.ndarray) -> np.ndarray:
+    """(C,) for each cell holding some of ``candidates`` (their cells ``cells`` (M, K) and
+    ``distance`` (M,), one row each), the candidate at the smallest distance, the lower number
+    (of every point's ``numbers``) on a tie."""
     order = np.lexsort((numbers[candidates], distance, *cells.T[::-1]))
     cells = cells[order]
     first = np.ones(len(order), dtype=bool)
