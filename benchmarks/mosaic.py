@@ -39,6 +39,13 @@ coarse from two anchor pairs, since FPFH features match in every copied unit ali
 registration's worst displacement from the known motion over the mosaic's corners;
 ``transfer``: the fused cloud with that cloud's "temperature" and τ moved onto every LiDAR point
 (``tiled_transfer.placed_clouds`` + ``fuse_tiles``, with the two orthophotos as in ``fuse``).
+The two epochs of ``change``, derived and disclosed as such (``build_epoch_halves``): the mosaic's
+points split at random (seeded) into two halves, their records as they are, the first half the
+previous epoch and the second the current one: real positions with no true change between them, so
+the distances measure the halves' sampling and the significant ones are false detections.
+``change``: both halves cut into tiles (the previous one with the halo, the current one without),
+then M3C2 of the current against the previous at the previous one's voxels of the cylinder radius,
+the scales from its spacing (``tiled_change.change_tiles``); its seconds are the M3C2's alone.
 Usage: ``python benchmarks/mosaic.py [--sizes 1 5 20 50] [--tile 250] [--halo 32] [--dask-at 5] [--folder DIR]
 [--stages tile fuse ...]``.
 """
@@ -70,7 +77,7 @@ BLOCK = sorted((SHARED / "ign-lidarhd").glob("test_data_*_LA93_IGN69.laz"))
 ORTHOPHOTOS = {"rgb": ("test_data_rgb.tif", ("red", "green", "blue")), "irc": ("test_data_irc.tif", ("nir", "", ""))}
 ORTHOPHOTO_TILE = SHARED / "ign-lidarhd" / "test_data_77055_627760_LA93_IGN69.laz"
 STAGES = ("tile", "read tiles", "prepare", "fuse", "splats", "train", "learned", "align", "transfer", "descriptors",
-          "clusters", "whole")
+          "clusters", "change", "whole")
 #: The learned encoder of the ``train`` and ``learned`` stages: patches of 128 points (the mosaic's
 #: decimated kilometre holds 0.29 points/m², so 512-point patches reach past any useful halo), the
 #: rest at its defaults, trained on the tiled groups' default sample.
@@ -329,6 +336,54 @@ def _align(mosaic: Path, folder: Path, executor) -> dict:
             "second_points": int(laspy.open(second_cloud_path(mosaic)).header.point_count)}
 
 
+def epoch_half_path(mosaic: Path, epoch: str) -> Path:
+    """The mosaic's derived ``previous`` or ``current`` epoch (``build_epoch_halves``), beside it."""
+    return mosaic.with_name(f"{mosaic.stem}_{epoch}.laz")
+
+
+def build_epoch_halves(mosaic: Path, seed: int = 1) -> tuple[int, int]:
+    """Write the mosaic's two derived epochs (see the module's doc), chunk by chunk; their counts."""
+    import laspy
+
+    rng = np.random.default_rng(seed)
+    with laspy.open(mosaic) as reader, \
+            laspy.open(epoch_half_path(mosaic, "previous"), mode="w", header=reader.header, do_compress=True,
+                       laz_backend=laspy.LazBackend.LazrsParallel) as previous, \
+            laspy.open(epoch_half_path(mosaic, "current"), mode="w", header=reader.header, do_compress=True,
+                       laz_backend=laspy.LazBackend.LazrsParallel) as current:
+        counts = [0, 0]
+        for chunk in reader.chunk_iterator(1_000_000):
+            first = rng.random(len(chunk)) < 0.5
+            previous.write_points(chunk[first])
+            current.write_points(chunk[~first])
+            counts[0], counts[1] = counts[0] + int(first.sum()), counts[1] + int((~first).sum())
+    return counts[0], counts[1]
+
+
+def _change(mosaic: Path, folder: Path, executor) -> dict:
+    """The two derived epochs cut into tiles of the tiles' size (the previous with their halo),
+    then M3C2 tile by tile at the defaults' scales; the products are removed after."""
+    from gaussianfusion_core.compare import M3C2Params
+    from gaussianfusion_core.io.las_tiles import load_tiled, tile_las
+    from gaussianfusion_core.tiled_change import change_tiles
+
+    grid = load_tiled(folder).grid
+    previous, current, out = (_product(folder, name) for name in ("previous", "current", "change"))
+    started = time.perf_counter()
+    tile_las(epoch_half_path(mosaic, "previous"), previous, grid.size, grid.halo)
+    tile_las(epoch_half_path(mosaic, "current"), current, grid.size, 0.0)
+    tiling = time.perf_counter() - started
+    started = time.perf_counter()
+    change = change_tiles(previous, current, out, M3C2Params(), executor)
+    seconds = time.perf_counter() - started
+    for made in (previous, current, out):
+        shutil.rmtree(made)
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": _tiled_points(folder),
+            "tiling_seconds": tiling, "core_points": change.points, "significant": change.significant,
+            "undefined": change.undefined, "spacing_m": change.spacing, "reach_m": change.reach,
+            "mean_distance_m": change.mean_distance}
+
+
 def _tiled_points(folder: Path) -> int:
     from gaussianfusion_core.io.las_tiles import load_tiled
 
@@ -415,7 +470,8 @@ def _product(folder: Path, name: str) -> Path:
 
 #: The stages over the tiles that run here or on a LocalCluster.
 TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "splats": _splats, "train": _train, "learned": _learned,
-                "align": _align, "transfer": _transfer, "descriptors": _descriptors, "clusters": _clusters}
+                "align": _align, "transfer": _transfer, "descriptors": _descriptors, "clusters": _clusters,
+                "change": _change}
 
 
 def _in_fresh_process(name: str, mosaic: Path, folder: Path, tile: float, halo: float) -> dict:
@@ -453,6 +509,8 @@ def main() -> None:
         print(f"{points:,} points: mosaic built in {built:.1f} s ({mosaic.stat().st_size / 2**20:.0f} MB)", flush=True)
         if {"align", "transfer"} & set(args.stages):
             print(f"the second cloud: {build_second_cloud(mosaic):,} points", flush=True)
+        if "change" in args.stages:
+            print("the two epochs: {:,} and {:,} points".format(*build_epoch_halves(mosaic)), flush=True)
         stages = [variant for name in args.stages if not (name == "whole" and size > args.whole_up_to)
                   for variant in (name, *((f"{name} dask 1", f"{name} dask 2")
                                           if name in TILED_STAGES and size in args.dask_at else ()))]
@@ -471,7 +529,11 @@ def main() -> None:
                          "registration": (f"{result['verdict']}, {100 * result['corner_error_m']:.1f} cm"
                                           if "verdict" in result else ""),
                          "training": (f"{result['points_in_tiles']:,} points in {result['sample_tiles']} tiles, "
-                                      f"reach {result['reach_m']:.1f} m" if "reach_m" in result else "")})
+                                      f"reach {result['reach_m']:.1f} m" if "sample_tiles" in result else ""),
+                         "change": (f"{result['core_points']:,} core points ({result['significant']:,} significant, "
+                                    f"{result['undefined']:,} undefined), spacing {result['spacing_m']:.2f} m, reach "
+                                    f"{result['reach_m']:.1f} m, mean {100 * result['mean_distance_m']:.2f} cm; tiling "
+                                    f"{result['tiling_seconds']:.1f} s" if "core_points" in result else "")})
             print(rows[-1], flush=True)
         for kept in ("embedding", "aligned", "fused", "model"):
             if _product(folder / f"tiles_{size:g}M", kept).exists():
@@ -479,6 +541,8 @@ def main() -> None:
         if not args.folder:
             mosaic.unlink()
             second_cloud_path(mosaic).unlink(missing_ok=True)
+            for epoch in ("previous", "current"):
+                epoch_half_path(mosaic, epoch).unlink(missing_ok=True)
     header = list(rows[0])
     table(f"streamed tiling of a mosaic of real tiles (derived), {args.tile:g} m tiles, {args.halo:g} m halos",
           header, [[row[column] for column in header] for row in rows])

@@ -85,12 +85,14 @@ def _parser() -> argparse.ArgumentParser:
     register.add_argument("--target-anchors", metavar="X1,Y1,Z1,X2,Y2,Z2", help="the two matching target points")
     register.set_defaults(run=_register)
 
-    m3c2 = commands.add_parser("m3c2", help="M3C2 change distances of COMPARED against REFERENCE")
-    m3c2.add_argument("reference", type=Path)
-    m3c2.add_argument("compared", type=Path)
+    m3c2 = commands.add_parser("m3c2", help="M3C2 change distances of COMPARED against REFERENCE (clouds, or "
+                                            "folders of tiles from `gaussianfusion tile`)")
+    m3c2.add_argument("reference", type=Path, help="a cloud, or a folder of tiles whose halo M3C2's reach fits in")
+    m3c2.add_argument("compared", type=Path, help="a cloud, or a folder of tiles (any grid, any halo)")
     m3c2.add_argument("--core", type=Path,
                       help="core points: a cloud, or a text file of comma-separated X,Y,Z rows under a header")
-    m3c2.add_argument("-o", "--output", type=Path, help="core points with the M3C2 fields (.laz/.las/.ply)")
+    m3c2.add_argument("-o", "--output", type=Path, help="core points with the M3C2 fields (.laz/.las/.ply; for "
+                                                        "tiles, a folder of them)")
     m3c2.add_argument("--normal-radius", type=float, help="D/2 (default 3 × the reference spacing)")
     m3c2.add_argument("--cylinder-radius", type=float, help="d/2 (default 2 × the reference spacing)")
     m3c2.add_argument("--cylinder-halflength", type=float, help="maximum depth (default 5 × the normal radius)")
@@ -98,8 +100,8 @@ def _parser() -> argparse.ArgumentParser:
     m3c2.add_argument("--json", action="store_true", help="print one JSON object per core point")
     m3c2.set_defaults(run=_m3c2)
 
-    tile = commands.add_parser("tile", help="cut a LAS/LAZ file of any size into tiles with halos as it streams: "
-                                            "one LAZ per tile and tiles.json")
+    tile = commands.add_parser("tile", help="cut a LAS/LAZ or PLY file of any size into tiles with halos as it "
+                                            "streams: one LAZ (or PLY) per tile and tiles.json")
     tile.add_argument("cloud", type=Path)
     tile.add_argument("-o", "--output", type=Path, required=True, help="the folder of tiles (replaced whole)")
     tile.add_argument("--size", type=float, default=250.0, help="tile edge, CRS units (default 250)")
@@ -464,14 +466,16 @@ def _m3c2(args) -> int:
     from gaussianfusion_core.prep import check_cloud
     from gaussianfusion_core.register import estimate_spacing
 
-    reference, compared = read_cloud(args.reference), read_cloud(args.compared)
-    _warn_unknown_crs((args.reference, reference.crs), (args.compared, compared.crs))
-    check_cloud(reference, 3, "reference cloud", args.reference)
-    check_cloud(compared, 1, "compared cloud", args.compared)
     for name in ("normal_radius", "cylinder_radius", "cylinder_halflength"):
         value = getattr(args, name)
         if value is not None and not value > 0:
             raise GaussianFusionError(f"--{name.replace('_', '-')} must be positive, got {value}")
+    if args.reference.is_dir() or args.compared.is_dir():
+        return _m3c2_tiles(args)
+    reference, compared = read_cloud(args.reference), read_cloud(args.compared)
+    _warn_unknown_crs((args.reference, reference.crs), (args.compared, compared.crs))
+    check_cloud(reference, 3, "reference cloud", args.reference)
+    check_cloud(compared, 1, "compared cloud", args.compared)
     params = M3C2Params(args.normal_radius, args.cylinder_radius, args.cylinder_halflength,
                         args.registration_error).resolved(estimate_spacing(reference))
     core = default_core_points(reference, params) if args.core is None else _read_core_points(args.core, reference.crs)
@@ -493,11 +497,41 @@ def _m3c2(args) -> int:
     return 0
 
 
+def _m3c2_tiles(args) -> int:
+    """``m3c2`` of two folders of tiles, tile by tile in this process (``tiled_change``)."""
+    from gaussianfusion_core.compare import M3C2Params
+    from gaussianfusion_core.tiled_change import change_tiles
+
+    for path in (args.reference, args.compared):
+        if not path.is_dir():
+            raise GaussianFusionError(f"{path}: not a folder of tiles; M3C2 in tiles takes both epochs as folders "
+                                      "(`gaussianfusion tile CLOUD -o FOLDER`)")
+    if args.core is not None:
+        raise GaussianFusionError(f"{args.core}: --core does not apply to tiles (their core points are the "
+                                  "reference's voxels of the cylinder radius)")
+    if args.output is None:
+        raise GaussianFusionError("M3C2 in tiles writes a folder of tiles: give -o FOLDER")
+    params = M3C2Params(args.normal_radius, args.cylinder_radius, args.cylinder_halflength, args.registration_error)
+    started = time.perf_counter()
+    with _progress_bar("m3c2 (tiles)", enabled=not args.json) as progress:
+        change = change_tiles(args.reference, args.compared, args.output, params, progress=progress)
+    summary = {"core_points": change.points, "tiles": len(change.tiles), "significant": change.significant,
+               "undefined": change.undefined, "mean_distance": _finite_or_none(change.mean_distance),
+               "normal_radius": change.normal_radius, "cylinder_radius": change.cylinder_radius,
+               "cylinder_halflength": change.cylinder_halflength, "reach": change.reach,
+               "seconds": time.perf_counter() - started}
+    return _summarised(args, summary, f"{args.output}: {change.points} core points in {len(change.tiles)} tiles, "
+                                      f"{change.significant} significant, {change.undefined} undefined; mean distance "
+                                      f"{change.mean_distance:.4g}; normal radius {change.normal_radius:.4g}, cylinder "
+                                      f"radius {change.cylinder_radius:.4g}, half-length "
+                                      f"{change.cylinder_halflength:.4g} in {summary['seconds']:.1f} s")
+
+
 def _tile(args) -> int:
-    from gaussianfusion_core.io.las_tiles import tile_las
+    from gaussianfusion_core.io import tile_cloud
 
     with _progress_bar("tile", enabled=not args.json) as progress:
-        tiled = tile_las(args.cloud, args.output, args.size, args.halo, progress=progress)
+        tiled = tile_cloud(args.cloud, args.output, args.size, args.halo, progress=progress)
     if args.json:
         print(tiled.to_json())
     else:

@@ -256,7 +256,7 @@ def tiled_m3c2(reference: PointCloud, compared: PointCloud, core: PointCloud, pa
     jobs = [(reference.select(near_reference), compared.select(near_compared), core.select(own), params)
             for own, near_reference, near_compared in zip(plan, grid.around_each(tiles, reference.xyz[:, :2]),
                                                            grid.around_each(tiles, compared_xyz[:, :2]))]
-    results = map_tiles(_m3c2_of_tile, jobs, executor, progress)
+    results = map_tiles(m3c2_of_tile, jobs, executor, progress)
     fields = {name: np.empty(len(core), dtype=results[0].attrs[name].dtype) for name in M3C2_FIELDS}
     for own, result in zip(plan, results):
         for name, values in fields.items():
@@ -264,7 +264,7 @@ def tiled_m3c2(reference: PointCloud, compared: PointCloud, core: PointCloud, pa
     return core.with_attrs(**fields)
 
 
-def _m3c2_of_tile(reference: PointCloud, compared: PointCloud, core: PointCloud, params: M3C2Params) -> PointCloud:
+def m3c2_of_tile(reference: PointCloud, compared: PointCloud, core: PointCloud, params: M3C2Params) -> PointCloud:
     """One tile's M3C2; a tile with no reference or no compared point near it is undefined
     throughout, as ``m3c2`` makes a core point whose cylinder is empty on a side."""
     if len(reference) and len(compared):

@@ -603,11 +603,11 @@ def fuse_tiles(tiles_folder: str | Path, folder: str | Path, sources: Sequence[R
         fusion = TiledFusion(tuple(f"{source.entry.path} [{', '.join(source.entry.bands)}]" for source in sources),
                              known, sampling, tuple(tiles), int(sum(own[tile] for tile in tiles)),
                              tuple(f"{cloud.modality} [{', '.join(cloud.names)}]" for cloud in clouds), transferred)
-        _index_laz_tiles(staging, index, (FUSION_INDEX, fusion), FUSION_VPC)
+        index_laz_tiles(staging, index, (FUSION_INDEX, fusion), FUSION_VPC)
     return fusion
 
 
-def _index_laz_tiles(staging: Path, index: TiledFile, record: tuple[str, object], vpc: str) -> None:
+def index_laz_tiles(staging: Path, index: TiledFile, record: tuple[str, object], vpc: str) -> None:
     """The index of a product of LAZ tiles without halos under ``staging``: ``tiles.json``
     (``index``), its record (file name, dataclass) as JSON and the virtual point cloud ``vpc`` over
     the tiles' files, in the tiles' CRS."""
@@ -617,7 +617,7 @@ def _index_laz_tiles(staging: Path, index: TiledFile, record: tuple[str, object]
     write_vpc([staging / entry.path for entry in index.tiles], staging / vpc, crs)
 
 
-def _write_laz_tile(cloud: PointCloud, numbers: np.ndarray, staging: Path, tile: int, name: str) -> None:
+def write_laz_tile(cloud: PointCloud, numbers: np.ndarray, staging: Path, tile: int, name: str) -> None:
     """One tile's points (their own only) as LAZ 1.4 ``name`` under ``staging``, with their numbers
     in the source beside it (``TileFile.numbers_path``)."""
     write_las(cloud, staging / name, las14=True)
@@ -660,7 +660,7 @@ def fuse_tile(tiles_folder: Path, tiled: TiledFile, tile: int, sources: tuple[Ra
         check_neighbourhoods(cloud.xyz[own], distance[:, -1], tiled, tile, NORMAL_K)
         normals = local_shape(cloud, NORMAL_K, at=own, neighbours=neighbours).normals.astype(np.float32)
         fused = fused.with_attrs(normal_x=normals[:, 0], normal_y=normals[:, 1], normal_z=normals[:, 2])
-    _write_laz_tile(fused.with_attrs(confidence=confidence, source_modality=modality_mask), numbers[own], staging,
+    write_laz_tile(fused.with_attrs(confidence=confidence, source_modality=modality_mask), numbers[own], staging,
                     tile, TiledFusion.file_name(tile))
     return transferred, known
 
@@ -720,7 +720,7 @@ def label_tiles(fused_folder: str | Path, clusterings: dict[str, str | Path], fo
         labelled = replace(index, tiles=tuple(replace(entry, path=TiledLabels.file_name(entry.tile))
                                               for entry in index.tiles))
         labels = TiledLabels(tuple(folders), fusion.tiles, fusion.points)
-        _index_laz_tiles(staging, labelled, (LABELS_INDEX, labels), LABELS_VPC)
+        index_laz_tiles(staging, labelled, (LABELS_INDEX, labels), LABELS_VPC)
     return labels
 
 
@@ -736,7 +736,7 @@ def label_tile(fused_folder: Path, index: TiledFile, tile: int, folders: dict[st
         if not np.array_equal(points, numbers):
             raise InputError(path / TiledClustering.file_name(tile), f"{name}: its points are not the fused tile's")
         labels[name] = table[CLUSTER_COLUMN].to_numpy().astype(np.int32)
-    _write_laz_tile(cloud.with_attrs(**labels), numbers, staging, tile, TiledLabels.file_name(tile))
+    write_laz_tile(cloud.with_attrs(**labels), numbers, staging, tile, TiledLabels.file_name(tile))
 
 
 @dataclass(frozen=True)
@@ -785,7 +785,7 @@ def downsample_tiles(tiles_folder: str | Path, folder: str | Path, voxel: float,
                         tiles=tuple(TileFile(tile, TiledDownsample.file_name(tile), part[0], part[0])
                                     for tile, part in kept))
         downsample = TiledDownsample(float(voxel), tuple(tile for tile, _ in kept), points)
-        _index_laz_tiles(staging, index, (DOWNSAMPLE_INDEX, downsample), DOWNSAMPLE_VPC)
+        index_laz_tiles(staging, index, (DOWNSAMPLE_INDEX, downsample), DOWNSAMPLE_VPC)
     return downsample
 
 
@@ -801,5 +801,5 @@ def downsample_tile(tiles_folder: Path, tiled: TiledFile, tile: int, voxel: floa
                       {name: values[first[order]] for name, values in cloud.attrs.items()}, cloud.meta)
     if not len(kept):
         return 0, np.zeros(3), np.zeros(3), np.zeros(3)
-    _write_laz_tile(kept, numbers[first[order]], staging, tile, TiledDownsample.file_name(tile))
+    write_laz_tile(kept, numbers[first[order]], staging, tile, TiledDownsample.file_name(tile))
     return len(kept), kept.xyz.min(axis=0), kept.xyz.max(axis=0), kept.xyz.sum(axis=0)

@@ -1,7 +1,7 @@
 """A second cloud's attributes moved onto the LiDAR tile by tile, for flights larger than memory.
 
-A second cloud (an RGB or a thermal cloud, as a LAS/LAZ file) is cut into tiles of its own, on
-its own grid of the LiDAR's tile size and halo (``io.las_tiles.tile_las``), and registered onto
+A second cloud (an RGB or a thermal cloud, as a LAS/LAZ or PLY file) is cut into tiles of its own,
+on its own grid of the LiDAR's tile size and halo (``io.tile_cloud``), and registered onto
 the LiDAR once, on seeded flight-level samples of both tiled files (``register_tiles``:
 ``register.register`` of ``tiled_stages.tiled_sample`` of each; ``align_cloud_tiles`` keeps the
 tiles and the registration in one folder). As each LiDAR tile is fused, the second cloud is
@@ -34,7 +34,8 @@ import numpy as np
 from gaussianfusion_core.cloud import PointCloud, concat, same_crs
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.atomic import atomic_folder
-from gaussianfusion_core.io.las_tiles import TiledFile, load_tiled, read_tile, tile_las, tile_stamp
+from gaussianfusion_core.io import tile_cloud
+from gaussianfusion_core.io.las_tiles import TiledFile, load_tiled, read_tile, tile_stamp
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.thermal import TauScale, tau_between
 from gaussianfusion_core.tiled_stages import check_neighbourhoods, chosen_points, tiled_sample
@@ -78,12 +79,9 @@ def second_clouds(manifest: FlightManifest) -> dict[str, Path]:
 
 def untiled_clouds(manifest: FlightManifest) -> str | None:
     """Why the flight's second modalities cannot be moved onto the LiDAR tile by tile (one line),
-    or None when they can: a cloud reconstructed from images is made whole, and only LAS/LAZ
-    files stream into tiles."""
+    or None when they can: a cloud reconstructed from images is made whole."""
     reasons = [f"the {modality} cloud is reconstructed from images whole (sensor_clouds)"
                for modality, spec in manifest.inputs.items() if modality != "lidar" and spec.images]
-    reasons += [f"the {modality} cloud is not LAS/LAZ, which the tiles stream"
-                for modality, path in second_clouds(manifest).items() if path.suffix.lower() not in (".las", ".laz")]
     return "; ".join(reasons) or None
 
 
@@ -109,7 +107,7 @@ def register_tiles(lidar_tiles: str | Path, cloud_tiles: str | Path, points: int
 def align_cloud_tiles(lidar_tiles: str | Path, clouds: dict[str, str | Path], folder: str | Path, points: int,
                       params: AlignedCloudsParams, crs: str | None = None, executor: Executor | None = None,
                       progress: Progress | None = None) -> dict[str, CloudAlignment]:
-    """Each of ``clouds`` (modality → LAS/LAZ file) cut into tiles of the LiDAR's size and halo
+    """Each of ``clouds`` (modality → LAS/LAZ or PLY file) cut into tiles of the LiDAR's size and halo
     (``folder/<modality>/``) and registered onto the LiDAR's tiles (``register_tiles`` with the
     flight's ``[aligned_clouds]``: its settings, and a modality's anchors or pinned transform); the records in
     ``folder/alignment.json``, the folder written whole. A failed verdict raises
@@ -121,7 +119,7 @@ def align_cloud_tiles(lidar_tiles: str | Path, clouds: dict[str, str | Path], fo
     alignments = {}
     with atomic_folder(folder) as staging:
         for modality, path in clouds.items():
-            tile_las(path, staging / modality, lidar.grid.size, lidar.grid.halo, progress=None if progress is None else (
+            tile_cloud(path, staging / modality, lidar.grid.size, lidar.grid.halo, progress=None if progress is None else (
                 lambda stage, done, total, loss, modality=modality: progress(f"{modality} {stage}", done, total, loss)))
             if progress:
                 progress(f"{modality} registration", 0, 1, None)

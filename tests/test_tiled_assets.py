@@ -10,8 +10,9 @@ import shutil
 import dagster as dg
 import laspy
 import numpy as np
+import pytest
 
-from gaussianfusion_assets.assets.common import TILED_CHAIN
+from gaussianfusion_assets.assets.common import TILED_CHAIN, assets_not_made
 from gaussianfusion_assets.engine import materialize_flights
 from gaussianfusion_assets.settings import Settings
 from gaussianfusion_core.cluster import cluster
@@ -97,15 +98,17 @@ def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_
     assert (products / "labelled_tiles" / "labelled.vpc").is_file()
 
 
+@pytest.mark.parametrize("suffix", ["laz", pytest.param("ply", marks=pytest.mark.slow)])   # 38 s each
 def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_clouds_fusion_does(
-        tmp_path, flights_root):
+        tmp_path, flights_root, suffix):
     """A flight of the IGN tile's LiDAR and a thermal cloud derived from it (half its points with
-    real draped °C, moved by a known motion; ``conftest.derived_thermal_cloud``), in 25 m tiles:
+    real draped °C, moved by a known motion; ``conftest.derived_thermal_cloud``; as LAZ, and as the
+    same points written as PLY, which streams into PLY tiles), in 25 m tiles:
     ``aligned_cloud_tiles`` registers the thermal cloud onto the LiDAR (the whole clouds' transform,
     the samples holding every point) and ``fused_tiles`` carries its °C and τ, identical to
     ``fuse`` of the whole aligned clouds, and ``labelled_tiles`` carries them with the clusters."""
     from gaussianfusion_core.integrate import align_sensor_clouds, read_sensor_clouds
-    from gaussianfusion_core.io import read_las, write_las
+    from gaussianfusion_core.io import read_las, write_las, write_ply
     from gaussianfusion_core.tiled_transfer import load_alignments
     from tests.conftest import derived_thermal_cloud
     from tests.test_tiled_transfer import known_motion
@@ -114,7 +117,9 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
     folder.mkdir()
     shutil.copy(flights_root / IGN / LAZ, folder / LAZ)
     derived_thermal_cloud(folder / "thermal.laz", known_motion(read_cloud(folder / LAZ)))
-    (folder / "flight.toml").write_text(f'[inputs.lidar]\ncloud = "{LAZ}"\n[inputs.thermal]\ncloud = "thermal.laz"\n'
+    if suffix == "ply":
+        write_ply(read_cloud(folder / "thermal.laz"), folder / "thermal.ply")
+    (folder / "flight.toml").write_text(f'[inputs.lidar]\ncloud = "{LAZ}"\n[inputs.thermal]\ncloud = "thermal.{suffix}"\n'
                                         '[sensor_clouds]\nlidar_classes = []\n'
                                         '[tiles]\nsize = 25.0\nencoders = ["geometric"]\nclusterers = ["kmeans"]\n')
     settings = settings_for(tmp_path, flights_root)
@@ -143,11 +148,12 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
     np.testing.assert_array_equal(temperature[np.argsort(numbers)], whole.attrs["temperature"])
 
 
-def test_a_tiled_flight_whose_second_cloud_comes_as_images_or_ply_does_not_make_the_tiled_fusion_and_says_why(
+def test_a_tiled_flight_whose_second_cloud_comes_as_images_does_not_make_the_tiled_fusion_and_says_why(
         flights_root):
-    """A cloud reconstructed from images is made whole, and a PLY cloud is not streamed: neither
-    ``aligned_cloud_tiles`` nor ``fused_tiles`` is made (the rest of the tiled group is), with the
-    lines the materialize reports; a flight with no second cloud makes no ``aligned_cloud_tiles``."""
+    """A cloud reconstructed from images is made whole: neither ``aligned_cloud_tiles`` nor
+    ``fused_tiles`` is made (the rest of the tiled group is), with the line the materialize
+    reports, while a PLY cloud streams into tiles; a flight with no second cloud makes no
+    ``aligned_cloud_tiles``."""
     from dataclasses import replace
 
     from gaussianfusion_assets.assets.common import assets_not_made
@@ -157,13 +163,13 @@ def test_a_tiled_flight_whose_second_cloud_comes_as_images_or_ply_does_not_make_
     assert assets_not_made(manifest)["aligned_cloud_tiles"] == "the flight has no cloud besides the LiDAR's"
     photos = replace(manifest, inputs={**manifest.inputs, "rgb": replace(manifest.inputs["rgb"], images="photos")})
     ply = replace(manifest, inputs={**manifest.inputs, "rgb": replace(manifest.inputs["rgb"], cloud="rgb.ply")})
-    for flight, line in ((photos, "the rgb cloud is reconstructed from images whole (sensor_clouds): fused_cloud fuses it"),
-                         (ply, "the rgb cloud is not LAS/LAZ, which the tiles stream: fused_cloud fuses it")):
-        not_made = assets_not_made(flight)
-        assert not_made["fused_tiles"] == not_made["aligned_cloud_tiles"] == line
-        assert "lidar_tiles" not in not_made and "prepared_tiles" not in not_made
-        assert not_made["labelled_tiles"] == "no tiled fused cloud to label (fused_tiles is not made)"
-        assert not_made["tiled_splats"] == "no tiled fused cloud to make splats of (fused_tiles is not made)"
+    assert not {"fused_tiles", "aligned_cloud_tiles"} & set(assets_not_made(ply))
+    not_made = assets_not_made(photos)
+    assert not_made["fused_tiles"] == not_made["aligned_cloud_tiles"] == \
+        "the rgb cloud is reconstructed from images whole (sensor_clouds): fused_cloud fuses it"
+    assert "lidar_tiles" not in not_made and "prepared_tiles" not in not_made
+    assert not_made["labelled_tiles"] == "no tiled fused cloud to label (fused_tiles is not made)"
+    assert not_made["tiled_splats"] == "no tiled fused cloud to make splats of (fused_tiles is not made)"
 
 
 def test_a_tiled_stage_that_fails_names_the_tile_leaves_no_product_and_keeps_the_earlier_ones(tmp_path, flights_root):
@@ -237,3 +243,43 @@ def test_a_tiled_flight_trains_a_learned_encoder_on_its_tiles_and_clusters_its_e
     not_made = assets_not_made(photos)
     assert {asset: not_made.get(asset) for asset in learned} \
         == {asset: "no tiled fused cloud to train pointnet on (fused_tiles is not made)" for asset in learned}
+
+
+def test_a_tiled_flight_with_a_previous_epoch_makes_the_change_groups_m3c2_tile_by_tile(tmp_path, flights_root):
+    """The Autzen BMX track's two real epochs (2023 against 2010) in 8 m tiles with 20 m halos and its
+    manifest's scales (0: from the 2010 spacing): ``tiled_change_distances`` holds the core points of
+    ``change_distances`` (``integrate.change_against_previous_epoch`` of the epochs read whole) with
+    the same M3C2 fields; a rerun recomputes nothing; IGN, without a previous epoch, makes neither."""
+    from scipy.spatial import cKDTree
+
+    from gaussianfusion_core.compare import M3C2_FIELDS
+    from gaussianfusion_core.integrate import change_against_previous_epoch
+    from gaussianfusion_core.tiled_change import load_tiled_change
+
+    manifest = flights_root / "autzen-bmx" / "flight.toml"
+    manifest.write_text(manifest.read_text() + '\n[tiles]\nsize = 8.0\nhalo = 20.0\nencoders = ["raw"]\n'
+                                                'clusterers = ["kmeans"]\n')
+    settings = settings_for(tmp_path, flights_root)
+    chain = ("lidar_tiles", "previous_epoch_tiles", "tiled_change_distances")
+    with dg.DagsterInstance.ephemeral() as instance:
+        first = {o.asset: o for o in materialize_flights(instance, settings, ["autzen-bmx"], ["tiled"])}
+        assert {asset: first[asset].status for asset in chain} == dict.fromkeys(chain, "materialized"), \
+            [o.error for o in first.values() if o.error]
+        again = materialize_flights(instance, settings, ["autzen-bmx"], ["tiled"])
+        assert {o.status for o in again} <= {"up to date", "not made"}
+    products = settings.products_root / "autzen-bmx"
+    flight = load_manifest(flights_root / "autzen-bmx")
+    whole = change_against_previous_epoch(flight, {"lidar": read_cloud(flight.inputs["lidar"].cloud)},
+                                          flight.params("change_distances"))
+    change, tiled, _ = load_tiled_change(products / "tiled_change_distances")
+    assert len(change.tiles) >= 12 and change.points == len(whole) > 300 and change.spacing > 0
+    offset, nearest = cKDTree(whole.xyz).query(tiled.xyz_relative_to(whole.origin))
+    assert offset.max() <= 0.005 * np.sqrt(3) + 1e-9   # the LAZ's 1 cm
+    np.testing.assert_array_equal(np.sort(nearest), np.arange(len(whole)))   # each core point once
+    for name in M3C2_FIELDS:
+        np.testing.assert_allclose(tiled.attrs[name], whole.attrs[name][nearest], rtol=0, atol=1e-9, equal_nan=True,
+                                   err_msg=name)
+    assert (products / "tiled_change_distances" / "change.vpc").is_file()
+    assert (products / "tiled_change_distances" / "plan_view.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    not_made = assets_not_made(load_manifest(tiled_flights(flights_root, "size = 25.0") / IGN))
+    assert not_made["previous_epoch_tiles"] == not_made["tiled_change_distances"] == "[inputs.lidar] has no previous_epoch"

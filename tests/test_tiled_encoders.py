@@ -93,6 +93,7 @@ def test_a_learned_embedding_tile_by_tile_is_the_whole_clouds_under_the_local_to
     assert (expected.std(axis=0) > 1e-3).all()   # every column varies: the comparison is not of zeros
 
 
+@pytest.mark.slow   # 13 s: the default suite keeps under its 10 minutes
 def test_hybrid_geometric_tile_by_tile_puts_the_flights_descriptors_beside_the_learned_features(tmp_path):
     """``hybrid_geometric`` on 25 m tiles with the ground's 31 m reach as halo: its learned group
     scaled by ``learned_weight`` and the geometric descriptors beside, as the whole cloud's."""
@@ -149,6 +150,7 @@ def test_embedding_only_some_points_gives_their_rows_of_the_whole_embedding(fuse
     np.testing.assert_allclose(training.embed_points(trained, cloud, tokens, at=chosen), every[chosen], rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow   # 14 s
 def test_the_embed_command_trains_on_tiles_embeds_them_and_loads_its_weights_again(tmp_path, fused, capsys):
     """``gaussianfusion embed TILES --encoder pointnet --fused FUSED --steps 5 --patch-points 64 -o
     OUT --json``: the model trained on the sample (every tile here) is ``train_on_tiles``' byte for

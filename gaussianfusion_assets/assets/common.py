@@ -39,7 +39,7 @@ INPUTS_SOURCE = "flight_inputs"
 TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "fused_tiles", "tiled_splats", "prepared_tiles",
                *(f"tiled_encoder_{name}" for name in LEARNED), *(f"tiled_embeddings_{encoder}" for encoder in ENCODERS),
                *(f"tiled_clusters_{encoder}_{method}" for encoder in ENCODERS for method in CLUSTERERS),
-               "labelled_tiles")
+               "labelled_tiles", "previous_epoch_tiles", "tiled_change_distances")
 #: Bumped with issue 9 (DJI radiometry through DJI's SDK) from sensor_clouds down; with issue 10
 #: (learned encoders) the clustering products gained the stage timings and the encoder registry;
 #: then the encoders' faster layers (encoder 2) and the clusterers' own parameter tables and PCA
@@ -58,7 +58,7 @@ TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "fused_tiles", "tiled_splat
 #: views from one exact neighbour graph (projections 5). Issue 14: the tiled group's assets (1), fused_tiles among them;
 #: then a second cloud's transfer tile by tile (fused_tiles 2), and the plan views' sample in the file's order
 #: (lidar_tiles 2, tiled_clusters 2); the learned encoders tile by tile (tiled_encoder_*, their
-#: tiled_embeddings_* and tiled_clusters_*: 1).
+#: tiled_embeddings_* and tiled_clusters_*: 1); M3C2 tile by tile (previous_epoch_tiles, tiled_change_distances: 1).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
@@ -125,8 +125,8 @@ def observed_versions(flights_root: str | Path, flight_id: str) -> dict[str, str
 def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
     """The assets a flight does not make, each with why (one line): the chains of the learned
     encoders its ``[encoders] enabled`` does not name (seven encoders' chains are 42 steps of a
-    flight's 67), the tiled group when its ``[tiles] size`` is 0 (and its fusion when the flight has a
-    cloud besides the LiDAR's, or images, whose transfer per tile is not built). The materialize leaves them
+    flight's 67), the tiled group when its ``[tiles] size`` is 0 (and its fusion when the flight has
+    images, whose transfer per tile is not built; its M3C2 when the LiDAR has no previous epoch). The materialize leaves them
     out of its runs."""
     enabled = manifest.params("encoders").enabled
     not_made = {asset: f"[encoders] enabled does not name {name}"
@@ -135,6 +135,10 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
     if not tiles.size:
         not_made.update({asset: "[tiles] size is 0: the flight is not tiled" for asset in TILED_CHAIN})
         return not_made
+    lidar = manifest.inputs.get("lidar")
+    if lidar is None or lidar.previous_epoch is None:
+        not_made.update({asset: "[inputs.lidar] has no previous_epoch" for asset in ("previous_epoch_tiles",
+                                                                                     "tiled_change_distances")})
     untiled = untiled_clouds(manifest)
     if untiled:
         not_made["fused_tiles"] = f"{untiled}: fused_cloud fuses it"

@@ -8,7 +8,8 @@ normals (``prepared_tiles``), the embeddings (``tiled_embeddings_<encoder>``: th
 the LiDAR tiles, or a learned encoder's of the fused tiles, trained once on a seeded sample of
 them by ``tiled_encoder_<encoder>``) and their clusters (``tiled_clusters_<encoder>_<clusterer>``, fitted once on the flight-level
 seeded sample a whole cloud's clustering draws), and the fused cloud with every clustering's
-labels (``labelled_tiles``). Each product is a folder of one file per tile and an index
+labels (``labelled_tiles``); and the M3C2 distances of the LiDAR against its previous epoch
+(``tiled_change_distances``, over ``previous_epoch_tiles``: that epoch cut as the LiDAR is). Each product is a folder of one file per tile and an index
 (``ProductFolder``), written whole and never held in memory whole. A flight makes them when its
 ``[tiles] size`` > 0 (``common.assets_not_made``).
 """
@@ -37,14 +38,17 @@ from gaussianfusion_assets.assets.encoders import report_training
 from gaussianfusion_assets.io_manager import ProductFolder, ProductsIOManager
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, TileWorkers
 from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.compare import M3C2Params
 from gaussianfusion_core.cluster import CLUSTERERS, metric_names
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.encoders import ENCODERS, LEARNED
 from gaussianfusion_core.flight import FlightManifest
 from gaussianfusion_core.figures import MAX_PLOTTED_POINTS, plan_view_png
-from gaussianfusion_core.io.las_tiles import tile_las
+from gaussianfusion_core.io import tile_cloud
+from gaussianfusion_core.io.las_tiles import load_tiled
 from gaussianfusion_core.integrate import raster_sources
 from gaussianfusion_core.splat.tiled import splat_tiles
+from gaussianfusion_core.tiled_change import change_tiles
 from gaussianfusion_core.tiled_encoders import TRAINING_RECORD, TiledTraining, embed_learned_tiles, train_on_tiles
 from gaussianfusion_core.tiled_transfer import align_cloud_tiles, placed_clouds, second_clouds
 from gaussianfusion_core.tiled_stages import (
@@ -109,7 +113,7 @@ def lidar_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlf
         if lidar is None or lidar.cloud is None:
             raise InputError(step.manifest.path, "[tiles] size > 0 tiles the LiDAR cloud, and [inputs.lidar] has no cloud")
         halo = params.halo or step.manifest.params("embeddings").ground_reach
-        tiled = tile_las(lidar.cloud, step.made, params.size, halo, progress=log_progress(context, "lidar_tiles"))
+        tiled = tile_cloud(lidar.cloud, step.made, params.size, halo, progress=log_progress(context, "lidar_tiles"))
         shown = tiled_sample(step.made, MAX_PLOTTED_POINTS)
     figure = sample_plan_view(step, shown, f"{len(tiled.tiles)} tiles of {params.size:g}")
     report(context, mlflow, step.manifest, "tiles", step.started,
@@ -140,7 +144,7 @@ def prepared_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["aligned_cloud_tiles"],
     deps=[INPUTS_SOURCE, params_source_name("aligned_clouds")], ins=TILES_IN,
-    description="Each second cloud of the flight (an RGB or thermal cloud, LAS/LAZ) cut into tiles of the LiDAR's "
+    description="Each second cloud of the flight (an RGB or thermal cloud, LAS/LAZ or PLY) cut into tiles of the LiDAR's "
                 "size and halo (<modality>/tile_<n>.laz, tiles.json) and registered onto the LiDAR ([aligned_clouds]) "
                 "on a seeded sample of each ([tiles] registration_sample points): alignment.json (each one's "
                 "verdict, 4 × 4 transform onto the LiDAR and diagnostics). A failed registration fails the asset; "
@@ -340,4 +344,57 @@ def labelled_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, 
     report(context, mlflow, step.manifest, "clusters", step.started,
            {"points": labels.points, "tiles": len(labels.tiles), "labellings": len(labels.names)},
            extra_metadata={"fields": ", ".join(labels.names)})
+    return ProductFolder(step.made)
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["previous_epoch_tiles"],
+    deps=[INPUTS_SOURCE, params_source_name("tiles")], ins=TILES_IN,
+    description="The LiDAR's previous epoch ([inputs.lidar] previous_epoch) as it is, cut as lidar_tiles cuts the "
+                "LiDAR (its [tiles] size and halo, its own grid): tile_<n>.laz with tile_<n>.points.npy, tiles.json "
+                "and plan_view.png; not made for a LiDAR without a previous epoch.",
+)
+def previous_epoch_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                         io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path) -> ProductFolder:
+    with tiled_step(context, flights, io_manager) as step:
+        halo = load_tiled(lidar_tiles).grid.halo
+        tiled = tile_cloud(step.manifest.inputs["lidar"].previous_epoch, step.made, step.manifest.params("tiles").size,
+                         halo, progress=log_progress(context, "previous_epoch_tiles"))
+        shown = tiled_sample(step.made, MAX_PLOTTED_POINTS)
+    figure = sample_plan_view(step, shown, f"the previous epoch in {len(tiled.tiles)} tiles")
+    report(context, mlflow, step.manifest, "tiles", step.started,
+           {"points": tiled.points, "tiles": len(tiled.tiles), "halo": halo},
+           artifacts={"previous_epoch_tiles_plan_view.png": figure})
+    return ProductFolder(step.made)
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["tiled_change_distances"],
+    deps=[params_source_name("change_distances")],
+    ins={**TILES_IN, "previous_epoch_tiles": dg.AssetIn(metadata=FOLDER)},
+    description="change_distances tile by tile: M3C2 of the LiDAR against its previous epoch ([change_distances] "
+                "scales, 0 from the previous epoch's spacing) at that epoch's voxels of the cylinder radius, each "
+                "previous tile with its halo against the LiDAR points near it: change_<tile>.laz (the core points "
+                "with distance, uncertainty, significant, std_dev1/2, count1/2, normal_x/y/z), tiles.json, "
+                "change.json (scales, reach, counts), change.vpc and plan_view.png (the distances of a sample). "
+                "A halo narrower than M3C2 reaches fails it in one line.",
+)
+def tiled_change_distances(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                           tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path,
+                           previous_epoch_tiles: Path) -> ProductFolder:
+    with tiled_step(context, flights, io_manager, tiles) as step:
+        params = step.manifest.params("change_distances")
+        scales = M3C2Params(params.normal_radius or None, params.cylinder_radius or None,
+                            params.cylinder_halflength or None, params.registration_error)
+        change = change_tiles(previous_epoch_tiles, lidar_tiles, step.made, scales, step.executor,
+                              log_progress(context, "tiled_change_distances"))
+        shown = tiled_sample(step.made, MAX_PLOTTED_POINTS, executor=step.executor)
+    figure = sample_plan_view(step, shown, "M3C2 distance against the previous epoch", ["distance"])
+    report(context, mlflow, step.manifest, "change_distances", step.started,
+           {"core_points": change.points, "tiles": len(change.tiles), "significant_points": change.significant,
+            "undefined_points": change.undefined, "mean_distance": change.mean_distance,
+            "mean_uncertainty": change.mean_uncertainty, "reach": change.reach},
+           artifacts={"tiled_change_distances_plan_view.png": figure},
+           extra_metadata={"scales": f"normal radius {change.normal_radius:.4g}, cylinder radius "
+                                     f"{change.cylinder_radius:.4g}, half-length {change.cylinder_halflength:.4g}"})
     return ProductFolder(step.made)

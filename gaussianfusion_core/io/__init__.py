@@ -12,7 +12,7 @@ from gaussianfusion_core.io.raster import Raster, raster_crs, read_raster
 
 CLOUD_SUFFIXES = {".las": "las", ".laz": "las", ".ply": "ply"}
 
-__all__ = ["read_cloud", "write_cloud", "read_las", "write_las", "read_ply", "write_ply",
+__all__ = ["read_cloud", "write_cloud", "tile_cloud", "read_las", "write_las", "read_ply", "write_ply",
            "Raster", "raster_crs", "read_raster", "CLOUD_SUFFIXES"]
 
 
@@ -23,6 +23,20 @@ def read_cloud(path: str | Path) -> PointCloud:
     if kind is None:
         raise InputError(path, f"unknown cloud format {path.suffix!r} (expected .las, .laz or .ply)")
     return read_las(path) if kind == "las" else read_ply(path)
+
+
+def tile_cloud(path: str | Path, folder: str | Path, size: float, halo: float, progress=None):
+    """Cut a LAS, LAZ or PLY file of any size into tiles with halos as it streams
+    (``las_tiles.tile_las``, ``ply_tiles.tile_ply``); the ``las_tiles.TiledFile`` index, which
+    ``las_tiles.read_tile`` reads either kind of tile by."""
+    from gaussianfusion_core.io.las_tiles import tile_las
+    from gaussianfusion_core.io.ply_tiles import tile_ply
+
+    path = Path(path)
+    kind = CLOUD_SUFFIXES.get(path.suffix.lower())
+    if kind is None:
+        raise InputError(path, f"unknown cloud format {path.suffix!r} (expected .las, .laz or .ply)")
+    return (tile_las if kind == "las" else tile_ply)(path, folder, size, halo, progress=progress)
 
 
 def write_cloud(cloud: PointCloud, path: str | Path, *, las14: bool = False) -> Path:

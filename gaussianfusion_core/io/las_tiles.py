@@ -36,6 +36,7 @@ from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.atomic import atomic_folder
 from gaussianfusion_core.io.las import LAS_READ_ERRORS, checked_header, colour_depth_of, colour_maximum, read_las
+from gaussianfusion_core.io.ply import read_ply
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.tiles import TileGrid
 
@@ -111,11 +112,9 @@ def tile_las(path: str | Path, folder: str | Path, size: float, halo: float, chu
 
 def _write_tiles(path: Path, staging: Path, size: float, halo: float, chunk_points: int,
                  progress: Progress | None) -> TiledFile:
-    """Two passes, memory bounded by a chunk and a tile: each chunk's records of every tile it
-    touches are appended, raw, to that tile's bucket file (and their numbers in the source to
-    another); then each bucket becomes the tile's LAZ (and its numbers, an NPY)."""
-    buckets = staging / ".buckets"
-    buckets.mkdir()
+    """Two passes, memory bounded by a chunk and a tile: each chunk's records go to the buckets of
+    the tiles they touch (``TileBuckets``); then each bucket becomes the tile's LAZ (and its
+    numbers, an NPY)."""
     with laspy.open(path) as reader:
         header = reader.header
         origin = np.floor(header.mins) if header.point_count else np.zeros(3)
@@ -123,59 +122,94 @@ def _write_tiles(path: Path, staging: Path, size: float, halo: float, chunk_poin
         grid = TileGrid.covering(np.array([header.mins[:2] - origin[:2] - count, header.maxs[:2] - origin[:2] + count]),
                                  size, halo)
         shift = header.offsets - origin
-        points, interior = np.zeros(grid.count, np.int64), np.zeros(grid.count, np.int64)
-        low, high, total = np.full(3, np.inf), np.full(3, -np.inf), np.zeros(3)
-        read, colours, dtype = 0, 0, None
+        buckets = TileBuckets(staging, grid)
+        colours, dtype = 0, None
         for chunk in _chunks(reader, path, chunk_points):
             xyz = np.empty((len(chunk), 3))
             for axis, name in enumerate(("X", "Y", "Z")):   # as read_las places them
                 np.multiply(chunk.array[name], header.scales[axis], out=xyz[:, axis])
                 xyz[:, axis] += shift[axis]
-            if len(chunk):
-                low, high = np.minimum(low, xyz.min(axis=0)), np.maximum(high, xyz.max(axis=0))
-                total += xyz.sum(axis=0)
-            xy = xyz[:, :2]
-            own = grid.tile_of(xy)
-            if (own < 0).any():
-                raise InputError(path, f"{int((own < 0).sum())} points lie outside the bounds its header "
-                                       "declares (a corrupt header)")
-            touched = tiles_within_reach(grid, np.unique(own))
-            for tile, indices in zip(touched, grid.around_each(touched, xy)):
-                if len(indices):
-                    with open(buckets / f"{tile}.records", "ab") as bucket:
-                        bucket.write(chunk.array[indices].tobytes())
-                    with open(buckets / f"{tile}.numbers", "ab") as numbers:
-                        numbers.write((indices + read).astype(np.int64).tobytes())
-                    points[tile] += len(indices)
-                    interior[tile] += int(np.count_nonzero(own[indices] == tile))
-            read += len(chunk)
+            outside = buckets.add(chunk.array, xyz)
+            if outside:
+                raise InputError(path, f"{outside} points lie outside the bounds its header declares (a corrupt header)")
             dtype = chunk.array.dtype
             colours = max(colours, colour_maximum(chunk, header.point_format.dimension_names))
             if progress:
-                progress("tiling", read, header.point_count, None)
-    if read != header.point_count:
-        raise InputError(path, f"truncated: the header declares {header.point_count} points, the file holds {read}")
-    made = np.flatnonzero(points)
-    for done, tile in enumerate(made.tolist(), 1):
-        bucket = buckets / f"{tile}.records"
-        records = laspy.ScaleAwarePointRecord(np.fromfile(bucket, dtype=dtype), header.point_format,
-                                              header.scales, header.offsets)
+                progress("tiling", buckets.read, header.point_count, None)
+    if buckets.read != header.point_count:
+        raise InputError(path, f"truncated: the header declares {header.point_count} points, the file holds "
+                               f"{buckets.read}")
+    made = buckets.tiles()
+    for done, tile in enumerate(made, 1):
+        raw, numbers = buckets.take(tile, dtype)
+        records = laspy.ScaleAwarePointRecord(raw, header.point_format, header.scales, header.offsets)
         with laspy.open(staging / f"tile_{tile}.laz", mode="w", header=_tile_header(header, grid, tile),
                         do_compress=True) as writer:
             writer.write_points(records)
-        bucket.unlink()
-        numbers = buckets / f"{tile}.numbers"
-        np.save(staging / f"tile_{tile}.points.npy", np.fromfile(numbers, dtype=np.int64))
-        numbers.unlink()
+        np.save(staging / f"tile_{tile}.points.npy", numbers)
         if progress:
             progress("writing tiles", done, len(made), None)
-    buckets.rmdir()
-    entries = tuple(TileFile(tile, f"tile_{tile}.laz", int(points[tile]), int(interior[tile])) for tile in made.tolist())
-    if not read:
-        low, high = np.zeros(3), np.zeros(3)
-    mean = total / max(read, 1)
-    return TiledFile(str(path), int(header.point_count), tuple(float(v) for v in origin), colour_depth_of(colours),
-                     *(tuple(float(v) for v in values) for values in (low, high, mean)), grid, entries)
+    return buckets.tiled(str(path), origin, colour_depth_of(colours), "laz")
+
+
+class TileBuckets:
+    """A file's points on their way into tiles: each chunk's records of every tile it touches
+    (halos included) appended, raw, to that tile's bucket file under ``staging``, and their
+    numbers in the source to another; with what the index records of them (each tile's points and
+    own points, the lowest, highest and summed x, y, z in the whole file's frame, the points read)."""
+
+    def __init__(self, staging: Path, grid: TileGrid):
+        self.folder = staging / ".buckets"
+        self.folder.mkdir()
+        self.grid = grid
+        self.points, self.interior = np.zeros(grid.count, np.int64), np.zeros(grid.count, np.int64)
+        self.low, self.high, self.total = np.full(3, np.inf), np.full(3, -np.inf), np.zeros(3)
+        self.read = 0
+
+    def add(self, records: np.ndarray, xyz: np.ndarray) -> int:
+        """The next chunk: ``records`` (n,) structured, as they are in the source, and their x, y, z
+        (n, 3) in the whole file's frame; returns how many lie outside the grid (then none is added)."""
+        own = self.grid.tile_of(xyz[:, :2])
+        if (own < 0).any():
+            return int((own < 0).sum())
+        if len(records):
+            self.low, self.high = np.minimum(self.low, xyz.min(axis=0)), np.maximum(self.high, xyz.max(axis=0))
+            self.total += xyz.sum(axis=0)
+        touched = tiles_within_reach(self.grid, np.unique(own))
+        for tile, indices in zip(touched, self.grid.around_each(touched, xyz[:, :2])):
+            if len(indices):
+                with open(self.folder / f"{tile}.records", "ab") as bucket:
+                    bucket.write(records[indices].tobytes())
+                with open(self.folder / f"{tile}.numbers", "ab") as numbers:
+                    numbers.write((indices + self.read).astype(np.int64).tobytes())
+                self.points[tile] += len(indices)
+                self.interior[tile] += int(np.count_nonzero(own[indices] == tile))
+        self.read += len(records)
+        return 0
+
+    def tiles(self) -> list[int]:
+        """The tiles that hold points, in tile order."""
+        return np.flatnonzero(self.points).tolist()
+
+    def take(self, tile: int, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
+        """A tile's records (as ``dtype``) and their numbers in the source (int64, ascending); its
+        buckets are removed."""
+        records, numbers = self.folder / f"{tile}.records", self.folder / f"{tile}.numbers"
+        taken = np.fromfile(records, dtype=dtype), np.fromfile(numbers, dtype=np.int64)
+        records.unlink()
+        numbers.unlink()
+        return taken
+
+    def tiled(self, source: str, origin: np.ndarray, colour_depth: int, suffix: str) -> TiledFile:
+        """The index of the tiles taken (``tile_<n>.<suffix>``), once every bucket is; the bucket
+        folder is removed."""
+        self.folder.rmdir()
+        entries = tuple(TileFile(tile, f"tile_{tile}.{suffix}", int(self.points[tile]), int(self.interior[tile]))
+                        for tile in self.tiles())
+        low, high = (self.low, self.high) if self.read else (np.zeros(3), np.zeros(3))
+        mean = self.total / max(self.read, 1)
+        return TiledFile(source, self.read, tuple(float(v) for v in origin), colour_depth,
+                         *(tuple(float(v) for v in values) for values in (low, high, mean)), self.grid, entries)
 
 
 def tiles_within_reach(grid: TileGrid, tiles: np.ndarray) -> list[int]:
@@ -242,7 +276,8 @@ def read_tile(folder: str | Path, tiled: TiledFile, tile: int) -> Tile:
     entry = next((entry for entry in tiled.tiles if entry.tile == tile), None)
     if entry is None:
         raise InputError(Path(folder) / INDEX_NAME, f"tile {tile} holds no points")
-    cloud = read_las(Path(folder) / entry.path, origin=np.array(tiled.origin), colour_depth=tiled.colour_depth)
+    cloud = read_ply(Path(folder) / entry.path, origin=np.array(tiled.origin)) if entry.path.endswith(".ply") else \
+        read_las(Path(folder) / entry.path, origin=np.array(tiled.origin), colour_depth=tiled.colour_depth)
     numbers = np.load(Path(folder) / entry.numbers_path)
     if len(numbers) != len(cloud):
         raise InputError(Path(folder) / entry.numbers_path, f"{len(numbers)} point numbers for {len(cloud)} points")

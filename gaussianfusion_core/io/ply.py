@@ -19,7 +19,7 @@ mode applies) a global shift for such files; the shift is lossless.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Iterator, Sequence
 
 import numpy as np
 
@@ -61,21 +61,28 @@ def property_name(field: str) -> str:
     return field if field in STANDARD_NAMES else SCALAR_PREFIX + field
 
 
-def read_ply(path: str | Path) -> PointCloud:
-    """Read the vertex element of a PLY file into a cloud."""
+def read_ply(path: str | Path, origin: np.ndarray | None = None) -> PointCloud:
+    """Read the vertex element of a PLY file into a cloud, in the frame of ``origin`` (3,) when
+    given (a tile of a larger file, ``io.ply_tiles``), else of the floor of its lowest corner."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "file not found")
     with path.open("rb") as handle:
         file_format, elements = _read_header(handle, path)
         vertices = _read_vertices(handle, path, file_format, elements)
+    return ply_cloud(vertices, path, origin)
+
+
+def ply_cloud(vertices: np.ndarray, path: Path, origin: np.ndarray | None = None) -> PointCloud:
+    """PLY vertex records (N,) structured as a cloud (``read_ply``'s names and units)."""
     names = vertices.dtype.names
     if not {"x", "y", "z"} <= set(names):
         raise InputError(path, "PLY vertices have no x/y/z properties")
     absolute = np.column_stack([vertices[axis].astype(np.float64) for axis in "xyz"])
     if len(absolute) and not np.isfinite(absolute).all():
         raise InputError(path, "coordinates contain NaN or infinity")
-    origin = np.floor(absolute.min(axis=0)) if len(absolute) else np.zeros(3)
+    if origin is None:
+        origin = np.floor(absolute.min(axis=0)) if len(absolute) else np.zeros(3)
     fields = {name: field_name(name, set(names)) for name in names if name not in ("x", "y", "z")}
     attrs: dict[str, np.ndarray] = {}
     for name in names:
@@ -120,18 +127,61 @@ def write_ply(cloud: PointCloud, path: str | Path, *, binary: bool = True) -> Pa
     vertices = np.empty(len(cloud), dtype=dtype)
     for name, values in columns:
         vertices[name] = values
-    header = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0",
-              "comment written by GaussianFusion", f"element vertex {len(cloud)}"]
-    header += [f"property {NUMPY_TO_PLY[dtype[name].str[1:]]} {name}" for name in dtype.names]
-    header.append("end_header")
     with atomic_path(path) as temporary, temporary.open("wb") as handle:
-        handle.write(("\n".join(header) + "\n").encode("ascii"))
+        handle.write(vertex_header(dtype, len(cloud), ["written by GaussianFusion"], binary))
         if binary:
             handle.write(vertices.tobytes())
         else:
             formats = ["%.17g" if dtype[name].kind == "f" else "%d" for name in dtype.names]
             np.savetxt(handle, vertices, fmt=formats)
     return path
+
+
+def vertex_chunks(path: str | Path, chunk_points: int) -> Iterator[np.ndarray]:
+    """A PLY file's vertex records, ``chunk_points`` at a time, never all in memory: binary ones
+    memory-mapped, ASCII ones parsed a chunk of rows at a time (as ``read_ply`` types them)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "file not found")
+    with path.open("rb") as handle:
+        file_format, elements = _read_header(handle, path)
+        byte_order = FORMATS[file_format]
+        for element in elements:
+            if any(prop[1] == "list" for prop in element["properties"]):
+                raise InputError(path, f"PLY element {element['name']!r} with lists "
+                                       f"{'is the vertices' if element['name'] == 'vertex' else 'precedes the vertices'}")
+            dtype = np.dtype([(prop[0], (byte_order or "<") + prop[1]) for prop in element["properties"]])
+            if element["name"] != "vertex":
+                _skip_block(handle, path, dtype, element["count"], byte_order)
+                continue
+            if byte_order is None:
+                for start in range(0, element["count"], chunk_points):
+                    yield _read_block(handle, path, dtype, min(chunk_points, element["count"] - start), None)
+                return
+            offset = handle.tell()
+            if offset + dtype.itemsize * element["count"] > path.stat().st_size:
+                raise InputError(path, f"truncated: expected {element['count']} vertices of {dtype.itemsize} bytes")
+            mapped = np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=(element["count"],)) \
+                if element["count"] else np.zeros(0, dtype=dtype)
+            for start in range(0, element["count"], chunk_points):
+                yield np.array(mapped[start:start + chunk_points])
+            return
+    raise InputError(path, "PLY file has no vertex element")
+
+
+def vertex_header(dtype: np.dtype, count: int, comments: Sequence[str] = (), binary: bool = True) -> bytes:
+    """The header of a PLY of ``count`` vertex records of ``dtype`` (its property types and, when
+    ``binary``, its byte order), with ``comments``."""
+    order = "ascii" if not binary else "binary_big_endian" if dtype[0].byteorder == ">" else "binary_little_endian"
+    lines = ["ply", f"format {order} 1.0", *(f"comment {comment}" for comment in comments), f"element vertex {count}",
+             *(f"property {NUMPY_TO_PLY[dtype[name].str[1:]]} {name}" for name in dtype.names), "end_header"]
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
+def _skip_block(handle: BinaryIO, path: Path, dtype: np.dtype, count: int, byte_order) -> None:
+    """Past an element's records, read in chunks."""
+    for start in range(0, count, 1_000_000):
+        _read_block(handle, path, dtype, min(1_000_000, count - start), byte_order)
 
 
 def _read_header(handle: BinaryIO, path: Path) -> tuple[str, list[dict[str, Any]]]:
