@@ -142,6 +142,14 @@ class ChangeDistancesParams(Constrained):
     constraints: ClassVar[dict] = {name: Between(float, 0.0) for name in (
         "normal_radius", "cylinder_radius", "cylinder_halflength", "registration_error", "tile_size")}
 
+    @property
+    def scales(self):
+        """The ``compare.M3C2Params`` of these settings, a 0 scale as None (from the spacing)."""
+        from gaussianfusion_core.compare import M3C2Params
+
+        return M3C2Params(self.normal_radius or None, self.cylinder_radius or None, self.cylinder_halflength or None,
+                          self.registration_error)
+
 
 def _learned_encoders() -> tuple[str, ...]:
     """The registry's learned encoders (its import loads torch: asked only when a manifest names one)."""

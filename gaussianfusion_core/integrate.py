@@ -20,7 +20,7 @@ from typing import Sequence
 import numpy as np
 
 from gaussianfusion_core.cloud import PointCloud, in_common_crs
-from gaussianfusion_core.compare import M3C2Params, default_core_points, m3c2, tiled_m3c2
+from gaussianfusion_core.compare import default_core_points, m3c2, tiled_m3c2
 from gaussianfusion_core.errors import GaussianFusionError, InputError
 from gaussianfusion_core.flight import (
     AlignedCloudsParams,
@@ -142,9 +142,7 @@ def change_against_previous_epoch(
         return None
     previous = read_cloud(spec.previous_epoch)
     current = clouds["lidar"]
-    scales = M3C2Params(params.normal_radius or None, params.cylinder_radius or None,
-                        params.cylinder_halflength or None, params.registration_error)
-    resolved = scales.resolved(estimate_spacing(previous))
+    resolved = params.scales.resolved(estimate_spacing(previous))
     core = default_core_points(previous, resolved)
     if params.tile_size > 0:
         return tiled_m3c2(previous, current, core, resolved, params.tile_size, tile_executor, progress)

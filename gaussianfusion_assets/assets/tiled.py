@@ -38,7 +38,6 @@ from gaussianfusion_assets.assets.encoders import report_training
 from gaussianfusion_assets.io_manager import ProductFolder, ProductsIOManager
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, TileWorkers
 from gaussianfusion_core.cloud import PointCloud
-from gaussianfusion_core.compare import M3C2Params
 from gaussianfusion_core.cluster import CLUSTERERS, metric_names
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.encoders import ENCODERS, LEARNED
@@ -383,10 +382,8 @@ def tiled_change_distances(context: dg.AssetExecutionContext, flights: FlightsRe
                            tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path,
                            previous_epoch_tiles: Path) -> ProductFolder:
     with tiled_step(context, flights, io_manager, tiles) as step:
-        params = step.manifest.params("change_distances")
-        scales = M3C2Params(params.normal_radius or None, params.cylinder_radius or None,
-                            params.cylinder_halflength or None, params.registration_error)
-        change = change_tiles(previous_epoch_tiles, lidar_tiles, step.made, scales, step.executor,
+        change = change_tiles(previous_epoch_tiles, lidar_tiles, step.made,
+                              step.manifest.params("change_distances").scales, step.executor,
                               log_progress(context, "tiled_change_distances"))
         shown = tiled_sample(step.made, MAX_PLOTTED_POINTS, executor=step.executor)
     figure = sample_plan_view(step, shown, "M3C2 distance against the previous epoch", ["distance"])
