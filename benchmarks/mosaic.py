@@ -6,7 +6,8 @@ outliers and normals tile by tile (``tiled_stages.prepare_tiles``: 8 and 20 neig
 fused cloud tile by tile (``tiled_stages.fuse_tiles``: the mosaic's RGB and infrared orthophotos
 sampled bilinearly from each tile's window of them, PCA normals on 20 neighbours, a LAZ 1.4 per
 tile and a virtual point cloud), its Gaussian splats tile by tile (``splat.tiled.splat_tiles``: a
-3DGS PLY per tile, RGB, the defaults),
+3DGS PLY per tile, RGB, the defaults) and their orthomosaic window by window (``ortho``:
+``splat.orthomosaic.render_orthomosaic`` at one pixel per splat on average, a GeoTIFF per window),
 a learned encoder trained on a seeded sample of whole fused tiles and every point embedded on its
 tile + halo (``train`` then ``learned``: ``tiled_encoders``, pointnet with 128-point patches, see
 ``ENCODER``), a second cloud registered onto the mosaic and fused tile by tile (``align`` then ``transfer``, below), and
@@ -76,8 +77,8 @@ BLOCK = sorted((SHARED / "ign-lidarhd").glob("test_data_*_LA93_IGN69.laz"))
 #: The orthophotos of one 50 m tile of the block (its file, its bands), and that tile.
 ORTHOPHOTOS = {"rgb": ("test_data_rgb.tif", ("red", "green", "blue")), "irc": ("test_data_irc.tif", ("nir", "", ""))}
 ORTHOPHOTO_TILE = SHARED / "ign-lidarhd" / "test_data_77055_627760_LA93_IGN69.laz"
-STAGES = ("tile", "read tiles", "prepare", "fuse", "splats", "train", "learned", "align", "transfer", "descriptors",
-          "clusters", "change", "whole")
+STAGES = ("tile", "read tiles", "prepare", "fuse", "splats", "ortho", "train", "learned", "align", "transfer",
+          "descriptors", "clusters", "change", "whole")
 #: The learned encoder of the ``train`` and ``learned`` stages: patches of 128 points (the mosaic's
 #: decimated kilometre holds 0.29 points/m², so 512-point patches reach past any useful halo), the
 #: rest at its defaults, trained on the tiled groups' default sample.
@@ -250,7 +251,8 @@ def _fuse(mosaic: Path, folder: Path, executor) -> dict:
 
 
 def _splats(mosaic: Path, folder: Path, executor) -> dict:
-    """The splats of the fused cloud the fuse stage left beside the tiles (RGB, the defaults); removed after."""
+    """The splats of the fused cloud the fuse stage left beside the tiles (RGB, the defaults), kept
+    beside the tiles for the ortho stage."""
     from gaussianfusion_core.splat.tiled import splat_tiles
 
     out = _product(folder, "splats")
@@ -258,8 +260,23 @@ def _splats(mosaic: Path, folder: Path, executor) -> dict:
     made = splat_tiles(folder, _product(folder, "fused"), out, executor=executor)
     seconds = time.perf_counter() - started
     megabytes = sum(path.stat().st_size for path in out.iterdir()) / 2**20
-    shutil.rmtree(out)
     return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": made.splats, "product_mb": megabytes}
+
+
+def _ortho(mosaic: Path, folder: Path, executor) -> dict:
+    """The orthomosaic of the splats the splats stage left (the default pixel: one per splat on
+    average); removed after."""
+    from gaussianfusion_core.splat.orthomosaic import render_orthomosaic
+
+    out = _product(folder, "ortho")
+    started = time.perf_counter()
+    made = render_orthomosaic(_product(folder, "splats"), out, executor=executor)
+    seconds = time.perf_counter() - started
+    megabytes = sum(path.stat().st_size for path in out.iterdir()) / 2**20
+    shutil.rmtree(out)
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": _tiled_points(folder),
+            "product_mb": megabytes, "pixels": made.width * made.height, "covered_pixels": made.covered,
+            "gsd_m": made.gsd, "windows": len(made.tiles)}
 
 
 def second_cloud_path(mosaic: Path) -> Path:
@@ -469,9 +486,9 @@ def _product(folder: Path, name: str) -> Path:
 
 
 #: The stages over the tiles that run here or on a LocalCluster.
-TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "splats": _splats, "train": _train, "learned": _learned,
-                "align": _align, "transfer": _transfer, "descriptors": _descriptors, "clusters": _clusters,
-                "change": _change}
+TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "splats": _splats, "ortho": _ortho, "train": _train,
+                "learned": _learned, "align": _align, "transfer": _transfer, "descriptors": _descriptors,
+                "clusters": _clusters, "change": _change}
 
 
 def _in_fresh_process(name: str, mosaic: Path, folder: Path, tile: float, halo: float) -> dict:
@@ -533,9 +550,12 @@ def main() -> None:
                          "change": (f"{result['core_points']:,} core points ({result['significant']:,} significant, "
                                     f"{result['undefined']:,} undefined), spacing {result['spacing_m']:.2f} m, reach "
                                     f"{result['reach_m']:.1f} m, mean {100 * result['mean_distance_m']:.2f} cm; tiling "
-                                    f"{result['tiling_seconds']:.1f} s" if "core_points" in result else "")})
+                                    f"{result['tiling_seconds']:.1f} s" if "core_points" in result else ""),
+                         "orthomosaic": (f"{result['pixels']:,} px of {100 * result['gsd_m']:.0f} cm in "
+                                         f"{result['windows']} windows, {result['covered_pixels']:,} covered, "
+                                         f"{result['product_mb']:.0f} MB" if "pixels" in result else "")})
             print(rows[-1], flush=True)
-        for kept in ("embedding", "aligned", "fused", "model"):
+        for kept in ("embedding", "aligned", "fused", "model", "splats"):
             if _product(folder / f"tiles_{size:g}M", kept).exists():
                 shutil.rmtree(_product(folder / f"tiles_{size:g}M", kept))
         if not args.folder:

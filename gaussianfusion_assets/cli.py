@@ -255,8 +255,11 @@ def _parser() -> argparse.ArgumentParser:
     splats.set_defaults(run=_splats)
 
     render = commands.add_parser("render", help="splats (.ply/.spz) → PNG through a nadir or oblique view, or the "
-                                                "cameras of a COLMAP model")
-    render.add_argument("splats", type=Path)
+                                                "cameras of a COLMAP model; a folder of tiled splats → an "
+                                                "orthomosaic (a GeoTIFF per tile and a VRT)")
+    render.add_argument("splats", type=Path, help="a splat file, or a folder of tiled splats (the tiled_splats asset)")
+    render.add_argument("--gsd", type=float, help="for a folder: the orthomosaic's pixel size, CRS units (default: "
+                                                  "one pixel per splat on average)")
     render.add_argument("--view", help="nadir (orthographic, north up; the default), oblique (the four oblique views "
                                        "side by side) or one of oblique_000, oblique_090, oblique_180, oblique_270")
     render.add_argument("--colmap", type=Path, metavar="MODEL_DIR",
@@ -846,6 +849,25 @@ def _splats(args) -> int:
                                       f"unknown colour, drawn magenta) in {summary['seconds']:.1f} s")
 
 
+def _render_orthomosaic(args) -> int:
+    """``render`` of a folder of tiled splats: their orthomosaic, window by window in this process."""
+    from gaussianfusion_core.splat.orthomosaic import ORTHOMOSAIC_VRT, render_orthomosaic
+
+    given = [option for option, value in (("--view", args.view), ("--colmap", args.colmap), ("--image", args.image),
+                                          ("--width", args.width), ("--height", args.height)) if value is not None]
+    if given or args.mode != "alpha":
+        raise GaussianFusionError(f"{args.splats}: a folder of tiled splats is rendered straight down onto a grid "
+                                  f"(alpha compositing, --gsd); {', '.join(given) or '--mode'} does not apply")
+    started = time.perf_counter()
+    with _progress_bar("orthomosaic", enabled=not args.json) as progress:
+        made = render_orthomosaic(args.splats, args.output, args.gsd, progress=progress)
+    summary = {"gsd": made.gsd, "width": made.width, "height": made.height, "windows": len(made.tiles),
+               "covered_pixels": made.covered, "seconds": time.perf_counter() - started}
+    return _summarised(args, summary, f"{args.output / ORTHOMOSAIC_VRT}: {made.width} × {made.height} px of "
+                                      f"{made.gsd:.4g} in {len(made.tiles)} windows, {made.covered:,} pixels covered, "
+                                      f"in {summary['seconds']:.1f} s")
+
+
 def _render(args) -> int:
     from gaussianfusion_core.splat.camera import nadir_view, oblique_views
     from gaussianfusion_core.splat.files import read_splats, render_rgba, write_png
@@ -854,6 +876,10 @@ def _render(args) -> int:
 
     if args.mode not in RENDER_MODES:
         raise GaussianFusionError(f"--mode {args.mode!r}: use {' or '.join(RENDER_MODES)}")
+    if args.splats.is_dir():
+        return _render_orthomosaic(args)
+    if args.gsd is not None:
+        raise GaussianFusionError(f"{args.splats}: --gsd is for a folder of tiled splats (an orthomosaic)")
     if args.output.suffix.lower() != ".png":
         raise GaussianFusionError(f"{args.output}: renders are written as PNG; name it .png")
     splats = read_splats(args.splats)

@@ -185,6 +185,16 @@ class TilesParams(Constrained):
 
 
 @dataclass(frozen=True)
+class OrthomosaicParams(Constrained):
+    """``gsd``: the pixel size (CRS units) of the tiled splats' nadir render
+    (``splat.orthomosaic``); 0: one pixel per splat on average."""
+
+    gsd: float = 0.0
+
+    constraints: ClassVar[dict] = {"gsd": Between(float, 0.0)}
+
+
+@dataclass(frozen=True)
 class FusedCloudParams:
     """``sampling``: how raster bands are sampled onto points, ``bilinear`` or ``nearest``."""
 
@@ -267,6 +277,7 @@ STAGE_PARAMS: dict[str, type] = {
     "splats": SplatParams,
     "renders": RenderParams,
     "splats_optimised": OptimiseParams,
+    "orthomosaic": OrthomosaicParams,
 }
 TOP_LEVEL_KEYS = ("flight", "inputs", *STAGE_PARAMS)
 FLIGHT_KEYS = ("name", "crs")

@@ -53,7 +53,7 @@ def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_
     over ``embed`` of the file read whole with the manifest's settings (its first seed), but where
     15 nearest spatial neighbours tie; the chains ``[tiles]`` does not name are not made, and
     autzen-bmx, without ``[tiles]``, makes none of the group."""
-    chosen = ["lidar_tiles", "fused_tiles", "tiled_splats", "prepared_tiles", "tiled_embeddings_geometric",
+    chosen = ["lidar_tiles", "fused_tiles", "tiled_splats", "tiled_orthomosaic", "prepared_tiles", "tiled_embeddings_geometric",
               "tiled_clusters_geometric_kmeans", "labelled_tiles"]
     settings = settings_for(tmp_path, tiled_flights(flights_root, 'size = 25.0\nencoders = ["geometric"]\n'
                                                                   'clusterers = ["kmeans"]'))
@@ -127,7 +127,7 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
         outcomes = {o.asset: o for o in materialize_flights(instance, settings, [folder.name], ["tiled"])}
     made = sorted(asset for asset, outcome in outcomes.items() if outcome.status == "materialized")
     assert made == ["aligned_cloud_tiles", "fused_tiles", "labelled_tiles", "lidar_tiles", "prepared_tiles",
-                    "tiled_clusters_geometric_kmeans", "tiled_embeddings_geometric", "tiled_splats"], \
+                    "tiled_clusters_geometric_kmeans", "tiled_embeddings_geometric", "tiled_orthomosaic", "tiled_splats"], \
         [o.error for o in outcomes.values() if o.error]
     manifest = load_manifest(folder)
     sensor = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
@@ -170,6 +170,7 @@ def test_a_tiled_flight_whose_second_cloud_comes_as_images_does_not_make_the_til
     assert "lidar_tiles" not in not_made and "prepared_tiles" not in not_made
     assert not_made["labelled_tiles"] == "no tiled fused cloud to label (fused_tiles is not made)"
     assert not_made["tiled_splats"] == "no tiled fused cloud to make splats of (fused_tiles is not made)"
+    assert not_made["tiled_orthomosaic"] == "no tiled splats to render (fused_tiles is not made)"
 
 
 def test_a_tiled_stage_that_fails_names_the_tile_leaves_no_product_and_keeps_the_earlier_ones(tmp_path, flights_root):
@@ -217,7 +218,7 @@ def test_a_tiled_flight_trains_a_learned_encoder_on_its_tiles_and_clusters_its_e
     text = path.read_text().replace("[encoders.pointnet]\nsteps = 60",
                                     "[encoders.pointnet]\nsteps = 5\npatch_points = 64\ngroups = 16\ngroup_points = 16")
     path.write_text(text + '\n[tiles]\nsize = 25.0\nhalo = 20.0\nencoders = ["pointnet"]\nclusterers = ["kmeans"]\n')
-    chosen = ["lidar_tiles", "fused_tiles", "tiled_splats", "prepared_tiles", "tiled_encoder_pointnet",
+    chosen = ["lidar_tiles", "fused_tiles", "tiled_splats", "tiled_orthomosaic", "prepared_tiles", "tiled_encoder_pointnet",
               "tiled_embeddings_pointnet", "tiled_clusters_pointnet_kmeans", "labelled_tiles"]
     settings = settings_for(tmp_path, flights_root)
     with dg.DagsterInstance.ephemeral() as instance:

@@ -89,3 +89,65 @@ def test_splats_of_a_fused_cloud_of_other_tiles_are_refused_in_one_line(tmp_path
                                          r".*coarse \(another file or grid\)") as error:
         splat_tiles(tmp_path / "coarse", fused_folder, tmp_path / "splats")
     assert "\n" not in str(error.value) and not (tmp_path / "splats").exists()
+
+
+def test_the_orthomosaic_of_tiled_splats_is_the_render_of_all_of_them_onto_its_grid_at_the_windows_edges_too(
+        tmp_path, fused):
+    """The splats' nadir render window by window at 0.2 m (a GeoTIFF per tile, a VRT over them,
+    read by rasterio) against ``rasterise.render`` of every splat at once, in point order, through
+    ``grid_view`` of the same grid: within one 8-bit step everywhere, equal at nearly every pixel
+    (the windows' cameras round the projection in their own offsets), along the windows' edges too;
+    no colour where no splat draws (alpha 0)."""
+    import rasterio
+
+    from gaussianfusion_core.splat.camera import grid_view
+    from gaussianfusion_core.splat.files import render_rgba
+    from gaussianfusion_core.splat.orthomosaic import ORTHOMOSAIC_VRT, load_orthomosaic, render_orthomosaic, window_of
+    from gaussianfusion_core.splat.rasterise import gaussians_from_splats, render
+
+    tiles, fused_folder, _ = fused
+    splat_tiles(tiles, fused_folder, tmp_path / "splats")
+    written = render_orthomosaic(tmp_path / "splats", tmp_path / "ortho", 0.2)
+    assert load_orthomosaic(tmp_path / "ortho") == written and len(written.tiles) >= 12
+    with rasterio.open(tmp_path / "ortho" / ORTHOMOSAIC_VRT) as raster:
+        mosaic = raster.read()
+        assert tuple(raster.transform)[:6] == written.transform and raster.crs is not None
+    index = load_tiled(tmp_path / "splats")
+    parts = [read_splats(tmp_path / "splats" / entry.path) for entry in index.tiles]
+    numbers = np.concatenate([np.load(tmp_path / "splats" / entry.numbers_path) for entry in index.tiles])
+    order = np.argsort(numbers)
+    whole = parts[0].__class__(*(np.concatenate([getattr(part, name) for part in parts])[order] for name in
+                                 ("centres", "log_scales", "quaternions", "opacity_logits", "sh_dc")),
+                               origin=parts[0].origin)
+    camera = grid_view(written.transform, written.width, written.height, whole.origin,
+                       float(index.origin[2] + index.high[2]))
+    out = render(gaussians_from_splats(whole, whole.colours()), camera)
+    expected = np.moveaxis(render_rgba(out.image.numpy(), out.coverage.numpy()), 2, 0)
+    difference = np.abs(mosaic.astype(int) - expected.astype(int))
+    assert difference.max() <= 1 and (difference > 0).mean() < 1e-3
+    assert (expected[3] > 0).mean() > 0.5 and (mosaic[:3][:, mosaic[3] == 0] == 0).all()
+    edges = np.zeros(mosaic.shape[1:], dtype=bool)   # each window's first and last rows and columns
+    for tile in written.tiles:
+        column, row, columns, rows = window_of(index.grid, tile, written.gsd, written.height)
+        edges[row, column:column + columns] = edges[row + rows - 1, column:column + columns] = True
+        edges[row:row + rows, column] = edges[row:row + rows, column + columns - 1] = True
+    assert (expected[3][edges] > 0).sum() > 1000
+    assert difference[:, edges].max() <= 1 and (difference[:, edges] > 0).mean() < 1e-2
+
+
+def test_the_render_command_makes_the_orthomosaic_of_a_folder_of_tiled_splats_and_refuses_a_view_for_it(
+        tmp_path, fused, capsys):
+    import json
+
+    from gaussianfusion_assets.cli import main
+    from gaussianfusion_core.splat.orthomosaic import ORTHOMOSAIC_VRT, load_orthomosaic
+
+    tiles, fused_folder, _ = fused
+    splat_tiles(tiles, fused_folder, tmp_path / "splats")
+    assert main(["render", str(tmp_path / "splats"), "-o", str(tmp_path / "ortho"), "--gsd", "0.5", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    made = load_orthomosaic(tmp_path / "ortho")
+    assert summary["windows"] == len(made.tiles) > 0 and made.gsd == 0.5 and (tmp_path / "ortho" / ORTHOMOSAIC_VRT).is_file()
+    assert main(["render", str(tmp_path / "splats"), "-o", str(tmp_path / "other"), "--view", "oblique"]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "--view does not apply" in error[0] and not (tmp_path / "other").exists()

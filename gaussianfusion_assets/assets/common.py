@@ -39,7 +39,7 @@ INPUTS_SOURCE = "flight_inputs"
 TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "fused_tiles", "tiled_splats", "prepared_tiles",
                *(f"tiled_encoder_{name}" for name in LEARNED), *(f"tiled_embeddings_{encoder}" for encoder in ENCODERS),
                *(f"tiled_clusters_{encoder}_{method}" for encoder in ENCODERS for method in CLUSTERERS),
-               "labelled_tiles", "previous_epoch_tiles", "tiled_change_distances")
+               "labelled_tiles", "previous_epoch_tiles", "tiled_change_distances", "tiled_orthomosaic")
 #: Bumped with issue 9 (DJI radiometry through DJI's SDK) from sensor_clouds down; with issue 10
 #: (learned encoders) the clustering products gained the stage timings and the encoder registry;
 #: then the encoders' faster layers (encoder 2) and the clusterers' own parameter tables and PCA
@@ -58,7 +58,7 @@ TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "fused_tiles", "tiled_splat
 #: views from one exact neighbour graph (projections 5). Issue 14: the tiled group's assets (1), fused_tiles among them;
 #: then a second cloud's transfer tile by tile (fused_tiles 2), and the plan views' sample in the file's order
 #: (lidar_tiles 2, tiled_clusters 2); the learned encoders tile by tile (tiled_encoder_*, their
-#: tiled_embeddings_* and tiled_clusters_*: 1); M3C2 tile by tile (previous_epoch_tiles, tiled_change_distances: 1).
+#: tiled_embeddings_* and tiled_clusters_*: 1); M3C2 tile by tile (previous_epoch_tiles, tiled_change_distances: 1); the splats' nadir render window by window (tiled_orthomosaic: 1).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
@@ -158,6 +158,7 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
     if "fused_tiles" in not_made:
         not_made["labelled_tiles"] = "no tiled fused cloud to label (fused_tiles is not made)"
         not_made["tiled_splats"] = "no tiled fused cloud to make splats of (fused_tiles is not made)"
+        not_made["tiled_orthomosaic"] = "no tiled splats to render (fused_tiles is not made)"
     elif not (made and tiles.clusterers):
         not_made["labelled_tiles"] = "no tiled clustering to label the fused cloud with ([tiles] encoders, clusterers)"
     return not_made

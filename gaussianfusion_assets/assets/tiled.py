@@ -3,7 +3,8 @@
 LiDAR on seeded flight-level samples (``aligned_cloud_tiles``), then the point-local stages tile
 by tile on the tile workers (Dask distributed, ``TileWorkers``): the fused cloud (``fused_tiles``:
 the second clouds' attributes and the raster inputs moved onto the LiDAR, LAZ per tile with a
-virtual point cloud), its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile), outliers and
+virtual point cloud), its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile) and their nadir
+render (``tiled_orthomosaic``: a GeoTIFF per tile's window and a VRT), outliers and
 normals (``prepared_tiles``), the embeddings (``tiled_embeddings_<encoder>``: the descriptors of
 the LiDAR tiles, or a learned encoder's of the fused tiles, trained once on a seeded sample of
 them by ``tiled_encoder_<encoder>``) and their clusters (``tiled_clusters_<encoder>_<clusterer>``, fitted once on the flight-level
@@ -46,6 +47,7 @@ from gaussianfusion_core.figures import MAX_PLOTTED_POINTS, plan_view_png
 from gaussianfusion_core.io import tile_cloud
 from gaussianfusion_core.io.las_tiles import load_tiled
 from gaussianfusion_core.integrate import raster_sources
+from gaussianfusion_core.splat.orthomosaic import orthomosaic_preview, render_orthomosaic
 from gaussianfusion_core.splat.tiled import splat_tiles
 from gaussianfusion_core.tiled_change import change_tiles
 from gaussianfusion_core.tiled_encoders import TRAINING_RECORD, TiledTraining, embed_learned_tiles, train_on_tiles
@@ -219,6 +221,30 @@ def tiled_splats(context: dg.AssetExecutionContext, flights: FlightsResource, ml
     report(context, mlflow, step.manifest, "splats", step.started,
            {"splats": made.splats, "tiles": len(made.tiles), "density_reference": made.density_reference},
            extra_metadata={"colour": made.colour})
+    return ProductFolder(step.made)
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["tiled_orthomosaic"], deps=[params_source_name("orthomosaic")],
+    ins={"tiled_splats": dg.AssetIn(metadata=FOLDER)},
+    description="tiled_splats seen straight down onto one north-up grid of [orthomosaic] gsd (0: one pixel per "
+                "splat on average), each tile's window rendered from the splats that reach it (alpha compositing, "
+                "their DC colour): ortho_<tile>.tif (RGBA GeoTIFF, alpha the coverage, 0 where no splat draws), "
+                "orthomosaic.vrt over them (one layer in QGIS), orthomosaic.json and plan_view.png (a decimated read).",
+)
+def tiled_orthomosaic(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                      tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager],
+                      tiled_splats: Path) -> ProductFolder:
+    with tiled_step(context, flights, io_manager, tiles) as step:
+        gsd = step.manifest.params("orthomosaic").gsd or None
+        made = render_orthomosaic(tiled_splats, step.made, gsd, step.executor, log_progress(context, "tiled_orthomosaic"))
+        figure = orthomosaic_preview(step.made, made) if made.tiles else None
+        if figure:
+            (step.made / PLAN_VIEW).write_bytes(figure)
+    report(context, mlflow, step.manifest, "orthomosaic", step.started,
+           {"gsd": made.gsd, "width": made.width, "height": made.height, "windows": len(made.tiles),
+            "covered_pixels": made.covered},
+           artifacts={"tiled_orthomosaic_plan_view.png": figure} if figure else None)
     return ProductFolder(step.made)
 
 
