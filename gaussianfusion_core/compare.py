@@ -134,7 +134,10 @@ M3C2_FIELDS = ("distance", "uncertainty", "significant", "std_dev1", "std_dev2",
 #: ``significant`` of a core point whose cylinder holds fewer than 2 points on a side: no distance
 #: and no level of detection, so neither significant (1) nor measured and not significant (0).
 SIGNIFICANT_UNDEFINED = 255
-CORE_BLOCK = 20_000
+#: Core points worked at once, at most; fewer where their cylinders hold many points, so that a
+#: block's (core, point) pairs stay near ``BLOCK_PAIRS`` (about 100 bytes each while a block is
+#: worked: 0.4 GB). The values do not depend on the blocks.
+CORE_BLOCK, BLOCK_PAIRS = 20_000, 4_000_000
 
 
 @dataclass(frozen=True)
@@ -200,8 +203,9 @@ def m3c2(
     stats = {name: np.full(len(core), np.nan) for name in ("mean1", "mean2", "std_dev1", "std_dev2")}
     counts = {name: np.zeros(len(core), dtype=np.int32) for name in ("count1", "count2")}
     reach = float(np.hypot(params.cylinder_radius, params.cylinder_halflength))
-    for start in range(0, len(core), CORE_BLOCK):  # blocks of core points
-        block = slice(start, start + CORE_BLOCK)
+    size = _block_size(core_xyz, (reference_tree, compared_tree), max(reach, params.normal_radius))
+    for start in range(0, len(core), size):  # blocks of core points
+        block = slice(start, start + size)
         centres = core_xyz[block]
         block_tree = cKDTree(centres)
         normals[block] = _core_normals(block_tree, reference_tree, centres, reference.xyz, params.normal_radius)
@@ -272,6 +276,19 @@ def m3c2_of_tile(reference: PointCloud, compared: PointCloud, core: PointCloud, 
     undefined = {"significant": np.full(len(core), SIGNIFICANT_UNDEFINED, np.uint8),
                  "count1": np.zeros(len(core), np.int32), "count2": np.zeros(len(core), np.int32)}
     return core.with_attrs(**{name: undefined.get(name, np.full(len(core), np.nan)) for name in M3C2_FIELDS})
+
+
+def _block_size(core_xyz: np.ndarray, trees: tuple[cKDTree, ...], radius: float, probes: int = 1000) -> int:
+    """How many core points a block takes: ``BLOCK_PAIRS`` over the points a core's ball of
+    ``radius`` holds in one of ``trees`` (the 95th percentile over ``probes`` cores evenly spread
+    through the list, the larger of the trees': a block of dense ground stays near the budget);
+    at least 64, at most ``CORE_BLOCK``."""
+    if not len(core_xyz):
+        return CORE_BLOCK
+    probe = core_xyz[np.linspace(0, len(core_xyz) - 1, min(probes, len(core_xyz))).astype(np.intp)]
+    held = max(float(np.percentile(tree.query_ball_point(probe, radius, return_length=True, workers=-1), 95))
+               for tree in trees)
+    return int(np.clip(BLOCK_PAIRS / max(held, 1.0), 64, CORE_BLOCK))
 
 
 def _pairs(block_tree: cKDTree, tree: cKDTree, radius: float) -> tuple[np.ndarray, np.ndarray]:
