@@ -98,6 +98,7 @@ def test_an_unchanged_flight_skips_the_stale_check_until_the_instance_changes(in
     assert statuses(instance, settings) == {**dict.fromkeys(ALL, "up to date"), "integration_metrics": "materialized"}
 
 
+@pytest.mark.slow   # 36–57 s: the default suite keeps under its 10 minutes
 def test_flights_in_worker_processes_overlap_and_make_the_same_products_as_one_after_the_other(settings, tmp_path):
     """Two flights with ``jobs=2``, each in its own worker process: both runs succeed, their time
     spans overlap, every step is heard by the progress callback, the products are byte-identical
@@ -141,6 +142,7 @@ def test_flights_never_run_go_to_the_workers_by_the_assets_they_make_then_by_the
     assert expected[0] == IGN
 
 
+@pytest.mark.slow   # 45–64 s
 def test_a_killed_worker_fails_its_flight_with_one_line_and_the_next_run_completes_it(settings, tmp_path):
     import multiprocessing
     import os

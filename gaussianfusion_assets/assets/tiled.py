@@ -146,7 +146,7 @@ def prepared_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, 
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["aligned_cloud_tiles"],
     deps=[INPUTS_SOURCE, params_source_name("aligned_clouds")], ins=TILES_IN,
     description="Each second cloud of the flight (an RGB or thermal cloud, LAS/LAZ or PLY) cut into tiles of the LiDAR's "
-                "size and halo (<modality>/tile_<n>.laz, tiles.json) and registered onto the LiDAR ([aligned_clouds]) "
+                "size and halo (<modality>/tile_<n>.laz, or .ply for a PLY cloud; tiles.json) and registered onto the LiDAR ([aligned_clouds]) "
                 "on a seeded sample of each ([tiles] registration_sample points): alignment.json (each one's "
                 "verdict, 4 × 4 transform onto the LiDAR and diagnostics). A failed registration fails the asset; "
                 "not made for a flight without a second cloud.",
