@@ -214,11 +214,11 @@ def points_within(folder: Path, tiled: TiledFile, low: np.ndarray, high: np.ndar
     (2,), gathered from the tiles that own them, in the file's frame without attributes; an empty
     cloud when none does."""
     origin = np.asarray(tiled.origin[:2])
+    held = {entry.tile for entry in tiled.tiles if entry.interior}
     parts = []
-    for entry in tiled.tiles:
-        xmin, ymin, xmax, ymax = np.asarray(tiled.grid.bounds(entry.tile)) + np.tile(origin, 2)
-        if entry.interior and xmin <= high[0] and xmax >= low[0] and ymin <= high[1] and ymax >= low[1]:
-            own = _own_xyz(str(folder), tiled, entry.tile, tile_stamp(folder, tiled, entry.tile))
+    for tile in tiled.grid.tiles_meeting(low - origin, high - origin):
+        if tile in held:
+            own = _own_xyz(str(folder), tiled, tile, tile_stamp(folder, tiled, tile))
             xy = own.xyz[:, :2] + origin
             parts.append(own.select(np.flatnonzero(((xy >= low) & (xy <= high)).all(axis=1))))
     if not parts:

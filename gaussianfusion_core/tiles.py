@@ -60,6 +60,17 @@ class TileGrid:
         xmin, ymin = self.corner[0] + column * self.size, self.corner[1] + row * self.size
         return xmin, ymin, xmin + self.size, ymin + self.size
 
+    def tiles_meeting(self, low: np.ndarray, high: np.ndarray) -> list[int]:
+        """The tiles (in tile order) whose bounds meet the box [``low``, ``high``] (2,) of the plan,
+        in the grid's frame: found by their columns and rows, not by a look at every tile."""
+        first = np.floor((np.asarray(low, float) - np.asarray(self.corner)) / self.size).astype(np.int64)
+        last = np.floor((np.asarray(high, float) - np.asarray(self.corner)) / self.size).astype(np.int64)
+        first, last = np.maximum(first, 0), np.minimum(last, np.asarray(self.shape) - 1)
+        if (first > last).any():
+            return []
+        columns, rows = np.meshgrid(np.arange(first[0], last[0] + 1), np.arange(first[1], last[1] + 1))
+        return np.sort((columns + rows * self.shape[0]).ravel()).tolist()
+
     def around_each(self, tiles: Sequence[int], xy: np.ndarray) -> list[np.ndarray]:
         """Indices (ascending) of the points of ``xy`` (N, 2) in each of ``tiles`` or its halo, in
         one pass: the points binned by grid cell once (cells past the grid too), each tile's halo

@@ -143,3 +143,15 @@ def test_a_runs_tiled_steps_share_one_local_cluster_closed_when_the_run_ends():
     with workers.executor() as executor:
         alone = executor.submit(os.getpid).result()
     assert alone not in started and workers._client is None
+
+
+def test_the_tiles_meeting_a_box_are_those_whose_bounds_meet_it():
+    """``TileGrid.tiles_meeting`` against a look at every tile's bounds, on boxes inside, across
+    and past the grid's edges."""
+    grid = TileGrid(10.0, 2.0, (100.0, 200.0), (7, 5))
+    rng = np.random.default_rng(3)
+    for low in rng.uniform([80.0, 180.0], [190.0, 260.0], size=(200, 2)):
+        high = low + rng.uniform(0.0, 40.0, size=2)
+        expected = [tile for tile in range(grid.count)
+                    if (lambda b: b[0] <= high[0] and b[2] > low[0] and b[1] <= high[1] and b[3] > low[1])(grid.bounds(tile))]
+        assert grid.tiles_meeting(low, high) == expected

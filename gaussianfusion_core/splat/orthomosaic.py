@@ -139,18 +139,21 @@ def render_window(splats_folder: str, index: TiledFile, tile: int, reaches: dict
     left, top = transform[2] + column * gsd, transform[5] - row * gsd
     low = np.array([left, top - rows * gsd])
     high = np.array([left + columns * gsd, top])
+    origin = np.asarray(index.origin[:2])
+    widest = max(reaches.values())
     parts = []
-    for entry in index.tiles:
-        bounds = np.asarray(index.grid.bounds(entry.tile)) + np.tile(np.asarray(index.origin[:2]), 2)
-        reach = reaches[entry.tile]
+    for other in index.grid.tiles_meeting(low - widest - origin, high + widest - origin):
+        reach = reaches.get(other)
+        if reach is None:   # a tile without splats
+            continue
+        bounds = np.asarray(index.grid.bounds(other)) + np.tile(origin, 2)
         if bounds[0] - reach <= high[0] and bounds[2] + reach >= low[0] and bounds[1] - reach <= high[1] \
                 and bounds[3] + reach >= low[1]:
-            splats, numbers = _tile_splats(splats_folder, index, entry.tile,
-                                           tile_stamp(splats_folder, index, entry.tile))
+            splats, numbers = _tile_splats(splats_folder, index, other, tile_stamp(splats_folder, index, other))
             xy = splats.centres[:, :2] + splats.origin[:2]
-            near = np.flatnonzero(((xy >= low - reach) & (xy <= high + reach)).all(axis=1))
-            if len(near):
-                parts.append((splats.select(near), numbers[near]))
+            close = np.flatnonzero(((xy >= low - reach) & (xy <= high + reach)).all(axis=1))
+            if len(close):
+                parts.append((splats.select(close), numbers[close]))
     if not parts:
         return None
     splats = _joined([part[0] for part in parts], np.concatenate([part[1] for part in parts]))
