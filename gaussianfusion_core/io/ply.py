@@ -70,11 +70,6 @@ def read_ply(path: str | Path, origin: np.ndarray | None = None) -> PointCloud:
     with path.open("rb") as handle:
         file_format, elements = _read_header(handle, path)
         vertices = _read_vertices(handle, path, file_format, elements)
-    return ply_cloud(vertices, path, origin)
-
-
-def ply_cloud(vertices: np.ndarray, path: Path, origin: np.ndarray | None = None) -> PointCloud:
-    """PLY vertex records (N,) structured as a cloud (``read_ply``'s names and units)."""
     names = vertices.dtype.names
     if not {"x", "y", "z"} <= set(names):
         raise InputError(path, "PLY vertices have no x/y/z properties")
@@ -148,8 +143,8 @@ def vertex_chunks(path: str | Path, chunk_points: int) -> Iterator[np.ndarray]:
         byte_order = FORMATS[file_format]
         for element in elements:
             if any(prop[1] == "list" for prop in element["properties"]):
-                raise InputError(path, f"PLY element {element['name']!r} with lists "
-                                       f"{'is the vertices' if element['name'] == 'vertex' else 'precedes the vertices'}")
+                raise InputError(path, "list properties on PLY vertices are not supported" if element["name"] == "vertex"
+                                 else f"PLY element {element['name']!r} with lists precedes the vertices")
             dtype = np.dtype([(prop[0], (byte_order or "<") + prop[1]) for prop in element["properties"]])
             if element["name"] != "vertex":
                 _skip_block(handle, path, dtype, element["count"], byte_order)
