@@ -39,7 +39,7 @@ from gaussianfusion_core.cloud import PointCloud, concat, same_crs
 from gaussianfusion_core.compare import SIGNIFICANT_UNDEFINED, M3C2Params, m3c2_halo, m3c2_of_tile
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.atomic import atomic_folder
-from gaussianfusion_core.io.las_tiles import INDEX_NAME, TileFile, TiledFile, load_tiled, read_tile, tile_stamp
+from gaussianfusion_core.io.las_tiles import INDEX_NAME, TileFile, TiledFile, load_tiled, read_tile, tile_stamp, tiled_crs
 from gaussianfusion_core.io.records import read_record
 from gaussianfusion_core.prep import voxel_centroids
 from gaussianfusion_core.progress import Progress
@@ -239,8 +239,7 @@ def _own_xyz(folder: str, tiled: TiledFile, tile: int, stamp: tuple[int, int, in
 def _check_same_crs(previous_tiles: Path, previous: TiledFile, current_tiles: Path, current: TiledFile) -> None:
     """Fail in one line when the two epochs' files name different CRSs: their tiles are matched
     by coordinates."""
-    first = [read_tile(folder, tiled, tiled.tiles[0].tile).cloud.crs if tiled.tiles else None
-             for folder, tiled in ((previous_tiles, previous), (current_tiles, current))]
+    first = [tiled_crs(folder, tiled) for folder, tiled in ((previous_tiles, previous), (current_tiles, current))]
     if not same_crs(*first):
         raise InputError(current_tiles / INDEX_NAME, f"the current epoch is in {first[1]}, the previous one in "
                                                      f"{first[0]}: reproject one first (the tiles match by coordinates)")

@@ -86,7 +86,7 @@ from gaussianfusion_core.features import (
 )
 from gaussianfusion_core.io.atomic import atomic_folder
 from gaussianfusion_core.io.las import write_las
-from gaussianfusion_core.io.las_tiles import INDEX_NAME, TileFile, TiledFile, load_tiled, read_tile
+from gaussianfusion_core.io.las_tiles import INDEX_NAME, TileFile, TiledFile, load_tiled, read_tile, tiled_crs
 from gaussianfusion_core.io.records import jsonable, read_record
 from gaussianfusion_core.io.vpc import write_vpc
 from gaussianfusion_core.prep import PreparationParams, check_cloud, check_voxel, local_shape, voxel_centroids
@@ -613,8 +613,7 @@ def index_laz_tiles(staging: Path, index: TiledFile, record: tuple[str, object],
     the tiles' files, in the tiles' CRS."""
     (staging / INDEX_NAME).write_text(index.to_json())
     (staging / record[0]).write_text(json.dumps(asdict(record[1]), indent=1))
-    crs = read_tile(staging, index, index.tiles[0].tile).cloud.crs if index.tiles else None
-    write_vpc([staging / entry.path for entry in index.tiles], staging / vpc, crs)
+    write_vpc([staging / entry.path for entry in index.tiles], staging / vpc, tiled_crs(staging, index))
 
 
 def write_laz_tile(cloud: PointCloud, numbers: np.ndarray, staging: Path, tile: int, name: str) -> None:

@@ -224,6 +224,13 @@ def colour_depth_of(maximum: int) -> int:
     return 8 if 0 < maximum <= 255 else 16
 
 
+def las_crs(path: str | Path) -> str | None:
+    """The CRS (WKT) a LAS/LAZ file's header names, as ``read_las`` gives it, from its header alone."""
+    path = Path(path)
+    with laspy.open(path) as reader:
+        return _parse_crs(reader.header, path)
+
+
 def _parse_crs(header: laspy.LasHeader, path: Path) -> str | None:
     try:
         crs = header.parse_crs()

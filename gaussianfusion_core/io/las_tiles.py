@@ -35,7 +35,14 @@ import numpy as np
 from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.atomic import atomic_folder
-from gaussianfusion_core.io.las import LAS_READ_ERRORS, checked_header, colour_depth_of, colour_maximum, read_las
+from gaussianfusion_core.io.las import (
+    LAS_READ_ERRORS,
+    checked_header,
+    colour_depth_of,
+    colour_maximum,
+    las_crs,
+    read_las,
+)
 from gaussianfusion_core.io.ply import read_ply
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.tiles import TileGrid
@@ -259,6 +266,14 @@ def load_tiled(folder: str | Path) -> TiledFile:
     if not index.is_file():
         raise InputError(index, "no tile index (cut the file with tile_las first)")
     return TiledFile.from_json(index.read_text())
+
+
+def tiled_crs(folder: str | Path, tiled: TiledFile) -> str | None:
+    """The CRS of a tiled file's points (``read_tile``'s), from its first tile's header alone; None
+    for PLY tiles (PLY names none) or no tile."""
+    if not tiled.tiles or tiled.tiles[0].path.endswith(".ply"):
+        return None
+    return las_crs(Path(folder) / tiled.tiles[0].path)
 
 
 class Tile(NamedTuple):
