@@ -133,7 +133,8 @@ def _parser() -> argparse.ArgumentParser:
     downsample.set_defaults(run=_downsample)
 
     fuse = commands.add_parser("fuse", help="the fused cloud of a folder of tiles (`tile`), tile by tile: a flight's "
-                                            "RGB / thermal clouds (registered on samples) and raster inputs moved onto "
+                                            "RGB / thermal clouds (given, or reconstructed whole from its images; "
+                                            "registered on samples) and raster inputs moved onto "
                                             "each tile's points, a LAZ per tile and a .vpc")
     fuse.add_argument("tiles", type=Path, help="a folder `gaussianfusion tile` wrote from the flight's LiDAR")
     fuse.add_argument("--flight", type=Path, required=True,
@@ -141,8 +142,8 @@ def _parser() -> argparse.ArgumentParser:
     fuse.add_argument("-o", "--output", type=Path, required=True,
                       help="a FOLDER of fused_<tile>.laz, tiles.json, fusion.json and fused.vpc (QGIS, PDAL)")
     fuse.add_argument("--aligned", type=Path,
-                      help="a FOLDER for the flight's second clouds cut into tiles and registered onto the LiDAR "
-                           "(alignment.json; default: OUTPUT-aligned beside the output)")
+                      help="a FOLDER for the flight's second clouds (and reconstructions) cut into tiles and "
+                           "registered onto the LiDAR (alignment.json; default: OUTPUT-aligned beside the output)")
     fuse.add_argument("--sampling", choices=SAMPLING_METHODS, help="default: the flight's [fused_cloud] sampling")
     fuse.add_argument("--json", action="store_true", help="print the fusion's record as JSON")
     fuse.set_defaults(run=_fuse)
@@ -256,7 +257,8 @@ def _parser() -> argparse.ArgumentParser:
 
     render = commands.add_parser("render", help="splats (.ply/.spz) → PNG through a nadir or oblique view, or the "
                                                 "cameras of a COLMAP model; a folder of tiled splats → an "
-                                                "orthomosaic (a GeoTIFF per tile and a VRT)")
+                                                "orthomosaic (a GeoTIFF per tile and a VRT), or with --colmap a "
+                                                "PNG per camera, each from the tiles it may see")
     render.add_argument("splats", type=Path, help="a splat file, or a folder of tiled splats (the tiled_splats asset)")
     render.add_argument("--gsd", type=float, help="for a folder: the orthomosaic's pixel size, CRS units (default: "
                                                   "one pixel per splat on average)")
@@ -266,7 +268,8 @@ def _parser() -> argparse.ArgumentParser:
                         help="render into the registered cameras of this COLMAP model (undistorted to pinhole; "
                              "GaussianFusion's models say their georeference)")
     render.add_argument("--image", help="with --colmap: only this image (default: every registered image, tiled)")
-    render.add_argument("-o", "--output", type=Path, required=True, help="OUT.png (transparent where no splat is)")
+    render.add_argument("-o", "--output", type=Path, required=True, help="OUT.png (transparent where no splat is); "
+                                                                          "for a folder, a FOLDER")
     render.add_argument("--width", type=int, help="default 1024 for views, each frame's own for --colmap")
     render.add_argument("--height", type=int, help="default: the scene's aspect (nadir) or 3/4 of the width")
     render.add_argument("--mode", default="alpha", help="alpha (3DGS compositing) or normalised (the method's Eq. 4.11)")
@@ -584,21 +587,19 @@ def _fuse(args) -> int:
     from gaussianfusion_core.flight import load_manifest
     from gaussianfusion_core.integrate import raster_sources
     from gaussianfusion_core.tiled_stages import fuse_tiles
-    from gaussianfusion_core.tiled_transfer import align_cloud_tiles, placed_clouds, second_clouds, untiled_clouds
+    from gaussianfusion_core.tiled_transfer import align_cloud_tiles, placed_clouds, second_modalities
 
     manifest = load_manifest(args.flight)
-    untiled = untiled_clouds(manifest)
-    if untiled:
-        raise InputError(manifest.path, f"{untiled}: materialize the flight's fused_cloud instead")
     sampling = args.sampling or manifest.params("fused_cloud").sampling
     aligned = args.aligned or args.output.with_name(f"{args.output.name}-aligned")
     started = time.perf_counter()
     alignments, clouds = {}, []
     with _progress_bar("fuse (tiles)", enabled=not args.json) as progress:
-        if second_clouds(manifest):
-            alignments = align_cloud_tiles(args.tiles, second_clouds(manifest), aligned,
+        if second_modalities(manifest):
+            alignments = align_cloud_tiles(args.tiles, second_modalities(manifest), aligned,
                                            manifest.params("tiles").registration_sample,
-                                           manifest.params("aligned_clouds"), manifest.crs, progress=progress)
+                                           manifest.params("aligned_clouds"), manifest.crs, progress=progress,
+                                           sfm=manifest.params("sensor_clouds"))
             clouds = placed_clouds(aligned, args.tiles, manifest.crs, manifest.params("sensor_clouds").tau_scale)
         fusion = fuse_tiles(args.tiles, args.output, raster_sources(manifest), sampling, manifest.crs,
                             progress=progress, clouds=clouds)
@@ -849,15 +850,46 @@ def _splats(args) -> int:
                                       f"unknown colour, drawn magenta) in {summary['seconds']:.1f} s")
 
 
+def _render_views(args) -> int:
+    """``render`` of a folder of tiled splats through the cameras of a COLMAP model, each view from
+    the tiles it may see, in this process."""
+    import dataclasses
+
+    from gaussianfusion_core.splat.frames import model_cameras, read_colmap_model
+    from gaussianfusion_core.splat.tiled import splats_frame
+    from gaussianfusion_core.splat.tiled_views import VIEWS_INDEX, render_views
+
+    given = [option for option, value in (("--view", args.view), ("--gsd", args.gsd), ("--height", args.height))
+             if value is not None]
+    if given:
+        raise GaussianFusionError(f"{args.splats}: a folder of tiled splats is seen through the --colmap model's "
+                                  f"cameras (--image, --width, --mode); {', '.join(given)} does not apply")
+    origin, crs = splats_frame(args.splats)
+    cameras = model_cameras(read_colmap_model(args.colmap), origin, crs, [args.image] if args.image else None)
+    cameras = [dataclasses.replace(camera.resized(args.width) if args.width else camera, name=Path(camera.name).stem)
+               for camera in cameras]
+    started = time.perf_counter()
+    with _progress_bar("views (tiles)", enabled=not args.json) as progress:
+        made = render_views(args.splats, cameras, args.output, args.mode, progress=progress)
+    summary = {**dataclasses.asdict(made), "seconds": time.perf_counter() - started}
+    read = sum(view.tiles_read for view in made.views) / len(made.views)
+    return _summarised(args, summary, f"{args.output / VIEWS_INDEX}: {len(made.views)} views of {made.tiles} tiles of "
+                                      f"splats ({read:.1f} tiles read a view), {args.mode} mode, in "
+                                      f"{summary['seconds']:.1f} s")
+
+
 def _render_orthomosaic(args) -> int:
     """``render`` of a folder of tiled splats: their orthomosaic, window by window in this process."""
     from gaussianfusion_core.splat.orthomosaic import ORTHOMOSAIC_VRT, render_orthomosaic
 
-    given = [option for option, value in (("--view", args.view), ("--colmap", args.colmap), ("--image", args.image),
+    if args.colmap is not None:
+        return _render_views(args)
+    given = [option for option, value in (("--view", args.view), ("--image", args.image),
                                           ("--width", args.width), ("--height", args.height)) if value is not None]
     if given or args.mode != "alpha":
         raise GaussianFusionError(f"{args.splats}: a folder of tiled splats is rendered straight down onto a grid "
-                                  f"(alpha compositing, --gsd); {', '.join(given) or '--mode'} does not apply")
+                                  f"(alpha compositing, --gsd) or through --colmap cameras; "
+                                  f"{', '.join(given) or '--mode'} does not apply")
     started = time.perf_counter()
     with _progress_bar("orthomosaic", enabled=not args.json) as progress:
         made = render_orthomosaic(args.splats, args.output, args.gsd, progress=progress)

@@ -71,12 +71,7 @@ def read_sensor_clouds(manifest: FlightManifest, params: SensorCloudsParams,
             result = reconstruct_images(spec, params, progress=None if progress is None else (
                 lambda stage, done, total, loss, modality=modality: progress(f"{modality} {stage}", done, total, loss)))
             clouds[modality], frames[modality], models[modality] = result.cloud, result.frames, result.model_files
-            reports[modality] = {"images": result.images, "registered": result.registered,
-                                 "georeferenced": result.georeferenced, "message": result.message,
-                                 "gps_residual_m": result.gps_residual_m, "scale_ratio": result.scale_ratio,
-                                 "mean_reprojection_error": result.mean_reprojection_error,
-                                 "matching": result.matching, "models": result.models,
-                                 "radiometry": result.radiometry}
+            reports[modality] = reconstruction_report(result)
             continue
         if spec.cloud is None:
             continue
@@ -163,6 +158,15 @@ def reconstruct_images(spec: ModalityInput, params: SensorCloudsParams, seed: in
                            params.thermal, params.altitude, params.takeoff_altitude, params.max_image_size,
                            params.sift_first_octave, progress, params.exhaustive_up_to,
                            params.spatial_neighbours)
+
+
+def reconstruction_report(result) -> dict:
+    """What a reconstruction says (``sfm.SfmResult``): images and registered images, whether and how
+    well it is georeferenced, its message, matching, every model and the flight's radiometry."""
+    return {"images": result.images, "registered": result.registered, "georeferenced": result.georeferenced,
+            "message": result.message, "gps_residual_m": result.gps_residual_m, "scale_ratio": result.scale_ratio,
+            "mean_reprojection_error": result.mean_reprojection_error, "matching": result.matching,
+            "models": result.models, "radiometry": result.radiometry}
 
 
 def reference_modality(clouds: dict[str, PointCloud]) -> str:

@@ -16,7 +16,7 @@ one voxel of the tile along x and along y: a halo of ``m3c2_halo`` + ``cylinder_
 (``change_reach``, checked before any tile is read) gives every core point the whole epochs'
 values. Scales left at 0 come from the previous epoch's spacing as the whole flight's do: the
 median nearest-neighbour distance over the seeded sample ``register.estimate_spacing`` draws,
-each probe's neighbour found on its tile + halo (checked against the halo's edge).
+each probe's neighbour found on its tile + halo (``tiled_stages.spacing_median``: exact below the halo).
 
 The product is a tiled file without halos on the previous epoch's grid: ``change_<tile>.laz``
 (the core points with ``compare.M3C2_FIELDS``, LAZ 1.4) with the numbers of their voxels' first
@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from gaussianfusion_core.cloud import PointCloud, concat, same_crs
 from gaussianfusion_core.compare import SIGNIFICANT_UNDEFINED, M3C2Params, m3c2_halo, m3c2_of_tile
@@ -43,11 +42,15 @@ from gaussianfusion_core.io.las_tiles import INDEX_NAME, TileFile, TiledFile, lo
 from gaussianfusion_core.io.records import read_record
 from gaussianfusion_core.prep import voxel_centroids
 from gaussianfusion_core.progress import Progress
-from gaussianfusion_core.tiled_stages import chosen_points, check_neighbourhoods, index_laz_tiles, write_laz_tile
+from gaussianfusion_core.tiled_stages import (
+    chosen_points,
+    index_laz_tiles,
+    nearest_other_distances,
+    spacing_median,
+    spacing_probes,
+    write_laz_tile,
+)
 from gaussianfusion_core.tiles import map_tiles
-
-#: Probes of the previous epoch's spacing: ``register.estimate_spacing``'s sample and seed.
-SPACING_SAMPLE, SPACING_SEED = 20_000, 0
 
 
 @dataclass(frozen=True)
@@ -148,26 +151,22 @@ def change_tiles(previous_tiles: str | Path, current_tiles: str | Path, folder: 
 
 def tiled_spacing(folder: Path, tiled: TiledFile, executor: Executor | None = None) -> float:
     """``register.estimate_spacing`` of a tiled file: the median distance from each point of its
-    seeded sample to its nearest neighbour, found on the point's tile + halo."""
+    seeded sample (``tiled_stages.spacing_probes``) to its nearest neighbour, found on the
+    point's tile + halo (``tiled_stages.spacing_median``)."""
     if tiled.points < 2:
         raise InputError(folder / INDEX_NAME, f"{tiled.points} point: a spacing needs at least 2")
-    chosen = np.sort(np.random.default_rng(SPACING_SEED).choice(tiled.points, min(SPACING_SAMPLE, tiled.points),
-                                                                replace=False))
+    chosen = spacing_probes(tiled)
     parts = map_tiles(_nearest_distances, [(folder, tiled, entry.tile, chosen) for entry in tiled.tiles
                                            if entry.interior], executor)
-    return float(np.median(np.concatenate(parts)))
+    return spacing_median(np.concatenate(parts), tiled, folder)
 
 
-def _nearest_distances(folder: Path, tiled: TiledFile, tile: int, chosen: np.ndarray) -> np.ndarray:
-    """The distances from the tile's own points among ``chosen`` (numbers, sorted) to their
-    nearest other point of the tile + halo."""
+def _nearest_distances(folder: Path, tiled: TiledFile, tile: int, chosen: np.ndarray | None) -> np.ndarray:
+    """The distances from the tile's own points among ``chosen`` (numbers, sorted; None: every
+    point) to their nearest other point of the tile + halo (``nearest_other_distances``)."""
     cloud, interior, numbers = read_tile(folder, tiled, tile)
-    probes = chosen_points(np.flatnonzero(interior), numbers, chosen)
-    if len(cloud) < 2:
-        return np.full(len(probes), np.inf)
-    distances, _ = cKDTree(cloud.xyz).query(cloud.xyz[probes], k=2, workers=-1)
-    check_neighbourhoods(cloud.xyz[probes], distances[:, 1], tiled, tile, 1, what="nearest neighbour")
-    return distances[:, 1]
+    own = np.flatnonzero(interior)
+    return nearest_other_distances(cloud, own if chosen is None else chosen_points(own, numbers, chosen), tiled, tile)
 
 
 class TileChange(NamedTuple):

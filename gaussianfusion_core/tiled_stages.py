@@ -210,14 +210,13 @@ def load_tiled_embedding(folder: str | Path):
     return embedding, _tiles_table(folder, embedding)
 
 
-def check_neighbourhoods(own: np.ndarray, reach: np.ndarray, tiled: TiledFile, tile: int, k: int,
-                         extent: tuple[Sequence[float], Sequence[float]] | None = None,
-                         what: str = "nearest neighbours") -> None:
-    """Fail when a point of the tile's own (``own`` (n, 3)) has its k-th nearest neighbour of the
-    tile + halo (at ``reach`` (n,), in 3D) farther than the edge of the halo where the flight
-    goes on past it: a point beyond that edge could be nearer (it is at least its plan distance
-    away), so its neighbourhood may hold points the tile lacks. ``extent`` (low, high): where the
-    searched points go (default: the tiled file's own, ``tiled.low`` and ``tiled.high``)."""
+def beyond_halo(own: np.ndarray, reach: np.ndarray, tiled: TiledFile, tile: int,
+                extent: tuple[Sequence[float], Sequence[float]] | None = None) -> np.ndarray:
+    """Which points of the tile's own (``own`` (n, 3)) have their neighbourhood of the tile + halo
+    (its farthest at ``reach`` (n,), in 3D) reach past the edge of the halo where the flight goes
+    on past it: a point beyond that edge could be nearer (it is at least its plan distance away),
+    so their neighbourhood may hold points the tile lacks. ``extent`` (low, high): where the
+    searched points go (default: the tiled file's own, ``tiled.low`` and ``tiled.high``). (n,) bool."""
     xmin, ymin, xmax, ymax = tiled.grid.bounds(tile)
     halo = tiled.grid.halo
     low, high = extent or (tiled.low, tiled.high)
@@ -229,11 +228,59 @@ def check_neighbourhoods(own: np.ndarray, reach: np.ndarray, tiled: TiledFile, t
                            (high[1] > ymax + halo, (ymax + halo) - own[:, 1])):
         if side:
             room = np.minimum(room, distance)
-    short = reach > room
+    return reach > room
+
+
+def check_neighbourhoods(own: np.ndarray, reach: np.ndarray, tiled: TiledFile, tile: int, k: int,
+                         extent: tuple[Sequence[float], Sequence[float]] | None = None,
+                         what: str = "nearest neighbours") -> None:
+    """Fail when a point of the tile's own has its k-th nearest neighbour of the tile + halo
+    farther than the edge of the halo (``beyond_halo``)."""
+    short = beyond_halo(own, reach, tiled, tile, extent)
     if short.any():
         raise InputError(None, f"tile {tile}: {int(short.sum())} points have their {k} {what} "
                                f"farther than the halo reaches (up to {float(reach[short].max()):.2f} away; "
-                               f"halo {halo:g}): cut the file again with a wider halo")
+                               f"halo {tiled.grid.halo:g}): cut the file again with a wider halo")
+
+
+#: The seeded sample whose median nearest-neighbour distance is a tiled file's spacing
+#: (``register.estimate_spacing``'s points and seed).
+SPACING_SAMPLE, SPACING_SEED = 20_000, 0
+
+
+def spacing_probes(tiled: TiledFile, sample: int = SPACING_SAMPLE, seed: int = SPACING_SEED) -> np.ndarray | None:
+    """The numbers (sorted) of the points ``register.estimate_spacing`` probes in the whole file
+    (``PointCloud.subsample``'s); None when it probes every point."""
+    if sample >= tiled.points:
+        return None
+    return np.sort(np.random.default_rng(seed).choice(tiled.points, size=sample, replace=False))
+
+
+def nearest_other_distances(cloud: PointCloud, probes: np.ndarray, tiled: TiledFile, tile: int) -> np.ndarray:
+    """The distance (3D) from each of the tile's own points ``probes`` (indices into ``cloud``, the
+    tile + halo) to its nearest other point there; inf where that point may lie beyond the halo
+    (``beyond_halo``: its distance is then at least its room to the halo's edge, at least the halo). (n,)"""
+    from scipy.spatial import cKDTree
+
+    if len(cloud) < 2:
+        return np.full(len(probes), np.inf)
+    distances = cKDTree(cloud.xyz).query(cloud.xyz[probes], k=2, workers=-1)[0][:, 1]
+    return np.where(beyond_halo(cloud.xyz[probes], distances, tiled, tile), np.inf, distances)
+
+
+def spacing_median(distances: np.ndarray, tiled: TiledFile, folder: str | Path) -> float:
+    """The median of the probes' ``nearest_other_distances``: the whole file's, exactly, when it is
+    below the halo, since a distance known only to be at least the halo (inf) lies above it then
+    either way; otherwise one line naming the tiles' index (stray points alone, as a
+    reconstruction's, need no wider halo)."""
+    if not len(distances):
+        raise InputError(Path(folder) / INDEX_NAME, "too few points to measure the spacing")
+    median = float(np.median(distances))
+    if np.isinf(distances).any() and not median < tiled.grid.halo:
+        raise InputError(Path(folder) / INDEX_NAME, f"half the points probed for the spacing may have their nearest "
+                                                    f"neighbour beyond the halo ({tiled.grid.halo:g}): cut the file "
+                                                    "again with a wider halo")
+    return median
 
 
 @dataclass(frozen=True)

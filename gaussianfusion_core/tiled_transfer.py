@@ -1,8 +1,11 @@
 """A second cloud's attributes moved onto the LiDAR tile by tile, for flights larger than memory.
 
-A second cloud (an RGB or a thermal cloud, as a LAS/LAZ or PLY file) is cut into tiles of its own,
-on its own grid of the LiDAR's tile size and halo (``io.tile_cloud``), and registered onto
-the LiDAR once, on seeded flight-level samples of both tiled files (``register_tiles``:
+A second cloud (an RGB or a thermal cloud, as a LAS/LAZ or PLY file, or reconstructed from the
+modality's images) is cut into tiles of its own, on its own grid of the LiDAR's tile size and halo
+(``io.tile_cloud``). Images are reconstructed whole first (``reconstruct_cloud``: structure from
+motion is a flight-level stage, its bundle adjustment tying every image; its cloud is as large as
+the images' matches, not the LiDAR), and the reconstruction kept beside the tiles. Each is
+registered onto the LiDAR once, on seeded flight-level samples of both tiled files (``register_tiles``:
 ``register.register`` of ``tiled_stages.tiled_sample`` of each; ``align_cloud_tiles`` keeps the
 tiles and the registration in one folder). As each LiDAR tile is fused, the second cloud is
 placed onto the LiDAR's grid (``PlacedCloud.around``): its tiles whose moved box reaches the
@@ -16,8 +19,10 @@ point's value is the whole aligned cloud's when its k nearest second-cloud point
 farther than the halo's edge fails the stage) and the halo is at least the 3 × spacing beyond
 which a point is unassigned. The spacing is ``register.estimate_spacing``'s — the median nearest-
 neighbour distance of a seeded sample of 20,000 points — each point's neighbour found on its tile
-+ halo; a thermal cloud's τ scales its temperatures over the whole cloud (every temperature
++ halo (exact while the median is below the halo, however far a stray point's neighbour is); a thermal cloud's τ scales its temperatures over the whole cloud (every temperature
 gathered, 4 bytes a point), as ``read_sensor_clouds`` does; both in one pass (``measure_cloud_tiles``).
+A thermal cloud reconstructed from frames keeps the τ its frames gave it (scaled over every pixel of
+the flight's frames, as ``sensor_clouds``' is).
 """
 
 from __future__ import annotations
@@ -35,54 +40,95 @@ from gaussianfusion_core.cloud import PointCloud, concat, same_crs
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.atomic import atomic_folder
 from gaussianfusion_core.io import tile_cloud
-from gaussianfusion_core.io.las_tiles import TiledFile, load_tiled, read_tile, tile_stamp
+from gaussianfusion_core.io.las_tiles import TiledFile, load_tiled, read_tile, tile_stamp, tiled_crs
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.thermal import TauScale, tau_between
-from gaussianfusion_core.tiled_stages import check_neighbourhoods, chosen_points, tiled_sample
+from gaussianfusion_core.tiled_stages import (
+    check_neighbourhoods,
+    chosen_points,
+    nearest_other_distances,
+    spacing_median,
+    spacing_probes,
+    tiled_sample,
+)
 from gaussianfusion_core.tiles import map_tiles
 from gaussianfusion_core.transfer import InterpolationParams
 
 if TYPE_CHECKING:   # registration (open3d, small_gicp) is the driver's, not the tile workers'
-    from gaussianfusion_core.flight import AlignedCloudsParams, FlightManifest
+    from gaussianfusion_core.flight import AlignedCloudsParams, FlightManifest, ModalityInput, SensorCloudsParams
     from gaussianfusion_core.register import RegistrationParams, RegistrationResult
 
 #: The record of a folder of aligned cloud tiles (``align_cloud_tiles``).
 ALIGNMENT_INDEX = "alignment.json"
-#: Points of the seeded sample whose median nearest-neighbour distance is the spacing
-#: (``register.estimate_spacing``'s default), and the spacings beyond which a point is unassigned.
-SPACING_SAMPLE, UNASSIGNED_SPACINGS = 20_000, 3.0
+#: The spacings beyond which a point is unassigned.
+UNASSIGNED_SPACINGS = 3.0
+#: Where a modality reconstructed from images is kept in the alignment's folder
+#: (``reconstruct_cloud``), its cloud's file there and the reconstruction's record.
+RECONSTRUCTION_FOLDER, RECONSTRUCTED_CLOUD, RECONSTRUCTION_RECORD = "{modality}_reconstruction", "cloud.laz", \
+    "reconstruction.json"
 
 
 @dataclass(frozen=True)
 class CloudAlignment:
-    """One second cloud tiled and registered: its ``modality``, its file (``source``), its tiles'
-    folder (``tiles``, relative to the alignment's), the points of each sample the registration
-    ran on (``sampled``: second cloud, LiDAR) and the registration's record
-    (``RegistrationResult.as_dict``: its ``transform``, absolute, maps the cloud onto the LiDAR)."""
+    """One second cloud tiled and registered: its ``modality``, its file or image folder
+    (``source``), its tiles' folder (``tiles``, relative to the alignment's), the points of each
+    sample the registration ran on (``sampled``: second cloud, LiDAR), the registration's record
+    (``RegistrationResult.as_dict``: its ``transform``, absolute, maps the cloud onto the LiDAR) and,
+    for images, the reconstruction's folder (``reconstruction``, relative to the alignment's; None
+    for a cloud file)."""
 
     modality: str
     source: str
     tiles: str
     sampled: tuple[int, int]
     registration: dict
+    reconstruction: str | None = None
 
     @property
     def transform(self) -> np.ndarray:
         return np.asarray(self.registration["transform"], dtype=np.float64)
 
 
-def second_clouds(manifest: FlightManifest) -> dict[str, Path]:
-    """The flight's clouds besides the LiDAR's, given as files: modality → path."""
-    return {modality: Path(spec.cloud) for modality, spec in manifest.inputs.items()
-            if modality != "lidar" and spec.cloud is not None}
+def second_modalities(manifest: FlightManifest) -> dict[str, ModalityInput]:
+    """The flight's modalities besides the LiDAR's that bring geometry, modality → input: a cloud
+    file, or images (which are reconstructed, a cloud beside them unread, as ``read_sensor_clouds`` does)."""
+    return {modality: spec for modality, spec in manifest.inputs.items()
+            if modality != "lidar" and (spec.images is not None or spec.cloud is not None)}
 
 
-def untiled_clouds(manifest: FlightManifest) -> str | None:
-    """Why the flight's second modalities cannot be moved onto the LiDAR tile by tile (one line),
-    or None when they can: a cloud reconstructed from images is made whole."""
-    reasons = [f"the {modality} cloud is reconstructed from images whole (sensor_clouds)"
-               for modality, spec in manifest.inputs.items() if modality != "lidar" and spec.images]
-    return "; ".join(reasons) or None
+def reconstruct_cloud(spec: ModalityInput, params: SensorCloudsParams, folder: str | Path, crs: str | None = None,
+                      progress: Progress | None = None) -> Path:
+    """Structure from motion of ``spec``'s images, whole (``integrate.reconstruct_images`` with the
+    flight's ``[sensor_clouds]``, as ``sensor_clouds`` makes it), kept in ``folder``:
+    ``cloud.laz`` (LAZ 1.4, as ``sensor_clouds`` writes it; reprojected into ``crs``, the LiDAR's,
+    when georeferenced in another, since tiles are matched by coordinates), ``frames.parquet`` (one
+    row per image), ``colmap/`` (the georeferenced COLMAP model, in the reconstruction's own CRS)
+    and ``reconstruction.json`` (``integrate.reconstruction_report``, with both CRSs). Returns the
+    cloud's path."""
+    import pandas as pd
+
+    from gaussianfusion_core.integrate import reconstruct_images, reconstruction_report
+    from gaussianfusion_core.io import write_cloud
+
+    result = reconstruct_images(spec, params, progress=progress)
+    cloud = result.cloud
+    if crs is not None and cloud.crs is not None and not same_crs(cloud.crs, crs):
+        cloud = cloud.to_crs(crs)
+    folder = Path(folder)
+    for name, data in result.model_files.items():
+        (folder / "colmap" / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / "colmap" / name).write_bytes(data)
+    pd.DataFrame(result.frames).to_parquet(folder / "frames.parquet", index=False)
+    record = {**reconstruction_report(result), "model_crs": result.cloud.crs, "cloud_crs": cloud.crs}
+    (folder / RECONSTRUCTION_RECORD).write_text(json.dumps(record, indent=1, default=str))
+    return write_cloud(cloud, folder / RECONSTRUCTED_CLOUD, las14=True)
+
+
+def load_reconstruction(folder: str | Path, alignment: CloudAlignment) -> dict | None:
+    """The record ``reconstruct_cloud`` kept for ``alignment`` in the alignment's ``folder``; None for a cloud file."""
+    if alignment.reconstruction is None:
+        return None
+    return json.loads((Path(folder) / alignment.reconstruction / RECONSTRUCTION_RECORD).read_text())
 
 
 def register_tiles(lidar_tiles: str | Path, cloud_tiles: str | Path, points: int, settings: RegistrationParams,
@@ -104,23 +150,33 @@ def register_tiles(lidar_tiles: str | Path, cloud_tiles: str | Path, points: int
     return result, (len(source), len(target))
 
 
-def align_cloud_tiles(lidar_tiles: str | Path, clouds: dict[str, str | Path], folder: str | Path, points: int,
-                      params: AlignedCloudsParams, crs: str | None = None, executor: Executor | None = None,
-                      progress: Progress | None = None) -> dict[str, CloudAlignment]:
-    """Each of ``clouds`` (modality → LAS/LAZ or PLY file) cut into tiles of the LiDAR's size and halo
-    (``folder/<modality>/``) and registered onto the LiDAR's tiles (``register_tiles`` with the
-    flight's ``[aligned_clouds]``: its settings, and a modality's anchors or pinned transform); the records in
-    ``folder/alignment.json``, the folder written whole. A failed verdict raises
-    ``integrate.RegistrationFailed`` and leaves no folder. ``progress`` hears ``<modality> tiling``
-    and ``<modality> registration``."""
+def align_cloud_tiles(lidar_tiles: str | Path, clouds: dict[str, str | Path | ModalityInput], folder: str | Path,
+                      points: int, params: AlignedCloudsParams, crs: str | None = None, executor: Executor | None = None,
+                      progress: Progress | None = None, sfm: SensorCloudsParams | None = None) -> dict[str, CloudAlignment]:
+    """Each of ``clouds`` (modality → a LAS/LAZ or PLY file, or a flight's input: its images
+    reconstructed with ``sfm``, the ``[sensor_clouds]`` defaults if None, into
+    ``folder/<modality>_reconstruction/`` by ``reconstruct_cloud``, else its cloud file) cut into tiles
+    of the LiDAR's size and halo (``folder/<modality>/``) and registered onto the LiDAR's tiles
+    (``register_tiles`` with the flight's ``[aligned_clouds]``: its settings, and a modality's
+    anchors or pinned transform); the records in ``folder/alignment.json``, the folder written whole.
+    A failed verdict raises ``integrate.RegistrationFailed`` and leaves no folder. ``progress``
+    hears ``<modality> <SfM stage>``, ``<modality> tiling`` and ``<modality> registration``."""
+    from gaussianfusion_core.flight import SensorCloudsParams
     from gaussianfusion_core.integrate import RegistrationFailed, registration_settings
 
     lidar = load_tiled(lidar_tiles)
     alignments = {}
     with atomic_folder(folder) as staging:
-        for modality, path in clouds.items():
-            tile_cloud(path, staging / modality, lidar.grid.size, lidar.grid.halo, progress=None if progress is None else (
-                lambda stage, done, total, loss, modality=modality: progress(f"{modality} {stage}", done, total, loss)))
+        for modality, given in clouds.items():
+            heard = None if progress is None else (
+                lambda stage, done, total, loss, modality=modality: progress(f"{modality} {stage}", done, total, loss))
+            reconstruction, path = None, given if isinstance(given, (str, Path)) else given.cloud
+            if not isinstance(given, (str, Path)) and given.images is not None:
+                reconstruction = RECONSTRUCTION_FOLDER.format(modality=modality)
+                path = reconstruct_cloud(given, sfm or SensorCloudsParams(), staging / reconstruction,
+                                         tiled_crs(lidar_tiles, lidar) or crs, heard)
+            source = path if reconstruction is None else given.images
+            tile_cloud(path, staging / modality, lidar.grid.size, lidar.grid.halo, progress=heard)
             if progress:
                 progress(f"{modality} registration", 0, 1, None)
             result, sampled = register_tiles(lidar_tiles, staging / modality, points,
@@ -128,7 +184,8 @@ def align_cloud_tiles(lidar_tiles: str | Path, clouds: dict[str, str | Path], fo
             if result.verdict == "failed":
                 raise RegistrationFailed(f"registering {modality} onto lidar (on samples of {sampled[0]:,} and "
                                          f"{sampled[1]:,} points) failed: {result.reason}")
-            alignments[modality] = CloudAlignment(modality, str(path), modality, sampled, result.as_dict())
+            alignments[modality] = CloudAlignment(modality, str(source), modality, sampled, result.as_dict(),
+                                                  reconstruction)
             if progress:
                 progress(f"{modality} registration", 1, 1, None)
         (staging / ALIGNMENT_INDEX).write_text(json.dumps({m: asdict(a) for m, a in alignments.items()}, indent=1))
@@ -150,7 +207,8 @@ class PlacedCloud:
     tiles' ``folder`` and index (``tiled``), the registration's ``transform`` (4 × 4, absolute),
     the attributes it gives (``names``, with their ``dtypes``), the distance beyond which a point
     is unassigned (``max_distance``, CRS units), τ's bounds for a thermal cloud's temperatures
-    (°C, or None), its CRS (or the flight's), each tile's moved plan box (``boxes``: tile →
+    (°C, or None: a reconstruction's thermal cloud carries the τ its frames gave it), its CRS (or
+    the flight's), each tile's moved plan box (``boxes``: tile →
     (xmin, ymin, xmax, ymax) in the LiDAR grid's frame) and the moved cloud's box there
     (``extent``: lowest and highest x, y, z)."""
 
@@ -205,7 +263,7 @@ def _moved_own_points(folder: str, tiled: TiledFile, tile: int, transform: tuple
 def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: str | None = None,
                   tau_scale: TauScale = TauScale(), executor: Executor | None = None) -> list[PlacedCloud]:
     """Every aligned cloud of ``alignment_folder`` ready to be placed on the LiDAR's grid by the
-    fusion's tiles (``fuse_tiles``' ``clouds``): its spacing and, for a thermal cloud with
+    fusion's tiles (``fuse_tiles``' ``clouds``): its spacing and, for a thermal cloud file with
     temperatures, τ's bounds, found in one pass over its tiles (``measure_cloud_tiles``)."""
     from gaussianfusion_core.integrate import TRANSFERRED_ATTRIBUTES
 
@@ -218,7 +276,7 @@ def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: st
             raise InputError(alignment.source, "cloud has no points")
         first = read_tile(folder, tiled, tiled.tiles[0].tile).cloud
         attributes = first.attrs
-        thermal = modality == "thermal" and "temperature" in attributes
+        thermal = modality == "thermal" and "temperature" in attributes and alignment.reconstruction is None
         spacing, celsius = measure_cloud_tiles(folder, tiled, thermal, executor=executor)
         tau = tau_scale.bounds(celsius) if thermal else None
         if thermal:
@@ -254,34 +312,24 @@ def _moved_boxes(tiled: TiledFile, transform: np.ndarray, origin: np.ndarray):
 
 
 def measure_cloud_tiles(folder: str | Path, tiled: TiledFile, temperatures: bool = False,
-                        sample: int = SPACING_SAMPLE, seed: int = 0,
                         executor: Executor | None = None) -> tuple[float, np.ndarray | None]:
     """In one pass over a tiled file: its spacing, ``register.estimate_spacing``'s (the median
-    distance from each point of the same seeded sample, ``PointCloud.subsample``'s numbers, to
-    its nearest other point, found on its tile + halo and checked against the halo's edge), and,
-    with ``temperatures``, every point's temperature (°C, float32: what τ's bounds are taken over)."""
-    chosen = None if sample >= tiled.points else \
-        np.sort(np.random.default_rng(seed).choice(tiled.points, size=sample, replace=False))
+    distance from each point of the same seeded sample, ``spacing_probes``, to its nearest other
+    point, found on its tile + halo: ``spacing_median``), and, with ``temperatures``, every point's
+    temperature (°C, float32: what τ's bounds are taken over)."""
+    chosen = spacing_probes(tiled)
     parts = map_tiles(_measure_cloud_tile, [(Path(folder), tiled, entry.tile, chosen, temperatures)
                                             for entry in tiled.tiles if entry.interior], executor)
-    distances = np.concatenate([part[0] for part in parts])
-    if len(distances) < 1:
-        raise InputError(tiled.source, "cloud has too few points to measure its spacing")
-    return float(np.median(distances)), np.concatenate([part[1] for part in parts]) if temperatures else None
+    spacing = spacing_median(np.concatenate([part[0] for part in parts]), tiled, folder)
+    return spacing, np.concatenate([part[1] for part in parts]) if temperatures else None
 
 
 def _measure_cloud_tile(folder: Path, tiled: TiledFile, tile: int, chosen: np.ndarray | None, temperatures: bool):
-    from scipy.spatial import cKDTree
-
     cloud, interior, numbers = read_tile(folder, tiled, tile)
     own = np.flatnonzero(interior)
     celsius = np.asarray(cloud.attrs["temperature"])[own].astype(np.float32) if temperatures else None
     mine = own if chosen is None else chosen_points(own, numbers, chosen)
-    if not len(mine):
-        return np.zeros(0), celsius
-    distance, _ = cKDTree(cloud.xyz).query(cloud.xyz[mine], k=2, workers=-1)
-    check_neighbourhoods(cloud.xyz[mine], distance[:, 1], tiled, tile, 1)
-    return distance[:, 1], celsius
+    return nearest_other_distances(cloud, mine, tiled, tile), celsius
 
 
 def transfer_tile(placed: PlacedCloud, fused: PointCloud, lidar: TiledFile, tile: int):

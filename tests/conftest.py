@@ -132,6 +132,37 @@ def derived_thermal_cloud(path: Path, motion=None, seed: int = 4):
     return half
 
 
+def lund_lidar_stand_in(path: Path, dense_only: bool = False):
+    """A LiDAR stand-in for the lund photos, written to ``path``: our SfM cloud of those photos
+    (``fixtures/splats/lund_model``, 1,106 points, derived), every point a real reconstruction,
+    moved by a known rigid motion (30° about z around the model's origin, then (40, −25, 2) m);
+    with ``dense_only``, only the points whose 20th nearest neighbour lies within 10 m (977: the
+    model's stray points reach theirs 265 m away). Returns the motion (4 × 4, absolute)."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from gaussianfusion_core.cloud import PointCloud
+    from gaussianfusion_core.io import write_las
+    from gaussianfusion_core.splat.frames import read_colmap_model
+
+    model = read_colmap_model(FIXTURES / "splats" / "lund_model")
+    xyz = np.array([point.xyz for point in model.reconstruction.points3D.values()])
+    if dense_only:
+        xyz = xyz[cKDTree(xyz).query(xyz, k=21)[0][:, 20] < 10.0]
+    angle = np.radians(30.0)
+    motion = np.eye(4)
+    motion[:3, :3] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+    motion[:3, 3] = (np.eye(3) - motion[:3, :3]) @ model.origin + [40.0, -25.0, 2.0]   # about the origin, then shifted
+    write_las(PointCloud(xyz, model.origin, model.crs, {}).transform(motion), path)
+    return motion
+
+
+def pinned_motion_toml(modality: str, motion) -> str:
+    """An ``[aligned_clouds.pinned]`` section that pins ``modality``'s registration to ``motion``."""
+    rows = ", ".join(f"[{', '.join(repr(float(v)) for v in row)}]" for row in motion)
+    return f"[aligned_clouds.pinned]\n{modality} = [{rows}]\n"
+
+
 @pytest.fixture(scope="session")
 def lund_flight(tmp_path_factory):
     """Every asset of the lund flight (29 real photos: SfM, splats fitted to posed frames, the

@@ -765,25 +765,16 @@ def test_photos_registered_onto_lidar_lend_their_moved_cameras_to_renders_and_sc
     photos are covered and fitted as in the lund flight, not missed."""
     import json
 
-    from gaussianfusion_core.cloud import PointCloud
-    from gaussianfusion_core.io import write_las
-    from gaussianfusion_core.splat.frames import read_colmap_model
+    from tests.conftest import lund_lidar_stand_in, pinned_motion_toml
 
-    model = read_colmap_model(FIXTURES / "splats" / "lund_model")
-    xyz = np.array([point.xyz for point in model.reconstruction.points3D.values()])
-    angle = np.radians(30.0)
-    motion = np.eye(4)
-    motion[:3, :3] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
-    motion[:3, 3] = (np.eye(3) - motion[:3, :3]) @ model.origin + [40.0, -25.0, 2.0]   # about the origin, then shifted
     folder = settings.flights_root / "lund-on-lidar"
     folder.mkdir()
     shutil.copytree(settings.flights_root / "lund" / "images", folder / "images")
-    write_las(PointCloud(xyz, model.origin, model.crs, {}).transform(motion), folder / "lidar.laz")
-    rows = ", ".join(f"[{', '.join(repr(float(v)) for v in row)}]" for row in motion)
+    motion = lund_lidar_stand_in(folder / "lidar.laz")
     (folder / "flight.toml").write_text(
         '[inputs.lidar]\ncloud = "lidar.laz"\n[inputs.rgb]\nimages = "images"\n'
         "[sensor_clouds]\nmax_image_size = 640\n[splats_optimised]\nsteps = 40\nmax_width = 96\n"
-        f"[projections]\nsample_size = 300\n[aligned_clouds.pinned]\nrgb = [{rows}]\n")
+        f"[projections]\nsample_size = 300\n{pinned_motion_toml('rgb', motion)}")
     groups = ("integration", "encoders", "clustering", "splats")
     assert set(statuses(instance, settings, "lund-on-lidar", groups).values()) == {"materialized", "not made"}
     product = settings.products_root / "lund-on-lidar"

@@ -148,29 +148,130 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
     np.testing.assert_array_equal(temperature[np.argsort(numbers)], whole.attrs["temperature"])
 
 
-def test_a_tiled_flight_whose_second_cloud_comes_as_images_does_not_make_the_tiled_fusion_and_says_why(
+def test_a_tiled_flight_aligns_a_second_cloud_given_as_a_file_or_as_images_and_says_why_not_without_one(
         flights_root):
-    """A cloud reconstructed from images is made whole: neither ``aligned_cloud_tiles`` nor
-    ``fused_tiles`` is made (the rest of the tiled group is), with the line the materialize
-    reports, while a PLY cloud streams into tiles; a flight with no second cloud makes no
-    ``aligned_cloud_tiles``."""
+    """A second modality as a LAS/LAZ or PLY cloud or as images (reconstructed whole, then tiled)
+    makes ``aligned_cloud_tiles`` and ``fused_tiles``; a flight with neither (IGN's RGB is an
+    orthophoto) makes ``fused_tiles`` from its rasters and no ``aligned_cloud_tiles``, with the line
+    the materialize reports; raster-only inputs do not count as a second cloud. Only images bring
+    cameras for ``tiled_renders``."""
     from dataclasses import replace
 
     from gaussianfusion_assets.assets.common import assets_not_made
+    from gaussianfusion_core.tiled_transfer import second_modalities
 
     manifest = load_manifest(tiled_flights(flights_root, "size = 25.0") / IGN)
+    assert second_modalities(manifest) == {}
     assert "fused_tiles" not in assets_not_made(manifest)
-    assert assets_not_made(manifest)["aligned_cloud_tiles"] == "the flight has no cloud besides the LiDAR's"
+    assert assets_not_made(manifest)["aligned_cloud_tiles"] == "the flight has no cloud or images besides the LiDAR's"
     photos = replace(manifest, inputs={**manifest.inputs, "rgb": replace(manifest.inputs["rgb"], images="photos")})
     ply = replace(manifest, inputs={**manifest.inputs, "rgb": replace(manifest.inputs["rgb"], cloud="rgb.ply")})
-    assert not {"fused_tiles", "aligned_cloud_tiles"} & set(assets_not_made(ply))
-    not_made = assets_not_made(photos)
-    assert not_made["fused_tiles"] == not_made["aligned_cloud_tiles"] == \
-        "the rgb cloud is reconstructed from images whole (sensor_clouds): fused_cloud fuses it"
-    assert "lidar_tiles" not in not_made and "prepared_tiles" not in not_made
-    assert not_made["labelled_tiles"] == "no tiled fused cloud to label (fused_tiles is not made)"
-    assert not_made["tiled_splats"] == "no tiled fused cloud to make splats of (fused_tiles is not made)"
-    assert not_made["tiled_orthomosaic"] == "no tiled splats to render (fused_tiles is not made)"
+    for flight in (photos, ply):
+        assert list(second_modalities(flight)) == ["rgb"]
+        assert not {"fused_tiles", "aligned_cloud_tiles", "tiled_splats", "tiled_orthomosaic"} & set(assets_not_made(flight))
+    assert "tiled_renders" not in assets_not_made(photos)
+    assert assets_not_made(ply)["tiled_renders"] == assets_not_made(manifest)["tiled_renders"] == \
+        "no second modality comes as images: no cameras to render the tiled splats through"
+
+
+@pytest.mark.slow   # structure from motion of 29 photos, twice: 60–90 s
+def test_a_tiled_flight_whose_rgb_comes_as_photos_reconstructs_them_as_sensor_clouds_does_and_fuses_their_colours(
+        tmp_path, flights_root):
+    """The lund photos beside a LiDAR stand-in (``conftest.lund_lidar_stand_in``: our SfM cloud of
+    those photos, derived, its 977 dense points moved by a known rigid motion, pinned as the
+    registration's start) in 25 m tiles with 15 m halos: ``aligned_cloud_tiles`` reconstructs the
+    photos whole, the same cloud and frames ``read_sensor_clouds`` reconstructs, keeps the COLMAP
+    model and the record, registers the cloud onto the LiDAR with the whole clouds' transform
+    (every point in both samples), and ``fused_tiles`` carries its colours, identical to ``fuse`` of
+    the whole aligned clouds (the reconstruction written as LAZ 1.4 and read back, as
+    ``sensor_clouds`` keeps it); the splats, their orthomosaic and the labelled tiles follow, and
+    ``tiled_renders`` shows the splats through four of the photos' cameras (the frames ``renders``
+    picks, 512 px wide), each the render of every splat through that camera, byte for byte, scored
+    against its photo; ``gaussianfusion render SPLATS --colmap`` of the model moved by the
+    registration does so through any of its cameras."""
+    import json
+
+    import pandas as pd
+
+    from PIL import Image
+
+    from gaussianfusion_assets.cli import main as cli_main
+    from gaussianfusion_core.integrate import align_sensor_clouds, read_sensor_clouds
+    from gaussianfusion_core.io import read_las, write_las
+    from gaussianfusion_core.splat.files import render_rgba
+    from gaussianfusion_core.splat.frames import model_cameras, read_colmap_model, registered, write_georeference
+    from gaussianfusion_core.splat.rasterise import gaussians_from_splats, render
+    from gaussianfusion_core.splat.tiled_views import load_views, reconstruction_views
+    from gaussianfusion_core.tiled_transfer import load_alignments
+    from tests.conftest import lund_lidar_stand_in, pinned_motion_toml
+    from tests.test_tiled_splats import every_splat
+
+    folder = flights_root / "lund-tiled"
+    folder.mkdir()
+    shutil.copytree(flights_root / "lund" / "images", folder / "images")
+    motion = lund_lidar_stand_in(folder / "lidar.laz", dense_only=True)
+    (folder / "flight.toml").write_text(
+        '[inputs.lidar]\ncloud = "lidar.laz"\n[inputs.rgb]\nimages = "images"\n[sensor_clouds]\nmax_image_size = 640\n'
+        f'{pinned_motion_toml("rgb", motion)}[tiles]\nsize = 25.0\nhalo = 15.0\nencoders = ["raw"]\n'
+        'clusterers = ["kmeans"]\n')
+    settings = settings_for(tmp_path, flights_root)
+    with dg.DagsterInstance.ephemeral() as instance:
+        outcomes = {o.asset: o for o in materialize_flights(instance, settings, [folder.name], ["tiled"])}
+    made = sorted(asset for asset, outcome in outcomes.items() if outcome.status == "materialized")
+    assert made == ["aligned_cloud_tiles", "fused_tiles", "labelled_tiles", "lidar_tiles", "prepared_tiles",
+                    "tiled_clusters_raw_kmeans", "tiled_embeddings_raw", "tiled_orthomosaic", "tiled_renders",
+                    "tiled_splats"], [o.error for o in outcomes.values() if o.error]
+    products = settings.products_root / folder.name / "aligned_cloud_tiles"
+    alignment = load_alignments(products)["rgb"]
+    assert alignment.reconstruction == "rgb_reconstruction" and alignment.source.endswith("images")
+
+    manifest = load_manifest(folder)
+    sensor = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
+    rgb = read_las(write_las(sensor.clouds["rgb"], tmp_path / "rgb.laz", las14=True))   # as sensor_clouds keeps it
+    kept = read_las(products / "rgb_reconstruction" / "cloud.laz")
+    np.testing.assert_array_equal(kept.xyz_relative_to(rgb.origin), rgb.xyz)
+    for name in ("red", "green", "blue"):
+        np.testing.assert_array_equal(kept.attrs[name], rgb.attrs[name], err_msg=name)
+    pd.testing.assert_frame_equal(pd.read_parquet(products / "rgb_reconstruction" / "frames.parquet"),
+                                  pd.DataFrame(sensor.frames["rgb"]))
+    record = json.loads((products / "rgb_reconstruction" / "reconstruction.json").read_text())
+    assert record["registered"] == sensor.reports["rgb"]["registered"] == 29
+    assert read_colmap_model(products / "rgb_reconstruction" / "colmap").reconstruction.num_points3D() == len(rgb)
+
+    aligned, results = align_sensor_clouds({"lidar": sensor.clouds["lidar"], "rgb": rgb}, manifest.params("aligned_clouds"))
+    assert results["rgb"].verdict == "converged"
+    np.testing.assert_array_equal(alignment.transform, results["rgb"].transform)
+    assert alignment.sampled == (len(rgb), len(sensor.clouds["lidar"]))
+    whole = read_las(write_las(fuse(manifest, aligned, manifest.params("fused_cloud")), tmp_path / "whole.laz", las14=True))
+    fusion, fused, numbers = load_tiled_fusion(settings.products_root / folder.name / "fused_tiles")
+    np.testing.assert_array_equal(numbers, np.arange(len(whole)))
+    assert len(load_tiled(settings.products_root / folder.name / "lidar_tiles").tiles) > 4
+    assert fusion.clouds == ("rgb [red, green, blue]",) and 0 < fusion.transferred[0] <= len(whole)
+    for name in ("red", "green", "blue", "confidence", "source_modality"):
+        np.testing.assert_array_equal(fused.attrs[name], whole.attrs[name], err_msg=name)
+
+    renders = settings.products_root / folder.name / "tiled_renders"
+    views = load_views(renders)
+    assert [view.name for view in views.views] == ["rgb_01", "rgb_10", "rgb_20", "rgb_29"]   # as renders picks them
+    assert all(np.isfinite(view.psnr_db) and 0 < view.ssim < 1 for view in views.views)
+    cameras, photos, _ = reconstruction_views(products, settings.products_root / folder.name / "tiled_splats",
+                                              manifest.params("renders"))
+    every = every_splat(settings.products_root / folder.name / "tiled_splats")
+    for camera in cameras:
+        assert photos[camera.name].shape == (camera.height, camera.width, 3) and camera.width == 512
+        out = render(gaussians_from_splats(every, every.colours()), camera)
+        with Image.open(renders / f"{camera.name}.png") as image:
+            np.testing.assert_array_equal(np.asarray(image), render_rgba(out.image.numpy(), out.coverage.numpy()))
+    moved = registered(read_colmap_model(products / "rgb_reconstruction" / "colmap"), alignment.transform, every.crs)
+    (tmp_path / "moved").mkdir()
+    moved.reconstruction.write(str(tmp_path / "moved"))
+    write_georeference(tmp_path / "moved", moved.origin, moved.crs)
+    assert cli_main(["render", str(settings.products_root / folder.name / "tiled_splats"), "--colmap",
+                     str(tmp_path / "moved"), "--image", "10.jpg", "--width", "256", "-o", str(tmp_path / "cli")]) == 0
+    camera = model_cameras(moved, every.origin, every.crs, ["10.jpg"])[0].resized(256)
+    out = render(gaussians_from_splats(every, every.colours()), camera)
+    with Image.open(tmp_path / "cli" / "10.png") as image:
+        np.testing.assert_array_equal(np.asarray(image), render_rgba(out.image.numpy(), out.coverage.numpy()))
 
 
 def test_a_tiled_stage_that_fails_names_the_tile_leaves_no_product_and_keeps_the_earlier_ones(tmp_path, flights_root):
@@ -240,10 +341,8 @@ def test_a_tiled_flight_trains_a_learned_encoder_on_its_tiles_and_clusters_its_e
     _, labels = load_tiled_clustering(products / "tiled_clusters_pointnet_kmeans")
     assert adjusted_rand_score(cluster(expected, whole.xyz, params).labels, labels[CLUSTER_COLUMN].to_numpy()) >= 0.99
     photos = replace(manifest, inputs={**manifest.inputs, "rgb": replace(manifest.inputs["rgb"], images="photos")})
-    learned = ("tiled_encoder_pointnet", "tiled_embeddings_pointnet", "tiled_clusters_pointnet_kmeans")
-    not_made = assets_not_made(photos)
-    assert {asset: not_made.get(asset) for asset in learned} \
-        == {asset: "no tiled fused cloud to train pointnet on (fused_tiles is not made)" for asset in learned}
+    learned = {"tiled_encoder_pointnet", "tiled_embeddings_pointnet", "tiled_clusters_pointnet_kmeans"}
+    assert not learned & set(assets_not_made(photos))   # a second modality from images is fused tile by tile too
 
 
 def test_a_tiled_flight_with_a_previous_epoch_makes_the_change_groups_m3c2_tile_by_tile(tmp_path, flights_root):

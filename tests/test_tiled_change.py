@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.compare import M3C2_FIELDS, M3C2Params, m3c2
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io import read_cloud
@@ -69,6 +70,27 @@ def test_the_spacing_of_a_tiled_file_is_estimate_spacings_of_the_whole_file(tmp_
     tiled = tile_las(IGN_LAZ, tmp_path / "tiles", 15.0, 3.0)
     assert tiled.points > 20_000
     assert tiled_spacing(tmp_path / "tiles", tiled) == estimate_spacing(read_cloud(IGN_LAZ))
+
+
+def test_stray_points_whose_neighbour_lies_beyond_the_halo_leave_the_spacing_exact_and_a_thin_halo_is_refused(tmp_path):
+    """The IGN tile with 2,000 of its points also lifted 100 m (derived: strays, as a
+    reconstruction's are, each 100 m from any other point) in 15 m tiles with 3 m halos: their
+    neighbours lie beyond every halo, yet the spacing is still ``estimate_spacing``'s of the whole
+    file, exactly; with 0.05 m halos, under the spacing, it is refused in one line naming the index."""
+    from gaussianfusion_core.cloud import concat
+    from gaussianfusion_core.io import write_cloud
+
+    cloud = read_cloud(IGN_LAZ)
+    lifted = cloud.select(np.random.default_rng(3).choice(len(cloud), 2_000, replace=False))
+    lifted = PointCloud(lifted.xyz + [0.0, 0.0, 100.0], lifted.origin, lifted.crs, lifted.attrs)
+    strays = write_cloud(concat([cloud, lifted]), tmp_path / "strays.laz")
+    tiled = tile_las(strays, tmp_path / "tiles", 15.0, 3.0)
+    assert tiled_spacing(tmp_path / "tiles", tiled) == estimate_spacing(read_cloud(strays))
+    thin = tile_las(strays, tmp_path / "thin", 15.0, 0.05)
+    with pytest.raises(InputError, match=r"thin/tiles.json: half the points probed for the spacing may have their "
+                                         r"nearest neighbour beyond the halo \(0.05\)") as error:
+        tiled_spacing(tmp_path / "thin", thin)
+    assert "\n" not in str(error.value)
 
 
 def test_a_previous_halo_narrower_than_m3c2_reaches_is_refused_before_any_tile_is_read(tmp_path):

@@ -44,6 +44,12 @@ def near_ties(xyz: np.ndarray, k: int) -> np.ndarray:
     return distance[:, k] - distance[:, k - 1] < 1e-6
 
 
+def every_splat(folder):
+    """Every tile's splats read back as one ``Splats``, in the LiDAR file's point order."""
+    values, _, first = _tiled_splats(folder)
+    return first.__class__(**values, origin=first.origin, crs=first.crs)
+
+
 def _tiled_splats(folder):
     """Every tile's splats read back, in the LiDAR file's point order."""
     index = load_tiled(folder)
@@ -113,12 +119,7 @@ def test_the_orthomosaic_of_tiled_splats_is_the_render_of_all_of_them_onto_its_g
         mosaic = raster.read()
         assert tuple(raster.transform)[:6] == written.transform and raster.crs is not None
     index = load_tiled(tmp_path / "splats")
-    parts = [read_splats(tmp_path / "splats" / entry.path) for entry in index.tiles]
-    numbers = np.concatenate([np.load(tmp_path / "splats" / entry.numbers_path) for entry in index.tiles])
-    order = np.argsort(numbers)
-    whole = parts[0].__class__(*(np.concatenate([getattr(part, name) for part in parts])[order] for name in
-                                 ("centres", "log_scales", "quaternions", "opacity_logits", "sh_dc")),
-                               origin=parts[0].origin)
+    whole = every_splat(tmp_path / "splats")
     camera = grid_view(written.transform, written.width, written.height, whole.origin,
                        float(index.origin[2] + index.high[2]))
     out = render(gaussians_from_splats(whole, whole.colours()), camera)
@@ -135,7 +136,63 @@ def test_the_orthomosaic_of_tiled_splats_is_the_render_of_all_of_them_onto_its_g
     assert difference[:, edges].max() <= 1 and (difference[:, edges] > 0).mean() < 1e-2
 
 
-def test_the_render_command_makes_the_orthomosaic_of_a_folder_of_tiled_splats_and_refuses_a_view_for_it(
+def test_views_of_tiled_splats_are_the_render_of_all_of_them_bit_for_bit_reading_only_the_tiles_they_may_see(
+        tmp_path, fused):
+    """Four pinhole cameras over the IGN flight's tiled splats (15 m tiles): 120 m up looking down
+    at the middle (every tile seen), 30 m above a corner looking down through a narrow lens (the
+    tiles around it), inside
+    the scene 2 m above its lowest point looking across it (tile boxes through its near plane),
+    and one looking away from the scene (none). Each view's PNG is the RGBA of
+    ``rasterise.render`` of every splat at once, in point order, through the same camera, byte for
+    byte, in both compositing modes; a photo (the whole render over its mean colour with seeded
+    noise) scores the PSNR computed plainly from the two images."""
+    from PIL import Image
+
+    from gaussianfusion_core.splat.camera import Camera, look_at
+    from gaussianfusion_core.splat.files import render_rgba
+    from gaussianfusion_core.splat.rasterise import gaussians_from_splats, render
+    from gaussianfusion_core.splat.tiled_views import load_views, render_views
+
+    tiles, fused_folder, _ = fused
+    splat_tiles(tiles, fused_folder, tmp_path / "splats")
+    index, whole = load_tiled(tmp_path / "splats"), every_splat(tmp_path / "splats")
+    low, high = np.asarray(index.low), np.asarray(index.high)
+    middle = (low + high) / 2
+    wide, narrow = (np.array([[focal, 0, 160], [0, focal, 120], [0, 0, 1]]) for focal in (200.0, 800.0))
+    views = {"above": (wide, middle + [0, 0, 120], middle), "corner": (narrow, low + [4, 4, 30], low + [4.1, 4, 0]),
+             "inside": (wide, np.array([middle[0], low[1] + 1, low[2] + 2]), np.array([middle[0], high[1], low[2] + 2])),
+             "away": (wide, middle + [0, 0, 120], middle + [0, 0, 240])}
+    cameras = [Camera(320, 240, intrinsics, look_at(eye, target), "pinhole", name)
+               for name, (intrinsics, eye, target) in views.items()]
+    rng = np.random.default_rng(5)
+    for mode in ("alpha", "normalised"):
+        expected, photos = {}, {}
+        for camera in cameras:
+            out = render(gaussians_from_splats(whole, whole.colours()), camera, mode)
+            expected[camera.name] = render_rgba(out.image.numpy(), out.coverage.numpy(), mode)
+            if camera.name == "above" and mode == "alpha":
+                image, coverage = out.image.numpy(), out.coverage.numpy()
+                photo = np.clip(image + (1 - coverage)[..., None] * 0.5 + rng.normal(0, 0.05, image.shape), 0, 1)
+                photos["above"] = photo.astype(np.float32)
+                shown = image + (1 - coverage)[..., None] * photos["above"].reshape(-1, 3).mean(axis=0)
+                expected_psnr = 10 * np.log10(1 / np.mean((shown - photos["above"]) ** 2))
+        record = render_views(tmp_path / "splats", cameras, tmp_path / mode, mode, photos)
+        assert load_views(tmp_path / mode) == record
+        for camera in cameras:
+            with Image.open(tmp_path / mode / f"{camera.name}.png") as image:
+                np.testing.assert_array_equal(np.asarray(image), expected[camera.name], err_msg=f"{mode} {camera.name}")
+        read = {view.name: view.tiles_read for view in record.views}
+        assert read["above"] == len(index.tiles) and 0 < read["corner"] < len(index.tiles) / 3 and read["away"] == 0
+        assert {view.name for view in record.views if view.splats} == {"above", "corner", "inside"}
+        scored = {view.name: (view.psnr_db, view.ssim) for view in record.views if view.psnr_db is not None}
+        if mode == "alpha":
+            assert list(scored) == ["above"] and scored["above"][0] == pytest.approx(expected_psnr, abs=1e-3)
+            assert 0 < scored["above"][1] < 1
+        else:
+            assert scored == {}
+
+
+def test_the_render_command_makes_the_orthomosaic_of_a_folder_of_tiled_splats_and_refuses_a_view_or_other_frame_for_it(
         tmp_path, fused, capsys):
     import json
 
@@ -151,3 +208,10 @@ def test_the_render_command_makes_the_orthomosaic_of_a_folder_of_tiled_splats_an
     assert main(["render", str(tmp_path / "splats"), "-o", str(tmp_path / "other"), "--view", "oblique"]) == 2
     error = capsys.readouterr().err.strip().splitlines()
     assert len(error) == 1 and "--view does not apply" in error[0] and not (tmp_path / "other").exists()
+    model = FLIGHTS.parent / "splats" / "lund_model"   # georeferenced in UTM 33N, the splats in Lambert-93
+    for extra, said in ((["--gsd", "0.5"], "--gsd does not apply"), ([], "the splats and the COLMAP model are in "
+                                                                       "different CRSs")):
+        assert main(["render", str(tmp_path / "splats"), "--colmap", str(model), "-o", str(tmp_path / "other"),
+                     *extra]) == 2
+        error = capsys.readouterr().err.strip().splitlines()
+        assert len(error) == 1 and said in error[0] and not (tmp_path / "other").exists()

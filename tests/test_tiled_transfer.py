@@ -12,7 +12,7 @@ import shutil
 import numpy as np
 import pytest
 
-from gaussianfusion_core.cloud import PointCloud
+from gaussianfusion_core.cloud import PointCloud, same_crs
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.flight import load_manifest
 from gaussianfusion_core.integrate import align_sensor_clouds, fuse, raster_sources, read_sensor_clouds
@@ -89,6 +89,63 @@ def test_a_thermal_clouds_transfer_tile_by_tile_equals_the_whole_aligned_clouds_
         np.testing.assert_array_equal(tiled.attrs[name][near_border], whole.attrs[name][near_border], err_msg=name)
 
 
+def sfm_stand_in(cloud: PointCloud):
+    """``integrate.reconstruct_images`` replaced: it gives ``cloud`` as the reconstruction of any
+    folder, with two frames and a one-file model (structure from motion itself is tested on real
+    photos in ``test_tiled_assets``)."""
+    from gaussianfusion_core.sfm import SfmResult
+
+    frames = [{"frame": "a_T.JPG", "registered": True}, {"frame": "b_T.JPG", "registered": True}]
+    return lambda spec, params, seed=0, progress=None: SfmResult(
+        cloud, 2, 2, 0.4, True, 1.0, 0.2, 0.0, message="2 of 2 frames", frames=frames, model_files={"cameras.bin": b"\0"})
+
+
+def test_a_thermal_cloud_reconstructed_from_frames_is_kept_tiled_and_fused_with_the_tau_its_frames_gave_it(
+        tmp_path, flight, monkeypatch):
+    """A thermal modality given as frames, its reconstruction stood in for by the derived thermal
+    cloud with a τ of its own (°C / 40, as a scale over the frames' pixels would give, unlike its
+    °C scaled over the cloud): ``align_cloud_tiles`` keeps the reconstruction (cloud.laz, frames,
+    model, record), tiles and registers it, and the fused tiles carry that τ, equal to ``fuse`` of
+    the whole aligned clouds as ``sensor_clouds`` would hand them over (written as LAZ 1.4 and read
+    back). A reconstruction georeferenced in another CRS (UTM 31N) is kept in the LiDAR's."""
+    import json
+
+    from gaussianfusion_core import integrate
+    from gaussianfusion_core.flight import ModalityInput
+    from gaussianfusion_core.thermal import TauScale, normalised_temperature
+
+    folder, tiles, _ = flight
+    manifest = load_manifest(folder)
+    thermal = read_cloud(folder / "thermal_cloud.laz")
+    tau = np.clip(thermal.attrs["temperature"] / 40.0, 0.0, 1.0).astype(np.float32)
+    assert not np.allclose(tau, normalised_temperature(thermal.attrs["temperature"], TauScale()), atol=0.05)
+    monkeypatch.setattr(integrate, "reconstruct_images", sfm_stand_in(thermal.with_attrs(tau=tau)))
+    frames = ModalityInput("thermal", images=folder / "frames")
+    alignments = align_cloud_tiles(tiles, {"thermal": frames}, tmp_path / "aligned", 200_000,
+                                   manifest.params("aligned_clouds"), manifest.crs)
+    kept = tmp_path / "aligned" / "thermal_reconstruction"
+    assert alignments["thermal"].reconstruction == kept.name and alignments["thermal"].source == str(folder / "frames")
+    assert sorted(path.name for path in kept.iterdir()) == ["cloud.laz", "colmap", "frames.parquet", "reconstruction.json"]
+    assert json.loads((kept / "reconstruction.json").read_text())["registered"] == 2
+    placed = placed_clouds(tmp_path / "aligned", tiles, manifest.crs, manifest.params("sensor_clouds").tau_scale)
+    assert [(cloud.names, cloud.tau_bounds) for cloud in placed] == [(("temperature", "tau"), None)]
+    fuse_tiles(tiles, tmp_path / "fused", [], crs=manifest.crs, clouds=placed)
+    reconstructed = read_las(write_las(thermal.with_attrs(tau=tau), tmp_path / "thermal.laz", las14=True))
+    lidar = read_sensor_clouds(manifest, manifest.params("sensor_clouds")).clouds["lidar"]
+    aligned, _ = align_sensor_clouds({"lidar": lidar, "thermal": reconstructed}, manifest.params("aligned_clouds"))
+    whole = read_las(write_las(fuse(manifest, aligned, manifest.params("fused_cloud"), ["lidar", "thermal"]),
+                               tmp_path / "whole.laz", las14=True))
+    fused = load_tiled_fusion(tmp_path / "fused")[1]
+    for name in ("temperature", "tau", "confidence", "source_modality"):
+        np.testing.assert_array_equal(fused.attrs[name], whole.attrs[name], err_msg=name)
+
+    monkeypatch.setattr(integrate, "reconstruct_images", sfm_stand_in(thermal.to_crs("EPSG:32631")))
+    align_cloud_tiles(tiles, {"thermal": frames}, tmp_path / "utm", 200_000, manifest.params("aligned_clouds"), manifest.crs)
+    back = read_las(tmp_path / "utm" / "thermal_reconstruction" / "cloud.laz")
+    assert same_crs(back.crs, lidar.crs) and not same_crs(back.crs, "EPSG:32631")
+    assert np.abs(back.xyz_relative_to(thermal.origin) - thermal.xyz).max() < 0.002
+
+
 def test_a_registration_on_seeded_samples_recovers_the_known_motion_within_a_centimetre(tmp_path, flight):
     """15,000 points of each cloud (half the thermal cloud, a quarter of the LiDAR): the thermal
     cloud moved by the registration lies within 1 cm RMS and 2 cm at worst of where the known
@@ -136,12 +193,12 @@ def test_a_second_cloud_in_another_crs_is_refused_in_one_line(tmp_path, flight):
     assert not (tmp_path / "aligned").exists()
 
 
-def test_the_fuse_command_registers_and_fuses_a_flights_thermal_cloud_and_refuses_one_made_from_images(
+def test_the_fuse_command_registers_and_fuses_a_flights_thermal_cloud_and_refuses_frames_it_cannot_reconstruct(
         tmp_path, flight, capsys):
     """``gaussianfusion fuse TILES --flight F -o OUT --json``: the thermal cloud cut into tiles and
     registered into ``OUT-aligned`` (its verdict in the record), its °C on the fused tiles equal to
-    ``fuse_tiles``' with that alignment; a flight whose thermal modality comes as frames is one line
-    that says to materialize it whole, exit 2, and no folder."""
+    ``fuse_tiles``' with that alignment; a flight whose thermal frames cannot be reconstructed (an
+    empty folder) is one line naming the folder, exit 2, and no folder."""
     import json
 
     from gaussianfusion_assets.cli import main
@@ -163,5 +220,5 @@ def test_the_fuse_command_registers_and_fuses_a_flights_thermal_cloud_and_refuse
     (frames / "frames").mkdir()
     assert main(["fuse", str(tiles), "--flight", str(frames), "-o", str(tmp_path / "other")]) == 2
     error = capsys.readouterr().err.strip().splitlines()
-    assert len(error) == 1 and "the thermal cloud is reconstructed from images whole" in error[0]
+    assert len(error) == 1 and "frames: need a folder with at least two images" in error[0], error
     assert not (tmp_path / "other").exists() and not (tmp_path / "other-aligned").exists()

@@ -29,7 +29,7 @@ from gaussianfusion_core.flight import (
     stage_fingerprint,
 )
 from gaussianfusion_core.integrate import COMBINATIONS, reference_modality
-from gaussianfusion_core.tiled_transfer import second_clouds, untiled_clouds
+from gaussianfusion_core.tiled_transfer import second_modalities
 
 warnings.filterwarnings("ignore", message="Function `observable_source_asset` is currently in beta")
 
@@ -39,7 +39,7 @@ INPUTS_SOURCE = "flight_inputs"
 TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "fused_tiles", "tiled_splats", "prepared_tiles",
                *(f"tiled_encoder_{name}" for name in LEARNED), *(f"tiled_embeddings_{encoder}" for encoder in ENCODERS),
                *(f"tiled_clusters_{encoder}_{method}" for encoder in ENCODERS for method in CLUSTERERS),
-               "labelled_tiles", "previous_epoch_tiles", "tiled_change_distances", "tiled_orthomosaic")
+               "labelled_tiles", "previous_epoch_tiles", "tiled_change_distances", "tiled_orthomosaic", "tiled_renders")
 #: Bumped with issue 9 (DJI radiometry through DJI's SDK) from sensor_clouds down; with issue 10
 #: (learned encoders) the clustering products gained the stage timings and the encoder registry;
 #: then the encoders' faster layers (encoder 2) and the clusterers' own parameter tables and PCA
@@ -58,7 +58,9 @@ TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "fused_tiles", "tiled_splat
 #: views from one exact neighbour graph (projections 5). Issue 14: the tiled group's assets (1), fused_tiles among them;
 #: then a second cloud's transfer tile by tile (fused_tiles 2), and the plan views' sample in the file's order
 #: (lidar_tiles 2, tiled_clusters 2); the learned encoders tile by tile (tiled_encoder_*, their
-#: tiled_embeddings_* and tiled_clusters_*: 1); M3C2 tile by tile (previous_epoch_tiles, tiled_change_distances: 1); the splats' nadir render window by window (tiled_orthomosaic: 1).
+#: tiled_embeddings_* and tiled_clusters_*: 1); M3C2 tile by tile (previous_epoch_tiles, tiled_change_distances: 1); the splats' nadir render window by window (tiled_orthomosaic: 1); a second modality's images reconstructed whole and
+#: tiled, its record naming the reconstruction (aligned_cloud_tiles 2), and the tiled splats seen through its cameras
+#: (tiled_renders: 1).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
@@ -66,7 +68,8 @@ CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances"
                  **{f"clusters_{encoder}_{method}": "7" for encoder in ENCODERS for method in CLUSTERERS},
                  "clustering_metrics": "5", **{f"projections_{encoder}": "5" for encoder in ENCODERS},
                  "splats": "2", "renders": "4", "splats_optimised": "4", "render_metrics": "2", "report": "1",
-                 **{asset: "1" for asset in TILED_CHAIN}, "lidar_tiles": "2", "fused_tiles": "2",
+                 **{asset: "1" for asset in TILED_CHAIN}, "lidar_tiles": "2", "aligned_cloud_tiles": "2",
+                 "fused_tiles": "2",
                  **{f"tiled_clusters_{encoder}_{method}": "2" for encoder in DESCRIPTORS for method in CLUSTERERS}}
 #: The tiled group's encoders: the descriptors, then the learned encoders (trained on the tiled fused cloud).
 TILED_ENCODERS = tuple(ENCODERS)
@@ -125,8 +128,9 @@ def observed_versions(flights_root: str | Path, flight_id: str) -> dict[str, str
 def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
     """The assets a flight does not make, each with why (one line): the chains of the learned
     encoders its ``[encoders] enabled`` does not name (seven encoders' chains are 42 steps of a
-    flight's 67), the tiled group when its ``[tiles] size`` is 0 (and its fusion when the flight has
-    images, whose transfer per tile is not built; its M3C2 when the LiDAR has no previous epoch). The materialize leaves them
+    flight's 67), the tiled group when its ``[tiles] size`` is 0 (and its second clouds' alignment
+    when it has none, its camera renders when none comes as images, its M3C2 when the LiDAR has no
+    previous epoch). The materialize leaves them
     out of its runs."""
     enabled = manifest.params("encoders").enabled
     not_made = {asset: f"[encoders] enabled does not name {name}"
@@ -139,15 +143,12 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
     if lidar is None or lidar.previous_epoch is None:
         not_made.update({asset: "[inputs.lidar] has no previous_epoch" for asset in ("previous_epoch_tiles",
                                                                                      "tiled_change_distances")})
-    untiled = untiled_clouds(manifest)
-    if untiled:
-        not_made["fused_tiles"] = f"{untiled}: fused_cloud fuses it"
-    if not second_clouds(manifest) or "fused_tiles" in not_made:
-        not_made["aligned_cloud_tiles"] = not_made.get("fused_tiles", "the flight has no cloud besides the LiDAR's")
-    made = [encoder for encoder in tiles.encoders if encoder in DESCRIPTORS or "fused_tiles" not in not_made]
+    if not second_modalities(manifest):
+        not_made["aligned_cloud_tiles"] = "the flight has no cloud or images besides the LiDAR's"
+    if not any(spec.images is not None for spec in second_modalities(manifest).values()):
+        not_made["tiled_renders"] = "no second modality comes as images: no cameras to render the tiled splats through"
     for encoder in TILED_ENCODERS:
-        why = f"[tiles] encoders does not name {encoder}" if encoder not in tiles.encoders else \
-            f"no tiled fused cloud to train {encoder} on (fused_tiles is not made)" if encoder not in made else None
+        why = f"[tiles] encoders does not name {encoder}" if encoder not in tiles.encoders else None
         for method in CLUSTERERS:
             if why or method not in tiles.clusterers:
                 not_made[f"tiled_clusters_{encoder}_{method}"] = why or f"[tiles] clusterers does not name {method}"
@@ -155,11 +156,7 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
             not_made[f"tiled_embeddings_{encoder}"] = why
             if encoder in LEARNED:
                 not_made[f"tiled_encoder_{encoder}"] = why
-    if "fused_tiles" in not_made:
-        not_made["labelled_tiles"] = "no tiled fused cloud to label (fused_tiles is not made)"
-        not_made["tiled_splats"] = "no tiled fused cloud to make splats of (fused_tiles is not made)"
-        not_made["tiled_orthomosaic"] = "no tiled splats to render (fused_tiles is not made)"
-    elif not (made and tiles.clusterers):
+    if not (tiles.encoders and tiles.clusterers):
         not_made["labelled_tiles"] = "no tiled clustering to label the fused cloud with ([tiles] encoders, clusterers)"
     return not_made
 

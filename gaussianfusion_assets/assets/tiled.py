@@ -1,10 +1,12 @@
 """The tiled group, for flights larger than memory: the LiDAR file cut into tiles with halos
-(``lidar_tiles``), a second cloud's (RGB or thermal) cut into its own and registered onto the
-LiDAR on seeded flight-level samples (``aligned_cloud_tiles``), then the point-local stages tile
+(``lidar_tiles``), a second cloud's (RGB or thermal, given or reconstructed whole from the
+modality's images) cut into its own and registered onto the LiDAR on seeded flight-level samples
+(``aligned_cloud_tiles``), then the point-local stages tile
 by tile on the tile workers (Dask distributed, ``TileWorkers``): the fused cloud (``fused_tiles``:
 the second clouds' attributes and the raster inputs moved onto the LiDAR, LAZ per tile with a
 virtual point cloud), its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile) and their nadir
-render (``tiled_orthomosaic``: a GeoTIFF per tile's window and a VRT), outliers and
+render (``tiled_orthomosaic``: a GeoTIFF per tile's window and a VRT) and, where a modality came
+from images, their renders through its cameras (``tiled_renders``), outliers and
 normals (``prepared_tiles``), the embeddings (``tiled_embeddings_<encoder>``: the descriptors of
 the LiDAR tiles, or a learned encoder's of the fused tiles, trained once on a seeded sample of
 them by ``tiled_encoder_<encoder>``) and their clusters (``tiled_clusters_<encoder>_<clusterer>``, fitted once on the flight-level
@@ -21,12 +23,14 @@ from pathlib import Path
 from typing import Iterator, NamedTuple
 
 import dagster as dg
+import numpy as np
 
 from gaussianfusion_assets.assets.common import (
     CODE_VERSIONS,
     FLIGHTS,
     INPUTS_SOURCE,
     TILED_ENCODERS,
+    WARNINGS,
     encoder_source_name,
     log_progress,
     params_source_name,
@@ -49,9 +53,10 @@ from gaussianfusion_core.io.las_tiles import load_tiled
 from gaussianfusion_core.integrate import raster_sources
 from gaussianfusion_core.splat.orthomosaic import orthomosaic_preview, render_orthomosaic
 from gaussianfusion_core.splat.tiled import splat_tiles
+from gaussianfusion_core.splat.tiled_views import reconstruction_views, render_views, views_sheet
 from gaussianfusion_core.tiled_change import change_tiles
 from gaussianfusion_core.tiled_encoders import TRAINING_RECORD, TiledTraining, embed_learned_tiles, train_on_tiles
-from gaussianfusion_core.tiled_transfer import align_cloud_tiles, placed_clouds, second_clouds
+from gaussianfusion_core.tiled_transfer import align_cloud_tiles, load_reconstruction, placed_clouds, second_modalities
 from gaussianfusion_core.tiled_stages import (
     cluster_tiles,
     embed_tiles,
@@ -144,27 +149,34 @@ def prepared_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, 
 
 @dg.asset(
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["aligned_cloud_tiles"],
-    deps=[INPUTS_SOURCE, params_source_name("aligned_clouds")], ins=TILES_IN,
-    description="Each second cloud of the flight (an RGB or thermal cloud, LAS/LAZ or PLY) cut into tiles of the LiDAR's "
+    deps=[INPUTS_SOURCE, params_source_name("aligned_clouds"), params_source_name("sensor_clouds")],   # SfM's
+    ins=TILES_IN,
+    description="Each second cloud of the flight (an RGB or thermal cloud, LAS/LAZ or PLY, or reconstructed whole from "
+                "the modality's images as sensor_clouds reconstructs them, kept in <modality>_reconstruction/: "
+                "cloud.laz in the LiDAR's CRS, frames.parquet, colmap/ and reconstruction.json) cut into tiles of the LiDAR's "
                 "size and halo (<modality>/tile_<n>.laz, or .ply for a PLY cloud; tiles.json) and registered onto the LiDAR ([aligned_clouds]) "
                 "on a seeded sample of each ([tiles] registration_sample points): alignment.json (each one's "
                 "verdict, 4 × 4 transform onto the LiDAR and diagnostics). A failed registration fails the asset; "
-                "not made for a flight without a second cloud.",
+                "not made for a flight without a second cloud or images.",
 )
 def aligned_cloud_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                         tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager],
                         lidar_tiles: Path) -> ProductFolder:
     with tiled_step(context, flights, io_manager, tiles) as step:
-        alignments = align_cloud_tiles(lidar_tiles, second_clouds(step.manifest), step.made,
+        alignments = align_cloud_tiles(lidar_tiles, second_modalities(step.manifest), step.made,
                                        step.manifest.params("tiles").registration_sample,
                                        step.manifest.params("aligned_clouds"), step.manifest.crs, step.executor,
-                                       log_progress(context, "aligned_cloud_tiles"))
-    metrics = {}
+                                       log_progress(context, "aligned_cloud_tiles"), step.manifest.params("sensor_clouds"))
+        reconstructions = {m: load_reconstruction(step.made, a) for m, a in alignments.items() if a.reconstruction}
+    metrics, metadata = {}, registration_metadata({m: a.registration for m, a in alignments.items()})
     for modality, alignment in alignments.items():
         metrics.update(registration_metrics(modality, alignment.registration))
         metrics.update({f"{modality}_sampled_points": alignment.sampled[0], "lidar_sampled_points": alignment.sampled[1]})
-    report(context, mlflow, step.manifest, "aligned_clouds", step.started, metrics,
-           extra_metadata=registration_metadata({m: a.registration for m, a in alignments.items()}))
+    for modality, reconstruction in reconstructions.items():
+        metrics.update({f"{modality}_registered_images": reconstruction["registered"],
+                        f"{modality}_gps_residual_m": reconstruction["gps_residual_m"]})
+        metadata[f"{modality}_reconstruction"] = reconstruction["message"]
+    report(context, mlflow, step.manifest, "aligned_clouds", step.started, metrics, extra_metadata=metadata)
     return ProductFolder(step.made)
 
 
@@ -178,8 +190,7 @@ def aligned_cloud_tiles(context: dg.AssetExecutionContext, flights: FlightsResou
                 "from the raster's window around them ([fused_cloud] sampling), τ, confidence, source_modality and "
                 "PCA normals on tile + halo: fused_<tile>.laz (LAZ 1.4, as fused_cloud's), tiles.json (a tiled file "
                 "without halos), fusion.json, fused.vpc (one layer in QGIS, one dataset in PDAL) and plan_view.png "
-                "(a seeded sample). Every LiDAR point, as the other tiled stages take them; not made for a flight "
-                "whose second modality comes as images.",
+                "(a seeded sample). Every LiDAR point, as the other tiled stages take them.",
 )
 def fused_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                 tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path,
@@ -245,6 +256,44 @@ def tiled_orthomosaic(context: dg.AssetExecutionContext, flights: FlightsResourc
            {"gsd": made.gsd, "width": made.width, "height": made.height, "windows": len(made.tiles),
             "covered_pixels": made.covered},
            artifacts={"tiled_orthomosaic_plan_view.png": figure} if figure else None)
+    return ProductFolder(step.made)
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["tiled_renders"], deps=[params_source_name("renders")],
+    ins={"tiled_splats": dg.AssetIn(metadata=FOLDER), "aligned_cloud_tiles": dg.AssetIn(metadata=FOLDER)},
+    description="tiled_splats seen through the cameras of each modality reconstructed from images "
+                "(aligned_cloud_tiles' COLMAP model, moved by its registration onto the LiDAR): [renders] frames of "
+                "its frames evenly spaced by name, [renders] width and mode, each rendered from the splats it can "
+                "see, gathered from the tiles whose box it may see (the render of all of them, bit for bit): "
+                "<modality>_<frame>.png (transparent where no splat is), views.json (tiles read, splats, coverage "
+                "and, for photos, PSNR and SSIM against the photo) and contact_sheet.png. Not made for a flight "
+                "without a second modality from images.",
+)
+def tiled_renders(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                  tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], tiled_splats: Path,
+                  aligned_cloud_tiles: Path) -> ProductFolder:
+    with tiled_step(context, flights, io_manager, tiles) as step:
+        params = step.manifest.params("renders")
+        cameras, photos, warnings = reconstruction_views(aligned_cloud_tiles, tiled_splats, params)
+        for line in warnings:
+            context.log.warning(line)
+        if not cameras:
+            raise InputError(aligned_cloud_tiles, "no reconstruction's cameras can see the splats: " + "; ".join(warnings))
+        made = render_views(tiled_splats, cameras, step.made, params.mode, photos, step.executor,
+                            log_progress(context, "tiled_renders"))
+        sheet = views_sheet(step.made, made, f"{step.manifest.name}: tiled splats through {len(cameras)} frames, "
+                                             f"{params.mode} compositing")
+        (step.made / "contact_sheet.png").write_bytes(sheet)
+    scored = [view for view in made.views if view.psnr_db is not None]
+    metrics = {"views": len(made.views), "tiles_read_mean": float(np.mean([view.tiles_read for view in made.views])),
+               "coverage_mean": float(np.mean([view.coverage for view in made.views]))}
+    if scored:
+        metrics.update({"psnr_db_mean": float(np.mean([view.psnr_db for view in scored])),
+                        "ssim_mean": float(np.mean([view.ssim for view in scored]))})
+    report(context, mlflow, step.manifest, "renders", step.started, metrics,
+           artifacts={"tiled_renders_contact_sheet.png": sheet},
+           extra_metadata={WARNINGS: "\n".join(warnings)} if warnings else None)
     return ProductFolder(step.made)
 
 

@@ -20,7 +20,7 @@ import json
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numba
 import numpy as np
@@ -259,8 +259,10 @@ def undistorted(values: np.ndarray, colmap_camera) -> np.ndarray:
 
 
 def posed_frames(model: ColmapModel, images: Callable[[str], np.ndarray], splats_origin: np.ndarray,
-                 splats_crs: str | None = None, max_width: int | None = None) -> list[PosedFrame]:
-    """Every registered image of ``model`` as a posed, undistorted frame; ``images(name)`` gives
+                 splats_crs: str | None = None, max_width: int | None = None,
+                 names: Sequence[str] | None = None) -> list[PosedFrame]:
+    """Every registered image of ``model`` (or those of ``names``) as a posed, undistorted frame,
+    in name order; ``images(name)`` gives
     the (H, W[, C]) values of the image the model calls ``name`` (RGB 0–1 or °C). ``max_width``:
     each image first scaled down by the smallest integer factor that brings it to at most that
     many pixels wide (block means, NaN-aware), its camera rescaled to match (pycolmap), then
@@ -270,8 +272,8 @@ def posed_frames(model: ColmapModel, images: Callable[[str], np.ndarray], splats
     _check_same_frame(model, splats_crs)
     shift = np.asarray(splats_origin, dtype=np.float64) - model.origin
     frames = []
-    for image in sorted((image for image in model.reconstruction.images.values() if image.has_pose),
-                        key=lambda image: image.name):
+    for image in sorted((image for image in model.reconstruction.images.values()
+                         if image.has_pose and (names is None or image.name in names)), key=lambda image: image.name):
         colmap_camera = copy.copy(model.reconstruction.cameras[image.camera_id])
         values = np.asarray(images(image.name), dtype=np.float32)
         values = values[..., None] if values.ndim == 2 else values

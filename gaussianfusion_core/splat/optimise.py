@@ -124,7 +124,7 @@ def optimise(splats: Splats, frames: list[PosedFrame], params: OptimiseParams = 
         raise InputError(None, "no training frames to optimise against")
     values = values or FrameValues.of(frames)
     targets = [torch.as_tensor(values.normalised(frame.image), dtype=torch.float32) for frame in frames]
-    background = _mean_colour(targets)
+    background = mean_colour(targets)
     generator = torch.Generator().manual_seed(params.seed)
     extent = _camera_extent(frames)
     state = _Trainable.of(splats, values, params.sh_degree, params.opacity_floor)
@@ -180,7 +180,8 @@ def _loss(image: torch.Tensor, target: torch.Tensor, ssim_weight: float, ssim) -
     return (1 - ssim_weight) * l1 + ssim_weight * (1 - structural)
 
 
-def _mean_colour(targets: list[torch.Tensor]) -> torch.Tensor:
+def mean_colour(targets: list[torch.Tensor]) -> torch.Tensor:
+    """(C,) the mean of (H, W, C) ``targets`` over their known (finite) values."""
     stacked = torch.cat([target.reshape(-1, target.shape[-1]) for target in targets])
     return torch.nanmean(stacked, dim=0)
 
@@ -324,11 +325,9 @@ def held_out_scores(initial: Splats, optimised: Splats, frames: list[PosedFrame]
     (``initial``, normalised compositing) and of ``optimised`` (alpha), and the share of the
     frame either covers (see the module). ``values`` and the background come from ``training``.
     ``images``, when given, gets frame name → (target, init, optimised), each (H, W, C) 0–1."""
-    from pytorch_msssim import ssim
-
     reference = training or frames
     values = values or FrameValues.of(reference)
-    background = _mean_colour([torch.as_tensor(values.normalised(frame.image), dtype=torch.float32)
+    background = mean_colour([torch.as_tensor(values.normalised(frame.image), dtype=torch.float32)
                                for frame in reference])
     rows = []
     for frame in frames:
@@ -339,7 +338,7 @@ def held_out_scores(initial: Splats, optimised: Splats, frames: list[PosedFrame]
             with torch.no_grad():
                 result = render(_score_gaussians(splats, values), frame.camera, mode, background=background)
             image = torch.where(torch.isfinite(result.image), result.image, background)
-            row.update({f"{name}_psnr_db": psnr(image, target), f"{name}_ssim": _ssim(image, target, ssim),
+            row.update({f"{name}_psnr_db": psnr(image, target), f"{name}_ssim": ssim_score(image, target),
                         f"{name}_coverage": float((result.coverage > 0.5).float().mean())})
             if images is not None:
                 images.setdefault(frame.name, [target.numpy()]).append(image.clamp(0, 1).numpy())
@@ -369,6 +368,10 @@ def psnr(image: torch.Tensor, target: torch.Tensor) -> float:
     return float(10 * np.log10(1.0 / mse)) if mse > 0 else float("inf")
 
 
-def _ssim(image: torch.Tensor, target: torch.Tensor, ssim) -> float:
+def ssim_score(image: torch.Tensor, target: torch.Tensor) -> float:
+    """SSIM (pytorch-msssim's, data range 1) of (H, W, C) ``image`` against ``target`` 0–1, the
+    target's unknown values taken from the image."""
+    from pytorch_msssim import ssim
+
     filled = torch.where(torch.isfinite(target), target, image)
     return float(ssim(image.permute(2, 0, 1)[None].clamp(0, 1), filled.permute(2, 0, 1)[None].clamp(0, 1), data_range=1.0))

@@ -23,7 +23,6 @@ not written.
 
 from __future__ import annotations
 
-import functools
 import json
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass
@@ -36,6 +35,7 @@ from gaussianfusion_core.io.atomic import atomic_folder
 from gaussianfusion_core.io.las_tiles import TiledFile, load_tiled, tile_stamp, tiles_within_reach
 from gaussianfusion_core.io.records import read_record
 from gaussianfusion_core.progress import Progress
+from gaussianfusion_core.splat.tiled import joined_splats, splat_boxes, tile_splats
 from gaussianfusion_core.tiles import TileGrid, map_tiles
 
 #: The record of an orthomosaic, and its virtual mosaic, in its folder.
@@ -84,9 +84,7 @@ def render_orthomosaic(splats_folder: str | Path, folder: str | Path, gsd: float
     gsd = default_gsd(index) if gsd is None else float(gsd)
     if not gsd > 0:
         raise InputError(None, f"the pixel size must be positive, got {gsd}")
-    largest = dict(zip([entry.tile for entry in index.tiles],
-                       map_tiles(_largest_scale, [(str(splats_folder), index, entry.tile) for entry in index.tiles],
-                                 executor)))
+    largest = {tile: box.sigma for tile, box in splat_boxes(splats_folder, index, executor).items()}
     reaches = {tile: BOX_SIGMAS * (scale + gsd) + gsd for tile, scale in largest.items()}
     grid = index.grid
     reach_tiles = int(np.ceil(max(reaches.values()) / grid.size))
@@ -149,14 +147,14 @@ def render_window(splats_folder: str, index: TiledFile, tile: int, reaches: dict
         bounds = np.asarray(index.grid.bounds(other)) + np.tile(origin, 2)
         if bounds[0] - reach <= high[0] and bounds[2] + reach >= low[0] and bounds[1] - reach <= high[1] \
                 and bounds[3] + reach >= low[1]:
-            splats, numbers = _tile_splats(splats_folder, index, other, tile_stamp(splats_folder, index, other))
+            splats, numbers = tile_splats(splats_folder, index, other, tile_stamp(splats_folder, index, other))
             xy = splats.centres[:, :2] + splats.origin[:2]
             close = np.flatnonzero(((xy >= low - reach) & (xy <= high + reach)).all(axis=1))
             if len(close):
                 parts.append((splats.select(close), numbers[close]))
     if not parts:
         return None
-    splats = _joined([part[0] for part in parts], np.concatenate([part[1] for part in parts]))
+    splats = joined_splats([part[0] for part in parts], np.concatenate([part[1] for part in parts]))
     camera = grid_view((gsd, 0.0, left, 0.0, -gsd, top), columns, rows, splats.origin,
                        float(index.origin[2] + index.high[2]))
     out = render(gaussians_from_splats(splats, splats.colours()), camera)
@@ -166,38 +164,6 @@ def render_window(splats_folder: str, index: TiledFile, tile: int, reaches: dict
     rgba = render_rgba(out.image.numpy(), coverage)
     _write_window(staging / Orthomosaic.file_name(tile), rgba, (gsd, 0.0, left, 0.0, -gsd, top), splats.crs)
     return int((coverage >= 0.5).sum()), splats.crs
-
-
-def _joined(parts: list, numbers: np.ndarray):
-    """Splats of several tiles (one origin, the tiled file's) as one, in the order of ``numbers``."""
-    from dataclasses import replace
-
-    order = np.argsort(numbers, kind="stable")
-    first = parts[0]
-    joined = replace(first, centres=np.concatenate([part.centres for part in parts]),
-                     log_scales=np.concatenate([part.log_scales for part in parts]),
-                     quaternions=np.concatenate([part.quaternions for part in parts]),
-                     opacity_logits=np.concatenate([part.opacity_logits for part in parts]),
-                     sh_dc=np.concatenate([part.sh_dc for part in parts]),
-                     sh_rest=np.concatenate([part.sh_rest for part in parts]),
-                     extras={name: np.concatenate([part.extras[name] for part in parts]) for name in first.extras})
-    return joined.select(order)
-
-
-@functools.lru_cache(maxsize=9)
-def _tile_splats(folder: str, index: TiledFile, tile: int, stamp: tuple[int, int, int]):
-    """A tile's splats and their point numbers. The last nine are kept in each process (keyed by
-    the file's ``stamp`` too): a window reads its neighbours', most of which the next one reads again."""
-    from gaussianfusion_core.splat.files import read_splats
-
-    entry = next(entry for entry in index.tiles if entry.tile == tile)
-    return read_splats(Path(folder) / entry.path), np.load(Path(folder) / entry.numbers_path)
-
-
-def _largest_scale(folder: str, index: TiledFile, tile: int) -> float:
-    """The largest standard deviation (CRS units) of a tile's splats."""
-    splats, _ = _tile_splats(folder, index, tile, tile_stamp(folder, index, tile))
-    return float(splats.scales().max()) if len(splats) else 0.0
 
 
 def _write_window(path: Path, rgba: np.ndarray, transform: tuple[float, ...], crs: str | None) -> None:

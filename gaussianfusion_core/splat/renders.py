@@ -60,13 +60,21 @@ def flight_views(splats: Splats, params: RenderParams, posed: list[Camera] | Non
     spaced by name, ``params.width`` wide, named by the frame's stem) when it has any, else the
     nadir view and the oblique views."""
     if posed:
-        chosen = sorted(posed, key=lambda camera: camera.name)
-        picks = np.unique(np.linspace(0, len(chosen) - 1, min(params.frames, len(chosen))).round().astype(int))
-        return [replace(chosen[index].resized(params.width), name=Path(chosen[index].name).stem) for index in picks]
+        by_name = {camera.name: camera for camera in posed}
+        return [replace(by_name[name].resized(params.width), name=Path(name).stem)
+                for name in spaced_names(list(by_name), params.frames)]
     views = [nadir_view(splats.centres, params.width)]
     if params.obliques:
         views += oblique_views(splats.centres, params.obliques, params.elevation, params.width, params.width * 3 // 4)
     return views
+
+
+def spaced_names(names: list[str], count: int) -> list[str]:
+    """``count`` of ``names`` evenly spaced in name order (all of them when there are fewer), sorted."""
+    chosen = sorted(names)
+    if not chosen:
+        return []
+    return [chosen[index] for index in np.unique(np.linspace(0, len(chosen) - 1, min(count, len(chosen))).round().astype(int))]
 
 
 def render_colourings(splats: Splats, cloud: PointCloud, labels: np.ndarray | None, cameras: list[Camera],

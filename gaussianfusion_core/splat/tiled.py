@@ -1,6 +1,8 @@
 """Splats tile by tile, for flights larger than memory: ``initialise.splats_from_cloud`` of a tiled
 fused cloud (``tiled_stages.fuse_tiles``), each tile's splats made on their own and written as one
-3DGS PLY per tile with an index (``splat_tiles``).
+3DGS PLY per tile with an index (``splat_tiles``); and the readers the tiled renders share: a
+tile's splats (``tile_splats``, cached) and their frame (``splats_frame``), each tile's box of centres and largest scale
+(``splat_boxes``) and splats of several tiles joined in their points' order (``joined_splats``).
 
 A splat's covariance and density come from its k nearest LiDAR points, found on the LiDAR tile +
 halo (``features.local_gaussians`` at the tile's own points, in the flight's float32 frame about
@@ -13,16 +15,18 @@ colour values gathered (8 bytes a point each); the splats come from a second pas
 
 from __future__ import annotations
 
+import functools
 import json
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.atomic import atomic_folder
-from gaussianfusion_core.io.las_tiles import INDEX_NAME, TileFile, TiledFile, load_tiled, read_tile
+from gaussianfusion_core.io.las_tiles import INDEX_NAME, TileFile, TiledFile, load_tiled, read_tile, tile_stamp
 from gaussianfusion_core.io.records import read_record
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.splat.initialise import SplatParams, automatic_colouring, colour_span, spanned
@@ -138,3 +142,62 @@ def _splat_tile(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fused: 
     name = TiledSplats.file_name(tile)
     write_splats(splats_from_cloud(points.cloud, params, local=local, span=span), staging / name)
     np.save(staging / TileFile(tile, name, 0, 0).numbers_path, points.numbers)
+
+
+def joined_splats(parts: list, numbers: np.ndarray):
+    """Splats of several tiles (one origin, the tiled file's) as one, in the order of their point
+    ``numbers`` (the concatenated parts')."""
+    order = np.argsort(numbers, kind="stable")
+    first = parts[0]
+    joined = replace(first, centres=np.concatenate([part.centres for part in parts]),
+                     log_scales=np.concatenate([part.log_scales for part in parts]),
+                     quaternions=np.concatenate([part.quaternions for part in parts]),
+                     opacity_logits=np.concatenate([part.opacity_logits for part in parts]),
+                     sh_dc=np.concatenate([part.sh_dc for part in parts]),
+                     sh_rest=np.concatenate([part.sh_rest for part in parts]),
+                     extras={name: np.concatenate([part.extras[name] for part in parts]) for name in first.extras})
+    return joined.select(order)
+
+
+@functools.lru_cache(maxsize=9)
+def tile_splats(folder: str | Path, index: TiledFile, tile: int, stamp: tuple[int, int, int]):
+    """A tile's splats and their point numbers. The last nine are kept in each process (keyed by
+    the file's ``stamp`` too, ``las_tiles.tile_stamp``): a render reads its neighbours', most of
+    which the next one reads again."""
+    from gaussianfusion_core.splat.files import read_splats
+
+    entry = next(entry for entry in index.tiles if entry.tile == tile)
+    return read_splats(Path(folder) / entry.path), np.load(Path(folder) / entry.numbers_path)
+
+
+def splats_frame(folder: str | Path) -> tuple[np.ndarray, str | None]:
+    """The frame of a folder of tiled splats: their origin (3,) and CRS (its first tile's)."""
+    index = load_tiled(folder)
+    if not index.tiles:
+        raise InputError(Path(folder) / INDEX_NAME, "no tiles of splats")
+    splats, _ = tile_splats(str(folder), index, index.tiles[0].tile, tile_stamp(str(folder), index, index.tiles[0].tile))
+    return splats.origin, splats.crs
+
+
+class SplatBox(NamedTuple):
+    """A tile's splats: the lowest and highest x, y, z (3,) of their centres, in the tiled file's
+    frame, and their largest standard deviation (CRS units)."""
+
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+    sigma: float
+
+
+def splat_boxes(folder: str | Path, index: TiledFile, executor: Executor | None = None) -> dict[int, SplatBox]:
+    """Each tile's ``SplatBox``, tile → box, in one pass (tiles without splats left out)."""
+    boxes = map_tiles(_splat_box, [(str(folder), index, entry.tile) for entry in index.tiles], executor)
+    return {entry.tile: box for entry, box in zip(index.tiles, boxes) if box is not None}
+
+
+def _splat_box(folder: str, index: TiledFile, tile: int) -> SplatBox | None:
+    splats, _ = tile_splats(folder, index, tile, tile_stamp(folder, index, tile))
+    if not len(splats):
+        return None
+    centres = splats.centres
+    return SplatBox(tuple(map(float, centres.min(axis=0))), tuple(map(float, centres.max(axis=0))),
+                    float(splats.scales().max()))
