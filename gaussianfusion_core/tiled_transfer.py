@@ -19,8 +19,9 @@ point's value is the whole aligned cloud's when its k nearest second-cloud point
 farther than the halo's edge fails the stage) and the halo is at least the 3 × spacing beyond
 which a point is unassigned. The spacing is ``register.estimate_spacing``'s — the median nearest-
 neighbour distance of a seeded sample of 20,000 points — each point's neighbour found on its tile
-+ halo (exact while the median is below the halo, however far a stray point's neighbour is); a thermal cloud's τ scales its temperatures over the whole cloud (every temperature
-gathered, 4 bytes a point), as ``read_sensor_clouds`` does; both in one pass (``measure_cloud_tiles``).
++ halo (exact while the median is below the halo, however far a stray point's neighbour is); a thermal cloud's τ scales its temperatures over the whole cloud, as ``read_sensor_clouds`` does
+(each tile's stored beside the alignment, their percentiles taken exactly from those files,
+``TauScale.stored_bounds``); both in one pass (``measure_cloud_tiles``).
 A thermal cloud reconstructed from frames keeps the τ its frames gave it (scaled over every pixel of
 the flight's frames, as ``sensor_clouds``' is).
 """
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import functools
 import json
+import tempfile
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -277,8 +279,9 @@ def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: st
         first = read_tile(folder, tiled, tiled.tiles[0].tile).cloud
         attributes = first.attrs
         thermal = modality == "thermal" and "temperature" in attributes and alignment.reconstruction is None
-        spacing, celsius = measure_cloud_tiles(folder, tiled, thermal, executor=executor)
-        tau = tau_scale.bounds(celsius) if thermal else None
+        with tempfile.TemporaryDirectory(prefix=".temperatures-", dir=alignment_folder.parent) as stored:
+            spacing = measure_cloud_tiles(folder, tiled, Path(stored) if thermal else None, executor=executor)
+            tau = tau_scale.stored_bounds(sorted(Path(stored).glob("*.npy"))) if thermal else None
         if thermal:
             attributes = {**attributes, "tau": np.zeros(0, np.float32)}
         names = tuple(name for name in TRANSFERRED_ATTRIBUTES[modality] if name in attributes)
@@ -311,25 +314,27 @@ def _moved_boxes(tiled: TiledFile, transform: np.ndarray, origin: np.ndarray):
     return boxes, (tuple(map(float, low.min(axis=0))), tuple(map(float, high.max(axis=0))))
 
 
-def measure_cloud_tiles(folder: str | Path, tiled: TiledFile, temperatures: bool = False,
-                        executor: Executor | None = None) -> tuple[float, np.ndarray | None]:
+def measure_cloud_tiles(folder: str | Path, tiled: TiledFile, temperatures: Path | None = None,
+                        executor: Executor | None = None) -> float:
     """In one pass over a tiled file: its spacing, ``register.estimate_spacing``'s (the median
     distance from each point of the same seeded sample, ``spacing_probes``, to its nearest other
-    point, found on its tile + halo: ``spacing_median``), and, with ``temperatures``, every point's
-    temperature (°C, float32: what τ's bounds are taken over)."""
+    point, found on its tile + halo: ``spacing_median``); with ``temperatures``, a folder (shared
+    with the tile workers), every tile's own points' temperatures stored there as
+    ``temperature_<tile>.npy`` (°C, float32: what τ's bounds are taken over)."""
     chosen = spacing_probes(tiled)
     parts = map_tiles(_measure_cloud_tile, [(Path(folder), tiled, entry.tile, chosen, temperatures)
                                             for entry in tiled.tiles if entry.interior], executor)
-    spacing = spacing_median(np.concatenate([part[0] for part in parts]), tiled, folder)
-    return spacing, np.concatenate([part[1] for part in parts]) if temperatures else None
+    return spacing_median(np.concatenate(parts), tiled, folder)
 
 
-def _measure_cloud_tile(folder: Path, tiled: TiledFile, tile: int, chosen: np.ndarray | None, temperatures: bool):
+def _measure_cloud_tile(folder: Path, tiled: TiledFile, tile: int, chosen: np.ndarray | None,
+                        temperatures: Path | None) -> np.ndarray:
     cloud, interior, numbers = read_tile(folder, tiled, tile)
     own = np.flatnonzero(interior)
-    celsius = np.asarray(cloud.attrs["temperature"])[own].astype(np.float32) if temperatures else None
+    if temperatures is not None:
+        np.save(temperatures / f"temperature_{tile}.npy", np.asarray(cloud.attrs["temperature"])[own].astype(np.float32))
     mine = own if chosen is None else chosen_points(own, numbers, chosen)
-    return nearest_other_distances(cloud, mine, tiled, tile), celsius
+    return nearest_other_distances(cloud, mine, tiled, tile)
 
 
 def transfer_tile(placed: PlacedCloud, fused: PointCloud, lidar: TiledFile, tile: int):

@@ -137,3 +137,76 @@ def map_tiles(function: Callable, arguments: Sequence[tuple], executor: Executor
         if progress:
             progress("tiles", done, len(futures), None)
     return [future.result() for future in futures]
+
+
+#: Values one pass of ``stored_percentiles`` gathers at most to sort (8 bytes each).
+GATHERED_VALUES = 1_000_000
+#: Bins a pass of ``stored_percentiles`` counts values in.
+PERCENTILE_BINS = 4096
+
+
+def stored_percentiles(files: Sequence, percentiles: Sequence[float]) -> list[float]:
+    """``np.percentile(values, percentiles)`` (linear) of the finite values in ``files`` (1-D
+    ``.npy``, e.g. one per tile) taken together, exactly, holding one file and at most
+    ``GATHERED_VALUES`` values at a time, never all of them: each order statistic the linear
+    method reads (ranks ⌊q (n − 1)⌋ and the next) is found by counting the values in bins, then in
+    bins of the bin that holds the rank, until a bin holds few enough to sort (or one value)."""
+    total, low, high = _extremes(files, [])
+    if not total:
+        raise InputError(None, "no finite value to take percentiles of")
+    results = []
+    for percentile in percentiles:
+        virtual = (total - 1) * np.true_divide(float(percentile), 100)
+        previous = int(np.floor(virtual))
+        a, b = (_order_statistic(files, min(max(rank, 0), total - 1), low, high) for rank in (previous, previous + 1))
+        gamma, difference = virtual - np.floor(virtual), b - a
+        results.append(float(b - difference * (1 - gamma) if gamma >= 0.5 else a + difference * gamma))  # numpy's lerp
+    return results
+
+
+def _order_statistic(files: Sequence, rank: int, low: float, high: float) -> float:
+    """The ``rank``-th smallest (from 0) finite value of ``files``, whose lowest and highest are
+    ``low`` and ``high``."""
+    chain: list[tuple[float, float, int]] = []      # (low, bin width, bin) each value must fall in
+    below = 0
+    while True:
+        width = (high - low) / PERCENTILE_BINS
+        if not width > 0:                              # one value left: the rank's
+            return low
+        histogram = np.zeros(PERCENTILE_BINS, dtype=np.int64)
+        for path in files:
+            histogram += np.bincount(_bins(_in_chain(_finite(path), chain), low, width), minlength=PERCENTILE_BINS)
+        cumulative = np.cumsum(histogram)
+        chosen = int(np.searchsorted(cumulative, rank - below, side="right"))
+        below += int(cumulative[chosen - 1]) if chosen else 0
+        chain.append((low, width, chosen))
+        if histogram[chosen] <= GATHERED_VALUES:
+            return float(np.sort(np.concatenate([_in_chain(_finite(path), chain) for path in files]))[rank - below])
+        _, low, high = _extremes(files, chain)
+
+
+def _extremes(files: Sequence, chain: list[tuple[float, float, int]]) -> tuple[int, float, float]:
+    """How many finite values of ``files`` fall in ``chain``, and the lowest and highest of them."""
+    count, low, high = 0, np.inf, -np.inf
+    for path in files:
+        values = _in_chain(_finite(path), chain)
+        if len(values):
+            count, low, high = count + len(values), min(low, float(values.min())), max(high, float(values.max()))
+    return count, low, high
+
+
+def _finite(path) -> np.ndarray:
+    values = np.asarray(np.load(path), dtype=np.float64).ravel()
+    return values[np.isfinite(values)]
+
+
+def _bins(values: np.ndarray, low: float, width: float) -> np.ndarray:
+    """Each value's bin of ``PERCENTILE_BINS`` from ``low`` (monotone in the value)."""
+    return np.clip(np.floor((values - low) / width), 0, PERCENTILE_BINS - 1).astype(np.int64)
+
+
+def _in_chain(values: np.ndarray, chain: list[tuple[float, float, int]]) -> np.ndarray:
+    """The values that fall in every (low, width, bin) of ``chain``."""
+    for low, width, chosen in chain:
+        values = values[_bins(values, low, width) == chosen]
+    return values

@@ -46,6 +46,15 @@ def settings_for(tmp_path, flights_root) -> Settings:
                     tmp_path / "artifacts", tile_workers=0)
 
 
+def materialized_tiled(tmp_path, flights_root, flight: str):
+    """The tiled group of ``flight`` materialized into fresh stores: the settings, asset → outcome
+    and the materialized assets, sorted."""
+    settings = settings_for(tmp_path, flights_root)
+    with dg.DagsterInstance.ephemeral() as instance:
+        outcomes = {o.asset: o for o in materialize_flights(instance, settings, [flight], ["tiled"])}
+    return settings, outcomes, sorted(asset for asset, outcome in outcomes.items() if outcome.status == "materialized")
+
+
 def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_a_rerun_recomputes_nothing(
         tmp_path, flights_root):
     """IGN's LiDAR in 25 m tiles with the default halo (the embeddings' ground reach, 31 m), the
@@ -122,10 +131,7 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
     (folder / "flight.toml").write_text(f'[inputs.lidar]\ncloud = "{LAZ}"\n[inputs.thermal]\ncloud = "thermal.{suffix}"\n'
                                         '[sensor_clouds]\nlidar_classes = []\n'
                                         '[tiles]\nsize = 25.0\nencoders = ["geometric"]\nclusterers = ["kmeans"]\n')
-    settings = settings_for(tmp_path, flights_root)
-    with dg.DagsterInstance.ephemeral() as instance:
-        outcomes = {o.asset: o for o in materialize_flights(instance, settings, [folder.name], ["tiled"])}
-    made = sorted(asset for asset, outcome in outcomes.items() if outcome.status == "materialized")
+    settings, outcomes, made = materialized_tiled(tmp_path, flights_root, folder.name)
     assert made == ["aligned_cloud_tiles", "fused_tiles", "labelled_tiles", "lidar_tiles", "prepared_tiles",
                     "tiled_clusters_geometric_kmeans", "tiled_embeddings_geometric", "tiled_orthomosaic", "tiled_splats"], \
         [o.error for o in outcomes.values() if o.error]
@@ -214,10 +220,7 @@ def test_a_tiled_flight_whose_rgb_comes_as_photos_reconstructs_them_as_sensor_cl
         '[inputs.lidar]\ncloud = "lidar.laz"\n[inputs.rgb]\nimages = "images"\n[sensor_clouds]\nmax_image_size = 640\n'
         f'{pinned_motion_toml("rgb", motion)}[tiles]\nsize = 25.0\nhalo = 15.0\nencoders = ["raw"]\n'
         'clusterers = ["kmeans"]\n')
-    settings = settings_for(tmp_path, flights_root)
-    with dg.DagsterInstance.ephemeral() as instance:
-        outcomes = {o.asset: o for o in materialize_flights(instance, settings, [folder.name], ["tiled"])}
-    made = sorted(asset for asset, outcome in outcomes.items() if outcome.status == "materialized")
+    settings, outcomes, made = materialized_tiled(tmp_path, flights_root, folder.name)
     assert made == ["aligned_cloud_tiles", "fused_tiles", "labelled_tiles", "lidar_tiles", "prepared_tiles",
                     "tiled_clusters_raw_kmeans", "tiled_embeddings_raw", "tiled_orthomosaic", "tiled_renders",
                     "tiled_splats"], [o.error for o in outcomes.values() if o.error]

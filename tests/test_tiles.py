@@ -155,3 +155,29 @@ def test_the_tiles_meeting_a_box_are_those_whose_bounds_meet_it():
         expected = [tile for tile in range(grid.count)
                     if (lambda b: b[0] <= high[0] and b[2] > low[0] and b[1] <= high[1] and b[3] > low[1])(grid.bounds(tile))]
         assert grid.tiles_meeting(low, high) == expected
+
+
+@pytest.mark.parametrize("gathered, bins", [(1_000_000, 4096), (40, 8)], ids=["defaults", "refined"])
+def test_percentiles_of_values_stored_per_tile_are_numpys_of_them_together_exactly(tmp_path, monkeypatch, gathered, bins):
+    """Values stored in files of 0–3,000 each (NaN among them, many ties: quantised to 0.01 and one
+    value repeated 500 times, a heavy tail): ``stored_percentiles`` equals ``np.percentile`` of
+    their finite values concatenated, bit for bit, at every percentile asked, the extremes included;
+    with tiny bins and gathers, so each rank is found through several refinements, too."""
+    from gaussianfusion_core import tiles
+
+    monkeypatch.setattr(tiles, "GATHERED_VALUES", gathered)
+    monkeypatch.setattr(tiles, "PERCENTILE_BINS", bins)
+    rng = np.random.default_rng(11)
+    parts = [np.round(rng.lognormal(1.0, 2.0, size), 2) for size in (3000, 0, 17, 1200, 1)]
+    parts[2][:5] = np.nan
+    parts.append(np.full(500, 7.25))
+    files = []
+    for number, part in enumerate(parts):
+        np.save(tmp_path / f"part_{number}.npy", part)
+        files.append(tmp_path / f"part_{number}.npy")
+    everything = np.concatenate(parts)
+    everything = everything[np.isfinite(everything)]
+    asked = [0.0, 1.0, 2.0, 12.5, 50.0, 95.0, 98.0, 99.0, 100.0, 33.3333]
+    assert tiles.stored_percentiles(files, asked) == [float(v) for v in np.percentile(everything, asked)]
+    with pytest.raises(InputError, match="no finite value"):
+        tiles.stored_percentiles([tmp_path / "part_1.npy"], [50.0])

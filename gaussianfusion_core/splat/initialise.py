@@ -29,7 +29,8 @@ A colour that is unknown (NaN in the cloud) is drawn magenta (1, 0, 1), never bl
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, ClassVar
+from pathlib import Path
+from typing import Callable, ClassVar, Sequence
 
 import numpy as np
 
@@ -120,12 +121,22 @@ def colour_span(cloud: PointCloud, colour: str) -> np.ndarray | None:
     return cloud.xyz[:, 2].copy() if colour == "elevation" else None
 
 
-def spanned(colour: str, values: np.ndarray) -> tuple[float, float]:
-    """(low, high): the ``SPAN_PERCENTILES`` of ``values`` (``colour_span`` of the whole flight)."""
-    if not len(values):
-        raise InputError(None, f"every {colour} value is unknown (NaN): nothing to colour by {colour}")
-    low, high = np.percentile(values, SPAN_PERCENTILES)
-    return float(low), float(high)
+def spanned(colour: str, values: np.ndarray | Sequence[Path]) -> tuple[float, float]:
+    """(low, high): the ``SPAN_PERCENTILES`` of ``values`` (``colour_span`` of the whole flight, or
+    stored one ``.npy`` per tile: ``tiles.stored_percentiles``, the same values)."""
+    from gaussianfusion_core.tiles import stored_percentiles
+
+    unknown = InputError(None, f"every {colour} value is unknown (NaN): nothing to colour by {colour}")
+    if isinstance(values, np.ndarray):
+        if not len(values):
+            raise unknown
+        low, high = np.percentile(values, SPAN_PERCENTILES)
+        return float(low), float(high)
+    try:
+        low, high = stored_percentiles(values, SPAN_PERCENTILES)
+    except InputError:
+        raise unknown from None
+    return low, high
 
 
 @dataclass(frozen=True)

@@ -10,13 +10,16 @@ the points' mean, the neighbourhoods checked against the halo's edge as every ti
 are), so they are the whole cloud's. What the whole cloud's splats take over the scene — the
 density's 95th percentile that opacity divides by, and the 2nd–98th percentiles a thermal or
 elevation colouring spans — comes from a first pass over the tiles, each tile's densities and
-colour values gathered (8 bytes a point each); the splats come from a second pass.
+colour values stored beside the product as it is made and their percentiles taken exactly from
+those files (``tiles.stored_percentiles``: never all of them in memory); the splats come from a
+second pass.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import shutil
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -31,10 +34,11 @@ from gaussianfusion_core.io.records import read_record
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.splat.initialise import SplatParams, automatic_colouring, colour_span, spanned
 from gaussianfusion_core.tiled_stages import check_neighbourhoods
-from gaussianfusion_core.tiles import map_tiles
+from gaussianfusion_core.tiles import map_tiles, stored_percentiles
 
-#: The record of a tiled splat product, in its folder.
-SPLATS_INDEX = "splats.json"
+#: The record of a tiled splat product, in its folder, and the folder its first pass stores each
+#: tile's densities and colour values in while it is made (``tiles.stored_percentiles`` reads them).
+SPLATS_INDEX, MEASURES = "splats.json", ".measures"
 
 
 @dataclass(frozen=True)
@@ -76,22 +80,24 @@ def splat_tiles(lidar_tiles: str | Path, fused_folder: str | Path, folder: str |
         raise InputError(fused_folder / INDEX_NAME, "the tiled fused cloud has no tiles")
     first = read_tile(fused_folder, fused, tiles[0]).cloud
     colour = automatic_colouring(first) if params.colour == "auto" else params.colour
-    measured = map_tiles(_measure_tile, [(lidar_tiles, lidar, fused_folder, fused, tile, params.k, colour)
-                                         for tile in tiles], executor)
-    density = np.concatenate([part[0] for part in measured])
-    if len(density) < params.k:
-        raise InputError(fused_folder / INDEX_NAME, f"{len(density)} points: fewer than k = {params.k} for each "
-                                                    "splat's covariance")
-    reference = float(np.percentile(density, 95))
-    values = [part[1] for part in measured if part[1] is not None]
-    span = spanned(colour, np.concatenate(values)) if values else None
     with atomic_folder(folder) as staging:
+        measures = staging / MEASURES
+        measures.mkdir()
+        spans = map_tiles(_measure_tile, [(lidar_tiles, lidar, fused_folder, fused, tile, params.k, colour, measures)
+                                          for tile in tiles], executor)
+        splats = sum(entry.interior for entry in fused.tiles)
+        if splats < params.k:
+            raise InputError(fused_folder / INDEX_NAME, f"{splats} points: fewer than k = {params.k} for each "
+                                                        "splat's covariance")
+        reference = stored_percentiles([measures / f"density_{tile}.npy" for tile in tiles], [95])[0]
+        span = spanned(colour, [measures / f"span_{tile}.npy" for tile in tiles]) if any(spans) else None
+        shutil.rmtree(measures)
         map_tiles(_splat_tile, [(lidar_tiles, lidar, fused_folder, fused, tile, replace(params, colour=colour),
                                  reference, span, staging) for tile in tiles], executor, progress)
         index = replace(fused, tiles=tuple(TileFile(entry.tile, TiledSplats.file_name(entry.tile), entry.points,
                                                     entry.interior) for entry in fused.tiles))
         (staging / INDEX_NAME).write_text(index.to_json())
-        record = TiledSplats(colour, params.k, reference, span, tuple(tiles), int(len(density)))
+        record = TiledSplats(colour, params.k, reference, span, tuple(tiles), int(splats))
         (staging / SPLATS_INDEX).write_text(json.dumps(asdict(record), indent=1))
     return record
 
@@ -118,15 +124,19 @@ def _tile_points(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fused:
 
 
 def _measure_tile(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fused: TiledFile, tile: int, k: int,
-                  colour: str):
+                  colour: str, measures: Path) -> bool:
     """A tile's own points' densities (their neighbourhoods checked against the halo) and the
-    values its colouring spans (or None)."""
+    values its colouring spans, stored in ``measures`` (``density_<tile>.npy``, ``span_<tile>.npy``);
+    whether the colouring spans values."""
     from gaussianfusion_core.features import local_densities
 
     cloud, own, points = _tile_points(lidar_tiles, lidar, fused_folder, fused, tile, k)
     density, reach = local_densities(cloud.xyz, k, at=own, centre=np.asarray(lidar.mean))
     check_neighbourhoods(cloud.xyz[own], reach, lidar, tile, k)
-    return density, colour_span(points.cloud, colour)
+    np.save(measures / f"density_{tile}.npy", density)
+    values = colour_span(points.cloud, colour)
+    np.save(measures / f"span_{tile}.npy", np.zeros(0) if values is None else values)
+    return values is not None
 
 
 def _splat_tile(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fused: TiledFile, tile: int,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
@@ -37,6 +38,17 @@ class TauScale:
             return float(finite.min()), float(finite.max())
         bottom, top = np.percentile(finite, [self.low, self.high])
         return float(bottom), float(top)
+
+    def stored_bounds(self, files: Sequence) -> tuple[float, float]:
+        """``bounds`` of the temperatures stored in ``files`` (1-D ``.npy``, one per tile, taken
+        together: ``tiles.stored_percentiles``, never all of them in memory); the same values."""
+        from gaussianfusion_core.tiles import stored_percentiles
+
+        try:
+            bottom, top = stored_percentiles(files, (0.0, 100.0) if self.method == "minmax" else (self.low, self.high))
+        except InputError:
+            raise InputError(None, "no finite temperature to normalise") from None
+        return bottom, top
 
 
 def normalised_temperature(celsius: np.ndarray, scale: TauScale = TauScale(),
