@@ -265,9 +265,12 @@ def _splats(mosaic: Path, folder: Path, executor) -> dict:
 
 def _ortho(mosaic: Path, folder: Path, executor) -> dict:
     """The orthomosaic of the splats the splats stage left (the default pixel: one per splat on
-    average); removed after."""
+    average); removed after. The compositing loops are compiled (or loaded from numba's cache)
+    before the clock starts, as an import would be."""
+    from gaussianfusion_core.splat.composite import compile_kernels
     from gaussianfusion_core.splat.orthomosaic import render_orthomosaic
 
+    compile_kernels()
     out = _product(folder, "ortho")
     started = time.perf_counter()
     made = render_orthomosaic(_product(folder, "splats"), out, executor=executor)

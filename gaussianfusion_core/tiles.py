@@ -139,74 +139,71 @@ def map_tiles(function: Callable, arguments: Sequence[tuple], executor: Executor
     return [future.result() for future in futures]
 
 
-#: Values one pass of ``stored_percentiles`` gathers at most to sort (8 bytes each).
-GATHERED_VALUES = 1_000_000
-#: Bins a pass of ``stored_percentiles`` counts values in.
-PERCENTILE_BINS = 4096
+#: Values ``stored_percentiles`` samples to place its windows, and how many standard deviations of
+#: a sample quantile's rank each window spans on either side.
+PERCENTILE_SAMPLE, WINDOW_SIGMAS = 1_000_000, 6.0
 
 
-def stored_percentiles(files: Sequence, percentiles: Sequence[float]) -> list[float]:
+def stored_percentiles(files: Sequence, percentiles: Sequence[float], seed: int = 0) -> list[float]:
     """``np.percentile(values, percentiles)`` (linear) of the finite values in ``files`` (1-D
-    ``.npy``, e.g. one per tile) taken together, exactly, holding one file and at most
-    ``GATHERED_VALUES`` values at a time, never all of them: each order statistic the linear
-    method reads (ranks ⌊q (n − 1)⌋ and the next) is found by counting the values in bins, then in
-    bins of the bin that holds the rank, until a bin holds few enough to sort (or one value)."""
-    total, low, high = _extremes(files, [])
+    ``.npy``, e.g. one per tile) taken together, exactly, in two passes over the files and never
+    all the values in memory. The first pass counts them and draws a seeded sample of about
+    ``PERCENTILE_SAMPLE``; around each rank the linear method reads (⌊q (n − 1)⌋ and the next), the
+    sample places a window of values ``WINDOW_SIGMAS`` standard deviations of its rank wide (about
+    12 n / √sample values: 1 % of them for a sample of a million); the second pass counts the values
+    below each window and gathers those in it, whose sorted order gives the ranks exactly. A
+    window that misses its rank (about one in 10⁹) is widened fourfold and the pass repeated."""
+    sizes = [int(np.load(path, mmap_mode="r").size) for path in files]
+    rate = min(1.0, PERCENTILE_SAMPLE / max(sum(sizes), 1))
+    rng, total, sample = np.random.default_rng(seed), 0, []
+    for path in files:
+        values = _finite(path)
+        total += len(values)
+        sample.append(values[rng.random(len(values)) < rate])
     if not total:
         raise InputError(None, "no finite value to take percentiles of")
+    sample = np.sort(np.concatenate(sample))
+    virtual = [(total - 1) * np.true_divide(float(percentile), 100) for percentile in percentiles]
+    ranks = sorted({min(max(int(np.floor(v)) + step, 0), total - 1) for v in virtual for step in (0, 1)})
+    found = _ranked(files, ranks, total, sample, WINDOW_SIGMAS)
     results = []
-    for percentile in percentiles:
-        virtual = (total - 1) * np.true_divide(float(percentile), 100)
-        previous = int(np.floor(virtual))
-        a, b = (_order_statistic(files, min(max(rank, 0), total - 1), low, high) for rank in (previous, previous + 1))
-        gamma, difference = virtual - np.floor(virtual), b - a
+    for v in virtual:
+        previous = int(np.floor(v))
+        a, b = found[min(max(previous, 0), total - 1)], found[min(previous + 1, total - 1)]
+        gamma, difference = v - np.floor(v), b - a
         results.append(float(b - difference * (1 - gamma) if gamma >= 0.5 else a + difference * gamma))  # numpy's lerp
     return results
 
 
-def _order_statistic(files: Sequence, rank: int, low: float, high: float) -> float:
-    """The ``rank``-th smallest (from 0) finite value of ``files``, whose lowest and highest are
-    ``low`` and ``high``."""
-    chain: list[tuple[float, float, int]] = []      # (low, bin width, bin) each value must fall in
-    below = 0
-    while True:
-        width = (high - low) / PERCENTILE_BINS
-        if not width > 0:                              # one value left: the rank's
-            return low
-        histogram = np.zeros(PERCENTILE_BINS, dtype=np.int64)
-        for path in files:
-            histogram += np.bincount(_bins(_in_chain(_finite(path), chain), low, width), minlength=PERCENTILE_BINS)
-        cumulative = np.cumsum(histogram)
-        chosen = int(np.searchsorted(cumulative, rank - below, side="right"))
-        below += int(cumulative[chosen - 1]) if chosen else 0
-        chain.append((low, width, chosen))
-        if histogram[chosen] <= GATHERED_VALUES:
-            return float(np.sort(np.concatenate([_in_chain(_finite(path), chain) for path in files]))[rank - below])
-        _, low, high = _extremes(files, chain)
-
-
-def _extremes(files: Sequence, chain: list[tuple[float, float, int]]) -> tuple[int, float, float]:
-    """How many finite values of ``files`` fall in ``chain``, and the lowest and highest of them."""
-    count, low, high = 0, np.inf, -np.inf
+def _ranked(files: Sequence, ranks: list[int], total: int, sample: np.ndarray, sigmas: float) -> dict[int, float]:
+    """Rank (from 0) → the value of that rank among the finite values of ``files``, read through a
+    window about each rank placed by the ``sample``."""
+    m = len(sample)
+    windows = []
+    for rank in ranks:
+        centre = rank / max(total - 1, 1) * (m - 1)
+        spread = sigmas * np.sqrt(max(m, 1) * 0.25) + 1
+        low_at, high_at = int(np.floor(centre - spread)), int(np.ceil(centre + spread))
+        windows.append((sample[low_at] if low_at >= 0 and m else -np.inf,
+                        sample[high_at] if high_at < m else np.inf))
+    below, gathered = [0] * len(ranks), [[] for _ in ranks]
     for path in files:
-        values = _in_chain(_finite(path), chain)
-        if len(values):
-            count, low, high = count + len(values), min(low, float(values.min())), max(high, float(values.max()))
-    return count, low, high
+        values = _finite(path)
+        for index, (low, high) in enumerate(windows):
+            below[index] += int(np.count_nonzero(values < low))
+            gathered[index].append(values[(values >= low) & (values <= high)])
+    found, missed = {}, []
+    for rank, count, parts in zip(ranks, below, gathered):
+        window = np.sort(np.concatenate(parts))
+        if count <= rank < count + len(window):
+            found[rank] = float(window[rank - count])
+        else:
+            missed.append(rank)
+    if missed:
+        found.update(_ranked(files, missed, total, sample, sigmas * 4))
+    return found
 
 
 def _finite(path) -> np.ndarray:
     values = np.asarray(np.load(path), dtype=np.float64).ravel()
     return values[np.isfinite(values)]
-
-
-def _bins(values: np.ndarray, low: float, width: float) -> np.ndarray:
-    """Each value's bin of ``PERCENTILE_BINS`` from ``low`` (monotone in the value)."""
-    return np.clip(np.floor((values - low) / width), 0, PERCENTILE_BINS - 1).astype(np.int64)
-
-
-def _in_chain(values: np.ndarray, chain: list[tuple[float, float, int]]) -> np.ndarray:
-    """The values that fall in every (low, width, bin) of ``chain``."""
-    for low, width, chosen in chain:
-        values = values[_bins(values, low, width) == chosen]
-    return values

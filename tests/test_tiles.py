@@ -157,16 +157,16 @@ def test_the_tiles_meeting_a_box_are_those_whose_bounds_meet_it():
         assert grid.tiles_meeting(low, high) == expected
 
 
-@pytest.mark.parametrize("gathered, bins", [(1_000_000, 4096), (40, 8)], ids=["defaults", "refined"])
-def test_percentiles_of_values_stored_per_tile_are_numpys_of_them_together_exactly(tmp_path, monkeypatch, gathered, bins):
+@pytest.mark.parametrize("sample, sigmas", [(1_000_000, 6.0), (40, 0.01)], ids=["defaults", "narrow-windows"])
+def test_percentiles_of_values_stored_per_tile_are_numpys_of_them_together_exactly(tmp_path, monkeypatch, sample, sigmas):
     """Values stored in files of 0–3,000 each (NaN among them, many ties: quantised to 0.01 and one
     value repeated 500 times, a heavy tail): ``stored_percentiles`` equals ``np.percentile`` of
     their finite values concatenated, bit for bit, at every percentile asked, the extremes included;
-    with tiny bins and gathers, so each rank is found through several refinements, too."""
+    also with a 40-value sample and windows so narrow that most miss their rank and are widened."""
     from gaussianfusion_core import tiles
 
-    monkeypatch.setattr(tiles, "GATHERED_VALUES", gathered)
-    monkeypatch.setattr(tiles, "PERCENTILE_BINS", bins)
+    monkeypatch.setattr(tiles, "PERCENTILE_SAMPLE", sample)
+    monkeypatch.setattr(tiles, "WINDOW_SIGMAS", sigmas)
     rng = np.random.default_rng(11)
     parts = [np.round(rng.lognormal(1.0, 2.0, size), 2) for size in (3000, 0, 17, 1200, 1)]
     parts[2][:5] = np.nan
