@@ -279,11 +279,14 @@ def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: st
         first = read_tile(folder, tiled, tiled.tiles[0].tile).cloud
         attributes = first.attrs
         thermal = modality == "thermal" and "temperature" in attributes and alignment.reconstruction is None
-        with tempfile.TemporaryDirectory(prefix=".temperatures-", dir=alignment_folder.parent) as stored:
-            spacing = measure_cloud_tiles(folder, tiled, Path(stored) if thermal else None, executor=executor)
-            tau = tau_scale.stored_bounds(sorted(Path(stored).glob("*.npy"))) if thermal else None
+        tau = None
         if thermal:
+            with tempfile.TemporaryDirectory(prefix=".temperatures-", dir=alignment_folder.parent) as stored:
+                spacing = measure_cloud_tiles(folder, tiled, Path(stored), executor=executor)
+                tau = tau_scale.stored_bounds(sorted(Path(stored).glob("*.npy")))
             attributes = {**attributes, "tau": np.zeros(0, np.float32)}
+        else:
+            spacing = measure_cloud_tiles(folder, tiled, executor=executor)
         names = tuple(name for name in TRANSFERRED_ATTRIBUTES[modality] if name in attributes)
         if not names:
             continue

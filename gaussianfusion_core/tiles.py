@@ -8,7 +8,9 @@ runs tile by tile, each tile in memory on its own, and the tiles can go to other
 machines. ``TileGrid`` cuts the plan (x, y relative to the cloud's origin, CRS units); a point on
 a shared edge belongs to the tile above / to the right. ``map_tiles`` runs one function per tile,
 here or on any ``concurrent.futures.Executor`` (a process pool, or Dask distributed's
-``Client.get_executor()``), and gives the results in tile order.
+``Client.get_executor()``), and gives the results in tile order. A flight-wide percentile of
+values computed tile by tile (``stored_percentiles``) is taken exactly from files the tiles wrote,
+never holding all of them.
 """
 
 from __future__ import annotations
