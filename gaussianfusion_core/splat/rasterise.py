@@ -92,6 +92,11 @@ def gaussians_from_splats(splats: Splats, colours: np.ndarray | None = None, dty
                      tensor(splats.opacity_logits), tensor(colours), splats.antialiased)
 
 
+def low_pass_of(mode: str) -> float:
+    """The low-pass filter (px², added to every projected covariance) ``render`` uses in ``mode``."""
+    return LOW_PASS if mode == "alpha" else SIGMA_P ** 2
+
+
 def project(gaussians: Gaussians, camera: Camera, low_pass: float = LOW_PASS) -> Projected:
     """EWA projection of every splat through ``camera`` (see the module)."""
     dtype = gaussians.means.dtype
@@ -181,7 +186,7 @@ def render(gaussians: Gaussians, camera: Camera, mode: str = "alpha", background
     result keeps the projected splats."""
     if mode not in RENDER_MODES:
         raise InputError(None, f"unknown render mode {mode!r} (use {', '.join(RENDER_MODES)})")
-    projected = project(gaussians, camera, LOW_PASS if mode == "alpha" else SIGMA_P ** 2)
+    projected = project(gaussians, camera, low_pass_of(mode))
     colours = evaluate_colours(gaussians, camera)
     opacity = torch.sigmoid(gaussians.opacity_logits)
     if gaussians.antialiased:

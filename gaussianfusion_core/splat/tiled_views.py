@@ -172,9 +172,9 @@ def gather_view(splats_folder: str, index: TiledFile, camera: Camera, boxes: dic
     sees none."""
     import torch
 
-    from gaussianfusion_core.splat.rasterise import LOW_PASS, SIGMA_P, gaussians_from_splats, project
+    from gaussianfusion_core.splat.rasterise import gaussians_from_splats, low_pass_of, project
 
-    low_pass = LOW_PASS if mode == "alpha" else SIGMA_P ** 2
+    low_pass = low_pass_of(mode)
     parts, numbers, read = [], [], 0
     for tile, box in boxes.items():
         if not tile_may_be_seen(camera, box, low_pass):
