@@ -279,11 +279,11 @@ def _parser() -> argparse.ArgumentParser:
     optimise = commands.add_parser("optimise-splats", help="splats fitted to the posed frames of a COLMAP model "
                                                           "(3DGS: Adam, L1 + D-SSIM, densification), scored on "
                                                           "frames held out")
-    optimise.add_argument("splats", type=Path)
+    optimise.add_argument("splats", type=Path, help="a splat file, or a folder of tiled splats (fitted tile by tile)")
     optimise.add_argument("--colmap", type=Path, required=True, metavar="MODEL_DIR")
     optimise.add_argument("--images", type=Path, required=True,
                           help="the model's images: photos (RGB) or radiometric thermal frames (fitted in °C)")
-    optimise.add_argument("-o", "--output", type=Path, required=True, help="OUT.ply or OUT.spz")
+    optimise.add_argument("-o", "--output", type=Path, required=True, help="OUT.ply or OUT.spz; for a folder, a FOLDER")
     for name, field_ in _optimise_fields().items():
         optimise.add_argument(f"--{name.replace('_', '-')}", type=type(field_), default=field_,
                               help=f"default {field_}")
@@ -982,9 +982,11 @@ def _optimise_splats(args) -> int:
     from gaussianfusion_core.splat.frames import read_colmap_model
     from gaussianfusion_core.splat.optimise import OptimiseParams, held_out_scores, optimise, posed_split
 
+    params = OptimiseParams(**{name: getattr(args, name) for name in _optimise_fields()})
+    if args.splats.is_dir():
+        return _optimise_tiled_splats(args, params)
     if args.output.suffix.lower() not in (".ply", ".spz"):
         raise GaussianFusionError(f"{args.output}: optimised splats are written as .ply or .spz")
-    params = OptimiseParams(**{name: getattr(args, name) for name in _optimise_fields()})
     splats = read_splats(args.splats)
     training, held_out, values = posed_split(read_colmap_model(args.colmap), args.images, splats, params)
     with _progress_bar("optimise", enabled=not getattr(args, "json", False)) as progress:
@@ -1001,6 +1003,35 @@ def _optimise_splats(args) -> int:
                "per_frame": rows, "output": str(args.output)}
     return _summarised(args, summary, f"{args.output}: {len(result.splats)} splats after {result.steps} steps "
                                       f"({result.seconds:.1f} s); held-out PSNR {summary['init_psnr_db']:.2f} → "
+                                      f"{summary['optimised_psnr_db']:.2f} dB, SSIM {summary['init_ssim']:.3f} → "
+                                      f"{summary['optimised_ssim']:.3f} over {len(rows)} frames")
+
+
+def _optimise_tiled_splats(args, params) -> int:
+    """``optimise-splats`` of a folder of tiled splats: fitted tile by tile into the folder ``-o``."""
+    from gaussianfusion_core.splat.frames import image_reader, read_colmap_model
+    from gaussianfusion_core.splat.tiled import splats_frame
+    import dataclasses
+
+    from gaussianfusion_core.splat.tiled_optimise import PosedImages, optimise_tiles, tiled_held_out_scores
+
+    if args.output.suffix.lower() in (".ply", ".spz"):
+        raise GaussianFusionError(f"{args.output}: a folder of tiled splats is optimised into a folder; name one")
+    origin, crs = splats_frame(args.splats)
+    posed = PosedImages(read_colmap_model(args.colmap), image_reader(args.images)[1], origin, crs, params.max_width)
+    training, held_out = posed.split(params.holdout_every)
+    with _progress_bar("optimise", enabled=not getattr(args, "json", False)) as progress:
+        record = optimise_tiles(args.splats, posed.frames(training), args.output, params, progress=progress)
+    rows = tiled_held_out_scores(args.splats, args.output, posed.frames(held_out))
+    mean = lambda key: float(np.mean([row[key] for row in rows]))  # noqa: E731
+    summary = {"frames": record.kind, "training_frames": len(training), "held_out_frames": [row["frame"] for row in rows],
+               "init_psnr_db": mean("init_psnr_db"), "optimised_psnr_db": mean("optimised_psnr_db"),
+               "init_ssim": mean("init_ssim"), "optimised_ssim": mean("optimised_ssim"),
+               "tiles": len(record.tiles), "splats_after": record.splats,
+               "seconds": sum(fit.seconds for fit in record.tiles), "per_tile": [dataclasses.asdict(fit) for fit in record.tiles],
+               "per_frame": rows, "output": str(args.output)}
+    return _summarised(args, summary, f"{args.output}: {record.splats} splats in {len(record.tiles)} tiles fitted "
+                                      f"tile by tile; held-out PSNR {summary['init_psnr_db']:.2f} → "
                                       f"{summary['optimised_psnr_db']:.2f} dB, SSIM {summary['init_ssim']:.3f} → "
                                       f"{summary['optimised_ssim']:.3f} over {len(rows)} frames")
 

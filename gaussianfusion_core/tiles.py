@@ -56,6 +56,12 @@ class TileGrid:
         inside = (cell >= 0).all(axis=1) & (cell[:, 0] < self.shape[0]) & (cell[:, 1] < self.shape[1])
         return np.where(inside, cell[:, 0] + cell[:, 1] * self.shape[0], -1)
 
+    def nearest_tile_of(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) int64: the tile of each point, a point outside the grid taking the edge tile nearest it."""
+        cell = np.floor((xy - np.asarray(self.corner)) / self.size).astype(np.int64)
+        cell = np.clip(cell, 0, np.asarray(self.shape) - 1)
+        return cell[:, 0] + cell[:, 1] * self.shape[0]
+
     def bounds(self, tile: int) -> tuple[float, float, float, float]:
         """(xmin, ymin, xmax, ymax) of a tile, without its halo."""
         column, row = tile % self.shape[0], tile // self.shape[0]

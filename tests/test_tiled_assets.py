@@ -160,7 +160,7 @@ def test_a_tiled_flight_aligns_a_second_cloud_given_as_a_file_or_as_images_and_s
     makes ``aligned_cloud_tiles`` and ``fused_tiles``; a flight with neither (IGN's RGB is an
     orthophoto) makes ``fused_tiles`` from its rasters and no ``aligned_cloud_tiles``, with the line
     the materialize reports; raster-only inputs do not count as a second cloud. Only images bring
-    cameras for ``tiled_renders``."""
+    cameras and frames for ``tiled_renders``, ``tiled_splats_optimised`` and ``tiled_render_metrics``."""
     from dataclasses import replace
 
     from gaussianfusion_assets.assets.common import assets_not_made
@@ -175,9 +175,10 @@ def test_a_tiled_flight_aligns_a_second_cloud_given_as_a_file_or_as_images_and_s
     for flight in (photos, ply):
         assert list(second_modalities(flight)) == ["rgb"]
         assert not {"fused_tiles", "aligned_cloud_tiles", "tiled_splats", "tiled_orthomosaic"} & set(assets_not_made(flight))
-    assert "tiled_renders" not in assets_not_made(photos)
-    assert assets_not_made(ply)["tiled_renders"] == assets_not_made(manifest)["tiled_renders"] == \
-        "no second modality comes as images: no cameras to render the tiled splats through"
+    for asset in ("tiled_renders", "tiled_splats_optimised", "tiled_render_metrics"):
+        assert asset not in assets_not_made(photos)
+        assert assets_not_made(ply)[asset] == assets_not_made(manifest)[asset] == \
+            "no second modality comes as images: no cameras or frames for the tiled splats"
 
 
 @pytest.mark.slow   # structure from motion of 29 photos, twice: 60–90 s
@@ -194,7 +195,9 @@ def test_a_tiled_flight_whose_rgb_comes_as_photos_reconstructs_them_as_sensor_cl
     ``tiled_renders`` shows the splats through four of the photos' cameras (the frames ``renders``
     picks, 512 px wide), each the render of every splat through that camera, byte for byte, scored
     against its photo; ``gaussianfusion render SPLATS --colmap`` of the model moved by the
-    registration does so through any of its cameras."""
+    registration does so through any of its cameras; ``tiled_splats_optimised`` fits the splats
+    to the training photos tile by tile (20 steps per tile at 64 px) and ``tiled_render_metrics``
+    scores every 8th photo from the first, above the init-only render."""
     import json
 
     import pandas as pd
@@ -207,6 +210,7 @@ def test_a_tiled_flight_whose_rgb_comes_as_photos_reconstructs_them_as_sensor_cl
     from gaussianfusion_core.splat.files import render_rgba
     from gaussianfusion_core.splat.frames import model_cameras, read_colmap_model, registered, write_georeference
     from gaussianfusion_core.splat.rasterise import gaussians_from_splats, render
+    from gaussianfusion_core.splat.tiled_optimise import load_optimised
     from gaussianfusion_core.splat.tiled_views import load_views, reconstruction_views
     from gaussianfusion_core.tiled_transfer import load_alignments
     from tests.conftest import lund_lidar_stand_in, pinned_motion_toml
@@ -219,11 +223,11 @@ def test_a_tiled_flight_whose_rgb_comes_as_photos_reconstructs_them_as_sensor_cl
     (folder / "flight.toml").write_text(
         '[inputs.lidar]\ncloud = "lidar.laz"\n[inputs.rgb]\nimages = "images"\n[sensor_clouds]\nmax_image_size = 640\n'
         f'{pinned_motion_toml("rgb", motion)}[tiles]\nsize = 25.0\nhalo = 15.0\nencoders = ["raw"]\n'
-        'clusterers = ["kmeans"]\n')
+        'clusterers = ["kmeans"]\n[splats_optimised]\nsteps = 20\nmax_width = 64\n')
     settings, outcomes, made = materialized_tiled(tmp_path, flights_root, folder.name)
     assert made == ["aligned_cloud_tiles", "fused_tiles", "labelled_tiles", "lidar_tiles", "prepared_tiles",
-                    "tiled_clusters_raw_kmeans", "tiled_embeddings_raw", "tiled_orthomosaic", "tiled_renders",
-                    "tiled_splats"], [o.error for o in outcomes.values() if o.error]
+                    "tiled_clusters_raw_kmeans", "tiled_embeddings_raw", "tiled_orthomosaic", "tiled_render_metrics",
+                    "tiled_renders", "tiled_splats", "tiled_splats_optimised"], [o.error for o in outcomes.values() if o.error]
     products = settings.products_root / folder.name / "aligned_cloud_tiles"
     alignment = load_alignments(products)["rgb"]
     assert alignment.reconstruction == "rgb_reconstruction" and alignment.source.endswith("images")
@@ -275,6 +279,14 @@ def test_a_tiled_flight_whose_rgb_comes_as_photos_reconstructs_them_as_sensor_cl
     out = render(gaussians_from_splats(every, every.colours()), camera)
     with Image.open(tmp_path / "cli" / "10.png") as image:
         np.testing.assert_array_equal(np.asarray(image), render_rgba(out.image.numpy(), out.coverage.numpy()))
+
+    optimised = load_optimised(settings.products_root / folder.name / "tiled_splats_optimised" / "rgb")
+    held_out = sorted(p.name for p in (folder / "images").iterdir())[::8]
+    assert set(optimised.training_frames) == {f"{n:02d}.jpg" for n in range(1, 30)} - set(held_out)
+    assert {fit.steps for fit in optimised.tiles if fit.ended_by != "unseen"} == {20}
+    scores = pd.read_csv(settings.products_root / folder.name / "tiled_render_metrics" / "render_metrics.csv")
+    assert scores["frame"].tolist() == held_out and (scores["modality"] == "rgb").all()
+    assert scores["optimised_psnr_db"].mean() > scores["init_psnr_db"].mean()
 
 
 def test_a_tiled_stage_that_fails_names_the_tile_leaves_no_product_and_keeps_the_earlier_ones(tmp_path, flights_root):

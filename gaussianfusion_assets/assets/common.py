@@ -39,7 +39,10 @@ INPUTS_SOURCE = "flight_inputs"
 TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "fused_tiles", "tiled_splats", "prepared_tiles",
                *(f"tiled_encoder_{name}" for name in LEARNED), *(f"tiled_embeddings_{encoder}" for encoder in ENCODERS),
                *(f"tiled_clusters_{encoder}_{method}" for encoder in ENCODERS for method in CLUSTERERS),
-               "labelled_tiles", "previous_epoch_tiles", "tiled_change_distances", "tiled_orthomosaic", "tiled_renders")
+               "labelled_tiles", "previous_epoch_tiles", "tiled_change_distances", "tiled_orthomosaic", "tiled_renders",
+               "tiled_splats_optimised", "tiled_render_metrics")
+#: The tiled group's assets that need a second modality from images (its cameras and frames).
+TILED_FROM_IMAGES = ("tiled_renders", "tiled_splats_optimised", "tiled_render_metrics")
 #: Bumped with issue 9 (DJI radiometry through DJI's SDK) from sensor_clouds down; with issue 10
 #: (learned encoders) the clustering products gained the stage timings and the encoder registry;
 #: then the encoders' faster layers (encoder 2) and the clusterers' own parameter tables and PCA
@@ -60,7 +63,8 @@ TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "fused_tiles", "tiled_splat
 #: (lidar_tiles 2, tiled_clusters 2); the learned encoders tile by tile (tiled_encoder_*, their
 #: tiled_embeddings_* and tiled_clusters_*: 1); M3C2 tile by tile (previous_epoch_tiles, tiled_change_distances: 1); the splats' nadir render window by window (tiled_orthomosaic: 1); a second modality's images reconstructed whole and
 #: tiled, its record naming the reconstruction (aligned_cloud_tiles 2), and the tiled splats seen through its cameras
-#: (tiled_renders: 1).
+#: (tiled_renders: 1); the splats fitted to its frames tile by tile and scored on those held out
+#: (tiled_splats_optimised, tiled_render_metrics: 1).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
@@ -129,7 +133,7 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
     """The assets a flight does not make, each with why (one line): the chains of the learned
     encoders its ``[encoders] enabled`` does not name (seven encoders' chains are 42 steps of a
     flight's 67), the tiled group when its ``[tiles] size`` is 0 (and its second clouds' alignment
-    when it has none, its camera renders when none comes as images, its M3C2 when the LiDAR has no
+    when it has none, its camera renders and fitted splats when none comes as images, its M3C2 when the LiDAR has no
     previous epoch). The materialize leaves them
     out of its runs."""
     enabled = manifest.params("encoders").enabled
@@ -146,7 +150,8 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
     if not second_modalities(manifest):
         not_made["aligned_cloud_tiles"] = "the flight has no cloud or images besides the LiDAR's"
     if not any(spec.images is not None for spec in second_modalities(manifest).values()):
-        not_made["tiled_renders"] = "no second modality comes as images: no cameras to render the tiled splats through"
+        not_made.update({asset: "no second modality comes as images: no cameras or frames for the tiled splats"
+                         for asset in TILED_FROM_IMAGES})
     for encoder in TILED_ENCODERS:
         why = f"[tiles] encoders does not name {encoder}" if encoder not in tiles.encoders else None
         for method in CLUSTERERS:

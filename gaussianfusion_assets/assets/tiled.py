@@ -6,7 +6,9 @@ by tile on the tile workers (Dask distributed, ``TileWorkers``): the fused cloud
 the second clouds' attributes and the raster inputs moved onto the LiDAR, LAZ per tile with a
 virtual point cloud), its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile) and their nadir
 render (``tiled_orthomosaic``: a GeoTIFF per tile's window and a VRT) and, where a modality came
-from images, their renders through its cameras (``tiled_renders``), outliers and
+from images, their renders through its cameras (``tiled_renders``) and the splats fitted to its
+frames tile by tile (``tiled_splats_optimised``), scored on the frames held out
+(``tiled_render_metrics``), outliers and
 normals (``prepared_tiles``), the embeddings (``tiled_embeddings_<encoder>``: the descriptors of
 the LiDAR tiles, or a learned encoder's of the fused tiles, trained once on a seeded sample of
 them by ``tiled_encoder_<encoder>``) and their clusters (``tiled_clusters_<encoder>_<clusterer>``, fitted once on the flight-level
@@ -52,8 +54,9 @@ from gaussianfusion_core.io import tile_cloud
 from gaussianfusion_core.io.las_tiles import load_tiled
 from gaussianfusion_core.integrate import raster_sources
 from gaussianfusion_core.splat.orthomosaic import orthomosaic_preview, render_orthomosaic
-from gaussianfusion_core.splat.tiled import splat_tiles
-from gaussianfusion_core.splat.tiled_views import reconstruction_views, render_views, views_sheet
+from gaussianfusion_core.splat.tiled import splat_tiles, splats_frame
+from gaussianfusion_core.splat.tiled_optimise import PosedImages, optimise_tiles, tiled_held_out_scores
+from gaussianfusion_core.splat.tiled_views import reconstruction_models, reconstruction_views, render_views, views_sheet
 from gaussianfusion_core.tiled_change import change_tiles
 from gaussianfusion_core.tiled_encoders import TRAINING_RECORD, TiledTraining, embed_learned_tiles, train_on_tiles
 from gaussianfusion_core.tiled_transfer import align_cloud_tiles, load_reconstruction, placed_clouds, second_modalities
@@ -295,6 +298,106 @@ def tiled_renders(context: dg.AssetExecutionContext, flights: FlightsResource, m
            artifacts={"tiled_renders_contact_sheet.png": sheet},
            extra_metadata={WARNINGS: "\n".join(warnings)} if warnings else None)
     return ProductFolder(step.made)
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["tiled_splats_optimised"],
+    deps=[params_source_name("splats_optimised")],
+    ins={"tiled_splats": dg.AssetIn(metadata=FOLDER), "aligned_cloud_tiles": dg.AssetIn(metadata=FOLDER)},
+    description="tiled_splats fitted tile by tile to the training frames of each modality reconstructed from "
+                "images (aligned_cloud_tiles' COLMAP model moved onto the LiDAR; [splats_optimised] schedule per "
+                "tile): each tile fitted on the windows of the frames where its splats draw, with every splat "
+                "those windows see, keeping its own (block by block, as VastGaussian): <modality>/splats_<tile>.ply, "
+                "tiles.json and optimised.json (each tile's frames, steps, seconds and splats). Not made for a flight "
+                "without a second modality from images.",
+)
+def tiled_splats_optimised(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                           tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], tiled_splats: Path,
+                           aligned_cloud_tiles: Path) -> ProductFolder:
+    with tiled_step(context, flights, io_manager, tiles) as step:
+        params = step.manifest.params("splats_optimised")
+        posed, warnings = _posed_images(context, step.manifest, aligned_cloud_tiles, tiled_splats, params.max_width)
+        made = {modality: optimise_tiles(tiled_splats, images.frames(images.split(params.holdout_every)[0]),
+                                         step.made / modality, params, step.executor,
+                                         log_progress(context, f"tiled_splats_optimised {modality}"))
+                for modality, images in posed.items()}
+    metrics, curves = {}, {}
+    for modality, record in made.items():
+        fitted = [fit for fit in record.tiles if fit.ended_by != "unseen"]
+        metrics.update({f"{modality}_splats": record.splats, f"{modality}_tiles_fitted": len(fitted),
+                        f"{modality}_tiles_unseen": len(record.tiles) - len(fitted),
+                        f"{modality}_fit_seconds": float(sum(fit.seconds for fit in fitted))})
+        curves[f"{modality}_block_splats"] = [fit.block_splats for fit in record.tiles]
+    report(context, mlflow, step.manifest, "splats_optimised", step.started, metrics, curves=curves,
+           extra_metadata={WARNINGS: "\n".join(warnings)} if warnings else None)
+    return ProductFolder(step.made)
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["tiled_render_metrics"],
+    deps=[params_source_name("splats_optimised")],
+    ins={"tiled_splats": dg.AssetIn(metadata=FOLDER), "tiled_splats_optimised": dg.AssetIn(metadata=FOLDER),
+         "aligned_cloud_tiles": dg.AssetIn(metadata=FOLDER)},
+    description="The held-out frames of each modality tiled_splats_optimised fitted (every [splats_optimised] "
+                "holdout_every-th) scored from the tiles each frame sees: PSNR (dB) and SSIM of the method's "
+                "init-only render (tiled_splats, normalised compositing) and of the fitted splats (alpha), as "
+                "render_metrics scores them: render_metrics.csv (one row per frame) and "
+                "heldout_<modality>_<frame>.png (frame | init | optimised).",
+)
+def tiled_render_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                         io_manager: dg.ResourceParam[ProductsIOManager], tiled_splats: Path,
+                         tiled_splats_optimised: Path, aligned_cloud_tiles: Path) -> ProductFolder:
+    import pandas as pd
+
+    from gaussianfusion_core.splat.files import png_bytes
+    from gaussianfusion_core.splat.renders import comparison_strip
+
+    with tiled_step(context, flights, io_manager) as step:
+        params = step.manifest.params("splats_optimised")
+        posed, warnings = _posed_images(context, step.manifest, aligned_cloud_tiles, tiled_splats, params.max_width)
+        rows, metrics, figures = [], {}, {}
+        for modality, images in posed.items():
+            shown: dict = {}
+            scores = tiled_held_out_scores(tiled_splats, tiled_splats_optimised / modality,
+                                           images.frames(images.split(params.holdout_every)[1]), shown)
+            rows += [{"modality": modality, **row} for row in scores]
+            for name, (target, init, fitted) in shown.items():
+                figures[f"heldout_{modality}_{Path(name).stem}.png"] = png_bytes(comparison_strip(target, init, fitted))
+            for key in ("init_psnr_db", "optimised_psnr_db", "init_ssim", "optimised_ssim"):
+                metrics[f"{modality}_{key}"] = float(np.mean([row[key] for row in scores]))
+        table = pd.DataFrame(rows)
+        (step.made / "render_metrics.csv").write_text(table.to_csv(index=False))
+        for name, content in figures.items():
+            (step.made / name).write_bytes(content)
+    report(context, mlflow, step.manifest, "render_metrics", step.started, metrics,
+           artifacts={"tiled_render_metrics.csv": table.to_csv(index=False).encode(), **figures},
+           settings=step.manifest.settings("splats_optimised"),
+           extra_metadata={"held_out": dg.MetadataValue.md(table.to_markdown(index=False, floatfmt=".3f")),
+                           **({WARNINGS: "\n".join(warnings)} if warnings else {})})
+    return ProductFolder(step.made)
+
+
+def _posed_images(context, manifest: FlightManifest, alignment_folder: Path, splats_folder: Path,
+                  max_width: int) -> tuple[dict[str, PosedImages], list[str]]:
+    """modality → its posed images (``tiled_optimise.PosedImages``) for every modality
+    reconstructed from images, read as ``sensor_clouds`` reads them; a model that cannot follow
+    its registration is left out with a warning, and none at all is refused in one line."""
+    from gaussianfusion_core.splat.frames import image_reader
+
+    origin, crs = splats_frame(splats_folder)
+    models, warnings = reconstruction_models(alignment_folder, crs)
+    for line in warnings:
+        context.log.warning(line)
+    if not models:
+        raise InputError(alignment_folder, "no reconstruction's frames can be fitted: " + ("; ".join(warnings) or
+                                                                                            "none was made"))
+    thermal = manifest.params("sensor_clouds").thermal
+    posed = {}
+    for modality, (model, source) in models.items():
+        spec = manifest.inputs[modality]
+        posed[modality] = PosedImages(model, image_reader(source, thermal, spec.scale, spec.offset)[1], origin, crs,
+                                      max_width)
+    return posed, warnings
 
 
 def tiled_encoder_asset(name: str) -> dg.AssetsDefinition:

@@ -61,6 +61,17 @@ class Camera:
         return Camera(width, max(1, int(round(self.height * factor))), intrinsics, self.world_to_camera,
                       self.model, self.name, self.near)
 
+    def cropped(self, left: int, top: int, width: int, height: int) -> "Camera":
+        """The window of ``width`` × ``height`` px whose top-left pixel is (``left``, ``top``) of
+        this image, as a camera of its own (the principal point moved; pose and focal lengths kept)."""
+        if left < 0 or top < 0 or left + width > self.width or top + height > self.height:
+            raise InputError(None, f"a window of {width} × {height} px at ({left}, {top}) leaves the "
+                                   f"{self.width} × {self.height} px image")
+        intrinsics = self.intrinsics.copy()
+        intrinsics[0, 2] -= left
+        intrinsics[1, 2] -= top
+        return Camera(width, height, intrinsics, self.world_to_camera, self.model, self.name, self.near)
+
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
     """(4, 4) world → camera for a camera at ``eye`` looking at ``target``, ``up`` up in the image."""

@@ -20,7 +20,7 @@ import json
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numba
 import numpy as np
@@ -32,14 +32,28 @@ GEOREFERENCE_FILE = "georeference.json"
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 
 
+@dataclass(frozen=True)
+class WholeFrame:
+    """For a window cut from a frame: the whole frame's ``width`` × ``height`` (px) and the
+    window's share of the frame's known values (``value_share``) and of its SSIM windows
+    (``ssim_share``); the optimisation counts the window's loss as that part of the frame's."""
+
+    width: int
+    height: int
+    value_share: float
+    ssim_share: float
+
+
 @dataclass(frozen=True, eq=False)
 class PosedFrame:
     """A frame to render into and score against: ``camera`` (pinhole, in the splats' frame),
-    ``image`` (H, W, C) float32 — RGB 0–1 or °C, NaN where unknown — and the image's ``name``."""
+    ``image`` (H, W, C) float32 — RGB 0–1 or °C, NaN where unknown — and the image's ``name``;
+    ``whole``: for a window of a frame, the frame it was cut from (None: the frame itself)."""
 
     camera: Camera
     image: np.ndarray
     name: str
+    whole: WholeFrame | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -262,7 +276,15 @@ def posed_frames(model: ColmapModel, images: Callable[[str], np.ndarray], splats
                  splats_crs: str | None = None, max_width: int | None = None,
                  names: Sequence[str] | None = None) -> list[PosedFrame]:
     """Every registered image of ``model`` (or those of ``names``) as a posed, undistorted frame,
-    in name order; ``images(name)`` gives
+    in name order (``each_posed_frame``, in a list)."""
+    return list(each_posed_frame(model, images, splats_origin, splats_crs, max_width, names))
+
+
+def each_posed_frame(model: ColmapModel, images: Callable[[str], np.ndarray], splats_origin: np.ndarray,
+                     splats_crs: str | None = None, max_width: int | None = None,
+                     names: Sequence[str] | None = None) -> Iterator[PosedFrame]:
+    """Every registered image of ``model`` (or those of ``names``) as a posed, undistorted frame,
+    in name order, one at a time; ``images(name)`` gives
     the (H, W[, C]) values of the image the model calls ``name`` (RGB 0–1 or °C). ``max_width``:
     each image first scaled down by the smallest integer factor that brings it to at most that
     many pixels wide (block means, NaN-aware), its camera rescaled to match (pycolmap), then
@@ -271,9 +293,9 @@ def posed_frames(model: ColmapModel, images: Callable[[str], np.ndarray], splats
 
     _check_same_frame(model, splats_crs)
     shift = np.asarray(splats_origin, dtype=np.float64) - model.origin
-    frames = []
+    wanted = None if names is None else set(names)
     for image in sorted((image for image in model.reconstruction.images.values()
-                         if image.has_pose and (names is None or image.name in names)), key=lambda image: image.name):
+                         if image.has_pose and (wanted is None or image.name in wanted)), key=lambda image: image.name):
         colmap_camera = copy.copy(model.reconstruction.cameras[image.camera_id])
         values = np.asarray(images(image.name), dtype=np.float32)
         values = values[..., None] if values.ndim == 2 else values
@@ -285,8 +307,7 @@ def posed_frames(model: ColmapModel, images: Callable[[str], np.ndarray], splats
             values = block_means(values, factor)
             colmap_camera.rescale(values.shape[1], values.shape[0])
         camera = _pinhole(colmap_camera, image.cam_from_world().matrix(), shift, image.name)
-        frames.append(PosedFrame(camera, undistorted(values, colmap_camera), image.name))
-    return frames
+        yield PosedFrame(camera, undistorted(values, colmap_camera), image.name)
 
 
 def image_reader(folder: str | Path, thermal=None, tiff_scale: float | None = None,

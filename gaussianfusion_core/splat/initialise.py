@@ -186,13 +186,14 @@ def automatic_colouring(cloud: PointCloud) -> str:
     return "thermal" if "temperature" in cloud.attrs or "tau" in cloud.attrs else "elevation"
 
 
-def recoloured(splats: Splats, cloud: PointCloud, colour: str) -> Splats:
-    """``splats`` made from ``cloud`` with another colouring (same Gaussians, SH degree 0)."""
+def recoloured(splats: Splats, cloud: PointCloud, colour: str, span: tuple[float, float] | None = None) -> Splats:
+    """``splats`` made from ``cloud`` with another colouring (same Gaussians, SH degree 0), its
+    colour map over ``span`` when given (default: the cloud's, ``spanned``)."""
     if colour not in COLOURINGS:
         raise InputError(None, f"unknown colouring {colour!r} (use {', '.join(COLOURINGS)})")
     if len(cloud) != len(splats):
         raise InputError(None, f"{len(cloud)} points for {len(splats)} splats: not the cloud they were made from")
-    rgb, extras = COLOURINGS[colour](cloud)
+    rgb, extras = COLOURINGS[colour](cloud, span)
     known = np.isfinite(rgb).all(axis=1)
     return splats.with_colours(np.where(known[:, None], rgb, UNKNOWN_COLOUR), **extras,
                                colour_known=known.astype(np.uint8))

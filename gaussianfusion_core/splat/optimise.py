@@ -85,6 +85,18 @@ class FrameValues:
 
 
 @dataclass(frozen=True)
+class Scene:
+    """What a flight's frames fix for an optimisation of part of its splats (``tiled_optimise``):
+    the cameras' ``extent`` (CRS units: the centres' learning rate, the densification's and
+    pruning's sizes), the ``background`` (C,) 0–1 uncovered pixels take (the frames' mean) and,
+    for °C frames, the ``colour_span`` (°C) the fitted splats' thermal colours span."""
+
+    extent: float
+    background: tuple[float, ...]
+    colour_span: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True)
 class Optimised:
     """``splats`` fitted; ``steps`` taken in ``seconds``; ``ended_by`` ``steps`` or ``time``;
     ``history``: one row per densification and at the end (step, loss, splats, seconds)."""
@@ -102,20 +114,29 @@ class Optimised:
 
 def split_frames(frames: list[PosedFrame], holdout_every: int) -> tuple[list[PosedFrame], list[PosedFrame]]:
     """(training, held out): frames sorted by name, every ``holdout_every``-th from the first held out."""
-    ordered = sorted(frames, key=lambda frame: frame.name)
-    held_out = [frame for index, frame in enumerate(ordered) if index % holdout_every == 0]
-    training = [frame for index, frame in enumerate(ordered) if index % holdout_every != 0]
+    by_name = {frame.name: frame for frame in frames}
+    training, held_out = split_names(list(by_name), holdout_every)
+    return [by_name[name] for name in training], [by_name[name] for name in held_out]
+
+
+def split_names(names: list[str], holdout_every: int) -> tuple[list[str], list[str]]:
+    """(training, held out): frame names sorted, every ``holdout_every``-th from the first held out."""
+    ordered = sorted(names)
+    held_out = [name for index, name in enumerate(ordered) if index % holdout_every == 0]
+    training = [name for index, name in enumerate(ordered) if index % holdout_every != 0]
     if not training or not held_out:
-        raise InputError(None, f"{len(frames)} posed frames: too few to hold every {holdout_every}th out and train on the rest")
+        raise InputError(None, f"{len(names)} posed frames: too few to hold every {holdout_every}th out and train on the rest")
     return training, held_out
 
 
 @torch_threads
 def optimise(splats: Splats, frames: list[PosedFrame], params: OptimiseParams = OptimiseParams(),
              values: FrameValues | None = None,
-             progress: Callable[[int, int, float], None] | None = None) -> Optimised:
+             progress: Callable[[int, int, float], None] | None = None, scene: Scene | None = None) -> Optimised:
     """Fit ``splats`` to the training ``frames`` (see the module); ``values`` how their values map
-    to 0–1 (default: from the frames); ``progress(step, steps, loss)`` after each step."""
+    to 0–1 (default: from the frames); ``progress(step, steps, loss)`` after each step; ``scene``
+    the extent, background and colour span of a whole flight these frames are part of (default:
+    these frames')."""
     from pytorch_msssim import ssim
 
     if not len(splats):
@@ -124,9 +145,9 @@ def optimise(splats: Splats, frames: list[PosedFrame], params: OptimiseParams = 
         raise InputError(None, "no training frames to optimise against")
     values = values or FrameValues.of(frames)
     targets = [torch.as_tensor(values.normalised(frame.image), dtype=torch.float32) for frame in frames]
-    background = mean_colour(targets)
+    background = mean_colour(targets) if scene is None else torch.tensor(scene.background, dtype=torch.float32)
     generator = torch.Generator().manual_seed(params.seed)
-    extent = _camera_extent(frames)
+    extent = camera_extent([frame.camera for frame in frames]) if scene is None else scene.extent
     state = _Trainable.of(splats, values, params.sh_degree, params.opacity_floor)
     optimiser = state.optimiser(params, extent)
     until = int(params.densify_until * params.steps)
@@ -147,7 +168,7 @@ def optimise(splats: Splats, frames: list[PosedFrame], params: OptimiseParams = 
         if not result.image.requires_grad or not torch.isfinite(target).any():
             continue                    # the frame sees no splat, or knows no pixel: nothing to learn from it
         result.projection.means2d.retain_grad()
-        loss = _loss(result.image, target, params.ssim_weight, ssim)
+        loss = _loss(result.image, target, params.ssim_weight, ssim, frame.whole)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
@@ -156,7 +177,8 @@ def optimise(splats: Splats, frames: list[PosedFrame], params: OptimiseParams = 
             grad = result.projection.means2d.grad
             visible = result.projection.radii[:, 0] > 0
             if grad is not None:
-                scaled = grad * torch.tensor([frame.camera.width / 2, frame.camera.height / 2])
+                size = frame.camera if frame.whole is None else frame.whole
+                scaled = grad * torch.tensor([size.width / 2, size.height / 2])
                 gradient_sum += torch.where(visible, scaled.norm(dim=-1), torch.zeros(len(state)))
                 seen += visible.to(torch.float32)
         if params.densify_from <= step <= until and step % params.densify_every == 0:
@@ -169,26 +191,31 @@ def optimise(splats: Splats, frames: list[PosedFrame], params: OptimiseParams = 
             progress(step, params.steps, loss_value)
     seconds = time.perf_counter() - started
     history.append({"step": step, "loss": loss_value, "splats": len(state), "seconds": seconds})
-    return Optimised(state.splats(splats, values), step, seconds, ended_by, history)
+    return Optimised(state.splats(splats, values, None if scene is None else scene.colour_span), step, seconds,
+                     ended_by, history)
 
 
-def _loss(image: torch.Tensor, target: torch.Tensor, ssim_weight: float, ssim) -> torch.Tensor:
+def _loss(image: torch.Tensor, target: torch.Tensor, ssim_weight: float, ssim, whole=None) -> torch.Tensor:
+    """(1 − λ) L1 + λ (1 − SSIM) over the target's known values; for a window of a frame
+    (``whole``, ``frames.WholeFrame``) each term weighted by the window's share of the frame's."""
     known = torch.isfinite(target)
     filled = torch.where(known, target, image.detach())
     l1 = (image - filled).abs()[known].mean()
     structural = ssim(image.permute(2, 0, 1)[None], filled.permute(2, 0, 1)[None], data_range=1.0)
-    return (1 - ssim_weight) * l1 + ssim_weight * (1 - structural)
+    if whole is None:
+        return (1 - ssim_weight) * l1 + ssim_weight * (1 - structural)
+    return (1 - ssim_weight) * l1 * whole.value_share + ssim_weight * (1 - structural) * whole.ssim_share
 
 
 def mean_colour(targets: list[torch.Tensor]) -> torch.Tensor:
-    """(C,) the mean of (H, W, C) ``targets`` over their known (finite) values."""
-    stacked = torch.cat([target.reshape(-1, target.shape[-1]) for target in targets])
-    return torch.nanmean(stacked, dim=0)
+    """(C,) float32: the mean of (H, W, C) ``targets`` over their known (finite) values, summed in float64."""
+    stacked = torch.cat([target.reshape(-1, target.shape[-1]).to(torch.float64) for target in targets])
+    return torch.nanmean(stacked, dim=0).to(torch.float32)
 
 
-def _camera_extent(frames: list[PosedFrame]) -> float:
+def camera_extent(cameras: list) -> float:
     """3DGS's scene scale: 1.1 × the largest distance of a camera centre from their mean (CRS units)."""
-    centres = np.array([frame.camera.centre for frame in frames])
+    centres = np.array([camera.centre for camera in cameras])
     return float(1.1 * max(np.linalg.norm(centres - centres.mean(axis=0), axis=1).max(), 1e-3))
 
 
@@ -291,9 +318,10 @@ class _Trainable:
             rebuilt.state[parameter] = carried
         return rebuilt
 
-    def splats(self, initial: Splats, values: FrameValues) -> Splats:
+    def splats(self, initial: Splats, values: FrameValues, colour_span: tuple[float, float] | None = None) -> Splats:
         """The fitted splats: extras carried from the splat each descends from; for °C frames, the
-        fitted temperature kept per splat and the colour drawn from it."""
+        fitted temperature kept per splat and the colour drawn from it (over ``colour_span``, °C,
+        default the fitted temperatures' own)."""
         t = {name: tensor.detach().numpy().astype(np.float64) for name, tensor in self.tensors.items()}
         extras = {name: np.asarray(extra)[self.source] for name, extra in initial.extras.items()}
         fitted = replace(initial, centres=t["means"], log_scales=t["log_scales"], quaternions=t["quaternions"],
@@ -302,7 +330,7 @@ class _Trainable:
         if values.kind == "thermal":
             celsius = values.low + values.span * (0.5 + SH_C0 * t["dc"][:, 0])
             cloud = PointCloud(fitted.centres, fitted.origin, fitted.crs, {"temperature": celsius.astype(np.float32)})
-            return recoloured(fitted, cloud, "thermal")
+            return recoloured(fitted, cloud, "thermal", colour_span)
         return replace(fitted, sh_dc=t["dc"], sh_rest=t["rest"] if t["rest"].shape[1] else None)
 
 
@@ -329,21 +357,31 @@ def held_out_scores(initial: Splats, optimised: Splats, frames: list[PosedFrame]
     values = values or FrameValues.of(reference)
     background = mean_colour([torch.as_tensor(values.normalised(frame.image), dtype=torch.float32)
                                for frame in reference])
-    rows = []
-    for frame in frames:
-        target = torch.as_tensor(values.normalised(frame.image), dtype=torch.float32)
-        row = {"frame": frame.name, "width": frame.camera.width, "height": frame.camera.height,
-               "known_pixels": float(torch.isfinite(target).all(-1).float().mean())}
-        for name, splats, mode in (("init", initial, "normalised"), ("optimised", optimised, "alpha")):
+    return [frame_scores(initial, optimised, frame, values, background, images) for frame in frames]
+
+
+def frame_scores(initial: Splats | None, optimised: Splats | None, frame: PosedFrame, values: FrameValues,
+                 background: torch.Tensor, images: dict | None = None) -> dict:
+    """One held-out ``frame``'s row of ``held_out_scores``: ``initial`` (normalised compositing)
+    and ``optimised`` (alpha) rendered through its camera (None: no splat seen, every pixel the
+    ``background``) and scored against it."""
+    target = torch.as_tensor(values.normalised(frame.image), dtype=torch.float32)
+    row = {"frame": frame.name, "width": frame.camera.width, "height": frame.camera.height,
+           "known_pixels": float(torch.isfinite(target).all(-1).float().mean())}
+    for name, splats, mode in (("init", initial, "normalised"), ("optimised", optimised, "alpha")):
+        if splats is None:
+            image = background.expand(frame.camera.height, frame.camera.width, len(background))
+            coverage = torch.zeros(frame.camera.height, frame.camera.width)
+        else:
             with torch.no_grad():
                 result = render(_score_gaussians(splats, values), frame.camera, mode, background=background)
             image = torch.where(torch.isfinite(result.image), result.image, background)
-            row.update({f"{name}_psnr_db": psnr(image, target), f"{name}_ssim": ssim_score(image, target),
-                        f"{name}_coverage": float((result.coverage > 0.5).float().mean())})
-            if images is not None:
-                images.setdefault(frame.name, [target.numpy()]).append(image.clamp(0, 1).numpy())
-        rows.append(row)
-    return rows
+            coverage = result.coverage
+        row.update({f"{name}_psnr_db": psnr(image, target), f"{name}_ssim": ssim_score(image, target),
+                    f"{name}_coverage": float((coverage > 0.5).float().mean())})
+        if images is not None:
+            images.setdefault(frame.name, [target.numpy()]).append(image.clamp(0, 1).numpy())
+    return row
 
 
 def _score_gaussians(splats: Splats, values: FrameValues) -> Gaussians:

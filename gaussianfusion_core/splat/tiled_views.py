@@ -100,33 +100,22 @@ def render_views(splats_folder: str | Path, cameras: list[Camera], folder: str |
 def reconstruction_views(alignment_folder: str | Path, splats_folder: str | Path,
                          params: RenderParams) -> tuple[list[Camera], dict[str, np.ndarray], list[str]]:
     """The cameras of every modality reconstructed from images in ``alignment_folder``
-    (``tiled_transfer.align_cloud_tiles``), in the splats' frame: its COLMAP model moved by the
-    modality's registration onto the LiDAR (``frames.registered``), ``params.frames`` of its
+    (``reconstruction_models``), in the splats' frame: ``params.frames`` of its
     registered images evenly spaced by name (``renders.spaced_names``), each named
     ``<modality>_<stem>``; for photos, each read at most ``params.width`` wide
     (``frames.posed_frames``) with its camera to match, camera name → (H, W, 3) 0–1; radiometric
     frames give their cameras ``params.width`` wide, unread (°C are not scored against the splats'
-    colours). And one line for each model that cannot follow its
-    registration (another CRS than the splats'), left out."""
-    from gaussianfusion_core.splat.frames import image_reader, model_cameras, posed_frames, read_colmap_model, registered
+    colours). And one line for each model that cannot follow its registration, left out."""
+    from gaussianfusion_core.splat.frames import image_reader, model_cameras, posed_frames
     from gaussianfusion_core.splat.renders import spaced_names
-    from gaussianfusion_core.tiled_transfer import load_alignments
 
-    alignment_folder = Path(alignment_folder)
     origin, crs = splats_frame(splats_folder)
-    cameras, photos, warnings = [], {}, []
-    for modality, alignment in load_alignments(alignment_folder).items():
-        if alignment.reconstruction is None:
-            continue
-        model = read_colmap_model(alignment_folder / alignment.reconstruction / "colmap")
-        try:
-            model = registered(model, alignment.transform, crs)
-        except InputError as error:
-            warnings.append(f"{modality}: its SfM cameras cannot follow its registration ({error}); not rendered")
-            continue
+    cameras, photos = [], {}
+    models, warnings = reconstruction_models(alignment_folder, crs)
+    for modality, (model, source) in models.items():
         names = spaced_names(model.image_names(), params.frames)
-        if _photos(alignment.source):
-            _, images = image_reader(alignment.source)
+        if _photos(source):
+            _, images = image_reader(source)
             for frame in posed_frames(model, images, origin, crs, params.width, names):
                 name = f"{modality}_{Path(frame.name).stem}"
                 cameras.append(replace(frame.camera, name=name))
@@ -135,6 +124,27 @@ def reconstruction_views(alignment_folder: str | Path, splats_folder: str | Path
             cameras += [replace(camera.resized(params.width), name=f"{modality}_{Path(camera.name).stem}")
                         for camera in model_cameras(model, origin, crs, names)]
     return cameras, photos, warnings
+
+
+def reconstruction_models(alignment_folder: str | Path, crs: str | None) -> tuple[dict, list[str]]:
+    """modality → (its COLMAP model moved by its registration onto the LiDAR, ``frames.registered``;
+    its image folder) for every modality reconstructed from images in ``alignment_folder``
+    (``tiled_transfer.align_cloud_tiles``), and one line for each model that cannot follow its
+    registration (another CRS than ``crs``, the splats'), left out."""
+    from gaussianfusion_core.splat.frames import read_colmap_model, registered
+    from gaussianfusion_core.tiled_transfer import load_alignments
+
+    alignment_folder = Path(alignment_folder)
+    models, warnings = {}, []
+    for modality, alignment in load_alignments(alignment_folder).items():
+        if alignment.reconstruction is None:
+            continue
+        model = read_colmap_model(alignment_folder / alignment.reconstruction / "colmap")
+        try:
+            models[modality] = registered(model, alignment.transform, crs), alignment.source
+        except InputError as error:
+            warnings.append(f"{modality}: its SfM cameras cannot follow its registration ({error}); not used")
+    return models, warnings
 
 
 def _photos(folder: str | Path) -> bool:
@@ -167,29 +177,45 @@ def load_views(folder: str | Path) -> TiledViews:
 
 
 def gather_view(splats_folder: str, index: TiledFile, camera: Camera, boxes: dict[int, SplatBox], mode: str = "alpha"):
-    """The splats ``camera`` sees (those ``project`` keeps, from the tiles of ``boxes`` that
-    ``tile_may_be_seen``), in their points' order, and the tiles read; (None, tiles read) when it
-    sees none."""
+    """The splats ``camera`` sees (``visible_splats``), in their points' order, and the tiles
+    read; (None, tiles read) when it sees none."""
+    parts, numbers, read = [], [], 0
+    for splats, points, kept in _visible(splats_folder, index, camera, boxes, mode):
+        read += 1
+        if len(kept):
+            parts.append(splats.select(kept))
+            numbers.append(points[kept])
+    return (joined_splats(parts, np.concatenate(numbers)) if parts else None), read
+
+
+def visible_splats(splats_folder: str, index: TiledFile, camera: Camera, boxes: dict[int, SplatBox],
+                   mode: str = "alpha") -> dict[int, np.ndarray]:
+    """tile → the indices (ascending) of its splats ``project`` keeps for ``camera`` (exactly
+    those the whole render composites in ``mode``), from the tiles of ``boxes`` that
+    ``tile_may_be_seen`` (tiles with none left out)."""
+    from gaussianfusion_core.splat.rasterise import low_pass_of
+
+    tiles = [tile for tile, box in boxes.items() if tile_may_be_seen(camera, box, low_pass_of(mode))]
+    return {tile: kept for tile, (_, _, kept) in zip(tiles, _visible(splats_folder, index, camera, boxes, mode))
+            if len(kept)}
+
+
+def _visible(splats_folder: str, index: TiledFile, camera: Camera, boxes: dict[int, SplatBox], mode: str):
+    """For each tile of ``boxes`` that ``tile_may_be_seen``, in order: its splats, their point
+    numbers and the indices of those ``project`` keeps."""
     import torch
 
     from gaussianfusion_core.splat.rasterise import gaussians_from_splats, low_pass_of, project
 
     low_pass = low_pass_of(mode)
-    parts, numbers, read = [], [], 0
     for tile, box in boxes.items():
         if not tile_may_be_seen(camera, box, low_pass):
             continue
-        read += 1
         splats, points = tile_splats(splats_folder, index, tile, tile_stamp(splats_folder, index, tile))
         with torch.no_grad():
-            seen = np.flatnonzero(project(gaussians_from_splats(splats, splats.colours()), camera,
+            kept = np.flatnonzero(project(gaussians_from_splats(splats, splats.colours()), camera,
                                           low_pass).radii[:, 0].numpy() > 0)
-        if len(seen):
-            parts.append(splats.select(seen))
-            numbers.append(points[seen])
-    if not parts:
-        return None, read
-    return joined_splats(parts, np.concatenate(numbers)), read
+        yield splats, points, kept
 
 
 def tile_may_be_seen(camera: Camera, box: SplatBox, low_pass: float) -> bool:
