@@ -109,6 +109,7 @@ benchmark: install-dji kernels
 	$(BIN)/python benchmarks/encoders.py
 	$(BIN)/python benchmarks/splats.py
 	$(BIN)/python benchmarks/optimise.py
+	$(BIN)/python benchmarks/m3c2_halves.py
 	$(BIN)/python benchmarks/fuzz.py
 	$(BIN)/python benchmarks/orchestration.py
 	$(BIN)/python benchmarks/first_hour.py

@@ -108,3 +108,24 @@ def test_signed_distances_follow_the_reference_normals(epochs):
     lifted = PointCloud(reference.xyz + [0, 0, 0.3], reference.origin, reference.crs)
     distances = signed_distances(lifted, reference, normals)
     np.testing.assert_allclose(distances, 0.3 * normals[:, 2], atol=1e-9)
+
+
+def test_random_halves_of_a_real_tile_are_flagged_as_often_as_the_level_of_detection_flags_gaussian_samples():
+    """Two seeded random halves of the IGN fixture tile (60,653 real points; the halves derived)
+    hold no true change: the share of defined cores M3C2 flags significant (13.2 %, far above the
+    nominal 5 %) is the share the level of detection itself gives two independent Gaussian samples
+    of the same counts (13.5 %, ``benchmarks/m3c2_halves.predicted_false_rates``), within 1.5
+    points overall and in each bin of the smaller count that holds 1,000 cores or more: the
+    excess comes from the normal quantile applied to a few points a side, not from the geometry."""
+    from benchmarks.m3c2_halves import BINS, halves_m3c2, predicted_false_rates
+    from tests.conftest import FIXTURES
+
+    significant, count1, count2, _ = halves_m3c2(FIXTURES / "flights" / "ign-77055-627760" /
+                                                 "test_data_77055_627760_LA93_IGN69.laz")
+    predicted = predicted_false_rates(count1, count2)
+    assert abs(significant.mean() - predicted.mean()) < 0.015 and significant.mean() > 0.10
+    smaller = np.minimum(count1, count2)
+    for low, high in BINS:
+        chosen = (smaller >= low) & (smaller < (high or np.iinfo(np.int64).max))
+        if chosen.sum() >= 1000:
+            assert abs(significant[chosen].mean() - predicted[chosen].mean()) < 0.015, (low, high)
