@@ -349,6 +349,7 @@ def tiled_render_metrics(context: dg.AssetExecutionContext, flights: FlightsReso
                          tiled_splats_optimised: Path, aligned_cloud_tiles: Path) -> ProductFolder:
     import pandas as pd
 
+    from gaussianfusion_core.io.atomic import atomic_folder
     from gaussianfusion_core.splat.files import png_bytes
     from gaussianfusion_core.splat.renders import comparison_strip
 
@@ -366,9 +367,10 @@ def tiled_render_metrics(context: dg.AssetExecutionContext, flights: FlightsReso
             for key in ("init_psnr_db", "optimised_psnr_db", "init_ssim", "optimised_ssim"):
                 metrics[f"{modality}_{key}"] = float(np.mean([row[key] for row in scores]))
         table = pd.DataFrame(rows)
-        (step.made / "render_metrics.csv").write_text(table.to_csv(index=False))
-        for name, content in figures.items():
-            (step.made / name).write_bytes(content)
+        with atomic_folder(step.made) as staging:
+            (staging / "render_metrics.csv").write_text(table.to_csv(index=False))
+            for name, content in figures.items():
+                (staging / name).write_bytes(content)
     report(context, mlflow, step.manifest, "render_metrics", step.started, metrics,
            artifacts={"tiled_render_metrics.csv": table.to_csv(index=False).encode(), **figures},
            settings=step.manifest.settings("splats_optimised"),
