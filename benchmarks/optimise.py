@@ -40,15 +40,20 @@ from gaussianfusion_core.splat.optimise import held_out_scores, optimise, posed_
 FLIGHTS = ("lund", "thermal-m2ea")
 
 
-def run(flight: str, steps: int | None, overrides: dict | None = None) -> dict:
+def reconstructed(flight: str, steps: int | None, overrides: dict | None):
+    """The flight's manifest, its SfM settings and reconstruction (outside any timed region), the
+    modality reconstructed and the optimisation's settings (``--steps`` lifting the time bound)."""
     manifest = load_manifest(REPO / "fixtures" / "flights" / flight)
     settings = manifest.params("sensor_clouds")
     sensors = read_sensor_clouds(manifest, settings)
-    modality = next(iter(sensors.models))
     params = manifest.params("splats_optimised")
     if steps is not None:
         params = replace(params, steps=steps, seconds=0.0)
-    params = replace(params, **(overrides or {}))
+    return manifest, settings, sensors, next(iter(sensors.models)), replace(params, **(overrides or {}))
+
+
+def run(flight: str, steps: int | None, overrides: dict | None = None) -> dict:
+    manifest, settings, sensors, modality, params = reconstructed(flight, steps, overrides)
     initial = splats_from_cloud(sensors.clouds[modality], manifest.params("splats"))
     spec = manifest.inputs[modality]
     training, held_out, values = posed_split(colmap_model_from_files(sensors.models[modality]), spec.images,
@@ -81,12 +86,7 @@ def run_tiled(flight: str, steps: int | None, overrides: dict | None, size: floa
     from gaussianfusion_core.splat.tiled_optimise import PosedImages, optimise_tiles, tiled_held_out_scores
     from gaussianfusion_core.tiled_stages import fuse_tiles
 
-    manifest = load_manifest(REPO / "fixtures" / "flights" / flight)
-    settings = manifest.params("sensor_clouds")
-    sensors = read_sensor_clouds(manifest, settings)
-    modality = next(iter(sensors.models))
-    params = replace(manifest.params("splats_optimised"), **({"steps": steps, "seconds": 0.0} if steps else {}))
-    params = replace(params, **(overrides or {}))
+    manifest, settings, sensors, modality, params = reconstructed(flight, steps, overrides)
     cloud, spec = sensors.clouds[modality], manifest.inputs[modality]
     with tempfile.TemporaryDirectory() as scratch:
         root = Path(scratch)

@@ -994,25 +994,20 @@ def _optimise_splats(args) -> int:
                           progress=lambda step, steps, loss: progress("steps", step, steps, loss))
     write_splats(result.splats, args.output)
     rows = held_out_scores(splats, result.splats, held_out, values, training)
-    mean = lambda key: float(np.mean([row[key] for row in rows]))  # noqa: E731
-    summary = {"frames": values.kind, "training_frames": len(training), "held_out_frames": [row["frame"] for row in rows],
-               "init_psnr_db": mean("init_psnr_db"), "optimised_psnr_db": mean("optimised_psnr_db"),
-               "init_ssim": mean("init_ssim"), "optimised_ssim": mean("optimised_ssim"),
+    summary = {"frames": values.kind, "training_frames": len(training), **_held_out_means(rows),
                "splats_before": len(splats), "splats_after": len(result.splats), "steps": result.steps,
                "ended_by": result.ended_by, "seconds": result.seconds, "steps_per_second": result.steps_per_second,
                "per_frame": rows, "output": str(args.output)}
     return _summarised(args, summary, f"{args.output}: {len(result.splats)} splats after {result.steps} steps "
-                                      f"({result.seconds:.1f} s); held-out PSNR {summary['init_psnr_db']:.2f} → "
-                                      f"{summary['optimised_psnr_db']:.2f} dB, SSIM {summary['init_ssim']:.3f} → "
-                                      f"{summary['optimised_ssim']:.3f} over {len(rows)} frames")
+                                      f"({result.seconds:.1f} s); {_held_out_line(summary)}")
 
 
 def _optimise_tiled_splats(args, params) -> int:
     """``optimise-splats`` of a folder of tiled splats: fitted tile by tile into the folder ``-o``."""
-    from gaussianfusion_core.splat.frames import image_reader, read_colmap_model
-    from gaussianfusion_core.splat.tiled import splats_frame
     import dataclasses
 
+    from gaussianfusion_core.splat.frames import image_reader, read_colmap_model
+    from gaussianfusion_core.splat.tiled import splats_frame
     from gaussianfusion_core.splat.tiled_optimise import PosedImages, optimise_tiles, tiled_held_out_scores
 
     if args.output.suffix.lower() in (".ply", ".spz"):
@@ -1023,17 +1018,25 @@ def _optimise_tiled_splats(args, params) -> int:
     with _progress_bar("optimise", enabled=not getattr(args, "json", False)) as progress:
         record = optimise_tiles(args.splats, posed.frames(training), args.output, params, progress=progress)
     rows = tiled_held_out_scores(args.splats, args.output, posed.frames(held_out))
-    mean = lambda key: float(np.mean([row[key] for row in rows]))  # noqa: E731
-    summary = {"frames": record.kind, "training_frames": len(training), "held_out_frames": [row["frame"] for row in rows],
-               "init_psnr_db": mean("init_psnr_db"), "optimised_psnr_db": mean("optimised_psnr_db"),
-               "init_ssim": mean("init_ssim"), "optimised_ssim": mean("optimised_ssim"),
+    summary = {"frames": record.kind, "training_frames": len(training), **_held_out_means(rows),
                "tiles": len(record.tiles), "splats_after": record.splats,
-               "seconds": sum(fit.seconds for fit in record.tiles), "per_tile": [dataclasses.asdict(fit) for fit in record.tiles],
-               "per_frame": rows, "output": str(args.output)}
+               "seconds": sum(fit.seconds for fit in record.tiles),
+               "per_tile": [dataclasses.asdict(fit) for fit in record.tiles], "per_frame": rows,
+               "output": str(args.output)}
     return _summarised(args, summary, f"{args.output}: {record.splats} splats in {len(record.tiles)} tiles fitted "
-                                      f"tile by tile; held-out PSNR {summary['init_psnr_db']:.2f} → "
-                                      f"{summary['optimised_psnr_db']:.2f} dB, SSIM {summary['init_ssim']:.3f} → "
-                                      f"{summary['optimised_ssim']:.3f} over {len(rows)} frames")
+                                      f"tile by tile; {_held_out_line(summary)}")
+
+
+def _held_out_means(rows: list[dict]) -> dict:
+    """The held-out frames' names and their mean PSNR and SSIM, init-only and optimised."""
+    return {"held_out_frames": [row["frame"] for row in rows],
+            **{key: float(np.mean([row[key] for row in rows]))
+               for key in ("init_psnr_db", "optimised_psnr_db", "init_ssim", "optimised_ssim")}}
+
+
+def _held_out_line(summary: dict) -> str:
+    return (f"held-out PSNR {summary['init_psnr_db']:.2f} → {summary['optimised_psnr_db']:.2f} dB, SSIM "
+            f"{summary['init_ssim']:.3f} → {summary['optimised_ssim']:.3f} over {len(summary['held_out_frames'])} frames")
 
 
 def _encoders(args) -> int:

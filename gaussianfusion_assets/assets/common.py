@@ -64,16 +64,17 @@ TILED_FROM_IMAGES = ("tiled_renders", "tiled_splats_optimised", "tiled_render_me
 #: tiled_embeddings_* and tiled_clusters_*: 1); M3C2 tile by tile (previous_epoch_tiles, tiled_change_distances: 1); the splats' nadir render window by window (tiled_orthomosaic: 1); a second modality's images reconstructed whole and
 #: tiled, its record naming the reconstruction (aligned_cloud_tiles 2), and the tiled splats seen through its cameras
 #: (tiled_renders: 1); the splats fitted to its frames tile by tile and scored on those held out
-#: (tiled_splats_optimised, tiled_render_metrics: 1).
+#: (tiled_splats_optimised, tiled_render_metrics: 1), the frames' mean colour summed in float64
+#: (splats_optimised 5, render_metrics 3, tiled_renders 2).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
                  **{f"embeddings_{encoder}": "6" if encoder in LEARNED else "3" for encoder in ENCODERS},
                  **{f"clusters_{encoder}_{method}": "7" for encoder in ENCODERS for method in CLUSTERERS},
                  "clustering_metrics": "5", **{f"projections_{encoder}": "5" for encoder in ENCODERS},
-                 "splats": "2", "renders": "4", "splats_optimised": "4", "render_metrics": "2", "report": "1",
+                 "splats": "2", "renders": "4", "splats_optimised": "5", "render_metrics": "3", "report": "1",
                  **{asset: "1" for asset in TILED_CHAIN}, "lidar_tiles": "2", "aligned_cloud_tiles": "2",
-                 "fused_tiles": "2",
+                 "fused_tiles": "2", "tiled_renders": "2",
                  **{f"tiled_clusters_{encoder}_{method}": "2" for encoder in DESCRIPTORS for method in CLUSTERERS}}
 #: The tiled group's encoders: the descriptors, then the learned encoders (trained on the tiled fused cloud).
 TILED_ENCODERS = tuple(ENCODERS)

@@ -180,7 +180,7 @@ def gather_view(splats_folder: str, index: TiledFile, camera: Camera, boxes: dic
     """The splats ``camera`` sees (``visible_splats``), in their points' order, and the tiles
     read; (None, tiles read) when it sees none."""
     parts, numbers, read = [], [], 0
-    for splats, points, kept in _visible(splats_folder, index, camera, boxes, mode):
+    for _, splats, points, kept in _visible(splats_folder, index, camera, boxes, mode):
         read += 1
         if len(kept):
             parts.append(splats.select(kept))
@@ -193,16 +193,12 @@ def visible_splats(splats_folder: str, index: TiledFile, camera: Camera, boxes: 
     """tile → the indices (ascending) of its splats ``project`` keeps for ``camera`` (exactly
     those the whole render composites in ``mode``), from the tiles of ``boxes`` that
     ``tile_may_be_seen`` (tiles with none left out)."""
-    from gaussianfusion_core.splat.rasterise import low_pass_of
-
-    tiles = [tile for tile, box in boxes.items() if tile_may_be_seen(camera, box, low_pass_of(mode))]
-    return {tile: kept for tile, (_, _, kept) in zip(tiles, _visible(splats_folder, index, camera, boxes, mode))
-            if len(kept)}
+    return {tile: kept for tile, _, _, kept in _visible(splats_folder, index, camera, boxes, mode) if len(kept)}
 
 
 def _visible(splats_folder: str, index: TiledFile, camera: Camera, boxes: dict[int, SplatBox], mode: str):
-    """For each tile of ``boxes`` that ``tile_may_be_seen``, in order: its splats, their point
-    numbers and the indices of those ``project`` keeps."""
+    """For each tile of ``boxes`` that ``tile_may_be_seen``, in order: the tile, its splats, their
+    point numbers and the indices of those ``project`` keeps."""
     import torch
 
     from gaussianfusion_core.splat.rasterise import gaussians_from_splats, low_pass_of, project
@@ -215,7 +211,7 @@ def _visible(splats_folder: str, index: TiledFile, camera: Camera, boxes: dict[i
         with torch.no_grad():
             kept = np.flatnonzero(project(gaussians_from_splats(splats, splats.colours()), camera,
                                           low_pass).radii[:, 0].numpy() > 0)
-        yield splats, points, kept
+        yield tile, splats, points, kept
 
 
 def tile_may_be_seen(camera: Camera, box: SplatBox, low_pass: float) -> bool:
