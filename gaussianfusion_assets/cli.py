@@ -53,8 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     info.set_defaults(run=_info)
 
     compare = commands.add_parser("compare", help="RMSE, Chamfer, Hausdorff, percentiles and F-score")
-    compare.add_argument("cloud1", type=Path)
-    compare.add_argument("cloud2", type=Path)
+    compare.add_argument("cloud1", type=Path, help="a cloud file, or a folder of tiles (tile by tile, within its halo)")
+    compare.add_argument("cloud2", type=Path, help="a cloud file, or a folder of tiles (its halo: the distances' reach)")
     compare.add_argument("--threshold", type=float, default=0.05,
                          help="F-score distance threshold in CRS units (default 0.05)")
     compare.add_argument("--json", action="store_true", help="print one JSON object")
@@ -374,15 +374,35 @@ def _compare(args) -> int:
     from gaussianfusion_core.compare import compare_clouds
     from gaussianfusion_core.io import read_cloud
 
-    first, second = read_cloud(args.cloud1), read_cloud(args.cloud2)
-    _warn_unknown_crs((args.cloud1, first.crs), (args.cloud2, second.crs))
-    row = compare_clouds(first, second, args.threshold).as_dict()
+    if args.cloud1.is_dir() or args.cloud2.is_dir():
+        row = _compare_tiles(args)
+    else:
+        first, second = read_cloud(args.cloud1), read_cloud(args.cloud2)
+        _warn_unknown_crs((args.cloud1, first.crs), (args.cloud2, second.crs))
+        row = compare_clouds(first, second, args.threshold).as_dict()
     if args.json:
-        print(json.dumps(row))
+        print(json.dumps({key: None if isinstance(value, float) and not np.isfinite(value) else value
+                          for key, value in row.items()}))
     else:
         for key, value in row.items():
-            print(f"{key:<10} {value:.6g}" if isinstance(value, float) else f"{key:<10} {value}")
+            shown = "unknown" if isinstance(value, float) and np.isnan(value) else \
+                f"{value:.6g}" if isinstance(value, float) else value
+            print(f"{key:<10} {shown}")
     return 0
+
+
+def _compare_tiles(args) -> dict:
+    """``compare`` of two folders of tiles (``tiled_compare.compare_tiles``): the row, the reach
+    and the points beyond it."""
+    from gaussianfusion_core.tiled_compare import compare_tiles
+
+    if not (args.cloud1.is_dir() and args.cloud2.is_dir()):
+        raise GaussianFusionError(f"{args.cloud1 if args.cloud2.is_dir() else args.cloud2}: compare two folders of "
+                                  "tiles (tile_las) or two cloud files, not one of each")
+    with _progress_bar("compare (tiles)", enabled=not args.json) as progress:   # cloud 2's halo is the reach
+        result = compare_tiles(args.cloud2, args.cloud1, threshold=args.threshold, progress=progress)
+    return {**result.comparison.as_dict(), "reach": result.reach, "beyond_1": result.beyond_1,
+            "beyond_2": result.beyond_2}
 
 
 def _colorize(args) -> int:

@@ -459,6 +459,48 @@ def renders_section(products: Path) -> Section:
     return Section("renders", "Splats and renders", body or note_html("No renders were made."))
 
 
+#: The tiled products whose plan views the tiled section shows, in the order of the method.
+TILED_VIEWS = ("lidar_tiles", "fused_tiles", "tiled_orthomosaic", "tiled_clusters_*", "previous_epoch_tiles",
+               "tiled_change_distances")
+
+
+def tiled_section(products: Path) -> Section:
+    """A tiled flight's products (``[tiles] size`` > 0), read from their small files only (plan
+    views, tables and records, never the tiles): the tiling, the registration measured in tiles,
+    the plan views, M3C2's counts, the renders through the frames and their held-out scores."""
+    title = "Tiles (flights larger than memory)"
+    index = products / "lidar_tiles" / "tiles.json"
+    if not index.is_file():
+        return Section("tiles", title, note_html("The flight is not tiled ([tiles] size is 0): every stage took "
+                                                 "it whole."))
+    record = json.loads(index.read_text())
+    body = note_html(f"{record['points']:,} LiDAR points in {len(record['tiles'])} tiles of {record['grid']['size']:g} "
+                     f"with halos of {record['grid']['halo']:g} (CRS units).")
+    metrics = products / "tiled_integration_metrics" / "integration_metrics.csv"
+    if metrics.is_file():
+        body += table_html(pd.read_csv(metrics), "registration measured in tiles: cloud 1 vs the LiDAR, exact within "
+                                                 "the halo (reach); — where points lie beyond it")
+    views = [path for pattern in TILED_VIEWS for path in sorted(products.glob(f"{pattern}/plan_view.png"))]
+    if views:
+        body += gallery_html([(path.read_bytes(), path.parent.name.replace("_", " ")) for path in views],
+                             f"plan views of the {len(views)} tiled products (seeded samples)")
+    change = products / "tiled_change_distances" / "change.json"
+    if change.is_file():
+        counts = json.loads(change.read_text())
+        defined = counts["points"] - counts["undefined"]
+        body += note_html(f"M3C2 in tiles: {counts['points']:,} core points, {defined:,} defined, "
+                          f"{counts['significant']:,} change by more than their level of detection "
+                          "(with few points a side that level flags 11–20 % of unchanged cores: read it where "
+                          "both counts are 8 or more).")
+    sheet = products / "tiled_renders" / "contact_sheet.png"
+    if sheet.is_file():
+        body += figure_html(sheet.read_bytes(), "the tiled splats through the frames' cameras")
+    scores = products / "tiled_render_metrics" / "render_metrics.csv"
+    if scores.is_file():
+        body += table_html(pd.read_csv(scores), "held-out frames, splats fitted tile by tile: PSNR (dB) and SSIM")
+    return Section("tiles", title, body)
+
+
 def costs_section(stage_costs: pd.DataFrame | None) -> Section:
     """Seconds, peak RAM and points/s of every stage (from the run records the caller passes)."""
     if stage_costs is None or stage_costs.empty:
@@ -585,6 +627,7 @@ def flight_page(flight_id: str, title: str, products: Path, *, stage_costs: pd.D
                 ("clustering", lambda: clustering_section(products)),
                 ("projections", lambda: projections_section(products)),
                 ("renders", lambda: renders_section(products)),
+                ("tiles", lambda: tiled_section(products)),
                 ("costs", lambda: costs_section(stage_costs)),
                 ("view", lambda: view_section(products)),
                 ("products", lambda: links_section(products, link_base, mlflow_url))]

@@ -291,7 +291,7 @@ def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: st
         if not names:
             continue
         transform = alignment.transform
-        boxes, extent = _moved_boxes(tiled, transform, np.asarray(lidar.origin))
+        boxes, extent = moved_boxes(tiled, transform, np.asarray(lidar.origin))
         placed.append(PlacedCloud(
             modality, str(folder), tiled, tuple(map(tuple, transform.tolist())), names,
             tuple(str(np.asarray(attributes[name]).dtype) for name in names),
@@ -299,7 +299,7 @@ def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: st
     return placed
 
 
-def _moved_boxes(tiled: TiledFile, transform: np.ndarray, origin: np.ndarray):
+def moved_boxes(tiled: TiledFile, transform: np.ndarray, origin: np.ndarray):
     """Each tile's plan box moved by ``transform``, in the frame of ``origin``: the box of its
     eight corners (the tile's bounds, the file's lowest and highest z) moved, which holds every
     moved point of the tile; and the union of the moved corners' boxes (3D)."""

@@ -14,8 +14,8 @@ import pytest
 from gaussianfusion_assets.cli import main
 from gaussianfusion_core.report import UNKNOWN_GREY, _hex, scalar_colours, table_html
 
-SECTIONS = ["inputs", "registration", "integration", "change", "clustering", "projections", "renders", "costs",
-            "view", "products"]
+SECTIONS = ["inputs", "registration", "integration", "change", "clustering", "projections", "renders", "tiles",
+            "costs", "view", "products"]
 
 
 def test_a_table_shows_an_undefined_value_as_a_dash_never_as_zero():

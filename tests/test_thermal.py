@@ -88,6 +88,23 @@ def test_a_mix_of_thermal_cameras_is_refused(frames, frames_folder, tmp_path):
         read_thermal_frames([frames_folder / "DJI_20250117111343_0139_T.JPG", tiff])
 
 
+def test_the_frames_reader_decodes_a_frame_when_asked_and_refuses_a_second_camera_then(frames, frames_folder, tmp_path):
+    """``frames.image_reader`` of a radiometric folder: each frame's °C as ``read_thermal`` gives
+    them, decoded when its name is asked for; a frame of another camera is refused when it is read."""
+    import shutil
+
+    from gaussianfusion_core.splat.frames import image_reader
+
+    first = frames_folder / "DJI_20250117111343_0139_T.JPG"
+    shutil.copy(first, tmp_path / first.name)
+    write_single_band_tiff(frames[0].celsius, tmp_path / "other_camera.tif")
+    kind, celsius = image_reader(tmp_path)
+    assert kind == "thermal"
+    np.testing.assert_array_equal(celsius(first.name), read_thermal(first).celsius)
+    with pytest.raises(InputError, match="a mix of thermal cameras"):
+        celsius("other_camera.tif")
+
+
 def test_tau_is_zero_to_one_by_robust_percentiles_or_min_max(frames):
     celsius = np.concatenate([frame.celsius.ravel() for frame in frames[:5]])
     robust = normalised_temperature(celsius)

@@ -114,9 +114,15 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
     real draped °C, moved by a known motion; ``conftest.derived_thermal_cloud``; as LAZ, and as the
     same points written as PLY, which streams into PLY tiles), in 25 m tiles:
     ``aligned_cloud_tiles`` registers the thermal cloud onto the LiDAR (the whole clouds' transform,
-    the samples holding every point) and ``fused_tiles`` carries its °C and τ, identical to
+    the samples holding every point), ``tiled_integration_metrics`` measures it before and after
+    as ``compare_clouds`` measures the whole clouds (and the report's tiled section shows it with
+    the plan views), and ``fused_tiles`` carries its °C and τ, identical to
     ``fuse`` of the whole aligned clouds, and ``labelled_tiles`` carries them with the clusters."""
+    import pandas as pd
+
+    from gaussianfusion_core.compare import compare_clouds
     from gaussianfusion_core.integrate import align_sensor_clouds, read_sensor_clouds
+    from gaussianfusion_core.report import tiled_section
     from gaussianfusion_core.io import read_las, write_las, write_ply
     from gaussianfusion_core.tiled_transfer import load_alignments
     from tests.conftest import derived_thermal_cloud
@@ -133,14 +139,28 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
                                         '[tiles]\nsize = 25.0\nencoders = ["geometric"]\nclusterers = ["kmeans"]\n')
     settings, outcomes, made = materialized_tiled(tmp_path, flights_root, folder.name)
     assert made == ["aligned_cloud_tiles", "fused_tiles", "labelled_tiles", "lidar_tiles", "prepared_tiles",
-                    "tiled_clusters_geometric_kmeans", "tiled_embeddings_geometric", "tiled_orthomosaic", "tiled_splats"], \
-        [o.error for o in outcomes.values() if o.error]
+                    "tiled_clusters_geometric_kmeans", "tiled_embeddings_geometric", "tiled_integration_metrics",
+                    "tiled_orthomosaic", "tiled_splats"], [o.error for o in outcomes.values() if o.error]
     manifest = load_manifest(folder)
     sensor = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
     aligned, results = align_sensor_clouds(sensor.clouds, manifest.params("aligned_clouds"))
     products = settings.products_root / folder.name
     np.testing.assert_array_equal(load_alignments(products / "aligned_cloud_tiles")["thermal"].transform,
                                   results["thermal"].transform)
+    table = pd.read_csv(products / "tiled_integration_metrics" / "integration_metrics.csv")
+    threshold = manifest.params("integration_metrics").fscore_threshold
+    for row, cloud in zip(table.to_dict("records"), (sensor.clouds["thermal"], aligned["thermal"])):
+        whole = compare_clouds(cloud, sensor.clouds["lidar"], threshold)
+        assert (row["beyond 1"], row["beyond 2"], row["points"]) == (0, 0, whole.points_1)
+        for column, name in (("RMSE", "rmse"), ("Chamfer", "chamfer"), ("Hausdorff", "hausdorff"), ("p95", "p95"),
+                             ("F-score", "fscore")):
+            assert row[column] == pytest.approx(getattr(whole, name), rel=1e-9, abs=1e-12), (row["cloud 1"], column)
+    assert table["cloud 1"].tolist() == ["thermal before registration", "thermal"]
+    section = tiled_section(products)        # the report's: read from the products' small files
+    lidar_index = load_tiled(products / "lidar_tiles")
+    assert f"{lidar_index.points:,} LiDAR points in {len(lidar_index.tiles)} tiles of 25" in section.body
+    assert "<td>thermal before registration</td>" in section.body
+    assert section.body.count("<img") == 4   # the plan views of lidar_tiles, fused_tiles, the orthomosaic, the clusters
     whole = read_las(write_las(fuse(manifest, aligned, manifest.params("fused_cloud")), tmp_path / "whole.laz", las14=True))
     fusion, fused, numbers = load_tiled_fusion(products / "fused_tiles")
     np.testing.assert_array_equal(numbers, np.arange(len(whole)))
@@ -169,7 +189,8 @@ def test_a_tiled_flight_aligns_a_second_cloud_given_as_a_file_or_as_images_and_s
     manifest = load_manifest(tiled_flights(flights_root, "size = 25.0") / IGN)
     assert second_modalities(manifest) == {}
     assert "fused_tiles" not in assets_not_made(manifest)
-    assert assets_not_made(manifest)["aligned_cloud_tiles"] == "the flight has no cloud or images besides the LiDAR's"
+    assert assets_not_made(manifest)["aligned_cloud_tiles"] == assets_not_made(manifest)["tiled_integration_metrics"] \
+        == "the flight has no cloud or images besides the LiDAR's"
     photos = replace(manifest, inputs={**manifest.inputs, "rgb": replace(manifest.inputs["rgb"], images="photos")})
     ply = replace(manifest, inputs={**manifest.inputs, "rgb": replace(manifest.inputs["rgb"], cloud="rgb.ply")})
     for flight in (photos, ply):
@@ -226,8 +247,9 @@ def test_a_tiled_flight_whose_rgb_comes_as_photos_reconstructs_them_as_sensor_cl
         'clusterers = ["kmeans"]\n[splats_optimised]\nsteps = 20\nmax_width = 64\n')
     settings, outcomes, made = materialized_tiled(tmp_path, flights_root, folder.name)
     assert made == ["aligned_cloud_tiles", "fused_tiles", "labelled_tiles", "lidar_tiles", "prepared_tiles",
-                    "tiled_clusters_raw_kmeans", "tiled_embeddings_raw", "tiled_orthomosaic", "tiled_render_metrics",
-                    "tiled_renders", "tiled_splats", "tiled_splats_optimised"], [o.error for o in outcomes.values() if o.error]
+                    "tiled_clusters_raw_kmeans", "tiled_embeddings_raw", "tiled_integration_metrics", "tiled_orthomosaic",
+                    "tiled_render_metrics", "tiled_renders", "tiled_splats", "tiled_splats_optimised"], \
+        [o.error for o in outcomes.values() if o.error]
     products = settings.products_root / folder.name / "aligned_cloud_tiles"
     alignment = load_alignments(products)["rgb"]
     assert alignment.reconstruction == "rgb_reconstruction" and alignment.source.endswith("images")

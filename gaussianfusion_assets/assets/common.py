@@ -36,7 +36,7 @@ warnings.filterwarnings("ignore", message="Function `observable_source_asset` is
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
 #: The tiled group's assets (``assets.tiled``), which a flight makes only with ``[tiles] size`` > 0.
-TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "fused_tiles", "tiled_splats", "prepared_tiles",
+TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "tiled_integration_metrics", "fused_tiles", "tiled_splats", "prepared_tiles",
                *(f"tiled_encoder_{name}" for name in LEARNED), *(f"tiled_embeddings_{encoder}" for encoder in ENCODERS),
                *(f"tiled_clusters_{encoder}_{method}" for encoder in ENCODERS for method in CLUSTERERS),
                "labelled_tiles", "previous_epoch_tiles", "tiled_change_distances", "tiled_orthomosaic", "tiled_renders",
@@ -64,7 +64,8 @@ TILED_FROM_IMAGES = ("tiled_renders", "tiled_splats_optimised", "tiled_render_me
 #: tiled_embeddings_* and tiled_clusters_*: 1); M3C2 tile by tile (previous_epoch_tiles, tiled_change_distances: 1); the splats' nadir render window by window (tiled_orthomosaic: 1); a second modality's images reconstructed whole and
 #: tiled, its record naming the reconstruction (aligned_cloud_tiles 2), and the tiled splats seen through its cameras
 #: (tiled_renders: 1); the splats fitted to its frames tile by tile and scored on those held out
-#: (tiled_splats_optimised, tiled_render_metrics: 1), the frames' mean colour summed in float64
+#: (tiled_splats_optimised, tiled_render_metrics: 1), the registration's metrics tile by tile
+#: (tiled_integration_metrics: 1) and a tiled section in the report (report 2), the frames' mean colour summed in float64
 #: (splats_optimised 5, render_metrics 3, tiled_renders 2).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
@@ -72,7 +73,7 @@ CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances"
                  **{f"embeddings_{encoder}": "6" if encoder in LEARNED else "3" for encoder in ENCODERS},
                  **{f"clusters_{encoder}_{method}": "7" for encoder in ENCODERS for method in CLUSTERERS},
                  "clustering_metrics": "5", **{f"projections_{encoder}": "5" for encoder in ENCODERS},
-                 "splats": "2", "renders": "4", "splats_optimised": "5", "render_metrics": "3", "report": "1",
+                 "splats": "2", "renders": "4", "splats_optimised": "5", "render_metrics": "3", "report": "2",
                  **{asset: "1" for asset in TILED_CHAIN}, "lidar_tiles": "2", "aligned_cloud_tiles": "2",
                  "fused_tiles": "2", "tiled_renders": "2",
                  **{f"tiled_clusters_{encoder}_{method}": "2" for encoder in DESCRIPTORS for method in CLUSTERERS}}
@@ -149,7 +150,8 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
         not_made.update({asset: "[inputs.lidar] has no previous_epoch" for asset in ("previous_epoch_tiles",
                                                                                      "tiled_change_distances")})
     if not second_modalities(manifest):
-        not_made["aligned_cloud_tiles"] = "the flight has no cloud or images besides the LiDAR's"
+        not_made.update({asset: "the flight has no cloud or images besides the LiDAR's"
+                         for asset in ("aligned_cloud_tiles", "tiled_integration_metrics")})
     if not any(spec.images is not None for spec in second_modalities(manifest).values()):
         not_made.update({asset: "no second modality comes as images: no cameras or frames for the tiled splats"
                          for asset in TILED_FROM_IMAGES})

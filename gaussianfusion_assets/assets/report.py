@@ -60,7 +60,7 @@ def report_asset(upstream: Sequence[dg.AssetKey]) -> dg.AssetsDefinition:
         deps=list(upstream),
         description="One self-contained HTML page of the flight (report.html, opens from file:// with no "
                     "server): inputs, registration, integration tables, change map, clustering table and "
-                    "plan views, UMAP / t-SNE, renders and held-out PSNR, per-stage costs, a 3D view "
+                    "plan views, UMAP / t-SNE, renders and held-out PSNR, the tiled products, per-stage costs, a 3D view "
                     "(plotly, inlined) and links to every product and the MLflow experiment.",
     )
     def flight_report(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,

@@ -1,7 +1,8 @@
 """The tiled group, for flights larger than memory: the LiDAR file cut into tiles with halos
 (``lidar_tiles``), a second cloud's (RGB or thermal, given or reconstructed whole from the
 modality's images) cut into its own and registered onto the LiDAR on seeded flight-level samples
-(``aligned_cloud_tiles``), then the point-local stages tile
+(``aligned_cloud_tiles``) and measured against it before and after (``tiled_integration_metrics``),
+then the point-local stages tile
 by tile on the tile workers (Dask distributed, ``TileWorkers``): the fused cloud (``fused_tiles``:
 the second clouds' attributes and the raster inputs moved onto the LiDAR, LAZ per tile with a
 virtual point cloud), its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile) and their nadir
@@ -58,6 +59,7 @@ from gaussianfusion_core.splat.tiled import splat_tiles, splats_frame
 from gaussianfusion_core.splat.tiled_optimise import PosedImages, optimise_tiles, tiled_held_out_scores
 from gaussianfusion_core.splat.tiled_views import reconstruction_models, reconstruction_views, render_views, views_sheet
 from gaussianfusion_core.tiled_change import change_tiles
+from gaussianfusion_core.tiled_compare import tiled_metrics_table
 from gaussianfusion_core.tiled_encoders import TRAINING_RECORD, TiledTraining, embed_learned_tiles, train_on_tiles
 from gaussianfusion_core.tiled_transfer import align_cloud_tiles, load_reconstruction, placed_clouds, second_modalities
 from gaussianfusion_core.tiled_stages import (
@@ -180,6 +182,38 @@ def aligned_cloud_tiles(context: dg.AssetExecutionContext, flights: FlightsResou
                         f"{modality}_gps_residual_m": reconstruction["gps_residual_m"]})
         metadata[f"{modality}_reconstruction"] = reconstruction["message"]
     report(context, mlflow, step.manifest, "aligned_clouds", step.started, metrics, extra_metadata=metadata)
+    return ProductFolder(step.made)
+
+
+@dg.asset(
+    partitions_def=FLIGHTS, code_version=CODE_VERSIONS["tiled_integration_metrics"],
+    deps=[params_source_name("integration_metrics")],
+    ins={**TILES_IN, "aligned_cloud_tiles": dg.AssetIn(metadata=FOLDER)},
+    description="integration_metrics' registration rows tile by tile: each second cloud of aligned_cloud_tiles "
+                "before and after its registration against the LiDAR (RMSE, Chamfer, Hausdorff, percentiles, "
+                "F-score at [integration_metrics] fscore_threshold), every distance found on a LiDAR tile + halo: "
+                "exact up to the halo, the points beyond it counted and the metrics they would change left "
+                "unknown: integration_metrics.csv. Not made for a flight without a second cloud or images.",
+)
+def tiled_integration_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
+                              tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path,
+                              aligned_cloud_tiles: Path) -> ProductFolder:
+    from gaussianfusion_core.io.atomic import atomic_folder
+
+    with tiled_step(context, flights, io_manager, tiles) as step:
+        table = tiled_metrics_table(lidar_tiles, aligned_cloud_tiles,
+                                    step.manifest.params("integration_metrics").fscore_threshold, step.executor,
+                                    log_progress(context, "tiled_integration_metrics"))
+        with atomic_folder(step.made) as staging:
+            (staging / "integration_metrics.csv").write_text(table.to_csv(index=False))
+    metrics = {}
+    for row in table.to_dict("records"):
+        key = f"{row['cloud 1']}_vs_{row['cloud 2']}".replace(" ", "_")
+        metrics.update({f"rmse_{key}": row["RMSE"], f"chamfer_{key}": row["Chamfer"],
+                        f"hausdorff_{key}": row["Hausdorff"], f"beyond_reach_{key}": row["beyond 1"] + row["beyond 2"]})
+    report(context, mlflow, step.manifest, "integration_metrics", step.started, metrics,
+           artifacts={"tiled_integration_metrics.csv": table.to_csv(index=False).encode()},
+           extra_metadata={"table": dg.MetadataValue.md(table.to_markdown(index=False, floatfmt=".4g"))})
     return ProductFolder(step.made)
 
 

@@ -313,10 +313,11 @@ def each_posed_frame(model: ColmapModel, images: Callable[[str], np.ndarray], sp
 def image_reader(folder: str | Path, thermal=None, tiff_scale: float | None = None,
                  tiff_offset: float = 0.0) -> tuple[str, Callable[[str], np.ndarray]]:
     """(``rgb`` | ``thermal``, ``images(name)``) for a folder of photos (RGB 0–1, (H, W, 3)) or of
-    radiometric frames (°C, (H, W), decoded with ``thermal`` ``ThermalParams``); a model's image
-    name is matched to a file by name, else by stem (SfM names thermal frames ``<stem>.png``)."""
+    radiometric frames (°C, (H, W), decoded with ``thermal`` ``ThermalParams``), each read when
+    asked for (frames of a second thermal camera refused then); a model's image name is matched
+    to a file by name, else by stem (SfM names thermal frames ``<stem>.png``)."""
     from gaussianfusion_core.sfm import IMAGE_SUFFIXES
-    from gaussianfusion_core.thermal import ThermalParams, is_radiometric, read_thermal_frames
+    from gaussianfusion_core.thermal import ThermalParams, check_one_camera, is_radiometric, read_thermal
 
     folder = Path(folder)
     paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES) if folder.is_dir() else []
@@ -331,9 +332,14 @@ def image_reader(folder: str | Path, thermal=None, tiff_scale: float | None = No
         return path
 
     if is_radiometric(paths[0]):
-        decoded = {frame.path: frame.celsius for frame in
-                   read_thermal_frames(paths, tiff_scale, tiff_offset, thermal or ThermalParams())}
-        return "thermal", lambda name: decoded[path_of(name)]
+        cameras: set[str] = set()
+
+        def celsius(name: str) -> np.ndarray:
+            frame = read_thermal(path_of(name), tiff_scale, tiff_offset, thermal or ThermalParams())
+            cameras.add(frame.camera)
+            check_one_camera(cameras, folder)
+            return frame.celsius
+        return "thermal", celsius
 
     def photo(name: str) -> np.ndarray:
         from PIL import Image

@@ -28,7 +28,7 @@ from gaussianfusion_core.thermal.jpeg import jpeg_segments
 from gaussianfusion_core.thermal.tau import TAU_METHODS, TauScale, normalised_temperature, tau_between
 from gaussianfusion_core.thermal.tiff import read_temperature_tiff
 
-__all__ = ["read_thermal", "read_thermal_frames", "is_radiometric", "ThermalFrame", "ThermalParams",
+__all__ = ["read_thermal", "read_thermal_frames", "check_one_camera", "is_radiometric", "ThermalFrame", "ThermalParams",
            "MEASUREMENT_PARAMETERS", "DJI_BACKEND_CHOICES", "RANGEFINDER", "FlirRadiometry", "TauScale",
            "TAU_METHODS", "normalised_temperature", "tau_between", "dji_backend", "frame_row", "flight_radiometry",
            "radiometry_vlr"]
@@ -81,8 +81,12 @@ def read_thermal_frames(paths, scale: float | None = None, offset: float = 0.0,
                         params: ThermalParams = ThermalParams()) -> list[ThermalFrame]:
     """Read several frames; a mix of thermal cameras is refused (one camera per flight)."""
     frames = [read_thermal(path, scale, offset, params) for path in paths]
-    cameras = sorted({frame.camera for frame in frames})
-    if len(cameras) > 1:
-        raise InputError(frames[0].path.parent, f"a mix of thermal cameras ({', '.join(cameras)}): "
-                                                "give each camera a flight of its own")
+    check_one_camera({frame.camera for frame in frames}, frames[0].path.parent if frames else None)
     return frames
+
+
+def check_one_camera(cameras: set[str], folder: Path | None) -> None:
+    """Refuse frames of more than one thermal camera (one camera per flight)."""
+    if len(cameras) > 1:
+        raise InputError(folder, f"a mix of thermal cameras ({', '.join(sorted(cameras))}): "
+                                 "give each camera a flight of its own")

@@ -1,0 +1,183 @@
+"""Cloud-to-cloud metrics tile by tile, for flights larger than memory: ``compare.compare_clouds``
+of a second tiled cloud moved by a transform (its registration, or none: the cloud as given) as
+cloud 1 against a tiled LiDAR file as cloud 2, as the registration rows of ``integration_metrics``
+have them, never either cloud whole in memory (``compare_tiles``; ``tiled_metrics_table`` for
+every second cloud of an alignment).
+
+Every distance is a point's to its nearest neighbour in the other cloud, found on one LiDAR tile
+and its halo. Each LiDAR point is worked in its own tile; each point of the moved second cloud in
+the tile whose cell holds it (beyond the grid's edge, the nearest edge tile:
+``TileGrid.nearest_tile_of``). A neighbour within the halo's width of a point lies in that
+tile's halo box, so every distance up to the halo (the ``reach``) is the whole clouds' exactly.
+A point with no neighbour that near is counted as **beyond the reach**, its distance unknown (as
+is a point of the second cloud in a grid cell that holds no LiDAR point, or more than the reach
+beyond the grid's edge). Then:
+
+- RMSE, Chamfer and Hausdorff are NaN (unknown, not a measurement) when any point of either
+  cloud lies beyond the reach; otherwise they are the whole clouds' (sums up to float rounding).
+- Each percentile of d₁₂ (cloud 1 to cloud 2) is exact while the ranks it reads lie below the points beyond the reach
+  (taken from per-tile files, ``tiles.stored_percentiles``), else NaN.
+- Precision and recall at a threshold no wider than the reach are exact; a wider threshold is
+  refused.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from gaussianfusion_core.compare import DEFAULT_FSCORE_THRESHOLD, PERCENTILES, CloudComparison
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.io.las_tiles import TiledFile, load_tiled, read_tile, tiled_crs
+from gaussianfusion_core.progress import Progress
+from gaussianfusion_core.tiles import map_tiles, stored_percentiles
+
+
+@dataclass(frozen=True)
+class TiledComparison:
+    """``compare.CloudComparison`` of two tiled clouds (``comparison``: NaN where unknown, see the
+    module), the ``reach`` its distances are exact up to (CRS units: the LiDAR tiles' halo) and
+    the points of each cloud whose nearest neighbour in the other lies beyond it
+    (``beyond_1``: the moved cloud's, ``beyond_2``: the LiDAR's)."""
+
+    comparison: CloudComparison
+    reach: float
+    beyond_1: int
+    beyond_2: int
+
+
+@dataclass(frozen=True)
+class _TileSums:
+    """One tile's distances summed: points worked, within the reach, Σd, Σd², the largest, and
+    those within the threshold; for each direction (cloud 1 → LiDAR, LiDAR → cloud 1)."""
+
+    points: tuple[int, int]
+    within: tuple[int, int]
+    total: tuple[float, float]
+    squares: tuple[float, float]
+    largest: tuple[float, float]
+    close: tuple[int, int]
+
+
+def compare_tiles(lidar_tiles: str | Path, cloud_tiles: str | Path, transform: np.ndarray | None = None,
+                  threshold: float = DEFAULT_FSCORE_THRESHOLD, executor: Executor | None = None,
+                  progress: Progress | None = None) -> TiledComparison:
+    """``compare.compare_clouds`` of the tiled cloud in ``cloud_tiles`` moved by ``transform``
+    (4 × 4, absolute; None: as it is; cloud 1) and the tiled LiDAR file in ``lidar_tiles`` (cloud
+    2), tile by tile here or on ``executor`` (see the module). ``progress`` hears stage ``tiles``."""
+    from gaussianfusion_core.cloud import same_crs
+    from gaussianfusion_core.tiled_transfer import PlacedCloud, moved_boxes
+
+    lidar_tiles, cloud_tiles = Path(lidar_tiles), Path(cloud_tiles)
+    lidar, second = load_tiled(lidar_tiles), load_tiled(cloud_tiles)
+    reach = lidar.grid.halo
+    if not threshold > 0:
+        raise InputError(None, f"the F-score threshold must be positive, got {threshold}")
+    if threshold > reach:
+        raise InputError(lidar_tiles, f"an F-score threshold of {threshold:g} reaches beyond the tiles' halo "
+                                      f"({reach:g}): cut the LiDAR again with a halo of at least {threshold:g}")
+    for tiled, folder in ((lidar, lidar_tiles), (second, cloud_tiles)):
+        if not any(entry.interior for entry in tiled.tiles):
+            raise InputError(folder, "cannot compare an empty cloud")
+    crs = (tiled_crs(lidar_tiles, lidar), tiled_crs(cloud_tiles, second))
+    if crs[0] and crs[1] and not same_crs(*crs):
+        raise InputError(cloud_tiles, "the tiled cloud's CRS differs from the LiDAR's: compare it whole, or tile "
+                                      "it in the LiDAR's CRS")
+    motion = np.eye(4) if transform is None else np.asarray(transform, dtype=np.float64)
+    boxes, extent = moved_boxes(second, motion, np.asarray(lidar.origin))
+    placed = PlacedCloud("second", str(cloud_tiles), second, tuple(map(tuple, motion.tolist())), (), (), math.inf,
+                         None, crs[1] or crs[0], boxes, extent)
+    with tempfile.TemporaryDirectory(prefix=".distances-", dir=lidar_tiles.parent) as stored:
+        sums = map_tiles(_compare_tile, [(str(lidar_tiles), lidar, placed, entry.tile, threshold, Path(stored))
+                                         for entry in lidar.tiles], executor, progress)
+        points = (sum(entry.interior for entry in second.tiles), sum(entry.interior for entry in lidar.tiles))
+        within = tuple(sum(part.within[side] for part in sums) for side in (0, 1))
+        forward_files = sorted(Path(stored).glob("forward_*.npy"))
+        percentiles = _percentiles_below_reach(forward_files, points[0], within[0])
+    beyond = (points[0] - within[0], points[1] - within[1])
+    known = beyond == (0, 0)
+    mean = [sum(part.total[side] for part in sums) / points[side] for side in (0, 1)]
+    precision = sum(part.close[0] for part in sums) / points[0]
+    recall = sum(part.close[1] for part in sums) / points[1]
+    fscore = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+    comparison = CloudComparison(
+        rmse=math.sqrt(sum(part.squares[0] for part in sums) / points[0]) if known else math.nan,
+        chamfer=mean[0] + mean[1] if known else math.nan,
+        hausdorff=max(max(part.largest) for part in sums) if known else math.nan,
+        p50=percentiles[0], p90=percentiles[1], p95=percentiles[2], p99=percentiles[3],
+        precision=float(precision), recall=float(recall), fscore=float(fscore), threshold=float(threshold),
+        points_1=int(points[0]), points_2=int(points[1]))
+    return TiledComparison(comparison, float(reach), int(beyond[0]), int(beyond[1]))
+
+
+def _percentiles_below_reach(files: list[Path], points: int, within: int) -> list[float]:
+    """``PERCENTILES`` of all ``points`` distances, of which the ``within`` stored in ``files``
+    are the smallest (the rest lie beyond the reach): exact where the ranks read lie below those
+    beyond, else NaN. A rank r of all the values is the same rank of the stored ones, whose
+    percentile is 100 r / (within − 1)."""
+    ranks = [(points - 1) * percentile / 100 for percentile in PERCENTILES]
+    readable = [rank for rank in ranks if within and math.ceil(rank) <= within - 1]
+    found = dict(zip(readable, stored_percentiles(files, [100 * rank / max(within - 1, 1) for rank in readable])
+                     if readable else []))
+    return [found.get(rank, math.nan) for rank in ranks]
+
+
+def _compare_tile(lidar_tiles: str, lidar: TiledFile, placed, tile: int, threshold: float, stored: Path) -> _TileSums:
+    """One LiDAR tile: the distances of the moved cloud's points in its cell to the LiDAR tile +
+    halo (those within the reach stored as ``forward_<tile>.npy``), and its own LiDAR points'
+    distances to the moved cloud's points within its halo."""
+    reach = lidar.grid.halo
+    cloud, interior, _ = read_tile(lidar_tiles, lidar, tile)
+    origin = np.asarray(lidar.origin)
+    near = placed.around(lidar, tile)
+    near_xyz = near.xyz_relative_to(origin)
+    own_lidar = cloud.xyz_relative_to(origin)[interior]
+    own_second = near_xyz[lidar.grid.nearest_tile_of(near_xyz[:, :2]) == tile]
+    sides = []
+    for points, others in ((own_second, cloud.xyz_relative_to(origin)), (own_lidar, near_xyz)):
+        if len(points) and len(others):
+            distance, _ = cKDTree(others).query(points, k=1, distance_upper_bound=reach, workers=-1)
+        else:
+            distance = np.full(len(points), np.inf)
+        sides.append(distance[np.isfinite(distance)])
+    np.save(stored / f"forward_{tile}.npy", sides[0])
+    return _TileSums(points=(len(own_second), len(own_lidar)), within=(len(sides[0]), len(sides[1])),
+                     total=tuple(float(side.sum()) for side in sides),
+                     squares=tuple(float((side ** 2).sum()) for side in sides),
+                     largest=tuple(float(side.max()) if len(side) else 0.0 for side in sides),
+                     close=tuple(int((side <= threshold).sum()) for side in sides))
+
+
+#: The columns of a tiled metrics table: ``compare.batch_table``'s, then the reach and the points
+#: of each cloud beyond it.
+TILED_COLUMNS = ["cloud 1", "cloud 2", "RMSE", "Chamfer", "Hausdorff", "points", "points 2", "p50", "p90", "p95",
+                 "p99", "precision", "recall", "F-score", "threshold", "reach", "beyond 1", "beyond 2"]
+
+
+def tiled_metrics_table(lidar_tiles: str | Path, alignment_folder: str | Path,
+                        threshold: float = DEFAULT_FSCORE_THRESHOLD, executor: Executor | None = None,
+                        progress: Progress | None = None):
+    """The registration rows of ``integration_metrics`` tile by tile: every second cloud of
+    ``alignment_folder`` (``tiled_transfer.align_cloud_tiles``) before (as given) and after its
+    registration against the LiDAR of ``lidar_tiles``, as a table of ``TILED_COLUMNS``."""
+    import pandas as pd
+
+    from gaussianfusion_core.tiled_transfer import load_alignments
+
+    alignment_folder = Path(alignment_folder)
+    rows = []
+    for modality, alignment in load_alignments(alignment_folder).items():
+        for name, transform in ((f"{modality} before registration", None), (modality, alignment.transform)):
+            result = compare_tiles(lidar_tiles, alignment_folder / alignment.tiles, transform, threshold, executor,
+                                   progress)
+            row = result.comparison
+            rows.append([name, "lidar", row.rmse, row.chamfer, row.hausdorff, row.points_1, row.points_2, row.p50,
+                         row.p90, row.p95, row.p99, row.precision, row.recall, row.fscore, row.threshold,
+                         result.reach, result.beyond_1, result.beyond_2])
+    return pd.DataFrame(rows, columns=TILED_COLUMNS)

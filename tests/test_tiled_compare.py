@@ -1,0 +1,92 @@
+"""Cloud-to-cloud metrics tile by tile (``tiled_compare``) on derived data: the IGN tile's LiDAR
+(60,653 real points) in 15 m tiles and a thermal cloud made from it (``conftest.derived_thermal_cloud``:
+a random half of its points, moved by a known rigid motion), against ``compare.compare_clouds``
+of the whole clouds and distances computed plainly."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from gaussianfusion_core.compare import compare_clouds
+from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.io import read_cloud
+from gaussianfusion_core.io.las_tiles import tile_las
+from gaussianfusion_core.tiled_compare import compare_tiles
+from tests.conftest import derived_thermal_cloud
+from tests.test_tiled_stages import HALO, IGN_LAZ, SIZE
+from tests.test_tiled_transfer import known_motion
+
+METRICS = ("rmse", "chamfer", "hausdorff", "p50", "p90", "p95", "p99", "precision", "recall", "fscore")
+
+
+@pytest.fixture(scope="module")
+def clouds(tmp_path_factory):
+    """The LiDAR's tiles (8 m halos) and the derived cloud's, the two clouds whole and the motion."""
+    root = tmp_path_factory.mktemp("tiled-compare")
+    lidar = read_cloud(IGN_LAZ)
+    motion = known_motion(lidar)
+    derived_thermal_cloud(root / "moved.laz", motion)
+    tile_las(IGN_LAZ, root / "lidar_tiles", SIZE, HALO)
+    tile_las(root / "moved.laz", root / "moved_tiles", SIZE, HALO)
+    return root, lidar, read_cloud(root / "moved.laz"), motion
+
+
+@pytest.mark.parametrize("registered", [True, False])
+def test_the_tiled_metrics_are_the_whole_clouds_within_the_halo(clouds, registered):
+    """Moved back by the motion's inverse (its registration) or as given (some 5 m off), every
+    distance lies within the 8 m halo: each metric is ``compare_clouds``' of the whole clouds, the
+    moved cloud as cloud 1, and no point lies beyond the reach."""
+    root, lidar, moved, motion = clouds
+    transform = np.linalg.inv(motion) if registered else None
+    tiled = compare_tiles(root / "lidar_tiles", root / "moved_tiles", transform, threshold=0.5)
+    whole = compare_clouds(moved.transform(transform) if registered else moved, lidar, threshold=0.5)
+    assert (tiled.beyond_1, tiled.beyond_2, tiled.reach) == (0, 0, HALO)
+    assert (tiled.comparison.points_1, tiled.comparison.points_2) == (whole.points_1, whole.points_2)
+    for name in METRICS:
+        assert getattr(tiled.comparison, name) == pytest.approx(getattr(whole, name), rel=1e-9, abs=1e-12), name
+
+
+def test_distances_beyond_a_narrow_halo_are_counted_and_leave_the_metrics_they_would_change_unknown(tmp_path, clouds):
+    """The LiDAR cut with 1 m halos, the cloud as given: the points whose nearest neighbour lies
+    farther than 1 m (counted plainly on the whole clouds) are counted beyond the reach; RMSE,
+    Chamfer and Hausdorff are NaN; each percentile is the whole distances' where the ranks it reads
+    lie within 1 m and NaN where they do not; precision and recall at 0.5 m stay exact; a
+    threshold wider than the halo is refused in one line."""
+    root, lidar, moved, _ = clouds
+    tile_las(IGN_LAZ, tmp_path / "narrow", SIZE, 1.0)
+    tiled = compare_tiles(tmp_path / "narrow", root / "moved_tiles", threshold=0.5)
+    forward = cKDTree(lidar.xyz).query(moved.xyz_relative_to(lidar.origin), k=1)[0]
+    backward = cKDTree(moved.xyz_relative_to(lidar.origin)).query(lidar.xyz, k=1)[0]
+    assert (tiled.beyond_1, tiled.beyond_2) == (int((forward > 1.0).sum()), int((backward > 1.0).sum()))
+    assert tiled.beyond_1 > 0 and tiled.beyond_2 > 0
+    assert all(math.isnan(getattr(tiled.comparison, name)) for name in ("rmse", "chamfer", "hausdorff"))
+    ordered = np.sort(forward)
+    for name, percentile in (("p50", 50), ("p90", 90), ("p95", 95), ("p99", 99)):
+        rank = (len(ordered) - 1) * percentile / 100
+        value = getattr(tiled.comparison, name)
+        if ordered[math.ceil(rank)] <= 1.0:
+            assert value == pytest.approx(np.percentile(forward, percentile), rel=1e-12), name
+        else:
+            assert math.isnan(value), name
+    assert tiled.comparison.precision == pytest.approx(np.mean(forward <= 0.5), rel=1e-12)
+    assert tiled.comparison.recall == pytest.approx(np.mean(backward <= 0.5), rel=1e-12)
+    with pytest.raises(InputError, match=r"threshold of 2 reaches beyond the tiles' halo \(1\)"):
+        compare_tiles(tmp_path / "narrow", root / "moved_tiles", threshold=2.0)
+
+
+def test_the_compare_command_takes_two_folders_of_tiles_and_says_what_is_unknown(tmp_path, clouds, capsys):
+    from gaussianfusion_assets.cli import main
+
+    root, lidar, moved, _ = clouds
+    tile_las(IGN_LAZ, tmp_path / "narrow", SIZE, 1.0)
+    assert main(["compare", str(root / "moved_tiles"), str(tmp_path / "narrow"), "--threshold", "0.5", "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    assert row["rmse"] is None and row["beyond_1"] > 0 and row["reach"] == 1.0
+    assert row["precision"] == pytest.approx(compare_clouds(moved, lidar, 0.5).precision, rel=1e-12)
+    assert main(["compare", str(root / "moved_tiles"), str(IGN_LAZ)]) == 2
+    assert "not one of each" in capsys.readouterr().err
