@@ -100,6 +100,17 @@ ENCODER_CHAINS = {asset: name for name in LEARNED for asset in (
     f"projections_{name}")}
 
 
+def comparison_metrics(table) -> dict[str, float]:
+    """MLflow metrics of a "cloud 1 vs cloud 2" table (``compare.batch_table``'s columns): RMSE,
+    Chamfer and Hausdorff per row, named ``<metric>_<cloud 1>_vs_<cloud 2>``."""
+    metrics = {}
+    for row in table.to_dict("records"):
+        key = f"{row['cloud 1']}_vs_{row['cloud 2']}".replace(" ", "_")
+        metrics.update({f"rmse_{key}": row["RMSE"], f"chamfer_{key}": row["Chamfer"],
+                        f"hausdorff_{key}": row["Hausdorff"]})
+    return metrics
+
+
 def params_source_name(stage: str) -> str:
     return f"{stage}_params"
 

@@ -15,6 +15,7 @@ from gaussianfusion_assets.assets.common import (
     FLIGHTS,
     INPUTS_SOURCE,
     WARNINGS,
+    comparison_metrics,
     empty_product,
     log_progress,
     params_source_name,
@@ -196,12 +197,7 @@ def integration_metrics(
     table = batch_table(clouds, [(first, second) for _, first, second in rows],
                         manifest.params("integration_metrics").fscore_threshold)
     table["batch"] = [batch for batch, _, _ in rows]
-    metrics = {}
-    for row in table.itertuples():
-        key = f"{row[1]}_vs_{row[2]}".replace(" ", "_")
-        metrics.update({f"rmse_{key}": row.RMSE, f"chamfer_{key}": row.Chamfer,
-                        f"hausdorff_{key}": row.Hausdorff})
-    report(context, mlflow, manifest, "integration_metrics", started, metrics,
+    report(context, mlflow, manifest, "integration_metrics", started, comparison_metrics(table),
             artifacts={"integration_metrics.csv": table.to_csv(index=False).encode()},
             extra_metadata={"table": dg.MetadataValue.md(table.to_markdown(index=False, floatfmt=".4g"))})
     return table

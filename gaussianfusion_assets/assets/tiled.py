@@ -34,6 +34,7 @@ from gaussianfusion_assets.assets.common import (
     INPUTS_SOURCE,
     TILED_ENCODERS,
     WARNINGS,
+    comparison_metrics,
     encoder_source_name,
     log_progress,
     params_source_name,
@@ -206,11 +207,9 @@ def tiled_integration_metrics(context: dg.AssetExecutionContext, flights: Flight
                                     log_progress(context, "tiled_integration_metrics"))
         with atomic_folder(step.made) as staging:
             (staging / "integration_metrics.csv").write_text(table.to_csv(index=False))
-    metrics = {}
-    for row in table.to_dict("records"):
-        key = f"{row['cloud 1']}_vs_{row['cloud 2']}".replace(" ", "_")
-        metrics.update({f"rmse_{key}": row["RMSE"], f"chamfer_{key}": row["Chamfer"],
-                        f"hausdorff_{key}": row["Hausdorff"], f"beyond_reach_{key}": row["beyond 1"] + row["beyond 2"]})
+    metrics = comparison_metrics(table)
+    metrics.update({f"beyond_reach_{row['cloud 1']}_vs_{row['cloud 2']}".replace(" ", "_"): row["beyond 1"] + row["beyond 2"]
+                    for row in table.to_dict("records")})
     report(context, mlflow, step.manifest, "integration_metrics", step.started, metrics,
            artifacts={"tiled_integration_metrics.csv": table.to_csv(index=False).encode()},
            extra_metadata={"table": dg.MetadataValue.md(table.to_markdown(index=False, floatfmt=".4g"))})
