@@ -114,7 +114,7 @@ def test_the_report_command_writes_a_page_per_flight_and_an_index_linking_them(l
     product = settings.products_root / "lund" / "integration_metrics" / "integration_metrics.parquet"
     os.utime(product, ns=(written + 10**9, written + 10**9))
     assert main(["report", "-o", str(tmp_path / "site")]) == 0
-    assert "lund.html: 10 sections" in capsys.readouterr().out
+    assert f"lund.html: {len(SECTIONS)} sections" in capsys.readouterr().out
 
 
 def test_the_report_command_names_a_flight_without_products_in_one_line(tmp_path, monkeypatch, capsys):
