@@ -1,8 +1,9 @@
 """Cloud-to-cloud metrics tile by tile, for flights larger than memory: ``compare.compare_clouds``
 of a second tiled cloud moved by a transform (its registration, or none: the cloud as given) as
 cloud 1 against a tiled LiDAR file as cloud 2, as the registration rows of ``integration_metrics``
-have them, never either cloud whole in memory (``compare_tiles``; ``tiled_metrics_table`` for
-every second cloud of an alignment).
+have them, never either cloud whole in memory (``compare_tiles``; ``compare_moved_tiles`` for
+several transforms in one pass; ``tiled_metrics_table`` for every second cloud of an alignment,
+as given and registered).
 
 Every distance is a point's to its nearest neighbour in the other cloud, found on one LiDAR tile
 and its halo. Each LiDAR point is worked in its own tile; each point of the moved second cloud in
@@ -28,6 +29,7 @@ import tempfile
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -71,6 +73,14 @@ def compare_tiles(lidar_tiles: str | Path, cloud_tiles: str | Path, transform: n
     """``compare.compare_clouds`` of the tiled cloud in ``cloud_tiles`` moved by ``transform``
     (4 × 4, absolute; None: as it is; cloud 1) and the tiled LiDAR file in ``lidar_tiles`` (cloud
     2), tile by tile here or on ``executor`` (see the module). ``progress`` hears stage ``tiles``."""
+    return compare_moved_tiles(lidar_tiles, cloud_tiles, [transform], threshold, executor, progress)[0]
+
+
+def compare_moved_tiles(lidar_tiles: str | Path, cloud_tiles: str | Path, transforms: Sequence[np.ndarray | None],
+                        threshold: float = DEFAULT_FSCORE_THRESHOLD, executor: Executor | None = None,
+                        progress: Progress | None = None) -> list[TiledComparison]:
+    """``compare_tiles`` of the cloud moved by each of ``transforms``, in one pass over the LiDAR
+    tiles (each read and indexed once for all of them)."""
     from gaussianfusion_core.cloud import same_crs
     from gaussianfusion_core.tiled_transfer import PlacedCloud, moved_boxes
 
@@ -89,17 +99,25 @@ def compare_tiles(lidar_tiles: str | Path, cloud_tiles: str | Path, transform: n
     if crs[0] and crs[1] and not same_crs(*crs):
         raise InputError(cloud_tiles, "the tiled cloud's CRS differs from the LiDAR's: compare it whole, or tile "
                                       "it in the LiDAR's CRS")
-    motion = np.eye(4) if transform is None else np.asarray(transform, dtype=np.float64)
-    boxes, extent = moved_boxes(second, motion, np.asarray(lidar.origin))
-    placed = PlacedCloud("second", str(cloud_tiles), second, tuple(map(tuple, motion.tolist())), (), (), math.inf,
-                         None, crs[1] or crs[0], boxes, extent)
+    placed = []
+    for transform in transforms:
+        motion = np.eye(4) if transform is None else np.asarray(transform, dtype=np.float64)
+        boxes, extent = moved_boxes(second, motion, np.asarray(lidar.origin))
+        placed.append(PlacedCloud("second", str(cloud_tiles), second, tuple(map(tuple, motion.tolist())), (), (),
+                                  math.inf, None, crs[1] or crs[0], boxes, extent))
+    points = (sum(entry.interior for entry in second.tiles), sum(entry.interior for entry in lidar.tiles))
     with tempfile.TemporaryDirectory(prefix=".distances-", dir=lidar_tiles.parent) as stored:
-        sums = map_tiles(_compare_tile, [(str(lidar_tiles), lidar, placed, entry.tile, threshold, Path(stored))
-                                         for entry in lidar.tiles], executor, progress)
-        points = (sum(entry.interior for entry in second.tiles), sum(entry.interior for entry in lidar.tiles))
-        within = tuple(sum(part.within[side] for part in sums) for side in (0, 1))
-        forward_files = sorted(Path(stored).glob("forward_*.npy"))
-        percentiles = _percentiles_below_reach(forward_files, points[0], within[0])
+        by_tile = map_tiles(_compare_tile, [(str(lidar_tiles), lidar, tuple(placed), entry.tile, threshold,
+                                             Path(stored)) for entry in lidar.tiles], executor, progress)
+        return [_summed([sums[moved] for sums in by_tile], points, reach, threshold,
+                        sorted(Path(stored).glob(f"forward_{moved}_*.npy"))) for moved in range(len(placed))]
+
+
+def _summed(sums: list[_TileSums], points: tuple[int, int], reach: float, threshold: float,
+            forward_files: list[Path]) -> TiledComparison:
+    """The comparison from every tile's sums (see the module)."""
+    within = tuple(sum(part.within[side] for part in sums) for side in (0, 1))
+    percentiles = _percentiles_below_reach(forward_files, points[0], within[0])
     beyond = (points[0] - within[0], points[1] - within[1])
     known = beyond == (0, 0)
     mean = [sum(part.total[side] for part in sums) / points[side] for side in (0, 1)]
@@ -128,30 +146,39 @@ def _percentiles_below_reach(files: list[Path], points: int, within: int) -> lis
     return [found.get(rank, math.nan) for rank in ranks]
 
 
-def _compare_tile(lidar_tiles: str, lidar: TiledFile, placed, tile: int, threshold: float, stored: Path) -> _TileSums:
-    """One LiDAR tile: the distances of the moved cloud's points in its cell to the LiDAR tile +
-    halo (those within the reach stored as ``forward_<tile>.npy``), and its own LiDAR points'
-    distances to the moved cloud's points within its halo."""
+def _compare_tile(lidar_tiles: str, lidar: TiledFile, placed: tuple, tile: int, threshold: float,
+                  stored: Path) -> list[_TileSums]:
+    """One LiDAR tile, read and indexed once, for each moved cloud of ``placed``: the distances
+    of its points in the tile's cell to the LiDAR tile + halo (those within the reach stored as
+    ``forward_<moved>_<tile>.npy``), and the tile's own LiDAR points' distances to its points
+    within the halo."""
     reach = lidar.grid.halo
     cloud, interior, _ = read_tile(lidar_tiles, lidar, tile)
     origin = np.asarray(lidar.origin)
-    near = placed.around(lidar, tile)
-    near_xyz = near.xyz_relative_to(origin)
-    own_lidar = cloud.xyz_relative_to(origin)[interior]
-    own_second = near_xyz[lidar.grid.nearest_tile_of(near_xyz[:, :2]) == tile]
-    sides = []
-    for points, others in ((own_second, cloud.xyz_relative_to(origin)), (own_lidar, near_xyz)):
-        if len(points) and len(others):
-            distance, _ = cKDTree(others).query(points, k=1, distance_upper_bound=reach, workers=-1)
-        else:
-            distance = np.full(len(points), np.inf)
-        sides.append(distance[np.isfinite(distance)])
-    np.save(stored / f"forward_{tile}.npy", sides[0])
-    return _TileSums(points=(len(own_second), len(own_lidar)), within=(len(sides[0]), len(sides[1])),
-                     total=tuple(float(side.sum()) for side in sides),
-                     squares=tuple(float((side ** 2).sum()) for side in sides),
-                     largest=tuple(float(side.max()) if len(side) else 0.0 for side in sides),
-                     close=tuple(int((side <= threshold).sum()) for side in sides))
+    lidar_xyz = cloud.xyz_relative_to(origin)
+    lidar_tree = cKDTree(lidar_xyz)
+    sums = []
+    for moved, cloud_1 in enumerate(placed):
+        near_xyz = cloud_1.around(lidar, tile).xyz_relative_to(origin)
+        own = near_xyz[lidar.grid.nearest_tile_of(near_xyz[:, :2]) == tile]
+        sides = [_within(lidar_tree, own, reach),
+                 _within(cKDTree(near_xyz) if len(near_xyz) else None, lidar_xyz[interior], reach)]
+        np.save(stored / f"forward_{moved}_{tile}.npy", sides[0])
+        sums.append(_TileSums(points=(len(own), int(interior.sum())), within=(len(sides[0]), len(sides[1])),
+                              total=tuple(float(side.sum()) for side in sides),
+                              squares=tuple(float((side ** 2).sum()) for side in sides),
+                              largest=tuple(float(side.max()) if len(side) else 0.0 for side in sides),
+                              close=tuple(int((side <= threshold).sum()) for side in sides)))
+    return sums
+
+
+def _within(tree: cKDTree | None, points: np.ndarray, reach: float) -> np.ndarray:
+    """The distances of ``points`` to their nearest neighbour in ``tree`` that lie within ``reach``
+    (those beyond it, or with no tree, left out)."""
+    if tree is None or not len(points):
+        return np.zeros(0)
+    distance, _ = tree.query(points, k=1, distance_upper_bound=reach, workers=-1)
+    return distance[np.isfinite(distance)]
 
 
 #: The columns of a tiled metrics table: ``compare.batch_table``'s, then the reach and the points
@@ -173,9 +200,9 @@ def tiled_metrics_table(lidar_tiles: str | Path, alignment_folder: str | Path,
     alignment_folder = Path(alignment_folder)
     rows = []
     for modality, alignment in load_alignments(alignment_folder).items():
-        for name, transform in ((f"{modality} before registration", None), (modality, alignment.transform)):
-            result = compare_tiles(lidar_tiles, alignment_folder / alignment.tiles, transform, threshold, executor,
-                                   progress)
+        results = compare_moved_tiles(lidar_tiles, alignment_folder / alignment.tiles, [None, alignment.transform],
+                                      threshold, executor, progress)
+        for name, result in zip((f"{modality} before registration", modality), results):
             row = result.comparison
             rows.append([name, "lidar", row.rmse, row.chamfer, row.hausdorff, row.points_1, row.points_2, row.p50,
                          row.p90, row.p95, row.p99, row.precision, row.recall, row.fscore, row.threshold,
