@@ -55,7 +55,7 @@ from gaussianfusion_core.splat.camera import Camera
 from gaussianfusion_core.splat.frames import PosedFrame, WholeFrame, each_posed_frame
 from gaussianfusion_core.splat.schedule import OptimiseParams
 from gaussianfusion_core.splat.tiled import TiledSplats, joined_splats, load_tiled_splats, splat_boxes, tile_splats
-from gaussianfusion_core.splat.tiled_views import gather_view, visible_splats
+from gaussianfusion_core.splat.tiled_views import gather_view, visible_footprints, visible_splats
 from gaussianfusion_core.tiles import map_tiles
 
 #: The record of a folder of tiled fitted splats; the folder the passes over frames store each
@@ -102,11 +102,6 @@ class TiledOptimised:
         from gaussianfusion_core.splat.optimise import FrameValues
 
         return FrameValues(self.kind, self.low, self.span)
-
-    def scene(self):
-        from gaussianfusion_core.splat.optimise import Scene
-
-        return Scene(self.extent, self.background, self.colour_span)
 
 
 @dataclass(frozen=True, eq=False)
@@ -252,17 +247,9 @@ def _frame_windows(splats_folder: str, index: TiledFile, camera: Camera,
                    boxes: dict) -> dict[int, tuple[int, int, int, int]]:
     """tile → its window in the frame of ``camera`` (left, top, right, bottom px; see the module),
     for each tile with a splat the camera sees."""
-    import torch
-
-    from gaussianfusion_core.splat.rasterise import gaussians_from_splats, project
-
     windows = {}
-    for tile, kept in visible_splats(splats_folder, index, camera, boxes, "alpha").items():
-        splats, _ = tile_splats(splats_folder, index, tile, tile_stamp(splats_folder, index, tile))
-        seen = splats.select(kept)
-        with torch.no_grad():
-            projected = project(gaussians_from_splats(seen, seen.colours()), camera)
-        centres, radii = projected.means2d.numpy(), projected.radii.numpy().astype(np.float64)
+    for tile, (centres, radii) in visible_footprints(splats_folder, index, camera, boxes, "alpha").items():
+        radii = radii.astype(np.float64)
         low = np.floor((centres - radii).min(axis=0)).astype(np.int64) - WINDOW_PAD
         high = np.ceil((centres + radii).max(axis=0)).astype(np.int64) + WINDOW_PAD
         left, top = max(int(low[0]), 0), max(int(low[1]), 0)

@@ -180,7 +180,7 @@ def gather_view(splats_folder: str, index: TiledFile, camera: Camera, boxes: dic
     """The splats ``camera`` sees (``visible_splats``), in their points' order, and the tiles
     read; (None, tiles read) when it sees none."""
     parts, numbers, read = [], [], 0
-    for _, splats, points, kept in _visible(splats_folder, index, camera, boxes, mode):
+    for _, splats, points, kept, _ in _visible(splats_folder, index, camera, boxes, mode):
         read += 1
         if len(kept):
             parts.append(splats.select(kept))
@@ -193,12 +193,20 @@ def visible_splats(splats_folder: str, index: TiledFile, camera: Camera, boxes: 
     """tile → the indices (ascending) of its splats ``project`` keeps for ``camera`` (exactly
     those the whole render composites in ``mode``), from the tiles of ``boxes`` that
     ``tile_may_be_seen`` (tiles with none left out)."""
-    return {tile: kept for tile, _, _, kept in _visible(splats_folder, index, camera, boxes, mode) if len(kept)}
+    return {tile: kept for tile, _, _, kept, _ in _visible(splats_folder, index, camera, boxes, mode) if len(kept)}
+
+
+def visible_footprints(splats_folder: str, index: TiledFile, camera: Camera, boxes: dict[int, SplatBox],
+                       mode: str = "alpha") -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """tile → the image-space centres (K, 2) and 3σ half-widths (K, 2) px of the splats of that
+    tile ``camera`` sees (``visible_splats``' splats, as ``project`` places them)."""
+    return {tile: (projected.means2d.numpy()[kept], projected.radii.numpy()[kept])
+            for tile, _, _, kept, projected in _visible(splats_folder, index, camera, boxes, mode) if len(kept)}
 
 
 def _visible(splats_folder: str, index: TiledFile, camera: Camera, boxes: dict[int, SplatBox], mode: str):
     """For each tile of ``boxes`` that ``tile_may_be_seen``, in order: the tile, its splats, their
-    point numbers and the indices of those ``project`` keeps."""
+    point numbers, the indices of those ``project`` keeps and the projection of them all."""
     import torch
 
     from gaussianfusion_core.splat.rasterise import gaussians_from_splats, low_pass_of, project
@@ -209,9 +217,9 @@ def _visible(splats_folder: str, index: TiledFile, camera: Camera, boxes: dict[i
             continue
         splats, points = tile_splats(splats_folder, index, tile, tile_stamp(splats_folder, index, tile))
         with torch.no_grad():
-            kept = np.flatnonzero(project(gaussians_from_splats(splats, splats.colours()), camera,
-                                          low_pass).radii[:, 0].numpy() > 0)
-        yield tile, splats, points, kept
+            projected = project(gaussians_from_splats(splats, splats.colours()), camera, low_pass)
+        kept = np.flatnonzero(projected.radii[:, 0].numpy() > 0)
+        yield tile, splats, points, kept, projected
 
 
 def tile_may_be_seen(camera: Camera, box: SplatBox, low_pass: float) -> bool:
