@@ -725,6 +725,7 @@ def _cluster(args) -> int:
 
 def _cluster_tiles(args, params, ignore: tuple[int, ...]) -> int:
     """``cluster`` of a folder of tiles over its tiled embedding, in this process."""
+    from gaussianfusion_core.tiled_evaluation import INTERNAL_SCORES, tiled_clustering_row
     from gaussianfusion_core.tiled_stages import cluster_tiles
 
     if args.embedding is None:
@@ -736,11 +737,15 @@ def _cluster_tiles(args, params, ignore: tuple[int, ...]) -> int:
     with _progress_bar(f"{args.clusterer} (tiles)", enabled=not args.json) as progress:
         clustering = cluster_tiles(args.cloud, args.embedding, args.output, params, progress=progress, ignore=ignore)
     seconds = time.perf_counter() - started
+    with _progress_bar("scores (tiles)", enabled=not args.json) as progress:
+        row = tiled_clustering_row(args.embedding, args.output, progress=progress)
     summary = {"clusterer": args.clusterer, "points": clustering.points, "tiles": len(clustering.tiles),
                "clusters": clustering.clusters, "noise %": clustering.noise_percent, "seconds": seconds,
                **{key: clustering.chosen[key] for key in ("k", "eps", "min_cluster_size") if key in clustering.chosen},
+               **{key: row[key] for key in INTERNAL_SCORES},
                **{key: clustering.scores[key] for key in ("ari", "nmi", "miou") if clustering.scores}}
-    scores = f", ARI {summary['ari']:.3f}, mIoU {summary['miou']:.3f}" if clustering.scores else ""
+    scores = f", silhouette {row['silhouette']:.3f}" + (f", ARI {summary['ari']:.3f}, mIoU {summary['miou']:.3f}"
+                                                        if clustering.scores else "")
     return _summarised(args, summary, f"{args.output}: {clustering.points} points in {clustering.clusters} clusters "
                                       f"({clustering.noise_percent:.1f} % noise){scores} by {args.clusterer} in "
                                       f"{len(clustering.tiles)} tiles in {seconds:.1f} s")

@@ -252,7 +252,7 @@ def _kmeans(fitted, params: ClusterParams, rng, chosen: dict) -> NearestReferenc
         else:
             scored = rng.choice(len(fitted), min(settings.selection_sample, len(fitted)), replace=False)
             models = {k: fit(k) for k in range(low, high + 1)}
-            silhouettes = {k: _silhouette(fitted[scored], m.labels_[scored]) for k, m in models.items()}
+            silhouettes = {k: silhouette(fitted[scored], m.labels_[scored]) for k, m in models.items()}
             inertias = {k: float(m.inertia_) for k, m in models.items()}
             elbow = knee(np.array(list(inertias.values())), decreasing=True)
             best = max(silhouettes, key=silhouettes.get)
@@ -372,7 +372,9 @@ class NearestReference:
         return labels if self.within is None else np.where(distance <= self.within, labels, -1).astype(np.int32)
 
 
-def _silhouette(features: np.ndarray, labels: np.ndarray) -> float:
+def silhouette(features: np.ndarray, labels: np.ndarray) -> float:
+    """The mean silhouette (scikit-learn's) of rows ``features`` (n, F) labelled ``labels`` (n,);
+    NaN unless they hold 2 to n − 1 clusters."""
     from sklearn.metrics import silhouette_score
 
     return float(silhouette_score(features, labels)) if 1 < len(np.unique(labels)) < len(labels) else float("nan")
@@ -389,7 +391,7 @@ def internal_metrics(features: np.ndarray, labels: np.ndarray, sample: int = 5_0
     if len(np.unique(labels[kept])) < 2:
         return {"silhouette": float("nan"), "davies_bouldin": float("nan"), "calinski_harabasz": float("nan")}
     scored = np.random.default_rng(seed).choice(kept, min(sample, len(kept)), replace=False)
-    return {"silhouette": _silhouette(features[scored], labels[scored]),
+    return {"silhouette": silhouette(features[scored], labels[scored]),
             "davies_bouldin": float(davies_bouldin_score(features[kept], labels[kept])),
             "calinski_harabasz": float(calinski_harabasz_score(features[kept], labels[kept]))}
 
@@ -515,11 +517,12 @@ STAGES = ("tokenisation", "training", "embedding")
 
 def stage_timings(embedding_seconds: dict, clustering_seconds: float) -> dict[str, float]:
     """The method's per-stage timing columns of a metrics row: tokenisation, training, embedding
-    (from the embedding's ``seconds`` per stage; 0 where an encoder has no such stage),
-    clustering and total seconds."""
-    row = {f"{stage} s": float(embedding_seconds.get(stage, 0.0) or 0.0) for stage in STAGES}
+    (from the embedding's ``seconds`` per stage; 0 where an encoder has no such stage, NaN where
+    the stage ran but was timed within another: None), clustering and total seconds (the timed stages')."""
+    row = {f"{stage} s": float("nan") if embedding_seconds.get(stage, 0.0) is None
+           else float(embedding_seconds.get(stage, 0.0)) for stage in STAGES}
     row["clustering s"] = float(clustering_seconds)
-    row["total s"] = sum(row.values())
+    row["total s"] = float(np.nansum(list(row.values())))
     return row
 
 

@@ -64,16 +64,28 @@ class Projections:
 def project(features: np.ndarray, params: ProjectionParams = ProjectionParams()) -> Projections:
     """The ``params.views`` (UMAP and t-SNE, 2D or 3D) of a seeded sample of the rows of
     ``features`` (N, F)."""
+    if len(features) < 5:
+        raise InputError(None, f"projections need at least 5 points, got {len(features)}")
+    sample = projection_sample(len(features), params)
+    return Projections(sample, projected_views(features[sample], params))
+
+
+def projection_sample(points: int, params: ProjectionParams = ProjectionParams()) -> np.ndarray:
+    """The rows ``project`` draws of ``points``: ``params.sample_size`` (all when fewer), seeded by
+    ``params.seed``, in increasing order."""
+    return np.sort(np.random.default_rng(params.seed).choice(points, min(params.sample_size, points), replace=False))
+
+
+def projected_views(rows: np.ndarray, params: ProjectionParams = ProjectionParams()) -> dict:
+    """view name → (S, 2 or 3) coordinates of the sampled ``rows`` (S, F), for each of
+    ``params.views`` in ``VIEWS``' order: UMAP over one exact neighbour graph, t-SNE (openTSNE,
+    PCA initialisation, Barnes–Hut), both seeded by ``params.seed``."""
     from openTSNE import TSNE
 
     umap = cached_umap()
-    if len(features) < 5:
-        raise InputError(None, f"projections need at least 5 points, got {len(features)}")
-    rng = np.random.default_rng(params.seed)
-    sample = np.sort(rng.choice(len(features), min(params.sample_size, len(features)), replace=False))
-    data = np.asarray(features[sample], dtype=np.float32)
-    neighbours = min(params.n_neighbors, len(sample) - 1)
-    perplexity = min(params.perplexity, (len(sample) - 1) / 3)
+    data = np.asarray(rows, dtype=np.float32)
+    neighbours = min(params.n_neighbors, len(data) - 1)
+    perplexity = min(params.perplexity, (len(data) - 1) / 3)
     views = {}
     graph = None
     for view in (view for view in VIEWS if view in params.views):   # always in VIEWS' order
@@ -89,7 +101,7 @@ def project(features: np.ndarray, params: ProjectionParams = ProjectionParams())
             views[view] = np.asarray(TSNE(n_components=dimensions, perplexity=perplexity, initialization="pca",
                                           random_state=params.seed, n_jobs=1,
                                           negative_gradient_method="bh").fit(data))
-    return Projections(sample, views)
+    return views
 
 
 def cached_umap():
@@ -122,6 +134,30 @@ def nearest_neighbour_graph(data: np.ndarray, neighbours: int) -> tuple[np.ndarr
 
     distances, indices = cKDTree(data).query(data, k=neighbours, workers=-1)
     return indices.astype(np.int32), distances.astype(np.float32)
+
+
+def cloud_colourings(cloud) -> dict[str, np.ndarray]:
+    """What a projection is coloured by besides its clusterings, from the sampled points of a cloud
+    (``cloud.PointCloud``): their height (m), their RGB (0–1) and temperature (°C) when it has
+    them."""
+    colourings = {"height": cloud.xyz[:, 2] + cloud.origin[2]}
+    if all(band in cloud.attrs for band in ("red", "green", "blue")):
+        colourings["RGB"] = np.column_stack([cloud.attrs[band] for band in ("red", "green", "blue")])
+    if "temperature" in cloud.attrs:
+        colourings["temperature"] = cloud.attrs["temperature"]
+    return colourings
+
+
+def views_table(projections: Projections):
+    """The projections as a table: ``point`` (each sampled point's index or number), then
+    ``<view>_<axis>`` for every view's axes."""
+    import pandas as pd
+
+    table = pd.DataFrame({"point": projections.sample})
+    for view, coordinates in projections.views.items():
+        for axis in range(coordinates.shape[1]):
+            table[f"{view}_{axis}"] = coordinates[:, axis]
+    return table
 
 
 def projection_figure(projections: Projections, colourings: dict[str, np.ndarray], title: str) -> bytes:

@@ -467,7 +467,8 @@ TILED_VIEWS = ("lidar_tiles", "fused_tiles", "tiled_orthomosaic", "tiled_cluster
 def tiled_section(products: Path) -> Section:
     """A tiled flight's products (``[tiles] size`` > 0), read from their small files only (plan
     views, tables and records, never the tiles): the tiling, the registration measured in tiles,
-    the plan views, M3C2's counts, the renders through the frames and their held-out scores."""
+    the plan views, the clusterings' scores and projections, M3C2's counts, the renders through the
+    frames and their held-out scores."""
     title = "Tiles (flights larger than memory)"
     index = products / "lidar_tiles" / "tiles.json"
     if not index.is_file():
@@ -484,6 +485,17 @@ def tiled_section(products: Path) -> Section:
     if views:
         body += gallery_html([(path.read_bytes(), path.parent.name.replace("_", " ")) for path in views],
                              f"plan views of the {len(views)} tiled products (seeded samples)")
+    scores = products / "tiled_clustering_metrics" / "clustering_metrics.csv"
+    if scores.is_file():
+        table, costs = pd.read_csv(scores), products / "tiled_clustering_metrics" / "timing.csv"
+        if costs.is_file():
+            table = table.merge(pd.read_csv(costs), on=["encoder", "clusterer"])
+        body += table_html(table, "the clusterings in tiles: internal scores (the silhouette on a seeded sample), "
+                                  "scores against the classes, costs")
+    projections = sorted(products.glob("tiled_projections_*/projections.png"))
+    if projections:
+        body += gallery_html([(path.read_bytes(), path.parent.name.removeprefix("tiled_projections_"))
+                              for path in projections], f"UMAP and t-SNE of the {len(projections)} tiled embeddings")
     change = products / "tiled_change_distances" / "change.json"
     if change.is_file():
         counts = json.loads(change.read_text())
@@ -511,14 +523,52 @@ def costs_section(stage_costs: pd.DataFrame | None) -> Section:
 
 def view_section(products: Path, seed: int = 0) -> Section:
     """The interactive 3D view: the fused cloud (RGB, temperature, τ, cluster, classification,
-    residual colourings, as the cloud has them) and the splat centres."""
+    residual colourings, as the cloud has them) and the splat centres; for a flight fused only in
+    tiles, the seeded sample its labelled (else fused) tiles keep (``TILED_SAMPLES``)."""
     labelled = sorted(products.glob("clusters_*/labelled.laz"))
-    base_path = products / "fused_cloud" / "fused_cloud.laz"
-    cloud = _read_cloud(base_path)
+    cloud = _read_cloud(products / "fused_cloud" / "fused_cloud.laz")
     if cloud is None or not len(cloud):
-        return Section("view", "3D view", note_html("No fused cloud: nothing to draw."))
+        return tiled_view_section(products, seed)
     index = sample_index(len(cloud), VIEW_POINTS, seed)
     shown = cloud.select(index)
+    clusters = None
+    chosen = _chosen_clusters(products, labelled)
+    if chosen is not None:
+        labels = _read_cloud(chosen)
+        if len(labels) == len(cloud):
+            clusters = (chosen.parent.name.removeprefix("clusters_"), labels.attrs["cluster"][index])
+    return _view(shown, f"{len(shown):,} of {len(cloud):,} fused points", clusters, _residual_of(products, shown),
+                 _splat_centres(products, cloud.origin, seed))
+
+
+#: The seeded samples of a tiled fused cloud its products keep (``sample.laz``), the richest first.
+TILED_SAMPLES = ("labelled_tiles", "fused_tiles")
+
+
+def tiled_view_section(products: Path, seed: int = 0) -> Section:
+    """The 3D view of a flight fused only in tiles: the sample its labelled or fused tiles keep,
+    coloured by the tiled clustering of best silhouette (``tiled_clustering_metrics``)."""
+    found = next((products / name for name in TILED_SAMPLES if (products / name / "sample.laz").is_file()), None)
+    if found is None:
+        return Section("view", "3D view", note_html("No fused cloud: nothing to draw."))
+    sample = _read_cloud(found / "sample.laz")
+    total = json.loads((found / "tiles.json").read_text())["points"]
+    shown = sample.select(sample_index(len(sample), VIEW_POINTS, seed))
+    fields = sorted(name for name in shown.attrs if name.startswith("cluster_"))
+    path = products / "tiled_clustering_metrics" / "clustering_metrics.csv"
+    scores = pd.read_csv(path) if path.is_file() else None
+    if scores is not None and len(scores) and scores["silhouette"].notna().any():
+        best = scores.loc[scores["silhouette"].idxmax()]
+        fields = [f"cluster_{best['encoder']}_{best['clusterer']}", *fields]
+    field = next((name for name in fields if name in shown.attrs), None)
+    clusters = (field.removeprefix("cluster_"), shown.attrs[field]) if field else None
+    return _view(shown, f"{len(shown):,} of {total:,} fused points (a seeded sample of {found.name})", clusters)
+
+
+def _view(shown: PointCloud, caption: str, clusters: tuple[str, np.ndarray] | None,
+          residual: np.ndarray | None = None, splats: tuple[np.ndarray, np.ndarray] | None = None) -> Section:
+    """The 3D view's section of the points ``shown``: their colourings (RGB, temperature, τ,
+    ``clusters`` (name, labels), class, ``residual``; height when none) and ``splats``' centres."""
     colourings: dict[str, np.ndarray] = {}
     rgb = rgb_colours(shown)
     if rgb is not None:
@@ -527,23 +577,17 @@ def view_section(products: Path, seed: int = 0) -> Section:
         if name in shown.attrs:
             colours, span = scalar_colours(shown.attrs[name], cmap)
             colourings[f"{name} ({span} {unit})"] = colours
-    chosen = _chosen_clusters(products, labelled)
-    if chosen is not None:
-        clusters = _read_cloud(chosen)
-        if len(clusters) == len(cloud):
-            colourings[f"cluster ({chosen.parent.name.removeprefix('clusters_')})"] = categorical_colours(
-                clusters.attrs["cluster"][index])
+    if clusters is not None:
+        colourings[f"cluster ({clusters[0]})"] = categorical_colours(clusters[1])
     if "classification" in shown.attrs:
         colourings["ASPRS class"] = categorical_colours(shown.attrs["classification"])
-    residual = _residual_of(products, shown)
     if residual is not None:
         colours, span = scalar_colours(residual, "viridis")
         colourings[f"residual ({span} m)"] = colours
     if not colourings:
         colourings["height"] = scalar_colours(shown.xyz[:, 2], "viridis")[0]
-    splats = _splat_centres(products, cloud.origin, seed)
     legend = ", ".join(colourings) + (", splats" if splats is not None else "")
-    view = point_view_html(shown.xyz, colourings, splats, f"{len(shown):,} of {len(cloud):,} fused points")
+    view = point_view_html(shown.xyz, colourings, splats, caption)
     guide = note_html(f"Drag to turn, scroll to zoom; buttons switch the colouring ({legend}). Grey: no value.")
     return Section("view", "3D view", guide + view)
 
@@ -642,12 +686,14 @@ def flight_page(flight_id: str, title: str, products: Path, *, stage_costs: pd.D
 def page_summary(flight_id: str, title: str, products: Path) -> FlightPage:
     """A page with no sections, only the summary the index shows: modalities and fused points."""
     summary = {"modalities": ", ".join(path.stem for path in _modality_files(products / "sensor_clouds")) or "—"}
-    fused = products / "fused_cloud" / "fused_cloud.laz"
+    fused, tiled = products / "fused_cloud" / "fused_cloud.laz", products / "fused_tiles" / "tiles.json"
     if fused.is_file():
         import laspy
 
         with laspy.open(fused) as reader:
             summary["fused points"] = f"{reader.header.point_count:,}"
+    elif tiled.is_file():
+        summary["fused points"] = f"{json.loads(tiled.read_text())['points']:,} (in tiles)"
     return FlightPage(flight_id, title, (), summary)
 
 

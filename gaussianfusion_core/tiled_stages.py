@@ -558,9 +558,17 @@ def tiled_sample(tiles_folder: str | Path, points: int, seed: int = 0, labels_fo
     file, so any tiling gives the same sample, in the file's order), in the whole file's frame with its attributes and,
     given a tiled clustering's folder (``cluster_tiles``), each one's ``cluster``: a plan view of a
     flight that does not fit in memory. Each tile gives its own points of the sample."""
+    tiled = load_tiled(Path(tiles_folder))
+    chosen = np.sort(np.random.default_rng(seed).choice(tiled.points, min(points, tiled.points), replace=False))
+    return tiled_points(tiles_folder, chosen, labels_folder, executor)
+
+
+def tiled_points(tiles_folder: str | Path, chosen: np.ndarray, labels_folder: str | Path | None = None,
+                 executor: Executor | None = None) -> PointCloud:
+    """The points of a tiled file numbered ``chosen`` (sorted), in that order, in the whole file's
+    frame with its attributes and, given a tiled clustering's folder, each one's ``cluster``."""
     tiles_folder = Path(tiles_folder)
     tiled = load_tiled(tiles_folder)
-    chosen = np.sort(np.random.default_rng(seed).choice(tiled.points, min(points, tiled.points), replace=False))
     parts = map_tiles(sample_tile, [(tiles_folder, tiled, entry.tile, chosen, labels_folder)
                                     for entry in tiled.tiles if entry.interior], executor)
     numbers = np.concatenate([part[1] for part in parts]) if parts else np.zeros(0, dtype=np.int64)

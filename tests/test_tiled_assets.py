@@ -10,17 +10,20 @@ import shutil
 import dagster as dg
 import laspy
 import numpy as np
+import pandas as pd
 import pytest
 
 from gaussianfusion_assets.assets.common import TILED_CHAIN, assets_not_made
 from gaussianfusion_assets.engine import materialize_flights
 from gaussianfusion_assets.settings import Settings
-from gaussianfusion_core.cluster import cluster
+from gaussianfusion_core.cluster import cluster, internal_metrics
 from gaussianfusion_core.features import embed
 from gaussianfusion_core.flight import load_manifest
 from gaussianfusion_core.io import read_cloud
 from gaussianfusion_core.io.las_tiles import load_tiled
 from gaussianfusion_core.integrate import fuse
+from gaussianfusion_core.project import projection_sample
+from gaussianfusion_core.report import tiled_section, view_section
 from gaussianfusion_core.tiled_stages import (
     CLUSTER_COLUMN,
     FUSION_VPC,
@@ -63,7 +66,8 @@ def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_
     15 nearest spatial neighbours tie; the chains ``[tiles]`` does not name are not made, and
     autzen-bmx, without ``[tiles]``, makes none of the group."""
     chosen = ["lidar_tiles", "fused_tiles", "tiled_splats", "tiled_orthomosaic", "prepared_tiles", "tiled_embeddings_geometric",
-              "tiled_clusters_geometric_kmeans", "labelled_tiles"]
+              "tiled_clusters_geometric_kmeans", "labelled_tiles", "tiled_clustering_metrics",
+              "tiled_projections_geometric"]
     settings = settings_for(tmp_path, tiled_flights(flights_root, 'size = 25.0\nencoders = ["geometric"]\n'
                                                                   'clusterers = ["kmeans"]'))
     with dg.DagsterInstance.ephemeral() as instance:
@@ -83,7 +87,8 @@ def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_
     assert tiled.points == sum(entry.interior for entry in tiled.tiles) == len(whole)
     manifest = load_manifest(flights_root / IGN)
     params = manifest.params("clusters").for_run("kmeans", manifest.params("clusters").seeds[0])
-    expected = cluster(embed(whole, "geometric", manifest.params("embeddings")).values, whole.xyz, params)
+    features = embed(whole, "geometric", manifest.params("embeddings")).values
+    expected = cluster(features, whole.xyz, params)
     result, labels = load_tiled_clustering(products / "tiled_clusters_geometric_kmeans")
     assert result.clusters == expected.clusters and result.chosen["k"] == expected.chosen["k"]
     tied = ambiguous_spatial_neighbourhoods(whole.xyz, params.regularise_k)
@@ -105,6 +110,32 @@ def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_
     numbers = np.concatenate([np.load(products / "labelled_tiles" / entry.numbers_path) for entry in labels_index.tiles])
     np.testing.assert_array_equal(labelled[np.argsort(numbers)], labels[CLUSTER_COLUMN].to_numpy())
     assert (products / "labelled_tiles" / "labelled.vpc").is_file()
+    # the clustering's row: the whole cloud's internal scores of these labels, its own class scores, its costs
+    table = pd.read_csv(products / "tiled_clustering_metrics" / "clustering_metrics.csv")
+    costs = pd.read_csv(products / "tiled_clustering_metrics" / "timing.csv")
+    assert table[["encoder", "clusterer"]].values.tolist() == [["geometric", "kmeans"]] == \
+        costs[["encoder", "clusterer"]].values.tolist()
+    expected = internal_metrics(features, labels[CLUSTER_COLUMN].to_numpy(), params.silhouette_sample, params.seed)
+    for key, value in expected.items():
+        assert table[key][0] == pytest.approx(value, rel=1e-3), key
+    assert table["ari"][0] == pytest.approx(result.scores["ari"]) and table["points"][0] == len(whole)
+    assert costs["clustering s"][0] > 0 and costs["embedding s"][0] > 0 and costs["training s"][0] == 0
+    # the projections of the sample a whole cloud's projections draw, coloured by the tiled clustering
+    views = pd.read_parquet(products / "tiled_projections_geometric" / "views.parquet")
+    projections = manifest.params("projections")
+    np.testing.assert_array_equal(views["point"].to_numpy(), projection_sample(len(whole), projections))
+    assert [column for column in views if column != "point"] == \
+        [f"{view}_{axis}" for view in projections.views for axis in range(int(view[-2]))]
+    assert (products / "tiled_projections_geometric" / "projections.png").read_bytes()[:4] == b"\x89PNG"
+    # the report of a flight fused only in tiles: its 3D view draws the labelled tiles' sample (here every
+    # point, in the file's order, with its tiled cluster), its tiled section the scores and the projections
+    sample = read_cloud(products / "labelled_tiles" / "sample.laz")
+    np.testing.assert_array_equal(sample.attrs["cluster_geometric_kmeans"], labels[CLUSTER_COLUMN].to_numpy())
+    np.testing.assert_allclose(sample.absolute_xyz, whole.absolute_xyz, rtol=0, atol=1e-9)
+    view, tiled_page = view_section(products), tiled_section(products)
+    assert "60,000 of 60,653 fused points (a seeded sample of labelled_tiles)" in view.body
+    assert "cluster (geometric_kmeans)" in view.body and "ASPRS class" in view.body
+    assert "the clusterings in tiles" in tiled_page.body and "UMAP and t-SNE of the 1 tiled embeddings" in tiled_page.body
 
 
 @pytest.mark.parametrize("suffix", ["laz", pytest.param("ply", marks=pytest.mark.slow)])   # 38 s each
@@ -139,8 +170,8 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
                                         '[tiles]\nsize = 25.0\nencoders = ["geometric"]\nclusterers = ["kmeans"]\n')
     settings, outcomes, made = materialized_tiled(tmp_path, flights_root, folder.name)
     assert made == ["aligned_cloud_tiles", "fused_tiles", "labelled_tiles", "lidar_tiles", "prepared_tiles",
-                    "tiled_clusters_geometric_kmeans", "tiled_embeddings_geometric", "tiled_integration_metrics",
-                    "tiled_orthomosaic", "tiled_splats"], [o.error for o in outcomes.values() if o.error]
+                    "tiled_clustering_metrics", "tiled_clusters_geometric_kmeans", "tiled_embeddings_geometric",
+                    "tiled_integration_metrics", "tiled_orthomosaic", "tiled_projections_geometric", "tiled_splats"], [o.error for o in outcomes.values() if o.error]
     manifest = load_manifest(folder)
     sensor = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
     aligned, results = align_sensor_clouds(sensor.clouds, manifest.params("aligned_clouds"))
@@ -247,8 +278,9 @@ def test_a_tiled_flight_whose_rgb_comes_as_photos_reconstructs_them_as_sensor_cl
         'clusterers = ["kmeans"]\n[splats_optimised]\nsteps = 20\nmax_width = 64\n')
     settings, outcomes, made = materialized_tiled(tmp_path, flights_root, folder.name)
     assert made == ["aligned_cloud_tiles", "fused_tiles", "labelled_tiles", "lidar_tiles", "prepared_tiles",
-                    "tiled_clusters_raw_kmeans", "tiled_embeddings_raw", "tiled_integration_metrics", "tiled_orthomosaic",
-                    "tiled_render_metrics", "tiled_renders", "tiled_splats", "tiled_splats_optimised"], \
+                    "tiled_clustering_metrics", "tiled_clusters_raw_kmeans", "tiled_embeddings_raw",
+                    "tiled_integration_metrics", "tiled_orthomosaic", "tiled_projections_raw", "tiled_render_metrics",
+                    "tiled_renders", "tiled_splats", "tiled_splats_optimised"], \
         [o.error for o in outcomes.values() if o.error]
     products = settings.products_root / folder.name / "aligned_cloud_tiles"
     alignment = load_alignments(products)["rgb"]
@@ -357,7 +389,8 @@ def test_a_tiled_flight_trains_a_learned_encoder_on_its_tiles_and_clusters_its_e
                                     "[encoders.pointnet]\nsteps = 5\npatch_points = 64\ngroups = 16\ngroup_points = 16")
     path.write_text(text + '\n[tiles]\nsize = 25.0\nhalo = 20.0\nencoders = ["pointnet"]\nclusterers = ["kmeans"]\n')
     chosen = ["lidar_tiles", "fused_tiles", "tiled_splats", "tiled_orthomosaic", "prepared_tiles", "tiled_encoder_pointnet",
-              "tiled_embeddings_pointnet", "tiled_clusters_pointnet_kmeans", "labelled_tiles"]
+              "tiled_embeddings_pointnet", "tiled_clusters_pointnet_kmeans", "labelled_tiles", "tiled_clustering_metrics",
+              "tiled_projections_pointnet"]
     settings = settings_for(tmp_path, flights_root)
     with dg.DagsterInstance.ephemeral() as instance:
         first = materialize_flights(instance, settings, [IGN], ["tiled"])
@@ -377,6 +410,9 @@ def test_a_tiled_flight_trains_a_learned_encoder_on_its_tiles_and_clusters_its_e
     params = manifest.params("clusters").for_run("kmeans", manifest.params("clusters").seeds[0])
     _, labels = load_tiled_clustering(products / "tiled_clusters_pointnet_kmeans")
     assert adjusted_rand_score(cluster(expected, whole.xyz, params).labels, labels[CLUSTER_COLUMN].to_numpy()) >= 0.99
+    costs = pd.read_csv(products / "tiled_clustering_metrics" / "timing.csv")   # tokenisation: within the embedding
+    assert costs["training s"][0] > 0 and np.isnan(costs["tokenisation s"][0]) and costs["embedding s"][0] > 0
+    assert costs["total s"][0] == pytest.approx(costs[["training s", "embedding s", "clustering s"]].iloc[0].sum())
     photos = replace(manifest, inputs={**manifest.inputs, "rgb": replace(manifest.inputs["rgb"], images="photos")})
     learned = {"tiled_encoder_pointnet", "tiled_embeddings_pointnet", "tiled_clusters_pointnet_kmeans"}
     assert not learned & set(assets_not_made(photos))   # a second modality from images is fused tile by tile too

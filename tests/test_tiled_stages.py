@@ -190,7 +190,7 @@ def test_the_cluster_command_clusters_a_folder_of_tiles_over_its_embedding_and_n
     import json
 
     from gaussianfusion_assets.cli import main
-    from gaussianfusion_core.cluster import cluster, cluster_params
+    from gaussianfusion_core.cluster import cluster, cluster_params, internal_metrics
     from gaussianfusion_core.tiled_stages import CLUSTER_COLUMN, load_tiled_clustering
 
     folder, _ = tiles
@@ -205,6 +205,10 @@ def test_the_cluster_command_clusters_a_folder_of_tiles_over_its_embedding_and_n
     assert summary["points"] == len(whole) and summary["clusters"] == result.clusters == 4 and summary["k"] == 4
     assert summary["ari"] == result.scores["ari"] and summary["miou"] == result.scores["miou"]
     assert (labels[CLUSTER_COLUMN].to_numpy() == expected.labels).mean() > 0.995
+    scores = internal_metrics(table[list(index.names)].to_numpy(np.float32), labels[CLUSTER_COLUMN].to_numpy(),
+                              seed=5)   # as the whole cloud's command scores its labels
+    assert summary["silhouette"] == pytest.approx(scores["silhouette"], abs=1e-6)
+    assert summary["calinski_harabasz"] == pytest.approx(scores["calinski_harabasz"], rel=1e-6)
     assert main(["cluster", str(folder), "-o", str(tmp_path / "other")]) == 2
     error = capsys.readouterr().err.strip().splitlines()
     assert len(error) == 1 and "give --embedding FOLDER" in error[0]

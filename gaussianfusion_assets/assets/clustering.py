@@ -30,7 +30,7 @@ from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.cluster import CLUSTERERS, clustering_row, cost_row, metric_names
 from gaussianfusion_core.encoders import ENCODERS, embed_cloud, training
 from gaussianfusion_core.figures import plan_view_png
-from gaussianfusion_core.project import project, projection_figure
+from gaussianfusion_core.project import cloud_colourings, project, projection_figure, views_table
 
 EMBEDDING, TIMING = "embedding", TIMING_PART
 
@@ -166,16 +166,9 @@ def projections_asset(encoder: str) -> dg.AssetsDefinition:
             return {"views": pd.DataFrame()}
         views = project(embedding.to_numpy(np.float32), manifest.params("projections"))
         colourings = {method: clusters[method].attrs["cluster"].astype(np.int32) for method in CLUSTERERS}
-        colourings["height"] = fused_cloud.xyz[:, 2] + fused_cloud.origin[2]
-        if all(band in fused_cloud.attrs for band in ("red", "green", "blue")):
-            colourings["RGB"] = np.column_stack([fused_cloud.attrs[band] for band in ("red", "green", "blue")])
-        if "temperature" in fused_cloud.attrs:
-            colourings["temperature"] = fused_cloud.attrs["temperature"]
+        colourings.update(cloud_colourings(fused_cloud))
         figure = projection_figure(views, colourings, f"{manifest.name}: {encoder} embedding")
-        table = pd.DataFrame({"point": views.sample})
-        for view, coordinates in views.views.items():
-            for axis in range(coordinates.shape[1]):
-                table[f"{view}_{axis}"] = coordinates[:, axis]
+        table = views_table(views)
         report(context, mlflow, manifest, "projections", started, {"sample_points": len(views.sample)},
                artifacts={f"projections_{encoder}.png": figure}, extra_params={"encoder": encoder})
         return {"views": table, "projections": figure}

@@ -39,7 +39,8 @@ INPUTS_SOURCE = "flight_inputs"
 TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "tiled_integration_metrics", "fused_tiles", "tiled_splats", "prepared_tiles",
                *(f"tiled_encoder_{name}" for name in LEARNED), *(f"tiled_embeddings_{encoder}" for encoder in ENCODERS),
                *(f"tiled_clusters_{encoder}_{method}" for encoder in ENCODERS for method in CLUSTERERS),
-               "labelled_tiles", "previous_epoch_tiles", "tiled_change_distances", "tiled_orthomosaic", "tiled_renders",
+               "labelled_tiles", "tiled_clustering_metrics", *(f"tiled_projections_{encoder}" for encoder in ENCODERS),
+               "previous_epoch_tiles", "tiled_change_distances", "tiled_orthomosaic", "tiled_renders",
                "tiled_splats_optimised", "tiled_render_metrics")
 #: The tiled group's assets that need a second modality from images (its cameras and frames).
 TILED_FROM_IMAGES = ("tiled_renders", "tiled_splats_optimised", "tiled_render_metrics")
@@ -66,17 +67,21 @@ TILED_FROM_IMAGES = ("tiled_renders", "tiled_splats_optimised", "tiled_render_me
 #: (tiled_renders: 1); the splats fitted to its frames tile by tile and scored on those held out
 #: (tiled_splats_optimised, tiled_render_metrics: 1), the registration's metrics tile by tile
 #: (tiled_integration_metrics: 1) and a tiled section in the report (report 2), the frames' mean colour summed in float64
-#: (splats_optimised 5, render_metrics 3, tiled_renders 2).
+#: (splats_optimised 5, render_metrics 3, tiled_renders 2); the tiled clusterings scored and projected
+#: (tiled_clustering_metrics, tiled_projections_*: 1), their embeddings' and clusterings' run measures
+#: kept (tiled_embeddings_* 2, tiled_clusters_* 3), a seeded sample of the fused and labelled tiles kept
+#: for the report's 3D view (fused_tiles 3, labelled_tiles 2, report 3).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
                  **{f"embeddings_{encoder}": "6" if encoder in LEARNED else "3" for encoder in ENCODERS},
                  **{f"clusters_{encoder}_{method}": "7" for encoder in ENCODERS for method in CLUSTERERS},
                  "clustering_metrics": "5", **{f"projections_{encoder}": "5" for encoder in ENCODERS},
-                 "splats": "2", "renders": "4", "splats_optimised": "5", "render_metrics": "3", "report": "2",
+                 "splats": "2", "renders": "4", "splats_optimised": "5", "render_metrics": "3", "report": "3",
                  **{asset: "1" for asset in TILED_CHAIN}, "lidar_tiles": "2", "aligned_cloud_tiles": "2",
-                 "fused_tiles": "2", "tiled_renders": "2",
-                 **{f"tiled_clusters_{encoder}_{method}": "2" for encoder in DESCRIPTORS for method in CLUSTERERS}}
+                 "fused_tiles": "3", "labelled_tiles": "2", "tiled_renders": "2",
+                 **{f"tiled_embeddings_{encoder}": "2" for encoder in ENCODERS},
+                 **{f"tiled_clusters_{encoder}_{method}": "3" for encoder in ENCODERS for method in CLUSTERERS}}
 #: The tiled group's encoders: the descriptors, then the learned encoders (trained on the tiled fused cloud).
 TILED_ENCODERS = tuple(ENCODERS)
 #: The metadata key of what a user should know about a product that is not an error (one line each):
@@ -173,10 +178,12 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
                 not_made[f"tiled_clusters_{encoder}_{method}"] = why or f"[tiles] clusterers does not name {method}"
         if why:
             not_made[f"tiled_embeddings_{encoder}"] = why
+            not_made[f"tiled_projections_{encoder}"] = why
             if encoder in LEARNED:
                 not_made[f"tiled_encoder_{encoder}"] = why
     if not (tiles.encoders and tiles.clusterers):
-        not_made["labelled_tiles"] = "no tiled clustering to label the fused cloud with ([tiles] encoders, clusterers)"
+        why = "no tiled clustering ([tiles] encoders, clusterers)"
+        not_made.update({"labelled_tiles": f"{why} to label the fused cloud with", "tiled_clustering_metrics": why})
     return not_made
 
 

@@ -20,6 +20,7 @@ labels (``labelled_tiles``); and the M3C2 distances of the LiDAR against its pre
 ``[tiles] size`` > 0 (``common.assets_not_made``).
 """
 
+import json
 from concurrent.futures import Executor
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
@@ -44,10 +45,11 @@ from gaussianfusion_assets.assets.common import (
     step_started,
 )
 from gaussianfusion_assets.assets.encoders import report_training
-from gaussianfusion_assets.io_manager import ProductFolder, ProductsIOManager
+from gaussianfusion_assets.io_manager import TIMING_PART, ProductFolder, ProductsIOManager
+from gaussianfusion_assets.measure import measured
 from gaussianfusion_assets.resources import FlightsResource, MlflowTracker, TileWorkers
 from gaussianfusion_core.cloud import PointCloud
-from gaussianfusion_core.cluster import CLUSTERERS, metric_names
+from gaussianfusion_core.cluster import CLUSTERERS, cost_row, metric_names
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.encoders import ENCODERS, LEARNED
 from gaussianfusion_core.flight import FlightManifest
@@ -78,6 +80,10 @@ FOLDER = {"kind": "folder"}
 FOLDER_IF_MADE = {"kind": "folder", "if_made": True}
 #: The figure in a tiled product's folder: a plan view of a seeded sample of its points.
 PLAN_VIEW = "plan_view.png"
+#: The seeded sample of a tiled cloud's points kept in its folder (``keep_sample``): the plan view's.
+SAMPLE = "sample.laz"
+#: A tiled product's run measures (seconds, peak RAM): left out of its bytes' comparison (``TIMING_PART``).
+TIMING_FILE = f"{TIMING_PART}.json"
 TILES_IN = {"lidar_tiles": dg.AssetIn(metadata=FOLDER)}
 
 
@@ -97,6 +103,14 @@ def sample_plan_view(step: TiledStep, shown: PointCloud, what: str, attributes: 
     figure = plan_view_png(shown, f"{step.manifest.name}: {what} (a sample of {len(shown):,} points)", attributes=attributes)
     (step.made / PLAN_VIEW).write_bytes(figure)
     return figure
+
+
+def keep_sample(step: TiledStep, shown: PointCloud) -> None:
+    """A seeded sample of the product's points (``tiled_sample``) written into it as ``SAMPLE``
+    (LAZ 1.4, every field), for what shows a flight too large to read whole (the report's 3D view)."""
+    from gaussianfusion_core.io import write_las
+
+    write_las(shown, step.made / SAMPLE, las14=True)
 
 
 @contextmanager
@@ -225,8 +239,8 @@ def tiled_integration_metrics(context: dg.AssetExecutionContext, flights: Flight
                 "every raster input's bands sampled "
                 "from the raster's window around them ([fused_cloud] sampling), τ, confidence, source_modality and "
                 "PCA normals on tile + halo: fused_<tile>.laz (LAZ 1.4, as fused_cloud's), tiles.json (a tiled file "
-                "without halos), fusion.json, fused.vpc (one layer in QGIS, one dataset in PDAL) and plan_view.png "
-                "(a seeded sample). Every LiDAR point, as the other tiled stages take them.",
+                "without halos), fusion.json, fused.vpc (one layer in QGIS, one dataset in PDAL), plan_view.png "
+                "(a seeded sample) and sample.laz (its points). Every LiDAR point, as the other tiled stages take them.",
 )
 def fused_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                 tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path,
@@ -239,6 +253,7 @@ def fused_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlf
                             step.manifest.params("fused_cloud").sampling, step.manifest.crs, step.executor,
                             log_progress(context, "fused_tiles"), clouds)
         shown = tiled_sample(step.made, MAX_PLOTTED_POINTS, executor=step.executor)
+    keep_sample(step, shown)
     figure = sample_plan_view(step, shown, "tiled fused cloud")
     report(context, mlflow, step.manifest, "fused_cloud", step.started,
            {"points": fusion.points, "tiles": len(fusion.tiles),
@@ -479,12 +494,13 @@ def tiled_embeddings_asset(encoder: str) -> dg.AssetsDefinition:
         name=name, partitions_def=FLIGHTS, code_version=CODE_VERSIONS[name],
         deps=[params_source_name("embeddings")], ins=ins,
         description=f"{what}, standardised with moments merged over the tiles: embedding_<tile>.parquet "
-                    "(point, then the columns) and embedding.json.",
+                    "(point, then the columns), embedding.json and timing.json (seconds of the training and of the "
+                    "embedding; a learned encoder's tokenisation is within the embedding's).",
     )
     def tiled_embeddings(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                          tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager],
                          lidar_tiles: Path, **learning) -> ProductFolder:
-        with tiled_step(context, flights, io_manager, tiles) as step:
+        with tiled_step(context, flights, io_manager, tiles) as step, measured() as cost:
             descriptors, progress = step.manifest.params("embeddings"), log_progress(context, name)
             if learned:
                 model = learning["model"]
@@ -494,8 +510,13 @@ def tiled_embeddings_asset(encoder: str) -> dg.AssetsDefinition:
                                                 step.executor, progress)
             else:
                 embedding = embed_tiles(lidar_tiles, step.made, encoder, descriptors, step.executor, progress)
+        # a learned encoder's local tokenisation runs within each tile's embedding: not timed on its own
+        seconds = {"training": json.loads(learning["model"]["timing.json"])["training"], "tokenisation": None,
+                   "embedding": cost["seconds"]} if learned else {"training": 0.0, "embedding": cost["seconds"]}
+        (step.made / TIMING_FILE).write_text(json.dumps(seconds))
         report(context, mlflow, step.manifest, "embeddings", step.started,
-               {"points": embedding.points, "dimensions": len(embedding.names), "tiles": len(embedding.tiles)},
+               {"points": embedding.points, "dimensions": len(embedding.names), "tiles": len(embedding.tiles),
+                **{f"{stage}_seconds": value for stage, value in seconds.items() if value is not None}},
                extra_params={"encoder": encoder})
         return ProductFolder(step.made)
 
@@ -514,15 +535,20 @@ def tiled_clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
                     "fitted once on the flight's seeded sample, every tile labelled and spatially voted on its own "
                     "with its halo's labels, numbered by the flight's cluster sizes: clusters_<tile>.parquet "
                     "(point, cluster; −1 noise), clustering.json (what was chosen, and the scores against the "
-                    "LiDAR's classes from counts added over the tiles) and plan_view.png (a seeded sample).",
+                    "LiDAR's classes from counts added over the tiles), timing.json (the clustering's row of "
+                    "tiled_clustering_metrics' timing) and plan_view.png (a seeded sample).",
     )
     def tiled_clusters(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                        tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager],
                        lidar_tiles: Path, embedding: Path) -> ProductFolder:
         with tiled_step(context, flights, io_manager, tiles) as step:
             params = step.manifest.params("clusters")
-            clustering = cluster_tiles(lidar_tiles, embedding, step.made, params.for_run(method, params.seeds[0]),
-                                       step.executor, log_progress(context, name), tuple(params.ignore_classes))
+            with measured() as cost:
+                clustering = cluster_tiles(lidar_tiles, embedding, step.made, params.for_run(method, params.seeds[0]),
+                                           step.executor, log_progress(context, name), tuple(params.ignore_classes))
+            costs = cost_row(encoder, method, clustering.points, cost["seconds"], cost["peak_ram_mb"],
+                             json.loads((embedding / TIMING_FILE).read_text()))
+            (step.made / TIMING_FILE).write_text(json.dumps(costs))
             shown = tiled_sample(lidar_tiles, MAX_PLOTTED_POINTS, params.seeds[0], step.made, step.executor)
         figure = sample_plan_view(step, shown, f"tiled {encoder} + {method}", ["cluster", "classification"])
         report(context, mlflow, step.manifest, "clusters", step.started, metric_names({
@@ -544,8 +570,9 @@ TILED_CLUSTERS = [tiled_clusters_asset(encoder, method) for encoder in TILED_ENC
     ins={"fused_tiles": dg.AssetIn(metadata=FOLDER),
          **{asset.key.path[-1]: dg.AssetIn(asset.key, metadata=FOLDER_IF_MADE) for asset in TILED_CLUSTERS}},
     description="The tiled fused cloud with every tiled clustering the flight made, one int32 field each "
-                "(cluster_<encoder>_<clusterer>, −1 noise): labelled_<tile>.laz (LAZ 1.4), tiles.json, labels.json "
-                "and labelled.vpc, the flight's one product to open in QGIS; not made without a tiled clustering.",
+                "(cluster_<encoder>_<clusterer>, −1 noise): labelled_<tile>.laz (LAZ 1.4), tiles.json, labels.json, "
+                "labelled.vpc (the flight's one product to open in QGIS) and sample.laz (a seeded sample: what the "
+                "report's 3D view draws); not made without a tiled clustering.",
 )
 def labelled_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                    tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], fused_tiles: Path,
@@ -553,6 +580,7 @@ def labelled_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, 
     with tiled_step(context, flights, io_manager, tiles) as step:
         made = {name.replace("tiled_clusters_", "cluster_", 1): folder for name, folder in clusterings.items() if folder}
         labels = label_tiles(fused_tiles, made, step.made, step.executor, log_progress(context, "labelled_tiles"))
+        keep_sample(step, tiled_sample(step.made, MAX_PLOTTED_POINTS, executor=step.executor))
     report(context, mlflow, step.manifest, "clusters", step.started,
            {"points": labels.points, "tiles": len(labels.tiles), "labellings": len(labels.names)},
            extra_metadata={"fields": ", ".join(labels.names)})
