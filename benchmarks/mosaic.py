@@ -13,7 +13,9 @@ tile + halo (``train`` then ``learned``: ``tiled_encoders``, pointnet with 128-p
 ``ENCODER``), a second cloud registered onto the mosaic and fused tile by tile (``align`` then ``transfer``, below), and
 those descriptors clustered tile by tile (``tiled_stages.cluster_tiles``: k-means at the
 clusterer's defaults, fitted on a 50,000-point sample, K chosen over 3–10, every point labelled and
-voted over its 15 nearest), each stage in a fresh process: seconds, points/s and the peak RSS of every process it ran (the
+voted over its 15 nearest), that clustering scored (``scores``: ``tiled_evaluation.tiled_clustering_row``)
+and projected (``projections``: UMAP and t-SNE of a 1,000-point sample), the registered second cloud
+measured against the mosaic as given and registered (``compare``: ``tiled_compare.tiled_metrics_table``), each stage in a fresh process: seconds, points/s and the peak RSS of every process it ran (the
 stage's own and, for a tiled stage also run on a Dask LocalCluster of 1 or 2 single-threaded
 workers (``--dask-at`` sizes), its workers'); and, for contrast, the whole mosaic read at once
 (``read_las``) up to ``--whole-up-to`` million points.
@@ -77,8 +79,8 @@ BLOCK = sorted((SHARED / "ign-lidarhd").glob("test_data_*_LA93_IGN69.laz"))
 #: The orthophotos of one 50 m tile of the block (its file, its bands), and that tile.
 ORTHOPHOTOS = {"rgb": ("test_data_rgb.tif", ("red", "green", "blue")), "irc": ("test_data_irc.tif", ("nir", "", ""))}
 ORTHOPHOTO_TILE = SHARED / "ign-lidarhd" / "test_data_77055_627760_LA93_IGN69.laz"
-STAGES = ("tile", "read tiles", "prepare", "fuse", "splats", "ortho", "train", "learned", "align", "transfer",
-          "descriptors", "clusters", "change", "whole")
+STAGES = ("tile", "read tiles", "prepare", "fuse", "splats", "ortho", "train", "learned", "align", "compare",
+          "transfer", "descriptors", "clusters", "scores", "projections", "change", "whole")
 #: The learned encoder of the ``train`` and ``learned`` stages: patches of 128 points (the mosaic's
 #: decimated kilometre holds 0.29 points/m², so 512-point patches reach past any useful halo), the
 #: rest at its defaults, trained on the tiled groups' default sample.
@@ -440,13 +442,56 @@ def _clusters(mosaic: Path, folder: Path, executor) -> dict:
     from gaussianfusion_core.cluster import cluster_params
     from gaussianfusion_core.tiled_stages import cluster_tiles
 
-    out = _product(folder, "clusters")
     started = time.perf_counter()
-    clustering = cluster_tiles(folder, _product(folder, "embedding"), out, cluster_params("kmeans"), executor)
-    seconds = time.perf_counter() - started
-    shutil.rmtree(out)
-    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": clustering.points,
+    clustering = cluster_tiles(folder, _product(folder, "embedding"), _product(folder, "clusters"),
+                               cluster_params("kmeans"), executor)
+    return {"seconds": time.perf_counter() - started, "peak_rss_mb": _peak_mb(), "points_in_tiles": clustering.points,
             "clusters": clustering.clusters}
+
+
+def _scores(mosaic: Path, folder: Path, executor) -> dict:
+    """The clustering table's row of the clusters stage's k-means over the descriptors' embedding
+    (``tiled_evaluation.tiled_clustering_row``: three passes over the tiles)."""
+    from gaussianfusion_core.tiled_evaluation import tiled_clustering_row
+
+    started = time.perf_counter()
+    row = tiled_clustering_row(_product(folder, "embedding"), _product(folder, "clusters"), executor)
+    return {"seconds": time.perf_counter() - started, "peak_rss_mb": _peak_mb(), "points_in_tiles": row["points"],
+            "scores": {key: row[key] for key in ("clusters", "silhouette", "davies_bouldin", "calinski_harabasz",
+                                                  "ari", "miou")}}
+
+
+def _projections(mosaic: Path, folder: Path, executor) -> dict:
+    """UMAP (2D and 3D) and t-SNE (2D) of the projections' default 1,000-point sample of the
+    descriptors' embedding, with the sample's k-means labels and points (``tiled_projection``,
+    ``sampled_clusters``, ``tiled_points``); the clusters and the embedding are removed after."""
+    from gaussianfusion_core.tiled_evaluation import sampled_clusters, tiled_projection
+    from gaussianfusion_core.tiled_stages import tiled_points
+
+    started = time.perf_counter()
+    views = tiled_projection(_product(folder, "embedding"), executor=executor)
+    labels = sampled_clusters(_product(folder, "clusters"), views.sample, executor)
+    shown = tiled_points(folder, views.sample, executor=executor)
+    seconds = time.perf_counter() - started
+    for name in ("embedding", "clusters"):
+        shutil.rmtree(_product(folder, name))
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": _tiled_points(folder),
+            "sample_points": len(views.sample), "sample_clusters": len(np.unique(labels)), "shown": len(shown)}
+
+
+def _compare(mosaic: Path, folder: Path, executor) -> dict:
+    """``tiled_integration_metrics``' rows: the second cloud against the mosaic's tiles as given and
+    as the align stage registered it (``tiled_compare.tiled_metrics_table``: one pass over the tiles
+    for both), at the default F-score threshold."""
+    from gaussianfusion_core.tiled_compare import tiled_metrics_table
+
+    started = time.perf_counter()
+    table = tiled_metrics_table(folder, _product(folder, "aligned"), executor=executor)
+    seconds = time.perf_counter() - started
+    rows = {row["cloud 1"]: row for row in table.to_dict("records")}
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": _tiled_points(folder),
+            "compared": {name: {key: row[key] for key in ("RMSE", "Chamfer", "p50", "p95", "F-score", "beyond 1",
+                                                           "beyond 2")} for name, row in rows.items()}}
 
 
 def _train(mosaic: Path, folder: Path, executor) -> dict:
@@ -491,7 +536,8 @@ def _product(folder: Path, name: str) -> Path:
 #: The stages over the tiles that run here or on a LocalCluster.
 TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "splats": _splats, "ortho": _ortho, "train": _train,
                 "learned": _learned, "align": _align, "transfer": _transfer, "descriptors": _descriptors,
-                "clusters": _clusters, "change": _change}
+                "clusters": _clusters, "scores": _scores, "projections": _projections, "change": _change,
+                "compare": _compare}
 
 
 def _in_fresh_process(name: str, mosaic: Path, folder: Path, tile: float, halo: float) -> dict:
@@ -554,6 +600,11 @@ def main() -> None:
                                     f"{result['undefined']:,} undefined), spacing {result['spacing_m']:.2f} m, reach "
                                     f"{result['reach_m']:.1f} m, mean {100 * result['mean_distance_m']:.2f} cm; tiling "
                                     f"{result['tiling_seconds']:.1f} s" if "core_points" in result else ""),
+                         "scores": (", ".join(f"{key} {value:.4g}" for key, value in result["scores"].items())
+                                    if "scores" in result else ""),
+                         "compared": ("; ".join(f"{name}: " + ", ".join(f"{key} {value:.4g}" for key, value in row.items())
+                                                for name, row in result["compared"].items())
+                                      if "compared" in result else ""),
                          "orthomosaic": (f"{result['pixels']:,} px of {100 * result['gsd_m']:.0f} cm in "
                                          f"{result['windows']} windows, {result['covered_pixels']:,} covered, "
                                          f"{result['product_mb']:.0f} MB" if "pixels" in result else "")})

@@ -191,7 +191,8 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
     lidar_index = load_tiled(products / "lidar_tiles")
     assert f"{lidar_index.points:,} LiDAR points in {len(lidar_index.tiles)} tiles of 25" in section.body
     assert "<td>thermal before registration</td>" in section.body
-    assert section.body.count("<img") == 4   # the plan views of lidar_tiles, fused_tiles, the orthomosaic, the clusters
+    assert section.body.count("<img") == 5   # the plan views of lidar_tiles, fused_tiles, the orthomosaic, the clusters,
+    assert "UMAP and t-SNE of the 1 tiled embeddings" in section.body   # and the projections
     whole = read_las(write_las(fuse(manifest, aligned, manifest.params("fused_cloud")), tmp_path / "whole.laz", las14=True))
     fusion, fused, numbers = load_tiled_fusion(products / "fused_tiles")
     np.testing.assert_array_equal(numbers, np.arange(len(whole)))
