@@ -460,7 +460,7 @@ def renders_section(products: Path) -> Section:
 
 
 #: The tiled products whose plan views the tiled section shows, in the order of the method.
-TILED_VIEWS = ("lidar_tiles", "fused_tiles", "tiled_orthomosaic", "tiled_clusters_*", "previous_epoch_tiles",
+TILED_VIEWS = ("lidar_tiles", "fused_tiles", "fused_*_tiles", "tiled_orthomosaic", "tiled_clusters_*", "previous_epoch_tiles",
                "tiled_change_distances")
 
 

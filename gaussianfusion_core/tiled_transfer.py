@@ -34,7 +34,7 @@ import tempfile
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
@@ -263,15 +263,19 @@ def _moved_own_points(folder: str, tiled: TiledFile, tile: int, transform: tuple
 
 
 def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: str | None = None,
-                  tau_scale: TauScale = TauScale(), executor: Executor | None = None) -> list[PlacedCloud]:
-    """Every aligned cloud of ``alignment_folder`` ready to be placed on the LiDAR's grid by the
-    fusion's tiles (``fuse_tiles``' ``clouds``): its spacing and, for a thermal cloud file with
-    temperatures, τ's bounds, found in one pass over its tiles (``measure_cloud_tiles``)."""
+                  tau_scale: TauScale = TauScale(), executor: Executor | None = None,
+                  modalities: Sequence[str] | None = None) -> list[PlacedCloud]:
+    """Every aligned cloud of ``alignment_folder`` (of ``modalities``; None: all) ready to be
+    placed on the LiDAR's grid by the fusion's tiles (``fuse_tiles``' ``clouds``): its spacing
+    and, for a thermal cloud file with temperatures, τ's bounds, found in one pass over its tiles
+    (``measure_cloud_tiles``)."""
     from gaussianfusion_core.integrate import TRANSFERRED_ATTRIBUTES
 
     alignment_folder, lidar = Path(alignment_folder), load_tiled(lidar_tiles)
     placed = []
     for modality, alignment in load_alignments(alignment_folder).items():
+        if modalities is not None and modality not in modalities:
+            continue
         folder = alignment_folder / alignment.tiles
         tiled = load_tiled(folder)
         if not any(entry.interior for entry in tiled.tiles):

@@ -21,7 +21,7 @@ from gaussianfusion_core.features import embed
 from gaussianfusion_core.flight import load_manifest
 from gaussianfusion_core.io import read_cloud
 from gaussianfusion_core.io.las_tiles import load_tiled
-from gaussianfusion_core.integrate import fuse
+from gaussianfusion_core.integrate import COMBINATIONS, MODALITY_BITS, fuse
 from gaussianfusion_core.project import projection_sample
 from gaussianfusion_core.report import tiled_section, view_section
 from gaussianfusion_core.tiled_stages import (
@@ -204,6 +204,52 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
                                   for entry in labels_index.tiles])
     numbers = np.concatenate([np.load(products / "labelled_tiles" / entry.numbers_path) for entry in labels_index.tiles])
     np.testing.assert_array_equal(temperature[np.argsort(numbers)], whole.attrs["temperature"])
+
+
+def test_a_tiled_flight_of_three_modalities_fuses_each_combination_with_the_lidar_as_its_whole_fusion(
+        tmp_path, flights_root):
+    """IGN's LiDAR and RGB and NIR orthophotos with the thermal cloud derived from the LiDAR (as
+    above), in 25 m tiles: ``fused_rgb_lidar_tiles`` and ``fused_thermal_lidar_tiles`` are
+    ``fuse`` of just those modalities' whole aligned clouds and rasters (RGB-L with the
+    orthophotos' colours and no °C, T-L with °C and the LiDAR's own colour fields), point for point; RGB-T-L is every modality, so ``fused_tiles`` is it and
+    its tiled twin is not made, saying so; a flight without thermal makes neither thermal one."""
+    from dataclasses import replace
+
+    from gaussianfusion_core.integrate import align_sensor_clouds, read_sensor_clouds
+    from gaussianfusion_core.io import read_las, write_las
+    from tests.conftest import derived_thermal_cloud
+    from tests.test_tiled_transfer import known_motion
+
+    folder = flights_root / IGN
+    derived_thermal_cloud(folder / "thermal.laz", known_motion(read_cloud(folder / LAZ)))
+    manifest = folder / "flight.toml"
+    manifest.write_text(manifest.read_text().replace("[sensor_clouds]", '[inputs.thermal]\ncloud = "thermal.laz"\n\n'
+                                                                        "[sensor_clouds]", 1)
+                        + '\n[tiles]\nsize = 25.0\nencoders = ["raw"]\nclusterers = ["kmeans"]\n')
+    settings, outcomes, made = materialized_tiled(tmp_path, flights_root, IGN)
+    assert {"fused_tiles", "fused_rgb_lidar_tiles", "fused_thermal_lidar_tiles"} <= set(made), \
+        [o.error for o in outcomes.values() if o.error]
+    assert outcomes["fused_rgb_thermal_lidar_tiles"].status == "not made"
+    flight = load_manifest(folder)
+    assert assets_not_made(flight)["fused_rgb_thermal_lidar_tiles"] == \
+        "RGB-T-L is every modality of the flight: fused_tiles is this integration"
+    sensor = read_sensor_clouds(flight, flight.params("sensor_clouds"))
+    aligned, _ = align_sensor_clouds(sensor.clouds, flight.params("aligned_clouds"))
+    products = settings.products_root / IGN
+    for combination, present, absent in (("rgb_lidar", ("red", "green", "blue", "nir"), "thermal"),
+                                         ("thermal_lidar", ("temperature", "tau", "red", "nir"), "rgb")):
+        whole = read_las(write_las(fuse(flight, aligned, flight.params("fused_cloud"), COMBINATIONS[combination]),
+                                   tmp_path / f"{combination}.laz", las14=True))
+        fusion, fused, numbers = load_tiled_fusion(products / f"fused_{combination}_tiles")
+        np.testing.assert_array_equal(numbers, np.arange(len(whole)))
+        assert set(fused.attrs) == set(whole.attrs) and ("temperature" in fused.attrs) == (absent == "rgb")
+        assert not np.any(fused.attrs["source_modality"] & MODALITY_BITS[absent])   # nothing from the other one
+        for name in (*present, "confidence", "source_modality"):
+            np.testing.assert_array_equal(fused.attrs[name], whole.attrs[name], err_msg=f"{combination} {name}")
+    without = replace(flight, inputs={m: spec for m, spec in flight.inputs.items() if m != "thermal"})
+    assert assets_not_made(without)["fused_thermal_lidar_tiles"] == "the flight has no thermal input"
+    assert assets_not_made(without)["fused_rgb_lidar_tiles"] == \
+        "RGB-L is every modality of the flight: fused_tiles is this integration"
 
 
 def test_a_tiled_flight_aligns_a_second_cloud_given_as_a_file_or_as_images_and_says_why_not_without_one(

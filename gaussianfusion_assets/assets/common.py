@@ -28,7 +28,7 @@ from gaussianfusion_core.flight import (
     load_manifest,
     stage_fingerprint,
 )
-from gaussianfusion_core.integrate import COMBINATIONS, reference_modality
+from gaussianfusion_core.integrate import COMBINATION_LABELS, COMBINATIONS, reference_modality, unsupported_reason
 from gaussianfusion_core.tiled_transfer import second_modalities
 
 warnings.filterwarnings("ignore", message="Function `observable_source_asset` is currently in beta")
@@ -36,7 +36,11 @@ warnings.filterwarnings("ignore", message="Function `observable_source_asset` is
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
 #: The tiled group's assets (``assets.tiled``), which a flight makes only with ``[tiles] size`` > 0.
-TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "tiled_integration_metrics", "fused_tiles", "tiled_splats", "prepared_tiles",
+#: The modality combinations with the LiDAR, each fused tile by tile on the LiDAR's tiles (RGB–T has no
+#: tiled fusion: the tiled group's grid is the LiDAR's).
+TILED_COMBINATIONS = tuple(name for name, modalities in COMBINATIONS.items() if "lidar" in modalities)
+TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "tiled_integration_metrics", "fused_tiles",
+               *(f"fused_{combination}_tiles" for combination in TILED_COMBINATIONS), "tiled_splats", "prepared_tiles",
                *(f"tiled_encoder_{name}" for name in LEARNED), *(f"tiled_embeddings_{encoder}" for encoder in ENCODERS),
                *(f"tiled_clusters_{encoder}_{method}" for encoder in ENCODERS for method in CLUSTERERS),
                "labelled_tiles", "tiled_clustering_metrics", *(f"tiled_projections_{encoder}" for encoder in ENCODERS),
@@ -70,7 +74,8 @@ TILED_FROM_IMAGES = ("tiled_renders", "tiled_splats_optimised", "tiled_render_me
 #: (splats_optimised 5, render_metrics 3, tiled_renders 2); the tiled clusterings scored and projected
 #: (tiled_clustering_metrics, tiled_projections_*: 1), their embeddings' and clusterings' run measures
 #: kept (tiled_embeddings_* 2, tiled_clusters_* 3), a seeded sample of the fused and labelled tiles kept
-#: for the report's 3D view (fused_tiles 3, labelled_tiles 2, report 3).
+#: for the report's 3D view (fused_tiles 3, labelled_tiles 2, report 3); the combinations with the LiDAR
+#: fused tile by tile (fused_<combination>_tiles: 1).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
@@ -161,6 +166,13 @@ def assets_not_made(manifest: FlightManifest) -> dict[str, str]:
     if not tiles.size:
         not_made.update({asset: "[tiles] size is 0: the flight is not tiled" for asset in TILED_CHAIN})
         return not_made
+    for combination in TILED_COMBINATIONS:
+        modalities = COMBINATIONS[combination]
+        why = unsupported_reason(manifest, modalities) or (
+            f"{COMBINATION_LABELS[combination]} is every modality of the flight: fused_tiles is this integration"
+            if set(modalities) == set(manifest.inputs) else None)
+        if why:
+            not_made[f"fused_{combination}_tiles"] = why
     lidar = manifest.inputs.get("lidar")
     if lidar is None or lidar.previous_epoch is None:
         not_made.update({asset: "[inputs.lidar] has no previous_epoch" for asset in ("previous_epoch_tiles",

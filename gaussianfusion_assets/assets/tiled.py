@@ -5,9 +5,9 @@ modality's images) cut into its own and registered onto the LiDAR on seeded flig
 then the point-local stages tile
 by tile on the tile workers (Dask distributed, ``TileWorkers``): the fused cloud (``fused_tiles``:
 the second clouds' attributes and the raster inputs moved onto the LiDAR, LAZ per tile with a
-virtual point cloud), its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile) and their nadir
-render (``tiled_orthomosaic``: a GeoTIFF per tile's window and a VRT) and, where a modality came
-from images, their renders through its cameras (``tiled_renders``) and the splats fitted to its
+virtual point cloud) and each modality combination's with the LiDAR (``fused_<combination>_tiles``),
+its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile) and their nadir render
+(``tiled_orthomosaic``: a GeoTIFF per tile's window and a VRT) and, where a modality came from images, their renders through its cameras (``tiled_renders``) and the splats fitted to its
 frames tile by tile (``tiled_splats_optimised``), scored on the frames held out
 (``tiled_render_metrics``), outliers and
 normals (``prepared_tiles``), the embeddings (``tiled_embeddings_<encoder>``: the descriptors of
@@ -33,6 +33,7 @@ from gaussianfusion_assets.assets.common import (
     CODE_VERSIONS,
     FLIGHTS,
     INPUTS_SOURCE,
+    TILED_COMBINATIONS,
     TILED_ENCODERS,
     WARNINGS,
     comparison_metrics,
@@ -56,7 +57,7 @@ from gaussianfusion_core.flight import FlightManifest
 from gaussianfusion_core.figures import MAX_PLOTTED_POINTS, plan_view_png
 from gaussianfusion_core.io import tile_cloud
 from gaussianfusion_core.io.las_tiles import load_tiled
-from gaussianfusion_core.integrate import raster_sources
+from gaussianfusion_core.integrate import COMBINATION_LABELS, COMBINATIONS, raster_sources
 from gaussianfusion_core.splat.orthomosaic import orthomosaic_preview, render_orthomosaic
 from gaussianfusion_core.splat.tiled import splat_tiles, splats_frame
 from gaussianfusion_core.splat.tiled_optimise import PosedImages, optimise_tiles, tiled_held_out_scores
@@ -66,6 +67,7 @@ from gaussianfusion_core.tiled_compare import tiled_metrics_table
 from gaussianfusion_core.tiled_encoders import TRAINING_RECORD, TiledTraining, embed_learned_tiles, train_on_tiles
 from gaussianfusion_core.tiled_transfer import align_cloud_tiles, load_reconstruction, placed_clouds, second_modalities
 from gaussianfusion_core.tiled_stages import (
+    TiledFusion,
     cluster_tiles,
     embed_tiles,
     fuse_tiles,
@@ -246,24 +248,67 @@ def fused_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlf
                 tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path,
                 aligned_cloud_tiles) -> ProductFolder:   # its folder, or {} where not made
     with tiled_step(context, flights, io_manager, tiles) as step:
-        clouds = placed_clouds(aligned_cloud_tiles, lidar_tiles, step.manifest.crs,
-                               step.manifest.params("sensor_clouds").tau_scale, step.executor) \
-            if aligned_cloud_tiles else []
-        fusion = fuse_tiles(lidar_tiles, step.made, raster_sources(step.manifest),
-                            step.manifest.params("fused_cloud").sampling, step.manifest.crs, step.executor,
-                            log_progress(context, "fused_tiles"), clouds)
-        shown = tiled_sample(step.made, MAX_PLOTTED_POINTS, executor=step.executor)
+        fusion, shown = fused_on_tiles(context, step, lidar_tiles, aligned_cloud_tiles)
     keep_sample(step, shown)
-    figure = sample_plan_view(step, shown, "tiled fused cloud")
+    report_fusion(context, mlflow, step, fusion, shown, "tiled fused cloud")
+    return ProductFolder(step.made)
+
+
+def fused_on_tiles(context: dg.AssetExecutionContext, step: TiledStep, lidar_tiles: Path, aligned_cloud_tiles,
+                   modalities: tuple[str, ...] | None = None) -> tuple[TiledFusion, PointCloud]:
+    """``fuse_tiles`` of the LiDAR's tiles with the second clouds of ``aligned_cloud_tiles`` (a
+    folder, or ``{}``: none) and the raster inputs, of ``modalities`` (None: every modality), into
+    the step's product; and the plan view's sample of it."""
+    clouds = placed_clouds(aligned_cloud_tiles, lidar_tiles, step.manifest.crs,
+                           step.manifest.params("sensor_clouds").tau_scale, step.executor, modalities) \
+        if aligned_cloud_tiles else []
+    fusion = fuse_tiles(lidar_tiles, step.made, raster_sources(step.manifest, modalities),
+                        step.manifest.params("fused_cloud").sampling, step.manifest.crs, step.executor,
+                        log_progress(context, context.asset_key.path[-1]), clouds)
+    return fusion, tiled_sample(step.made, MAX_PLOTTED_POINTS, executor=step.executor)
+
+
+def report_fusion(context: dg.AssetExecutionContext, mlflow: MlflowTracker, step: TiledStep, fusion: TiledFusion,
+                  shown: PointCloud, what: str) -> None:
+    """A tiled fusion's plan view (``sample_plan_view``), counts and sources reported."""
+    figure = sample_plan_view(step, shown, what)
     report(context, mlflow, step.manifest, "fused_cloud", step.started,
            {"points": fusion.points, "tiles": len(fusion.tiles),
             **{f"known_{number}": count for number, count in enumerate(fusion.known)},
             **{f"transferred_{cloud.split()[0]}": count for cloud, count in zip(fusion.clouds, fusion.transferred)}},
-           artifacts={"fused_tiles_plan_view.png": figure},
+           artifacts={f"{context.asset_key.path[-1]}_plan_view.png": figure},
            extra_metadata={"sources": dg.MetadataValue.md("\n".join(
                f"- {source}: {count:,} points" for source, count in zip(fusion.clouds + fusion.sources,
                                                                         fusion.transferred + fusion.known)) or "none")})
-    return ProductFolder(step.made)
+
+
+def fused_combination_tiles_asset(combination: str) -> dg.AssetsDefinition:
+    """``fused_<combination>_tiles``: the tiled fusion of one modality combination with the LiDAR
+    (``TILED_COMBINATIONS``), as ``fused_<combination>`` fuses it whole."""
+    modalities, label = COMBINATIONS[combination], COMBINATION_LABELS[combination]
+    name = f"fused_{combination}_tiles"
+
+    @dg.asset(
+        name=name, partitions_def=FLIGHTS, code_version=CODE_VERSIONS[name],
+        deps=[INPUTS_SOURCE, params_source_name("fused_cloud"), params_source_name("sensor_clouds")],
+        ins={**TILES_IN, "aligned_cloud_tiles": dg.AssetIn(metadata=FOLDER_IF_MADE)},
+        description=f"The {label} integration tile by tile: fused_tiles made from {' + '.join(modalities)} alone "
+                    f"(as fused_{combination} fuses them whole), the same files; not made for a flight that lacks "
+                    "one of them, or has no other (fused_tiles is then this integration).",
+    )
+    def fused_combination_tiles(context: dg.AssetExecutionContext, flights: FlightsResource,
+                                mlflow: MlflowTracker, tiles: TileWorkers,
+                                io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path,
+                                aligned_cloud_tiles) -> ProductFolder:
+        with tiled_step(context, flights, io_manager, tiles) as step:
+            fusion, shown = fused_on_tiles(context, step, lidar_tiles, aligned_cloud_tiles, modalities)
+        report_fusion(context, mlflow, step, fusion, shown, f"tiled {label} integration")
+        return ProductFolder(step.made)
+
+    return fused_combination_tiles
+
+
+FUSED_COMBINATION_TILES = [fused_combination_tiles_asset(combination) for combination in TILED_COMBINATIONS]
 
 
 @dg.asset(
