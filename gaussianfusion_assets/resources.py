@@ -40,6 +40,8 @@ class TileWorkers(dg.ConfigurableResource):
     scheduler_address: str = ""
     workers: int = 2
     retries: int = 2
+    #: Seconds a step waits for the scheduler's first worker.
+    worker_timeout: float = 120.0
     _run: ExitStack | None = PrivateAttr(default=None)
     _client: object = PrivateAttr(default=None)
 
@@ -75,9 +77,34 @@ class TileWorkers(dg.ConfigurableResource):
             cluster = stack.enter_context(LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
                                                        dashboard_address=None, host="127.0.0.1"))
             client = stack.enter_context(Client(cluster))
+        check_workers(client, self.scheduler_address or "the LocalCluster", self.worker_timeout)
         if stack is self._run:
             self._client = client
         return client
+
+
+def check_workers(client, where: str, timeout: float) -> None:
+    """Refuse, in one line, tile workers that would not run this process's tile functions: none
+    joining within ``timeout`` s, or one that cannot import ``gaussianfusion_core`` or holds other
+    sources of it (``tiles.code_digest``). Such a worker drops its connection on the first tile it
+    cannot unpickle, and the step would wait for ever. Workers that join later are not checked."""
+    from gaussianfusion_core.errors import GaussianFusionError
+    from gaussianfusion_core.tiles import code_digest
+
+    try:
+        client.wait_for_workers(1, timeout=timeout)
+    except TimeoutError:
+        raise GaussianFusionError(f"{where}: no tile worker joined within {timeout:g} s") from None
+    try:
+        found = client.run(code_digest)
+    except Exception as error:   # raised on a worker: it cannot import the tile functions
+        raise GaussianFusionError(f"{where}: a tile worker cannot run gaussianfusion's tile functions "
+                                  f"({error}); install this project on every worker") from None
+    stale = sorted(worker for worker, digest in found.items() if digest != code_digest())
+    if stale:
+        raise GaussianFusionError(f"{where}: {len(stale)} of {len(found)} tile workers ({', '.join(stale)}) hold other "
+                                  "gaussianfusion_core sources than this process; install the same version on every "
+                                  "worker")
 
 
 class MlflowTracker(dg.ConfigurableResource):

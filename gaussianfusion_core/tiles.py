@@ -8,7 +8,8 @@ runs tile by tile, each tile in memory on its own, and the tiles can go to other
 machines. ``TileGrid`` cuts the plan (x, y relative to the cloud's origin, CRS units); a point on
 a shared edge belongs to the tile above / to the right. ``map_tiles`` runs one function per tile,
 here or on any ``concurrent.futures.Executor`` (a process pool, or Dask distributed's
-``Client.get_executor()``), and gives the results in tile order. A flight-wide percentile of
+``Client.get_executor()``), and gives the results in tile order; ``code_digest`` is what a
+worker must match to run them. A flight-wide percentile of
 values computed tile by tile (``stored_percentiles``) is taken exactly from files the tiles wrote,
 never holding all of them.
 """
@@ -124,6 +125,19 @@ class TileGrid:
         """(N,) how far each point lies inside its own tile, to the nearest of its edges."""
         local = (xy - np.asarray(self.corner)) % self.size
         return np.minimum(local, self.size - local).min(axis=1)
+
+
+def code_digest() -> str:
+    """SHA-256 of this package's Python sources (every ``.py`` of ``gaussianfusion_core``, by
+    path): what a process that runs tiles (a Dask worker) must hold to give this one's results."""
+    import hashlib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
 
 
 def map_tiles(function: Callable, arguments: Sequence[tuple], executor: Executor | None = None,

@@ -81,9 +81,9 @@ class PostgresServer:
 class DaskServers:
     """``dask scheduler`` on 127.0.0.1:``port`` and ``workers`` ``dask worker`` processes (one
     thread each, no nanny: a killed worker stays dead) until ``stop``; ``address`` is what
-    ``DASK_SCHEDULER_ADDRESS`` takes."""
+    ``DASK_SCHEDULER_ADDRESS`` takes; ``worker_env``: the workers' environment variables besides ours."""
 
-    def __init__(self, workers: int = 2, timeout: float = 60.0) -> None:
+    def __init__(self, workers: int = 2, timeout: float = 60.0, worker_env: dict[str, str] | None = None) -> None:
         self.folder = Path(tempfile.mkdtemp(prefix="gaussianfusion-dask-"))
         self.port = free_port()
         self.address = f"tcp://127.0.0.1:{self.port}"
@@ -92,16 +92,16 @@ class DaskServers:
                                               "--no-dashboard"], "scheduler")]
         self.processes += [self._start(dask + ["worker", self.address, "--nthreads", "1", "--no-nanny",
                                                "--no-dashboard", "--host", "127.0.0.1",
-                                               "--local-directory", str(self.folder)], f"worker-{i}")
+                                               "--local-directory", str(self.folder)], f"worker-{i}", worker_env)
                            for i in range(workers)]
         from distributed import Client
 
         with Client(self.address, timeout=timeout) as client:
             client.wait_for_workers(workers, timeout=timeout)
 
-    def _start(self, command: list[str], name: str) -> subprocess.Popen:
+    def _start(self, command: list[str], name: str, env: dict[str, str] | None = None) -> subprocess.Popen:
         process = subprocess.Popen(command, stdout=(self.folder / f"{name}.log").open("w"), stderr=subprocess.STDOUT,
-                                   cwd=self.folder)
+                                   cwd=self.folder, env={**os.environ, **(env or {})})
         time.sleep(0.2)
         if process.poll() is not None:
             raise RuntimeError(f"dask {name} ended at once: {(self.folder / f'{name}.log').read_text()}")

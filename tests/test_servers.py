@@ -125,3 +125,32 @@ def test_tiles_whose_worker_is_killed_mid_run_are_run_on_the_other_worker(dask_s
     assert set(dask_servers.worker_pids()) == set(workers) - {victim}
     for name in M3C2_FIELDS:
         assert here.attrs[name].tobytes() == on_dask.attrs[name].tobytes(), name
+
+
+@pytest.mark.parametrize("copy", ["changed", "broken"])
+def test_tile_workers_that_would_not_run_these_tile_functions_are_refused_in_one_line(tmp_path, copy):
+    """A worker whose ``gaussianfusion_core`` is not this process's (first on its PYTHONPATH: a copy
+    with one comment added, or one whose import fails) drops its scheduler connection on the first
+    tile it cannot unpickle, and the step would wait for ever: ``TileWorkers`` refuses it before
+    any tile, in one line, and the worker is still there."""
+    import shutil
+
+    from gaussianfusion_assets.resources import TileWorkers
+    from gaussianfusion_core.errors import GaussianFusionError
+
+    package = tmp_path / "gaussianfusion_core"
+    shutil.copytree(REPO / "gaussianfusion_core", package, ignore=shutil.ignore_patterns("__pycache__"))
+    if copy == "changed":
+        (package / "tiles.py").write_text((package / "tiles.py").read_text() + "\n# another version\n")
+    else:
+        (package / "__init__.py").write_text("raise ImportError('not this version')\n")
+    servers = DaskServers(workers=1, worker_env={"PYTHONPATH": str(tmp_path)})
+    try:
+        refused = "hold other gaussianfusion_core sources" if copy == "changed" else \
+            r"a tile worker cannot run gaussianfusion's tile functions \(ImportError\('not this version'\)\)"
+        with pytest.raises(GaussianFusionError, match=f"^{servers.address}: .*{refused}") as error:
+            with TileWorkers(scheduler_address=servers.address, worker_timeout=30).executor():
+                pass
+        assert "\n" not in str(error.value) and len(servers.worker_pids()) == 1
+    finally:
+        servers.stop()
