@@ -13,9 +13,11 @@ tile + halo (``train`` then ``learned``: ``tiled_encoders``, pointnet with 128-p
 ``ENCODER``), a second cloud registered onto the mosaic and fused tile by tile (``align`` then ``transfer``, below), and
 those descriptors clustered tile by tile (``tiled_stages.cluster_tiles``: k-means at the
 clusterer's defaults, fitted on a 50,000-point sample, K chosen over 3–10, every point labelled and
-voted over its 15 nearest), that clustering scored (``scores``: ``tiled_evaluation.tiled_clustering_row``)
-and projected (``projections``: UMAP and t-SNE of a 1,000-point sample), the registered second cloud
-measured against the mosaic as given and registered (``compare``: ``tiled_compare.tiled_metrics_table``), each stage in a fresh process: seconds, points/s and the peak RSS of every process it ran (the
+voted over its 15 nearest), that clustering scored (``scores``:
+``tiled_evaluation.tiled_clustering_row``) and projected (``projections``: UMAP and t-SNE of a
+1,000-point sample), the registered second cloud measured against the mosaic as given and
+registered (``compare``: ``tiled_compare.tiled_metrics_table``), each stage in a fresh process:
+seconds, points/s and the peak RSS of every process it ran (the
 stage's own and, for a tiled stage also run on a Dask LocalCluster of 1 or 2 single-threaded
 workers (``--dask-at`` sizes), its workers'); and, for contrast, the whole mosaic read at once
 (``read_las``) up to ``--whole-up-to`` million points.
@@ -602,7 +604,8 @@ def main() -> None:
                                     f"{result['tiling_seconds']:.1f} s" if "core_points" in result else ""),
                          "scores": (", ".join(f"{key} {value:.4g}" for key, value in result["scores"].items())
                                     if "scores" in result else ""),
-                         "compared": ("; ".join(f"{name}: " + ", ".join(f"{key} {value:.4g}" for key, value in row.items())
+                         "compared": ("; ".join(f"{name}: " + ", ".join(f"{key} {value:.4g}"
+                                                                        for key, value in row.items())
                                                 for name, row in result["compared"].items())
                                       if "compared" in result else ""),
                          "orthomosaic": (f"{result['pixels']:,} px of {100 * result['gsd_m']:.0f} cm in "

@@ -460,8 +460,8 @@ def renders_section(products: Path) -> Section:
 
 
 #: The tiled products whose plan views the tiled section shows, in the order of the method.
-TILED_VIEWS = ("lidar_tiles", "fused_tiles", "fused_*_tiles", "tiled_orthomosaic", "tiled_clusters_*", "previous_epoch_tiles",
-               "tiled_change_distances")
+TILED_VIEWS = ("lidar_tiles", "fused_tiles", "fused_*_tiles", "tiled_orthomosaic", "tiled_clusters_*",
+               "previous_epoch_tiles", "tiled_change_distances")
 
 
 def tiled_section(products: Path) -> Section:

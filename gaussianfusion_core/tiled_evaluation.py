@@ -136,7 +136,8 @@ def _tile_rows(embedding_folder: Path, clustering_folder: Path, tile: int,
     labelled = pd.read_parquet(labels_path)
     points = table[POINT_COLUMN].to_numpy()
     if not np.array_equal(points, labelled[POINT_COLUMN].to_numpy()):
-        raise InputError(labels_path, f"its points are not those of {embedding_folder / TiledEmbedding.file_name(tile)}")
+        raise InputError(labels_path,
+                         f"its points are not those of {embedding_folder / TiledEmbedding.file_name(tile)}")
     return points, table[list(names)].to_numpy(np.float32), labelled[CLUSTER_COLUMN].to_numpy()
 
 
@@ -193,7 +194,8 @@ def tiled_projection(embedding_folder: str | Path, params: ProjectionParams = Pr
     return Projections(sample, projected_views(rows, params))
 
 
-def sampled_clusters(clustering_folder: str | Path, numbers: np.ndarray, executor: Executor | None = None) -> np.ndarray:
+def sampled_clusters(clustering_folder: str | Path, numbers: np.ndarray,
+                     executor: Executor | None = None) -> np.ndarray:
     """The labels (S,) int32 a tiled clustering gave the points numbered ``numbers`` (sorted)."""
     clustering_folder = Path(clustering_folder)
     clustering = read_record(clustering_folder / CLUSTERING_INDEX, TiledClustering,

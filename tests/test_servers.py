@@ -20,8 +20,8 @@ IGN = "ign-77055-627760"
 FLIGHTS = [IGN, "autzen-bmx"]
 #: What IGN's tiled group makes with the geometric encoder (no second cloud: no aligned_cloud_tiles).
 IGN_TILED = ("lidar_tiles", "fused_tiles", "tiled_splats", "tiled_orthomosaic", "prepared_tiles", "tiled_embeddings_geometric",
-             *(f"tiled_clusters_geometric_{method}" for method in CLUSTERERS), "labelled_tiles", "tiled_clustering_metrics",
-             "tiled_projections_geometric")
+             *(f"tiled_clusters_geometric_{method}" for method in CLUSTERERS), "labelled_tiles",
+             "tiled_clustering_metrics", "tiled_projections_geometric")
 GROUPS = ("integration", "change", "tiled")
 
 

@@ -135,7 +135,8 @@ def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_
     view, tiled_page = view_section(products), tiled_section(products)
     assert "60,000 of 60,653 fused points (a seeded sample of labelled_tiles)" in view.body
     assert "cluster (geometric_kmeans)" in view.body and "ASPRS class" in view.body
-    assert "the clusterings in tiles" in tiled_page.body and "UMAP and t-SNE of the 1 tiled embeddings" in tiled_page.body
+    assert "the clusterings in tiles" in tiled_page.body
+    assert "UMAP and t-SNE of the 1 tiled embeddings" in tiled_page.body
 
 
 @pytest.mark.parametrize("suffix", ["laz", pytest.param("ply", marks=pytest.mark.slow)])   # 38 s each
@@ -171,7 +172,8 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
     settings, outcomes, made = materialized_tiled(tmp_path, flights_root, folder.name)
     assert made == ["aligned_cloud_tiles", "fused_tiles", "labelled_tiles", "lidar_tiles", "prepared_tiles",
                     "tiled_clustering_metrics", "tiled_clusters_geometric_kmeans", "tiled_embeddings_geometric",
-                    "tiled_integration_metrics", "tiled_orthomosaic", "tiled_projections_geometric", "tiled_splats"], [o.error for o in outcomes.values() if o.error]
+                    "tiled_integration_metrics", "tiled_orthomosaic", "tiled_projections_geometric", "tiled_splats"], \
+        [o.error for o in outcomes.values() if o.error]
     manifest = load_manifest(folder)
     sensor = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
     aligned, results = align_sensor_clouds(sensor.clouds, manifest.params("aligned_clouds"))
@@ -191,8 +193,8 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
     lidar_index = load_tiled(products / "lidar_tiles")
     assert f"{lidar_index.points:,} LiDAR points in {len(lidar_index.tiles)} tiles of 25" in section.body
     assert "<td>thermal before registration</td>" in section.body
-    assert section.body.count("<img") == 5   # the plan views of lidar_tiles, fused_tiles, the orthomosaic, the clusters,
-    assert "UMAP and t-SNE of the 1 tiled embeddings" in section.body   # and the projections
+    # the plan views of lidar_tiles, fused_tiles, the orthomosaic and the clusters, and the projections
+    assert section.body.count("<img") == 5 and "UMAP and t-SNE of the 1 tiled embeddings" in section.body
     whole = read_las(write_las(fuse(manifest, aligned, manifest.params("fused_cloud")), tmp_path / "whole.laz", las14=True))
     fusion, fused, numbers = load_tiled_fusion(products / "fused_tiles")
     np.testing.assert_array_equal(numbers, np.arange(len(whole)))
@@ -211,8 +213,9 @@ def test_a_tiled_flight_of_three_modalities_fuses_each_combination_with_the_lida
     """IGN's LiDAR and RGB and NIR orthophotos with the thermal cloud derived from the LiDAR (as
     above), in 25 m tiles: ``fused_rgb_lidar_tiles`` and ``fused_thermal_lidar_tiles`` are
     ``fuse`` of just those modalities' whole aligned clouds and rasters (RGB-L with the
-    orthophotos' colours and no °C, T-L with °C and the LiDAR's own colour fields), point for point; RGB-T-L is every modality, so ``fused_tiles`` is it and
-    its tiled twin is not made, saying so; a flight without thermal makes neither thermal one."""
+    orthophotos' colours and no °C, T-L with °C and the LiDAR's own colour fields), point for
+    point; RGB-T-L is every modality, so ``fused_tiles`` is it and its tiled twin is not made,
+    saying so; a flight without thermal makes neither thermal one."""
     from dataclasses import replace
 
     from gaussianfusion_core.integrate import align_sensor_clouds, read_sensor_clouds
@@ -436,8 +439,8 @@ def test_a_tiled_flight_trains_a_learned_encoder_on_its_tiles_and_clusters_its_e
                                     "[encoders.pointnet]\nsteps = 5\npatch_points = 64\ngroups = 16\ngroup_points = 16")
     path.write_text(text + '\n[tiles]\nsize = 25.0\nhalo = 20.0\nencoders = ["pointnet"]\nclusterers = ["kmeans"]\n')
     chosen = ["lidar_tiles", "fused_tiles", "tiled_splats", "tiled_orthomosaic", "prepared_tiles", "tiled_encoder_pointnet",
-              "tiled_embeddings_pointnet", "tiled_clusters_pointnet_kmeans", "labelled_tiles", "tiled_clustering_metrics",
-              "tiled_projections_pointnet"]
+              "tiled_embeddings_pointnet", "tiled_clusters_pointnet_kmeans", "labelled_tiles",
+              "tiled_clustering_metrics", "tiled_projections_pointnet"]
     settings = settings_for(tmp_path, flights_root)
     with dg.DagsterInstance.ephemeral() as instance:
         first = materialize_flights(instance, settings, [IGN], ["tiled"])

@@ -6,8 +6,11 @@ hash of those parameters) feed the groups: ``integration`` (sensor_clouds → al
 fused_cloud, the fused combinations, integration_metrics), ``change`` (change_distances),
 ``encoders`` (encoder_<name>), ``clustering`` (embeddings, clusters, clustering_metrics,
 projections), ``splats`` (splats, renders), ``tiled`` (the LiDAR in tiles and the point-local stages
-tile by tile, for flights larger than memory, and their clusterings' scores and projections) and ``report`` (one HTML page per flight, after all the others). Because each asset depends only on its own parameter sources, changing one stage's
-parameters (or one encoder's) makes that asset and what is downstream of it stale, and nothing upstream.
+tile by tile, for flights larger than memory, and their clusterings' scores and projections:
+modules ``tiled`` and ``tiled_evaluation``) and ``report`` (one HTML page per flight, after all the
+others). Because each asset depends only on its own parameter sources, changing one stage's
+parameters (or one encoder's) makes that asset and what is downstream of it stale, and nothing
+upstream.
 """
 
 import dagster as dg

@@ -2,21 +2,23 @@
 (``lidar_tiles``), a second cloud's (RGB or thermal, given or reconstructed whole from the
 modality's images) cut into its own and registered onto the LiDAR on seeded flight-level samples
 (``aligned_cloud_tiles``) and measured against it before and after (``tiled_integration_metrics``),
-then the point-local stages tile
-by tile on the tile workers (Dask distributed, ``TileWorkers``): the fused cloud (``fused_tiles``:
-the second clouds' attributes and the raster inputs moved onto the LiDAR, LAZ per tile with a
-virtual point cloud) and each modality combination's with the LiDAR (``fused_<combination>_tiles``),
-its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile) and their nadir render
-(``tiled_orthomosaic``: a GeoTIFF per tile's window and a VRT) and, where a modality came from images, their renders through its cameras (``tiled_renders``) and the splats fitted to its
-frames tile by tile (``tiled_splats_optimised``), scored on the frames held out
-(``tiled_render_metrics``), outliers and
-normals (``prepared_tiles``), the embeddings (``tiled_embeddings_<encoder>``: the descriptors of
-the LiDAR tiles, or a learned encoder's of the fused tiles, trained once on a seeded sample of
-them by ``tiled_encoder_<encoder>``) and their clusters (``tiled_clusters_<encoder>_<clusterer>``, fitted once on the flight-level
-seeded sample a whole cloud's clustering draws), and the fused cloud with every clustering's
-labels (``labelled_tiles``); and the M3C2 distances of the LiDAR against its previous epoch
-(``tiled_change_distances``, over ``previous_epoch_tiles``: that epoch cut as the LiDAR is). Each product is a folder of one file per tile and an index
-(``ProductFolder``), written whole and never held in memory whole. A flight makes them when its
+then the point-local stages tile by tile on the tile workers (Dask distributed, ``TileWorkers``):
+the fused cloud (``fused_tiles``: the second clouds' attributes and the raster inputs moved onto the
+LiDAR, LAZ per tile with a virtual point cloud) and each modality combination's with the LiDAR
+(``fused_<combination>_tiles``), its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile) and
+their nadir render (``tiled_orthomosaic``: a GeoTIFF per tile's window and a VRT) and, where a
+modality came from images, their renders through its cameras (``tiled_renders``) and the splats
+fitted to its frames tile by tile (``tiled_splats_optimised``), scored on the frames held out
+(``tiled_render_metrics``), outliers and normals (``prepared_tiles``), the embeddings
+(``tiled_embeddings_<encoder>``: the descriptors of the LiDAR tiles, or a learned encoder's of the
+fused tiles, trained once on a seeded sample of them by ``tiled_encoder_<encoder>``) and their
+clusters (``tiled_clusters_<encoder>_<clusterer>``, fitted once on the flight-level seeded sample a
+whole cloud's clustering draws), and the fused cloud with every clustering's labels
+(``labelled_tiles``); and the M3C2 distances of the LiDAR against its previous epoch
+(``tiled_change_distances``, over ``previous_epoch_tiles``: that epoch cut as the LiDAR is). The
+clusterings' scores and projections are ``tiled_evaluation``'s. Each product is a folder of one
+file per tile and an index (``ProductFolder``), written whole and never held in memory whole. A
+flight makes them when its
 ``[tiles] size`` > 0 (``common.assets_not_made``).
 """
 
@@ -242,7 +244,8 @@ def tiled_integration_metrics(context: dg.AssetExecutionContext, flights: Flight
                 "from the raster's window around them ([fused_cloud] sampling), τ, confidence, source_modality and "
                 "PCA normals on tile + halo: fused_<tile>.laz (LAZ 1.4, as fused_cloud's), tiles.json (a tiled file "
                 "without halos), fusion.json, fused.vpc (one layer in QGIS, one dataset in PDAL), plan_view.png "
-                "(a seeded sample) and sample.laz (its points). Every LiDAR point, as the other tiled stages take them.",
+                "(a seeded sample) and sample.laz (its points). Every LiDAR point, as the other tiled stages take "
+                "them.",
 )
 def fused_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                 tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path,
