@@ -482,9 +482,10 @@ def _projections(mosaic: Path, folder: Path, executor) -> dict:
 
 
 def _compare(mosaic: Path, folder: Path, executor) -> dict:
-    """``tiled_integration_metrics``' rows: the second cloud against the mosaic's tiles as given and
-    as the align stage registered it (``tiled_compare.tiled_metrics_table``: one pass over the tiles
-    for both), at the default F-score threshold."""
+    """``tiled_integration_metrics``' rows (``tiled_compare.tiled_metrics_table``, the default F-score
+    threshold): the second cloud against the mosaic's tiles as given and as the align stage
+    registered it (one pass over the mosaic's tiles for both), and the mosaic against the registered
+    second cloud (the pairwise row: a pass over that cloud's tiles)."""
     from gaussianfusion_core.tiled_compare import tiled_metrics_table
 
     started = time.perf_counter()

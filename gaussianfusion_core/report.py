@@ -479,8 +479,8 @@ def tiled_section(products: Path) -> Section:
                      f"with halos of {record['grid']['halo']:g} (CRS units).")
     metrics = products / "tiled_integration_metrics" / "integration_metrics.csv"
     if metrics.is_file():
-        body += table_html(pd.read_csv(metrics), "registration measured in tiles: cloud 1 vs the LiDAR, exact within "
-                                                 "the halo (reach); — where points lie beyond it")
+        body += table_html(pd.read_csv(metrics), "registration and pairwise rows measured in tiles: cloud 1 vs cloud 2, "
+                                                 "exact within the halo (reach); — where points lie beyond it")
     views = [path for pattern in TILED_VIEWS for path in sorted(products.glob(f"{pattern}/plan_view.png"))]
     if views:
         body += gallery_html([(path.read_bytes(), path.parent.name.replace("_", " ")) for path in views],

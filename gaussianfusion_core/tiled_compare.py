@@ -3,7 +3,7 @@ of a second tiled cloud moved by a transform (its registration, or none: the clo
 cloud 1 against a tiled LiDAR file as cloud 2, as the registration rows of ``integration_metrics``
 have them, never either cloud whole in memory (``compare_tiles``; ``compare_moved_tiles`` for
 several transforms in one pass; ``tiled_metrics_table`` for every second cloud of an alignment,
-as given and registered).
+as given and registered, and every pair of the registered clouds).
 
 Every distance is a point's to its nearest neighbour in the other cloud, found on one LiDAR tile
 and its halo. Each LiDAR point is worked in its own tile; each point of the moved second cloud in
@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import tempfile
+from itertools import combinations
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from pathlib import Path
@@ -183,28 +184,48 @@ def _within(tree: cKDTree | None, points: np.ndarray, reach: float) -> np.ndarra
 
 #: The columns of a tiled metrics table: ``compare.batch_table``'s, then the reach and the points
 #: of each cloud beyond it.
-TILED_COLUMNS = ["cloud 1", "cloud 2", "RMSE", "Chamfer", "Hausdorff", "points", "points 2", "p50", "p90", "p95",
-                 "p99", "precision", "recall", "F-score", "threshold", "reach", "beyond 1", "beyond 2"]
+TILED_COLUMNS = ["batch", "cloud 1", "cloud 2", "RMSE", "Chamfer", "Hausdorff", "points", "points 2", "p50", "p90",
+                 "p95", "p99", "precision", "recall", "F-score", "threshold", "reach", "beyond 1", "beyond 2"]
 
 
 def tiled_metrics_table(lidar_tiles: str | Path, alignment_folder: str | Path,
                         threshold: float = DEFAULT_FSCORE_THRESHOLD, executor: Executor | None = None,
                         progress: Progress | None = None):
-    """The registration rows of ``integration_metrics`` tile by tile: every second cloud of
-    ``alignment_folder`` (``tiled_transfer.align_cloud_tiles``) before (as given) and after its
-    registration against the LiDAR of ``lidar_tiles``, as a table of ``TILED_COLUMNS``."""
+    """``integration_metrics``' registration and pairwise rows tile by tile, as a table of
+    ``TILED_COLUMNS``: every second cloud of ``alignment_folder`` (``tiled_transfer.align_cloud_tiles``)
+    before (as given) and after its registration against the LiDAR of ``lidar_tiles``
+    (``registration``), then every pair of the registered clouds, the LiDAR first (``pairwise``).
+    A pair is compared in its second cloud's own frame: the first moved by its registration and by
+    the second's inverse, distances being the same under a rigid motion; the reach is the second
+    cloud's tiles' halo."""
     import pandas as pd
 
     from gaussianfusion_core.tiled_transfer import load_alignments
 
     alignment_folder = Path(alignment_folder)
+    alignments = load_alignments(alignment_folder)
     rows = []
-    for modality, alignment in load_alignments(alignment_folder).items():
+    for modality, alignment in alignments.items():
         results = compare_moved_tiles(lidar_tiles, alignment_folder / alignment.tiles, [None, alignment.transform],
                                       threshold, executor, progress)
-        for name, result in zip((f"{modality} before registration", modality), results):
-            row = result.comparison
-            rows.append([name, "lidar", row.rmse, row.chamfer, row.hausdorff, row.points_1, row.points_2, row.p50,
-                         row.p90, row.p95, row.p99, row.precision, row.recall, row.fscore, row.threshold,
-                         result.reach, result.beyond_1, result.beyond_2])
+        rows += [_table_row("registration", name, "lidar", result)
+                 for name, result in zip((f"{modality} before registration", modality), results)]
+    placed = {"lidar": (Path(lidar_tiles), np.eye(4)),
+              **{modality: (alignment_folder / alignment.tiles, np.asarray(alignment.transform, dtype=np.float64))
+                 for modality, alignment in alignments.items()}}
+    for first, second in combinations(placed, 2):
+        (first_tiles, first_move), (second_tiles, second_move) = placed[first], placed[second]
+        relative = np.linalg.inv(second_move) @ first_move
+        if not np.allclose(relative[:3, :3] @ relative[:3, :3].T, np.eye(3), atol=1e-6):
+            raise InputError(alignment_folder, f"the registrations of {first} and {second} are not rigid together: "
+                                               "their distances in one's frame are not the flight's")
+        rows.append(_table_row("pairwise", first, second,
+                               compare_tiles(second_tiles, first_tiles, relative, threshold, executor, progress)))
     return pd.DataFrame(rows, columns=TILED_COLUMNS)
+
+
+def _table_row(batch: str, first: str, second: str, result: TiledComparison) -> list:
+    row = result.comparison
+    return [batch, first, second, row.rmse, row.chamfer, row.hausdorff, row.points_1, row.points_2, row.p50, row.p90,
+            row.p95, row.p99, row.precision, row.recall, row.fscore, row.threshold, result.reach, result.beyond_1,
+            result.beyond_2]

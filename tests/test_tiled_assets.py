@@ -188,7 +188,12 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
         for column, name in (("RMSE", "rmse"), ("Chamfer", "chamfer"), ("Hausdorff", "hausdorff"), ("p95", "p95"),
                              ("F-score", "fscore")):
             assert row[column] == pytest.approx(getattr(whole, name), rel=1e-9, abs=1e-12), (row["cloud 1"], column)
-    assert table["cloud 1"].tolist() == ["thermal before registration", "thermal"]
+    assert table[["batch", "cloud 1", "cloud 2"]].values.tolist() == [
+        ["registration", "thermal before registration", "lidar"], ["registration", "thermal", "lidar"],
+        ["pairwise", "lidar", "thermal"]]
+    pairwise, whole = table.iloc[2], compare_clouds(aligned["lidar"], aligned["thermal"], threshold)   # its table's
+    assert (pairwise["beyond 1"], pairwise["beyond 2"], pairwise["points"]) == (0, 0, whole.points_1)
+    assert pairwise["RMSE"] == pytest.approx(whole.rmse, rel=1e-9) and pairwise["p95"] == pytest.approx(whole.p95, rel=1e-9)
     section = tiled_section(products)        # the report's: read from the products' small files
     lidar_index = load_tiled(products / "lidar_tiles")
     assert f"{lidar_index.points:,} LiDAR points in {len(lidar_index.tiles)} tiles of 25" in section.body

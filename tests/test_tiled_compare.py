@@ -79,6 +79,44 @@ def test_distances_beyond_a_narrow_halo_are_counted_and_leave_the_metrics_they_w
         compare_tiles(tmp_path / "narrow", root / "moved_tiles", threshold=2.0)
 
 
+def test_every_pair_of_registered_clouds_is_compared_in_tiles_as_the_whole_registered_clouds(tmp_path, clouds):
+    """Two clouds derived from the LiDAR (the thermal half above and another random half moved by
+    the inverse motion; their registrations pinned to the motions' inverses): the table's
+    registration rows, then its pairwise rows LiDAR–thermal, LiDAR–rgb and thermal–rgb, each
+    ``compare_clouds`` of the whole registered clouds (cloud 1 against cloud 2), nothing beyond
+    the reach; a pair whose registrations are not rigid together is refused in one line."""
+    from gaussianfusion_core.flight import AlignedCloudsParams
+    from gaussianfusion_core.tiled_compare import tiled_metrics_table
+    from gaussianfusion_core.tiled_transfer import align_cloud_tiles
+
+    root, lidar, moved, motion = clouds
+    other = np.linalg.inv(motion)
+    derived_thermal_cloud(tmp_path / "other.laz", other, seed=9)
+    pinned = {"thermal": np.linalg.inv(motion).tolist(), "rgb": motion.tolist()}
+    align_cloud_tiles(root / "lidar_tiles", {"thermal": root / "moved.laz", "rgb": tmp_path / "other.laz"},
+                      tmp_path / "aligned", 200_000, AlignedCloudsParams(pinned=pinned))
+    table = tiled_metrics_table(root / "lidar_tiles", tmp_path / "aligned", threshold=0.5)
+    assert table[["batch", "cloud 1", "cloud 2"]].values.tolist() == [
+        ["registration", "thermal before registration", "lidar"], ["registration", "thermal", "lidar"],
+        ["registration", "rgb before registration", "lidar"], ["registration", "rgb", "lidar"],
+        ["pairwise", "lidar", "thermal"], ["pairwise", "lidar", "rgb"], ["pairwise", "thermal", "rgb"]]
+    registered = {"lidar": lidar, "thermal": moved.transform(np.linalg.inv(motion)),
+                  "rgb": read_cloud(tmp_path / "other.laz").transform(motion)}
+    for row in table[table["batch"] == "pairwise"].to_dict("records"):
+        whole = compare_clouds(registered[row["cloud 1"]], registered[row["cloud 2"]], threshold=0.5)
+        assert (row["beyond 1"], row["beyond 2"], row["points"], row["points 2"]) == (0, 0, whole.points_1, whole.points_2)
+        for column, name in (("RMSE", "rmse"), ("Chamfer", "chamfer"), ("Hausdorff", "hausdorff"), ("p50", "p50"),
+                             ("p99", "p99"), ("precision", "precision"), ("recall", "recall")):
+            assert row[column] == pytest.approx(getattr(whole, name), rel=1e-9, abs=1e-12), (row["cloud 1"], column)
+    record = json.loads((tmp_path / "aligned" / "alignment.json").read_text())
+    scaled = (2 * np.asarray(record["rgb"]["transform"])).tolist()
+    scaled[3] = [0.0, 0.0, 0.0, 1.0]
+    record["rgb"]["transform"] = scaled
+    (tmp_path / "aligned" / "alignment.json").write_text(json.dumps(record))
+    with pytest.raises(InputError, match="the registrations of lidar and rgb are not rigid together"):
+        tiled_metrics_table(root / "lidar_tiles", tmp_path / "aligned", threshold=0.5)
+
+
 def test_the_compare_command_takes_two_folders_of_tiles_and_says_what_is_unknown(tmp_path, clouds, capsys):
     from gaussianfusion_assets.cli import main
 

@@ -208,11 +208,13 @@ def aligned_cloud_tiles(context: dg.AssetExecutionContext, flights: FlightsResou
     partitions_def=FLIGHTS, code_version=CODE_VERSIONS["tiled_integration_metrics"],
     deps=[params_source_name("integration_metrics")],
     ins={**TILES_IN, "aligned_cloud_tiles": dg.AssetIn(metadata=FOLDER)},
-    description="integration_metrics' registration rows tile by tile: each second cloud of aligned_cloud_tiles "
-                "before and after its registration against the LiDAR (RMSE, Chamfer, Hausdorff, percentiles, "
-                "F-score at [integration_metrics] fscore_threshold), every distance found on a LiDAR tile + halo: "
-                "exact up to the halo, the points beyond it counted and the metrics they would change left "
-                "unknown: integration_metrics.csv. Not made for a flight without a second cloud or images.",
+    description="integration_metrics' registration and pairwise rows tile by tile: each second cloud of "
+                "aligned_cloud_tiles before and after its registration against the LiDAR, then every pair of the "
+                "registered clouds, the LiDAR first (RMSE, Chamfer, Hausdorff, percentiles, F-score at "
+                "[integration_metrics] fscore_threshold), every distance found on a tile + halo of the row's "
+                "second cloud: exact up to the halo, the points beyond it counted and the metrics they would "
+                "change left unknown: integration_metrics.csv. Not made for a flight without a second cloud or "
+                "images.",
 )
 def tiled_integration_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                               tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path,
