@@ -466,7 +466,7 @@ def _scores(mosaic: Path, folder: Path, executor) -> dict:
 def _projections(mosaic: Path, folder: Path, executor) -> dict:
     """UMAP (2D and 3D) and t-SNE (2D) of the projections' default 1,000-point sample of the
     descriptors' embedding, with the sample's k-means labels and points (``tiled_projection``,
-    ``sampled_clusters``, ``tiled_points``); the clusters and the embedding are removed after."""
+    ``sampled_clusters``, ``tiled_points``)."""
     from gaussianfusion_core.tiled_evaluation import sampled_clusters, tiled_projection
     from gaussianfusion_core.tiled_stages import tiled_points
 
@@ -475,8 +475,6 @@ def _projections(mosaic: Path, folder: Path, executor) -> dict:
     labels = sampled_clusters(_product(folder, "clusters"), views.sample, executor)
     shown = tiled_points(folder, views.sample, executor=executor)
     seconds = time.perf_counter() - started
-    for name in ("embedding", "clusters"):
-        shutil.rmtree(_product(folder, name))
     return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": _tiled_points(folder),
             "sample_points": len(views.sample), "sample_clusters": len(np.unique(labels)), "shown": len(shown)}
 

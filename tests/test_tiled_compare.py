@@ -105,13 +105,15 @@ def test_every_pair_of_registered_clouds_is_compared_in_tiles_as_the_whole_regis
     for row in table[table["batch"] == "pairwise"].to_dict("records"):
         whole = compare_clouds(registered[row["cloud 1"]], registered[row["cloud 2"]], threshold=0.5)
         assert (row["beyond 1"], row["beyond 2"], row["points"], row["points 2"]) == (0, 0, whole.points_1, whole.points_2)
+        # distances to 1e-8 m: coordinates near 6.6e6 m (Lambert-93) carry 1e-9 m of float64 rounding when moved
         for column, name in (("RMSE", "rmse"), ("Chamfer", "chamfer"), ("Hausdorff", "hausdorff"), ("p50", "p50"),
-                             ("p99", "p99"), ("precision", "precision"), ("recall", "recall")):
-            assert row[column] == pytest.approx(getattr(whole, name), rel=1e-9, abs=1e-12), (row["cloud 1"], column)
+                             ("p99", "p99")):
+            assert row[column] == pytest.approx(getattr(whole, name), rel=1e-9, abs=1e-8), (row["cloud 1"], column)
+        assert (row["precision"], row["recall"]) == pytest.approx((whole.precision, whole.recall), rel=1e-12)
     record = json.loads((tmp_path / "aligned" / "alignment.json").read_text())
-    scaled = (2 * np.asarray(record["rgb"]["transform"])).tolist()
+    scaled = (2 * np.asarray(record["rgb"]["registration"]["transform"])).tolist()
     scaled[3] = [0.0, 0.0, 0.0, 1.0]
-    record["rgb"]["transform"] = scaled
+    record["rgb"]["registration"]["transform"] = scaled
     (tmp_path / "aligned" / "alignment.json").write_text(json.dumps(record))
     with pytest.raises(InputError, match="the registrations of lidar and rgb are not rigid together"):
         tiled_metrics_table(root / "lidar_tiles", tmp_path / "aligned", threshold=0.5)
