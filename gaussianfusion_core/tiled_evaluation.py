@@ -77,7 +77,7 @@ def internal_scores(embedding_folder: Path, clustering_folder: Path, embedding: 
     counts = np.sum([part[0] for part in sums], axis=0)
     centroids = np.sum([part[1] for part in sums], axis=0) / counts[:, None]
     clustered = int(counts.sum())
-    blocks = np.zeros(-(-embedding.points // RANK_BLOCK), dtype=np.int64)
+    blocks = np.zeros(max(int(part[2].max(initial=-1)) for part in sums) + 1, dtype=np.int64)
     for part in sums:
         np.add.at(blocks, part[2], part[3])
     sample = clustering.params.get("silhouette_sample", 5_000)
@@ -190,6 +190,8 @@ def tiled_projection(embedding_folder: str | Path, params: ProjectionParams = Pr
     parts = map_tiles(sample_rows, [(embedding_folder, tile, embedding.names, sample) for tile in embedding.tiles],
                       executor, progress)
     numbers = np.concatenate([part[0] for part in parts])
+    if len(numbers) != len(sample):
+        raise InputError(embedding_folder, f"rows for {len(numbers)} of the {len(sample)} sampled point numbers")
     rows = np.concatenate([part[1] for part in parts])[np.argsort(numbers, kind="stable")]
     return Projections(sample, projected_views(rows, params))
 

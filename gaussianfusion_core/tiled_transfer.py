@@ -236,8 +236,8 @@ class PlacedCloud:
         for number, (bxmin, bymin, bxmax, bymax) in self.boxes.items():
             if bxmax < low[0] or bxmin > high[0] or bymax < low[1] or bymin > high[1]:
                 continue
-            moved, points = _moved_own_points(self.folder, self.tiled, number, self.transform,
-                                              tile_stamp(self.folder, self.tiled, number))
+            own, points = _own_points(self.folder, self.tiled, number, tile_stamp(self.folder, self.tiled, number))
+            moved = own.transform(np.asarray(self.transform))
             xy = moved.xyz_relative_to(origin)[:, :2]
             kept = np.flatnonzero(((xy >= low) & (xy <= high)).all(axis=1))
             parts.append(moved.select(kept))
@@ -251,15 +251,15 @@ class PlacedCloud:
         return placed
 
 
-@functools.lru_cache(maxsize=9)
-def _moved_own_points(folder: str, tiled: TiledFile, tile: int, transform: tuple[tuple[float, ...], ...],
-                      stamp: tuple[int, int, int]) -> tuple[PointCloud, np.ndarray]:
-    """A tile's own points moved by ``transform``, and their numbers. The last nine are kept in
-    each process (keyed by the tile file's ``stamp`` too, so a file written again is read
-    again): a LiDAR tile's halo reaches nine of them, six of which its neighbour in the same row
-    reads again."""
+@functools.lru_cache(maxsize=27)
+def _own_points(folder: str, tiled: TiledFile, tile: int, stamp: tuple[int, int, int]) -> tuple[PointCloud, np.ndarray]:
+    """A tile's own points as its file holds them, and their numbers. The last 27 are kept in each
+    process (keyed by the tile file's ``stamp`` too, so a file written again is read again): a
+    LiDAR tile's halo reaches nine of a cloud's, six of which its neighbour in the same row reads
+    again, and a fusion places up to three clouds (a comparison, one cloud moved several ways:
+    each tile decoded once for all of them)."""
     cloud, interior, numbers = read_tile(folder, tiled, tile)
-    return cloud.select(interior).transform(np.asarray(transform)), numbers[interior]
+    return cloud.select(interior), numbers[interior]
 
 
 def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: str | None = None,
