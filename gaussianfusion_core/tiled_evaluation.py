@@ -34,6 +34,7 @@ from gaussianfusion_core.tiled_stages import (
     TiledClustering,
     TiledEmbedding,
     _tiled_embedding_index,
+    in_sorted,
     sample_rows,
 )
 from gaussianfusion_core.tiles import map_tiles
@@ -162,10 +163,9 @@ def centroid_distances(embedding_folder: Path, clustering_folder: Path, tile: in
     kept = labels >= 0
     points, labels = points[kept], labels[kept]
     distance = np.linalg.norm(features[kept].astype(np.float64) - centroids[labels], axis=1)
-    block = points // RANK_BLOCK
-    position = np.minimum(np.searchsorted(needed, block), len(needed) - 1)
     return (np.bincount(labels, weights=distance, minlength=len(centroids)),
-            np.bincount(labels, weights=distance ** 2, minlength=len(centroids)), points[needed[position] == block])
+            np.bincount(labels, weights=distance ** 2, minlength=len(centroids)),
+            points[in_sorted(points // RANK_BLOCK, needed)])
 
 
 def sample_rows_and_labels(embedding_folder: Path, clustering_folder: Path, tile: int, names: Sequence[str],
@@ -173,7 +173,7 @@ def sample_rows_and_labels(embedding_folder: Path, clustering_folder: Path, tile
     """Pass three over a tile: the numbers, features (float32) and labels of its points in
     ``chosen`` (sorted)."""
     points, features, labels = _tile_rows(embedding_folder, clustering_folder, tile, names)
-    taken = chosen[np.minimum(np.searchsorted(chosen, points), len(chosen) - 1)] == points
+    taken = in_sorted(points, chosen)
     return points[taken], features[taken], labels[taken]
 
 
@@ -215,6 +215,6 @@ def _tile_clusters(clustering_folder: Path, tile: int, numbers: np.ndarray) -> t
 
     table = pd.read_parquet(clustering_folder / TiledClustering.file_name(tile))
     points = table[POINT_COLUMN].to_numpy()
-    taken = numbers[np.minimum(np.searchsorted(numbers, points), len(numbers) - 1)] == points
+    taken = in_sorted(points, numbers)
     return points[taken], table[CLUSTER_COLUMN].to_numpy()[taken]
 

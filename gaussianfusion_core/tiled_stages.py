@@ -365,8 +365,7 @@ def sample_rows(embedding_folder: Path, tile: int, names: tuple[str, ...],
 
     table = pd.read_parquet(embedding_folder / TiledEmbedding.file_name(tile))
     points = table[POINT_COLUMN].to_numpy()
-    position = np.minimum(np.searchsorted(sample, points), len(sample) - 1)
-    chosen = sample[position] == points
+    chosen = in_sorted(points, sample)
     return points[chosen], table[list(names)].to_numpy(np.float32)[chosen]
 
 
@@ -578,8 +577,13 @@ def tiled_points(tiles_folder: str | Path, chosen: np.ndarray, labels_folder: st
 def chosen_points(own: np.ndarray, numbers: np.ndarray, chosen: np.ndarray) -> np.ndarray:
     """Those of a tile's points ``own`` (indices) whose numbers in the file (``numbers``, per
     point of the tile) are in ``chosen`` (sorted, non-empty)."""
-    position = np.minimum(np.searchsorted(chosen, numbers[own]), len(chosen) - 1)
-    return own[chosen[position] == numbers[own]]
+    return own[in_sorted(numbers[own], chosen)]
+
+
+def in_sorted(values: np.ndarray, sorted_values: np.ndarray) -> np.ndarray:
+    """(n,) bool: which of ``values`` are in ``sorted_values`` (sorted, non-empty)."""
+    position = np.minimum(np.searchsorted(sorted_values, values), len(sorted_values) - 1)
+    return sorted_values[position] == values
 
 
 def sample_tile(tiles_folder: Path, tiled: TiledFile, tile: int, chosen: np.ndarray,
