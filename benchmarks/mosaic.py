@@ -13,7 +13,8 @@ tile + halo (``train`` then ``learned``: ``tiled_encoders``, pointnet with 128-p
 ``ENCODER``), a second cloud registered onto the mosaic and fused tile by tile (``align`` then ``transfer``, below), and
 those descriptors clustered tile by tile (``tiled_stages.cluster_tiles``: k-means at the
 clusterer's defaults, fitted on a 50,000-point sample, K chosen over 3–10, every point labelled and
-voted over its 15 nearest), that clustering scored (``scores``:
+voted over its 15 nearest), again with the ``[clusters]`` seeds 42, 123 and 2025 in one
+clustering (``seeds``: the ARI between them, as the ``tiled_clusters_*`` assets run it), that clustering scored (``scores``:
 ``tiled_evaluation.tiled_clustering_row``) and projected (``projections``: UMAP and t-SNE of a
 1,000-point sample), the registered second cloud measured against the mosaic as given and
 registered (``compare``: ``tiled_compare.tiled_metrics_table``), each stage in a fresh process:
@@ -82,7 +83,7 @@ BLOCK = sorted((SHARED / "ign-lidarhd").glob("test_data_*_LA93_IGN69.laz"))
 ORTHOPHOTOS = {"rgb": ("test_data_rgb.tif", ("red", "green", "blue")), "irc": ("test_data_irc.tif", ("nir", "", ""))}
 ORTHOPHOTO_TILE = SHARED / "ign-lidarhd" / "test_data_77055_627760_LA93_IGN69.laz"
 STAGES = ("tile", "read tiles", "prepare", "fuse", "splats", "ortho", "train", "learned", "align", "compare",
-          "transfer", "descriptors", "clusters", "scores", "projections", "change", "whole")
+          "transfer", "descriptors", "clusters", "seeds", "scores", "projections", "change", "whole")
 #: The learned encoder of the ``train`` and ``learned`` stages: patches of 128 points (the mosaic's
 #: decimated kilometre holds 0.29 points/m², so 512-point patches reach past any useful halo), the
 #: rest at its defaults, trained on the tiled groups' default sample.
@@ -451,6 +452,25 @@ def _clusters(mosaic: Path, folder: Path, executor) -> dict:
             "clusters": clustering.clusters}
 
 
+def _seeds(mosaic: Path, folder: Path, executor) -> dict:
+    """The clusters stage's k-means run with ``[clusters]``' default seeds (42, 123, 2025) in one
+    tiled clustering (the first seed's labels, the ARI between every two seeds), as the
+    ``tiled_clusters_*`` assets run it; its folder removed after."""
+    from gaussianfusion_core.cluster import cluster_params
+    from gaussianfusion_core.flight import ClustersParams
+    from gaussianfusion_core.tiled_stages import cluster_tiles
+
+    first, *others = ClustersParams().seeds
+    out = _product(folder, "seeds")
+    started = time.perf_counter()
+    clustering = cluster_tiles(folder, _product(folder, "embedding"), out, cluster_params("kmeans", seed=first),
+                               executor, other_seeds=others)
+    seconds = time.perf_counter() - started
+    shutil.rmtree(out)
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": clustering.points,
+            "scores": clustering.seed_agreement}
+
+
 def _scores(mosaic: Path, folder: Path, executor) -> dict:
     """The clustering table's row of the clusters stage's k-means over the descriptors' embedding
     (``tiled_evaluation.tiled_clustering_row``: three passes over the tiles)."""
@@ -537,7 +557,7 @@ def _product(folder: Path, name: str) -> Path:
 #: The stages over the tiles that run here or on a LocalCluster.
 TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "splats": _splats, "ortho": _ortho, "train": _train,
                 "learned": _learned, "align": _align, "transfer": _transfer, "descriptors": _descriptors,
-                "clusters": _clusters, "scores": _scores, "projections": _projections, "change": _change,
+                "clusters": _clusters, "seeds": _seeds, "scores": _scores, "projections": _projections, "change": _change,
                 "compare": _compare}
 
 

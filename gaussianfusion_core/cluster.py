@@ -416,11 +416,17 @@ class Contingency:
     def of(cls, labels: np.ndarray, classes: np.ndarray, ignore: tuple[int, ...] = IGNORED_CLASSES) -> "Contingency":
         """The table of the points of scored classes (``scored_classes``): ``labels`` (N,), ``classes`` (N,)."""
         scored = scored_classes(classes, ignore)
-        cluster_codes, cluster_index = np.unique(np.asarray(labels)[scored], return_inverse=True)
-        class_codes, class_index = np.unique(np.asarray(classes)[scored], return_inverse=True)
-        counts = np.zeros((len(cluster_codes), len(class_codes)), dtype=np.int64)
-        np.add.at(counts, (cluster_index, class_index), 1)
-        return cls(cluster_codes, class_codes, counts)
+        return cls.between(np.asarray(labels)[scored], np.asarray(classes)[scored])
+
+    @classmethod
+    def between(cls, first: np.ndarray, second: np.ndarray) -> "Contingency":
+        """Every point counted by its codes in two labelings (N,) each: ``first`` the rows
+        (``clusters``), ``second`` the columns (``classes``), as two seeds' clusterings are compared."""
+        first_codes, first_index = np.unique(first, return_inverse=True)
+        second_codes, second_index = np.unique(second, return_inverse=True)
+        counts = np.zeros((len(first_codes), len(second_codes)), dtype=np.int64)
+        np.add.at(counts, (first_index, second_index), 1)
+        return cls(first_codes, second_codes, counts)
 
     def merged(self, other: "Contingency") -> "Contingency":
         clusters, classes = np.union1d(self.clusters, other.clusters), np.union1d(self.classes, other.classes)
@@ -502,14 +508,26 @@ def _normalised_mutual_information(counts: np.ndarray) -> float:
     return mutual / max((classes + clusters) / 2, np.finfo(np.float64).eps)
 
 
+def seed_agreement_name(first: int, second: int) -> str:
+    """The clustering table's column of the ARI between the labelings of seeds ``first`` < ``second``."""
+    return f"ari_seed_{first}_{second}"
+
+
 def seed_agreement(labelings: dict[int, np.ndarray]) -> dict[str, float]:
     """Pairwise ARI between the labelings of different seeds: ``ari_seed_42_123`` and so on."""
     from itertools import combinations
 
     from sklearn.metrics import adjusted_rand_score
 
-    return {f"ari_seed_{a}_{b}": float(adjusted_rand_score(labelings[a], labelings[b]))
+    return {seed_agreement_name(a, b): float(adjusted_rand_score(labelings[a], labelings[b]))
             for a, b in combinations(sorted(labelings), 2)}
+
+
+def tables_agreement(tables: dict[tuple[int, int], Contingency]) -> dict[str, float]:
+    """``seed_agreement`` from each pair of seeds' (first, second) counts (``Contingency.between``,
+    added up over disjoint sets of points: a tiled clustering's tiles)."""
+    ordered = sorted(((tuple(sorted(pair)), table.counts) for pair, table in tables.items()), key=lambda item: item[0])
+    return {seed_agreement_name(*pair): _adjusted_rand(counts) for pair, counts in ordered}
 
 
 STAGES = ("tokenisation", "training", "embedding")

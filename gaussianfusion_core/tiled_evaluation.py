@@ -10,8 +10,8 @@ and their squares'). The silhouette is scored on the same seeded sample of clust
 whole cloud's: ranks drawn over the clustered points in point order (``Generator.choice`` over
 them), found through the clustered points' counts per block of ``RANK_BLOCK`` point numbers, then
 their rows read (pass three). The scores against the classes are the clustering's own, from its
-tiles' (cluster, class) counts (``tiled_stages.cluster_tiles``). The pairwise ARI between seeds is
-not scored: a tiled clustering runs its first seed only.
+tiles' (cluster, class) counts (``tiled_stages.cluster_tiles``), and so is the pairwise ARI
+between seeds, when the clustering was run with other seeds.
 """
 
 from __future__ import annotations
@@ -51,7 +51,8 @@ def tiled_clustering_row(embedding_folder: str | Path, clustering_folder: str | 
     embedding (``embed_tiles``' or ``embed_learned_tiles``' folder): points, clusters, noise %,
     the internal scores of ``INTERNAL_SCORES`` (NaN with fewer than two clusters; the silhouette
     on the clustering's ``silhouette_sample`` clustered points, seeded by its seed) and, when the
-    tiles have classes, ARI, NMI, OA and mIoU. ``progress`` hears stage ``tiles`` per pass."""
+    tiles have classes, ARI, NMI, OA and mIoU, then the ARI between every two seeds it was run
+    with (``cluster.clustering_row``'s ``ari_seed_<a>_<b>``). ``progress`` hears stage ``tiles`` per pass."""
     embedding_folder, clustering_folder = Path(embedding_folder), Path(clustering_folder)
     embedding = _tiled_embedding_index(embedding_folder)
     clustering = read_record(clustering_folder / CLUSTERING_INDEX, TiledClustering,
@@ -63,6 +64,7 @@ def tiled_clustering_row(embedding_folder: str | Path, clustering_folder: str | 
     row = {"points": clustering.points, "clusters": clustering.clusters, "noise %": clustering.noise_percent,
            **internal_scores(embedding_folder, clustering_folder, embedding, clustering, executor, progress)}
     row.update({key: value for key, value in (clustering.scores or {}).items() if key != "scored_classes"})
+    row.update(clustering.seed_agreement or {})
     return row
 
 

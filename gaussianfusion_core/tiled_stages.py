@@ -23,7 +23,9 @@ against the tiles' classes add up each tile's (cluster, class) counts (``cluster
 so they are the whole flight's exactly. Without PCA
 (embeddings no wider than ``reduce_dims``) every point gets the whole cloud's label but where its
 k nearest spatial neighbours tie; with it, the fitted sample is projected on its own, which can
-move float32 rounding.
+move float32 rounding. The other seeds of a table's row are fitted alike and label and vote every
+tile in the same passes; only their pairs' counts (``Contingency.between``) are kept, whose ARI
+(``cluster.tables_agreement``) is the whole flight's between the seeds' labelings.
 
 Preparation (``prepare_tiles``): each point's statistical-outlier distance (the mean distance to
 its k nearest neighbours) and its PCA normal (``prep.local_shape``) on tile + halo, with the
@@ -74,6 +76,7 @@ from gaussianfusion_core.cluster import (
     reduction,
     size_ranks,
     spatial_vote,
+    tables_agreement,
 )
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.features import (
@@ -289,7 +292,9 @@ class TiledClustering:
     clusterer ``chosen`` (K, eps, …), the tiles (``clusters_<tile>.parquet``: ``POINT_COLUMN`` and
     ``CLUSTER_COLUMN``, int32, −1 noise, one row per point of the tile's own), the points in all,
     the ``clusters``, the ``noise_percent`` and ``scores`` against the tiles' ASPRS classes
-    (``cluster.external_metrics``' ARI, NMI, OA, mIoU; None without a classification)."""
+    (``cluster.external_metrics``' ARI, NMI, OA, mIoU; None without a classification) and the
+    ``seed_agreement`` of the other seeds it was run with (``ari_seed_<a>_<b>`` → ARI; None when
+    run with its own seed alone)."""
 
     method: str
     params: dict
@@ -299,6 +304,7 @@ class TiledClustering:
     clusters: int
     noise_percent: float
     scores: dict | None = None
+    seed_agreement: dict | None = None
 
     @staticmethod
     def file_name(tile: int) -> str:
@@ -307,11 +313,15 @@ class TiledClustering:
 
 def cluster_tiles(tiles_folder: str | Path, embedding_folder: str | Path, folder: str | Path,
                   params: ClusterParams = ClusterParams(), executor: Executor | None = None,
-                  progress: Progress | None = None, ignore: tuple[int, ...] = IGNORED_CLASSES) -> TiledClustering:
+                  progress: Progress | None = None, ignore: tuple[int, ...] = IGNORED_CLASSES,
+                  other_seeds: Sequence[int] = ()) -> TiledClustering:
     """Cluster every point of a tiled embedding (``embed_tiles``' ``embedding_folder`` of the tiled
     file in ``tiles_folder``) with ``params``, written per tile into ``folder`` with
     ``clustering.json`` (an earlier ``folder`` stays until the new one is whole), scored against
     the tiles' classes but those of ``ignore`` (each tile's (cluster, class) counts, added up).
+    With ``other_seeds``, the same clusterer is also fitted with each of them and every tile
+    labelled and voted by each in the same passes: their labels are not kept, only the ARI
+    between every two seeds (``seed_agreement``, as ``cluster.clustering_row`` has it).
     ``progress`` hears stage ``tiles`` per pass."""
     tiles_folder, embedding_folder, folder = Path(tiles_folder), Path(embedding_folder), Path(folder)
     tiled = load_tiled(tiles_folder)
@@ -319,26 +329,24 @@ def cluster_tiles(tiles_folder: str | Path, embedding_folder: str | Path, folder
     if embedding.points != tiled.points:
         raise InputError(embedding_folder / EMBEDDING_INDEX, f"an embedding of {embedding.points} points for a "
                                                              f"tiled file of {tiled.points}")
-    rng = np.random.default_rng(params.seed)
-    sample = fitting_sample(embedding.points, params, rng)
-    parts = map_tiles(sample_rows, [(embedding_folder, tile, embedding.names, sample) for tile in embedding.tiles],
+    runs = [params, *(replace(params, seed=int(seed)) for seed in dict.fromkeys(other_seeds) if seed != params.seed)]
+    generators = [np.random.default_rng(run.seed) for run in runs]
+    samples = [fitting_sample(embedding.points, run, rng) for run, rng in zip(runs, generators)]
+    wanted = functools.reduce(np.union1d, samples)
+    parts = map_tiles(sample_rows, [(embedding_folder, tile, embedding.names, wanted) for tile in embedding.tiles],
                       executor, progress)
     numbers = np.concatenate([part[0] for part in parts])
-    fitted = np.concatenate([part[1] for part in parts])[np.argsort(numbers, kind="stable")]
-    chosen: dict = {"sample_points": int(len(sample))}
-    if np.ptp(fitted, axis=0).max() == 0:
-        chosen["note"] = "constant features: every point in one cluster"
-        assign, pca = NearestReference(fitted[:1], np.zeros(1, dtype=np.int32)), None
-    else:
-        pca = reduction(fitted, params.reduce_dims, params.seed, chosen)
-        fitted = fitted if pca is None else pca.transform(fitted).astype(np.float32)
-        assign = CLUSTERERS[params.method].fit(fitted, params, rng, chosen)
+    rows = np.concatenate([part[1] for part in parts])[np.argsort(numbers, kind="stable")]
+    choices = [{"sample_points": int(len(sample))} for sample in samples]
+    models = [fitted_clusterer(rows[np.searchsorted(wanted, sample)], run, rng, chosen)
+              for run, rng, sample, chosen in zip(runs, generators, samples, choices)]
+    chosen = choices[0]
     with atomic_folder(folder) as staging:
-        map_tiles(assign_tile, [(embedding_folder, tile, embedding.names, pca, assign, staging)
+        map_tiles(assign_tile, [(embedding_folder, tile, embedding.names, models, staging)
                                 for tile in embedding.tiles], executor, progress)
         vote = params.regularise_k if params.regularise_k > 1 and "note" not in chosen else 0
-        tables = map_tiles(vote_tile, [(tiles_folder, tiled, tile, vote, staging, ignore)
-                                       for tile in embedding.tiles], executor, progress)
+        votes = map_tiles(vote_tile, [(tiles_folder, tiled, tile, vote, staging, ignore, len(runs))
+                                      for tile in embedding.tiles], executor, progress)
         counted = [np.unique(np.load(_labels_path(staging, tile)), return_counts=True) for tile in embedding.tiles]
         codes = np.unique(np.concatenate([codes for codes, _ in counted]))
         counts = np.zeros(len(codes), dtype=np.int64)
@@ -346,15 +354,32 @@ def cluster_tiles(tiles_folder: str | Path, embedding_folder: str | Path, folder
             np.add.at(counts, np.searchsorted(codes, tile_codes), tile_counts)
         clustered = codes >= 0
         ranks = size_ranks(codes[clustered], counts[clustered])
-        map_tiles(write_tile_labels, [(staging, tile, codes[clustered], ranks) for tile in embedding.tiles],
+        map_tiles(write_tile_labels, [(staging, tile, codes[clustered], ranks, len(runs)) for tile in embedding.tiles],
                   executor, progress)
-        scored = [table for table in tables if table is not None and table.counts.sum()]
+        scored = [table for table, _ in votes if table is not None and table.counts.sum()]
         scores = contingency_metrics(functools.reduce(Contingency.merged, scored)) if scored else None
+        pairs = {pair: functools.reduce(Contingency.merged, [tables[pair] for _, tables in votes])
+                 for pair in votes[0][1]} if votes and len(runs) > 1 else {}
+        agreement = tables_agreement({(runs[a].seed, runs[b].seed): table for (a, b), table in pairs.items()})
         result = TiledClustering(params.method, jsonable(asdict(params)), jsonable(chosen), embedding.tiles,
                                  embedding.points, int(clustered.sum()),
-                                 float(100 * counts[~clustered].sum() / max(embedding.points, 1)), jsonable(scores))
+                                 float(100 * counts[~clustered].sum() / max(embedding.points, 1)), jsonable(scores),
+                                 agreement or None)
         (staging / CLUSTERING_INDEX).write_text(json.dumps(asdict(result), indent=1))
     return result
+
+
+def fitted_clusterer(fitted: np.ndarray, params: ClusterParams, rng: np.random.Generator,
+                     chosen: dict) -> tuple[object | None, NearestReference]:
+    """The PCA (None without one) and the labelling of ``params``' clusterer fitted on the sample's
+    rows ``fitted`` (S, F) with ``rng`` (after its sample's draw), what it chose noted in ``chosen``;
+    constant features: every point in one cluster."""
+    if np.ptp(fitted, axis=0).max() == 0:
+        chosen["note"] = "constant features: every point in one cluster"
+        return None, NearestReference(fitted[:1], np.zeros(1, dtype=np.int32))
+    pca = reduction(fitted, params.reduce_dims, params.seed, chosen)
+    fitted = fitted if pca is None else pca.transform(fitted).astype(np.float32)
+    return pca, CLUSTERERS[params.method].fit(fitted, params, rng, chosen)
 
 
 def sample_rows(embedding_folder: Path, tile: int, names: tuple[str, ...],
@@ -369,49 +394,60 @@ def sample_rows(embedding_folder: Path, tile: int, names: tuple[str, ...],
     return points[chosen], table[list(names)].to_numpy(np.float32)[chosen]
 
 
-def assign_tile(embedding_folder: Path, tile: int, names: tuple[str, ...], pca, assign: NearestReference,
-                staging: Path) -> None:
-    """One tile's points labelled by the fitted clusterer (on ``pca``'s components when given),
-    saved under ``staging`` with their point numbers, in the embedding's row order."""
+def assign_tile(embedding_folder: Path, tile: int, names: tuple[str, ...],
+                models: Sequence[tuple[object | None, NearestReference]], staging: Path) -> None:
+    """One tile's points labelled by each fitted clusterer of ``models`` (its PCA, None without
+    one, and its labelling), saved under ``staging`` (``_assigned_path``) with their point
+    numbers, in the embedding's row order."""
     import pandas as pd
 
     table = pd.read_parquet(embedding_folder / TiledEmbedding.file_name(tile))
     features = table[list(names)].to_numpy(np.float32)
-    features = features if pca is None else pca.transform(features).astype(np.float32)
-    np.save(staging / f"labels_{tile}.npy", assign(features))
+    for run, (pca, assign) in enumerate(models):
+        projected = features if pca is None else pca.transform(features).astype(np.float32)
+        np.save(_assigned_path(staging, tile, run), assign(projected))
     np.save(staging / f"points_{tile}.npy", table[POINT_COLUMN].to_numpy())
 
 
 def vote_tile(tiles_folder: Path, tiled: TiledFile, tile: int, k: int, staging: Path,
-              ignore: tuple[int, ...] = IGNORED_CLASSES) -> Contingency | None:
+              ignore: tuple[int, ...] = IGNORED_CLASSES,
+              runs: int = 1) -> tuple[Contingency | None, dict[tuple[int, int], Contingency]]:
     """One tile's spatial vote (``cluster.spatial_vote`` over its k nearest neighbours in tile +
-    halo, the halo's labels read from the tiles that own them; k = 0: none), its labels replaced by
-    the voted; returns its own points' (cluster, class) counts (None without a classification).
-    The counts are of the labels before the flight-wide renumbering, which no score depends on."""
+    halo, the halo's labels read from the tiles that own them; k = 0: none) for each of the
+    ``runs`` clusterers' labels, the first run's replaced by the voted; returns its own points'
+    (cluster, class) counts of the first run (None without a classification) and, for every two
+    runs (a, b), a < b, their labels' counts (``Contingency.between``). The counts are of the
+    labels before the flight-wide renumbering, which no score depends on."""
+    from itertools import combinations
+
     from scipy.spatial import cKDTree
 
     cloud, interior, numbers = read_tile(tiles_folder, tiled, tile)
-    labels = np.full(len(cloud), -1, dtype=np.int32)
-    labels[interior] = _labels_of(staging, tile, numbers[interior])
-    classes = cloud.attrs.get("classification")
-    if not k:
-        return None if classes is None else Contingency.of(labels[interior], np.asarray(classes)[interior], ignore)
     owners = tiled.grid.tile_of(cloud.xyz[:, :2])
-    for owner in np.unique(owners[~interior]):
-        held = owners == owner
-        labels[held] = _labels_of(staging, int(owner), numbers[held])
-    k = min(k, len(cloud))
-    distance, neighbours = cKDTree(cloud.xyz).query(cloud.xyz, k=k, workers=-1)
-    neighbours, distance = neighbours.reshape(len(cloud), k), distance.reshape(len(cloud), k)
-    check_neighbourhoods(cloud.xyz[interior], distance[interior, -1], tiled, tile, k)
-    voted = spatial_vote(cloud.xyz, labels, k, neighbours.astype(np.int32))[interior]
-    np.save(staging / f"voted_{tile}.npy", voted)
-    return None if classes is None else Contingency.of(voted, np.asarray(classes)[interior], ignore)
+    labels = np.full((runs, len(cloud)), -1, dtype=np.int32)
+    for run in range(runs):
+        labels[run, interior] = _labels_of(staging, tile, numbers[interior], run)
+        if k:
+            for owner in np.unique(owners[~interior]):
+                held = owners == owner
+                labels[run, held] = _labels_of(staging, int(owner), numbers[held], run)
+    if k:
+        k = min(k, len(cloud))
+        distance, neighbours = cKDTree(cloud.xyz).query(cloud.xyz, k=k, workers=-1)
+        neighbours, distance = neighbours.reshape(len(cloud), k).astype(np.int32), distance.reshape(len(cloud), k)
+        check_neighbourhoods(cloud.xyz[interior], distance[interior, -1], tiled, tile, k)
+        voted = np.stack([spatial_vote(cloud.xyz, run_labels, k, neighbours)[interior] for run_labels in labels])
+        np.save(staging / f"voted_{tile}.npy", voted[0])
+    else:
+        voted = labels[:, interior]
+    classes = cloud.attrs.get("classification")
+    table = None if classes is None else Contingency.of(voted[0], np.asarray(classes)[interior], ignore)
+    return table, {(a, b): Contingency.between(voted[a], voted[b]) for a, b in combinations(range(runs), 2)}
 
 
-def write_tile_labels(staging: Path, tile: int, codes: np.ndarray, ranks: np.ndarray) -> None:
+def write_tile_labels(staging: Path, tile: int, codes: np.ndarray, ranks: np.ndarray, runs: int = 1) -> None:
     """One tile's final labels (renumbered: ``codes`` → ``ranks``, noise −1) as Parquet with its
-    point numbers; its working files removed."""
+    point numbers; its working files (those of all ``runs``) removed."""
     import pandas as pd
 
     labels = np.load(_labels_path(staging, tile))
@@ -420,8 +456,9 @@ def write_tile_labels(staging: Path, tile: int, codes: np.ndarray, ranks: np.nda
     final[kept] = ranks[np.searchsorted(codes, labels[kept])]
     pd.DataFrame({POINT_COLUMN: np.load(staging / f"points_{tile}.npy"), CLUSTER_COLUMN: final}).to_parquet(
         staging / TiledClustering.file_name(tile), index=False)
-    for name in (f"labels_{tile}.npy", f"points_{tile}.npy", f"voted_{tile}.npy"):
-        (staging / name).unlink(missing_ok=True)
+    for path in (*(_assigned_path(staging, tile, run) for run in range(runs)),
+                 staging / f"points_{tile}.npy", staging / f"voted_{tile}.npy"):
+        path.unlink(missing_ok=True)
 
 
 def load_tiled_clustering(folder: str | Path):
@@ -433,15 +470,20 @@ def load_tiled_clustering(folder: str | Path):
     return clustering, _tiles_table(folder, clustering)
 
 
+def _assigned_path(staging: Path, tile: int, run: int = 0) -> Path:
+    """Where ``assign_tile`` saves a tile's labels by run ``run``'s clusterer (0: the product's)."""
+    return staging / (f"labels_{tile}.npy" if run == 0 else f"labels_{tile}_run_{run}.npy")
+
+
 def _labels_path(staging: Path, tile: int) -> Path:
     """A tile's labels as they stand: voted when the vote ran, else as assigned."""
     voted = staging / f"voted_{tile}.npy"
-    return voted if voted.is_file() else staging / f"labels_{tile}.npy"
+    return voted if voted.is_file() else _assigned_path(staging, tile)
 
 
-def _labels_of(staging: Path, tile: int, numbers: np.ndarray) -> np.ndarray:
-    """The labels ``assign_tile`` saved for tile ``tile``, of the points numbered ``numbers``."""
-    points, labels = np.load(staging / f"points_{tile}.npy"), np.load(staging / f"labels_{tile}.npy")
+def _labels_of(staging: Path, tile: int, numbers: np.ndarray, run: int = 0) -> np.ndarray:
+    """The labels ``assign_tile`` saved for tile ``tile`` by run ``run``, of the points numbered ``numbers``."""
+    points, labels = np.load(staging / f"points_{tile}.npy"), np.load(_assigned_path(staging, tile, run))
     order = np.argsort(points)
     return labels[order[np.searchsorted(points, numbers, sorter=order)]]
 

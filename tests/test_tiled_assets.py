@@ -12,6 +12,7 @@ import laspy
 import numpy as np
 import pandas as pd
 import pytest
+from sklearn.metrics import adjusted_rand_score
 
 from gaussianfusion_assets.assets.common import TILED_CHAIN, assets_not_made
 from gaussianfusion_assets.engine import materialize_flights
@@ -115,10 +116,15 @@ def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_
     costs = pd.read_csv(products / "tiled_clustering_metrics" / "timing.csv")
     assert table[["encoder", "clusterer"]].values.tolist() == [["geometric", "kmeans"]] == \
         costs[["encoder", "clusterer"]].values.tolist()
-    expected = internal_metrics(features, labels[CLUSTER_COLUMN].to_numpy(), params.silhouette_sample, params.seed)
-    for key, value in expected.items():
+    internal = internal_metrics(features, labels[CLUSTER_COLUMN].to_numpy(), params.silhouette_sample, params.seed)
+    for key, value in internal.items():
         assert table[key][0] == pytest.approx(value, rel=1e-3), key
     assert table["ari"][0] == pytest.approx(result.scores["ari"]) and table["points"][0] == len(whole)
+    # the ARI between the manifest's two seeds: scikit-learn's between the whole cloud's labelings of
+    # each, but for the near ties (a few hundredths of the points, above)
+    other = cluster(features, whole.xyz, manifest.params("clusters").for_run("kmeans", manifest.params("clusters").seeds[1]))
+    assert [column for column in table if column.startswith("ari_seed")] == ["ari_seed_42_123"]
+    assert table["ari_seed_42_123"][0] == pytest.approx(adjusted_rand_score(expected.labels, other.labels), abs=0.01)
     assert costs["clustering s"][0] > 0 and costs["embedding s"][0] > 0 and costs["training s"][0] == 0
     # the projections of the sample a whole cloud's projections draw, coloured by the tiled clustering
     views = pd.read_parquet(products / "tiled_projections_geometric" / "views.parquet")

@@ -163,6 +163,37 @@ def test_tiled_clusters_equal_the_whole_clouds_clustering_of_the_same_embedding(
                                                                               got[scored]), abs=1e-12)
 
 
+@pytest.mark.parametrize("method", ["kmeans", "hdbscan"])
+def test_a_tiled_clusterings_other_seeds_agree_with_it_as_their_own_tiled_clusterings_do(
+        tmp_path, tiles, tiled_embedding, method):
+    """Seeds 3 (the product's), 11 and 5 in one tiled clustering: its labels are those of seed 3
+    alone, byte for byte, and its ARI between every two seeds is scikit-learn's between the labels
+    of those seeds' own tiled clusterings, keyed as a whole cloud's clustering table keys it."""
+    from sklearn.metrics import adjusted_rand_score
+
+    from gaussianfusion_core.cluster import cluster_params, seed_agreement
+    from gaussianfusion_core.tiled_stages import CLUSTER_COLUMN, cluster_tiles, load_tiled_clustering
+
+    folder, _ = tiles
+    labels = {}
+    for seed in (3, 11, 5):
+        cluster_tiles(folder, tiled_embedding, tmp_path / f"seed_{seed}", cluster_params(method, sample_size=3000,
+                                                                                          seed=seed))
+        labels[seed] = load_tiled_clustering(tmp_path / f"seed_{seed}")[1][CLUSTER_COLUMN].to_numpy()
+    together = cluster_tiles(folder, tiled_embedding, tmp_path / "together",
+                             cluster_params(method, sample_size=3000, seed=3), other_seeds=(11, 5, 3))
+    for name in (path.name for path in (tmp_path / "seed_3").glob("clusters_*.parquet")):
+        assert (tmp_path / "together" / name).read_bytes() == (tmp_path / "seed_3" / name).read_bytes(), name
+    assert sorted(path.name for path in (tmp_path / "together").iterdir()) == \
+        sorted(path.name for path in (tmp_path / "seed_3").iterdir())
+    assert list(together.seed_agreement) == list(seed_agreement(labels)) == \
+        ["ari_seed_3_5", "ari_seed_3_11", "ari_seed_5_11"]
+    for name, (first, second) in zip(together.seed_agreement, [(3, 5), (3, 11), (5, 11)]):
+        assert together.seed_agreement[name] == pytest.approx(adjusted_rand_score(labels[first], labels[second]),
+                                                              abs=1e-12)
+    assert load_tiled_clustering(tmp_path / "seed_3")[0].seed_agreement is None
+
+
 def cKDTree_neighbours(xyz: np.ndarray, k: int) -> np.ndarray:
     from scipy.spatial import cKDTree
 

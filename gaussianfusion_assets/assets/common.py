@@ -75,7 +75,8 @@ TILED_FROM_IMAGES = ("tiled_renders", "tiled_splats_optimised", "tiled_render_me
 #: (tiled_clustering_metrics, tiled_projections_*: 1), their embeddings' and clusterings' run measures
 #: kept (tiled_embeddings_* 2, tiled_clusters_* 3), a seeded sample of the fused and labelled tiles kept
 #: for the report's 3D view (fused_tiles 3, labelled_tiles 2, report 3); the combinations with the LiDAR
-#: fused tile by tile (fused_<combination>_tiles: 1).
+#: fused tile by tile (fused_<combination>_tiles: 1); the ARI between the [clusters] seeds of a tiled
+#: clustering (tiled_clusters_* 4, tiled_clustering_metrics 2).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
@@ -84,9 +85,9 @@ CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances"
                  "clustering_metrics": "5", **{f"projections_{encoder}": "5" for encoder in ENCODERS},
                  "splats": "2", "renders": "4", "splats_optimised": "5", "render_metrics": "3", "report": "3",
                  **{asset: "1" for asset in TILED_CHAIN}, "lidar_tiles": "2", "aligned_cloud_tiles": "2",
-                 "fused_tiles": "3", "labelled_tiles": "2", "tiled_renders": "2",
+                 "fused_tiles": "3", "labelled_tiles": "2", "tiled_renders": "2", "tiled_clustering_metrics": "2",
                  **{f"tiled_embeddings_{encoder}": "2" for encoder in ENCODERS},
-                 **{f"tiled_clusters_{encoder}_{method}": "3" for encoder in ENCODERS for method in CLUSTERERS}}
+                 **{f"tiled_clusters_{encoder}_{method}": "4" for encoder in ENCODERS for method in CLUSTERERS}}
 #: The tiled group's encoders: the descriptors, then the learned encoders (trained on the tiled fused cloud).
 TILED_ENCODERS = tuple(ENCODERS)
 #: The metadata key of what a user should know about a product that is not an error (one line each):

@@ -584,8 +584,9 @@ def tiled_clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
         description=f"{CLUSTERERS[method].summary}, over tiled_embeddings_{encoder} ([clusters], its first seed): "
                     "fitted once on the flight's seeded sample, every tile labelled and spatially voted on its own "
                     "with its halo's labels, numbered by the flight's cluster sizes: clusters_<tile>.parquet "
-                    "(point, cluster; −1 noise), clustering.json (what was chosen, and the scores against the "
-                    "LiDAR's classes from counts added over the tiles), timing.json (the clustering's row of "
+                    "(point, cluster; −1 noise), clustering.json (what was chosen, the scores against the "
+                    "LiDAR's classes and the ARI between the [clusters] seeds, each fitted and run over every "
+                    "tile in the same passes, from counts added over the tiles), timing.json (the clustering's row of "
                     "tiled_clustering_metrics' timing) and plan_view.png (a seeded sample).",
     )
     def tiled_clusters(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
@@ -595,7 +596,8 @@ def tiled_clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
             params = step.manifest.params("clusters")
             with measured() as cost:
                 clustering = cluster_tiles(lidar_tiles, embedding, step.made, params.for_run(method, params.seeds[0]),
-                                           step.executor, log_progress(context, name), tuple(params.ignore_classes))
+                                           step.executor, log_progress(context, name), tuple(params.ignore_classes),
+                                           other_seeds=params.seeds[1:])
             costs = cost_row(encoder, method, clustering.points, cost["seconds"], cost["peak_ram_mb"],
                              json.loads((embedding / TIMING_FILE).read_text()))
             (step.made / TIMING_FILE).write_text(json.dumps(costs))
@@ -603,7 +605,8 @@ def tiled_clusters_asset(encoder: str, method: str) -> dg.AssetsDefinition:
         figure = sample_plan_view(step, shown, f"tiled {encoder} + {method}", ["cluster", "classification"])
         report(context, mlflow, step.manifest, "clusters", step.started, metric_names({
                    "points": clustering.points, "clusters": clustering.clusters, "noise %": clustering.noise_percent,
-                   **{f"chosen.{key}": value for key, value in clustering.chosen.items()}, **(clustering.scores or {})}),
+                   **{f"chosen.{key}": value for key, value in clustering.chosen.items()}, **(clustering.scores or {}),
+                   **(clustering.seed_agreement or {})}),
                artifacts={f"{name}_plan_view.png": figure}, extra_params={"encoder": encoder, "clusterer": method})
         return ProductFolder(step.made)
 
