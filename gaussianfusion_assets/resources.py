@@ -78,6 +78,7 @@ class TileWorkers(dg.ConfigurableResource):
                                                        dashboard_address=None, host="127.0.0.1"))
             client = stack.enter_context(Client(cluster))
         check_workers(client, self.scheduler_address or "the LocalCluster", self.worker_timeout)
+        client.register_plugin(code_check_plugin(), name=CODE_CHECK_PLUGIN)
         if stack is self._run:
             self._client = client
         return client
@@ -87,7 +88,8 @@ def check_workers(client, where: str, timeout: float) -> None:
     """Refuse, in one line, tile workers that would not run this process's tile functions: none
     joining within ``timeout`` s, or one that cannot import ``gaussianfusion_core`` or holds other
     sources of it (``tiles.code_digest``). Such a worker drops its connection on the first tile it
-    cannot unpickle, and the step would wait for ever. Workers that join later are not checked."""
+    cannot unpickle, and the step would wait for ever. Workers that join later are closed by
+    ``code_check_plugin`` when they hold other sources."""
     from gaussianfusion_core.errors import GaussianFusionError
     from gaussianfusion_core.tiles import code_digest
 
@@ -105,6 +107,41 @@ def check_workers(client, where: str, timeout: float) -> None:
         raise GaussianFusionError(f"{where}: {len(stale)} of {len(found)} tile workers ({', '.join(stale)}) hold other "
                                   "gaussianfusion_core sources than this process; install the same version on every "
                                   "worker")
+
+
+#: The name the scheduler keeps ``code_check_plugin`` under (registered again, it replaces itself).
+CODE_CHECK_PLUGIN = "gaussianfusion-tile-code"
+
+
+def code_check_plugin():
+    """A Dask ``WorkerPlugin`` that closes each worker, present or joining later, whose
+    ``gaussianfusion_core`` is not this process's (``tiles.code_digest`` differs, or the import
+    fails), before it takes a task: a worker runs its plugins' set-up before it reads the
+    scheduler's messages. Its class is made here so that it travels by value: a worker that cannot
+    import this project still unpickles and runs it."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    from gaussianfusion_core.tiles import code_digest
+
+    class TileCodeCheck(WorkerPlugin):
+        def __init__(self, expected: str) -> None:
+            self.expected = expected
+
+        def setup(self, worker) -> None:
+            import logging
+
+            try:
+                from gaussianfusion_core.tiles import code_digest as worker_digest
+                found = worker_digest()
+            except Exception as error:   # this worker cannot import the tile functions
+                found = f"none ({error!r})"
+            if found != self.expected:
+                logging.getLogger("distributed.worker").error(
+                    "gaussianfusion: this worker's gaussianfusion_core (%s) is not the driver's (%s): closing it",
+                    found, self.expected)
+                worker.loop.add_callback(worker.close, reason="gaussianfusion_core sources differ from the driver's")
+
+    return TileCodeCheck(code_digest())
 
 
 class MlflowTracker(dg.ConfigurableResource):

@@ -90,14 +90,20 @@ class DaskServers:
         dask = [sys.executable, "-m", "dask"]
         self.processes = [self._start(dask + ["scheduler", "--host", "127.0.0.1", "--port", str(self.port),
                                               "--no-dashboard"], "scheduler")]
-        self.processes += [self._start(dask + ["worker", self.address, "--nthreads", "1", "--no-nanny",
-                                               "--no-dashboard", "--host", "127.0.0.1",
-                                               "--local-directory", str(self.folder)], f"worker-{i}", worker_env)
-                           for i in range(workers)]
+        for i in range(workers):
+            self.add_worker(f"worker-{i}", worker_env)
         from distributed import Client
 
         with Client(self.address, timeout=timeout) as client:
             client.wait_for_workers(workers, timeout=timeout)
+
+    def add_worker(self, name: str, env: dict[str, str] | None = None) -> subprocess.Popen:
+        """One more ``dask worker`` process (its log ``<name>.log`` in ``folder``), stopped with the
+        others, not waited for."""
+        process = self._start([sys.executable, "-m", "dask", "worker", self.address, "--nthreads", "1", "--no-nanny",
+                               "--no-dashboard", "--host", "127.0.0.1", "--local-directory", str(self.folder)], name, env)
+        self.processes.append(process)
+        return process
 
     def _start(self, command: list[str], name: str, env: dict[str, str] | None = None) -> subprocess.Popen:
         process = subprocess.Popen(command, stdout=(self.folder / f"{name}.log").open("w"), stderr=subprocess.STDOUT,

@@ -127,24 +127,30 @@ def test_tiles_whose_worker_is_killed_mid_run_are_run_on_the_other_worker(dask_s
         assert here.attrs[name].tobytes() == on_dask.attrs[name].tobytes(), name
 
 
-@pytest.mark.parametrize("copy", ["changed", "broken"])
-def test_tile_workers_that_would_not_run_these_tile_functions_are_refused_in_one_line(tmp_path, copy):
-    """A worker whose ``gaussianfusion_core`` is not this process's (first on its PYTHONPATH: a copy
-    with one comment added, or one whose import fails) drops its scheduler connection on the first
-    tile it cannot unpickle, and the step would wait for ever: ``TileWorkers`` refuses it before
-    any tile, in one line, and the worker is still there."""
+def other_sources(folder, copy: str) -> dict[str, str]:
+    """The environment of a worker whose ``gaussianfusion_core`` is not this process's: a copy in
+    ``folder``, first on its PYTHONPATH, with one comment added (``changed``) or whose import fails
+    (``broken``)."""
     import shutil
 
-    from gaussianfusion_assets.resources import TileWorkers
-    from gaussianfusion_core.errors import GaussianFusionError
-
-    package = tmp_path / "gaussianfusion_core"
+    package = folder / "gaussianfusion_core"
     shutil.copytree(REPO / "gaussianfusion_core", package, ignore=shutil.ignore_patterns("__pycache__"))
     if copy == "changed":
         (package / "tiles.py").write_text((package / "tiles.py").read_text() + "\n# another version\n")
     else:
         (package / "__init__.py").write_text("raise ImportError('not this version')\n")
-    servers = DaskServers(workers=1, worker_env={"PYTHONPATH": str(tmp_path)})
+    return {"PYTHONPATH": str(folder)}
+
+
+@pytest.mark.parametrize("copy", ["changed", "broken"])
+def test_tile_workers_that_would_not_run_these_tile_functions_are_refused_in_one_line(tmp_path, copy):
+    """A worker whose ``gaussianfusion_core`` is not this process's (``other_sources``) drops its
+    scheduler connection on the first tile it cannot unpickle, and the step would wait for ever:
+    ``TileWorkers`` refuses it before any tile, in one line, and the worker is still there."""
+    from gaussianfusion_assets.resources import TileWorkers
+    from gaussianfusion_core.errors import GaussianFusionError
+
+    servers = DaskServers(workers=1, worker_env=other_sources(tmp_path, copy))
     try:
         refused = "hold other gaussianfusion_core sources" if copy == "changed" else \
             r"a tile worker cannot run gaussianfusion's tile functions \(ImportError\('not this version'\)\)"
@@ -154,3 +160,28 @@ def test_tile_workers_that_would_not_run_these_tile_functions_are_refused_in_one
         assert "\n" not in str(error.value) and len(servers.worker_pids()) == 1
     finally:
         servers.stop()
+
+
+def test_tile_workers_joining_after_the_check_with_other_sources_are_closed_and_the_tiles_run_on_the_first(tmp_path):
+    """One worker checked; then a changed and a broken copy (``other_sources``) join the scheduler
+    while the step's executor is open: each ends (its process exits) before it takes a tile, its
+    log says why, and 40 tiles run on the checked worker, each giving what it gives here (the
+    plugin runs as a worker registers, before it reads a task: ``Worker._register_with_scheduler``)."""
+    from gaussianfusion_assets.resources import TileWorkers
+    from gaussianfusion_core.tiles import code_digest, map_tiles
+
+    servers = DaskServers(workers=1)
+    try:
+        with TileWorkers(scheduler_address=servers.address, worker_timeout=30).executor() as executor:
+            joining = {copy: servers.add_worker(f"late-{copy}", other_sources(tmp_path / copy, copy))
+                       for copy in ("changed", "broken")}
+            for copy, process in joining.items():
+                assert process.wait(timeout=60) is not None, copy
+            digests = map_tiles(code_digest, [()] * 40, executor)
+        assert digests == [code_digest()] * 40
+        for copy in joining:
+            assert "is not the driver's" in (servers.folder / f"late-{copy}.log").read_text(), copy
+        assert len(servers.worker_pids()) == 1
+    finally:
+        servers.stop()
+
