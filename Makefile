@@ -76,9 +76,10 @@ system-tools:
 # The suite without the tests marked slow (under 10 minutes on 2 cores); CI also runs test-slow.
 # Both run on TEST_WORKERS worker processes (pytest-xdist): most tests keep one core busy (a
 # flight's steps run one after the other), so two of them fill a 2-core machine. Tests that share
-# a fixture costing minutes stay on one worker (tests/conftest.py: SHARED_FIXTURES).
+# a fixture costing minutes stay on one worker (tests/conftest.py: SHARED_FIXTURES). Each run ends
+# with its 25 slowest tests' times, so CI's log shows where its 40 minutes go.
 TEST_WORKERS ?= 2
-PYTEST_PARALLEL = -n $(TEST_WORKERS) --dist loadgroup
+PYTEST_PARALLEL = -n $(TEST_WORKERS) --dist loadgroup --durations=25
 
 test: install-dji kernels system-tools
 	$(BIN)/python -m pytest $(PYTEST_PARALLEL) -m "not slow"
