@@ -316,6 +316,10 @@ def spatial_neighbours(xyz: np.ndarray, k: int) -> np.ndarray:
     return cKDTree(xyz).query(xyz, k=k, workers=-1)[1].reshape(-1, k).astype(np.int32)
 
 
+#: The (point, label) counts the spatial vote holds at once (int64: 8 bytes each).
+VOTE_COUNTS = 4_000_000
+
+
 def spatial_vote(xyz: np.ndarray, labels: np.ndarray, k: int, neighbours: np.ndarray | None = None) -> np.ndarray:
     """Each point takes the most frequent label among its ``k`` nearest spatial neighbours
     (itself included; noise votes as a label of its own). ``neighbours``: those indices, when
@@ -323,11 +327,11 @@ def spatial_vote(xyz: np.ndarray, labels: np.ndarray, k: int, neighbours: np.nda
     neighbours = spatial_neighbours(xyz, k) if neighbours is None else neighbours
     codes, inverse = np.unique(labels, return_inverse=True)
     voted = np.empty(len(labels), dtype=np.int32)
-    for start in range(0, len(labels), 200_000):
-        block = neighbours[start:start + 200_000]
-        counts = np.zeros((len(block), len(codes)), dtype=np.int32)
-        rows = np.repeat(np.arange(len(block)), block.shape[1])
-        np.add.at(counts, (rows, inverse[block].ravel()), 1)
+    step = int(np.clip(VOTE_COUNTS // max(len(codes), 1), 1, 200_000))   # rows per block: its counts ≤ VOTE_COUNTS
+    for start in range(0, len(labels), step):
+        block = neighbours[start:start + step]
+        cells = np.arange(len(block))[:, None] * len(codes) + inverse[block]
+        counts = np.bincount(cells.ravel(), minlength=len(block) * len(codes)).reshape(len(block), len(codes))
         voted[start:start + len(block)] = codes[counts.argmax(axis=1)]
     return voted
 

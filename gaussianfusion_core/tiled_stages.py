@@ -423,15 +423,13 @@ def vote_tile(tiles_folder: Path, tiled: TiledFile, tile: int, k: int, staging: 
     from scipy.spatial import cKDTree
 
     cloud, interior, numbers = read_tile(tiles_folder, tiled, tile)
-    owners = tiled.grid.tile_of(cloud.xyz[:, :2])
     labels = np.full((runs, len(cloud)), -1, dtype=np.int32)
-    for run in range(runs):
-        labels[run, interior] = _labels_of(staging, tile, numbers[interior], run)
-        if k:
-            for owner in np.unique(owners[~interior]):
-                held = owners == owner
-                labels[run, held] = _labels_of(staging, int(owner), numbers[held], run)
+    labels[:, interior] = _labels_of(staging, tile, numbers[interior], runs)
     if k:
+        owners = tiled.grid.tile_of(cloud.xyz[:, :2])
+        for owner in np.unique(owners[~interior]):
+            held = owners == owner
+            labels[:, held] = _labels_of(staging, int(owner), numbers[held], runs)
         k = min(k, len(cloud))
         distance, neighbours = cKDTree(cloud.xyz).query(cloud.xyz, k=k, workers=-1)
         neighbours, distance = neighbours.reshape(len(cloud), k).astype(np.int32), distance.reshape(len(cloud), k)
@@ -481,11 +479,13 @@ def _labels_path(staging: Path, tile: int) -> Path:
     return voted if voted.is_file() else _assigned_path(staging, tile)
 
 
-def _labels_of(staging: Path, tile: int, numbers: np.ndarray, run: int = 0) -> np.ndarray:
-    """The labels ``assign_tile`` saved for tile ``tile`` by run ``run``, of the points numbered ``numbers``."""
-    points, labels = np.load(staging / f"points_{tile}.npy"), np.load(_assigned_path(staging, tile, run))
+def _labels_of(staging: Path, tile: int, numbers: np.ndarray, runs: int = 1) -> np.ndarray:
+    """The labels ``assign_tile`` saved for tile ``tile`` by each of the first ``runs`` runs, of the
+    points numbered ``numbers``: (runs, n)."""
+    points = np.load(staging / f"points_{tile}.npy")
     order = np.argsort(points)
-    return labels[order[np.searchsorted(points, numbers, sorter=order)]]
+    rows = order[np.searchsorted(points, numbers, sorter=order)]
+    return np.stack([np.load(_assigned_path(staging, tile, run))[rows] for run in range(runs)])
 
 
 def _tiled_embedding_index(folder: Path) -> TiledEmbedding:
