@@ -538,7 +538,7 @@ def view_section(products: Path, seed: int = 0) -> Section:
         if len(labels) == len(cloud):
             clusters = (chosen.parent.name.removeprefix("clusters_"), labels.attrs["cluster"][index])
     return _view(shown, f"{len(shown):,} of {len(cloud):,} fused points", clusters, _residual_of(products, shown),
-                 _splat_centres(products, cloud.origin, seed))
+                 _splat_centres(products / "splats" / "splats.ply", cloud.origin, seed))
 
 
 #: The seeded samples of a tiled fused cloud its products keep (``sample.laz``), the richest first.
@@ -547,7 +547,10 @@ TILED_SAMPLES = ("labelled_tiles", "fused_tiles")
 
 def tiled_view_section(products: Path, seed: int = 0) -> Section:
     """The 3D view of a flight fused only in tiles: the sample its labelled or fused tiles keep,
-    coloured by the tiled clustering of best silhouette (``tiled_clustering_metrics``)."""
+    coloured by the tiled clustering of best silhouette (``tiled_clustering_metrics``), and the
+    splats of that sample that ``tiled_splats`` keeps (``SPLAT_SAMPLE``)."""
+    from gaussianfusion_core.splat.tiled import SPLAT_SAMPLE
+
     found = next((products / name for name in TILED_SAMPLES if (products / name / "sample.laz").is_file()), None)
     if found is None:
         return Section("view", "3D view", note_html("No fused cloud: nothing to draw."))
@@ -562,7 +565,8 @@ def tiled_view_section(products: Path, seed: int = 0) -> Section:
         fields = [f"cluster_{best['encoder']}_{best['clusterer']}", *fields]
     field = next((name for name in fields if name in shown.attrs), None)
     clusters = (field.removeprefix("cluster_"), shown.attrs[field]) if field else None
-    return _view(shown, f"{len(shown):,} of {total:,} fused points (a seeded sample of {found.name})", clusters)
+    return _view(shown, f"{len(shown):,} of {total:,} fused points (a seeded sample of {found.name})", clusters,
+                 splats=_splat_centres(products / "tiled_splats" / SPLAT_SAMPLE, shown.origin, seed))
 
 
 def _view(shown: PointCloud, caption: str, clusters: tuple[str, np.ndarray] | None,
@@ -621,8 +625,9 @@ def _residual_of(products: Path, shown: PointCloud) -> np.ndarray | None:
     return values
 
 
-def _splat_centres(products: Path, origin: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray] | None:
-    path = products / "splats" / "splats.ply"
+def _splat_centres(path: Path, origin: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """A seeded ``VIEW_SPLATS`` of the splats in ``path`` (a 3DGS PLY): their centres in the frame
+    about ``origin`` and their colours (NaN where a splat's colour is unknown); None without them."""
     if not path.is_file():
         return None
     from gaussianfusion_core.splat.ply import read_splats_ply

@@ -600,8 +600,13 @@ def tiled_sample(tiles_folder: str | Path, points: int, seed: int = 0, labels_fo
     given a tiled clustering's folder (``cluster_tiles``), each one's ``cluster``: a plan view of a
     flight that does not fit in memory. Each tile gives its own points of the sample."""
     tiled = load_tiled(Path(tiles_folder))
-    chosen = np.sort(np.random.default_rng(seed).choice(tiled.points, min(points, tiled.points), replace=False))
-    return tiled_points(tiles_folder, chosen, labels_folder, executor)
+    return tiled_points(tiles_folder, sample_numbers(tiled.points, points, seed), labels_folder, executor)
+
+
+def sample_numbers(total: int, points: int, seed: int = 0) -> np.ndarray:
+    """The sorted numbers of ``tiled_sample``'s seeded ``points`` of a file of ``total`` points
+    (NumPy's seeded choice without replacement), the same for every product of one file."""
+    return np.sort(np.random.default_rng(seed).choice(total, min(points, total), replace=False))
 
 
 def tiled_points(tiles_folder: str | Path, chosen: np.ndarray, labels_folder: str | Path | None = None,

@@ -25,6 +25,7 @@ from gaussianfusion_core.io.las_tiles import load_tiled
 from gaussianfusion_core.integrate import COMBINATIONS, MODALITY_BITS, fuse
 from gaussianfusion_core.project import projection_sample
 from gaussianfusion_core.report import tiled_section, view_section
+from gaussianfusion_core.splat.files import read_splats
 from gaussianfusion_core.tiled_stages import (
     CLUSTER_COLUMN,
     FUSION_VPC,
@@ -141,6 +142,11 @@ def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_
     view, tiled_page = view_section(products), tiled_section(products)
     assert "60,000 of 60,653 fused points (a seeded sample of labelled_tiles)" in view.body
     assert "cluster (geometric_kmeans)" in view.body and "ASPRS class" in view.body
+    # and the splats of that sample, which tiled_splats keeps: one per sampled point, centred on it
+    splat_sample = read_splats(products / "tiled_splats" / "sample.ply")
+    fused_sample = read_cloud(products / "fused_tiles" / "sample.laz")
+    np.testing.assert_allclose(splat_sample.centres + splat_sample.origin, fused_sample.absolute_xyz, rtol=0, atol=1e-3)
+    assert "splats (centres, splat colour)" in view.body
     assert "the clusterings in tiles" in tiled_page.body
     assert "UMAP and t-SNE of the 1 tiled embeddings" in tiled_page.body
 

@@ -76,16 +76,18 @@ TILED_FROM_IMAGES = ("tiled_renders", "tiled_splats_optimised", "tiled_render_me
 #: kept (tiled_embeddings_* 2, tiled_clusters_* 3), a seeded sample of the fused and labelled tiles kept
 #: for the report's 3D view (fused_tiles 3, labelled_tiles 2, report 3); the combinations with the LiDAR
 #: fused tile by tile (fused_<combination>_tiles: 1); the ARI between the [clusters] seeds of a tiled
-#: clustering (tiled_clusters_* 4, tiled_clustering_metrics 2).
+#: clustering (tiled_clusters_* 4, tiled_clustering_metrics 2); the splats of the fused tiles' sample
+#: kept for the report's 3D view (tiled_splats 2, report 4).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
                  **{f"embeddings_{encoder}": "6" if encoder in LEARNED else "3" for encoder in ENCODERS},
                  **{f"clusters_{encoder}_{method}": "7" for encoder in ENCODERS for method in CLUSTERERS},
                  "clustering_metrics": "5", **{f"projections_{encoder}": "5" for encoder in ENCODERS},
-                 "splats": "2", "renders": "4", "splats_optimised": "5", "render_metrics": "3", "report": "3",
+                 "splats": "2", "renders": "4", "splats_optimised": "5", "render_metrics": "3", "report": "4",
                  **{asset: "1" for asset in TILED_CHAIN}, "lidar_tiles": "2", "aligned_cloud_tiles": "2",
                  "fused_tiles": "3", "labelled_tiles": "2", "tiled_renders": "2", "tiled_clustering_metrics": "2",
+                 "tiled_splats": "2",
                  **{f"tiled_embeddings_{encoder}": "2" for encoder in ENCODERS},
                  **{f"tiled_clusters_{encoder}_{method}": "4" for encoder in ENCODERS for method in CLUSTERERS}}
 #: The tiled group's encoders: the descriptors, then the learned encoders (trained on the tiled fused cloud).

@@ -61,7 +61,8 @@ from gaussianfusion_core.io import tile_cloud
 from gaussianfusion_core.io.las_tiles import load_tiled
 from gaussianfusion_core.integrate import COMBINATION_LABELS, COMBINATIONS, raster_sources
 from gaussianfusion_core.splat.orthomosaic import orthomosaic_preview, render_orthomosaic
-from gaussianfusion_core.splat.tiled import splat_tiles, splats_frame
+from gaussianfusion_core.splat.files import write_splats
+from gaussianfusion_core.splat.tiled import SPLAT_SAMPLE, sampled_splats, splat_tiles, splats_frame
 from gaussianfusion_core.splat.tiled_optimise import PosedImages, optimise_tiles, tiled_held_out_scores
 from gaussianfusion_core.splat.tiled_views import reconstruction_models, reconstruction_views, render_views, views_sheet
 from gaussianfusion_core.tiled_change import change_tiles
@@ -75,6 +76,7 @@ from gaussianfusion_core.tiled_stages import (
     fuse_tiles,
     label_tiles,
     prepare_tiles,
+    sample_numbers,
     tiled_sample,
 )
 
@@ -322,7 +324,8 @@ FUSED_COMBINATION_TILES = [fused_combination_tiles_asset(combination) for combin
     description="One Gaussian splat per point of fused_tiles, as the splats asset makes them from fused_cloud "
                 "([splats]: PCA covariance of k neighbours found on the LiDAR tile + halo, opacity from density "
                 "over the flight's 95th percentile × confidence, the colour map's span over the flight), tile by "
-                "tile: splats_<tile>.ply (3DGS layout, origin and CRS kept), tiles.json and splats.json.",
+                "tile: splats_<tile>.ply (3DGS layout, origin and CRS kept), tiles.json, splats.json and sample.ply "
+                "(the splats of fused_tiles' seeded sample of points: what the report's 3D view draws).",
 )
 def tiled_splats(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                  tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path,
@@ -330,6 +333,8 @@ def tiled_splats(context: dg.AssetExecutionContext, flights: FlightsResource, ml
     with tiled_step(context, flights, io_manager, tiles) as step:
         made = splat_tiles(lidar_tiles, fused_tiles, step.made, step.manifest.params("splats"), step.executor,
                            log_progress(context, "tiled_splats"))
+        write_splats(sampled_splats(step.made, sample_numbers(made.splats, MAX_PLOTTED_POINTS), step.executor),
+                     step.made / SPLAT_SAMPLE)
     report(context, mlflow, step.manifest, "splats", step.started,
            {"splats": made.splats, "tiles": len(made.tiles), "density_reference": made.density_reference},
            extra_metadata={"colour": made.colour})

@@ -2,7 +2,8 @@
 fused cloud (``tiled_stages.fuse_tiles``), each tile's splats made on their own and written as one
 3DGS PLY per tile with an index (``splat_tiles``); and the readers the tiled renders share: a
 tile's splats (``tile_splats``, cached) and their frame (``splats_frame``), each tile's box of centres and largest scale
-(``splat_boxes``) and splats of several tiles joined in their points' order (``joined_splats``).
+(``splat_boxes``), splats of several tiles joined in their points' order (``joined_splats``) and
+those of a sample of point numbers (``sampled_splats``).
 
 A splat's covariance and density come from its k nearest LiDAR points, found on the LiDAR tile +
 halo (``features.local_gaussians`` at the tile's own points, in the flight's float32 frame about
@@ -39,6 +40,9 @@ from gaussianfusion_core.tiles import map_tiles, stored_percentiles
 #: The record of a tiled splat product, in its folder, and the folder its first pass stores each
 #: tile's densities and colour values in while it is made (``tiles.stored_percentiles`` reads them).
 SPLATS_INDEX, MEASURES = "splats.json", ".measures"
+#: The splats of a seeded sample of a tiled splat product's points, kept in its folder
+#: (``sampled_splats`` of ``tiled_stages.sample_numbers``): the report's 3D view draws them.
+SPLAT_SAMPLE = "sample.ply"
 
 
 @dataclass(frozen=True)
@@ -152,6 +156,27 @@ def _splat_tile(lidar_tiles: Path, lidar: TiledFile, fused_folder: Path, fused: 
     name = TiledSplats.file_name(tile)
     write_splats(splats_from_cloud(points.cloud, params, local=local, span=span), staging / name)
     np.save(staging / TileFile(tile, name, 0, 0).numbers_path, points.numbers)
+
+
+def sampled_splats(folder: str | Path, chosen: np.ndarray, executor: Executor | None = None):
+    """The splats of a tiled splat product (``splat_tiles``' ``folder``) whose point numbers are
+    ``chosen`` (sorted, non-empty), in that order, one origin: what shows a flight's splats without
+    reading them all (the report's 3D view of a flight fused only in tiles)."""
+    index = load_tiled(folder)
+    parts = [part for part in map_tiles(_sampled_tile, [(str(folder), index, entry.tile, chosen)
+                                                        for entry in index.tiles if entry.interior], executor)
+             if len(part[1])]
+    if not parts:
+        raise InputError(Path(folder) / INDEX_NAME, "no splat of the sampled points")
+    return joined_splats([splats for splats, _ in parts], np.concatenate([numbers for _, numbers in parts]))
+
+
+def _sampled_tile(folder: str, index: TiledFile, tile: int, chosen: np.ndarray):
+    from gaussianfusion_core.tiled_stages import in_sorted
+
+    splats, numbers = tile_splats(folder, index, tile, tile_stamp(folder, index, tile))
+    kept = in_sorted(numbers, chosen)
+    return splats.select(np.flatnonzero(kept)), numbers[kept]
 
 
 def joined_splats(parts: list, numbers: np.ndarray):
