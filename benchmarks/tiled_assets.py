@@ -14,7 +14,8 @@ Each way runs in a fresh process, into fresh stores, ``materialize_flights(…, 
   on a ``dask scheduler`` with 2 single-threaded ``dask worker`` processes, all started by this
   script on 127.0.0.1 as the tests start them (``tests/servers.py``) and stopped after.
 
-Per asset: its body's seconds (the asset's ``seconds``), points/s and its step's peak RSS; per way:
+Per asset: its body's seconds (the asset's ``seconds``), points/s (empty for a table, which records no
+points) and its step's peak RSS; per way:
 the materialize's wall time, what it adds to the bodies (wall − Σ bodies, and per asset), the peak
 RSS of the materializing process and of the largest tile worker (embedded: the LocalClusters'
 processes, ``RUSAGE_CHILDREN``; servers: each ``dask worker``, asked through the scheduler).
@@ -93,7 +94,7 @@ def run_way(way: str, flights_root: Path, stores: Path) -> dict:
                     dg.AssetRecordsFilter(dg.AssetKey(outcome.asset), asset_partitions=[FLIGHT]), limit=1).records[0]
                 metadata = record.asset_materialization.metadata
                 assets[outcome.asset] = {"seconds": metadata["seconds"].value, "peak_ram_mb": metadata["peak_ram_mb"].value,
-                                         "points": metadata["points"].value}
+                                         "points": metadata["points"].value if "points" in metadata else None}
         if way == "servers":
             from distributed import Client
 
@@ -144,7 +145,8 @@ def main() -> None:
         row = [name]
         for way in WAYS:
             asset = results[way]["assets"][name]
-            row += [f"{asset['seconds']:.1f}", f"{asset['points'] / asset['seconds']:,.0f}", f"{asset['peak_ram_mb']:.0f}"]
+            rate = "" if asset["points"] is None else f"{asset['points'] / asset['seconds']:,.0f}"   # a table: no points
+            row += [f"{asset['seconds']:.1f}", rate, f"{asset['peak_ram_mb']:.0f}"]
         rows.append(row)
     for way in WAYS:
         bodies = sum(asset["seconds"] for asset in results[way]["assets"].values())
