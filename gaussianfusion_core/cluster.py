@@ -428,9 +428,9 @@ class Contingency:
         (``clusters``), ``second`` the columns (``classes``), as two seeds' clusterings are compared."""
         first_codes, first_index = np.unique(first, return_inverse=True)
         second_codes, second_index = np.unique(second, return_inverse=True)
-        counts = np.zeros((len(first_codes), len(second_codes)), dtype=np.int64)
-        np.add.at(counts, (first_index, second_index), 1)
-        return cls(first_codes, second_codes, counts)
+        shape = (len(first_codes), len(second_codes))
+        counts = np.bincount(np.ravel(first_index) * shape[1] + np.ravel(second_index), minlength=shape[0] * shape[1])
+        return cls(first_codes, second_codes, counts.reshape(shape).astype(np.int64))
 
     def merged(self, other: "Contingency") -> "Contingency":
         clusters, classes = np.union1d(self.clusters, other.clusters), np.union1d(self.classes, other.classes)
