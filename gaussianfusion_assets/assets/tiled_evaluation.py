@@ -46,9 +46,9 @@ METRICS_FILE, TIMING_TABLE = "clustering_metrics.csv", "timing.csv"
     description="clustering_metrics over the tiled clusterings, one row per encoder × clusterer the flight made, "
                 "scored tile by tile: clustering_metrics.csv (points, clusters, noise %, silhouette on the same "
                 "seeded sample as a whole cloud's, Davies–Bouldin and Calinski–Harabasz from per-cluster sums "
-                "over the tiles, ARI, NMI, OA and mIoU from counts over the tiles; no ARI between seeds: a tiled "
-                "clustering runs its first seed) and timing.csv (seconds, peak RAM MB, points/s, per-stage "
-                "seconds). Not made without a tiled clustering.",
+                "over the tiles, ARI, NMI, OA and mIoU from counts over the tiles, the ARI between every two "
+                "[clusters] seeds from their labels' counts over the tiles) and timing.csv (seconds, peak RAM MB, "
+                "points/s, per-stage seconds). Not made without a tiled clustering.",
 )
 def tiled_clustering_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                              tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager],
