@@ -358,9 +358,8 @@ def cluster_tiles(tiles_folder: str | Path, embedding_folder: str | Path, folder
                   executor, progress)
         scored = [table for table, _ in votes if table is not None and table.counts.sum()]
         scores = contingency_metrics(functools.reduce(Contingency.merged, scored)) if scored else None
-        pairs = {pair: functools.reduce(Contingency.merged, [tables[pair] for _, tables in votes])
-                 for pair in votes[0][1]} if votes and len(runs) > 1 else {}
-        agreement = tables_agreement({(runs[a].seed, runs[b].seed): table for (a, b), table in pairs.items()})
+        agreement = tables_agreement({(runs[a].seed, runs[b].seed): functools.reduce(
+            Contingency.merged, [tables[(a, b)] for _, tables in votes]) for a, b in (votes[0][1] if votes else ())})
         result = TiledClustering(params.method, jsonable(asdict(params)), jsonable(chosen), embedding.tiles,
                                  embedding.points, int(clustered.sum()),
                                  float(100 * counts[~clustered].sum() / max(embedding.points, 1)), jsonable(scores),
