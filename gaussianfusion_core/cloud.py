@@ -143,14 +143,25 @@ class PointCloud:
         """Apply a 4 × 4 rigid/affine transform given in absolute coordinates of the CRS.
 
         x' = R x + t becomes, relative to the origin o, x_rel' = R x_rel + (R o + t − o), so the
-        large origin never multiplies into the per-point offsets.
+        large origin never multiplies into the per-point offsets. Normals (``normal_x``, ``_y``,
+        ``_z``) turn with the surface: by the inverse transpose of R, made unit again (R itself
+        for a rotation), in their own dtype.
         """
         matrix = np.asarray(matrix, dtype=np.float64)
         if matrix.shape != (4, 4):
             raise InputError(None, f"a transform must be 4 × 4, got {matrix.shape}")
         rotation, translation = matrix[:3, :3], matrix[:3, 3]
         shift = rotation @ self.origin + translation - self.origin
-        return replace(self, xyz=self.xyz @ rotation.T + shift)
+        moved = replace(self, xyz=self.xyz @ rotation.T + shift)
+        names = tuple(f"normal_{axis}" for axis in "xyz")
+        if not all(name in self.attrs for name in names):
+            return moved
+        normals = np.column_stack([np.asarray(self.attrs[name], dtype=np.float64) for name in names])
+        turned = normals @ np.linalg.inv(rotation)
+        length = np.linalg.norm(turned, axis=1, keepdims=True)
+        turned = np.divide(turned, length, out=np.full_like(turned, np.nan), where=length > 0)
+        return moved.with_attrs(**{name: turned[:, axis].astype(np.asarray(self.attrs[name]).dtype)
+                                   for axis, name in enumerate(names)})
 
     def to_crs(self, crs: str) -> "PointCloud":
         """Reproject into ``crs`` (any pyproj-readable definition) with pyproj; Z is kept as is."""

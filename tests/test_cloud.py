@@ -28,6 +28,29 @@ def test_transform_relative_to_origin_matches_absolute_transform(tile):
     np.testing.assert_allclose(moved.absolute_xyz, expected, rtol=0, atol=1e-6)
 
 
+def test_a_moved_clouds_normals_are_the_pca_normals_of_the_moved_points(tile):
+    """A rotation (37° about z, 10° about x) and the same scaled by 2: each moved normal is, up
+    to its sign, the PCA normal found again on the moved points (``prep.local_shape``, k = 20),
+    and unit."""
+    from gaussianfusion_core.prep import local_shape
+
+    part = tile.select(np.arange(3000))
+    normals = local_shape(part, 20).normals.astype(np.float32)
+    part = part.with_attrs(normal_x=normals[:, 0], normal_y=normals[:, 1], normal_z=normals[:, 2])
+    yaw, roll = np.deg2rad(37.0), np.deg2rad(10.0)
+    about_z = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    about_x = np.array([[1, 0, 0], [0, np.cos(roll), -np.sin(roll)], [0, np.sin(roll), np.cos(roll)]])
+    for scale in (1.0, 2.0):
+        matrix = np.eye(4)
+        matrix[:3, :3], matrix[:3, 3] = scale * about_z @ about_x, [12.5, -3.25, 0.75]
+        moved = part.transform(matrix)
+        turned = np.column_stack([moved.attrs[f"normal_{axis}"] for axis in "xyz"]).astype(np.float64)
+        again = local_shape(moved, 20).normals
+        assert moved.attrs["normal_x"].dtype == np.float32
+        np.testing.assert_allclose(np.linalg.norm(turned, axis=1), 1.0, atol=1e-6)
+        np.testing.assert_allclose(np.abs((turned * again).sum(axis=1)), 1.0, atol=1e-4)
+
+
 def test_select_subsample_and_concat_keep_attributes(tile):
     first, second = tile.select(np.arange(10)), tile.select(np.arange(10, 25))
     joined = concat([first, second])
