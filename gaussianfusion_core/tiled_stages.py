@@ -99,7 +99,7 @@ from gaussianfusion_core.transfer import raster_window
 
 if TYPE_CHECKING:   # integrate's imports (registration, comparison, splats: torch) are for the fusion's tiles only
     from gaussianfusion_core.integrate import RasterSource
-    from gaussianfusion_core.tiled_transfer import PlacedCloud
+    from gaussianfusion_core.tiled_transfer import MovedReference, PlacedCloud
 
 #: The index of a tiled embedding, in its folder.
 EMBEDDING_INDEX = "embedding.json"
@@ -655,7 +655,13 @@ class TiledFusion:
     all, and the second ``clouds`` transferred (each ``modality [attribute, …]``, from
     ``tiled_transfer``) with how many points each gave values (``transferred``). Its folder is itself a tiled file (``tiles.json``: the LiDAR's grid without a halo,
     ``fused_<tile>.laz`` with the tile's own points only and ``fused_<tile>.points.npy``), with
-    ``fused.vpc`` over the tiles' files (``io.vpc``: one layer in QGIS, one dataset in PDAL)."""
+    ``fused.vpc`` over the tiles' files (``io.vpc``: one layer in QGIS, one dataset in PDAL).
+
+    A fusion whose reference is a second cloud (RGB-T: ``reference``, the LiDAR's otherwise) is
+    made on that cloud's tiles and grid, and its points moved into the LiDAR's frame by the
+    cloud's registration (``moved_by``, 4 × 4 absolute; None for the LiDAR): each tile holds the
+    moved points of that cloud's cell, so its index's grid names cells of the cloud's file frame,
+    not where the moved points lie (its ``low``, ``high`` and ``mean`` are the moved points')."""
 
     sources: tuple[str, ...]
     known: tuple[int, ...]
@@ -664,6 +670,8 @@ class TiledFusion:
     points: int
     clouds: tuple[str, ...] = ()
     transferred: tuple[int, ...] = ()
+    reference: str = "lidar"
+    moved_by: tuple[tuple[float, ...], ...] | None = None
 
     @staticmethod
     def file_name(tile: int) -> str:
@@ -676,7 +684,8 @@ FUSION_INDEX, FUSION_VPC = "fusion.json", "fused.vpc"
 
 def fuse_tiles(tiles_folder: str | Path, folder: str | Path, sources: Sequence[RasterSource],
                sampling: str = "bilinear", crs: str | None = None, executor: Executor | None = None,
-               progress: Progress | None = None, clouds: Sequence[PlacedCloud] = ()) -> TiledFusion:
+               progress: Progress | None = None, clouds: Sequence[PlacedCloud] = (),
+               moved: MovedReference | None = None) -> TiledFusion:
     """``integrate.fuse`` of the LiDAR with second ``clouds`` (``tiled_transfer.placed_clouds``)
     and raster ``sources`` (``integrate.raster_sources``) tile by tile over the tiled file in
     ``tiles_folder``: each tile's own points get the clouds' attributes (``tiled_transfer.transfer_tile``:
@@ -685,18 +694,27 @@ def fuse_tiles(tiles_folder: str | Path, folder: str | Path, sources: Sequence[R
     normals (k = ``integrate.NORMAL_K``, +Z) on tile + halo, the neighbourhoods checked against
     the halo. ``crs``: the flight's, for a file that names none. Written into ``folder`` (an
     earlier one stays until the new one is whole); a source that gives no point a value fails
-    the stage, as the whole cloud's fusion does. ``progress`` hears stage ``tiles``."""
+    the stage, as the whole cloud's fusion does. ``progress`` hears stage ``tiles``.
+
+    With ``moved`` (``tiled_transfer.moved_reference``), ``tiles_folder`` is a second cloud's
+    tiles, the reference of a fusion without the LiDAR (RGB-T): ``clouds`` are placed on its grid
+    (``placed_clouds(..., onto=)``) and their attributes moved in its file's frame; each tile's
+    points, with their halo, are then moved into the LiDAR's frame by its registration, as
+    ``align_sensor_clouds`` moves the whole cloud, before the rasters are sampled and the
+    normals found, and gain the registration's ``residual``."""
     tiles_folder, folder = Path(tiles_folder), Path(folder)
     tiled = load_tiled(tiles_folder)
     tiles = [entry.tile for entry in tiled.tiles if entry.interior]
+    reference = "lidar" if moved is None else moved.modality
     with atomic_folder(folder) as staging:
-        parts = map_tiles(fuse_tile, [(tiles_folder, tiled, tile, tuple(sources), sampling, crs, staging, tuple(clouds))
-                                      for tile in tiles], executor, progress)
+        parts = map_tiles(fuse_tile, [(tiles_folder, tiled, tile, tuple(sources), sampling, crs, staging, tuple(clouds),
+                                       moved) for tile in tiles], executor, progress)
         transferred = tuple(int(sum(part[0][cloud] for part in parts)) for cloud in range(len(clouds)))
         for cloud, count in zip(clouds, transferred):
             if not count:
-                raise InputError(load_tiled(cloud.folder).source, f"the {cloud.modality} cloud gives no LiDAR point a "
-                                                                  "value (no LiDAR point near its registered points)")
+                raise InputError(load_tiled(cloud.folder).source, f"the {cloud.modality} cloud gives no {reference} "
+                                                                  f"point a value (no {reference} point near its "
+                                                                  "registered points)")
         known = tuple(int(sum(part[1][source] for part in parts)) for source in range(len(sources)))
         for source, count in zip(sources, known):
             if not count:
@@ -705,11 +723,32 @@ def fuse_tiles(tiles_folder: str | Path, folder: str | Path, sources: Sequence[R
         own = {entry.tile: entry.interior for entry in tiled.tiles}
         index = replace(tiled, grid=replace(tiled.grid, halo=0.0), tiles=tuple(
             TileFile(tile, TiledFusion.file_name(tile), own[tile], own[tile]) for tile in tiles))
+        if moved is not None:
+            index = replace(index, **moved_extent([part[2] for part in parts], index.points))
         fusion = TiledFusion(tuple(f"{source.entry.path} [{', '.join(source.entry.bands)}]" for source in sources),
                              known, sampling, tuple(tiles), int(sum(own[tile] for tile in tiles)),
-                             tuple(f"{cloud.modality} [{', '.join(cloud.names)}]" for cloud in clouds), transferred)
+                             tuple(f"{cloud.modality} [{', '.join(cloud.names)}]" for cloud in clouds), transferred,
+                             reference, None if moved is None else moved.transform)
         index_laz_tiles(staging, index, (FUSION_INDEX, fusion), FUSION_VPC)
     return fusion
+
+
+def written_extent(path: Path, cloud: PointCloud) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (lowest x, y, z; highest; sum) of ``cloud``'s points as LAS file ``path`` holds them
+    (its header's bounds, the file's coordinate steps; the sum before them), in the cloud's frame."""
+    import laspy
+
+    with laspy.open(path) as reader:
+        low, high = reader.header.mins - cloud.origin, reader.header.maxs - cloud.origin
+    return low, high, cloud.xyz.sum(axis=0)
+
+
+def moved_extent(extents: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], points: int) -> dict:
+    """A tiled file's ``low``, ``high`` and ``mean`` from each tile's (lowest x, y, z; highest;
+    sum) of its points, in the index's frame."""
+    low, high, total = (np.stack([extent[part] for extent in extents]) for part in range(3))
+    return {"low": tuple(map(float, low.min(axis=0))), "high": tuple(map(float, high.max(axis=0))),
+            "mean": tuple(map(float, total.sum(axis=0) / points))}
 
 
 def index_laz_tiles(staging: Path, index: TiledFile, record: tuple[str, object], vpc: str) -> None:
@@ -729,12 +768,14 @@ def write_laz_tile(cloud: PointCloud, numbers: np.ndarray, staging: Path, tile: 
 
 
 def fuse_tile(tiles_folder: Path, tiled: TiledFile, tile: int, sources: tuple[RasterSource, ...], sampling: str,
-              crs: str | None, staging: Path, clouds: tuple[PlacedCloud, ...] = ()) -> tuple[list[int], list[int]]:
+              crs: str | None, staging: Path, clouds: tuple[PlacedCloud, ...] = (), moved: MovedReference | None = None):
     """One tile's own points fused (``fuse_tiles``), written as LAZ under ``staging`` with their
-    numbers; returns how many of them each cloud, and each source, gave a value."""
+    numbers; returns how many of them each cloud, and each source, gave a value, and their
+    (lowest x, y, z; highest; sum) in the tiled file's frame."""
     from scipy.spatial import cKDTree
 
     from gaussianfusion_core.integrate import MODALITY_BITS, NORMAL_K, flight_raster, merged, sampled_onto, with_crs
+    from gaussianfusion_core.thermal import tau_between
     from gaussianfusion_core.tiled_transfer import transfer_tile
 
     cloud, interior, numbers = read_tile(tiles_folder, tiled, tile)
@@ -742,14 +783,21 @@ def fuse_tile(tiles_folder: Path, tiled: TiledFile, tile: int, sources: tuple[Ra
     own = np.flatnonzero(interior)
     fused = cloud.select(own)
     confidence = np.ones(len(own), dtype=np.float32)
-    modality_mask = np.full(len(own), MODALITY_BITS["lidar"], dtype=np.uint8)
+    modality_mask = np.full(len(own), MODALITY_BITS["lidar" if moved is None else moved.modality], dtype=np.uint8)
     transferred, known = [], []
     for placed in clouds:
-        moved = transfer_tile(placed, fused, tiled, tile)
-        fused = merged(fused, moved.values, moved.confidence > 0)
-        confidence = np.minimum(confidence, moved.confidence)
-        modality_mask[moved.confidence > 0] |= MODALITY_BITS[placed.modality]
-        transferred.append(int((moved.confidence > 0).sum()))
+        given = transfer_tile(placed, fused, tiled, tile)
+        fused = merged(fused, given.values, given.confidence > 0)
+        confidence = np.minimum(confidence, given.confidence)
+        modality_mask[given.confidence > 0] |= MODALITY_BITS[placed.modality]
+        transferred.append(int((given.confidence > 0).sum()))
+    shaped = cloud
+    if moved is not None:
+        residual = moved.residuals(fused, tiled, tile)
+        shaped = cloud.transform(np.asarray(moved.transform))
+        fused = fused.transform(np.asarray(moved.transform)).with_attrs(residual=residual)
+        if moved.tau_bounds is not None:
+            fused = fused.with_attrs(tau=tau_between(fused.attrs["temperature"], moved.tau_bounds))
     for source in sources:
         frame = flight_raster(source.entry, source.crs, ((0, 0), (0, 0)))
         raster = flight_raster(source.entry, source.crs, raster_window(fused, frame))
@@ -762,11 +810,11 @@ def fuse_tile(tiles_folder: Path, tiled: TiledFile, tile: int, sources: tuple[Ra
         distance, neighbours = cKDTree(cloud.xyz).query(cloud.xyz[own], k=NORMAL_K, workers=-1)
         distance, neighbours = distance.reshape(len(own), NORMAL_K), neighbours.reshape(len(own), NORMAL_K)
         check_neighbourhoods(cloud.xyz[own], distance[:, -1], tiled, tile, NORMAL_K)
-        normals = local_shape(cloud, NORMAL_K, at=own, neighbours=neighbours).normals.astype(np.float32)
+        normals = local_shape(shaped, NORMAL_K, at=own, neighbours=neighbours).normals.astype(np.float32)
         fused = fused.with_attrs(normal_x=normals[:, 0], normal_y=normals[:, 1], normal_z=normals[:, 2])
     write_laz_tile(fused.with_attrs(confidence=confidence, source_modality=modality_mask), numbers[own], staging,
                     tile, TiledFusion.file_name(tile))
-    return transferred, known
+    return transferred, known, written_extent(staging / TiledFusion.file_name(tile), fused)
 
 
 def load_tiled_fusion(folder: str | Path) -> tuple[TiledFusion, PointCloud, np.ndarray]:

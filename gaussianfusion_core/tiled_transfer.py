@@ -24,6 +24,15 @@ neighbour distance of a seeded sample of 20,000 points — each point's neighbou
 ``TauScale.stored_bounds``); both in one pass (``measure_cloud_tiles``).
 A thermal cloud reconstructed from frames keeps the τ its frames gave it (scaled over every pixel of
 the flight's frames, as ``sensor_clouds``' is).
+
+A fusion without the LiDAR (RGB-T) keeps its reference cloud's geometry, as ``integrate.fuse``
+does (``fusion_reference``: the RGB cloud, else the thermal one), so it is made on that cloud's
+own tiles (``fusion_tiles``): the other cloud is placed on their grid by its registration and the
+inverse of the reference's (``relative_motion``; a rigid motion keeps every distance, so the
+transfer is the aligned clouds'), and each fused tile is then moved into the LiDAR's frame by the
+reference's registration (``MovedReference``), with each point's registration residual: its
+distance to the nearest LiDAR point, the LiDAR placed on the reference's grid likewise (unknown
+where that point may lie past the halo).
 """
 
 from __future__ import annotations
@@ -34,7 +43,7 @@ import tempfile
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 import numpy as np
 
@@ -264,43 +273,160 @@ def _own_points(folder: str, tiled: TiledFile, tile: int, stamp: tuple[int, int,
 
 def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: str | None = None,
                   tau_scale: TauScale = TauScale(), executor: Executor | None = None,
-                  modalities: Sequence[str] | None = None) -> list[PlacedCloud]:
+                  modalities: Sequence[str] | None = None, onto: str | None = None) -> list[PlacedCloud]:
     """Every aligned cloud of ``alignment_folder`` (of ``modalities``; None: all) ready to be
     placed on the LiDAR's grid by the fusion's tiles (``fuse_tiles``' ``clouds``): its spacing
     and, for a thermal cloud file with temperatures, τ's bounds, found in one pass over its tiles
-    (``measure_cloud_tiles``)."""
+    (``measure_cloud_tiles``). With ``onto`` (an aligned modality), on that cloud's own grid
+    instead, in its file's frame: each other cloud moved by its registration and the inverse of
+    ``onto``'s (``relative_motion``), distances being the same under a rigid motion."""
     from gaussianfusion_core.integrate import TRANSFERRED_ATTRIBUTES
 
-    alignment_folder, lidar = Path(alignment_folder), load_tiled(lidar_tiles)
+    alignment_folder = Path(alignment_folder)
+    alignments = load_alignments(alignment_folder)
+    reference = load_tiled(lidar_tiles if onto is None else alignment_folder / alignments[onto].tiles)
     placed = []
-    for modality, alignment in load_alignments(alignment_folder).items():
-        if modalities is not None and modality not in modalities:
+    for modality, alignment in alignments.items():
+        if (modalities is not None and modality not in modalities) or modality == onto:
             continue
         folder = alignment_folder / alignment.tiles
         tiled = load_tiled(folder)
         if not any(entry.interior for entry in tiled.tiles):
             raise InputError(alignment.source, "cloud has no points")
         first = read_tile(folder, tiled, tiled.tiles[0].tile).cloud
-        attributes = first.attrs
-        thermal = modality == "thermal" and "temperature" in attributes and alignment.reconstruction is None
-        tau = None
-        if thermal:
-            with tempfile.TemporaryDirectory(prefix=".temperatures-", dir=alignment_folder.parent) as stored:
-                spacing = measure_cloud_tiles(folder, tiled, Path(stored), executor=executor)
-                tau = tau_scale.stored_bounds(sorted(Path(stored).glob("*.npy")))
-            attributes = {**attributes, "tau": np.zeros(0, np.float32)}
-        else:
-            spacing = measure_cloud_tiles(folder, tiled, executor=executor)
+        spacing, tau = measured_cloud(alignment_folder, alignment, tau_scale, executor)
+        attributes = first.attrs if tau is None else {**first.attrs, "tau": np.zeros(0, np.float32)}
         names = tuple(name for name in TRANSFERRED_ATTRIBUTES[modality] if name in attributes)
         if not names:
             continue
-        transform = alignment.transform
-        boxes, extent = moved_boxes(tiled, transform, np.asarray(lidar.origin))
+        transform = alignment.transform if onto is None else relative_motion(alignments[onto], alignment)
+        boxes, extent = moved_boxes(tiled, transform, np.asarray(reference.origin))
         placed.append(PlacedCloud(
             modality, str(folder), tiled, tuple(map(tuple, transform.tolist())), names,
             tuple(str(np.asarray(attributes[name]).dtype) for name in names),
             UNASSIGNED_SPACINGS * spacing, tau, first.crs or crs, boxes, extent))
     return placed
+
+
+def measured_cloud(alignment_folder: Path, alignment: CloudAlignment, tau_scale: TauScale = TauScale(),
+                   executor: Executor | None = None) -> tuple[float, tuple[float, float] | None]:
+    """An aligned cloud's spacing and, for a thermal cloud file with temperatures, τ's bounds over
+    the whole cloud (None otherwise: a reconstruction's thermal cloud carries the τ its frames gave
+    it), found in one pass over its tiles (``measure_cloud_tiles``)."""
+    folder = alignment_folder / alignment.tiles
+    tiled = load_tiled(folder)
+    first = read_tile(folder, tiled, tiled.tiles[0].tile).cloud
+    if not (alignment.modality == "thermal" and "temperature" in first.attrs and alignment.reconstruction is None):
+        return measure_cloud_tiles(folder, tiled, executor=executor), None
+    with tempfile.TemporaryDirectory(prefix=".temperatures-", dir=alignment_folder.parent) as stored:
+        spacing = measure_cloud_tiles(folder, tiled, Path(stored), executor=executor)
+        return spacing, tau_scale.stored_bounds(sorted(Path(stored).glob("*.npy")))
+
+
+def relative_motion(onto: CloudAlignment, alignment: CloudAlignment) -> np.ndarray:
+    """The motion (4 × 4, absolute) that takes ``alignment``'s cloud into ``onto``'s file frame:
+    its registration, then the inverse of ``onto``'s. Refused when the two are not rigid together
+    (a reconstruction's scale): distances in ``onto``'s frame would then not be the flight's."""
+    relative = np.linalg.inv(onto.transform) @ alignment.transform
+    if not np.allclose(relative[:3, :3] @ relative[:3, :3].T, np.eye(3), atol=1e-6):
+        raise InputError(alignment.source, f"the registrations of {alignment.modality} and {onto.modality} are not "
+                                           f"rigid together: distances in the {onto.modality} cloud's frame are not "
+                                           "the flight's")
+    return relative
+
+
+@dataclass(frozen=True)
+class MovedReference:
+    """A second cloud as a fusion's reference geometry (RGB-T's, where the flight's LiDAR is not
+    among the fused modalities): its ``modality``, its registration (``transform``, 4 × 4,
+    absolute) that moves each fused tile into the LiDAR's frame, and the LiDAR placed on the
+    cloud's grid by its inverse (``lidar``), for each point's ``residual`` (``residuals``); for a
+    thermal cloud file, the °C that τ maps to 0 and 1 over the whole cloud (``tau_bounds``, as
+    ``read_sensor_clouds`` scales it; None otherwise)."""
+
+    modality: str
+    transform: tuple[tuple[float, ...], ...]
+    lidar: PlacedCloud
+    tau_bounds: tuple[float, float] | None = None
+
+    def residuals(self, own: PointCloud, tiled: TiledFile, tile: int) -> np.ndarray:
+        """(N,) float32: each of tile ``tile``'s own points' (``own``, in the cloud's file frame)
+        distance to its nearest LiDAR point, the registration's residual (``integrate.align_sensor_clouds``
+        keeps it per point); NaN (unknown) where that point may lie beyond the tile's halo."""
+        from scipy.spatial import cKDTree
+
+        from gaussianfusion_core.tiled_stages import beyond_halo
+
+        lidar = self.lidar.around(tiled, tile)
+        if not len(lidar):
+            return np.full(len(own), np.nan, dtype=np.float32)
+        distance, _ = cKDTree(lidar.xyz_relative_to(own.origin)).query(own.xyz, k=1, workers=-1)
+        distance[beyond_halo(own.xyz, distance, tiled, tile, self.lidar.extent)] = np.nan
+        return distance.astype(np.float32)
+
+
+def moved_reference(alignment_folder: str | Path, lidar_tiles: str | Path, modality: str, crs: str | None = None,
+                    tau_scale: TauScale = TauScale(), executor: Executor | None = None) -> MovedReference:
+    """``modality``'s aligned cloud of ``alignment_folder`` as a fusion's reference (``fuse_tiles``'
+    ``moved``), the LiDAR of ``lidar_tiles`` placed on its grid."""
+    alignment_folder = Path(alignment_folder)
+    alignment = load_alignments(alignment_folder)[modality]
+    tiled, lidar = load_tiled(alignment_folder / alignment.tiles), load_tiled(lidar_tiles)
+    inverse = np.linalg.inv(alignment.transform)
+    boxes, extent = moved_boxes(lidar, inverse, np.asarray(tiled.origin))
+    placed = PlacedCloud("lidar", str(lidar_tiles), lidar, tuple(map(tuple, inverse.tolist())), (), (),
+                         tiled.grid.halo, None, tiled_crs(lidar_tiles, lidar) or crs, boxes, extent)
+    tau = measured_cloud(alignment_folder, alignment, tau_scale, executor)[1] if modality == "thermal" else None
+    return MovedReference(modality, tuple(map(tuple, alignment.transform.tolist())), placed, tau)
+
+
+def fusion_reference(manifest: FlightManifest, modalities: Sequence[str] | None = None) -> str:
+    """The modality whose geometry a tiled fusion of ``modalities`` (None: every modality) keeps,
+    as ``integrate.reference_modality`` picks it among the clouds: the LiDAR when it is one of them,
+    else the first of ``integrate.REFERENCE_ORDER`` that brings a cloud or images (RGB-T: the RGB
+    cloud, or the thermal one where RGB is an orthophoto)."""
+    from gaussianfusion_core.integrate import REFERENCE_ORDER
+
+    chosen = tuple(manifest.inputs) if modalities is None else tuple(modalities)
+    if "lidar" in chosen:
+        return "lidar"
+    geometry = second_modalities(manifest)
+    reference = next((modality for modality in REFERENCE_ORDER if modality in chosen and modality in geometry), None)
+    if reference is None:
+        raise InputError(manifest.path, f"none of {', '.join(chosen)} brings a cloud or images to fuse onto")
+    return reference
+
+
+class FusionTiles(NamedTuple):
+    """What ``tiled_stages.fuse_tiles`` takes for one fusion: the reference's tiles (``folder``),
+    the second clouds placed on them (``clouds``) and, for a reference other than the LiDAR, its
+    motion into the LiDAR's frame (``moved``; None for the LiDAR's own tiles)."""
+
+    folder: Path
+    clouds: list[PlacedCloud]
+    moved: MovedReference | None
+
+
+def fusion_tiles(lidar_tiles: str | Path, alignment_folder: str | Path | None, reference: str = "lidar",
+                 crs: str | None = None, tau_scale: TauScale = TauScale(), executor: Executor | None = None,
+                 modalities: Sequence[str] | None = None) -> FusionTiles:
+    """The inputs of a tiled fusion of ``modalities`` (None: all) on ``reference``'s tiles
+    (``fusion_reference``): the LiDAR's, with every aligned cloud of ``alignment_folder`` (None:
+    no second cloud) placed on its grid; or a second cloud's, with the others placed on its grid
+    by their relative motion and its own motion into the LiDAR's frame."""
+    if reference == "lidar":
+        clouds = [] if alignment_folder is None else placed_clouds(alignment_folder, lidar_tiles, crs, tau_scale,
+                                                                   executor, modalities)
+        return FusionTiles(Path(lidar_tiles), clouds, None)
+    if alignment_folder is None:
+        raise InputError(lidar_tiles, f"a fusion on the {reference} cloud needs its aligned tiles (align_cloud_tiles)")
+    alignment_folder = Path(alignment_folder)
+    alignments = load_alignments(alignment_folder)
+    if reference not in alignments:
+        raise InputError(alignment_folder / ALIGNMENT_INDEX, f"no aligned {reference} cloud to fuse onto")
+    return FusionTiles(alignment_folder / alignments[reference].tiles,
+                       placed_clouds(alignment_folder, lidar_tiles, crs, tau_scale, executor, modalities, reference),
+                       moved_reference(alignment_folder, lidar_tiles, reference, crs, tau_scale, executor))
 
 
 def moved_boxes(tiled: TiledFile, transform: np.ndarray, origin: np.ndarray):

@@ -228,10 +228,11 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
 def test_a_tiled_flight_of_three_modalities_fuses_each_combination_with_the_lidar_as_its_whole_fusion(
         tmp_path, flights_root):
     """IGN's LiDAR and RGB and NIR orthophotos with the thermal cloud derived from the LiDAR (as
-    above), in 25 m tiles: ``fused_rgb_lidar_tiles`` and ``fused_thermal_lidar_tiles`` are
-    ``fuse`` of just those modalities' whole aligned clouds and rasters (RGB-L with the
-    orthophotos' colours and no °C, T-L with °C and the LiDAR's own colour fields), point for
-    point; RGB-T-L is every modality, so ``fused_tiles`` is it and its tiled twin is not made,
+    above), in 25 m tiles: ``fused_rgb_lidar_tiles``, ``fused_thermal_lidar_tiles`` and
+    ``fused_rgb_thermal_tiles`` are ``fuse`` of just those modalities' whole aligned clouds and
+    rasters (RGB-L with the orthophotos' colours and no °C, T-L with °C and the LiDAR's own colour
+    fields, RGB-T the registered thermal cloud with the orthophotos' colours and its residuals),
+    point for point; RGB-T-L is every modality, so ``fused_tiles`` is it and its tiled twin is not made,
     saying so; a flight without thermal makes neither thermal one."""
     from dataclasses import replace
 
@@ -247,7 +248,7 @@ def test_a_tiled_flight_of_three_modalities_fuses_each_combination_with_the_lida
                                                                         "[sensor_clouds]", 1)
                         + '\n[tiles]\nsize = 25.0\nencoders = ["raw"]\nclusterers = ["kmeans"]\n')
     settings, outcomes, made = materialized_tiled(tmp_path, flights_root, IGN)
-    assert {"fused_tiles", "fused_rgb_lidar_tiles", "fused_thermal_lidar_tiles"} <= set(made), \
+    assert {"fused_tiles", "fused_rgb_lidar_tiles", "fused_thermal_lidar_tiles", "fused_rgb_thermal_tiles"} <= set(made), \
         [o.error for o in outcomes.values() if o.error]
     assert outcomes["fused_rgb_thermal_lidar_tiles"].status == "not made"
     flight = load_manifest(folder)
@@ -257,17 +258,25 @@ def test_a_tiled_flight_of_three_modalities_fuses_each_combination_with_the_lida
     aligned, _ = align_sensor_clouds(sensor.clouds, flight.params("aligned_clouds"))
     products = settings.products_root / IGN
     for combination, present, absent in (("rgb_lidar", ("red", "green", "blue", "nir"), "thermal"),
-                                         ("thermal_lidar", ("temperature", "tau", "red", "nir"), "rgb")):
+                                         ("thermal_lidar", ("temperature", "tau", "red", "nir"), "rgb"),
+                                         ("rgb_thermal", ("temperature", "tau", "red", "nir", "residual"), "lidar")):
         whole = read_las(write_las(fuse(flight, aligned, flight.params("fused_cloud"), COMBINATIONS[combination]),
                                    tmp_path / f"{combination}.laz", las14=True))
         fusion, fused, numbers = load_tiled_fusion(products / f"fused_{combination}_tiles")
         np.testing.assert_array_equal(numbers, np.arange(len(whole)))
-        assert set(fused.attrs) == set(whole.attrs) and ("temperature" in fused.attrs) == (absent == "rgb")
+        assert set(fused.attrs) == set(whole.attrs) and ("temperature" in fused.attrs) == (absent != "thermal")
         assert not np.any(fused.attrs["source_modality"] & MODALITY_BITS[absent])   # nothing from the other one
+        # RGB-T is the thermal cloud (the orthophotos' colours and NIR on it) moved into the LiDAR's frame, its
+        # rasters sampled where the moved points lie: float64 rounding apart from the whole aligned cloud's
+        moved = absent == "lidar"
+        assert fusion.reference == ("thermal" if moved else "lidar")
+        np.testing.assert_allclose(fused.absolute_xyz, whole.absolute_xyz, rtol=0, atol=1e-8)
         for name in (*present, "confidence", "source_modality"):
-            np.testing.assert_array_equal(fused.attrs[name], whole.attrs[name], err_msg=f"{combination} {name}")
+            np.testing.assert_allclose(fused.attrs[name], whole.attrs[name], rtol=1e-6 if moved else 0,
+                                       atol=1e-8 if name == "residual" else 0, err_msg=f"{combination} {name}")
     without = replace(flight, inputs={m: spec for m, spec in flight.inputs.items() if m != "thermal"})
-    assert assets_not_made(without)["fused_thermal_lidar_tiles"] == "the flight has no thermal input"
+    assert assets_not_made(without)["fused_thermal_lidar_tiles"] == \
+        assets_not_made(without)["fused_rgb_thermal_tiles"] == "the flight has no thermal input"
     assert assets_not_made(without)["fused_rgb_lidar_tiles"] == \
         "RGB-L is every modality of the flight: fused_tiles is this integration"
 

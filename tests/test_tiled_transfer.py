@@ -89,6 +89,95 @@ def test_a_thermal_clouds_transfer_tile_by_tile_equals_the_whole_aligned_clouds_
         np.testing.assert_array_equal(tiled.attrs[name][near_border], whole.attrs[name][near_border], err_msg=name)
 
 
+def derived_rgb_cloud(path, motion: np.ndarray, seed: int = 5) -> None:
+    """An RGB cloud derived from real data: another random half of the IGN tile's points with their
+    own colours, each jittered by 2 cm (seeded) so that its registration leaves residuals, moved
+    by ``motion``."""
+    cloud = read_cloud(IGN_LAZ)
+    rng = np.random.default_rng(seed)
+    half = cloud.select(np.sort(rng.permutation(len(cloud))[: len(cloud) // 2]))
+    jittered = PointCloud(half.xyz + rng.normal(0.0, 0.02, half.xyz.shape), half.origin, half.crs,
+                          {name: half.attrs[name] for name in ("red", "green", "blue")})
+    write_las(jittered.transform(motion), path)
+
+
+def test_rgb_t_fused_on_the_rgb_clouds_own_tiles_equals_the_whole_rgb_t_fusion_moved_into_the_lidars_frame(
+        tmp_path, flight):
+    """The derived thermal cloud (moved by the known motion) and a derived RGB cloud (moved by its
+    inverse), in 15 m tiles with 8 m halos: RGB-T fused on the RGB cloud's
+    tiles (the thermal placed on them by its registration and the RGB's inverse, each tile then
+    moved into the LiDAR's frame) is ``fuse`` of the whole aligned clouds for RGB-T: the RGB
+    cloud's points where its registration puts them and their colours, the thermal's °C and τ, the confidence, the modality mask and the registration's residual at every point,
+    as written in LAZ 1.4; its index holds the moved points' extent and its record the motion."""
+    from gaussianfusion_core.integrate import COMBINATIONS
+    from gaussianfusion_core.tiled_transfer import fusion_reference, fusion_tiles
+
+    source, _, motion = flight
+    folder = tmp_path / "rgb-thermal"
+    folder.mkdir()
+    for name in ("tile.laz", "thermal_cloud.laz"):
+        shutil.copy(source / name, folder / name)
+    derived_rgb_cloud(folder / "rgb_cloud.laz", np.linalg.inv(motion))
+    (folder / "flight.toml").write_text(
+        (source / "flight.toml").read_text().replace('raster = "rgb.tif"\nbands = ["red", "green", "blue"]',
+                                                     'cloud = "rgb_cloud.laz"'))
+    manifest = load_manifest(folder)
+    modalities = COMBINATIONS["rgb_thermal"]
+    assert fusion_reference(manifest, modalities) == "rgb" and fusion_reference(manifest) == "lidar"
+    sensor = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
+    aligned, results = align_sensor_clouds(sensor.clouds, manifest.params("aligned_clouds"))
+    whole = read_las(write_las(fuse(manifest, aligned, manifest.params("fused_cloud"), modalities),
+                               tmp_path / "whole.laz", las14=True))
+    tiles = tmp_path / "lidar_tiles"
+    tile_las(folder / "tile.laz", tiles, SIZE, HALO)
+    align_cloud_tiles(tiles, {"thermal": folder / "thermal_cloud.laz", "rgb": folder / "rgb_cloud.laz"},
+                      tmp_path / "aligned", 200_000, manifest.params("aligned_clouds"), manifest.crs)
+    inputs = fusion_tiles(tiles, tmp_path / "aligned", "rgb", manifest.crs,
+                          manifest.params("sensor_clouds").tau_scale, modalities=modalities)
+    assert inputs.folder == tmp_path / "aligned" / "rgb" and [cloud.modality for cloud in inputs.clouds] == ["thermal"]
+    fusion = fuse_tiles(inputs.folder, tmp_path / "fused", raster_sources(manifest, modalities), "bilinear",
+                        manifest.crs, clouds=inputs.clouds, moved=inputs.moved)
+    _, tiled, numbers = load_tiled_fusion(tmp_path / "fused")
+    np.testing.assert_array_equal(numbers, np.arange(len(whole)))
+    assert fusion.reference == "rgb" and np.allclose(fusion.moved_by, results["rgb"].transform, atol=0)
+    assert fusion.transferred == (int((whole.attrs["source_modality"] & 4 > 0).sum()),) and fusion.transferred[0] > 0
+    # the same LAZ coordinates: what differs is float64's rounding of each file's origin + offset
+    np.testing.assert_allclose(tiled.absolute_xyz, whole.absolute_xyz, rtol=0, atol=1e-8)
+    assert set(tiled.attrs) == set(whole.attrs)
+    residual = whole.attrs["residual"]
+    assert 0.01 < np.median(residual) < 0.06   # the 2 cm jitter, seen from the LiDAR
+    np.testing.assert_allclose(tiled.attrs["residual"], residual, rtol=1e-5, atol=1e-6)
+    for name in ("temperature", "tau", "red", "green", "blue", "confidence", "source_modality"):
+        np.testing.assert_allclose(tiled.attrs[name], whole.attrs[name], rtol=1e-6, atol=0, err_msg=name)
+    for axis in "xyz":
+        np.testing.assert_allclose(tiled.attrs[f"normal_{axis}"], whole.attrs[f"normal_{axis}"], atol=1e-4)
+    index = load_tiled(tmp_path / "fused")
+    moved = tiled.xyz_relative_to(np.asarray(index.origin))
+    np.testing.assert_allclose(index.low, moved.min(axis=0), rtol=0, atol=1e-8)
+    np.testing.assert_allclose(index.high, moved.max(axis=0), rtol=0, atol=1e-8)
+    np.testing.assert_allclose(index.mean, moved.mean(axis=0), rtol=0, atol=1e-3)
+
+
+def test_registrations_not_rigid_together_are_refused_for_a_fusion_on_the_rgb_clouds_tiles(flight):
+    """A thermal registration scaled by 2 (as an unscaled reconstruction's could be) against a
+    rigid RGB one: placing the thermal cloud on the RGB cloud's grid would change its distances,
+    so ``relative_motion`` refuses in one line naming the thermal cloud; with both rigid, it maps
+    each thermal point where the RGB's inverse takes its registered position (computed plainly)."""
+    from gaussianfusion_core.tiled_transfer import CloudAlignment, relative_motion
+
+    _, _, motion = flight
+    scaled = motion.copy()
+    scaled[:3, :3] *= 2.0
+    rgb = CloudAlignment("rgb", "rgb_cloud.laz", "rgb", (1, 1), {"transform": np.linalg.inv(motion).tolist()})
+    thermal = CloudAlignment("thermal", "thermal_cloud.laz", "thermal", (1, 1), {"transform": motion.tolist()})
+    point = np.array([770_550.0, 6_277_600.0, 80.0, 1.0])
+    expected = np.linalg.solve(np.linalg.inv(motion), motion @ point)
+    np.testing.assert_allclose(relative_motion(rgb, thermal) @ point, expected, rtol=0, atol=1e-6)
+    with pytest.raises(InputError, match="thermal_cloud.laz: the registrations of thermal and rgb are not rigid"):
+        relative_motion(rgb, CloudAlignment("thermal", "thermal_cloud.laz", "thermal", (1, 1),
+                                            {"transform": scaled.tolist()}))
+
+
 def sfm_stand_in(cloud: PointCloud):
     """``integrate.reconstruct_images`` replaced: it gives ``cloud`` as the reconstruction of any
     folder, with two frames and a one-file model (structure from motion itself is tested on real

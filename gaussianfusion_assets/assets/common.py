@@ -36,9 +36,9 @@ warnings.filterwarnings("ignore", message="Function `observable_source_asset` is
 FLIGHTS = dg.DynamicPartitionsDefinition(name="flights")
 INPUTS_SOURCE = "flight_inputs"
 #: The tiled group's assets (``assets.tiled``), which a flight makes only with ``[tiles] size`` > 0.
-#: The modality combinations with the LiDAR, each fused tile by tile on the LiDAR's tiles (RGB–T has no
-#: tiled fusion: the tiled group's grid is the LiDAR's).
-TILED_COMBINATIONS = tuple(name for name, modalities in COMBINATIONS.items() if "lidar" in modalities)
+#: The modality combinations fused tile by tile: those with the LiDAR on the LiDAR's tiles, RGB–T on its
+#: reference cloud's own tiles (``tiled_transfer.fusion_reference``), moved into the LiDAR's frame.
+TILED_COMBINATIONS = tuple(COMBINATIONS)
 TILED_CHAIN = ("lidar_tiles", "aligned_cloud_tiles", "tiled_integration_metrics", "fused_tiles",
                *(f"fused_{combination}_tiles" for combination in TILED_COMBINATIONS), "tiled_splats", "prepared_tiles",
                *(f"tiled_encoder_{name}" for name in LEARNED), *(f"tiled_embeddings_{encoder}" for encoder in ENCODERS),
@@ -77,8 +77,10 @@ TILED_FROM_IMAGES = ("tiled_renders", "tiled_splats_optimised", "tiled_render_me
 #: for the report's 3D view (fused_tiles 3, labelled_tiles 2, report 3); the combinations with the LiDAR
 #: fused tile by tile (fused_<combination>_tiles: 1); the ARI between the [clusters] seeds of a tiled
 #: clustering (tiled_clusters_* 4, tiled_clustering_metrics 2); the splats of the fused tiles' sample
-#: kept for the report's 3D view (tiled_splats 2, report 4).
-CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances": "3", "fused_cloud": "5",
+#: kept for the report's 3D view (tiled_splats 2, report 4); a registered cloud's normals turned with it
+#: (aligned_clouds 6); RGB-T fused in tiles, every tiled fusion's record naming its reference (fused_tiles 4,
+#: fused_<combination>_tiles 2).
+CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "6", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
                  **{f"embeddings_{encoder}": "6" if encoder in LEARNED else "3" for encoder in ENCODERS},
@@ -86,7 +88,8 @@ CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "5", "change_distances"
                  "clustering_metrics": "5", **{f"projections_{encoder}": "5" for encoder in ENCODERS},
                  "splats": "2", "renders": "4", "splats_optimised": "5", "render_metrics": "3", "report": "4",
                  **{asset: "1" for asset in TILED_CHAIN}, "lidar_tiles": "2", "aligned_cloud_tiles": "2",
-                 "fused_tiles": "3", "labelled_tiles": "2", "tiled_renders": "2", "tiled_clustering_metrics": "2",
+                 "fused_tiles": "4", **{f"fused_{combination}_tiles": "2" for combination in TILED_COMBINATIONS},
+                 "labelled_tiles": "2", "tiled_renders": "2", "tiled_clustering_metrics": "2",
                  "tiled_splats": "2",
                  **{f"tiled_embeddings_{encoder}": "2" for encoder in ENCODERS},
                  **{f"tiled_clusters_{encoder}_{method}": "4" for encoder in ENCODERS for method in CLUSTERERS}}

@@ -4,8 +4,8 @@ modality's images) cut into its own and registered onto the LiDAR on seeded flig
 (``aligned_cloud_tiles``) and measured against it before and after (``tiled_integration_metrics``),
 then the point-local stages tile by tile on the tile workers (Dask distributed, ``TileWorkers``):
 the fused cloud (``fused_tiles``: the second clouds' attributes and the raster inputs moved onto the
-LiDAR, LAZ per tile with a virtual point cloud) and each modality combination's with the LiDAR
-(``fused_<combination>_tiles``), its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile) and
+LiDAR, LAZ per tile with a virtual point cloud) and each modality combination's
+(``fused_<combination>_tiles``: RGB-T's on its reference cloud's tiles, moved into the LiDAR's frame), its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile) and
 their nadir render (``tiled_orthomosaic``: a GeoTIFF per tile's window and a VRT) and, where a
 modality came from images, their renders through its cameras (``tiled_renders``) and the splats
 fitted to its frames tile by tile (``tiled_splats_optimised``), scored on the frames held out
@@ -68,7 +68,13 @@ from gaussianfusion_core.splat.tiled_views import reconstruction_models, reconst
 from gaussianfusion_core.tiled_change import change_tiles
 from gaussianfusion_core.tiled_compare import tiled_metrics_table
 from gaussianfusion_core.tiled_encoders import TRAINING_RECORD, TiledTraining, embed_learned_tiles, train_on_tiles
-from gaussianfusion_core.tiled_transfer import align_cloud_tiles, load_reconstruction, placed_clouds, second_modalities
+from gaussianfusion_core.tiled_transfer import (
+    align_cloud_tiles,
+    fusion_reference,
+    fusion_tiles,
+    load_reconstruction,
+    second_modalities,
+)
 from gaussianfusion_core.tiled_stages import (
     TiledFusion,
     cluster_tiles,
@@ -263,15 +269,15 @@ def fused_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlf
 
 def fused_on_tiles(context: dg.AssetExecutionContext, step: TiledStep, lidar_tiles: Path, aligned_cloud_tiles,
                    modalities: tuple[str, ...] | None = None) -> tuple[TiledFusion, PointCloud]:
-    """``fuse_tiles`` of the LiDAR's tiles with the second clouds of ``aligned_cloud_tiles`` (a
-    folder, or ``{}``: none) and the raster inputs, of ``modalities`` (None: every modality), into
-    the step's product; and the plan view's sample of it."""
-    clouds = placed_clouds(aligned_cloud_tiles, lidar_tiles, step.manifest.crs,
-                           step.manifest.params("sensor_clouds").tau_scale, step.executor, modalities) \
-        if aligned_cloud_tiles else []
-    fusion = fuse_tiles(lidar_tiles, step.made, raster_sources(step.manifest, modalities),
+    """``fuse_tiles`` of the second clouds of ``aligned_cloud_tiles`` (a folder, or ``{}``: none)
+    and the raster inputs, of ``modalities`` (None: every modality), on the tiles of their
+    reference (``fusion_reference``: the LiDAR's, or RGB-T's RGB cloud's) into the step's
+    product; and the plan view's sample of it."""
+    inputs = fusion_tiles(lidar_tiles, aligned_cloud_tiles or None, fusion_reference(step.manifest, modalities),
+                          step.manifest.crs, step.manifest.params("sensor_clouds").tau_scale, step.executor, modalities)
+    fusion = fuse_tiles(inputs.folder, step.made, raster_sources(step.manifest, modalities),
                         step.manifest.params("fused_cloud").sampling, step.manifest.crs, step.executor,
-                        log_progress(context, context.asset_key.path[-1]), clouds)
+                        log_progress(context, context.asset_key.path[-1]), inputs.clouds, inputs.moved)
     return fusion, tiled_sample(step.made, MAX_PLOTTED_POINTS, executor=step.executor)
 
 
@@ -290,8 +296,9 @@ def report_fusion(context: dg.AssetExecutionContext, mlflow: MlflowTracker, step
 
 
 def fused_combination_tiles_asset(combination: str) -> dg.AssetsDefinition:
-    """``fused_<combination>_tiles``: the tiled fusion of one modality combination with the LiDAR
-    (``TILED_COMBINATIONS``), as ``fused_<combination>`` fuses it whole."""
+    """``fused_<combination>_tiles``: the tiled fusion of one modality combination
+    (``TILED_COMBINATIONS``), as ``fused_<combination>`` fuses it whole: on the LiDAR's tiles, or
+    RGB-T's on its reference cloud's (``fusion_reference``)."""
     modalities, label = COMBINATIONS[combination], COMBINATION_LABELS[combination]
     name = f"fused_{combination}_tiles"
 
@@ -300,8 +307,13 @@ def fused_combination_tiles_asset(combination: str) -> dg.AssetsDefinition:
         deps=[INPUTS_SOURCE, params_source_name("fused_cloud"), params_source_name("sensor_clouds")],
         ins={**TILES_IN, "aligned_cloud_tiles": dg.AssetIn(metadata=FOLDER_IF_MADE)},
         description=f"The {label} integration tile by tile: fused_tiles made from {' + '.join(modalities)} alone "
-                    f"(as fused_{combination} fuses them whole), the same files; not made for a flight that lacks "
-                    "one of them, or has no other (fused_tiles is then this integration).",
+                    f"(as fused_{combination} fuses them whole), the same files"
+                    + ("" if "lidar" in modalities else
+                       ", on the tiles of its reference cloud (the RGB's, else the thermal's: aligned_cloud_tiles), "
+                       "each moved into the LiDAR's frame by its registration, with its points' registration residual "
+                       "(m; empty past the halo)")
+                    + "; not made for a flight that lacks one of them, or has no other (fused_tiles is then this "
+                      "integration).",
     )
     def fused_combination_tiles(context: dg.AssetExecutionContext, flights: FlightsResource,
                                 mlflow: MlflowTracker, tiles: TileWorkers,

@@ -287,7 +287,8 @@ class Tile(NamedTuple):
 
 def read_tile(folder: str | Path, tiled: TiledFile, tile: int) -> Tile:
     """One tile with its halo (the same coordinates and colours as ``read_las`` of the whole
-    gives its points), which of them are its own, and their numbers in the source."""
+    gives its points), which of them are its own (all of a tile without halo points: a product's
+    tile, whose points may have been moved off its cell), and their numbers in the source."""
     entry = next((entry for entry in tiled.tiles if entry.tile == tile), None)
     if entry is None:
         raise InputError(Path(folder) / INDEX_NAME, f"tile {tile} holds no points")
@@ -296,4 +297,5 @@ def read_tile(folder: str | Path, tiled: TiledFile, tile: int) -> Tile:
     numbers = np.load(Path(folder) / entry.numbers_path)
     if len(numbers) != len(cloud):
         raise InputError(Path(folder) / entry.numbers_path, f"{len(numbers)} point numbers for {len(cloud)} points")
-    return Tile(cloud, tiled.grid.tile_of(cloud.xyz[:, :2]) == tile, numbers)
+    own = np.ones(len(cloud), bool) if entry.points == entry.interior else tiled.grid.tile_of(cloud.xyz[:, :2]) == tile
+    return Tile(cloud, own, numbers)
