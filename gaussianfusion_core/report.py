@@ -481,6 +481,14 @@ def tiled_section(products: Path) -> Section:
     if metrics.is_file():
         body += table_html(pd.read_csv(metrics), "registration and pairwise rows measured in tiles: cloud 1 vs cloud 2, "
                                                  "exact within the halo (reach); — where points lie beyond it")
+    figures = [figure for modality, cloud in _tiled_residual_samples(products).items() for figure in (
+        (histogram_png(cloud.attrs["residual"], f"{modality} residual (seeded sample)"),
+         f"{modality}: residual histogram ({len(cloud):,} sampled points, unknown past the halo left out)"),
+        (scalar_map_png(cloud, cloud.attrs["residual"], f"{modality} residual (seeded sample)", "m"),
+         f"{modality}: residual map of the sample (seen from above)"))]
+    if figures:
+        body += gallery_html(figures, "registration residuals in tiles: each sampled point's distance to the "
+                                      "nearest LiDAR point (aligned_cloud_tiles)")
     views = [path for pattern in TILED_VIEWS for path in sorted(products.glob(f"{pattern}/plan_view.png"))]
     if views:
         body += gallery_html([(path.read_bytes(), path.parent.name.replace("_", " ")) for path in views],
@@ -537,7 +545,8 @@ def view_section(products: Path, seed: int = 0) -> Section:
         labels = _read_cloud(chosen)
         if len(labels) == len(cloud):
             clusters = (chosen.parent.name.removeprefix("clusters_"), labels.attrs["cluster"][index])
-    return _view(shown, f"{len(shown):,} of {len(cloud):,} fused points", clusters, _residual_of(products, shown),
+    aligned = [_read_cloud(path) for path in _modality_files(products / "aligned_clouds")]
+    return _view(shown, f"{len(shown):,} of {len(cloud):,} fused points", clusters, _residual_of(aligned, shown),
                  _splat_centres(products / "splats" / "splats.ply", cloud.origin, seed))
 
 
@@ -547,7 +556,8 @@ TILED_SAMPLES = ("labelled_tiles", "fused_tiles")
 
 def tiled_view_section(products: Path, seed: int = 0) -> Section:
     """The 3D view of a flight fused only in tiles: the sample its labelled or fused tiles keep,
-    coloured by the tiled clustering of best silhouette (``tiled_clustering_metrics``), and the
+    coloured by the tiled clustering of best silhouette (``tiled_clustering_metrics``) and by the
+    registration residuals of the registered clouds' samples (``aligned_cloud_tiles``), and the
     splats of that sample that ``tiled_splats`` keeps (``SPLAT_SAMPLE``)."""
     from gaussianfusion_core.splat.tiled import SPLAT_SAMPLE
 
@@ -566,7 +576,20 @@ def tiled_view_section(products: Path, seed: int = 0) -> Section:
     field = next((name for name in fields if name in shown.attrs), None)
     clusters = (field.removeprefix("cluster_"), shown.attrs[field]) if field else None
     return _view(shown, f"{len(shown):,} of {total:,} fused points (a seeded sample of {found.name})", clusters,
+                 _residual_of(list(_tiled_residual_samples(products).values()), shown),
                  splats=_splat_centres(products / "tiled_splats" / SPLAT_SAMPLE, shown.origin, seed))
+
+
+def _tiled_residual_samples(products: Path) -> dict[str, PointCloud]:
+    """Each registered cloud's seeded sample with its residuals that ``aligned_cloud_tiles`` keeps
+    (``tiled_transfer.RESIDUAL_SAMPLE``), modality → cloud; none for a flight without it."""
+    index = products / "aligned_cloud_tiles" / "alignment.json"
+    if not index.is_file():
+        return {}
+    records = json.loads(index.read_text())
+    paths = {modality: products / "aligned_cloud_tiles" / record["residuals"]
+             for modality, record in records.items() if record.get("residuals")}
+    return {modality: _read_cloud(path) for modality, path in paths.items() if path.is_file()}
 
 
 def _view(shown: PointCloud, caption: str, clusters: tuple[str, np.ndarray] | None,
@@ -607,13 +630,13 @@ def _chosen_clusters(products: Path, labelled: list[Path]) -> Path | None:
     return labelled[0] if labelled else None
 
 
-def _residual_of(products: Path, shown: PointCloud) -> np.ndarray | None:
-    """Registration residuals (m) of the shown points, from the nearest point of each aligned
-    modality that has them; None when no modality was registered."""
+def _residual_of(registered: list[PointCloud], shown: PointCloud) -> np.ndarray | None:
+    """Registration residuals (m) of the shown points, from the nearest point of the ``registered``
+    clouds that have them (each aligned modality, or a tiled flight's samples of them); None when
+    no modality was registered."""
     from scipy.spatial import cKDTree
 
-    registered = [cloud for cloud in map(_read_cloud, _modality_files(products / "aligned_clouds"))
-                  if "residual" in cloud.attrs and len(cloud)]
+    registered = [cloud for cloud in registered if "residual" in cloud.attrs and len(cloud)]
     if not registered:
         return None
     merged = registered[0].concat(registered[1:]) if len(registered) > 1 else registered[0]

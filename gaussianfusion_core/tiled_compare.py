@@ -35,6 +35,7 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
+from gaussianfusion_core.cloud import PointCloud
 from gaussianfusion_core.compare import DEFAULT_FSCORE_THRESHOLD, PERCENTILES, CloudComparison
 from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.io.las_tiles import TiledFile, load_tiled, read_tile, tiled_crs
@@ -180,6 +181,42 @@ def _within(tree: cKDTree | None, points: np.ndarray, reach: float) -> np.ndarra
         return np.zeros(0)
     distance, _ = tree.query(points, k=1, distance_upper_bound=reach, workers=-1)
     return distance[np.isfinite(distance)]
+
+
+def sampled_residuals(lidar_tiles: str | Path, cloud_tiles: str | Path, transform: np.ndarray, points: int,
+                      seed: int = 0, executor: Executor | None = None) -> PointCloud:
+    """A seeded sample of ``points`` of the tiled cloud in ``cloud_tiles`` (``tiled_stages.tiled_sample``)
+    moved by its registration ``transform`` (4 × 4, absolute), with each point's ``residual``
+    (float32, CRS units), as ``integrate.align_sensor_clouds`` keeps it for a whole cloud: its
+    distance to the nearest LiDAR point. That point is found on the LiDAR tile whose cell holds it
+    (past the grid's edge, the nearest edge tile) + halo, so every residual up to the halo's width
+    is the whole LiDAR's; a farther one, or one in a cell that holds no LiDAR tile, is NaN
+    (unknown)."""
+    from gaussianfusion_core.tiled_stages import tiled_sample
+
+    lidar_tiles = Path(lidar_tiles)
+    lidar = load_tiled(lidar_tiles)
+    sample = tiled_sample(cloud_tiles, points, seed, executor=executor).transform(np.asarray(transform, np.float64))
+    xyz = sample.xyz_relative_to(np.asarray(lidar.origin))
+    tile_of = lidar.grid.nearest_tile_of(xyz[:, :2])
+    order = np.argsort(tile_of, kind="stable")
+    tiles, starts = np.unique(tile_of[order], return_index=True)
+    groups = dict(zip(tiles.tolist(), np.split(order, starts[1:])))
+    present = [entry.tile for entry in lidar.tiles if entry.tile in groups]
+    residual = np.full(len(sample), np.nan, dtype=np.float32)
+    distances = map_tiles(_residual_tile, [(lidar_tiles, lidar, tile, xyz[groups[tile]]) for tile in present],
+                          executor)
+    for tile, distance in zip(present, distances):
+        residual[groups[tile]] = distance
+    return sample.with_attrs(residual=residual)
+
+
+def _residual_tile(lidar_tiles: Path, lidar: TiledFile, tile: int, probes: np.ndarray) -> np.ndarray:
+    """(n,) float32: each of ``probes`` (n, 3; the LiDAR file's frame) distance to its nearest
+    point of LiDAR tile ``tile`` + halo, NaN beyond the halo's width."""
+    cloud = read_tile(lidar_tiles, lidar, tile).cloud
+    distance, _ = cKDTree(cloud.xyz).query(probes, k=1, distance_upper_bound=lidar.grid.halo, workers=-1)
+    return np.where(np.isfinite(distance), distance, np.nan).astype(np.float32)
 
 
 #: The columns of a tiled metrics table: ``compare.batch_table``'s, then the reach and the points

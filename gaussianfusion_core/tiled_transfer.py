@@ -77,6 +77,8 @@ UNASSIGNED_SPACINGS = 3.0
 #: (``reconstruct_cloud``), its cloud's file there and the reconstruction's record.
 RECONSTRUCTION_FOLDER, RECONSTRUCTED_CLOUD, RECONSTRUCTION_RECORD = "{modality}_reconstruction", "cloud.laz", \
     "reconstruction.json"
+#: The seeded sample of each registered cloud kept with its residuals (``align_cloud_tiles``), and its points.
+RESIDUAL_SAMPLE, RESIDUAL_POINTS = "{modality}_residuals.laz", 200_000
 
 
 @dataclass(frozen=True)
@@ -86,7 +88,8 @@ class CloudAlignment:
     sample the registration ran on (``sampled``: second cloud, LiDAR), the registration's record
     (``RegistrationResult.as_dict``: its ``transform``, absolute, maps the cloud onto the LiDAR) and,
     for images, the reconstruction's folder (``reconstruction``, relative to the alignment's; None
-    for a cloud file)."""
+    for a cloud file) and the file of a seeded sample of the registered cloud with each point's
+    residual (``residuals``, relative to the alignment's: ``tiled_compare.sampled_residuals``)."""
 
     modality: str
     source: str
@@ -94,6 +97,7 @@ class CloudAlignment:
     sampled: tuple[int, int]
     registration: dict
     reconstruction: str | None = None
+    residuals: str | None = None
 
     @property
     def transform(self) -> np.ndarray:
@@ -169,11 +173,16 @@ def align_cloud_tiles(lidar_tiles: str | Path, clouds: dict[str, str | Path | Mo
     ``folder/<modality>_reconstruction/`` by ``reconstruct_cloud``, else its cloud file) cut into tiles
     of the LiDAR's size and halo (``folder/<modality>/``) and registered onto the LiDAR's tiles
     (``register_tiles`` with the flight's ``[aligned_clouds]``: its settings, and a modality's
-    anchors or pinned transform); the records in ``folder/alignment.json``, the folder written whole.
+    anchors or pinned transform), and a seeded sample of ``RESIDUAL_POINTS`` of it registered, with
+    each point's residual (``folder/<modality>_residuals.laz``: ``tiled_compare.sampled_residuals``,
+    seed the registration's); the records in ``folder/alignment.json``, the folder written whole.
     A failed verdict raises ``integrate.RegistrationFailed`` and leaves no folder. ``progress``
-    hears ``<modality> <SfM stage>``, ``<modality> tiling`` and ``<modality> registration``."""
+    hears ``<modality> <SfM stage>``, ``<modality> tiling``, ``<modality> registration`` and
+    ``<modality> residuals``."""
     from gaussianfusion_core.flight import SensorCloudsParams
     from gaussianfusion_core.integrate import RegistrationFailed, registration_settings
+    from gaussianfusion_core.io import write_cloud
+    from gaussianfusion_core.tiled_compare import sampled_residuals
 
     lidar = load_tiled(lidar_tiles)
     alignments = {}
@@ -190,15 +199,21 @@ def align_cloud_tiles(lidar_tiles: str | Path, clouds: dict[str, str | Path | Mo
             tile_cloud(path, staging / modality, lidar.grid.size, lidar.grid.halo, progress=heard)
             if progress:
                 progress(f"{modality} registration", 0, 1, None)
-            result, sampled = register_tiles(lidar_tiles, staging / modality, points,
-                                             *registration_settings(params, modality), crs, executor)
+            settings = registration_settings(params, modality)
+            result, sampled = register_tiles(lidar_tiles, staging / modality, points, *settings, crs, executor)
             if result.verdict == "failed":
                 raise RegistrationFailed(f"registering {modality} onto lidar (on samples of {sampled[0]:,} and "
                                          f"{sampled[1]:,} points) failed: {result.reason}")
-            alignments[modality] = CloudAlignment(modality, str(source), modality, sampled, result.as_dict(),
-                                                  reconstruction)
+            residuals = RESIDUAL_SAMPLE.format(modality=modality)
             if progress:
                 progress(f"{modality} registration", 1, 1, None)
+                progress(f"{modality} residuals", 0, 1, None)
+            write_cloud(sampled_residuals(lidar_tiles, staging / modality, result.transform, RESIDUAL_POINTS,
+                                          settings[0].seed, executor), staging / residuals, las14=True)
+            alignments[modality] = CloudAlignment(modality, str(source), modality, sampled, result.as_dict(),
+                                                  reconstruction, residuals)
+            if progress:
+                progress(f"{modality} residuals", 1, 1, None)
         (staging / ALIGNMENT_INDEX).write_text(json.dumps({m: asdict(a) for m, a in alignments.items()}, indent=1))
     return alignments
 

@@ -160,13 +160,14 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
     ``aligned_cloud_tiles`` registers the thermal cloud onto the LiDAR (the whole clouds' transform,
     the samples holding every point), ``tiled_integration_metrics`` measures it before and after
     as ``compare_clouds`` measures the whole clouds (and the report's tiled section shows it with
-    the plan views), and ``fused_tiles`` carries its °C and τ, identical to
+    the plan views and the residuals of the registered cloud's sample, which are the whole
+    registration's, as the 3D view colours them), and ``fused_tiles`` carries its °C and τ, identical to
     ``fuse`` of the whole aligned clouds, and ``labelled_tiles`` carries them with the clusters."""
     import pandas as pd
 
     from gaussianfusion_core.compare import compare_clouds
     from gaussianfusion_core.integrate import align_sensor_clouds, read_sensor_clouds
-    from gaussianfusion_core.report import tiled_section
+    from gaussianfusion_core.report import tiled_section, tiled_view_section
     from gaussianfusion_core.io import read_las, write_las, write_ply
     from gaussianfusion_core.tiled_transfer import load_alignments
     from tests.conftest import derived_thermal_cloud
@@ -210,8 +211,16 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
     lidar_index = load_tiled(products / "lidar_tiles")
     assert f"{lidar_index.points:,} LiDAR points in {len(lidar_index.tiles)} tiles of 25" in section.body
     assert "<td>thermal before registration</td>" in section.body
-    # the plan views of lidar_tiles, fused_tiles, the orthomosaic and the clusters, and the projections
-    assert section.body.count("<img") == 5 and "UMAP and t-SNE of the 1 tiled embeddings" in section.body
+    # the plan views of lidar_tiles, fused_tiles, the orthomosaic and the clusters, the projections, and the
+    # residuals' histogram and map
+    assert section.body.count("<img") == 7 and "UMAP and t-SNE of the 1 tiled embeddings" in section.body
+    assert "alt='thermal: residual map of the sample (seen from above)'" in section.body
+    # the sample holds every point of the thermal cloud (fewer than 200,000): its residuals are the whole registration's
+    residuals = read_cloud(products / "aligned_cloud_tiles" / "thermal_residuals.laz")
+    np.testing.assert_allclose(residuals.absolute_xyz, aligned["thermal"].absolute_xyz, rtol=0, atol=1e-3)
+    np.testing.assert_allclose(residuals.attrs["residual"], aligned["thermal"].attrs["residual"], rtol=1e-5, atol=1e-8)
+    view = tiled_view_section(products).body
+    assert '"label": "residual (' in view or '"label":"residual (' in view
     whole = read_las(write_las(fuse(manifest, aligned, manifest.params("fused_cloud")), tmp_path / "whole.laz", las14=True))
     fusion, fused, numbers = load_tiled_fusion(products / "fused_tiles")
     np.testing.assert_array_equal(numbers, np.arange(len(whole)))

@@ -79,6 +79,34 @@ def test_distances_beyond_a_narrow_halo_are_counted_and_leave_the_metrics_they_w
         compare_tiles(tmp_path / "narrow", root / "moved_tiles", threshold=2.0)
 
 
+def test_a_registered_clouds_sampled_residuals_are_its_points_nearest_lidar_distances_or_unknown_past_the_halo(
+        tmp_path, clouds):
+    """A seeded sample of 5,000 of the moved cloud's points, registered by the motion's inverse
+    (then 3 m off along x, so the residuals are metres): each point is the moved cloud's point of
+    that number moved back, and its residual is its distance to the nearest point of the whole
+    LiDAR (found plainly) where that is within the halo: all of them with 8 m halos; with 1 m
+    halos exactly those within 1 m, the others NaN."""
+    from gaussianfusion_core.tiled_compare import sampled_residuals
+    from gaussianfusion_core.tiled_stages import sample_numbers
+
+    root, lidar, moved, motion = clouds
+    shifted = np.eye(4)
+    shifted[0, 3] = 3.0
+    transform = shifted @ np.linalg.inv(motion)
+    numbers = sample_numbers(len(moved), 5000, seed=3)
+    expected = moved.select(numbers).transform(transform)
+    plain = cKDTree(lidar.xyz).query(expected.xyz_relative_to(lidar.origin), k=1)[0]
+    tile_las(IGN_LAZ, tmp_path / "narrow", SIZE, 1.0)
+    for tiles, halo in ((root / "lidar_tiles", HALO), (tmp_path / "narrow", 1.0)):
+        sample = sampled_residuals(tiles, root / "moved_tiles", transform, 5000, seed=3)
+        np.testing.assert_allclose(sample.absolute_xyz, expected.absolute_xyz, rtol=0, atol=1e-6)
+        residual = sample.attrs["residual"]
+        assert residual.dtype == np.float32
+        np.testing.assert_array_equal(np.isnan(residual), plain > halo)
+        np.testing.assert_allclose(residual[plain <= halo], plain[plain <= halo], rtol=1e-6)
+    assert 0 < np.sum(plain > 1.0) < len(plain) and np.median(plain) > 0.5
+
+
 def test_every_pair_of_registered_clouds_is_compared_in_tiles_as_the_whole_registered_clouds(tmp_path, clouds):
     """Two clouds derived from the LiDAR (the thermal half above and another random half moved by
     the inverse motion; their registrations pinned to the motions' inverses): the table's

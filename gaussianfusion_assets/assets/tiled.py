@@ -188,7 +188,9 @@ def prepared_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, 
                 "cloud.laz in the LiDAR's CRS, frames.parquet, colmap/ and reconstruction.json) cut into tiles of the LiDAR's "
                 "size and halo (<modality>/tile_<n>.laz, or .ply for a PLY cloud; tiles.json) and registered onto the LiDAR ([aligned_clouds]) "
                 "on a seeded sample of each ([tiles] registration_sample points): alignment.json (each one's "
-                "verdict, 4 × 4 transform onto the LiDAR and diagnostics). A failed registration fails the asset; "
+                "verdict, 4 × 4 transform onto the LiDAR and diagnostics) and <modality>_residuals.laz (a seeded "
+                "sample of 200,000 points of it registered, each with its residual: its distance to the nearest LiDAR "
+                "point, m, empty past the halo). A failed registration fails the asset; "
                 "not made for a flight without a second cloud or images.",
 )
 def aligned_cloud_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
