@@ -44,7 +44,10 @@ onto the mosaic on 200,000-point seeded samples of each (``tiled_transfer.align_
 coarse from two anchor pairs, since FPFH features match in every copied unit alike), with the
 registration's worst displacement from the known motion over the mosaic's corners;
 ``transfer``: the fused cloud with that cloud's "temperature" and τ moved onto every LiDAR point
-(``tiled_transfer.placed_clouds`` + ``fuse_tiles``, with the two orthophotos as in ``fuse``).
+(``tiled_transfer.placed_clouds`` + ``fuse_tiles``, with the two orthophotos as in ``fuse``);
+``rgb-t``: RGB-T tile by tile, the second cloud its reference (the RGB being orthophotos), fused
+on its own tiles and moved into the mosaic's frame, with each point's residual (``compare`` also
+keeps a 200,000-point sample of the registered cloud with its residuals, as the asset does).
 The two epochs of ``change``, derived and disclosed as such (``build_epoch_halves``): the mosaic's
 points split at random (seeded) into two halves, their records as they are, the first half the
 previous epoch and the second the current one: real positions with no true change between them, so
@@ -83,7 +86,7 @@ BLOCK = sorted((SHARED / "ign-lidarhd").glob("test_data_*_LA93_IGN69.laz"))
 ORTHOPHOTOS = {"rgb": ("test_data_rgb.tif", ("red", "green", "blue")), "irc": ("test_data_irc.tif", ("nir", "", ""))}
 ORTHOPHOTO_TILE = SHARED / "ign-lidarhd" / "test_data_77055_627760_LA93_IGN69.laz"
 STAGES = ("tile", "read tiles", "prepare", "fuse", "splats", "ortho", "train", "learned", "align", "compare",
-          "transfer", "descriptors", "clusters", "seeds", "scores", "projections", "change", "whole")
+          "transfer", "rgb-t", "descriptors", "clusters", "seeds", "scores", "projections", "change", "whole")
 #: The learned encoder of the ``train`` and ``learned`` stages: patches of 128 points (the mosaic's
 #: decimated kilometre holds 0.29 points/m², so 512-point patches reach past any useful halo), the
 #: rest at its defaults, trained on the tiled groups' default sample.
@@ -431,6 +434,36 @@ def _transfer(mosaic: Path, folder: Path, executor) -> dict:
             "coloured_points": fusion.known[0], "transferred_points": fusion.transferred[0]}
 
 
+def _rgb_t(mosaic: Path, folder: Path, executor) -> dict:
+    """RGB-T tile by tile: the second cloud (the stand-in thermal one) is the reference, as it is
+    for a flight whose RGB is an orthophoto, so it is fused on its own tiles, the two orthophotos
+    sampled onto it once each tile is moved into the mosaic's frame by its registration, each point
+    with its residual (``tiled_transfer.fusion_tiles`` + ``fuse_tiles``); the product is removed
+    after."""
+    from gaussianfusion_core.tiled_stages import fuse_tiles
+    from gaussianfusion_core.tiled_transfer import fusion_tiles
+
+    out = _product(folder, "rgb_t")
+    started = time.perf_counter()
+    inputs = fusion_tiles(folder, _product(folder, "aligned"), "thermal", executor=executor,
+                          modalities=("rgb", "thermal"))
+    fusion = fuse_tiles(inputs.folder, out, _orthophoto_sources(mosaic), executor=executor, clouds=inputs.clouds,
+                        moved=inputs.moved)
+    seconds = time.perf_counter() - started
+    residual = _sampled_field(out, "residual")
+    shutil.rmtree(out)
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": fusion.points,
+            "coloured_points": fusion.known[0], "residual_median_m": float(np.nanmedian(residual)),
+            "residual_unknown": float(np.isnan(residual).mean())}
+
+
+def _sampled_field(folder: Path, name: str, points: int = 200_000) -> np.ndarray:
+    """A field of a seeded sample of a tiled product's points (``tiled_sample``)."""
+    from gaussianfusion_core.tiled_stages import tiled_sample
+
+    return np.asarray(tiled_sample(folder, points).attrs[name], dtype=np.float64)
+
+
 def _orthophoto_sources(mosaic: Path) -> list:
     from gaussianfusion_core.flight import RasterInput
     from gaussianfusion_core.integrate import RasterSource
@@ -503,16 +536,22 @@ def _compare(mosaic: Path, folder: Path, executor) -> dict:
     """``tiled_integration_metrics``' rows (``tiled_compare.tiled_metrics_table``, the default F-score
     threshold): the second cloud against the mosaic's tiles as given and as the align stage
     registered it (one pass over the mosaic's tiles for both), and the mosaic against the registered
-    second cloud (the pairwise row: a pass over that cloud's tiles)."""
-    from gaussianfusion_core.tiled_compare import tiled_metrics_table
+    second cloud (the pairwise row: a pass over that cloud's tiles), with the registered cloud's
+    residual sample of ``tiled_integration_metrics`` (200,000 points) from the first pass."""
+    from gaussianfusion_core.tiled_compare import RESIDUAL_POINTS, tiled_metrics_table
 
     started = time.perf_counter()
-    table = tiled_metrics_table(folder, _product(folder, "aligned"), executor=executor)
+    table, residuals = tiled_metrics_table(folder, _product(folder, "aligned"), executor=executor,
+                                           residual_points=RESIDUAL_POINTS)
     seconds = time.perf_counter() - started
     rows = {row["cloud 1"]: row for row in table.to_dict("records")}
+    sampled = np.asarray(residuals["thermal"].attrs["residual"], dtype=np.float64)
+    rows["residual sample"] = {"points": len(sampled), "median": float(np.nanmedian(sampled)),
+                               "unknown": int(np.isnan(sampled).sum())}
     return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": _tiled_points(folder),
             "compared": {name: {key: row[key] for key in ("RMSE", "Chamfer", "p50", "p95", "F-score", "beyond 1",
-                                                           "beyond 2")} for name, row in rows.items()}}
+                                                           "beyond 2", "points", "median", "unknown") if key in row}
+                         for name, row in rows.items()}}
 
 
 def _train(mosaic: Path, folder: Path, executor) -> dict:
@@ -556,7 +595,7 @@ def _product(folder: Path, name: str) -> Path:
 
 #: The stages over the tiles that run here or on a LocalCluster.
 TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "splats": _splats, "ortho": _ortho, "train": _train,
-                "learned": _learned, "align": _align, "transfer": _transfer, "descriptors": _descriptors,
+                "learned": _learned, "align": _align, "transfer": _transfer, "rgb-t": _rgb_t, "descriptors": _descriptors,
                 "clusters": _clusters, "seeds": _seeds, "scores": _scores, "projections": _projections, "change": _change,
                 "compare": _compare}
 
@@ -594,7 +633,7 @@ def main() -> None:
         points = build_mosaic(mosaic, int(size * 1_000_000))
         built = time.perf_counter() - started
         print(f"{points:,} points: mosaic built in {built:.1f} s ({mosaic.stat().st_size / 2**20:.0f} MB)", flush=True)
-        if {"align", "transfer"} & set(args.stages):
+        if {"align", "transfer", "rgb-t"} & set(args.stages):
             print(f"the second cloud: {build_second_cloud(mosaic):,} points", flush=True)
         if "change" in args.stages:
             print("the two epochs: {:,} and {:,} points".format(*build_epoch_halves(mosaic)), flush=True)
@@ -614,7 +653,10 @@ def main() -> None:
                          "coloured": f"{result['coloured_points']:,}" if "coloured_points" in result else "",
                          "transferred": f"{result['transferred_points']:,}" if "transferred_points" in result else "",
                          "registration": (f"{result['verdict']}, {100 * result['corner_error_m']:.1f} cm"
-                                          if "verdict" in result else ""),
+                                          if "verdict" in result else
+                                          f"residual median {100 * result['residual_median_m']:.1f} cm, "
+                                          f"{100 * result['residual_unknown']:.2f} % unknown"
+                                          if "residual_median_m" in result else ""),
                          "training": (f"{result['points_in_tiles']:,} points in {result['sample_tiles']} tiles, "
                                       f"reach {result['reach_m']:.1f} m" if "sample_tiles" in result else ""),
                          "change": (f"{result['core_points']:,} core points ({result['significant']:,} significant, "

@@ -488,7 +488,7 @@ def tiled_section(products: Path) -> Section:
          f"{modality}: residual map of the sample (seen from above)"))]
     if figures:
         body += gallery_html(figures, "registration residuals in tiles: each sampled point's distance to the "
-                                      "nearest LiDAR point (aligned_cloud_tiles)")
+                                      "nearest LiDAR point (tiled_integration_metrics)")
     views = [path for pattern in TILED_VIEWS for path in sorted(products.glob(f"{pattern}/plan_view.png"))]
     if views:
         body += gallery_html([(path.read_bytes(), path.parent.name.replace("_", " ")) for path in views],
@@ -557,7 +557,7 @@ TILED_SAMPLES = ("labelled_tiles", "fused_tiles")
 def tiled_view_section(products: Path, seed: int = 0) -> Section:
     """The 3D view of a flight fused only in tiles: the sample its labelled or fused tiles keep,
     coloured by the tiled clustering of best silhouette (``tiled_clustering_metrics``) and by the
-    registration residuals of the registered clouds' samples (``aligned_cloud_tiles``), and the
+    registration residuals of the registered clouds' samples (``tiled_integration_metrics``), and the
     splats of that sample that ``tiled_splats`` keeps (``SPLAT_SAMPLE``)."""
     from gaussianfusion_core.splat.tiled import SPLAT_SAMPLE
 
@@ -581,15 +581,13 @@ def tiled_view_section(products: Path, seed: int = 0) -> Section:
 
 
 def _tiled_residual_samples(products: Path) -> dict[str, PointCloud]:
-    """Each registered cloud's seeded sample with its residuals that ``aligned_cloud_tiles`` keeps
-    (``tiled_transfer.RESIDUAL_SAMPLE``), modality → cloud; none for a flight without it."""
-    index = products / "aligned_cloud_tiles" / "alignment.json"
-    if not index.is_file():
-        return {}
-    records = json.loads(index.read_text())
-    paths = {modality: products / "aligned_cloud_tiles" / record["residuals"]
-             for modality, record in records.items() if record.get("residuals")}
-    return {modality: _read_cloud(path) for modality, path in paths.items() if path.is_file()}
+    """Each registered cloud's seeded sample with its residuals that ``tiled_integration_metrics``
+    keeps (``tiled_compare.RESIDUAL_SAMPLE``), modality → cloud; none for a flight without it."""
+    from gaussianfusion_core.tiled_compare import RESIDUAL_SAMPLE
+
+    prefix, suffix = RESIDUAL_SAMPLE.split("{modality}")
+    return {path.name.removeprefix(prefix).removesuffix(suffix): _read_cloud(path)
+            for path in sorted((products / "tiled_integration_metrics").glob(RESIDUAL_SAMPLE.format(modality="*")))}
 
 
 def _view(shown: PointCloud, caption: str, clusters: tuple[str, np.ndarray] | None,

@@ -28,9 +28,9 @@ import math
 import tempfile
 from itertools import combinations
 from concurrent.futures import Executor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -42,18 +42,24 @@ from gaussianfusion_core.io.las_tiles import TiledFile, load_tiled, read_tile, t
 from gaussianfusion_core.progress import Progress
 from gaussianfusion_core.tiles import map_tiles, stored_percentiles
 
+if TYPE_CHECKING:
+    import pandas as pd
+
 
 @dataclass(frozen=True)
 class TiledComparison:
     """``compare.CloudComparison`` of two tiled clouds (``comparison``: NaN where unknown, see the
     module), the ``reach`` its distances are exact up to (CRS units: the LiDAR tiles' halo) and
     the points of each cloud whose nearest neighbour in the other lies beyond it
-    (``beyond_1``: the moved cloud's, ``beyond_2``: the LiDAR's)."""
+    (``beyond_1``: the moved cloud's, ``beyond_2``: the LiDAR's); and, when asked for, a seeded
+    sample of the moved cloud with each point's distance to the nearest LiDAR point (``sample``:
+    ``residual``, float32, NaN beyond the reach; see ``compare_moved_tiles``)."""
 
     comparison: CloudComparison
     reach: float
     beyond_1: int
     beyond_2: int
+    sample: PointCloud | None = None
 
 
 @dataclass(frozen=True)
@@ -80,9 +86,17 @@ def compare_tiles(lidar_tiles: str | Path, cloud_tiles: str | Path, transform: n
 
 def compare_moved_tiles(lidar_tiles: str | Path, cloud_tiles: str | Path, transforms: Sequence[np.ndarray | None],
                         threshold: float = DEFAULT_FSCORE_THRESHOLD, executor: Executor | None = None,
-                        progress: Progress | None = None) -> list[TiledComparison]:
+                        progress: Progress | None = None, samples: Sequence[int] = (),
+                        seed: int = 0) -> list[TiledComparison]:
     """``compare_tiles`` of the cloud moved by each of ``transforms``, in one pass over the LiDAR
-    tiles (each read and indexed once for all of them)."""
+    tiles (each read and indexed once for all of them). For each moved cloud, ``samples`` (one
+    count each, 0 for none; none when empty) asks for a seeded sample of that many of its points
+    (``tiled_stages.sample_numbers``, ``seed``): the ``sample`` of each comparison, those points
+    moved (in the LiDAR file's frame, in the file's order) with their distances to the LiDAR, the
+    residuals of a registration as ``integrate.align_sensor_clouds`` keeps them for a whole cloud
+    (NaN beyond the reach; a sampled point in a cell that holds no LiDAR point is not worked, and
+    not in it)."""
+    from gaussianfusion_core.tiled_stages import sample_numbers
     from gaussianfusion_core.cloud import same_crs
     from gaussianfusion_core.tiled_transfer import PlacedCloud, moved_boxes
 
@@ -108,11 +122,25 @@ def compare_moved_tiles(lidar_tiles: str | Path, cloud_tiles: str | Path, transf
         placed.append(PlacedCloud("second", str(cloud_tiles), second, tuple(map(tuple, motion.tolist())), (), (),
                                   math.inf, None, crs[1] or crs[0], boxes, extent))
     points = (sum(entry.interior for entry in second.tiles), sum(entry.interior for entry in lidar.tiles))
+    chosen = tuple(sample_numbers(second.points, count, seed) if count else None
+                   for count in (list(samples) + [0] * len(placed))[:len(placed)])
     with tempfile.TemporaryDirectory(prefix=".distances-", dir=lidar_tiles.parent) as stored:
         by_tile = map_tiles(_compare_tile, [(str(lidar_tiles), lidar, tuple(placed), entry.tile, threshold,
-                                             Path(stored)) for entry in lidar.tiles], executor, progress)
-        return [_summed([sums[moved] for sums in by_tile], points, reach, threshold,
-                        sorted(Path(stored).glob(f"forward_{moved}_*.npy"))) for moved in range(len(placed))]
+                                             Path(stored), chosen) for entry in lidar.tiles], executor, progress)
+        return [replace(_summed([sums[moved][0] for sums in by_tile], points, reach, threshold,
+                                sorted(Path(stored).glob(f"forward_{moved}_*.npy"))),
+                        sample=None if chosen[moved] is None else _sample_of([sums[moved][1] for sums in by_tile],
+                                                                             lidar, placed[moved].crs))
+                for moved in range(len(placed))]
+
+
+def _sample_of(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]], lidar: TiledFile, crs: str | None) -> PointCloud:
+    """The sampled points from every tile's (numbers, positions in the LiDAR file's frame,
+    distances), in the file's order."""
+    numbers, xyz, residual = (np.concatenate([part[field] for part in parts]) for field in range(3))
+    order = np.argsort(numbers, kind="stable")
+    return PointCloud(xyz[order].reshape(-1, 3), np.asarray(lidar.origin), crs,
+                      {"residual": residual[order].astype(np.float32)})
 
 
 def _summed(sums: list[_TileSums], points: tuple[int, int], reach: float, threshold: float,
@@ -149,11 +177,12 @@ def _percentiles_below_reach(files: list[Path], points: int, within: int) -> lis
 
 
 def _compare_tile(lidar_tiles: str, lidar: TiledFile, placed: tuple, tile: int, threshold: float,
-                  stored: Path) -> list[_TileSums]:
+                  stored: Path, chosen: tuple[np.ndarray | None, ...]) -> list[tuple[_TileSums, tuple]]:
     """One LiDAR tile, read and indexed once, for each moved cloud of ``placed``: the distances
     of its points in the tile's cell to the LiDAR tile + halo (those within the reach stored as
     ``forward_<moved>_<tile>.npy``), and the tile's own LiDAR points' distances to its points
-    within the halo."""
+    within the halo; and of its points in the cell among the ``chosen`` numbers (sorted; None:
+    none), their numbers, positions and distances (NaN beyond the reach)."""
     reach = lidar.grid.halo
     cloud, interior, _ = read_tile(lidar_tiles, lidar, tile)
     origin = np.asarray(lidar.origin)
@@ -161,16 +190,23 @@ def _compare_tile(lidar_tiles: str, lidar: TiledFile, placed: tuple, tile: int, 
     lidar_tree = cKDTree(lidar_xyz)
     sums = []
     for moved, cloud_1 in enumerate(placed):
-        near_xyz = cloud_1.around(lidar, tile).xyz_relative_to(origin)
-        own = near_xyz[lidar.grid.nearest_tile_of(near_xyz[:, :2]) == tile]
+        near, numbers = cloud_1.around_numbered(lidar, tile)
+        near_xyz = near.xyz_relative_to(origin)
+        in_cell = lidar.grid.nearest_tile_of(near_xyz[:, :2]) == tile
+        own = near_xyz[in_cell]
         sides = [_within(lidar_tree, own, reach),
                  _within(cKDTree(near_xyz) if len(near_xyz) else None, lidar_xyz[interior], reach)]
         np.save(stored / f"forward_{moved}_{tile}.npy", sides[0])
-        sums.append(_TileSums(points=(len(own), int(interior.sum())), within=(len(sides[0]), len(sides[1])),
-                              total=tuple(float(side.sum()) for side in sides),
-                              squares=tuple(float((side ** 2).sum()) for side in sides),
-                              largest=tuple(float(side.max()) if len(side) else 0.0 for side in sides),
-                              close=tuple(int((side <= threshold).sum()) for side in sides)))
+        picked = np.zeros(0, dtype=np.intp) if chosen[moved] is None else \
+            np.flatnonzero(in_cell & np.isin(numbers, chosen[moved], assume_unique=True))
+        distance = lidar_tree.query(near_xyz[picked], k=1, distance_upper_bound=reach, workers=-1)[0] \
+            if len(picked) else np.zeros(0)
+        sums.append((_TileSums(points=(len(own), int(interior.sum())), within=(len(sides[0]), len(sides[1])),
+                               total=tuple(float(side.sum()) for side in sides),
+                               squares=tuple(float((side ** 2).sum()) for side in sides),
+                               largest=tuple(float(side.max()) if len(side) else 0.0 for side in sides),
+                               close=tuple(int((side <= threshold).sum()) for side in sides)),
+                     (numbers[picked], near_xyz[picked], np.where(np.isfinite(distance), distance, np.nan))))
     return sums
 
 
@@ -183,41 +219,8 @@ def _within(tree: cKDTree | None, points: np.ndarray, reach: float) -> np.ndarra
     return distance[np.isfinite(distance)]
 
 
-def sampled_residuals(lidar_tiles: str | Path, cloud_tiles: str | Path, transform: np.ndarray, points: int,
-                      seed: int = 0, executor: Executor | None = None) -> PointCloud:
-    """A seeded sample of ``points`` of the tiled cloud in ``cloud_tiles`` (``tiled_stages.tiled_sample``)
-    moved by its registration ``transform`` (4 × 4, absolute), with each point's ``residual``
-    (float32, CRS units), as ``integrate.align_sensor_clouds`` keeps it for a whole cloud: its
-    distance to the nearest LiDAR point. That point is found on the LiDAR tile whose cell holds it
-    (past the grid's edge, the nearest edge tile) + halo, so every residual up to the halo's width
-    is the whole LiDAR's; a farther one, or one in a cell that holds no LiDAR tile, is NaN
-    (unknown)."""
-    from gaussianfusion_core.tiled_stages import tiled_sample
-
-    lidar_tiles = Path(lidar_tiles)
-    lidar = load_tiled(lidar_tiles)
-    sample = tiled_sample(cloud_tiles, points, seed, executor=executor).transform(np.asarray(transform, np.float64))
-    xyz = sample.xyz_relative_to(np.asarray(lidar.origin))
-    tile_of = lidar.grid.nearest_tile_of(xyz[:, :2])
-    order = np.argsort(tile_of, kind="stable")
-    tiles, starts = np.unique(tile_of[order], return_index=True)
-    groups = dict(zip(tiles.tolist(), np.split(order, starts[1:])))
-    present = [entry.tile for entry in lidar.tiles if entry.tile in groups]
-    residual = np.full(len(sample), np.nan, dtype=np.float32)
-    distances = map_tiles(_residual_tile, [(lidar_tiles, lidar, tile, xyz[groups[tile]]) for tile in present],
-                          executor)
-    for tile, distance in zip(present, distances):
-        residual[groups[tile]] = distance
-    return sample.with_attrs(residual=residual)
-
-
-def _residual_tile(lidar_tiles: Path, lidar: TiledFile, tile: int, probes: np.ndarray) -> np.ndarray:
-    """(n,) float32: each of ``probes`` (n, 3; the LiDAR file's frame) distance to its nearest
-    point of LiDAR tile ``tile`` + halo, NaN beyond the halo's width."""
-    cloud = read_tile(lidar_tiles, lidar, tile).cloud
-    distance, _ = cKDTree(cloud.xyz).query(probes, k=1, distance_upper_bound=lidar.grid.halo, workers=-1)
-    return np.where(np.isfinite(distance), distance, np.nan).astype(np.float32)
-
+#: Where the tiled metrics' product keeps each registered cloud's residual sample, and its points.
+RESIDUAL_SAMPLE, RESIDUAL_POINTS = "{modality}_residuals.laz", 200_000
 
 #: The columns of a tiled metrics table: ``compare.batch_table``'s, then the reach and the points
 #: of each cloud beyond it.
@@ -225,40 +228,49 @@ TILED_COLUMNS = ["batch", "cloud 1", "cloud 2", "RMSE", "Chamfer", "Hausdorff", 
                  "p95", "p99", "precision", "recall", "F-score", "threshold", "reach", "beyond 1", "beyond 2"]
 
 
+class TiledMetrics(NamedTuple):
+    """``tiled_metrics_table``'s rows (``table``, of ``TILED_COLUMNS``) and each registered
+    cloud's seeded sample with its residuals (``residuals``: modality → cloud, see
+    ``compare_moved_tiles``; empty when none was asked for)."""
+
+    table: pd.DataFrame
+    residuals: dict[str, PointCloud]
+
+
 def tiled_metrics_table(lidar_tiles: str | Path, alignment_folder: str | Path,
                         threshold: float = DEFAULT_FSCORE_THRESHOLD, executor: Executor | None = None,
-                        progress: Progress | None = None):
+                        progress: Progress | None = None, residual_points: int = 0, seed: int = 0) -> TiledMetrics:
     """``integration_metrics``' registration and pairwise rows tile by tile, as a table of
     ``TILED_COLUMNS``: every second cloud of ``alignment_folder`` (``tiled_transfer.align_cloud_tiles``)
     before (as given) and after its registration against the LiDAR of ``lidar_tiles``
     (``registration``), then every pair of the registered clouds, the LiDAR first (``pairwise``).
     A pair is compared in its second cloud's own frame: the first moved by its registration and by
     the second's inverse, distances being the same under a rigid motion; the reach is the second
-    cloud's tiles' halo."""
+    cloud's tiles' halo. With ``residual_points``, each registered cloud's sample of that many
+    points (seeded by ``seed``) comes from the same pass as its registration row."""
     import pandas as pd
 
-    from gaussianfusion_core.tiled_transfer import load_alignments
+    from gaussianfusion_core.tiled_transfer import load_alignments, relative_motion
 
     alignment_folder = Path(alignment_folder)
     alignments = load_alignments(alignment_folder)
-    rows = []
+    rows, residuals = [], {}
     for modality, alignment in alignments.items():
         results = compare_moved_tiles(lidar_tiles, alignment_folder / alignment.tiles, [None, alignment.transform],
-                                      threshold, executor, progress)
+                                      threshold, executor, progress, (0, residual_points), seed)
         rows += [_table_row("registration", name, "lidar", result)
                  for name, result in zip((f"{modality} before registration", modality), results)]
+        if residual_points:
+            residuals[modality] = results[1].sample
     placed = {"lidar": (Path(lidar_tiles), np.eye(4)),
               **{modality: (alignment_folder / alignment.tiles, np.asarray(alignment.transform, dtype=np.float64))
                  for modality, alignment in alignments.items()}}
     for first, second in combinations(placed, 2):
         (first_tiles, first_move), (second_tiles, second_move) = placed[first], placed[second]
-        relative = np.linalg.inv(second_move) @ first_move
-        if not np.allclose(relative[:3, :3] @ relative[:3, :3].T, np.eye(3), atol=1e-6):
-            raise InputError(alignment_folder, f"the registrations of {first} and {second} are not rigid together: "
-                                               "their distances in one's frame are not the flight's")
+        relative = relative_motion(second_move, first_move, (first, second), alignment_folder)
         rows.append(_table_row("pairwise", first, second,
                                compare_tiles(second_tiles, first_tiles, relative, threshold, executor, progress)))
-    return pd.DataFrame(rows, columns=TILED_COLUMNS)
+    return TiledMetrics(pd.DataFrame(rows, columns=TILED_COLUMNS), residuals)
 
 
 def _table_row(batch: str, first: str, second: str, result: TiledComparison) -> list:

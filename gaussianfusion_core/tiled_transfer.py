@@ -77,8 +77,6 @@ UNASSIGNED_SPACINGS = 3.0
 #: (``reconstruct_cloud``), its cloud's file there and the reconstruction's record.
 RECONSTRUCTION_FOLDER, RECONSTRUCTED_CLOUD, RECONSTRUCTION_RECORD = "{modality}_reconstruction", "cloud.laz", \
     "reconstruction.json"
-#: The seeded sample of each registered cloud kept with its residuals (``align_cloud_tiles``), and its points.
-RESIDUAL_SAMPLE, RESIDUAL_POINTS = "{modality}_residuals.laz", 200_000
 
 
 @dataclass(frozen=True)
@@ -88,8 +86,7 @@ class CloudAlignment:
     sample the registration ran on (``sampled``: second cloud, LiDAR), the registration's record
     (``RegistrationResult.as_dict``: its ``transform``, absolute, maps the cloud onto the LiDAR) and,
     for images, the reconstruction's folder (``reconstruction``, relative to the alignment's; None
-    for a cloud file) and the file of a seeded sample of the registered cloud with each point's
-    residual (``residuals``, relative to the alignment's: ``tiled_compare.sampled_residuals``)."""
+    for a cloud file)."""
 
     modality: str
     source: str
@@ -97,7 +94,6 @@ class CloudAlignment:
     sampled: tuple[int, int]
     registration: dict
     reconstruction: str | None = None
-    residuals: str | None = None
 
     @property
     def transform(self) -> np.ndarray:
@@ -173,16 +169,11 @@ def align_cloud_tiles(lidar_tiles: str | Path, clouds: dict[str, str | Path | Mo
     ``folder/<modality>_reconstruction/`` by ``reconstruct_cloud``, else its cloud file) cut into tiles
     of the LiDAR's size and halo (``folder/<modality>/``) and registered onto the LiDAR's tiles
     (``register_tiles`` with the flight's ``[aligned_clouds]``: its settings, and a modality's
-    anchors or pinned transform), and a seeded sample of ``RESIDUAL_POINTS`` of it registered, with
-    each point's residual (``folder/<modality>_residuals.laz``: ``tiled_compare.sampled_residuals``,
-    seed the registration's); the records in ``folder/alignment.json``, the folder written whole.
+    anchors or pinned transform); the records in ``folder/alignment.json``, the folder written whole.
     A failed verdict raises ``integrate.RegistrationFailed`` and leaves no folder. ``progress``
-    hears ``<modality> <SfM stage>``, ``<modality> tiling``, ``<modality> registration`` and
-    ``<modality> residuals``."""
+    hears ``<modality> <SfM stage>``, ``<modality> tiling`` and ``<modality> registration``."""
     from gaussianfusion_core.flight import SensorCloudsParams
     from gaussianfusion_core.integrate import RegistrationFailed, registration_settings
-    from gaussianfusion_core.io import write_cloud
-    from gaussianfusion_core.tiled_compare import sampled_residuals
 
     lidar = load_tiled(lidar_tiles)
     alignments = {}
@@ -199,21 +190,15 @@ def align_cloud_tiles(lidar_tiles: str | Path, clouds: dict[str, str | Path | Mo
             tile_cloud(path, staging / modality, lidar.grid.size, lidar.grid.halo, progress=heard)
             if progress:
                 progress(f"{modality} registration", 0, 1, None)
-            settings = registration_settings(params, modality)
-            result, sampled = register_tiles(lidar_tiles, staging / modality, points, *settings, crs, executor)
+            result, sampled = register_tiles(lidar_tiles, staging / modality, points,
+                                             *registration_settings(params, modality), crs, executor)
             if result.verdict == "failed":
                 raise RegistrationFailed(f"registering {modality} onto lidar (on samples of {sampled[0]:,} and "
                                          f"{sampled[1]:,} points) failed: {result.reason}")
-            residuals = RESIDUAL_SAMPLE.format(modality=modality)
+            alignments[modality] = CloudAlignment(modality, str(source), modality, sampled, result.as_dict(),
+                                                  reconstruction)
             if progress:
                 progress(f"{modality} registration", 1, 1, None)
-                progress(f"{modality} residuals", 0, 1, None)
-            write_cloud(sampled_residuals(lidar_tiles, staging / modality, result.transform, RESIDUAL_POINTS,
-                                          settings[0].seed, executor), staging / residuals, las14=True)
-            alignments[modality] = CloudAlignment(modality, str(source), modality, sampled, result.as_dict(),
-                                                  reconstruction, residuals)
-            if progress:
-                progress(f"{modality} residuals", 1, 1, None)
         (staging / ALIGNMENT_INDEX).write_text(json.dumps({m: asdict(a) for m, a in alignments.items()}, indent=1))
     return alignments
 
@@ -253,6 +238,10 @@ class PlacedCloud:
     def around(self, lidar: TiledFile, tile: int) -> PointCloud:
         """The moved cloud's points within LiDAR tile ``tile``'s halo, in the cloud's file frame
         (moved), in the file's order, with τ for a thermal cloud; an empty cloud when none."""
+        return self.around_numbered(lidar, tile)[0]
+
+    def around_numbered(self, lidar: TiledFile, tile: int) -> tuple[PointCloud, np.ndarray]:
+        """``around``'s points and their numbers in the cloud's file (ascending)."""
         xmin, ymin, xmax, ymax = lidar.grid.bounds(tile)
         halo, origin = lidar.grid.halo, np.asarray(lidar.origin)
         low, high = np.array([xmin - halo, ymin - halo]), np.array([xmax + halo, ymax + halo])
@@ -268,11 +257,14 @@ class PlacedCloud:
             numbers.append(points[kept])
         if not parts:
             return PointCloud(np.zeros((0, 3)), np.asarray(self.tiled.origin), self.crs,
-                              {name: np.zeros(0, dtype) for name, dtype in zip(self.names, self.dtypes)})
-        placed = concat(parts).select(np.argsort(np.concatenate(numbers), kind="stable"))
+                              {name: np.zeros(0, dtype) for name, dtype in zip(self.names, self.dtypes)}), \
+                np.zeros(0, dtype=np.int64)
+        numbers = np.concatenate(numbers)
+        order = np.argsort(numbers, kind="stable")
+        placed = concat(parts).select(order)
         if self.tau_bounds is not None:
             placed = placed.with_attrs(tau=tau_between(placed.attrs["temperature"], self.tau_bounds))
-        return placed
+        return placed, numbers[order]
 
 
 @functools.lru_cache(maxsize=27)
@@ -314,7 +306,8 @@ def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: st
         names = tuple(name for name in TRANSFERRED_ATTRIBUTES[modality] if name in attributes)
         if not names:
             continue
-        transform = alignment.transform if onto is None else relative_motion(alignments[onto], alignment)
+        transform = alignment.transform if onto is None else relative_motion(
+            alignments[onto].transform, alignment.transform, (modality, onto), alignment.source)
         boxes, extent = moved_boxes(tiled, transform, np.asarray(reference.origin))
         placed.append(PlacedCloud(
             modality, str(folder), tiled, tuple(map(tuple, transform.tolist())), names,
@@ -338,15 +331,17 @@ def measured_cloud(alignment_folder: Path, alignment: CloudAlignment, tau_scale:
         return spacing, tau_scale.stored_bounds(sorted(Path(stored).glob("*.npy")))
 
 
-def relative_motion(onto: CloudAlignment, alignment: CloudAlignment) -> np.ndarray:
-    """The motion (4 × 4, absolute) that takes ``alignment``'s cloud into ``onto``'s file frame:
-    its registration, then the inverse of ``onto``'s. Refused when the two are not rigid together
-    (a reconstruction's scale): distances in ``onto``'s frame would then not be the flight's."""
-    relative = np.linalg.inv(onto.transform) @ alignment.transform
+def relative_motion(onto: np.ndarray, moved: np.ndarray, names: tuple[str, str], path: str | Path | None = None
+                    ) -> np.ndarray:
+    """The motion (4 × 4, absolute) that takes a cloud registered by ``moved`` into the file frame
+    of one registered by ``onto`` (both 4 × 4, absolute, onto the LiDAR): ``moved``, then the
+    inverse of ``onto``. Refused (naming ``path``) when the two are not rigid together (a
+    reconstruction's scale): distances in ``onto``'s frame would then not be the flight's.
+    ``names``: the moved cloud's and ``onto``'s, for the message."""
+    relative = np.linalg.inv(np.asarray(onto, dtype=np.float64)) @ np.asarray(moved, dtype=np.float64)
     if not np.allclose(relative[:3, :3] @ relative[:3, :3].T, np.eye(3), atol=1e-6):
-        raise InputError(alignment.source, f"the registrations of {alignment.modality} and {onto.modality} are not "
-                                           f"rigid together: distances in the {onto.modality} cloud's frame are not "
-                                           "the flight's")
+        raise InputError(path, f"the registrations of {names[0]} and {names[1]} are not rigid together: distances "
+                               f"in the {names[1]} cloud's frame are not the flight's")
     return relative
 
 

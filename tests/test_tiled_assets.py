@@ -216,7 +216,7 @@ def test_a_tiled_flight_with_a_thermal_cloud_fuses_it_tile_by_tile_as_the_whole_
     assert section.body.count("<img") == 7 and "UMAP and t-SNE of the 1 tiled embeddings" in section.body
     assert "alt='thermal: residual map of the sample (seen from above)'" in section.body
     # the sample holds every point of the thermal cloud (fewer than 200,000): its residuals are the whole registration's
-    residuals = read_cloud(products / "aligned_cloud_tiles" / "thermal_residuals.laz")
+    residuals = read_cloud(products / "tiled_integration_metrics" / "thermal_residuals.laz")
     np.testing.assert_allclose(residuals.absolute_xyz, aligned["thermal"].absolute_xyz, rtol=0, atol=1e-3)
     np.testing.assert_allclose(residuals.attrs["residual"], aligned["thermal"].attrs["residual"], rtol=1e-5, atol=1e-8)
     view = tiled_view_section(products).body

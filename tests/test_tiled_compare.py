@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -82,11 +83,12 @@ def test_distances_beyond_a_narrow_halo_are_counted_and_leave_the_metrics_they_w
 def test_a_registered_clouds_sampled_residuals_are_its_points_nearest_lidar_distances_or_unknown_past_the_halo(
         tmp_path, clouds):
     """A seeded sample of 5,000 of the moved cloud's points, registered by the motion's inverse
-    (then 3 m off along x, so the residuals are metres): each point is the moved cloud's point of
-    that number moved back, and its residual is its distance to the nearest point of the whole
-    LiDAR (found plainly) where that is within the halo: all of them with 8 m halos; with 1 m
-    halos exactly those within 1 m, the others NaN."""
-    from gaussianfusion_core.tiled_compare import sampled_residuals
+    (then 3 m off along x, so the residuals are metres), in the comparison's pass: each point is
+    the moved cloud's point of that number moved back, and its residual is its distance to the
+    nearest point of the whole LiDAR (found plainly) where that is within the halo: all of them
+    with 8 m halos; with 1 m halos exactly those within 1 m, the others NaN. The comparison is
+    the one without a sample."""
+    from gaussianfusion_core.tiled_compare import compare_moved_tiles
     from gaussianfusion_core.tiled_stages import sample_numbers
 
     root, lidar, moved, motion = clouds
@@ -98,7 +100,10 @@ def test_a_registered_clouds_sampled_residuals_are_its_points_nearest_lidar_dist
     plain = cKDTree(lidar.xyz).query(expected.xyz_relative_to(lidar.origin), k=1)[0]
     tile_las(IGN_LAZ, tmp_path / "narrow", SIZE, 1.0)
     for tiles, halo in ((root / "lidar_tiles", HALO), (tmp_path / "narrow", 1.0)):
-        sample = sampled_residuals(tiles, root / "moved_tiles", transform, 5000, seed=3)
+        sampled, = compare_moved_tiles(tiles, root / "moved_tiles", [transform], threshold=0.5, samples=(5000,), seed=3)
+        np.testing.assert_equal(asdict(sampled.comparison),   # NaN where unknown, in both
+                                asdict(compare_tiles(tiles, root / "moved_tiles", transform, threshold=0.5).comparison))
+        sample = sampled.sample
         np.testing.assert_allclose(sample.absolute_xyz, expected.absolute_xyz, rtol=0, atol=1e-6)
         residual = sample.attrs["residual"]
         assert residual.dtype == np.float32
@@ -123,7 +128,7 @@ def test_every_pair_of_registered_clouds_is_compared_in_tiles_as_the_whole_regis
     pinned = {"thermal": np.linalg.inv(motion).tolist(), "rgb": motion.tolist()}
     align_cloud_tiles(root / "lidar_tiles", {"thermal": root / "moved.laz", "rgb": tmp_path / "other.laz"},
                       tmp_path / "aligned", 200_000, AlignedCloudsParams(pinned=pinned))
-    table = tiled_metrics_table(root / "lidar_tiles", tmp_path / "aligned", threshold=0.5)
+    table = tiled_metrics_table(root / "lidar_tiles", tmp_path / "aligned", threshold=0.5).table
     assert table[["batch", "cloud 1", "cloud 2"]].values.tolist() == [
         ["registration", "thermal before registration", "lidar"], ["registration", "thermal", "lidar"],
         ["registration", "rgb before registration", "lidar"], ["registration", "rgb", "lidar"],

@@ -163,19 +163,17 @@ def test_registrations_not_rigid_together_are_refused_for_a_fusion_on_the_rgb_cl
     rigid RGB one: placing the thermal cloud on the RGB cloud's grid would change its distances,
     so ``relative_motion`` refuses in one line naming the thermal cloud; with both rigid, it maps
     each thermal point where the RGB's inverse takes its registered position (computed plainly)."""
-    from gaussianfusion_core.tiled_transfer import CloudAlignment, relative_motion
+    from gaussianfusion_core.tiled_transfer import relative_motion
 
     _, _, motion = flight
     scaled = motion.copy()
     scaled[:3, :3] *= 2.0
-    rgb = CloudAlignment("rgb", "rgb_cloud.laz", "rgb", (1, 1), {"transform": np.linalg.inv(motion).tolist()})
-    thermal = CloudAlignment("thermal", "thermal_cloud.laz", "thermal", (1, 1), {"transform": motion.tolist()})
+    rgb, names = np.linalg.inv(motion), ("thermal", "rgb")
     point = np.array([770_550.0, 6_277_600.0, 80.0, 1.0])
-    expected = np.linalg.solve(np.linalg.inv(motion), motion @ point)
-    np.testing.assert_allclose(relative_motion(rgb, thermal) @ point, expected, rtol=0, atol=1e-6)
+    expected = np.linalg.solve(rgb, motion @ point)
+    np.testing.assert_allclose(relative_motion(rgb, motion, names) @ point, expected, rtol=0, atol=1e-6)
     with pytest.raises(InputError, match="thermal_cloud.laz: the registrations of thermal and rgb are not rigid"):
-        relative_motion(rgb, CloudAlignment("thermal", "thermal_cloud.laz", "thermal", (1, 1),
-                                            {"transform": scaled.tolist()}))
+        relative_motion(rgb, scaled, names, "thermal_cloud.laz")
 
 
 def sfm_stand_in(cloud: PointCloud):

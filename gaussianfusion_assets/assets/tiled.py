@@ -57,7 +57,7 @@ from gaussianfusion_core.errors import InputError
 from gaussianfusion_core.encoders import ENCODERS, LEARNED
 from gaussianfusion_core.flight import FlightManifest
 from gaussianfusion_core.figures import MAX_PLOTTED_POINTS, plan_view_png
-from gaussianfusion_core.io import tile_cloud
+from gaussianfusion_core.io import tile_cloud, write_cloud
 from gaussianfusion_core.io.las_tiles import load_tiled
 from gaussianfusion_core.integrate import COMBINATION_LABELS, COMBINATIONS, raster_sources
 from gaussianfusion_core.splat.orthomosaic import orthomosaic_preview, render_orthomosaic
@@ -66,7 +66,7 @@ from gaussianfusion_core.splat.tiled import SPLAT_SAMPLE, sampled_splats, splat_
 from gaussianfusion_core.splat.tiled_optimise import PosedImages, optimise_tiles, tiled_held_out_scores
 from gaussianfusion_core.splat.tiled_views import reconstruction_models, reconstruction_views, render_views, views_sheet
 from gaussianfusion_core.tiled_change import change_tiles
-from gaussianfusion_core.tiled_compare import tiled_metrics_table
+from gaussianfusion_core.tiled_compare import RESIDUAL_POINTS, RESIDUAL_SAMPLE, tiled_metrics_table
 from gaussianfusion_core.tiled_encoders import TRAINING_RECORD, TiledTraining, embed_learned_tiles, train_on_tiles
 from gaussianfusion_core.tiled_transfer import (
     align_cloud_tiles,
@@ -188,9 +188,7 @@ def prepared_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, 
                 "cloud.laz in the LiDAR's CRS, frames.parquet, colmap/ and reconstruction.json) cut into tiles of the LiDAR's "
                 "size and halo (<modality>/tile_<n>.laz, or .ply for a PLY cloud; tiles.json) and registered onto the LiDAR ([aligned_clouds]) "
                 "on a seeded sample of each ([tiles] registration_sample points): alignment.json (each one's "
-                "verdict, 4 × 4 transform onto the LiDAR and diagnostics) and <modality>_residuals.laz (a seeded "
-                "sample of 200,000 points of it registered, each with its residual: its distance to the nearest LiDAR "
-                "point, m, empty past the halo). A failed registration fails the asset; "
+                "verdict, 4 × 4 transform onto the LiDAR and diagnostics). A failed registration fails the asset; "
                 "not made for a flight without a second cloud or images.",
 )
 def aligned_cloud_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
@@ -223,8 +221,10 @@ def aligned_cloud_tiles(context: dg.AssetExecutionContext, flights: FlightsResou
                 "registered clouds, the LiDAR first (RMSE, Chamfer, Hausdorff, percentiles, F-score at "
                 "[integration_metrics] fscore_threshold), every distance found on a tile + halo of the row's "
                 "second cloud: exact up to the halo, the points beyond it counted and the metrics they would "
-                "change left unknown: integration_metrics.csv. Not made for a flight without a second cloud or "
-                "images.",
+                "change left unknown: integration_metrics.csv; and <modality>_residuals.laz, a seeded sample of "
+                "200,000 points of each registered cloud (in the LiDAR's frame) with its residual, its distance to the "
+                "nearest LiDAR point (m; empty past the halo), from the same pass. Not made for a flight without a "
+                "second cloud or images.",
 )
 def tiled_integration_metrics(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
                               tiles: TileWorkers, io_manager: dg.ResourceParam[ProductsIOManager], lidar_tiles: Path,
@@ -232,11 +232,14 @@ def tiled_integration_metrics(context: dg.AssetExecutionContext, flights: Flight
     from gaussianfusion_core.io.atomic import atomic_folder
 
     with tiled_step(context, flights, io_manager, tiles) as step:
-        table = tiled_metrics_table(lidar_tiles, aligned_cloud_tiles,
-                                    step.manifest.params("integration_metrics").fscore_threshold, step.executor,
-                                    log_progress(context, "tiled_integration_metrics"))
+        table, residuals = tiled_metrics_table(lidar_tiles, aligned_cloud_tiles,
+                                               step.manifest.params("integration_metrics").fscore_threshold,
+                                               step.executor, log_progress(context, "tiled_integration_metrics"),
+                                               RESIDUAL_POINTS, step.manifest.params("aligned_clouds").seed)
         with atomic_folder(step.made) as staging:
             (staging / "integration_metrics.csv").write_text(table.to_csv(index=False))
+            for modality, sample in residuals.items():
+                write_cloud(sample, staging / RESIDUAL_SAMPLE.format(modality=modality), las14=True)
     metrics = comparison_metrics(table)
     metrics.update({f"beyond_reach_{row['cloud 1']}_vs_{row['cloud 2']}".replace(" ", "_"): row["beyond 1"] + row["beyond 2"]
                     for row in table.to_dict("records")})
