@@ -338,6 +338,7 @@ def _on_a_terminal(command: list[str]) -> tuple[int, str, str]:
     return process.returncode, process.stdout.decode(), shown.decode(errors="replace")
 
 
+@pytest.mark.slow   # about 22 s (stop 37, in the suite): the default suite keeps under its 10 minutes
 def test_register_draws_a_progress_bar_on_a_terminal_and_none_when_piped_or_with_json(tmp_path):
     from gaussianfusion_core.io import read_cloud, write_las
     from tests.test_register import random_halves, random_motion

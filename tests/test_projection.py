@@ -67,6 +67,7 @@ def test_a_point_hidden_behind_nearer_geometry_does_not_take_that_pixel(tile):
     assert (result.confidence > 0).mean() > 0.5
 
 
+@pytest.mark.slow   # about 30 s (stop 37, in the suite): the default suite keeps under its 10 minutes
 def test_projected_thermal_frames_agree_with_the_temperatures_along_the_tracks(tmp_path):
     result = reconstruct(FLIGHTS / "thermal-m2ea" / "frames", tmp_path / "sfm")
     cloud = result.cloud

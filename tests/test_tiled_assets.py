@@ -452,6 +452,7 @@ def test_the_tiled_group_holds_exactly_the_chain_that_flights_make_or_not():
     assert sorted(key.path[-1] for key, group in ASSET_GROUPS.items() if group == "tiled") == sorted(TILED_CHAIN)
 
 
+@pytest.mark.slow   # about 37 s (stop 37, in the suite): the default suite keeps under its 10 minutes
 def test_a_tiled_flight_trains_a_learned_encoder_on_its_tiles_and_clusters_its_embedding_as_the_whole_clouds(
         tmp_path, flights_root):
     """IGN in 25 m tiles with 20 m halos, pointnet (a short training on 64-point patches) and
@@ -503,6 +504,7 @@ def test_a_tiled_flight_trains_a_learned_encoder_on_its_tiles_and_clusters_its_e
     assert not learned & set(assets_not_made(photos))   # a second modality from images is fused tile by tile too
 
 
+@pytest.mark.slow   # about 27 s (stop 37, in the suite): the default suite keeps under its 10 minutes
 def test_a_tiled_flight_with_a_previous_epoch_makes_the_change_groups_m3c2_tile_by_tile(tmp_path, flights_root):
     """The Autzen BMX track's two real epochs (2023 against 2010) in 8 m tiles with 20 m halos and its
     manifest's scales (0: from the 2010 spacing): ``tiled_change_distances`` holds the core points of

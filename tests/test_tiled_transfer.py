@@ -8,6 +8,7 @@ known motion, and the failures a user can meet."""
 from __future__ import annotations
 
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -104,7 +105,7 @@ def derived_rgb_cloud(path, motion: np.ndarray, seed: int = 5) -> None:
 def test_rgb_t_fused_on_the_rgb_clouds_own_tiles_equals_the_whole_rgb_t_fusion_moved_into_the_lidars_frame(
         tmp_path, flight):
     """The derived thermal cloud (moved by the known motion) and a derived RGB cloud (moved by its
-    inverse), in 15 m tiles with 8 m halos: RGB-T fused on the RGB cloud's
+    inverse; both registrations pinned to the motions' inverses), in 15 m tiles with 8 m halos: RGB-T fused on the RGB cloud's
     tiles (the thermal placed on them by its registration and the RGB's inverse, each tile then
     moved into the LiDAR's frame) is ``fuse`` of the whole aligned clouds for RGB-T: the RGB
     cloud's points where its registration puts them and their colours, the thermal's °C and τ, the confidence, the modality mask and the registration's residual at every point,
@@ -125,13 +126,15 @@ def test_rgb_t_fused_on_the_rgb_clouds_own_tiles_equals_the_whole_rgb_t_fusion_m
     modalities = COMBINATIONS["rgb_thermal"]
     assert fusion_reference(manifest, modalities) == "rgb" and fusion_reference(manifest) == "lidar"
     sensor = read_sensor_clouds(manifest, manifest.params("sensor_clouds"))
-    aligned, results = align_sensor_clouds(sensor.clouds, manifest.params("aligned_clouds"))
+    # both registrations pinned to the known motions' inverses (registration has tests of its own)
+    params = replace(manifest.params("aligned_clouds"), pinned={"thermal": np.linalg.inv(motion), "rgb": motion})
+    aligned, results = align_sensor_clouds(sensor.clouds, params)
     whole = read_las(write_las(fuse(manifest, aligned, manifest.params("fused_cloud"), modalities),
                                tmp_path / "whole.laz", las14=True))
     tiles = tmp_path / "lidar_tiles"
     tile_las(folder / "tile.laz", tiles, SIZE, HALO)
     align_cloud_tiles(tiles, {"thermal": folder / "thermal_cloud.laz", "rgb": folder / "rgb_cloud.laz"},
-                      tmp_path / "aligned", 200_000, manifest.params("aligned_clouds"), manifest.crs)
+                      tmp_path / "aligned", 200_000, params, manifest.crs)
     inputs = fusion_tiles(tiles, tmp_path / "aligned", "rgb", manifest.crs,
                           manifest.params("sensor_clouds").tau_scale, modalities=modalities)
     assert inputs.folder == tmp_path / "aligned" / "rgb" and [cloud.modality for cloud in inputs.clouds] == ["thermal"]
@@ -187,6 +190,7 @@ def sfm_stand_in(cloud: PointCloud):
         cloud, 2, 2, 0.4, True, 1.0, 0.2, 0.0, message="2 of 2 frames", frames=frames, model_files={"cameras.bin": b"\0"})
 
 
+@pytest.mark.slow   # about 28 s (stop 37, in the suite): the default suite keeps under its 10 minutes
 def test_a_thermal_cloud_reconstructed_from_frames_is_kept_tiled_and_fused_with_the_tau_its_frames_gave_it(
         tmp_path, flight, monkeypatch):
     """A thermal modality given as frames, its reconstruction stood in for by the derived thermal
@@ -253,7 +257,6 @@ def test_a_halo_narrower_than_the_transfer_reach_fails_naming_the_tile_and_leave
     """The thermal cloud as a sparser one would be (unassigned beyond 9 m, where its spacing gives
     about 0.6 m) over LiDAR tiles with 8 m halos: a point 8–9 m past a tile's edge could still give
     it a value, so the fusion fails in one line naming the tile and the halo, and no folder is left."""
-    from dataclasses import replace
 
     folder, tiles, _ = flight
     manifest = load_manifest(folder)
