@@ -37,7 +37,9 @@ Fusion (``fuse_tiles``): ``integrate.fuse`` of the LiDAR with the flight's secon
 on the tile by ``tiled_transfer``: their registration made once on flight-level samples) and its
 raster inputs, each tile's own points sampled from the window of each raster around them (the
 values the whole raster gives) and their normals found on tile + halo; the product is itself a tiled file without halos,
-a LAZ per tile, with a virtual point cloud over them (``io.vpc``) for QGIS and PDAL. The
+a LAZ per tile, with a virtual point cloud over them (``io.vpc``) for QGIS and PDAL. A fusion
+without the LiDAR (RGB-T) is made the same way on its reference cloud's own tiles, each moved into
+the LiDAR's frame (``tiled_transfer.MovedReference``). The
 clusterings' labels join it tile by tile (``label_tiles``): one LAZ per tile with every label.
 
 Voxel downsampling (``downsample_tiles``): ``prep.voxel_downsample`` tile by tile, each voxel
