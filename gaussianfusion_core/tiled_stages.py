@@ -793,10 +793,8 @@ def fuse_tile(tiles_folder: Path, tiled: TiledFile, tile: int, sources: tuple[Ra
         confidence = np.minimum(confidence, given.confidence)
         modality_mask[given.confidence > 0] |= MODALITY_BITS[placed.modality]
         transferred.append(int((given.confidence > 0).sum()))
-    shaped = cloud
     if moved is not None:
         residual = moved.residuals(fused, tiled, tile)
-        shaped = cloud.transform(np.asarray(moved.transform))
         fused = fused.transform(np.asarray(moved.transform)).with_attrs(residual=residual)
         if moved.tau_bounds is not None:
             fused = fused.with_attrs(tau=tau_between(fused.attrs["temperature"], moved.tau_bounds))
@@ -812,6 +810,7 @@ def fuse_tile(tiles_folder: Path, tiled: TiledFile, tile: int, sources: tuple[Ra
         distance, neighbours = cKDTree(cloud.xyz).query(cloud.xyz[own], k=NORMAL_K, workers=-1)
         distance, neighbours = distance.reshape(len(own), NORMAL_K), neighbours.reshape(len(own), NORMAL_K)
         check_neighbourhoods(cloud.xyz[own], distance[:, -1], tiled, tile, NORMAL_K)
+        shaped = cloud if moved is None else cloud.transform(np.asarray(moved.transform))   # in the fused frame
         normals = local_shape(shaped, NORMAL_K, at=own, neighbours=neighbours).normals.astype(np.float32)
         fused = fused.with_attrs(normal_x=normals[:, 0], normal_y=normals[:, 1], normal_z=normals[:, 2])
     write_laz_tile(fused.with_attrs(confidence=confidence, source_modality=modality_mask), numbers[own], staging,
