@@ -193,29 +193,35 @@ def _compare_tile(lidar_tiles: str, lidar: TiledFile, placed: tuple, tile: int, 
         near, numbers = cloud_1.around_numbered(lidar, tile)
         near_xyz = near.xyz_relative_to(origin)
         in_cell = lidar.grid.nearest_tile_of(near_xyz[:, :2]) == tile
-        own = near_xyz[in_cell]
-        sides = [_within(lidar_tree, own, reach),
+        own, own_numbers = near_xyz[in_cell], numbers[in_cell]
+        forward = _nearest(lidar_tree, own, reach)
+        sides = [forward[np.isfinite(forward)],
                  _within(cKDTree(near_xyz) if len(near_xyz) else None, lidar_xyz[interior], reach)]
         np.save(stored / f"forward_{moved}_{tile}.npy", sides[0])
         picked = np.zeros(0, dtype=np.intp) if chosen[moved] is None else \
-            np.flatnonzero(in_cell & np.isin(numbers, chosen[moved], assume_unique=True))
-        distance = lidar_tree.query(near_xyz[picked], k=1, distance_upper_bound=reach, workers=-1)[0] \
-            if len(picked) else np.zeros(0)
+            np.flatnonzero(np.isin(own_numbers, chosen[moved], assume_unique=True))
         sums.append((_TileSums(points=(len(own), int(interior.sum())), within=(len(sides[0]), len(sides[1])),
                                total=tuple(float(side.sum()) for side in sides),
                                squares=tuple(float((side ** 2).sum()) for side in sides),
                                largest=tuple(float(side.max()) if len(side) else 0.0 for side in sides),
                                close=tuple(int((side <= threshold).sum()) for side in sides)),
-                     (numbers[picked], near_xyz[picked], np.where(np.isfinite(distance), distance, np.nan))))
+                     (own_numbers[picked], own[picked],
+                      np.where(np.isfinite(forward[picked]), forward[picked], np.nan))))
     return sums
+
+
+def _nearest(tree: cKDTree | None, points: np.ndarray, reach: float) -> np.ndarray:
+    """(n,) the distance of each of ``points`` to its nearest neighbour in ``tree``, inf where
+    that lies beyond ``reach`` (or with no tree)."""
+    if tree is None or not len(points):
+        return np.full(len(points), np.inf)
+    return tree.query(points, k=1, distance_upper_bound=reach, workers=-1)[0]
 
 
 def _within(tree: cKDTree | None, points: np.ndarray, reach: float) -> np.ndarray:
     """The distances of ``points`` to their nearest neighbour in ``tree`` that lie within ``reach``
     (those beyond it, or with no tree, left out)."""
-    if tree is None or not len(points):
-        return np.zeros(0)
-    distance, _ = tree.query(points, k=1, distance_upper_bound=reach, workers=-1)
+    distance = _nearest(tree, points, reach)
     return distance[np.isfinite(distance)]
 
 

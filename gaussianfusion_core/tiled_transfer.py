@@ -301,7 +301,7 @@ def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: st
         if not any(entry.interior for entry in tiled.tiles):
             raise InputError(alignment.source, "cloud has no points")
         first = read_tile(folder, tiled, tiled.tiles[0].tile).cloud
-        spacing, tau = measured_cloud(alignment_folder, alignment, tau_scale, executor)
+        spacing, tau = measured_cloud(alignment_folder, alignment, tiled, first.attrs, tau_scale, executor)
         attributes = first.attrs if tau is None else {**first.attrs, "tau": np.zeros(0, np.float32)}
         names = tuple(name for name in TRANSFERRED_ATTRIBUTES[modality] if name in attributes)
         if not names:
@@ -316,15 +316,15 @@ def placed_clouds(alignment_folder: str | Path, lidar_tiles: str | Path, crs: st
     return placed
 
 
-def measured_cloud(alignment_folder: Path, alignment: CloudAlignment, tau_scale: TauScale = TauScale(),
-                   executor: Executor | None = None) -> tuple[float, tuple[float, float] | None]:
-    """An aligned cloud's spacing and, for a thermal cloud file with temperatures, τ's bounds over
-    the whole cloud (None otherwise: a reconstruction's thermal cloud carries the τ its frames gave
-    it), found in one pass over its tiles (``measure_cloud_tiles``)."""
+def measured_cloud(alignment_folder: Path, alignment: CloudAlignment, tiled: TiledFile, attributes: dict,
+                   tau_scale: TauScale = TauScale(), executor: Executor | None = None
+                   ) -> tuple[float, tuple[float, float] | None]:
+    """An aligned cloud's spacing and, for a thermal cloud file with temperatures (``attributes``:
+    its tiles' fields), τ's bounds over the whole cloud (None otherwise: a reconstruction's thermal
+    cloud carries the τ its frames gave it), found in one pass over its tiles (``tiled``,
+    ``measure_cloud_tiles``)."""
     folder = alignment_folder / alignment.tiles
-    tiled = load_tiled(folder)
-    first = read_tile(folder, tiled, tiled.tiles[0].tile).cloud
-    if not (alignment.modality == "thermal" and "temperature" in first.attrs and alignment.reconstruction is None):
+    if not (alignment.modality == "thermal" and "temperature" in attributes and alignment.reconstruction is None):
         return measure_cloud_tiles(folder, tiled, executor=executor), None
     with tempfile.TemporaryDirectory(prefix=".temperatures-", dir=alignment_folder.parent) as stored:
         spacing = measure_cloud_tiles(folder, tiled, Path(stored), executor=executor)
@@ -386,7 +386,10 @@ def moved_reference(alignment_folder: str | Path, lidar_tiles: str | Path, modal
     boxes, extent = moved_boxes(lidar, inverse, np.asarray(tiled.origin))
     placed = PlacedCloud("lidar", str(lidar_tiles), lidar, tuple(map(tuple, inverse.tolist())), (), (),
                          tiled.grid.halo, None, tiled_crs(lidar_tiles, lidar) or crs, boxes, extent)
-    tau = measured_cloud(alignment_folder, alignment, tau_scale, executor)[1] if modality == "thermal" else None
+    folder = alignment_folder / alignment.tiles
+    tau = None if modality != "thermal" else measured_cloud(
+        alignment_folder, alignment, tiled, read_tile(folder, tiled, tiled.tiles[0].tile).cloud.attrs, tau_scale,
+        executor)[1]
     return MovedReference(modality, tuple(map(tuple, alignment.transform.tolist())), placed, tau)
 
 

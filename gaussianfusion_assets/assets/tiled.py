@@ -5,7 +5,8 @@ modality's images) cut into its own and registered onto the LiDAR on seeded flig
 then the point-local stages tile by tile on the tile workers (Dask distributed, ``TileWorkers``):
 the fused cloud (``fused_tiles``: the second clouds' attributes and the raster inputs moved onto the
 LiDAR, LAZ per tile with a virtual point cloud) and each modality combination's
-(``fused_<combination>_tiles``: RGB-T's on its reference cloud's tiles, moved into the LiDAR's frame), its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile) and
+(``fused_<combination>_tiles``: RGB-T's on its reference cloud's tiles, moved into the LiDAR's
+frame), its Gaussian splats (``tiled_splats``: a 3DGS PLY per tile) and
 their nadir render (``tiled_orthomosaic``: a GeoTIFF per tile's window and a VRT) and, where a
 modality came from images, their renders through its cameras (``tiled_renders``) and the splats
 fitted to its frames tile by tile (``tiled_splats_optimised``), scored on the frames held out
