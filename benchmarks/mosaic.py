@@ -595,7 +595,8 @@ def _product(folder: Path, name: str) -> Path:
 
 #: The stages over the tiles that run here or on a LocalCluster.
 TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "splats": _splats, "ortho": _ortho, "train": _train,
-                "learned": _learned, "align": _align, "transfer": _transfer, "rgb-t": _rgb_t, "descriptors": _descriptors,
+                "learned": _learned, "align": _align, "transfer": _transfer, "rgb-t": _rgb_t,
+                "descriptors": _descriptors,
                 "clusters": _clusters, "seeds": _seeds, "scores": _scores, "projections": _projections, "change": _change,
                 "compare": _compare}
 

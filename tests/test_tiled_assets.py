@@ -257,7 +257,8 @@ def test_a_tiled_flight_of_three_modalities_fuses_each_combination_with_the_lida
                                                                         "[sensor_clouds]", 1)
                         + '\n[tiles]\nsize = 25.0\nencoders = ["raw"]\nclusterers = ["kmeans"]\n')
     settings, outcomes, made = materialized_tiled(tmp_path, flights_root, IGN)
-    assert {"fused_tiles", "fused_rgb_lidar_tiles", "fused_thermal_lidar_tiles", "fused_rgb_thermal_tiles"} <= set(made), \
+    assert {"fused_tiles", "fused_rgb_lidar_tiles", "fused_thermal_lidar_tiles",
+            "fused_rgb_thermal_tiles"} <= set(made), \
         [o.error for o in outcomes.values() if o.error]
     assert outcomes["fused_rgb_thermal_lidar_tiles"].status == "not made"
     flight = load_manifest(folder)

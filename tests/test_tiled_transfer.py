@@ -105,11 +105,13 @@ def derived_rgb_cloud(path, motion: np.ndarray, seed: int = 5) -> None:
 def test_rgb_t_fused_on_the_rgb_clouds_own_tiles_equals_the_whole_rgb_t_fusion_moved_into_the_lidars_frame(
         tmp_path, flight):
     """The derived thermal cloud (moved by the known motion) and a derived RGB cloud (moved by its
-    inverse; both registrations pinned to the motions' inverses), in 15 m tiles with 8 m halos: RGB-T fused on the RGB cloud's
-    tiles (the thermal placed on them by its registration and the RGB's inverse, each tile then
-    moved into the LiDAR's frame) is ``fuse`` of the whole aligned clouds for RGB-T: the RGB
-    cloud's points where its registration puts them and their colours, the thermal's °C and τ, the confidence, the modality mask and the registration's residual at every point,
-    as written in LAZ 1.4; its index holds the moved points' extent and its record the motion."""
+    inverse; both registrations pinned to the motions' inverses), in 15 m tiles with 8 m halos:
+    RGB-T fused on the RGB cloud's tiles (the thermal placed on them by its registration and the
+    RGB's inverse, each tile then moved into the LiDAR's frame) is ``fuse`` of the whole aligned
+    clouds for RGB-T: the RGB cloud's points where its registration puts them and their colours,
+    the thermal's °C and τ, the confidence, the modality mask and the registration's residual at
+    every point, as written in LAZ 1.4; its index holds the moved points' extent and its record
+    the motion."""
     from gaussianfusion_core.integrate import COMBINATIONS
     from gaussianfusion_core.tiled_transfer import fusion_reference, fusion_tiles
 
