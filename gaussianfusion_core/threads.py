@@ -1,4 +1,5 @@
-"""Threads where their count changes the bytes: torch's, and scikit-learn k-means' OpenMP threads.
+"""Threads where their count changes the bytes: torch's, scikit-learn k-means' OpenMP threads and
+the linear probe's OpenBLAS threads.
 
 torch splits its CPU reductions and matrix products by thread count, so the same seed gives other
 numbers with 2 threads than with 1 (pointnet trained 20 steps on the IGN tile: other weights and
@@ -11,7 +12,10 @@ torch on every core in each, were 5× slower than one after the other).
 scikit-learn's k-means sums its centres per OpenMP thread: 1 and 2 threads gave centres that differ
 in the last bits on the same sample (autzen's geometric embedding, 20,000 points, K = 7), so
 k-means runs on ``KMEANS_THREADS`` (``kmeans_threads``); two flights in parallel, each with k-means
-on both cores, made those steps 3× slower.
+on both cores, made those steps 3× slower. Its logistic regression's products run on OpenBLAS's
+threads, and so does the linear probe's (``encoders.probe``): pointnet's trained embedding of the
+77055_627760 tile read 0.63686 mIoU with 2 threads and 0.63639 with 1, in 32.6 s against 14.8 s;
+the probe runs on ``BLAS_THREADS`` (``blas_threads``).
 
 numba's compiled loops (the rasteriser's tiles, UMAP's layout) give the same bytes on any thread
 count, but OpenMP threads that wait at a barrier spin: a process beside another busy one, each
@@ -37,6 +41,8 @@ from contextlib import contextmanager
 TORCH_THREADS = 1
 #: scikit-learn k-means' OpenMP threads.
 KMEANS_THREADS = 1
+#: OpenBLAS's threads in the linear probe.
+BLAS_THREADS = 1
 #: The environment of processes that run beside each other (``materialize --jobs`` workers, the
 #: test workers): OpenMP's waiting threads sleep rather than spin (``OMP_WAIT_POLICY``), and
 #: OpenBLAS's spin 2⁴ cycles rather than 2²⁸ before they sleep (``OPENBLAS_THREAD_TIMEOUT``).
@@ -77,6 +83,15 @@ def kmeans_threads():
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=KMEANS_THREADS, user_api="openmp"):
+        yield
+
+
+@contextmanager
+def blas_threads():
+    """The ``with`` block's (or the decorated function's) BLAS work on ``BLAS_THREADS`` threads."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):
         yield
 
 

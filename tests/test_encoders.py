@@ -248,9 +248,10 @@ PROBE_STEPS = 120
 #: ``below_target``: `make test-slow` (and so CI) leaves them out — each costs about a minute and
 #: says only what the benchmark says — and `make test-below-target` runs them.
 #: 77050_627755 pointnet met it at issue 10's close and missed it by 0.001 at stop 24 (probe mIoU
-#: 0.513 trained against 0.464 untrained), with the packages pip resolved that day.
+#: 0.513 trained against 0.464 untrained), with the packages pip resolved that day; since the probe
+#: runs on one BLAS thread (stop 38: ``threads.blas_threads``) it meets it (0.522 against 0.464), and
+#: so does 77055_627755 pointnet (0.402 against 0.344).
 BELOW_TARGET: set[tuple[str, str]] = {
-    ('77050_627755', 'pointnet'),
     ('77050_627755', 'hybrid'),
     ('77050_627755', 'hybrid_geometric'),
     ('77050_627755', 'point_bert'),
@@ -268,7 +269,6 @@ BELOW_TARGET: set[tuple[str, str]] = {
     ('77055_627755', 'hybrid_geometric'),
     ('77055_627755', 'point_bert'),
     ('77055_627755', 'point_mae'),
-    ('77055_627755', 'pointnet'),
     ('77055_627755', 'pointnet2'),
     ('77055_627760', 'hybrid'),
     ('77055_627760', 'hybrid_geometric'),

@@ -12,13 +12,16 @@ from __future__ import annotations
 import numpy as np
 
 from gaussianfusion_core.errors import InputError
+from gaussianfusion_core.threads import blas_threads
 
 ASPRS_PROBE_CLASSES = (2, 3, 4, 5, 6)  # ground, low / medium / high vegetation, building
 
 
+@blas_threads()
 def probe_miou(values: np.ndarray, xyz: np.ndarray, classes: np.ndarray, classes_kept=ASPRS_PROBE_CLASSES,
                block: float = 12.5, folds: int = 4, sample: int = 20_000, seed: int = 0) -> float:
-    """mIoU of a logistic-regression probe on ``values`` (N, F) over spatially blocked folds."""
+    """mIoU of a logistic-regression probe on ``values`` (N, F) over spatially blocked folds (on
+    ``threads.BLAS_THREADS`` threads: their count changes the figures)."""
     from sklearn.linear_model import LogisticRegression
     from sklearn.preprocessing import StandardScaler
 
