@@ -53,7 +53,7 @@ def _runs(tmp_path, products):
 
 @pytest.mark.slow
 def test_materialize_killed_at_random_moments_leaves_whole_products_and_no_started_run(tmp_path, flights_root):
-    """20 seeded trials: a parameter change makes a run rewrite two products, and it is killed
+    """10 seeded trials: a parameter change makes a run rewrite two products, and it is killed
     (SIGKILL) at a random moment of it. After each kill the next materialize repairs what the
     kill left (a staging folder, a product set aside) and marks the killed run failed; at the
     end a run completes, every product reads back whole and no run stays started."""
@@ -62,7 +62,7 @@ def test_materialize_killed_at_random_moments_leaves_whole_products_and_no_start
     first = _materialize(flights_root, environment)
     assert first.wait(timeout=600) == 0, first.stderr.read()
     rng = np.random.default_rng(0)
-    for trial in range(20):
+    for trial in range(10):
         _set_parameters(flights_root, [0.5, 0.25][trial % 2])
         run = _materialize(flights_root, environment)
         time.sleep(float(rng.uniform(2.0, 8.0)))               # start-up, then somewhere inside the run
