@@ -5,7 +5,8 @@ pgeof's features at k = 10/30/60 and the height above ground, standardised over 
 outliers and normals tile by tile (``tiled_stages.prepare_tiles``: 8 and 20 neighbours), the
 fused cloud tile by tile (``tiled_stages.fuse_tiles``: the mosaic's RGB and infrared orthophotos
 sampled bilinearly from each tile's window of them, PCA normals on 20 neighbours, a LAZ 1.4 per
-tile and a virtual point cloud), its Gaussian splats tile by tile (``splat.tiled.splat_tiles``: a
+tile, a virtual point cloud and one COPC file), those fused tiles written again as one COPC file,
+timed alone (``copc``: ``io.copc.write_copc``), its Gaussian splats tile by tile (``splat.tiled.splat_tiles``: a
 3DGS PLY per tile, RGB, the defaults) and their orthomosaic window by window (``ortho``:
 ``splat.orthomosaic.render_orthomosaic`` at one pixel per splat on average, a GeoTIFF per window),
 a learned encoder trained on a seeded sample of whole fused tiles and every point embedded on its
@@ -85,7 +86,7 @@ BLOCK = sorted((SHARED / "ign-lidarhd").glob("test_data_*_LA93_IGN69.laz"))
 #: The orthophotos of one 50 m tile of the block (its file, its bands), and that tile.
 ORTHOPHOTOS = {"rgb": ("test_data_rgb.tif", ("red", "green", "blue")), "irc": ("test_data_irc.tif", ("nir", "", ""))}
 ORTHOPHOTO_TILE = SHARED / "ign-lidarhd" / "test_data_77055_627760_LA93_IGN69.laz"
-STAGES = ("tile", "read tiles", "prepare", "fuse", "splats", "ortho", "train", "learned", "align", "compare",
+STAGES = ("tile", "read tiles", "prepare", "fuse", "copc", "splats", "ortho", "train", "learned", "align", "compare",
           "transfer", "rgb-t", "descriptors", "clusters", "seeds", "scores", "projections", "change", "whole")
 #: The learned encoder of the ``train`` and ``learned`` stages: patches of 128 points (the mosaic's
 #: decimated kilometre holds 0.29 points/m², so 512-point patches reach past any useful halo), the
@@ -256,6 +257,21 @@ def _fuse(mosaic: Path, folder: Path, executor) -> dict:
     megabytes = sum(path.stat().st_size for path in out.iterdir()) / 2**20
     return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": fusion.points,
             "coloured_points": fusion.known[0], "product_mb": megabytes}
+
+
+def _copc(mosaic: Path, folder: Path, executor) -> dict:
+    """The fused tiles the fuse stage left (its own COPC among them) written again as one COPC
+    file, timed alone; removed after."""
+    from gaussianfusion_core.io.copc import write_copc
+
+    out = _product(folder, "copc.laz")
+    started = time.perf_counter()
+    made = write_copc(_product(folder, "fused"), out, executor=executor)
+    seconds = time.perf_counter() - started
+    megabytes = out.stat().st_size / 2**20
+    out.unlink()
+    return {"seconds": seconds, "peak_rss_mb": _peak_mb(), "points_in_tiles": made.points, "nodes": made.nodes,
+            "depth": made.depth, "product_mb": megabytes}
 
 
 def _splats(mosaic: Path, folder: Path, executor) -> dict:
@@ -594,7 +610,7 @@ def _product(folder: Path, name: str) -> Path:
 
 
 #: The stages over the tiles that run here or on a LocalCluster.
-TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "splats": _splats, "ortho": _ortho, "train": _train,
+TILED_STAGES = {"prepare": _prepare, "fuse": _fuse, "copc": _copc, "splats": _splats, "ortho": _ortho, "train": _train,
                 "learned": _learned, "align": _align, "transfer": _transfer, "rgb-t": _rgb_t,
                 "descriptors": _descriptors,
                 "clusters": _clusters, "seeds": _seeds, "scores": _scores, "projections": _projections, "change": _change,
@@ -670,6 +686,8 @@ def main() -> None:
                                                                         for key, value in row.items())
                                                 for name, row in result["compared"].items())
                                       if "compared" in result else ""),
+                         "copc": (f"{result['nodes']:,} nodes, depth {result['depth']}, {result['product_mb']:.0f} MB"
+                                  if "nodes" in result else ""),
                          "orthomosaic": (f"{result['pixels']:,} px of {100 * result['gsd_m']:.0f} cm in "
                                          f"{result['windows']} windows, {result['covered_pixels']:,} covered, "
                                          f"{result['product_mb']:.0f} MB" if "pixels" in result else "")})

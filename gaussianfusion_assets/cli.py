@@ -124,23 +124,25 @@ def _parser() -> argparse.ArgumentParser:
     prepare.set_defaults(run=_prepare)
 
     downsample = commands.add_parser("downsample", help="one point per occupied voxel of a folder of tiles (`tile`), "
-                                                         "tile by tile: a LAZ per tile and a .vpc")
+                                                         "tile by tile: a LAZ per tile, a .vpc and one COPC")
     downsample.add_argument("tiles", type=Path, help="a folder `gaussianfusion tile` wrote (halo ≥ the voxel)")
     downsample.add_argument("--voxel", type=float, required=True, help="voxel edge, CRS units")
     downsample.add_argument("-o", "--output", type=Path, required=True,
-                            help="a FOLDER of voxels_<tile>.laz, tiles.json, downsample.json and voxels.vpc")
+                            help="a FOLDER of voxels_<tile>.laz, tiles.json, downsample.json, voxels.vpc and "
+                                 "voxels.copc.laz")
     downsample.add_argument("--json", action="store_true", help="print the record as JSON")
     downsample.set_defaults(run=_downsample)
 
     fuse = commands.add_parser("fuse", help="the fused cloud of a folder of tiles (`tile`), tile by tile: a flight's "
                                             "RGB / thermal clouds (given, or reconstructed whole from its images; "
                                             "registered on samples) and raster inputs moved onto "
-                                            "each tile's points, a LAZ per tile and a .vpc")
+                                            "each tile's points, a LAZ per tile, a .vpc and one COPC")
     fuse.add_argument("tiles", type=Path, help="a folder `gaussianfusion tile` wrote from the flight's LiDAR")
     fuse.add_argument("--flight", type=Path, required=True,
                       help="the flight folder (its flight.toml) whose clouds and raster inputs are fused")
     fuse.add_argument("-o", "--output", type=Path, required=True,
-                      help="a FOLDER of fused_<tile>.laz, tiles.json, fusion.json and fused.vpc (QGIS, PDAL)")
+                      help="a FOLDER of fused_<tile>.laz, tiles.json, fusion.json, fused.vpc and fused.copc.laz "
+                           "(QGIS, PDAL)")
     fuse.add_argument("--aligned", type=Path,
                       help="a FOLDER for the flight's second clouds (and reconstructions) cut into tiles and "
                            "registered onto the LiDAR (alignment.json; default: OUTPUT-aligned beside the output)")
@@ -633,7 +635,7 @@ def _fuse(args) -> int:
                               "registrations": {modality: a.registration for modality, a in alignments.items()}},
                        f"{args.output}: {fusion.points} points in {len(fusion.tiles)} tiles, "
                        f"{given or 'no cloud or raster input'} ({sampling}){registered} in {seconds:.1f} s; "
-                       f"open {args.output / 'fused.vpc'} in QGIS")
+                       f"open {args.output / 'fused.copc.laz'} in QGIS")
 
 
 def _triple(text: str) -> tuple[float, float, float]:

@@ -20,8 +20,8 @@ each probe's neighbour found on its tile + halo (``tiled_stages.spacing_median``
 
 The product is a tiled file without halos on the previous epoch's grid: ``change_<tile>.laz``
 (the core points with ``compare.M3C2_FIELDS``, LAZ 1.4) with the numbers of their voxels' first
-points in the previous epoch's file, ``tiles.json``, ``change.json`` (``TiledChange``) and
-``change.vpc``, for QGIS and PDAL.
+points in the previous epoch's file, ``tiles.json``, ``change.json`` (``TiledChange``),
+``change.vpc`` and ``change.copc.laz`` (one COPC file), for QGIS and PDAL.
 """
 
 from __future__ import annotations
@@ -95,8 +95,8 @@ class TiledChange:
         return f"change_{tile}.laz"
 
 
-#: The record of a tiled M3C2 and its virtual point cloud, in its folder.
-CHANGE_INDEX, CHANGE_VPC = "change.json", "change.vpc"
+#: The record of a tiled M3C2, its virtual point cloud and its COPC file, in its folder.
+CHANGE_INDEX, CHANGE_VPC, CHANGE_COPC = "change.json", "change.vpc", "change.copc.laz"
 
 
 def change_reach(params: M3C2Params) -> float:
@@ -145,7 +145,7 @@ def change_tiles(previous_tiles: str | Path, current_tiles: str | Path, folder: 
                              sum(part.significant for _, part in kept), sum(part.undefined for _, part in kept),
                              float(sum(part.distance_sum for _, part in kept)),
                              float(sum(part.uncertainty_sum for _, part in kept)))
-        index_laz_tiles(staging, index, (CHANGE_INDEX, change), CHANGE_VPC)
+        index_laz_tiles(staging, index, (CHANGE_INDEX, change), CHANGE_VPC, CHANGE_COPC, executor, progress)
     return change
 
 

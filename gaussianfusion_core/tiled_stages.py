@@ -37,7 +37,8 @@ Fusion (``fuse_tiles``): ``integrate.fuse`` of the LiDAR with the flight's secon
 on the tile by ``tiled_transfer``: their registration made once on flight-level samples) and its
 raster inputs, each tile's own points sampled from the window of each raster around them (the
 values the whole raster gives) and their normals found on tile + halo; the product is itself a tiled file without halos,
-a LAZ per tile, with a virtual point cloud over them (``io.vpc``) for QGIS and PDAL. A fusion
+a LAZ per tile, with a virtual point cloud over them (``io.vpc``) and the tiles as one COPC file
+(``io.copc``) for QGIS and PDAL. A fusion
 without the LiDAR (RGB-T) is made the same way on its reference cloud's own tiles, each moved into
 the LiDAR's frame (``tiled_transfer.MovedReference``). The
 clusterings' labels join it tile by tile (``label_tiles``): one LAZ per tile with every label.
@@ -90,6 +91,7 @@ from gaussianfusion_core.features import (
     standardised,
 )
 from gaussianfusion_core.io.atomic import atomic_folder
+from gaussianfusion_core.io.copc import write_copc
 from gaussianfusion_core.io.las import write_las
 from gaussianfusion_core.io.las_tiles import INDEX_NAME, TileFile, TiledFile, load_tiled, read_tile, tiled_crs
 from gaussianfusion_core.io.records import jsonable, read_record
@@ -657,7 +659,8 @@ class TiledFusion:
     all, and the second ``clouds`` transferred (each ``modality [attribute, …]``, from
     ``tiled_transfer``) with how many points each gave values (``transferred``). Its folder is itself a tiled file (``tiles.json``: the LiDAR's grid without a halo,
     ``fused_<tile>.laz`` with the tile's own points only and ``fused_<tile>.points.npy``), with
-    ``fused.vpc`` over the tiles' files (``io.vpc``: one layer in QGIS, one dataset in PDAL).
+    ``fused.vpc`` over the tiles' files (``io.vpc``: one layer in QGIS, one dataset in PDAL) and
+    ``fused.copc.laz``, every tile in one COPC file (``io.copc``).
 
     A fusion whose reference is a second cloud (RGB-T: ``reference``, the LiDAR's otherwise) is
     made on that cloud's tiles and grid, and its points moved into the LiDAR's frame by the
@@ -680,8 +683,8 @@ class TiledFusion:
         return f"fused_{tile}.laz"
 
 
-#: The record of a tiled fusion and its virtual point cloud, in its folder.
-FUSION_INDEX, FUSION_VPC = "fusion.json", "fused.vpc"
+#: The record of a tiled fusion its virtual point cloud and its COPC file, in its folder.
+FUSION_INDEX, FUSION_VPC, FUSION_COPC = "fusion.json", "fused.vpc", "fused.copc.laz"
 
 
 def fuse_tiles(tiles_folder: str | Path, folder: str | Path, sources: Sequence[RasterSource],
@@ -731,7 +734,7 @@ def fuse_tiles(tiles_folder: str | Path, folder: str | Path, sources: Sequence[R
                              known, sampling, tuple(tiles), int(sum(own[tile] for tile in tiles)),
                              tuple(f"{cloud.modality} [{', '.join(cloud.names)}]" for cloud in clouds), transferred,
                              reference, None if moved is None else moved.transform)
-        index_laz_tiles(staging, index, (FUSION_INDEX, fusion), FUSION_VPC)
+        index_laz_tiles(staging, index, (FUSION_INDEX, fusion), FUSION_VPC, FUSION_COPC, executor, progress)
     return fusion
 
 
@@ -753,19 +756,26 @@ def moved_extent(extents: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], p
             "mean": tuple(map(float, total.sum(axis=0) / points))}
 
 
-def index_laz_tiles(staging: Path, index: TiledFile, record: tuple[str, object], vpc: str) -> None:
+def index_laz_tiles(staging: Path, index: TiledFile, record: tuple[str, object], vpc: str, copc: str,
+                    executor: Executor | None = None, progress: Progress | None = None) -> None:
     """The index of a product of LAZ tiles without halos under ``staging``: ``tiles.json``
-    (``index``), its record (file name, dataclass) as JSON and the virtual point cloud ``vpc`` over
-    the tiles' files, in the tiles' CRS."""
+    (``index``), its record (file name, dataclass) as JSON, the virtual point cloud ``vpc`` over
+    the tiles' files, in the tiles' CRS, and the tiles as one COPC file ``copc`` (``io.copc``, each
+    tile's nodes made on ``executor``; ``progress`` hears stage ``copc``), where a tile holds points."""
     (staging / INDEX_NAME).write_text(index.to_json())
     (staging / record[0]).write_text(json.dumps(asdict(record[1]), indent=1))
     write_vpc([staging / entry.path for entry in index.tiles], staging / vpc, tiled_crs(staging, index))
+    if index.points:
+        write_copc(staging, staging / copc, executor,
+                   progress and (lambda stage, done, total, loss: progress("copc", done, total, loss)))
 
 
 def write_laz_tile(cloud: PointCloud, numbers: np.ndarray, staging: Path, tile: int, name: str) -> None:
     """One tile's points (their own only) as LAZ 1.4 ``name`` under ``staging``, with their numbers
-    in the source beside it (``TileFile.numbers_path``)."""
-    write_las(cloud, staging / name, las14=True)
+    in the source beside it (``TileFile.numbers_path``). Every tile of a product has the same
+    fields: a colour's known flag (``io.known``) is written even where all of a tile's colour is
+    known."""
+    write_las(cloud, staging / name, las14=True, every_known_flag=True)
     np.save(staging / TileFile(tile, name, 0, 0).numbers_path, numbers)
 
 
@@ -836,7 +846,7 @@ class TiledLabels:
     """A fused cloud per tile with the labels of tiled clusterings: ``names`` (N,) the extra
     fields (``cluster_<encoder>_<clusterer>``, int32, −1 noise), the tiles and the points. Its
     folder is a tiled file without halos like the fusion's (``labelled_<tile>.laz``, their
-    numbers, ``tiles.json``) with ``labels.json`` and ``labelled.vpc``."""
+    numbers, ``tiles.json``) with ``labels.json``, ``labelled.vpc`` and ``labelled.copc.laz``."""
 
     names: tuple[str, ...]
     tiles: tuple[int, ...]
@@ -847,8 +857,8 @@ class TiledLabels:
         return f"labelled_{tile}.laz"
 
 
-#: The record of a labelled tiled cloud and its virtual point cloud, in its folder.
-LABELS_INDEX, LABELS_VPC = "labels.json", "labelled.vpc"
+#: The record of a labelled tiled cloud its virtual point cloud and its COPC file, in its folder.
+LABELS_INDEX, LABELS_VPC, LABELS_COPC = "labels.json", "labelled.vpc", "labelled.copc.laz"
 
 
 def label_tiles(fused_folder: str | Path, clusterings: dict[str, str | Path], folder: str | Path,
@@ -873,7 +883,7 @@ def label_tiles(fused_folder: str | Path, clusterings: dict[str, str | Path], fo
         labelled = replace(index, tiles=tuple(replace(entry, path=TiledLabels.file_name(entry.tile))
                                               for entry in index.tiles))
         labels = TiledLabels(tuple(folders), fusion.tiles, fusion.points)
-        index_laz_tiles(staging, labelled, (LABELS_INDEX, labels), LABELS_VPC)
+        index_laz_tiles(staging, labelled, (LABELS_INDEX, labels), LABELS_VPC, LABELS_COPC, executor, progress)
     return labels
 
 
@@ -897,7 +907,7 @@ class TiledDownsample:
     """A per-tile voxel downsampling: the ``voxel`` edge (CRS units), the tiles and the points
     kept (one per occupied voxel). Its folder is a tiled file without halos (``voxels_<tile>.laz``,
     each point numbered by its voxel's first point in the source, ``tiles.json``) with
-    ``downsample.json`` and ``voxels.vpc``."""
+    ``downsample.json``, ``voxels.vpc`` and ``voxels.copc.laz``."""
 
     voxel: float
     tiles: tuple[int, ...]
@@ -908,8 +918,8 @@ class TiledDownsample:
         return f"voxels_{tile}.laz"
 
 
-#: The record of a tiled voxel downsampling and its virtual point cloud, in its folder.
-DOWNSAMPLE_INDEX, DOWNSAMPLE_VPC = "downsample.json", "voxels.vpc"
+#: The record of a tiled voxel downsampling its virtual point cloud and its COPC file, in its folder.
+DOWNSAMPLE_INDEX, DOWNSAMPLE_VPC, DOWNSAMPLE_COPC = "downsample.json", "voxels.vpc", "voxels.copc.laz"
 
 
 def downsample_tiles(tiles_folder: str | Path, folder: str | Path, voxel: float, executor: Executor | None = None,
@@ -938,7 +948,8 @@ def downsample_tiles(tiles_folder: str | Path, folder: str | Path, voxel: float,
                         tiles=tuple(TileFile(tile, TiledDownsample.file_name(tile), part[0], part[0])
                                     for tile, part in kept))
         downsample = TiledDownsample(float(voxel), tuple(tile for tile, _ in kept), points)
-        index_laz_tiles(staging, index, (DOWNSAMPLE_INDEX, downsample), DOWNSAMPLE_VPC)
+        index_laz_tiles(staging, index, (DOWNSAMPLE_INDEX, downsample), DOWNSAMPLE_VPC, DOWNSAMPLE_COPC, executor,
+                        progress)
     return downsample
 
 

@@ -28,6 +28,7 @@ from gaussianfusion_core.report import tiled_section, view_section
 from gaussianfusion_core.splat.files import read_splats
 from gaussianfusion_core.tiled_stages import (
     CLUSTER_COLUMN,
+    FUSION_COPC,
     FUSION_VPC,
     load_tiled_clustering,
     load_tiled_fusion,
@@ -104,6 +105,8 @@ def test_the_tiled_group_clusters_the_lidar_file_as_a_whole_clustering_does_and_
     fusion, fused, numbers = load_tiled_fusion(products / "fused_tiles")
     whole_fused = fuse(manifest, {"lidar": whole}, manifest.params("fused_cloud"))
     assert fusion.points == len(whole) and len(fusion.sources) == 2 and (products / "fused_tiles" / FUSION_VPC).is_file()
+    with laspy.open(products / "fused_tiles" / FUSION_COPC) as copc:   # the tiles as one COPC file
+        assert copc.header.point_count == fusion.points and copc.header.vlrs[0].user_id == "copc"
     np.testing.assert_array_equal(numbers, np.arange(len(whole)))
     np.testing.assert_allclose(fused.attrs["nir"], whole_fused.attrs["nir"], rtol=0, atol=1 / 65535)   # 16-bit LAZ
     labels_index = load_tiled(products / "labelled_tiles")   # the fused cloud with the one clustering made

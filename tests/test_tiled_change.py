@@ -5,6 +5,7 @@ same core points, at every core point and along the tile borders; the tiled spac
 
 from __future__ import annotations
 
+import laspy
 import numpy as np
 import pytest
 
@@ -64,6 +65,8 @@ def test_tiled_m3c2_equals_the_whole_epochs_at_every_core_point_and_along_tile_b
     assert change.points == len(expected) and change.undefined == int((~defined).sum())
     assert change.significant == int((expected.attrs["significant"] == 1).sum())
     assert change.mean_distance == pytest.approx(float(np.nanmean(expected.attrs["distance"])), abs=1e-12)
+    copc = laspy.read(tmp_path / "change" / "change.copc.laz")   # the core points' tiles as one COPC file
+    np.testing.assert_array_equal(np.sort(copc["distance"]), np.sort(cloud.attrs["distance"]))
 
 
 def test_the_spacing_of_a_tiled_file_is_estimate_spacings_of_the_whole_file(tmp_path):

@@ -160,8 +160,9 @@ def test_a_tile_workers_fusion_imports_no_torch():
 
 def test_labelled_tiles_carry_each_tiled_clusterings_labels_and_refuse_a_clustering_of_other_tiles(tmp_path, tiles):
     """``label_tiles``: each tile's LAZ is the fused tile's (laspy's reading, field by field) with
-    an int32 field per clustering equal to that clustering's labels of its points; a clustering
-    whose record counts other points is refused in one line naming it, with no folder left."""
+    an int32 field per clustering equal to that clustering's labels of its points, and its COPC
+    holds every tile's records; a clustering whose record counts other points is refused in one
+    line naming it, with no folder left."""
     import json
     import shutil
 
@@ -197,6 +198,10 @@ def test_labelled_tiles_carry_each_tiled_clusterings_labels_and_refuse_a_cluster
     order = np.argsort(np.concatenate(numbers))
     np.testing.assert_array_equal(np.concatenate(got)[order], expected[CLUSTER_COLUMN].to_numpy())
     assert (tmp_path / "labelled" / "labelled.vpc").is_file()
+    copc = laspy.read(tmp_path / "labelled" / "labelled.copc.laz")   # every tile's records, labels included
+    tiles = np.concatenate([laspy.read(tmp_path / "labelled" / entry.path).points.array for entry in index.tiles])
+    by_position = ["X", "Y", "Z", "gps_time", "intensity"]
+    np.testing.assert_array_equal(np.sort(copc.points.array, order=by_position), np.sort(tiles, order=by_position))
 
     other = tmp_path / "other-clusters"
     shutil.copytree(tmp_path / "clusters", other)

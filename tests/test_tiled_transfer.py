@@ -10,6 +10,7 @@ from __future__ import annotations
 import shutil
 from dataclasses import replace
 
+import laspy
 import numpy as np
 import pytest
 
@@ -111,7 +112,7 @@ def test_rgb_t_fused_on_the_rgb_clouds_own_tiles_equals_the_whole_rgb_t_fusion_m
     clouds for RGB-T: the RGB cloud's points where its registration puts them and their colours,
     the thermal's °C and τ, the confidence, the modality mask and the registration's residual at
     every point, as written in LAZ 1.4; its index holds the moved points' extent and its record
-    the motion."""
+    the motion; its COPC holds every point, and a box query finds those the box holds."""
     from gaussianfusion_core.integrate import COMBINATIONS
     from gaussianfusion_core.tiled_transfer import fusion_reference, fusion_tiles
 
@@ -161,6 +162,12 @@ def test_rgb_t_fused_on_the_rgb_clouds_own_tiles_equals_the_whole_rgb_t_fusion_m
     np.testing.assert_allclose(index.low, moved.min(axis=0), rtol=0, atol=1e-8)
     np.testing.assert_allclose(index.high, moved.max(axis=0), rtol=0, atol=1e-8)
     np.testing.assert_allclose(index.mean, moved.mean(axis=0), rtol=0, atol=1e-3)
+    with laspy.CopcReader.open(tmp_path / "fused" / "fused.copc.laz") as copc:   # moved points off their cells
+        assert len(copc.query()) == len(whole)
+        inside = copc.query(bounds=laspy.copc.Bounds(mins=copc.header.mins, maxs=copc.header.mins + [20.0, 20.0, 1e3]))
+        low = copc.header.mins
+        assert len(inside) == int(((tiled.absolute_xyz[:, :2] >= low[:2])
+                                   & (tiled.absolute_xyz[:, :2] <= low[:2] + 20.0)).all(axis=1).sum()) > 0
 
 
 def test_registrations_not_rigid_together_are_refused_for_a_fusion_on_the_rgb_clouds_tiles(flight):

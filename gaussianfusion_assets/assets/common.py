@@ -80,7 +80,8 @@ TILED_FROM_IMAGES = ("tiled_renders", "tiled_splats_optimised", "tiled_render_me
 #: kept for the report's 3D view (tiled_splats 2, report 4); a registered cloud's normals turned with it
 #: (aligned_clouds 6); RGB-T fused in tiles, every tiled fusion's record naming its reference (fused_tiles 4,
 #: fused_<combination>_tiles 2); each registered cloud's seeded sample with its residuals, shown in the
-#: report's tiled section and 3D view (tiled_integration_metrics 2, report 5).
+#: report's tiled section and 3D view (tiled_integration_metrics 2, report 5); every product of LAZ tiles
+#: also one COPC file (fused_tiles 5, fused_<combination>_tiles 3, labelled_tiles 3, tiled_change_distances 2).
 CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "6", "change_distances": "3", "fused_cloud": "5",
                  **{f"fused_{combination}": "3" for combination in COMBINATIONS}, "integration_metrics": "5",
                  **{f"encoder_{name}": "4" for name in LEARNED},
@@ -89,9 +90,10 @@ CODE_VERSIONS = {"sensor_clouds": "5", "aligned_clouds": "6", "change_distances"
                  "clustering_metrics": "5", **{f"projections_{encoder}": "5" for encoder in ENCODERS},
                  "splats": "2", "renders": "4", "splats_optimised": "5", "render_metrics": "3", "report": "5",
                  **{asset: "1" for asset in TILED_CHAIN}, "lidar_tiles": "2", "aligned_cloud_tiles": "2",
+                 "tiled_change_distances": "2",
                  "tiled_integration_metrics": "2",
-                 "fused_tiles": "4", **{f"fused_{combination}_tiles": "2" for combination in TILED_COMBINATIONS},
-                 "labelled_tiles": "2", "tiled_renders": "2", "tiled_clustering_metrics": "2",
+                 "fused_tiles": "5", **{f"fused_{combination}_tiles": "3" for combination in TILED_COMBINATIONS},
+                 "labelled_tiles": "3", "tiled_renders": "2", "tiled_clustering_metrics": "2",
                  "tiled_splats": "2",
                  **{f"tiled_embeddings_{encoder}": "2" for encoder in ENCODERS},
                  **{f"tiled_clusters_{encoder}_{method}": "4" for encoder in ENCODERS for method in CLUSTERERS}}

@@ -259,7 +259,8 @@ def tiled_integration_metrics(context: dg.AssetExecutionContext, flights: Flight
                 "every raster input's bands sampled "
                 "from the raster's window around them ([fused_cloud] sampling), τ, confidence, source_modality and "
                 "PCA normals on tile + halo: fused_<tile>.laz (LAZ 1.4, as fused_cloud's), tiles.json (a tiled file "
-                "without halos), fusion.json, fused.vpc (one layer in QGIS, one dataset in PDAL), plan_view.png "
+                "without halos), fusion.json, fused.vpc (one layer in QGIS, one dataset in PDAL), fused.copc.laz (every tile in one "
+                "COPC file, which QGIS, PDAL and potree stream), plan_view.png "
                 "(a seeded sample) and sample.laz (its points). Every LiDAR point, as the other tiled stages take "
                 "them.",
 )
@@ -647,7 +648,8 @@ TILED_CLUSTERS = [tiled_clusters_asset(encoder, method) for encoder in TILED_ENC
          **{asset.key.path[-1]: dg.AssetIn(asset.key, metadata=FOLDER_IF_MADE) for asset in TILED_CLUSTERS}},
     description="The tiled fused cloud with every tiled clustering the flight made, one int32 field each "
                 "(cluster_<encoder>_<clusterer>, −1 noise): labelled_<tile>.laz (LAZ 1.4), tiles.json, labels.json, "
-                "labelled.vpc (the flight's one product to open in QGIS) and sample.laz (a seeded sample: what the "
+                "labelled.vpc and labelled.copc.laz (the flight's one product to open in QGIS: every tile in one COPC "
+                "file) and sample.laz (a seeded sample: what the "
                 "report's 3D view draws); not made without a tiled clustering.",
 )
 def labelled_tiles(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,
@@ -692,7 +694,7 @@ def previous_epoch_tiles(context: dg.AssetExecutionContext, flights: FlightsReso
                 "scales, 0 from the previous epoch's spacing) at that epoch's voxels of the cylinder radius, each "
                 "previous tile with its halo against the LiDAR points near it: change_<tile>.laz (the core points "
                 "with distance, uncertainty, significant, std_dev1/2, count1/2, normal_x/y/z), tiles.json, "
-                "change.json (scales, reach, counts), change.vpc and plan_view.png (the distances of a sample). "
+                "change.json (scales, reach, counts), change.vpc, change.copc.laz (one COPC file) and plan_view.png (the distances of a sample). "
                 "A halo narrower than M3C2 reaches fails it in one line.",
 )
 def tiled_change_distances(context: dg.AssetExecutionContext, flights: FlightsResource, mlflow: MlflowTracker,

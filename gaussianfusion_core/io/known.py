@@ -16,16 +16,19 @@ import numpy as np
 KNOWN_FLAGS = {"colour_known": ("red", "green", "blue"), "nir_known": ("nir",)}
 
 
-def with_known_flags(attrs: dict[str, np.ndarray], integer_fields: set[str]) -> dict[str, np.ndarray]:
+def with_known_flags(attrs: dict[str, np.ndarray], integer_fields: set[str], every: bool = False
+                     ) -> dict[str, np.ndarray]:
     """``attrs`` plus, for each group of colour fields written as integers (``integer_fields``)
-    with a NaN somewhere, its flag (N,) uint8: 1 where every field of the group is known."""
+    with a NaN somewhere (``every``: with or without), its flag (N,) uint8: 1 where every field
+    of the group is known. ``every`` gives the files of one product, each holding a part of its
+    points, one layout."""
     flags = {}
     for flag, fields in KNOWN_FLAGS.items():
         written = [name for name in fields if name in integer_fields and name in attrs]
         if not written or flag in attrs:
             continue
         known = np.logical_and.reduce([np.isfinite(np.asarray(attrs[name], dtype=np.float64)) for name in written])
-        if not known.all():
+        if every or not known.all():
             flags[flag] = known.astype(np.uint8)
     return {**attrs, **flags}
 

@@ -106,6 +106,7 @@ def write_las(
     *,
     las14: bool = False,
     scale: float = DEFAULT_SCALE,
+    every_known_flag: bool = False,
 ) -> Path:
     """Write a cloud as LAS or LAZ (by extension), atomically.
 
@@ -115,8 +116,9 @@ def write_las(
     matching point format 6–10 (the products' format). Colour on a point format without RGB
     fields moves the file to the matching format with them (16-bit colour). Attributes that are
     not dimensions of the point format become extra bytes; unknown (NaN) colour is written as 0
-    with a ``colour_known`` flag beside it (``io.known``). Clouds from elsewhere get a ``scale``
-    of 1 mm by default.
+    with a ``colour_known`` flag beside it (``io.known``; ``every_known_flag``: the flag also
+    where all colour is known, as the tiles of one product write it). Clouds from elsewhere get
+    a ``scale`` of 1 mm by default.
     """
     path = Path(path)
     layout: dict[str, Any] = dict(cloud.meta.get("las", {}))
@@ -131,7 +133,7 @@ def write_las(
     header.generating_software = "GaussianFusion"
 
     standard = set(header.point_format.dimension_names)
-    attrs = with_known_flags(_legacy_attrs_upgraded(dict(cloud.attrs), standard), standard)
+    attrs = with_known_flags(_legacy_attrs_upgraded(dict(cloud.attrs), standard), standard, every_known_flag)
     extra_params, extra_values = _extra_dimensions(attrs, standard, layout)
     if extra_params:
         header.add_extra_dims(extra_params)
