@@ -161,30 +161,29 @@ def test_scaled_signed_and_unsigned_fields_keep_their_types_scales_and_ranges_ov
 
 def test_a_tile_whose_colour_is_all_known_keeps_the_known_flag_so_a_products_tiles_share_one_layout(tmp_path,
                                                                                                         fused):
-    """``write_laz_tile``: a fused tile's points with colour (the IGN fixture's orthophotos) and the
-    same points without their uncoloured ones both carry ``colour_known`` (all 1 in the second),
-    so they have the same fields and make one COPC; ``read_las`` gives the colours back as they
-    were (the flag dropped)."""
+    """``write_laz_tile``: a fused tile (all its colour known: the IGN orthophotos cover it) and the
+    same tile with its first 100 points' colour unknown (NaN, as where an orthophoto ends) both
+    carry ``colour_known`` (all 1 in the first), so they have the same fields and make one COPC;
+    ``read_las`` gives the colours back as they were (the flag dropped)."""
     from gaussianfusion_core.io import read_las
     from gaussianfusion_core.io.las_tiles import read_tile
     from gaussianfusion_core.tiled_stages import write_laz_tile
 
     index = load_tiled(fused)
-    for entry in index.tiles:   # a tile the orthophotos colour only in part
-        cloud, _, numbers = read_tile(fused, index, entry.tile)
-        coloured = np.isfinite(cloud.attrs["red"])
-        if 0 < coloured.sum() < len(cloud):
-            break
-    assert 0 < coloured.sum() < len(cloud)
-    write_laz_tile(cloud, numbers, tmp_path, 0, "part_0.laz")
-    write_laz_tile(cloud.select(np.flatnonzero(coloured)), numbers[coloured], tmp_path, 1, "part_1.laz")
-    headers = [laspy.open(tmp_path / f"part_{tile}.laz").header for tile in (0, 1)]
+    cloud, _, numbers = read_tile(fused, index, index.tiles[0].tile)
+    assert np.isfinite(cloud.attrs["red"]).all()
+    unknown = {name: np.where(np.arange(len(cloud)) < 100, np.nan, cloud.attrs[name]).astype(np.float32)
+               for name in ("red", "green", "blue")}
+    write_laz_tile(cloud, numbers, tmp_path, 0, "known_0.laz")
+    write_laz_tile(cloud.with_attrs(**unknown), numbers, tmp_path, 1, "part_1.laz")
+    headers = [laspy.open(tmp_path / name).header for name in ("known_0.laz", "part_1.laz")]
     assert list(headers[0].point_format.extra_dimension_names) == list(headers[1].point_format.extra_dimension_names)
-    assert "colour_known" in headers[1].point_format.extra_dimension_names
-    assert (laspy.read(tmp_path / "part_1.laz")["colour_known"] == 1).all()
-    again = read_las(tmp_path / "part_1.laz", origin=cloud.origin)
+    assert "colour_known" in headers[0].point_format.extra_dimension_names
+    assert (laspy.read(tmp_path / "known_0.laz")["colour_known"] == 1).all()
+    np.testing.assert_array_equal(laspy.read(tmp_path / "part_1.laz")["colour_known"], np.arange(len(cloud)) >= 100)
+    again = read_las(tmp_path / "known_0.laz", origin=cloud.origin)
     assert "colour_known" not in again.attrs
-    np.testing.assert_array_equal(again.attrs["red"], cloud.attrs["red"][coloured])
+    np.testing.assert_array_equal(again.attrs["red"], cloud.attrs["red"])
 
 
 def ranges(header):
