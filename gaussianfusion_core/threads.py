@@ -12,10 +12,11 @@ torch on every core in each, were 5× slower than one after the other).
 scikit-learn's k-means sums its centres per OpenMP thread: 1 and 2 threads gave centres that differ
 in the last bits on the same sample (autzen's geometric embedding, 20,000 points, K = 7), so
 k-means runs on ``KMEANS_THREADS`` (``kmeans_threads``); two flights in parallel, each with k-means
-on both cores, made those steps 3× slower. Its logistic regression's products run on OpenBLAS's
-threads, and so does the linear probe's (``encoders.probe``): pointnet's trained embedding of the
-77055_627760 tile read 0.63686 mIoU with 2 threads and 0.63639 with 1, in 32.6 s against 14.8 s;
-the probe runs on ``BLAS_THREADS`` (``blas_threads``).
+on both cores, made those steps 3× slower. scikit-learn's logistic regression, which the linear
+probe fits (``encoders.probe``), runs its products on OpenBLAS's threads: pointnet's trained
+embedding of the 77055_627760 tile read 0.63686 mIoU with 2 threads and 0.63639 with 1, in 32.6 s
+against 14.8 s, so the probe runs on ``BLAS_THREADS`` (``blas_threads``). Beside another test
+worker, the slow suite's probe cases went from 465 s for four to 158 s for six.
 
 numba's compiled loops (the rasteriser's tiles, UMAP's layout) give the same bytes on any thread
 count, but OpenMP threads that wait at a barrier spin: a process beside another busy one, each
