@@ -125,9 +125,8 @@ def node_keys(xyz: np.ndarray, cube: OctreeCube, own_cell: tuple[int, int], seed
     for depth in range(MAX_DEPTH + 1):
         if not remaining.size:
             break
-        points = xyz[remaining]
-        node = cube.cell_at(points, depth)
-        cell = cube.cell_at(points, depth, NODE_GRID)
+        cell = cube.cell_at(xyz[remaining], depth, NODE_GRID)
+        node = cell // NODE_GRID   # the node holding each sampling cell, so a cell never straddles two
         _, first = np.unique(_flat(cell, 2**depth * NODE_GRID), return_index=True)
         stays = np.zeros(len(remaining), dtype=bool)
         stays[first] = True
